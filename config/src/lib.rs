@@ -1,0 +1,208 @@
+//! The one configuration file of hvacrl (`hvacrl.toml`), shared by every component.
+//!
+//! The defaults live in one commented file, `config/defaults.toml`, embedded in the binary:
+//! each value there names its source (the paper, the building record, the paper's code).
+//! A user's file overrides any subset of keys; it is merged over the defaults, then
+//! deserialised strictly (unknown keys and wrong types are errors naming the key) and
+//! validated (out-of-range values are errors naming the key, the value and what is allowed).
+//!
+//! ```
+//! let cfg = hvacrl_config::Config::from_toml_str("[dqn]\ngamma = 0.95\n").unwrap();
+//! assert_eq!(cfg.dqn.gamma, 0.95);
+//! assert_eq!(cfg.dqn.batch_size, 64); // untouched keys keep their defaults
+//! let err = hvacrl_config::Config::from_toml_str("[dqn]\ngamma = 1.5\n").unwrap_err();
+//! assert!(err.to_string().contains("dqn.gamma"));
+//! ```
+
+mod sections;
+mod validate;
+
+use std::path::{Path, PathBuf};
+
+pub use sections::*;
+
+/// The commented default configuration, as shipped.
+pub const DEFAULTS_TOML: &str = include_str!("../defaults.toml");
+
+/// Why a configuration could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config file {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The text is not valid TOML.
+    #[error("{origin} is not valid TOML: {message}")]
+    Syntax { origin: String, message: String },
+    /// A key is unknown or has the wrong type.
+    #[error("{origin}: key `{key}`: {message}")]
+    Invalid {
+        origin: String,
+        key: String,
+        message: String,
+    },
+    /// A value is out of its allowed range.
+    #[error("{origin}: key `{key}` = {value} is out of range: expected {allowed}")]
+    OutOfRange {
+        origin: String,
+        key: String,
+        value: String,
+        allowed: String,
+    },
+}
+
+impl Config {
+    /// The built-in defaults.
+    pub fn defaults() -> Config {
+        // The embedded defaults are checked by a unit test; failing here is a build defect.
+        Config::from_toml_str("")
+            .unwrap_or_else(|e| panic!("embedded defaults.toml is invalid: {e}"))
+    }
+
+    /// Overrides in TOML text merged over the defaults.
+    pub fn from_toml_str(text: &str) -> Result<Config, ConfigError> {
+        Self::parse(text, "config")
+    }
+
+    /// Load a file of overrides.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    /// Load `path` if given, else the defaults.
+    pub fn load_or_default(path: Option<&Path>) -> Result<Config, ConfigError> {
+        match path {
+            Some(p) => Self::load(p),
+            None => Ok(Self::defaults()),
+        }
+    }
+
+    fn parse(text: &str, origin: &str) -> Result<Config, ConfigError> {
+        let mut base: toml::Table =
+            DEFAULTS_TOML
+                .parse()
+                .map_err(|e: toml::de::Error| ConfigError::Syntax {
+                    origin: "embedded defaults.toml".into(),
+                    message: e.to_string(),
+                })?;
+        let user: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| ConfigError::Syntax {
+                origin: origin.to_string(),
+                message: e.to_string(),
+            })?;
+        merge(&mut base, user);
+        let cfg: Config = serde_path_to_error::deserialize(toml::Value::Table(base)).map_err(
+            |e: serde_path_to_error::Error<toml::de::Error>| ConfigError::Invalid {
+                origin: origin.to_string(),
+                key: e.path().to_string(),
+                message: e.inner().message().to_string(),
+            },
+        )?;
+        cfg.validate().map_err(|v| ConfigError::OutOfRange {
+            origin: origin.to_string(),
+            key: v.key,
+            value: v.value,
+            allowed: v.allowed,
+        })?;
+        Ok(cfg)
+    }
+
+    /// The effective configuration as TOML.
+    pub fn to_toml_string(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot render config: {e}\n"))
+    }
+}
+
+/// Merge `over` into `base`: tables merge key by key, anything else replaces.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(key, v);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_parse_and_validate() {
+        let cfg = Config::defaults();
+        assert_eq!(cfg.dqn.gamma, 0.99);
+        assert_eq!(cfg.labels.k, 50);
+        assert_eq!(cfg.comfort.clothing_clo, 0.63);
+        assert_eq!(cfg.fcu.airflow_m3_per_h, [0.0, 510.0, 765.0, 1020.0]);
+    }
+
+    #[test]
+    fn rendered_config_reparses_to_the_same_values() {
+        let cfg = Config::defaults();
+        let again = Config::from_toml_str(&cfg.to_toml_string()).unwrap();
+        assert_eq!(cfg, again);
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let err = Config::from_toml_str("[dqn]\ngama = 0.9\n").unwrap_err();
+        let text = err.to_string();
+        assert!(matches!(err, ConfigError::Invalid { .. }), "{text}");
+        assert!(text.contains("dqn") && text.contains("gama"), "{text}");
+
+        let err = Config::from_toml_str("[nosuchsection]\nx = 1\n").unwrap_err();
+        assert!(err.to_string().contains("nosuchsection"), "{err}");
+    }
+
+    #[test]
+    fn wrong_type_is_named() {
+        let err = Config::from_toml_str("[dqn]\nbatch_size = \"big\"\n").unwrap_err();
+        let text = err.to_string();
+        assert!(text.contains("dqn.batch_size"), "{text}");
+        assert!(text.contains("big"), "{text}");
+    }
+
+    #[test]
+    fn out_of_range_names_key_value_and_range() {
+        let err = Config::from_toml_str("[labels]\ntau = 1.5\n").unwrap_err();
+        let text = err.to_string();
+        assert!(
+            text.contains("labels.tau") && text.contains("1.5"),
+            "{text}"
+        );
+        assert!(text.contains("expected"), "{text}");
+
+        let err = Config::from_toml_str("[zones]\nbeta = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 2.0]\n")
+            .unwrap_err();
+        assert!(err.to_string().contains("zones.beta[6]"), "{err}");
+
+        let err =
+            Config::from_toml_str("[episodes]\nheldout_days = [\"2021-13-40\"]\n").unwrap_err();
+        assert!(
+            err.to_string().contains("episodes.heldout_days[0]"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn syntax_error_is_reported() {
+        let err = Config::from_toml_str("[dqn\n").unwrap_err();
+        assert!(matches!(err, ConfigError::Syntax { .. }));
+    }
+
+    #[test]
+    fn array_length_is_checked() {
+        let err = Config::from_toml_str("[zones]\nbeta = [1.0]\n").unwrap_err();
+        assert!(err.to_string().contains("zones.beta"), "{err}");
+    }
+}

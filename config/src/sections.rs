@@ -1,0 +1,302 @@
+//! The configuration sections. Field docs are short; `defaults.toml` gives each default's
+//! source.
+
+use serde::{Deserialize, Serialize};
+
+/// Zones in the building (fixed by the paper's control problem).
+pub const N_ZONES: usize = 7;
+
+/// The whole configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub data: DataConfig,
+    pub site: SiteConfig,
+    pub zones: ZonesConfig,
+    pub envelope: EnvelopeConfig,
+    pub occupants: OccupantsConfig,
+    pub fcu: FcuConfig,
+    pub pump: PumpConfig,
+    pub plant: PlantConfig,
+    pub comfort: ComfortConfig,
+    pub reward: RewardConfig,
+    pub episodes: EpisodesConfig,
+    pub calibration: CalibrationConfig,
+    pub labels: LabelsConfig,
+    pub llm: LlmConfig,
+    pub mask_service: MaskServiceConfig,
+    pub dqn: DqnConfig,
+    pub pipeline: PipelineConfig,
+}
+
+/// Where the record comes from and where outputs go.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Record directory; empty = embedded copy.
+    pub record_dir: String,
+    /// Output directory for fitted parameters, runs, reports.
+    pub output_dir: String,
+}
+
+/// Site geometry for solar position.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SiteConfig {
+    pub latitude_deg: f64,
+    pub longitude_deg: f64,
+    pub timezone_meridian_deg: f64,
+    pub ground_reflectance: f64,
+}
+
+/// Facing of an outer wall.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Orientation {
+    N,
+    E,
+    S,
+    W,
+}
+
+impl Orientation {
+    /// Surface azimuth, degrees clockwise from north.
+    pub fn azimuth_deg(self) -> f64 {
+        match self {
+            Orientation::N => 0.0,
+            Orientation::E => 90.0,
+            Orientation::S => 180.0,
+            Orientation::W => 270.0,
+        }
+    }
+}
+
+/// Zone geometry and the calibrated zone parameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ZonesConfig {
+    pub floor_area_m2: f64,
+    pub height_m: f64,
+    pub outer_wall_area_m2: f64,
+    pub wall_orientation: [Orientation; N_ZONES],
+    pub thermal_mass_factor: [f64; N_ZONES],
+    pub beta: [f64; N_ZONES],
+    pub envelope_factor: [f64; N_ZONES],
+    pub surroundings_ua_w_per_k: [f64; N_ZONES],
+    pub surroundings_temp_c: f64,
+    pub eta_56_w_per_k: f64,
+    pub eta_67_w_per_k: f64,
+    pub eta_57_w_per_k: f64,
+}
+
+/// OTTV envelope figures.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvelopeConfig {
+    pub window_to_wall_ratio: f64,
+    pub wall_u_w_per_m2k: f64,
+    pub window_u_w_per_m2k: f64,
+    pub roof_u_w_per_m2k: f64,
+    pub roof_area_m2: f64,
+    pub shading_coefficient: f64,
+    pub solar_absorptance: f64,
+    pub wall_outer_resistance_m2k_per_w: f64,
+    pub roof_outer_resistance_m2k_per_w: f64,
+    pub reference_glass_shgc: f64,
+}
+
+/// Occupant heat gain constants.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OccupantsConfig {
+    pub q_p_w: f64,
+    pub q_d_w: f64,
+}
+
+/// Fan coil units (all seven alike).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FcuConfig {
+    pub airflow_m3_per_h: [f64; 4],
+    pub fan_power_high_w: f64,
+    pub fan_power_exponent: f64,
+    pub rated_water_flow_l_per_h: f64,
+    pub design_supply_air_c: f64,
+    pub design_entering_air_c: f64,
+    pub design_water_c: f64,
+    pub ua_airflow_exponent: f64,
+    pub valve_opening: [f64; 4],
+}
+
+/// The circulating pump.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PumpConfig {
+    pub curve_a2: f64,
+    pub curve_a1: f64,
+    pub curve_a0: f64,
+    pub rated_freq_hz: f64,
+    pub rated_power_kw: f64,
+    pub freq_hz: f64,
+}
+
+/// The chilled-water plant.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantConfig {
+    pub supply_water_c: f64,
+    pub carnot_efficiency: f64,
+    pub evaporator_approach_k: f64,
+    pub condenser_approach_k: f64,
+    pub cop_min: f64,
+    pub cop_max: f64,
+}
+
+/// Fixed PMV inputs (the paper's values).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ComfortConfig {
+    pub air_speed_m_s: f64,
+    pub relative_humidity_pct: f64,
+    pub clothing_clo: f64,
+    pub metabolic_met: f64,
+    pub external_work_met: f64,
+}
+
+/// Reward weights.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RewardConfig {
+    pub lambda_p: f64,
+}
+
+/// Episode timing and the day split.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodesConfig {
+    pub start_minute: u32,
+    pub end_minute: u32,
+    pub control_step_min: u32,
+    pub physics_step_min: u32,
+    pub heldout_days: Vec<String>,
+    pub excluded_days: Vec<String>,
+}
+
+impl EpisodesConfig {
+    /// Control steps per episode (120 with the defaults).
+    pub fn steps_per_episode(&self) -> u32 {
+        (self.end_minute - self.start_minute) / self.control_step_min
+    }
+}
+
+/// Calibration settings and parameter bounds.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationConfig {
+    pub max_iterations: u32,
+    pub beta_min: f64,
+    pub beta_max: f64,
+    pub thermal_mass_factor_min: f64,
+    pub thermal_mass_factor_max: f64,
+    pub envelope_factor_min: f64,
+    pub envelope_factor_max: f64,
+    pub surroundings_ua_max_w_per_k: f64,
+    pub eta_max_w_per_k: f64,
+    pub fitted_file: String,
+}
+
+/// kNN feasible-action labels.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LabelsConfig {
+    pub k: u32,
+    pub tau: f64,
+    pub weight_zone_temp: f64,
+    pub weight_occupancy: f64,
+    pub weight_outdoor_temp: f64,
+    pub weight_prev_levels: f64,
+    pub weight_time: f64,
+    pub train_share: f64,
+}
+
+/// Language-model fine-tuning.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LlmConfig {
+    pub lora_rank: u32,
+    pub lora_alpha: f64,
+    pub lora_dropout: f64,
+    pub epochs: u32,
+    pub warmup_steps: u32,
+    pub effective_batch: u32,
+    pub validation_share: f64,
+    pub learning_rate: f64,
+    pub skip_analysis: bool,
+}
+
+/// Which mask source serves requests.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum MaskSourceName {
+    #[serde(rename = "llm")]
+    Llm,
+    #[serde(rename = "knn")]
+    Knn,
+    #[serde(rename = "cache+llm")]
+    CacheLlm,
+    #[serde(rename = "full")]
+    Full,
+    #[serde(rename = "fixed")]
+    Fixed,
+}
+
+/// What a client does when the mask service does not answer in time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FallbackPolicy {
+    Full,
+    Last,
+    Knn,
+}
+
+/// The mask service.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MaskServiceConfig {
+    pub source: MaskSourceName,
+    pub max_batch: u32,
+    pub max_wait_us: u64,
+    pub max_clients: u32,
+    pub request_timeout_ms: u64,
+    pub fallback: FallbackPolicy,
+    pub cache_temp_step_c: f64,
+    pub cache_occupancy_step: f64,
+    pub cache_outdoor_step_c: f64,
+}
+
+/// DQN hyperparameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DqnConfig {
+    pub gamma: f64,
+    pub batch_size: u32,
+    pub buffer_size: u64,
+    pub hidden: Vec<u32>,
+    pub learning_rate: f64,
+    pub exploration_final_eps: f64,
+    pub exploration_fraction: f64,
+    pub target_update_interval: u32,
+    pub train_freq: u32,
+    pub gradient_steps: u32,
+    pub learning_starts: u64,
+    pub total_timesteps: u64,
+    pub mask_penalty: f64,
+}
+
+/// Process layout of a training run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    pub workers: u32,
+    pub envs_per_worker: u32,
+    pub one_process: bool,
+    pub replay_ratio: f64,
+}

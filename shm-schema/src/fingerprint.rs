@@ -1,0 +1,133 @@
+//! The schema fingerprint: a hash of the wire layout and the schema version that every
+//! process sends when it connects, so two builds with different layouts never exchange
+//! garbage.
+
+use core::mem::{align_of, offset_of, size_of};
+
+use crate::layout::{FIELDS, STEP_DIM, WINDOW};
+use crate::wire::{MaskRequest, MaskResponse, PolicyHeader, Transition};
+use crate::SchemaError;
+
+/// Bump on any change of meaning that the layout hash cannot see (units, orderings).
+pub const SCHEMA_VERSION: u32 = 1;
+
+const fn fnv1a(mut hash: u64, bytes: &[u8]) -> u64 {
+    let mut i = 0;
+    while i < bytes.len() {
+        hash ^= bytes[i] as u64;
+        hash = hash.wrapping_mul(0x0000_0100_0000_01B3);
+        i += 1;
+    }
+    hash
+}
+
+const fn mix(hash: u64, v: usize) -> u64 {
+    fnv1a(hash, &(v as u64).to_le_bytes())
+}
+
+const fn compute() -> u64 {
+    let mut h = 0xCBF2_9CE4_8422_2325u64;
+    h = fnv1a(h, b"hvacrl-schema");
+    h = mix(h, SCHEMA_VERSION as usize);
+    // State layout.
+    h = mix(h, STEP_DIM);
+    h = mix(h, WINDOW);
+    let mut i = 0;
+    while i < FIELDS.len() {
+        h = fnv1a(h, FIELDS[i].name.as_bytes());
+        h = mix(h, FIELDS[i].offset);
+        h = mix(h, FIELDS[i].len);
+        i += 1;
+    }
+    // Transition.
+    h = fnv1a(h, b"Transition");
+    h = mix(h, size_of::<Transition>());
+    h = mix(h, align_of::<Transition>());
+    h = mix(h, offset_of!(Transition, obs));
+    h = mix(h, offset_of!(Transition, next_obs));
+    h = mix(h, offset_of!(Transition, reward));
+    h = mix(h, offset_of!(Transition, mask));
+    h = mix(h, offset_of!(Transition, next_mask));
+    h = mix(h, offset_of!(Transition, env_id));
+    h = mix(h, offset_of!(Transition, step));
+    h = mix(h, offset_of!(Transition, action));
+    h = mix(h, offset_of!(Transition, done));
+    h = mix(h, offset_of!(Transition, truncated));
+    h = mix(h, offset_of!(Transition, episode_id));
+    h = mix(h, offset_of!(Transition, policy_version));
+    // MaskRequest.
+    h = fnv1a(h, b"MaskRequest");
+    h = mix(h, size_of::<MaskRequest>());
+    h = mix(h, offset_of!(MaskRequest, schema_fingerprint));
+    h = mix(h, offset_of!(MaskRequest, request_id));
+    h = mix(h, offset_of!(MaskRequest, client_id));
+    h = mix(h, offset_of!(MaskRequest, env_id));
+    h = mix(h, offset_of!(MaskRequest, day_of_year));
+    h = mix(h, offset_of!(MaskRequest, minute_of_day));
+    h = mix(h, offset_of!(MaskRequest, obs));
+    // MaskResponse.
+    h = fnv1a(h, b"MaskResponse");
+    h = mix(h, size_of::<MaskResponse>());
+    h = mix(h, offset_of!(MaskResponse, request_id));
+    h = mix(h, offset_of!(MaskResponse, model_version));
+    h = mix(h, offset_of!(MaskResponse, mask));
+    h = mix(h, offset_of!(MaskResponse, service_latency_us));
+    h = mix(h, offset_of!(MaskResponse, source));
+    // PolicyHeader.
+    h = fnv1a(h, b"PolicyHeader");
+    h = mix(h, size_of::<PolicyHeader>());
+    h = mix(h, offset_of!(PolicyHeader, schema_fingerprint));
+    h = mix(h, offset_of!(PolicyHeader, version));
+    h = mix(h, offset_of!(PolicyHeader, byte_len));
+    h = mix(h, offset_of!(PolicyHeader, checksum));
+    h = mix(h, offset_of!(PolicyHeader, tensor_count));
+    h
+}
+
+const FINGERPRINT: u64 = compute();
+
+/// This build's schema fingerprint.
+pub const fn schema_fingerprint() -> u64 {
+    FINGERPRINT
+}
+
+/// Check a peer's fingerprint against ours.
+pub fn check_fingerprint(theirs: u64) -> Result<(), SchemaError> {
+    if theirs == FINGERPRINT {
+        Ok(())
+    } else {
+        Err(SchemaError::FingerprintMismatch {
+            ours: FINGERPRINT,
+            theirs,
+        })
+    }
+}
+
+/// FNV-1a 64 checksum of a byte payload (policy snapshots, replay blocks).
+pub fn checksum64(bytes: &[u8]) -> u64 {
+    fnv1a(0xCBF2_9CE4_8422_2325, bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mismatch_names_both_fingerprints() {
+        assert!(check_fingerprint(schema_fingerprint()).is_ok());
+        let err = check_fingerprint(0xDEAD_BEEF).unwrap_err();
+        let text = err.to_string();
+        assert!(
+            text.contains(&format!("{:#018x}", schema_fingerprint())),
+            "{text}"
+        );
+        assert!(text.contains("0x00000000deadbeef"), "{text}");
+    }
+
+    #[test]
+    fn fingerprint_is_stable_within_a_build() {
+        assert_eq!(schema_fingerprint(), compute());
+        assert_ne!(schema_fingerprint(), 0);
+        assert_ne!(checksum64(b"a"), checksum64(b"b"));
+    }
+}

@@ -1,0 +1,142 @@
+//! The state layout: named offsets into one step's feature vector and into the 5-step
+//! observation window. No other code indexes observations by number.
+//!
+//! One step holds, in order: zone air temperatures (°C, 7), occupancy counts (people, 7),
+//! outdoor air temperature (°C, 1), the previous fan levels (0..3, 7), time of day
+//! (2: sine and cosine of the day fraction) and plant features (2: chilled-water supply
+//! temperature in °C, pump frequency in Hz). The window holds the last
+//! [`WINDOW`] steps, oldest first, so the newest step is the last block.
+
+use crate::action::N_ZONES;
+
+/// A named span of a step's feature vector.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Field {
+    /// Name, used in the schema fingerprint and in prompts/reports.
+    pub name: &'static str,
+    /// First index within a step.
+    pub offset: usize,
+    /// Number of consecutive values.
+    pub len: usize,
+}
+
+impl Field {
+    /// The index range within one step.
+    pub const fn range(&self) -> std::ops::Range<usize> {
+        self.offset..self.offset + self.len
+    }
+
+    /// The index range within the window, for step `k` (0 = oldest, `WINDOW-1` = newest).
+    pub const fn range_in_window(&self, k: usize) -> std::ops::Range<usize> {
+        k * STEP_DIM + self.offset..k * STEP_DIM + self.offset + self.len
+    }
+}
+
+/// Zone air temperatures, °C, zone 1 first.
+pub const ZONE_TEMP: Field = Field {
+    name: "zone_temp_c",
+    offset: 0,
+    len: N_ZONES,
+};
+/// Occupant counts, people, zone 1 first.
+pub const OCCUPANCY: Field = Field {
+    name: "occupancy",
+    offset: ZONE_TEMP.offset + ZONE_TEMP.len,
+    len: N_ZONES,
+};
+/// Outdoor dry-bulb temperature, °C.
+pub const OUTDOOR_TEMP: Field = Field {
+    name: "outdoor_temp_c",
+    offset: OCCUPANCY.offset + OCCUPANCY.len,
+    len: 1,
+};
+/// Fan levels applied during the previous control step, 0..3, zone 1 first.
+pub const PREV_LEVELS: Field = Field {
+    name: "prev_levels",
+    offset: OUTDOOR_TEMP.offset + OUTDOOR_TEMP.len,
+    len: N_ZONES,
+};
+/// Time of day: `sin(2π·t/24h)`, `cos(2π·t/24h)`.
+pub const TIME: Field = Field {
+    name: "time_sin_cos",
+    offset: PREV_LEVELS.offset + PREV_LEVELS.len,
+    len: 2,
+};
+/// Plant features: chilled-water supply temperature (°C), pump frequency (Hz).
+pub const PLANT: Field = Field {
+    name: "plant_supply_c_pump_hz",
+    offset: TIME.offset + TIME.len,
+    len: 2,
+};
+
+/// Index of the supply-water temperature inside [`PLANT`].
+pub const PLANT_SUPPLY_TEMP: usize = PLANT.offset;
+/// Index of the pump frequency inside [`PLANT`].
+pub const PLANT_PUMP_FREQ: usize = PLANT.offset + 1;
+
+/// Every field, in order.
+pub const FIELDS: [Field; 6] = [ZONE_TEMP, OCCUPANCY, OUTDOOR_TEMP, PREV_LEVELS, TIME, PLANT];
+
+/// Features per step.
+pub const STEP_DIM: usize = PLANT.offset + PLANT.len;
+/// Steps in an observation window (the paper's prompt carries the last 5 steps and the
+/// Q-network sees the same 5 stacked states).
+pub const WINDOW: usize = 5;
+/// Features in one observation window.
+pub const OBS_DIM: usize = STEP_DIM * WINDOW;
+
+/// One step's features.
+pub type StepFeatures = [f32; STEP_DIM];
+/// A whole observation window, oldest step first.
+pub type ObsWindow = [f32; OBS_DIM];
+
+/// The newest step of a window.
+pub fn newest(obs: &ObsWindow) -> &[f32] {
+    &obs[(WINDOW - 1) * STEP_DIM..]
+}
+
+/// Shift the window by one step and append `step` as the newest.
+pub fn push_step(obs: &mut ObsWindow, step: &StepFeatures) {
+    obs.copy_within(STEP_DIM.., 0);
+    obs[(WINDOW - 1) * STEP_DIM..].copy_from_slice(step);
+}
+
+/// A window filled with `step` repeated (the state at the start of an episode).
+pub fn window_of(step: &StepFeatures) -> ObsWindow {
+    let mut obs = [0f32; OBS_DIM];
+    for k in 0..WINDOW {
+        obs[k * STEP_DIM..(k + 1) * STEP_DIM].copy_from_slice(step);
+    }
+    obs
+}
+
+// The fields tile the step exactly, in order, with no gaps.
+const _: () = {
+    let mut expected = 0;
+    let mut i = 0;
+    while i < FIELDS.len() {
+        assert!(FIELDS[i].offset == expected);
+        expected += FIELDS[i].len;
+        i += 1;
+    }
+    assert!(expected == STEP_DIM);
+    assert!(STEP_DIM == 26);
+};
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn window_shifts_oldest_out() {
+        let mut a = [0f32; STEP_DIM];
+        a[ZONE_TEMP.offset] = 1.0;
+        let mut obs = window_of(&a);
+        let mut b = a;
+        b[ZONE_TEMP.offset] = 2.0;
+        push_step(&mut obs, &b);
+        assert_eq!(obs[ZONE_TEMP.range_in_window(0).start], 1.0);
+        assert_eq!(obs[ZONE_TEMP.range_in_window(WINDOW - 1).start], 2.0);
+        assert_eq!(newest(&obs)[ZONE_TEMP.offset], 2.0);
+    }
+}

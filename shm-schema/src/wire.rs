@@ -1,0 +1,234 @@
+//! The payloads that cross process boundaries through iceoryx2 shared memory.
+//!
+//! Each is `#[repr(C)]`, `Copy`, fixed-size and [`ZeroCopySend`]: the bytes in shared
+//! memory are the struct. Flags are `u8` (0/1) and enums are `u8` tags validated on read,
+//! so a byte written by another process can never form an invalid Rust value.
+
+use iceoryx2_bb_derive_macros::ZeroCopySend;
+// The derive expands to an impl of the trait of the same name, which must be in scope.
+pub use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
+
+use crate::layout::{ObsWindow, OBS_DIM};
+use crate::{JointAction, Mask, SchemaError};
+
+/// One environment transition, with the masks of both states so that the masked Bellman
+/// target needs no second mask query.
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("hvacrl::Transition")]
+#[repr(C)]
+pub struct Transition {
+    /// Observation window before the action, see [`crate::layout`].
+    pub obs: ObsWindow,
+    /// Observation window after the action.
+    pub next_obs: ObsWindow,
+    /// Reward of the step: `-PPD_mean - lambda_P * P_total`.
+    pub reward: f32,
+    /// Mask of `obs` (28 bits).
+    pub mask: u32,
+    /// Mask of `next_obs` (28 bits).
+    pub next_mask: u32,
+    /// Environment id, unique across workers of one run.
+    pub env_id: u32,
+    /// Control-step index within the episode, 0..120.
+    pub step: u32,
+    /// Joint action index, 0..16384.
+    pub action: u16,
+    /// 1 when the episode ended in a terminal state.
+    pub done: u8,
+    /// 1 when the episode was cut off (end of the working day) rather than terminated.
+    pub truncated: u8,
+    /// Episode id, unique per env.
+    pub episode_id: u64,
+    /// Version of the policy snapshot that chose the action.
+    pub policy_version: u64,
+}
+
+impl Transition {
+    /// A zeroed transition (all-off action, full masks).
+    pub fn zeroed() -> Self {
+        Transition {
+            obs: [0.0; OBS_DIM],
+            next_obs: [0.0; OBS_DIM],
+            reward: 0.0,
+            mask: Mask::FULL.bits(),
+            next_mask: Mask::FULL.bits(),
+            env_id: 0,
+            step: 0,
+            action: 0,
+            done: 0,
+            truncated: 0,
+            episode_id: 0,
+            policy_version: 0,
+        }
+    }
+
+    /// The action, validated.
+    pub fn joint_action(&self) -> Result<JointAction, SchemaError> {
+        JointAction::from_index(self.action as u32)
+    }
+
+    /// The state's mask, validated.
+    pub fn state_mask(&self) -> Result<Mask, SchemaError> {
+        Mask::new(self.mask)
+    }
+
+    /// The next state's mask, validated.
+    pub fn next_state_mask(&self) -> Result<Mask, SchemaError> {
+        Mask::new(self.next_mask)
+    }
+}
+
+/// Where a mask came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum MaskSourceKind {
+    /// Decoded by the language model.
+    Llm = 0,
+    /// Served from the mask cache.
+    Cache = 1,
+    /// Nearest-neighbour labels from the record.
+    Knn = 2,
+    /// No masking (every action allowed).
+    Full = 3,
+    /// The client's configured fallback after a timeout or error.
+    Fallback = 4,
+}
+
+impl MaskSourceKind {
+    /// Decode a wire tag.
+    pub fn from_tag(tag: u8) -> Result<Self, SchemaError> {
+        Ok(match tag {
+            0 => MaskSourceKind::Llm,
+            1 => MaskSourceKind::Cache,
+            2 => MaskSourceKind::Knn,
+            3 => MaskSourceKind::Full,
+            4 => MaskSourceKind::Fallback,
+            _ => return Err(SchemaError::UnknownMaskSource { tag }),
+        })
+    }
+
+    /// Lower-case name, as in config files and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            MaskSourceKind::Llm => "llm",
+            MaskSourceKind::Cache => "cache",
+            MaskSourceKind::Knn => "knn",
+            MaskSourceKind::Full => "full",
+            MaskSourceKind::Fallback => "fallback",
+        }
+    }
+}
+
+/// A request for the feasible-action mask of one state.
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("hvacrl::MaskRequest")]
+#[repr(C)]
+pub struct MaskRequest {
+    /// The sender's schema fingerprint; the service refuses any other.
+    pub schema_fingerprint: u64,
+    /// Request id, unique per client; echoed in the response.
+    pub request_id: u64,
+    /// Client id (one per worker process).
+    pub client_id: u32,
+    /// Environment id within the run.
+    pub env_id: u32,
+    /// Simulated time: day of year (1-based) of the episode's recorded day.
+    pub day_of_year: u32,
+    /// Simulated time: minute of the day (0..1440).
+    pub minute_of_day: u32,
+    /// The last 5 steps, oldest first (the prompt's window).
+    pub obs: ObsWindow,
+}
+
+/// The answer to a [`MaskRequest`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
+#[type_name("hvacrl::MaskResponse")]
+#[repr(C)]
+pub struct MaskResponse {
+    /// The request's id.
+    pub request_id: u64,
+    /// Version of the model that produced the mask.
+    pub model_version: u64,
+    /// The 28-bit mask.
+    pub mask: u32,
+    /// Time the service spent on the request, µs.
+    pub service_latency_us: u32,
+    /// [`MaskSourceKind`] tag.
+    pub source: u8,
+    /// Explicit padding, always zero.
+    pub _pad: [u8; 7],
+}
+
+impl MaskResponse {
+    /// The mask, validated.
+    pub fn mask(&self) -> Result<Mask, SchemaError> {
+        Mask::new(self.mask)
+    }
+
+    /// The source, validated.
+    pub fn source(&self) -> Result<MaskSourceKind, SchemaError> {
+        MaskSourceKind::from_tag(self.source)
+    }
+}
+
+/// Header of a policy (Q-network weights) snapshot; the weights follow as a byte payload.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
+#[type_name("hvacrl::PolicyHeader")]
+#[repr(C)]
+pub struct PolicyHeader {
+    /// Schema fingerprint of the publisher.
+    pub schema_fingerprint: u64,
+    /// Monotonic snapshot version.
+    pub version: u64,
+    /// Bytes of weight data that follow.
+    pub byte_len: u64,
+    /// FNV-1a 64 checksum of the weight bytes.
+    pub checksum: u64,
+    /// Number of tensors in the snapshot.
+    pub tensor_count: u32,
+    /// Explicit padding, always zero.
+    pub _pad: u32,
+}
+
+// Compile-time layout checks: sizes and alignments are part of the protocol.
+const _: () = {
+    use core::mem::{align_of, size_of};
+    assert!(size_of::<Transition>() == 2 * OBS_DIM * 4 + 4 * 5 + 2 + 1 + 1 + 8 + 8);
+    assert!(align_of::<Transition>() == 8);
+    assert!(size_of::<MaskRequest>() == 8 + 8 + 4 * 4 + OBS_DIM * 4);
+    assert!(align_of::<MaskRequest>() == 8);
+    assert!(size_of::<MaskResponse>() == 32);
+    assert!(size_of::<PolicyHeader>() == 40);
+};
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn needs_zero_copy<T: ZeroCopySend>() {}
+
+    #[test]
+    fn payloads_are_zero_copy() {
+        needs_zero_copy::<Transition>();
+        needs_zero_copy::<MaskRequest>();
+        needs_zero_copy::<MaskResponse>();
+        needs_zero_copy::<PolicyHeader>();
+    }
+
+    #[test]
+    fn source_tags_round_trip() {
+        for tag in 0..5u8 {
+            assert_eq!(MaskSourceKind::from_tag(tag).unwrap() as u8, tag);
+        }
+        assert!(MaskSourceKind::from_tag(5).is_err());
+    }
+
+    #[test]
+    fn transition_validates_its_fields() {
+        let mut t = Transition::zeroed();
+        assert!(t.state_mask().is_ok());
+        t.next_mask = 0;
+        assert!(t.next_state_mask().is_err());
+        assert!(t.joint_action().is_ok());
+    }
+}
