@@ -17,6 +17,7 @@ pub struct Config {
     pub occupants: OccupantsConfig,
     pub fcu: FcuConfig,
     pub pump: PumpConfig,
+    pub hydraulics: HydraulicsConfig,
     pub plant: PlantConfig,
     pub comfort: ComfortConfig,
     pub reward: RewardConfig,
@@ -139,11 +140,31 @@ pub struct PumpConfig {
     pub freq_hz: f64,
 }
 
+/// Pipe-network solver settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HydraulicsConfig {
+    pub pump_residual_tol_kpa: f64,
+    pub rel_flow_tol: f64,
+    pub max_iterations: u32,
+    pub extra_coil_opening: f64,
+    pub pipe_data_swaps: Vec<[u32; 2]>,
+}
+
+/// Where the chilled-water supply temperature comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SupplyWaterSource {
+    Fixed,
+    Record,
+}
+
 /// The chilled-water plant.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlantConfig {
     pub supply_water_c: f64,
+    pub supply_water_source: SupplyWaterSource,
     pub carnot_efficiency: f64,
     pub evaporator_approach_k: f64,
     pub condenser_approach_k: f64,
@@ -177,6 +198,7 @@ pub struct EpisodesConfig {
     pub end_minute: u32,
     pub control_step_min: u32,
     pub physics_step_min: u32,
+    pub initial_temp_noise_c: f64,
     pub heldout_days: Vec<String>,
     pub excluded_days: Vec<String>,
 }

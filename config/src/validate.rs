@@ -227,6 +227,12 @@ impl Config {
         positive("pump.rated_power_kw", p.rated_power_kw)?;
         within("pump.freq_hz", p.freq_hz, 1.0, 2.0 * p.rated_freq_hz)?;
 
+        let h = &self.hydraulics;
+        positive("hydraulics.pump_residual_tol_kpa", h.pump_residual_tol_kpa)?;
+        positive("hydraulics.rel_flow_tol", h.rel_flow_tol)?;
+        int_within("hydraulics.max_iterations", h.max_iterations as u64, 1, 10_000)?;
+        within("hydraulics.extra_coil_opening", h.extra_coil_opening, 0.0, 1.0)?;
+
         let pl = &self.plant;
         within("plant.supply_water_c", pl.supply_water_c, 0.0, 30.0)?;
         within("plant.carnot_efficiency", pl.carnot_efficiency, 0.01, 1.0)?;
@@ -285,6 +291,7 @@ impl Config {
                 "start_minute plus a whole number of control steps",
             );
         }
+        within("episodes.initial_temp_noise_c", ep.initial_temp_noise_c, 0.0, 10.0)?;
         dates("episodes.heldout_days", &ep.heldout_days)?;
         dates("episodes.excluded_days", &ep.excluded_days)?;
 

@@ -1,0 +1,319 @@
+//! The coupled building: zones, FCUs, pump, pipe network, water loop and plant, advanced
+//! one physics step at a time.
+//!
+//! A fan-level change sets the coil valves (they follow the fans, see
+//! [`hvacrl_config::FcuConfig::valve_opening`]) and the pump (running at its configured
+//! frequency while any FCU runs, stopped otherwise); only then is the pipe network
+//! re-solved (Newton, [`crate::hydraulics`]) and the coils' heat-transfer laws and the
+//! water loop's flow order rebuilt. Every physics step in between is a few hundred flops.
+
+use hvacrl_config::Config;
+
+use crate::fcu::{CoilConductance, FcuModel, WATER_RHO_CP_J_PER_M3K};
+use crate::hydraulics::{HydraulicParams, NetworkState, PipeNetwork, PumpCurve, Topology};
+use crate::plant::Plant;
+use crate::thermal::{ZoneInputs, ZoneParams};
+use crate::water::WaterLoop;
+use crate::{SimError, N_ZONES};
+
+/// What the building did during one physics step (powers are means over the step).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepPower {
+    /// FCU fans, W.
+    pub fan_w: f64,
+    /// Circulating pump, W.
+    pub pump_w: f64,
+    /// Chilled-water plant, W.
+    pub plant_w: f64,
+    /// Heat removed from each zone's air by its coil, W.
+    pub coil_heat_w: [f64; N_ZONES],
+    /// Heat taken up by the water between supply and return, W.
+    pub water_heat_w: f64,
+    /// Return water temperature at the plant, °C.
+    pub return_water_c: f64,
+}
+
+impl StepPower {
+    /// Total HVAC electrical power, W.
+    pub fn total_w(&self) -> f64 {
+        self.fan_w + self.pump_w + self.plant_w
+    }
+}
+
+/// Hydraulic parameters from the config's pump, fcu and hydraulics sections.
+pub fn hydraulic_params(cfg: &Config) -> HydraulicParams {
+    let mut p = HydraulicParams {
+        fan_level_opening: cfg.fcu.valve_opening,
+        ..HydraulicParams::default()
+    };
+    let h = &cfg.hydraulics;
+    p.pump_residual_tol_kpa = h.pump_residual_tol_kpa;
+    p.rel_flow_tol = h.rel_flow_tol;
+    p.max_iterations = h.max_iterations;
+    p.extra_coil_opening = h.extra_coil_opening;
+    p.pipe_data_swaps = h.pipe_data_swaps.iter().map(|s| (s[0] as usize, s[1] as usize)).collect();
+    p
+}
+
+/// The pump curve from the config's pump section.
+pub fn pump_curve(cfg: &Config) -> PumpCurve {
+    let p = &cfg.pump;
+    PumpCurve {
+        a0_pa: p.curve_a0 * 9800.0,
+        a1_pa_per_m3h: p.curve_a1 * 9800.0,
+        a2_pa_per_m3h2: p.curve_a2 * 9800.0,
+        rated_freq_hz: p.rated_freq_hz,
+        rated_power_kw: p.rated_power_kw,
+    }
+}
+
+/// The building's physical state and models.
+#[derive(Debug)]
+pub struct Building {
+    zones: ZoneParams,
+    fcu: FcuModel,
+    plant: Plant,
+    network: PipeNetwork,
+    hydraulics: HydraulicParams,
+    pump_freq_hz: f64,
+    /// Zone air temperatures, °C.
+    temps: [f64; N_ZONES],
+    levels: [u8; N_ZONES],
+    coils: [CoilConductance; N_ZONES],
+    /// Zone of each branch that is a zone coil.
+    branch_zone: Vec<Option<usize>>,
+    water: WaterLoop,
+    pump_w: f64,
+    fan_w: f64,
+    pump_on: bool,
+}
+
+impl Building {
+    /// Build from the config with the shipped pipe network.
+    pub fn new(cfg: &Config) -> Result<Building, SimError> {
+        Self::with_topology(cfg, Topology::embedded())
+    }
+
+    /// Build from the config with a given pipe network topology.
+    pub fn with_topology(cfg: &Config, topology: Topology) -> Result<Building, SimError> {
+        let hydraulics = hydraulic_params(cfg);
+        let mut branch_zone = vec![None; topology.n_branches()];
+        for z in 0..N_ZONES {
+            branch_zone[topology.fcu_branch(z)] = Some(z);
+        }
+        let network = PipeNetwork::new(topology, pump_curve(cfg), &hydraulics)?;
+        let mut b = Building {
+            zones: ZoneParams::new(cfg),
+            fcu: FcuModel::new(&cfg.fcu),
+            plant: Plant::new(&cfg.plant),
+            network,
+            hydraulics,
+            pump_freq_hz: cfg.pump.freq_hz,
+            temps: [cfg.zones.surroundings_temp_c; N_ZONES],
+            levels: [u8::MAX; N_ZONES],
+            coils: [CoilConductance::default(); N_ZONES],
+            branch_zone,
+            water: WaterLoop::default(),
+            pump_w: 0.0,
+            fan_w: 0.0,
+            pump_on: false,
+        };
+        b.set_levels([0; N_ZONES])?;
+        Ok(b)
+    }
+
+    /// Zone parameters in use.
+    pub fn zone_params(&self) -> &ZoneParams {
+        &self.zones
+    }
+
+    /// Replace the zone parameters (calibration).
+    pub fn set_zone_params(&mut self, zones: ZoneParams) {
+        self.zones = zones;
+    }
+
+    /// The plant model.
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+
+    /// The pipe network (its solve counter, last solution).
+    pub fn network(&self) -> &PipeNetwork {
+        &self.network
+    }
+
+    /// Zone air temperatures, °C.
+    pub fn temps(&self) -> &[f64; N_ZONES] {
+        &self.temps
+    }
+
+    /// Set zone air temperatures, °C.
+    pub fn set_temps(&mut self, temps: [f64; N_ZONES]) {
+        self.temps = temps;
+    }
+
+    /// Current fan levels.
+    pub fn levels(&self) -> [u8; N_ZONES] {
+        self.levels
+    }
+
+    /// Current pump frequency, Hz (0 when stopped).
+    pub fn pump_freq_hz(&self) -> f64 {
+        if self.pump_on {
+            self.pump_freq_hz
+        } else {
+            0.0
+        }
+    }
+
+    /// Apply fan levels; re-solves the network only when they change.
+    pub fn set_levels(&mut self, levels: [u8; N_ZONES]) -> Result<(), SimError> {
+        if levels == self.levels {
+            return Ok(());
+        }
+        if let Some(z) = levels.iter().position(|&l| l > 3) {
+            return Err(SimError::InvalidInput(format!(
+                "fan level {} for zone {} is out of range: expected 0..=3",
+                levels[z],
+                z + 1
+            )));
+        }
+        let pump_on = levels.iter().any(|&l| l > 0);
+        let freq = if pump_on { self.pump_freq_hz } else { 0.0 };
+        let state = NetworkState::from_fan_levels(freq, &levels, &self.hydraulics)?;
+        let fcu_flow = self.network.solve(&state)?.fcu_flow_m3_per_s;
+        for z in 0..N_ZONES {
+            self.coils[z] = self.fcu.coil(levels[z], fcu_flow[z]);
+        }
+        let network = &self.network;
+        self.water = WaterLoop::new(network.topology(), &network.solution().branch_flow_m3_per_s)?;
+        self.pump_w = if pump_on {
+            self.network.pump().power_kw(freq) * 1000.0
+        } else {
+            0.0
+        };
+        self.fan_w = levels.iter().map(|&l| self.fcu.fan_power_w(l)).sum();
+        self.pump_on = pump_on;
+        self.levels = levels;
+        Ok(())
+    }
+
+    /// Coil heat-transfer laws at the current levels.
+    pub fn coils(&self) -> &[CoilConductance; N_ZONES] {
+        &self.coils
+    }
+
+    /// Advance one physics step of `dt_s` seconds with supply water at `supply_water_c`.
+    pub fn step(&mut self, inputs: &ZoneInputs, supply_water_c: f64, dt_s: f64) -> StepPower {
+        let old = self.temps;
+        let (flow_in, conductance) = self.zones.couplings_at(&old);
+        let mut coil_heat = [0.0; N_ZONES];
+        let mut updated = [false; N_ZONES];
+        let zones = &self.zones;
+        let coils = &self.coils;
+        let branch_zone = &self.branch_zone;
+        let temps = &mut self.temps;
+        let return_c = self.water.propagate(supply_water_c, |branch, t_in, _flow| {
+            let Some(z) = branch_zone[branch] else {
+                return 0.0;
+            };
+            let k = coils[z].k_w_per_k;
+            let t_new = zones.step_zone(z, old[z], inputs, (flow_in[z], conductance[z]), k, t_in, dt_s);
+            temps[z] = t_new;
+            updated[z] = true;
+            let q = k * (t_new - t_in);
+            coil_heat[z] = q;
+            q
+        });
+        for z in 0..N_ZONES {
+            if !updated[z] {
+                temps[z] = zones.step_zone(z, old[z], inputs, (flow_in[z], conductance[z]), 0.0, 0.0, dt_s);
+            }
+        }
+        let water_heat_w =
+            WATER_RHO_CP_J_PER_M3K * self.water.pump_flow_m3_per_s() * (return_c - supply_water_c);
+        StepPower {
+            fan_w: self.fan_w,
+            pump_w: self.pump_w,
+            plant_w: self.plant.power_kw(water_heat_w, inputs.outdoor_c, supply_water_c) * 1000.0,
+            coil_heat_w: coil_heat,
+            water_heat_w,
+            return_water_c: return_c,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn hot_inputs() -> ZoneInputs {
+        ZoneInputs {
+            outdoor_c: 33.0,
+            wall_irradiance_w_m2: [300.0, 300.0, 300.0, 80.0, 80.0, 80.0, 80.0],
+            occupancy: [1.0, 2.0, 0.0, 3.0, 1.0, 2.0, 1.0],
+        }
+    }
+
+    #[test]
+    fn water_loop_conserves_energy() {
+        let cfg = Config::defaults();
+        let mut b = Building::new(&cfg).unwrap();
+        b.set_temps([28.0; N_ZONES]);
+        for levels in [[3u8; 7], [1, 0, 2, 3, 0, 1, 3], [0, 0, 0, 0, 0, 0, 1]] {
+            b.set_levels(levels).unwrap();
+            for _ in 0..30 {
+                let p = b.step(&hot_inputs(), 7.0, 60.0);
+                let coils: f64 = p.coil_heat_w.iter().sum();
+                assert!(coils > 0.0, "coils must cool at {levels:?}");
+                let rel = (p.water_heat_w - coils).abs() / coils;
+                assert!(rel < 1e-3, "water {} vs coils {coils} ({rel:e}) at {levels:?}", p.water_heat_w);
+                assert!(p.return_water_c > 7.0);
+            }
+        }
+    }
+
+    #[test]
+    fn all_off_draws_nothing_but_zones_still_evolve() {
+        let cfg = Config::defaults();
+        let mut b = Building::new(&cfg).unwrap();
+        b.set_temps([26.0; N_ZONES]);
+        let p = b.step(&hot_inputs(), 7.0, 60.0);
+        assert_eq!(p.total_w(), 0.0);
+        assert_eq!(b.pump_freq_hz(), 0.0);
+        assert!(b.temps().iter().all(|&t| t > 26.0), "{:?}", b.temps());
+    }
+
+    #[test]
+    fn network_is_solved_only_when_levels_change() {
+        let cfg = Config::defaults();
+        let mut b = Building::new(&cfg).unwrap();
+        let before = b.network().solves();
+        b.set_levels([2; 7]).unwrap();
+        b.set_levels([2; 7]).unwrap();
+        for _ in 0..10 {
+            b.step(&hot_inputs(), 7.0, 60.0);
+        }
+        assert_eq!(b.network().solves(), before + 1);
+        assert!(b.set_levels([4, 0, 0, 0, 0, 0, 0]).is_err());
+    }
+
+    #[test]
+    fn cooling_lowers_temperature_and_costs_power() {
+        let cfg = Config::defaults();
+        let mut off = Building::new(&cfg).unwrap();
+        let mut on = Building::new(&cfg).unwrap();
+        off.set_temps([28.0; N_ZONES]);
+        on.set_temps([28.0; N_ZONES]);
+        on.set_levels([3; 7]).unwrap();
+        let mut energy = 0.0;
+        for _ in 0..60 {
+            off.step(&hot_inputs(), 7.0, 60.0);
+            energy += on.step(&hot_inputs(), 7.0, 60.0).total_w();
+        }
+        for z in 0..N_ZONES {
+            assert!(on.temps()[z] < off.temps()[z] - 1.0, "zone {z}: {:?} vs {:?}", on.temps(), off.temps());
+        }
+        assert!(energy > 0.0);
+    }
+}

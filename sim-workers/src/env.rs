@@ -1,0 +1,386 @@
+//! The control environment: one recorded day per episode, 5-minute control steps of
+//! 1-minute physics steps, the paper's reward, and a vectorised version over rayon.
+//!
+//! Reward (DESIGN.md): `-PPD_mean - lambda_P * P_total`, with PPD in % (the
+//! occupancy-weighted mean over zones, 0 when nobody is in) and P_total the mean HVAC
+//! electrical power over the step in kW (fans + pump + plant). Comfort is evaluated at the
+//! end of each control step with that minute's occupancy.
+
+use std::sync::Arc;
+
+use hvacrl_config::Config;
+use hvacrl_schema::layout::{self, ObsWindow, StepFeatures};
+use hvacrl_schema::{JointAction, Rng};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::building::{Building, StepPower};
+use crate::comfort::ComfortModel;
+use crate::episode::{DayDrivers, DayLibrary};
+use crate::thermal::ZoneInputs;
+use crate::{SimError, N_ZONES};
+
+/// What happened during one control step.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct StepInfo {
+    /// Minute of the day at the end of the step.
+    pub minute: u32,
+    /// Occupancy-weighted mean PPD over zones, % (0 when empty).
+    pub ppd_mean: f64,
+    /// Occupancy-weighted mean |PMV| over zones (0 when empty).
+    pub pmv_abs_mean: f64,
+    /// Mean fan power over the step, kW.
+    pub fan_kw: f64,
+    /// Mean pump power, kW.
+    pub pump_kw: f64,
+    /// Mean plant (chiller) power, kW.
+    pub plant_kw: f64,
+    /// Mean total HVAC power, kW.
+    pub total_kw: f64,
+    /// Energy over the step, kWh.
+    pub energy_kwh: f64,
+    /// Zone air temperatures at the end of the step, °C.
+    pub zone_temps_c: [f64; N_ZONES],
+    /// Occupants per zone at the end of the step.
+    pub occupancy: [f64; N_ZONES],
+    /// PMV per zone at the end of the step.
+    pub zone_pmv: [f64; N_ZONES],
+    /// Fan levels applied during the step.
+    pub levels: [u8; N_ZONES],
+    /// Heat removed by the coils, mean over the step, kW.
+    pub cooling_kw: f64,
+}
+
+/// The result of [`Env::step`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepOut {
+    /// Observation window after the step.
+    pub obs: ObsWindow,
+    /// The step's reward.
+    pub reward: f64,
+    /// The episode is over (end of the working day).
+    pub done: bool,
+    /// The end was a time limit rather than a terminal state (always so at day end).
+    pub truncated: bool,
+    /// Metrics of the step.
+    pub info: StepInfo,
+}
+
+/// Day-level totals of an episode.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct EpisodeSummary {
+    pub steps: u32,
+    /// Mean over steps of the step's occupancy-weighted PPD, %.
+    pub mean_ppd: f64,
+    /// Mean over steps of the step's occupancy-weighted |PMV|.
+    pub mean_abs_pmv: f64,
+    pub fan_kwh: f64,
+    pub pump_kwh: f64,
+    pub plant_kwh: f64,
+    pub total_kwh: f64,
+    pub total_reward: f64,
+}
+
+impl EpisodeSummary {
+    /// Add one step.
+    pub fn add(&mut self, out: &StepOut, hours: f64) {
+        let n = self.steps as f64;
+        let i = &out.info;
+        self.mean_ppd = (self.mean_ppd * n + i.ppd_mean) / (n + 1.0);
+        self.mean_abs_pmv = (self.mean_abs_pmv * n + i.pmv_abs_mean) / (n + 1.0);
+        self.fan_kwh += i.fan_kw * hours;
+        self.pump_kwh += i.pump_kw * hours;
+        self.plant_kwh += i.plant_kw * hours;
+        self.total_kwh += i.energy_kwh;
+        self.total_reward += out.reward;
+        self.steps += 1;
+    }
+}
+
+/// One environment.
+#[derive(Debug)]
+pub struct Env {
+    building: Building,
+    comfort: ComfortModel,
+    library: Arc<DayLibrary>,
+    lambda_p: f64,
+    control_min: usize,
+    physics_min: usize,
+    steps_per_episode: u32,
+    initial_temp_noise_c: f64,
+    day: Option<Arc<DayDrivers>>,
+    /// Control steps taken in the current episode.
+    step_index: u32,
+    obs: ObsWindow,
+    rng: Rng,
+    episode_id: u64,
+}
+
+impl Env {
+    /// An environment over the days of `library`.
+    pub fn new(cfg: &Config, library: Arc<DayLibrary>) -> Result<Env, SimError> {
+        Ok(Env {
+            building: Building::new(cfg)?,
+            comfort: ComfortModel::new(&cfg.comfort),
+            library,
+            lambda_p: cfg.reward.lambda_p,
+            control_min: cfg.episodes.control_step_min as usize,
+            physics_min: cfg.episodes.physics_step_min as usize,
+            steps_per_episode: cfg.episodes.steps_per_episode(),
+            initial_temp_noise_c: cfg.episodes.initial_temp_noise_c,
+            day: None,
+            step_index: 0,
+            obs: [0.0; layout::OBS_DIM],
+            rng: Rng::seed_from_u64(0),
+            episode_id: 0,
+        })
+    }
+
+    /// The day library.
+    pub fn library(&self) -> &Arc<DayLibrary> {
+        &self.library
+    }
+
+    /// The building (for inspection).
+    pub fn building(&self) -> &Building {
+        &self.building
+    }
+
+    /// Current observation window.
+    pub fn obs(&self) -> &ObsWindow {
+        &self.obs
+    }
+
+    /// The running episode's day.
+    pub fn day(&self) -> Option<&Arc<DayDrivers>> {
+        self.day.as_ref()
+    }
+
+    /// Control steps taken in this episode.
+    pub fn step_index(&self) -> u32 {
+        self.step_index
+    }
+
+    /// Episodes started so far.
+    pub fn episode_id(&self) -> u64 {
+        self.episode_id
+    }
+
+    /// Control steps per episode.
+    pub fn steps_per_episode(&self) -> u32 {
+        self.steps_per_episode
+    }
+
+    /// Minute of the day now.
+    pub fn minute_of_day(&self) -> u32 {
+        self.day.as_ref().map_or(0, |d| d.start_minute) + self.step_index * self.control_min as u32
+    }
+
+    /// Start an episode on record day `day` (index into the library). Deterministic for
+    /// `seed`: the seed drives the optional initial-temperature noise and nothing else.
+    pub fn reset(&mut self, day: usize, seed: u64) -> Result<ObsWindow, SimError> {
+        let Some(drivers) = self.library.days().get(day).cloned() else {
+            return Err(SimError::InvalidInput(format!(
+                "day index {day} is out of range: the library has {} days",
+                self.library.days().len()
+            )));
+        };
+        self.rng = Rng::seed_from_u64(seed);
+        let mut temps = drivers.initial_temps_c;
+        if self.initial_temp_noise_c > 0.0 {
+            for t in &mut temps {
+                *t += self.initial_temp_noise_c * self.rng.normal();
+            }
+        }
+        self.building.set_levels([0; N_ZONES])?;
+        self.building.set_temps(temps);
+        self.day = Some(drivers);
+        self.step_index = 0;
+        self.episode_id += 1;
+        let features = self.features(0);
+        self.obs = layout::window_of(&features);
+        Ok(self.obs)
+    }
+
+    fn zone_inputs(day: &DayDrivers, m: usize) -> ZoneInputs {
+        ZoneInputs {
+            outdoor_c: day.outdoor_c[m],
+            wall_irradiance_w_m2: day.wall_irradiance_w_m2[m],
+            occupancy: day.occupancy[m],
+        }
+    }
+
+    /// The step features at episode minute `m` (clamped to the day).
+    fn features(&self, m: usize) -> StepFeatures {
+        let mut f = [0f32; layout::STEP_DIM];
+        let Some(day) = &self.day else {
+            return f;
+        };
+        let m = m.min(day.minutes() - 1);
+        let temps = self.building.temps();
+        let levels = self.building.levels();
+        for z in 0..N_ZONES {
+            f[layout::ZONE_TEMP.offset + z] = temps[z] as f32;
+            f[layout::OCCUPANCY.offset + z] = day.occupancy[m][z] as f32;
+            f[layout::PREV_LEVELS.offset + z] = levels[z] as f32;
+        }
+        f[layout::OUTDOOR_TEMP.offset] = day.outdoor_c[m] as f32;
+        let minute = (day.start_minute as usize + m) as f64;
+        let phase = minute / 1440.0 * std::f64::consts::TAU;
+        f[layout::TIME.offset] = phase.sin() as f32;
+        f[layout::TIME.offset + 1] = phase.cos() as f32;
+        f[layout::PLANT_SUPPLY_TEMP] = day.supply_water_c[m] as f32;
+        f[layout::PLANT_PUMP_FREQ] = self.building.pump_freq_hz() as f32;
+        f
+    }
+
+    /// Apply `action` for one control step.
+    pub fn step(&mut self, action: JointAction) -> Result<StepOut, SimError> {
+        let Some(day) = self.day.clone() else {
+            return Err(SimError::NotReset);
+        };
+        if self.step_index >= self.steps_per_episode {
+            return Err(SimError::NotReset);
+        }
+        self.building.set_levels(action.levels())?;
+        let m0 = self.step_index as usize * self.control_min;
+        let dt = self.physics_min as f64 * 60.0;
+        let mut acc = StepPower::default();
+        let substeps = self.control_min / self.physics_min;
+        for k in 0..substeps {
+            let m = (m0 + k * self.physics_min).min(day.minutes() - 1);
+            let p = self.building.step(&Self::zone_inputs(&day, m), day.supply_water_c[m], dt);
+            acc.fan_w += p.fan_w;
+            acc.pump_w += p.pump_w;
+            acc.plant_w += p.plant_w;
+            acc.water_heat_w += p.water_heat_w;
+        }
+        let inv = 1.0 / substeps as f64;
+        self.step_index += 1;
+        let m_end = (m0 + self.control_min).min(day.minutes() - 1);
+        let occupancy = day.occupancy[m_end];
+        let temps = *self.building.temps();
+        let mut zone_pmv = [0.0; N_ZONES];
+        let (mut people, mut ppd_sum, mut pmv_sum) = (0.0, 0.0, 0.0);
+        for z in 0..N_ZONES {
+            let c = self.comfort.at(temps[z]);
+            zone_pmv[z] = c.pmv;
+            let n = occupancy[z].max(0.0);
+            people += n;
+            ppd_sum += n * c.ppd;
+            pmv_sum += n * c.pmv.abs();
+        }
+        let (ppd_mean, pmv_abs_mean) = if people > 0.0 {
+            (ppd_sum / people, pmv_sum / people)
+        } else {
+            (0.0, 0.0)
+        };
+        let fan_kw = acc.fan_w * inv / 1000.0;
+        let pump_kw = acc.pump_w * inv / 1000.0;
+        let plant_kw = acc.plant_w * inv / 1000.0;
+        let total_kw = fan_kw + pump_kw + plant_kw;
+        let reward = -ppd_mean - self.lambda_p * total_kw;
+        let done = self.step_index >= self.steps_per_episode;
+        let features = self.features(m_end);
+        layout::push_step(&mut self.obs, &features);
+        Ok(StepOut {
+            obs: self.obs,
+            reward,
+            done,
+            truncated: done,
+            info: StepInfo {
+                minute: day.start_minute + (m0 + self.control_min) as u32,
+                ppd_mean,
+                pmv_abs_mean,
+                fan_kw,
+                pump_kw,
+                plant_kw,
+                total_kw,
+                energy_kwh: total_kw * self.control_min as f64 / 60.0,
+                zone_temps_c: temps,
+                occupancy,
+                zone_pmv,
+                levels: self.building.levels(),
+                cooling_kw: acc.water_heat_w * inv / 1000.0,
+            },
+        })
+    }
+
+    /// Hours per control step.
+    pub fn step_hours(&self) -> f64 {
+        self.control_min as f64 / 60.0
+    }
+}
+
+/// M environments stepped together with rayon. An environment whose episode ends is reset
+/// on a training day drawn from its own seeded stream.
+pub struct VecEnv {
+    envs: Vec<Env>,
+    rngs: Vec<Rng>,
+}
+
+impl VecEnv {
+    /// `n` environments; env `i` draws its days from stream `i` of `seed`.
+    pub fn new(cfg: &Config, library: Arc<DayLibrary>, n: usize, seed: u64) -> Result<VecEnv, SimError> {
+        let envs = (0..n)
+            .map(|_| Env::new(cfg, library.clone()))
+            .collect::<Result<Vec<_>, _>>()?;
+        let rngs = (0..n).map(|i| Rng::derive(seed, i as u64)).collect();
+        Ok(VecEnv { envs, rngs })
+    }
+
+    /// Number of environments.
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// True when there are no environments.
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+
+    /// The environments.
+    pub fn envs(&self) -> &[Env] {
+        &self.envs
+    }
+
+    /// Reset every environment on a random training day.
+    pub fn reset_all(&mut self) -> Result<Vec<ObsWindow>, SimError> {
+        self.envs
+            .iter_mut()
+            .zip(self.rngs.iter_mut())
+            .map(|(env, rng)| reset_random(env, rng))
+            .collect()
+    }
+
+    /// Step every environment with its action. Finished episodes are reset (the returned
+    /// `StepOut` still holds the final observation; `Env::obs` the new episode's first).
+    pub fn step(&mut self, actions: &[JointAction]) -> Result<Vec<StepOut>, SimError> {
+        if actions.len() != self.envs.len() {
+            return Err(SimError::InvalidInput(format!(
+                "VecEnv::step got {} actions for {} environments",
+                actions.len(),
+                self.envs.len()
+            )));
+        }
+        self.envs
+            .par_iter_mut()
+            .zip(self.rngs.par_iter_mut())
+            .zip(actions.par_iter())
+            .map(|((env, rng), &a)| {
+                let out = env.step(a)?;
+                if out.done {
+                    reset_random(env, rng)?;
+                }
+                Ok(out)
+            })
+            .collect()
+    }
+}
+
+fn reset_random(env: &mut Env, rng: &mut Rng) -> Result<ObsWindow, SimError> {
+    let train = env.library().train();
+    let day = train[rng.below(train.len() as u64) as usize];
+    let seed = rng.next_u64();
+    env.reset(day, seed)
+}

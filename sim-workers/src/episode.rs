@@ -1,0 +1,193 @@
+//! Recorded-day episodes: everything a day of the record drives, precomputed per minute.
+//!
+//! An episode replays one working day (09:00–19:00 by default): its measured outdoor
+//! temperature, its per-zone occupancy (with the record's documented fills, see
+//! [`crate::record`]), solar irradiance from the weather file resolved onto each zone's
+//! wall orientation, the recorded supply-water temperature, and for comparison the logged
+//! fan levels and zone temperatures. Built once per day; resets are then free.
+
+use std::sync::Arc;
+
+use hvacrl_config::{Config, SupplyWaterSource};
+
+use crate::record::{Date, Record};
+use crate::thermal::Site;
+use crate::{SimError, N_ZONES};
+
+/// Recorded supply-water temperatures outside this range (°C) mean the heat pump was not
+/// chilling (the record shows 19–29 °C at night and when it idles): not used as supply.
+const PLAUSIBLE_SUPPLY_WATER_C: std::ops::RangeInclusive<f64> = 3.0..=20.0;
+
+/// One recorded day's drivers, minute by minute from the episode start.
+#[derive(Clone, Debug)]
+pub struct DayDrivers {
+    /// The day.
+    pub date: Date,
+    /// Index of the day in the record.
+    pub record_day: usize,
+    /// Day of year, 1-based.
+    pub day_of_year: u32,
+    /// Minute of the day of index 0.
+    pub start_minute: u32,
+    /// Outdoor temperature, °C.
+    pub outdoor_c: Vec<f64>,
+    /// Irradiance on each zone's outer wall, W/m².
+    pub wall_irradiance_w_m2: Vec<[f64; N_ZONES]>,
+    /// Occupants per zone.
+    pub occupancy: Vec<[f64; N_ZONES]>,
+    /// Supply water the plant delivers under the config's supply-water source, °C.
+    pub supply_water_c: Vec<f64>,
+    /// The recorded supply water (plausible values; else the fixed setpoint), °C.
+    pub record_supply_water_c: Vec<f64>,
+    /// Logged fan levels (None where the record has none).
+    pub record_levels: Vec<[Option<u8>; N_ZONES]>,
+    /// Recorded zone air temperatures.
+    pub record_temps_c: Vec<[Option<f64>; N_ZONES]>,
+    /// Zone temperatures at the episode start, °C.
+    pub initial_temps_c: [f64; N_ZONES],
+}
+
+impl DayDrivers {
+    /// Precompute day `record_day` of `record` for the episode window of `cfg`.
+    pub fn build(record: &Record, record_day: usize, cfg: &Config) -> DayDrivers {
+        let date = record.days()[record_day];
+        let doy = date.day_of_year();
+        let site = Site::new(&cfg.site);
+        let start = cfg.episodes.start_minute as usize;
+        let end = cfg.episodes.end_minute as usize;
+        let azimuths: [f64; N_ZONES] =
+            std::array::from_fn(|z| cfg.zones.wall_orientation[z].azimuth_deg());
+        let n = end - start;
+        let mut d = DayDrivers {
+            date,
+            record_day,
+            day_of_year: doy,
+            start_minute: start as u32,
+            outdoor_c: Vec::with_capacity(n),
+            wall_irradiance_w_m2: Vec::with_capacity(n),
+            occupancy: Vec::with_capacity(n),
+            supply_water_c: Vec::with_capacity(n),
+            record_supply_water_c: Vec::with_capacity(n),
+            record_levels: Vec::with_capacity(n),
+            record_temps_c: Vec::with_capacity(n),
+            initial_temps_c: record.initial_zone_temps_c(record_day),
+        };
+        let fixed = cfg.plant.supply_water_c;
+        for m in start..end {
+            d.outdoor_c.push(record.outdoor_temp_c(record_day, m));
+            let w = record.weather_at(record_day, m);
+            // Irradiance at the middle of the minute.
+            let sun = site.sun(doy, m as f64 + 0.5);
+            d.wall_irradiance_w_m2.push(std::array::from_fn(|z| {
+                site.vertical_irradiance(sun, w.global_horizontal_w_m2, w.diffuse_horizontal_w_m2, azimuths[z])
+            }));
+            d.occupancy.push(std::array::from_fn(|z| record.occupancy(record_day, z, m)));
+            let recorded = record
+                .supply_water_temp_c(record_day, m)
+                .filter(|t| PLAUSIBLE_SUPPLY_WATER_C.contains(t))
+                .unwrap_or(fixed);
+            d.record_supply_water_c.push(recorded);
+            d.supply_water_c.push(match cfg.plant.supply_water_source {
+                SupplyWaterSource::Fixed => fixed,
+                SupplyWaterSource::Record => recorded,
+            });
+            d.record_levels.push(std::array::from_fn(|z| record.fan_level(record_day, z, m)));
+            d.record_temps_c.push(std::array::from_fn(|z| record.room_air_temp_c(record_day, z, m)));
+        }
+        d
+    }
+
+    /// Minutes in the episode.
+    pub fn minutes(&self) -> usize {
+        self.outdoor_c.len()
+    }
+}
+
+/// Every recorded day, precomputed, with the training / held-out split of the config.
+#[derive(Clone, Debug)]
+pub struct DayLibrary {
+    days: Vec<Arc<DayDrivers>>,
+    train: Vec<usize>,
+    heldout: Vec<usize>,
+}
+
+impl DayLibrary {
+    /// Build every day of `record` and split by `cfg.episodes`.
+    pub fn build(record: &Record, cfg: &Config) -> Result<DayLibrary, SimError> {
+        let parse = |key: &str, s: &String| -> Result<Date, SimError> {
+            let d: Date = s.parse().map_err(|e| {
+                SimError::InvalidInput(format!("episodes.{key}: {s:?} is not a date: {e}"))
+            })?;
+            record.day_index(d)?;
+            Ok(d)
+        };
+        let heldout: Vec<Date> = cfg
+            .episodes
+            .heldout_days
+            .iter()
+            .map(|s| parse("heldout_days", s))
+            .collect::<Result<_, _>>()?;
+        let excluded: Vec<Date> = cfg
+            .episodes
+            .excluded_days
+            .iter()
+            .map(|s| parse("excluded_days", s))
+            .collect::<Result<_, _>>()?;
+        let days: Vec<Arc<DayDrivers>> = (0..record.days().len())
+            .map(|i| Arc::new(DayDrivers::build(record, i, cfg)))
+            .collect();
+        let mut train = Vec::new();
+        let mut held = Vec::new();
+        for (i, d) in days.iter().enumerate() {
+            if excluded.contains(&d.date) {
+                continue;
+            }
+            if heldout.contains(&d.date) {
+                held.push(i);
+            } else {
+                train.push(i);
+            }
+        }
+        if train.is_empty() {
+            return Err(SimError::InvalidInput(
+                "episodes: no training days left after holding out and excluding days".into(),
+            ));
+        }
+        Ok(DayLibrary {
+            days,
+            train,
+            heldout: held,
+        })
+    }
+
+    /// All days.
+    pub fn days(&self) -> &[Arc<DayDrivers>] {
+        &self.days
+    }
+
+    /// Indices of the training days.
+    pub fn train(&self) -> &[usize] {
+        &self.train
+    }
+
+    /// Indices of the held-out days.
+    pub fn heldout(&self) -> &[usize] {
+        &self.heldout
+    }
+
+    /// The day with this date.
+    pub fn by_date(&self, date: Date) -> Result<usize, SimError> {
+        self.days.iter().position(|d| d.date == date).ok_or_else(|| {
+            let available: Vec<String> = self.days.iter().map(|d| d.date.to_string()).collect();
+            SimError::InvalidInput(format!(
+                "day {date} is not in the record; available days: {}",
+                available.join(", ")
+            ))
+        })
+    }
+
+    /// Day `i`.
+    pub fn day(&self, i: usize) -> &Arc<DayDrivers> {
+        &self.days[i]
+    }
+}

@@ -1,0 +1,6 @@
+//! Zone air heat balance: envelope (OTTV), solar, occupants, inter-zone exchange.
+pub mod solar;
+pub mod zone;
+
+pub use solar::{Site, SunPosition};
+pub use zone::{ZoneInputs, ZoneParams};

@@ -1,0 +1,222 @@
+//! The lumped-capacitance zone air model (paper: zone air heat balance; one node per zone).
+//!
+//! For zone i, with all heat flows in W:
+//!
+//! ```text
+//! C_i dT_i/dt = β_i [ f_i (UA_i (T_out − T_i) + S_i I_i(t)) + Q_occ,i ]
+//!             + UA_sur,i (T_sur − T_i) + Σ_j η_ij (T_j − T_i) − k_i (T_i − T_w,in,i)
+//! Q_occ,i     = ((37 − T_i)/(37 − 24) · q_p + q_d) · n_i            (paper)
+//! ```
+//!
+//! - `UA_i`: conduction through the outer wall's opaque part, its window (OTTV method with
+//!   the record's U values and window-to-wall ratio) and any roof;
+//! - `S_i I_i`: solar gain with `I_i` the irradiance on the zone's wall orientation:
+//!   absorbed on the opaque wall (sol-air: `α R_so U A_opaque`) and transmitted through
+//!   the glass (`SC · SHGC_ref · A_window`);
+//! - `f_i`: envelope factor and `β_i`: gain factor (paper: β ∈ [0.8, 1.2]), both calibrated;
+//! - `UA_sur`: exchange with the unconditioned surroundings (corridors, neighbours,
+//!   infiltration) at `T_sur`, calibrated;
+//! - `η_ij`: exchange among the thermally coupled zones 5–7 (paper);
+//! - `k_i`: the FCU coil conductance from [`crate::fcu`].
+//!
+//! Every term is linear in T_i, so each physics step is integrated semi-implicitly: T_i
+//! implicit in its own terms, neighbours at the start of the step. That is unconditionally
+//! stable for any capacitance and step.
+
+use hvacrl_config::Config;
+
+use crate::N_ZONES;
+
+/// Air density × specific heat, J/(m³ K).
+const AIR_RHO_CP: f64 = 1.2 * 1005.0;
+
+/// Per-zone parameters in SI units, derived from the config.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ZoneParams {
+    /// Effective heat capacitance, J/K.
+    pub capacitance_j_per_k: [f64; N_ZONES],
+    /// Gain factor β.
+    pub beta: [f64; N_ZONES],
+    /// Envelope conductance (after the envelope factor), W/K.
+    pub ua_envelope_w_per_k: [f64; N_ZONES],
+    /// Solar aperture (after the envelope factor): W of gain per W/m² on the wall, m².
+    pub solar_aperture_m2: [f64; N_ZONES],
+    /// Exchange with the surroundings, W/K.
+    pub ua_surroundings_w_per_k: [f64; N_ZONES],
+    /// Temperature of the surroundings, °C.
+    pub surroundings_c: f64,
+    /// Inter-zone couplings (zone a, zone b, W/K), 0-based zones.
+    pub couplings: [(usize, usize, f64); 3],
+    /// Occupant heat: constant part per person, W, and slope per person, W/K.
+    pub occupant_w_per_person_at_0c: f64,
+    pub occupant_w_per_person_per_k: f64,
+}
+
+/// Time-varying drivers of the zones during one physics step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ZoneInputs {
+    /// Outdoor air temperature, °C.
+    pub outdoor_c: f64,
+    /// Irradiance on each zone's outer wall, W/m².
+    pub wall_irradiance_w_m2: [f64; N_ZONES],
+    /// Occupants per zone.
+    pub occupancy: [f64; N_ZONES],
+}
+
+impl ZoneParams {
+    /// Derive from the config (zones, envelope, occupants sections).
+    pub fn new(cfg: &Config) -> ZoneParams {
+        let z = &cfg.zones;
+        let e = &cfg.envelope;
+        let volume = z.floor_area_m2 * z.height_m;
+        let window_area = z.outer_wall_area_m2 * e.window_to_wall_ratio;
+        let opaque_area = z.outer_wall_area_m2 - window_area;
+        let ua_nameplate = e.wall_u_w_per_m2k * opaque_area
+            + e.window_u_w_per_m2k * window_area
+            + e.roof_u_w_per_m2k * e.roof_area_m2;
+        let solar_nameplate = e.solar_absorptance
+            * e.wall_outer_resistance_m2k_per_w
+            * e.wall_u_w_per_m2k
+            * opaque_area
+            + e.shading_coefficient * e.reference_glass_shgc * window_area;
+        let occ = &cfg.occupants;
+        ZoneParams {
+            capacitance_j_per_k: std::array::from_fn(|i| {
+                volume * AIR_RHO_CP * z.thermal_mass_factor[i]
+            }),
+            beta: z.beta,
+            ua_envelope_w_per_k: std::array::from_fn(|i| ua_nameplate * z.envelope_factor[i]),
+            solar_aperture_m2: std::array::from_fn(|i| solar_nameplate * z.envelope_factor[i]),
+            ua_surroundings_w_per_k: z.surroundings_ua_w_per_k,
+            surroundings_c: z.surroundings_temp_c,
+            couplings: [
+                (4, 5, z.eta_56_w_per_k),
+                (5, 6, z.eta_67_w_per_k),
+                (4, 6, z.eta_57_w_per_k),
+            ],
+            occupant_w_per_person_at_0c: 37.0 / 13.0 * occ.q_p_w + occ.q_d_w,
+            occupant_w_per_person_per_k: occ.q_p_w / 13.0,
+        }
+    }
+
+    /// Occupant sensible heat of `n` people at `t_c`, W (paper's formula).
+    pub fn occupant_heat_w(&self, n: f64, t_c: f64) -> f64 {
+        n * (self.occupant_w_per_person_at_0c - self.occupant_w_per_person_per_k * t_c)
+    }
+
+    /// Inter-zone exchange at the start of a step: for each zone, Σ_j η_ij T_j (W) and
+    /// Σ_j η_ij (W/K). Neighbours enter explicitly.
+    pub fn couplings_at(&self, temps: &[f64; N_ZONES]) -> ([f64; N_ZONES], [f64; N_ZONES]) {
+        let mut flow_in = [0.0; N_ZONES];
+        let mut conductance = [0.0; N_ZONES];
+        for &(a, b, eta) in &self.couplings {
+            flow_in[a] += eta * temps[b];
+            conductance[a] += eta;
+            flow_in[b] += eta * temps[a];
+            conductance[b] += eta;
+        }
+        (flow_in, conductance)
+    }
+
+    /// Advance zone `i` from `t_old` by `dt_s`, implicit in T_i. `coupling` is zone i's
+    /// entry of [`ZoneParams::couplings_at`]; `coil_k` (W/K) and `water_in_c` describe its
+    /// coil. The step's coil heat, consistent with the scheme, is `coil_k · (T_new − T_w,in)`.
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    pub fn step_zone(
+        &self,
+        i: usize,
+        t_old: f64,
+        inputs: &ZoneInputs,
+        coupling: (f64, f64),
+        coil_k: f64,
+        water_in_c: f64,
+        dt_s: f64,
+    ) -> f64 {
+        let n = inputs.occupancy[i];
+        let beta = self.beta[i];
+        // C dT/dt = a - b T
+        let a = beta
+            * (self.ua_envelope_w_per_k[i] * inputs.outdoor_c
+                + self.solar_aperture_m2[i] * inputs.wall_irradiance_w_m2[i]
+                + n * self.occupant_w_per_person_at_0c)
+            + self.ua_surroundings_w_per_k[i] * self.surroundings_c
+            + coupling.0
+            + coil_k * water_in_c;
+        let b = beta * (self.ua_envelope_w_per_k[i] + n * self.occupant_w_per_person_per_k)
+            + self.ua_surroundings_w_per_k[i]
+            + coupling.1
+            + coil_k;
+        let c = self.capacitance_j_per_k[i];
+        (c * t_old + dt_s * a) / (c + dt_s * b)
+    }
+
+    /// Advance every zone by `dt_s` with the given coils (a convenience over
+    /// [`ZoneParams::step_zone`] for coils whose entering water is known up front).
+    pub fn step(
+        &self,
+        temps: &mut [f64; N_ZONES],
+        inputs: &ZoneInputs,
+        coil_k: &[f64; N_ZONES],
+        water_in_c: &[f64; N_ZONES],
+        dt_s: f64,
+    ) {
+        let (flow_in, conductance) = self.couplings_at(temps);
+        let old = *temps;
+        for i in 0..N_ZONES {
+            temps[i] = self.step_zone(
+                i,
+                old[i],
+                inputs,
+                (flow_in[i], conductance[i]),
+                coil_k[i],
+                water_in_c[i],
+                dt_s,
+            );
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn occupant_heat_is_the_papers_formula() {
+        let p = ZoneParams::new(&Config::defaults());
+        // At 24 °C: q_p + q_d = 150 W per person.
+        assert!((p.occupant_heat_w(1.0, 24.0) - 150.0).abs() < 1e-9);
+        // At 37 °C only q_d remains.
+        assert!((p.occupant_heat_w(2.0, 37.0) - 160.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_free_zone_relaxes_to_its_balance_temperature() {
+        let mut cfg = Config::defaults();
+        cfg.zones.surroundings_ua_w_per_k = [0.0; N_ZONES];
+        cfg.zones.eta_56_w_per_k = 0.0;
+        cfg.zones.eta_67_w_per_k = 0.0;
+        let p = ZoneParams::new(&cfg);
+        let mut t = [20.0; N_ZONES];
+        let inputs = ZoneInputs {
+            outdoor_c: 32.0,
+            ..Default::default()
+        };
+        for _ in 0..20_000 {
+            p.step(&mut t, &inputs, &[0.0; N_ZONES], &[7.0; N_ZONES], 60.0);
+        }
+        for ti in t {
+            assert!((ti - 32.0).abs() < 1e-6, "{ti}");
+        }
+    }
+
+    #[test]
+    fn implicit_step_is_stable_for_huge_steps() {
+        let p = ZoneParams::new(&Config::defaults());
+        let mut t = [30.0; N_ZONES];
+        p.step(&mut t, &ZoneInputs::default(), &[1e6; N_ZONES], &[7.0; N_ZONES], 3600.0);
+        for ti in t {
+            assert!((7.0..30.0).contains(&ti), "{ti}");
+        }
+    }
+}
