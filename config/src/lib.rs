@@ -21,8 +21,40 @@ use std::path::{Path, PathBuf};
 
 pub use sections::*;
 
-/// The commented default configuration, as shipped.
+/// The commented default configuration, as shipped: nameplate and paper values.
 pub const DEFAULTS_TOML: &str = include_str!("../defaults.toml");
+
+/// The zone parameters fitted to the shipped record by `hvacrl calibrate`, layered over
+/// [`DEFAULTS_TOML`] to form the default configuration.
+pub const CALIBRATED_TOML: &str = include_str!("../calibrated.toml");
+
+/// One layer of configuration text and where it came from (for error messages).
+#[derive(Clone, Debug)]
+pub struct Layer {
+    /// File name or description.
+    pub origin: String,
+    /// TOML text (a subset of keys).
+    pub text: String,
+}
+
+impl Layer {
+    /// A layer from text.
+    pub fn new(origin: impl Into<String>, text: impl Into<String>) -> Layer {
+        Layer {
+            origin: origin.into(),
+            text: text.into(),
+        }
+    }
+
+    /// A layer read from a file.
+    pub fn from_file(path: &Path) -> Result<Layer, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Ok(Layer::new(path.display().to_string(), text))
+    }
+}
 
 /// Why a configuration could not be loaded.
 #[derive(Debug, thiserror::Error)]
@@ -55,25 +87,27 @@ pub enum ConfigError {
 }
 
 impl Config {
-    /// The built-in defaults.
+    /// The built-in defaults: nameplate values with the shipped calibration.
     pub fn defaults() -> Config {
-        // The embedded defaults are checked by a unit test; failing here is a build defect.
+        // The embedded files are checked by a unit test; failing here is a build defect.
         Config::from_toml_str("")
+            .unwrap_or_else(|e| panic!("embedded configuration is invalid: {e}"))
+    }
+
+    /// The nameplate configuration without any fitted parameters (calibration starts here).
+    pub fn nameplate() -> Config {
+        Config::from_layers(false, &[])
             .unwrap_or_else(|e| panic!("embedded defaults.toml is invalid: {e}"))
     }
 
     /// Overrides in TOML text merged over the defaults.
     pub fn from_toml_str(text: &str) -> Result<Config, ConfigError> {
-        Self::parse(text, "config")
+        Self::from_layers(true, &[Layer::new("config", text)])
     }
 
     /// Load a file of overrides.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::parse(&text, &path.display().to_string())
+        Self::from_layers(true, &[Layer::from_file(path)?])
     }
 
     /// Load `path` if given, else the defaults.
@@ -84,21 +118,27 @@ impl Config {
         }
     }
 
-    fn parse(text: &str, origin: &str) -> Result<Config, ConfigError> {
-        let mut base: toml::Table =
-            DEFAULTS_TOML
-                .parse()
-                .map_err(|e: toml::de::Error| ConfigError::Syntax {
-                    origin: "embedded defaults.toml".into(),
-                    message: e.to_string(),
-                })?;
-        let user: toml::Table = text
-            .parse()
-            .map_err(|e: toml::de::Error| ConfigError::Syntax {
-                origin: origin.to_string(),
-                message: e.to_string(),
-            })?;
-        merge(&mut base, user);
+    /// The defaults (with the shipped calibration when `calibrated`), then each layer in
+    /// order, later layers overriding earlier ones. Errors name the last layer's origin,
+    /// or all of them when several were merged.
+    pub fn from_layers(calibrated: bool, layers: &[Layer]) -> Result<Config, ConfigError> {
+        let mut all = Vec::with_capacity(layers.len() + 1);
+        if calibrated {
+            all.push(Layer::new("embedded calibrated.toml", CALIBRATED_TOML));
+        }
+        all.extend_from_slice(layers);
+        let mut base = parse_table(DEFAULTS_TOML, "embedded defaults.toml")?;
+        for layer in &all {
+            merge(&mut base, parse_table(&layer.text, &layer.origin)?);
+        }
+        // The user's own layer is the one to blame in messages.
+        let origin = all
+            .last()
+            .map_or("embedded defaults.toml".to_string(), |l| l.origin.clone());
+        Self::finish(base, &origin)
+    }
+
+    fn finish(base: toml::Table, origin: &str) -> Result<Config, ConfigError> {
         let cfg: Config = serde_path_to_error::deserialize(toml::Value::Table(base)).map_err(
             |e: serde_path_to_error::Error<toml::de::Error>| ConfigError::Invalid {
                 origin: origin.to_string(),
@@ -119,6 +159,13 @@ impl Config {
     pub fn to_toml_string(&self) -> String {
         toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot render config: {e}\n"))
     }
+}
+
+fn parse_table(text: &str, origin: &str) -> Result<toml::Table, ConfigError> {
+    text.parse().map_err(|e: toml::de::Error| ConfigError::Syntax {
+        origin: origin.to_string(),
+        message: e.to_string(),
+    })
 }
 
 /// Merge `over` into `base`: tables merge key by key, anything else replaces.

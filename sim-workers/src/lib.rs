@@ -21,6 +21,7 @@
 //! ```
 
 pub mod building;
+pub mod calibration;
 pub mod comfort;
 pub mod env;
 pub mod episode;
@@ -28,6 +29,8 @@ pub mod error;
 pub mod fcu;
 pub mod hydraulics;
 pub mod plant;
+pub mod plot;
+pub mod policy;
 pub mod record;
 pub mod thermal;
 pub mod water;

@@ -17,13 +17,18 @@
 //!   [`HydraulicParams`]), and `Z_b` the optional `pipe_z` head (see [`PipeZModel`]).
 //!
 //! Closed valves either take their branch out (`G_b = 0`) or become a leak resistance
-//! ([`ClosedValveModel`]). The 50 × 50 Jacobian is dense-LU factorised with faer (partial
-//! pivoting, in place, preallocated), the step is damped by backtracking on the residual norm
-//! when it does not reduce it, and the derivative `2·S·|G|` is floored at a tiny flow so that
-//! branches at zero flow do not make it singular. The solve has converged when the pump-curve
-//! residual and every other energy residual are ≤ 1e-3 kPa, continuity holds to 1e-9
-//! relative, and the last flow update is ≤ 1e-6 of the largest flow; otherwise
-//! [`HydraulicsError::NotConverged`] says which residual failed and where.
+//! ([`ClosedValveModel`]). Each Newton step solves the 50 × 50 linearised system; eliminating
+//! the flow updates reduces it exactly to a 21 × 21 system in the pressure updates (the
+//! Global Gradient Algorithm of Todini & Pilati, 1988), factorised in place with faer's
+//! partial-pivoting LU in preallocated memory; the full 50 × 50 Jacobian (same LU) is the
+//! fallback when a branch has neither resistance nor pump slope. The derivative `2·S·|G|` is
+//! floored at a tiny flow so that branches at zero flow (the expansion tank's) do not make
+//! it singular, and the step is damped by backtracking on the residual norm when it does not
+//! reduce it. The solve has converged when the pump-curve residual and every other energy
+//! residual are ≤ 1e-3 kPa, continuity holds to 1e-9 relative, and the last flow update is
+//! ≤ 1e-6 of the largest flow; otherwise [`HydraulicsError::NotConverged`] says which
+//! residual failed and where. A zero pivot is [`HydraulicsError::Singular`], naming the
+//! unknown; nothing panics.
 //!
 //! [`PipeNetwork::solve`] is the simulator's per-minute call: it returns the cached solution
 //! when the valve/pump state has not changed, and otherwise warm-starts Newton from the last

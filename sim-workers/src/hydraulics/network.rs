@@ -2,6 +2,7 @@
 
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::lu::partial_pivoting::{factor, solve};
+use faer::reborrow::{Reborrow, ReborrowMut};
 use faer::{Mat, MatMut, Par};
 
 use super::{
@@ -81,7 +82,8 @@ impl Model {
     fn branch_residual(&self, x: &[f64], b: usize) -> f64 {
         let (u, d) = self.ends[b];
         let q = x[b];
-        self.pressure(x, u) - self.pressure(x, d) + self.head_kpa(b, q) - self.s[b] * q * q.abs()
+        self.pressure(x, u) - self.pressure(x, d) + self.head_kpa(b, q)
+            - self.s[b] * q * q.abs()
             - self.z_kpa[b]
     }
 
@@ -151,6 +153,118 @@ impl Model {
         }
     }
 
+    /// The Newton step from the pressures alone: eliminating the flow updates of the branch
+    /// equations (`dG_b = −(r_b + dp_u − dp_d)/D_b`, `D_b` = ∂r_b/∂G_b) from continuity
+    /// leaves the N × N system `(A·D⁻¹·Aᵀ)·dp = r_c − A·D⁻¹·r_e` (isolated branches keep
+    /// `dG_b = −G_b`). This is the same Newton step as the full system (block elimination is
+    /// exact; it is the Global Gradient Algorithm of Todini & Pilati, 1988), at a 21 × 21
+    /// instead of a 50 × 50 factorisation. A branch at (floored) zero flow, like the
+    /// expansion-tank branch, has a huge 1/D_b: in the linearised network it ties its nodes
+    /// together, which partial pivoting handles. Returns `false`, without a step, when some
+    /// `D_b` is zero (a branch without resistance or slope; then [`Model::full_step`] is used).
+    fn reduced_step(&self, w: &mut Work, floor: f64, it: u32) -> Result<bool, HydraulicsError> {
+        let (nn, nb) = (self.n_nodes, self.n_branches);
+        let mut dmax = 0.0_f64;
+        for b in 0..nb {
+            w.inv_d[b] = if self.isolated[b] {
+                0.0
+            } else {
+                let q = w.x[b];
+                let d = self.head_slope(b, q) - 2.0 * self.s[b] * q.abs().max(floor);
+                dmax = dmax.max(d.abs());
+                d
+            };
+        }
+        for b in 0..nb {
+            if self.isolated[b] {
+                continue;
+            }
+            let d = w.inv_d[b];
+            if !d.is_finite() || d.abs() <= f64::MIN_POSITIVE * dmax.max(1.0) {
+                return Ok(false);
+            }
+            w.inv_d[b] = 1.0 / d;
+        }
+        let mut jr = w.jr.as_mut();
+        jr.fill(0.0);
+        for i in 0..nn {
+            w.rhs_r[(i, 0)] = w.r[i];
+        }
+        for b in 0..nb {
+            let (u, d) = self.ends[b];
+            let rb = w.r[nn + b];
+            if self.isolated[b] {
+                // dG_b = −r_b enters continuity directly.
+                if let Some(u) = u {
+                    w.rhs_r[(u, 0)] -= rb;
+                }
+                if let Some(d) = d {
+                    w.rhs_r[(d, 0)] += rb;
+                }
+                continue;
+            }
+            let wb = w.inv_d[b];
+            if let Some(u) = u {
+                jr[(u, u)] += wb;
+                w.rhs_r[(u, 0)] -= wb * rb;
+            }
+            if let Some(d) = d {
+                jr[(d, d)] += wb;
+                w.rhs_r[(d, 0)] += wb * rb;
+            }
+            if let (Some(u), Some(d)) = (u, d) {
+                jr[(u, d)] -= wb;
+                jr[(d, u)] -= wb;
+            }
+        }
+        lu_solve(
+            w.jr.as_mut(),
+            w.rhs_r.as_mut(),
+            &mut w.perm[..nn],
+            &mut w.perm_inv[..nn],
+            &mut w.mem,
+        )
+        .map_err(|i| HydraulicsError::Singular {
+            iteration: it,
+            unknown: self.unknown_name(nb + i),
+        })?;
+        for i in 0..nn {
+            w.dx[(nb + i, 0)] = w.rhs_r[(i, 0)];
+        }
+        for b in 0..nb {
+            let rb = w.r[nn + b];
+            w.dx[(b, 0)] = if self.isolated[b] {
+                -rb
+            } else {
+                let (u, d) = self.ends[b];
+                let dpu = u.map_or(0.0, |i| w.rhs_r[(i, 0)]);
+                let dpd = d.map_or(0.0, |i| w.rhs_r[(i, 0)]);
+                -w.inv_d[b] * (rb + dpu - dpd)
+            };
+        }
+        Ok(true)
+    }
+
+    /// The Newton step from the full (B + N) × (B + N) Jacobian.
+    fn full_step(&self, w: &mut Work, floor: f64, it: u32) -> Result<(), HydraulicsError> {
+        let n = self.n();
+        self.assemble(&w.x, w.jac.as_mut(), floor);
+        for i in 0..n {
+            w.dx[(i, 0)] = -w.r[i];
+        }
+        lu_solve(
+            w.jac.as_mut(),
+            w.dx.as_mut(),
+            &mut w.perm,
+            &mut w.perm_inv,
+            &mut w.mem,
+        )
+        .map_err(|i| HydraulicsError::Singular {
+            iteration: it,
+            unknown: self.unknown_name(i),
+        })
+    }
+
     fn unknown_name(&self, i: usize) -> String {
         if i < self.n_branches {
             format!("flow of branch {i}")
@@ -168,6 +282,11 @@ struct Work {
     r_trial: Vec<f64>,
     dx: Mat<f64>,
     jac: Mat<f64>,
+    /// Reduced (pressure-only) Newton matrix and right-hand side, N × N and N × 1.
+    jr: Mat<f64>,
+    rhs_r: Mat<f64>,
+    /// Per branch: 1/D_b during a reduced step.
+    inv_d: Vec<f64>,
     perm: Vec<usize>,
     perm_inv: Vec<usize>,
     mem: MemBuffer,
@@ -281,6 +400,9 @@ impl PipeNetwork {
             r_trial: vec![0.0; n],
             dx: Mat::zeros(n, 1),
             jac: Mat::zeros(n, n),
+            jr: Mat::zeros(nn, nn),
+            rhs_r: Mat::zeros(nn, 1),
+            inv_d: vec![0.0; nb],
             perm: vec![0; n],
             perm_inv: vec![0; n],
             mem: MemBuffer::new(req),
@@ -314,13 +436,18 @@ impl PipeNetwork {
     /// equals the last successfully solved state; otherwise Newton starts from the previous
     /// solution (or from a linearised network after an error or at first use).
     ///
-    /// On error the cached solution and state are left as they were.
+    /// On error [`PipeNetwork::solution`] still holds the last good solution, but the cache
+    /// is invalidated: the next call solves afresh (from a linearised cold start after a
+    /// solver error). An invalid `state` ([`NetworkState::validate`]) changes nothing.
     pub fn solve(&mut self, state: &NetworkState) -> Result<&FlowSolution, HydraulicsError> {
         if self.last_state.as_ref() == Some(state) {
             return Ok(&self.solution);
         }
         state.validate()?;
-        self.prepare(state)?;
+        if let Err(e) = self.prepare(state) {
+            self.last_state = None;
+            return Err(e);
+        }
         if state.pump_freq_hz == 0.0 && self.model.z_kpa.iter().all(|&z| z == 0.0) {
             // A stopped pump in a loop without fixed heads: nothing moves.
             self.work.x.fill(0.0);
@@ -391,8 +518,9 @@ impl PipeNetwork {
         self.base_s_pa[branch]
     }
 
-    /// Branch resistance S of the last prepared state, Pa/(m³/h)² (valves included), or `None`
-    /// for a branch isolated by a closed valve. The branch law is Δp = S·G·|G| with G in m³/h.
+    /// Branch resistance S of the state last passed to [`PipeNetwork::solve`] (that of
+    /// [`PipeNetwork::solution`] unless that call failed), Pa/(m³/h)² with valves, or `None`
+    /// for a branch isolated by a closed valve. The branch law is Δp = S·G·|G|, G in m³/h.
     ///
     /// # Panics
     /// If `branch` is out of range.
@@ -473,8 +601,8 @@ impl PipeNetwork {
                     continue;
                 }
                 let (u, d) = m.ends[b];
-                let drive = m.pressure(&w.x, u) - m.pressure(&w.x, d) + m.head_kpa(b, 0.0)
-                    - m.z_kpa[b];
+                let drive =
+                    m.pressure(&w.x, u) - m.pressure(&w.x, d) + m.head_kpa(b, 0.0) - m.z_kpa[b];
                 w.x[b] = drive.signum() * (drive.abs() / m.s[b]).sqrt();
             }
         }
@@ -489,44 +617,13 @@ impl PipeNetwork {
         let max_iter = self.params.max_iterations;
 
         for it in 1..=max_iter {
-            let floor = if cold { COLD_START_FLOW_M3_PER_H } else { m.reg };
-            m.assemble(&w.x, w.jac.as_mut(), floor);
-            let mut jmax = 0.0_f64;
-            for j in 0..n {
-                for &v in w.jac.col_as_slice(j) {
-                    jmax = jmax.max(v.abs());
-                }
-            }
-            for i in 0..n {
-                w.dx[(i, 0)] = -w.r[i];
-            }
-            {
-                let stack = MemStack::new(&mut w.mem);
-                let (_, perm) = factor::lu_in_place(
-                    w.jac.as_mut(),
-                    &mut w.perm,
-                    &mut w.perm_inv,
-                    Par::Seq,
-                    stack,
-                    Default::default(),
-                );
-                for i in 0..n {
-                    let piv = w.jac[(i, i)];
-                    if piv.is_nan() || piv.abs() <= 1e-13 * jmax {
-                        return Err(HydraulicsError::Singular {
-                            iteration: it,
-                            unknown: m.unknown_name(i),
-                        });
-                    }
-                }
-                solve::solve_in_place(
-                    w.jac.as_ref(),
-                    w.jac.as_ref(),
-                    perm,
-                    w.dx.as_mut(),
-                    Par::Seq,
-                    stack,
-                );
+            let floor = if cold {
+                COLD_START_FLOW_M3_PER_H
+            } else {
+                m.reg
+            };
+            if !m.reduced_step(w, floor, it)? {
+                m.full_step(w, floor, it)?;
             }
             if let Some(i) = (0..n).find(|&i| !w.dx[(i, 0)].is_finite()) {
                 return Err(HydraulicsError::Diverged {
@@ -584,7 +681,14 @@ impl PipeNetwork {
             }
             let scale = qmax.max(scale_floor);
             rel_change = dmax / scale;
-            tracing::trace!(it, alpha, merit, rel_change, worst_flow_branch, "newton step");
+            tracing::trace!(
+                it,
+                alpha,
+                merit,
+                rel_change,
+                worst_flow_branch,
+                "newton step"
+            );
             std::mem::swap(&mut w.x, &mut w.x_trial);
             std::mem::swap(&mut w.r, &mut w.r_trial);
 
@@ -638,8 +742,8 @@ impl PipeNetwork {
         let m = &self.model;
         let x = &self.work.x;
         let s = &mut self.solution;
-        for b in 0..m.n_branches {
-            s.branch_flow_m3_per_s[b] = x[b] / M3H_PER_M3S;
+        for (out, &q) in s.branch_flow_m3_per_s.iter_mut().zip(&x[..m.n_branches]) {
+            *out = q / M3H_PER_M3S;
         }
         for z in 0..N_ZONES {
             s.fcu_flow_m3_per_s[z] = x[self.topo.fcu_branch(z)] / M3H_PER_M3S;
@@ -657,9 +761,48 @@ impl PipeNetwork {
     }
 }
 
+/// Solve `a·x = rhs` in place by faer's partial-pivoting LU (no allocation: `mem` holds the
+/// scratch). `Err(i)` when the pivot of column `i` vanishes relative to the largest entry.
+fn lu_solve(
+    mut a: MatMut<'_, f64>,
+    rhs: MatMut<'_, f64>,
+    perm: &mut [usize],
+    perm_inv: &mut [usize],
+    mem: &mut MemBuffer,
+) -> Result<(), usize> {
+    let n = a.nrows();
+    let mut amax = 0.0_f64;
+    for j in 0..n {
+        for i in 0..n {
+            amax = amax.max(a[(i, j)].abs());
+        }
+    }
+    let stack = MemStack::new(mem);
+    let (_, p) = factor::lu_in_place(
+        a.rb_mut(),
+        perm,
+        perm_inv,
+        Par::Seq,
+        stack,
+        Default::default(),
+    );
+    for i in 0..n {
+        let piv = a[(i, i)];
+        if piv.is_nan() || piv.abs() <= 1e-13 * amax {
+            return Err(i);
+        }
+    }
+    solve::solve_in_place(a.rb(), a.rb(), p, rhs, Par::Seq, stack);
+    Ok(())
+}
+
 /// Whether every node reaches the ground through branches with `usable(b)`, using `parent`
 /// as union-find scratch (no allocation once it has capacity).
-fn nodes_connected(topo: &Topology, parent: &mut Vec<usize>, usable: impl Fn(usize) -> bool) -> bool {
+fn nodes_connected(
+    topo: &Topology,
+    parent: &mut Vec<usize>,
+    usable: impl Fn(usize) -> bool,
+) -> bool {
     let g = topo.n_nodes();
     parent.clear();
     parent.extend(0..=g);
@@ -681,4 +824,45 @@ fn nodes_connected(topo: &Topology, parent: &mut Vec<usize>, usable: impl Fn(usi
     }
     let rg = root(parent, g);
     (0..g).all(|i| root(parent, i) == rg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reduced_and_full_newton_steps_agree() {
+        let params = HydraulicParams::default();
+        let mut net =
+            PipeNetwork::new(Topology::embedded(), PumpCurve::default(), &params).unwrap();
+        let mut state = NetworkState::all_open(50.0);
+        net.solve(&state).unwrap();
+        state.valve_opening[2] = 0.0;
+        state.valve_opening[4] = 0.3;
+        state.pump_freq_hz = 43.0;
+        net.prepare(&state).unwrap();
+        let nb = net.model.n_branches;
+        for (i, v) in net.work.x.iter_mut().enumerate() {
+            *v *= 1.0 + 0.01 * ((i % 5) as f64 - 2.0);
+            if i < nb && net.model.isolated[i] {
+                *v = 0.0;
+            }
+        }
+        net.model.residual(&net.work.x, &mut net.work.r);
+        for floor in [1e-6, COLD_START_FLOW_M3_PER_H] {
+            assert!(net.model.reduced_step(&mut net.work, floor, 1).unwrap());
+            let n = net.model.n();
+            let reduced: Vec<f64> = (0..n).map(|i| net.work.dx[(i, 0)]).collect();
+            net.model.full_step(&mut net.work, floor, 1).unwrap();
+            let scale = reduced.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+            for (i, r) in reduced.iter().enumerate() {
+                let f = net.work.dx[(i, 0)];
+                assert!(
+                    (r - f).abs() <= 1e-9 * scale,
+                    "{}: reduced {r} vs full {f}",
+                    net.model.unknown_name(i)
+                );
+            }
+        }
+    }
 }

@@ -52,7 +52,8 @@ impl PumpCurve {
     /// Pump head in Pa at `flow_m3_per_h` and `freq_hz` (affinity-law scaling, see the type).
     pub fn head_pa(&self, flow_m3_per_h: f64, freq_hz: f64) -> f64 {
         let r = freq_hz / self.rated_freq_hz;
-        self.a0_pa * r * r + self.a1_pa_per_m3h * r * flow_m3_per_h
+        self.a0_pa * r * r
+            + self.a1_pa_per_m3h * r * flow_m3_per_h
             + self.a2_pa_per_m3h2 * flow_m3_per_h * flow_m3_per_h
     }
 
@@ -341,9 +342,15 @@ impl HydraulicParams {
     }
 
     /// Friction resistance of a pipe, Pa/(m³/h)²: λ·(L/d)·ρ/(2A²) with G in m³/h.
-    pub fn friction_resistance_pa_per_m3h2(&self, diameter_m: f64, area_m2: f64, length_m: f64) -> f64 {
+    pub fn friction_resistance_pa_per_m3h2(
+        &self,
+        diameter_m: f64,
+        area_m2: f64,
+        length_m: f64,
+    ) -> f64 {
         let lambda = self.friction_factor(diameter_m);
-        lambda * length_m / diameter_m * self.water_density_kg_m3 / (2.0 * area_m2 * area_m2)
+        lambda * length_m / diameter_m * self.water_density_kg_m3
+            / (2.0 * area_m2 * area_m2)
             / (3600.0 * 3600.0)
     }
 
@@ -388,7 +395,8 @@ impl HydraulicParams {
                 roughness_m,
                 design_velocity_m_per_s,
             } => {
-                if !(roughness_m.is_finite() && roughness_m >= 0.0) || !pos(design_velocity_m_per_s) {
+                if !(roughness_m.is_finite() && roughness_m >= 0.0 && pos(design_velocity_m_per_s))
+                {
                     return bad(
                         "friction",
                         "DesignPoint needs roughness >= 0 and a positive design velocity",
@@ -409,8 +417,11 @@ impl HydraulicParams {
                 kvs_m3_per_h,
                 rangeability,
             } => {
-                if !pos(kvs_m3_per_h) || !(rangeability.is_finite() && rangeability > 1.0) {
-                    return bad("valve", "EqualPercentage needs Kvs > 0 and rangeability > 1");
+                if !(pos(kvs_m3_per_h) && rangeability.is_finite() && rangeability > 1.0) {
+                    return bad(
+                        "valve",
+                        "EqualPercentage needs Kvs > 0 and rangeability > 1",
+                    );
                 }
             }
             ValveCharacteristic::Linear { kvs_m3_per_h } => {
@@ -430,7 +441,10 @@ impl HydraulicParams {
         if !(self.pump_valve_resistance_pa_per_m3h2.is_finite()
             && self.pump_valve_resistance_pa_per_m3h2 >= 0.0)
         {
-            return bad("pump_valve_resistance_pa_per_m3h2", "must be >= 0 and finite");
+            return bad(
+                "pump_valve_resistance_pa_per_m3h2",
+                "must be >= 0 and finite",
+            );
         }
         if let PipeZModel::ReferenceLiteral { pa_per_m } = self.pipe_z {
             if !pa_per_m.is_finite() {

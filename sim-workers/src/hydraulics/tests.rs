@@ -31,7 +31,9 @@ fn only_open(freq: f64, open: &[usize]) -> NetworkState {
 
 /// Pressure at a branch end in Pa (the ground node is at the reference pressure).
 fn end_pressure(net: &PipeNetwork, sol: &FlowSolution, node: Option<usize>) -> f64 {
-    node.map_or(net.params().reference_pressure_pa, |i| sol.node_pressure_pa[i])
+    node.map_or(net.params().reference_pressure_pa, |i| {
+        sol.node_pressure_pa[i]
+    })
 }
 
 /// Every check of the solved equations: continuity, branch laws, the pump on its curve.
@@ -115,7 +117,12 @@ fn parses_the_shipped_topology() {
     for z in 0..N_ZONES {
         let (u, d) = t.branch_ends(t.fcu_branch(z));
         let (u, d) = (u.unwrap(), d.unwrap());
-        assert_eq!(d, u + 9, "zone {} coil runs supply node i → return node i+9", z + 1);
+        assert_eq!(
+            d,
+            u + 9,
+            "zone {} coil runs supply node i → return node i+9",
+            z + 1
+        );
     }
     assert_eq!(t.extra_coil_branches(), &[7]);
     // Branch 0 is the expansion-tank connection: one end only, into node 0.
@@ -139,7 +146,9 @@ fn parses_the_shipped_topology() {
 fn local_resistance_row_is_zeta_4_for_plain_pipes() {
     // Evidence for reading the fourth row as S in Pa/(m³/h)²: S = ζ ρ/(2A²)/3600², ζ = 4.
     let t = Topology::embedded();
-    for b in [0, 2, 3, 5, 6, 8, 9, 10, 11, 12, 13, 15, 16, 17, 18, 19, 26, 27, 28] {
+    for b in [
+        0, 2, 3, 5, 6, 8, 9, 10, 11, 12, 13, 15, 16, 17, 18, 19, 26, 27, 28,
+    ] {
         let p = t.pipe(b);
         let per_zeta = 1000.0 / (2.0 * p.area_m2 * p.area_m2) / (3600.0 * 3600.0);
         let zeta = p.local_resistance_pa_per_m3h2 / per_zeta;
@@ -150,12 +159,23 @@ fn local_resistance_row_is_zeta_4_for_plain_pipes() {
 fn replace_line(text: &str, line: usize, new: &str) -> String {
     text.lines()
         .enumerate()
-        .map(|(i, l)| if i + 1 == line { new.to_string() } else { l.to_string() })
+        .map(|(i, l)| {
+            if i + 1 == line {
+                new.to_string()
+            } else {
+                l.to_string()
+            }
+        })
         .collect::<Vec<_>>()
         .join("\n")
 }
 
-fn expect_parse_error(r: Result<Topology, HydraulicsError>, file: &str, line: usize, column: usize) {
+fn expect_parse_error(
+    r: Result<Topology, HydraulicsError>,
+    file: &str,
+    line: usize,
+    column: usize,
+) {
     match r {
         Err(HydraulicsError::Parse {
             file: f,
@@ -171,7 +191,10 @@ fn expect_parse_error(r: Result<Topology, HydraulicsError>, file: &str, line: us
                 msg,
             }
             .to_string();
-            assert!(shown.contains(&format!("line {line}, column {column}")), "{shown}");
+            assert!(
+                shown.contains(&format!("line {line}, column {column}")),
+                "{shown}"
+            );
         }
         other => panic!("expected a parse error at {file}:{line}:{column}, got {other:?}"),
     }
@@ -198,10 +221,20 @@ fn bad_csv_is_an_error_naming_line_and_column() {
     );
     // A non-numeric incidence entry at line 4, field 3.
     let word = ",,x,1,,,,1,,,,,,,,,,,,,,,,,,,,,";
-    expect_parse_error(Topology::from_csv(&replace_line(inc, 4, word), pipes), "incidence.csv", 4, 3);
+    expect_parse_error(
+        Topology::from_csv(&replace_line(inc, 4, word), pipes),
+        "incidence.csv",
+        4,
+        3,
+    );
     // An incidence entry that is a number but not ±1.
     let two = ",,-1,2,,,,1,,,,,,,,,,,,,,,,,,,,,";
-    expect_parse_error(Topology::from_csv(&replace_line(inc, 4, two), pipes), "incidence.csv", 4, 4);
+    expect_parse_error(
+        Topology::from_csv(&replace_line(inc, 4, two), pipes),
+        "incidence.csv",
+        4,
+        4,
+    );
     // A non-numeric pipe length at line 3, field 5.
     let lengths: Vec<&str> = pipes.lines().nth(2).unwrap().split(',').collect();
     let mut bad = lengths.clone();
@@ -390,7 +423,11 @@ fn all_open_at_rated_speed_satisfies_every_equation() {
     let total = sol.pump_flow_m3_per_s * 3600.0;
     // Eight coils (seven zones + room 8) share ≈ 9.9 m³/h at ≈ 252.5 kPa.
     assert!((9.0..11.0).contains(&total), "pump flow {total} m³/h");
-    assert!((250e3..254e3).contains(&sol.pump_head_pa), "head {}", sol.pump_head_pa);
+    assert!(
+        (250e3..254e3).contains(&sol.pump_head_pa),
+        "head {}",
+        sol.pump_head_pa
+    );
     let mut sum_coils = 0.0;
     for z in 0..N_ZONES {
         let l_h = sol.fcu_flow_l_per_h(z);
@@ -408,7 +445,11 @@ fn all_open_at_rated_speed_satisfies_every_equation() {
     // Branch 0 (expansion tank) carries no flow; the tank node sits at the reference.
     assert!(sol.branch_flow_m3_per_s[0].abs() < 1e-15);
     assert!(sol.node_pressure_pa[0].abs() < 1e-6);
-    assert!(sol.iterations >= 1 && sol.iterations <= 12, "{}", sol.iterations);
+    assert!(
+        sol.iterations >= 1 && sol.iterations <= 12,
+        "{}",
+        sol.iterations
+    );
 }
 
 #[test]
@@ -420,7 +461,16 @@ fn default_repairs_the_swapped_pipe_columns() {
     assert_eq!(t.pipe(25).diameter_m, 0.05);
     assert_eq!(t.pipe(25).length_m, t.pipe(8).length_m);
     // Every supply/return pair mirrors after the repair.
-    for (s, r) in [(8, 25), (9, 19), (10, 18), (11, 17), (12, 16), (13, 15), (2, 6), (3, 5)] {
+    for (s, r) in [
+        (8, 25),
+        (9, 19),
+        (10, 18),
+        (11, 17),
+        (12, 16),
+        (13, 15),
+        (2, 6),
+        (3, 5),
+    ] {
         assert_eq!(t.pipe(s), t.pipe(r), "branches {s} and {r}");
     }
 }
@@ -443,7 +493,11 @@ fn closing_valves_lowers_flow_and_raises_head() {
     // The closed coil carries exactly nothing; every open one gets more.
     assert_eq!(one_closed.fcu_flow_m3_per_s[3], 0.0);
     for z in [0, 1, 2, 4, 5, 6] {
-        assert!(one_closed.fcu_flow_m3_per_s[z] > all.fcu_flow_m3_per_s[z], "zone {}", z + 1);
+        assert!(
+            one_closed.fcu_flow_m3_per_s[z] > all.fcu_flow_m3_per_s[z],
+            "zone {}",
+            z + 1
+        );
     }
     // Only zone 1 open: it takes far more than with everyone open, room 8 keeps flowing.
     let z1 = only_open(50.0, &[0]);
@@ -540,7 +594,9 @@ fn literal_pipe_z_would_drive_flow_without_a_pump() {
 #[test]
 fn leaking_valves_pass_a_trickle() {
     let params = HydraulicParams {
-        closed_valve: ClosedValveModel::Leakage { kv_m3_per_h: 2.5e-4 },
+        closed_valve: ClosedValveModel::Leakage {
+            kv_m3_per_h: 2.5e-4,
+        },
         ..Default::default()
     };
     let mut net = network(&params);
@@ -592,7 +648,10 @@ fn invalid_states_and_params_are_errors() {
     };
     assert!(matches!(
         PipeNetwork::new(Topology::embedded(), PumpCurve::default(), &bad),
-        Err(HydraulicsError::InvalidParams { param: "rel_flow_tol", .. })
+        Err(HydraulicsError::InvalidParams {
+            param: "rel_flow_tol",
+            ..
+        })
     ));
     let swap = HydraulicParams {
         pipe_data_swaps: vec![(3, 99)],
@@ -623,13 +682,22 @@ fn the_same_state_is_solved_once() {
     let sol = net.solve(&changed).unwrap().clone();
     assert_eq!(net.solves(), 2);
     check_solution(&net, &sol, &changed);
-    assert!(sol.iterations <= first.iterations, "{} vs {}", sol.iterations, first.iterations);
+    assert!(
+        sol.iterations <= first.iterations,
+        "{} vs {}",
+        sol.iterations,
+        first.iterations
+    );
     net.solve(&changed).unwrap();
     assert_eq!(net.solves(), 2);
     // Back to the first state: solved again (only the last state is cached), same answer.
     let back = net.solve(&state).unwrap().clone();
     assert_eq!(net.solves(), 3);
-    for (a, b) in back.branch_flow_m3_per_s.iter().zip(&first.branch_flow_m3_per_s) {
+    for (a, b) in back
+        .branch_flow_m3_per_s
+        .iter()
+        .zip(&first.branch_flow_m3_per_s)
+    {
         assert!((a - b).abs() <= 1e-6 * first.pump_flow_m3_per_s);
     }
     assert_eq!(net.last_state(), Some(&state));
@@ -680,7 +748,10 @@ fn non_convergence_is_reported_with_residuals() {
             assert!(pump_residual_kpa.is_finite() && max_branch_residual_kpa >= pump_residual_kpa);
             assert!(worst_branch < 29);
             let msg = e.to_string();
-            assert!(msg.contains("pump-curve residual") && msg.contains("at branch"), "{msg}");
+            assert!(
+                msg.contains("pump-curve residual") && msg.contains("at branch"),
+                "{msg}"
+            );
         }
         other => panic!("expected NotConverged, got {other:?}"),
     }
@@ -706,4 +777,12 @@ fn params_round_trip_through_serde() {
     assert_eq!(partial.max_iterations, 7);
     assert_eq!(partial.rel_flow_tol, 1e-6);
     assert!(serde_json::from_str::<HydraulicParams>(r#"{"max_iteration": 7}"#).is_err());
+}
+
+#[test]
+fn network_can_move_between_threads() {
+    fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<PipeNetwork>();
+    assert_send_sync::<Topology>();
+    assert_send_sync::<HydraulicsError>();
 }

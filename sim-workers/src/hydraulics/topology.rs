@@ -80,7 +80,15 @@ impl TopologyRoles {
     pub fn building_2021_08() -> Self {
         Self {
             pump: (1, 20),
-            zone_coils: [(9, 18), (10, 19), (5, 14), (8, 17), (7, 16), (4, 13), (6, 15)],
+            zone_coils: [
+                (9, 18),
+                (10, 19),
+                (5, 14),
+                (8, 17),
+                (7, 16),
+                (4, 13),
+                (6, 15),
+            ],
             extra_coils: vec![(3, 12)],
         }
     }
@@ -361,7 +369,11 @@ impl Topology {
         }
     }
 
-    fn find_branch(&self, (from, to): (usize, usize), what: &str) -> Result<usize, HydraulicsError> {
+    fn find_branch(
+        &self,
+        (from, to): (usize, usize),
+        what: &str,
+    ) -> Result<usize, HydraulicsError> {
         let hits: Vec<usize> = self
             .ends
             .iter()
@@ -399,7 +411,11 @@ fn parse_err(file: &str, line: usize, column: usize, msg: &str) -> HydraulicsErr
 
 /// Split a CSV text into rows of numeric cells; all rows must have the first row's length.
 /// Empty cells are allowed only when `allow_empty`. Trailing blank lines are ignored.
-fn parse_table(file: &str, text: &str, allow_empty: bool) -> Result<Vec<Vec<Cell>>, HydraulicsError> {
+fn parse_table(
+    file: &str,
+    text: &str,
+    allow_empty: bool,
+) -> Result<Vec<Vec<Cell>>, HydraulicsError> {
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let lines: Vec<&str> = text.lines().collect();
     let last = lines
@@ -439,13 +455,29 @@ fn parse_table(file: &str, text: &str, allow_empty: bool) -> Result<Vec<Vec<Cell
             } else {
                 match t.parse::<f64>() {
                     Ok(v) if v.is_finite() => Some(v),
-                    Ok(_) => return Err(parse_err(file, line, column, &format!("non-finite number {t:?}"))),
+                    Ok(_) => {
+                        return Err(parse_err(
+                            file,
+                            line,
+                            column,
+                            &format!("non-finite number {t:?}"),
+                        ))
+                    }
                     Err(_) => {
-                        return Err(parse_err(file, line, column, &format!("not a number: {t:?}")))
+                        return Err(parse_err(
+                            file,
+                            line,
+                            column,
+                            &format!("not a number: {t:?}"),
+                        ))
                     }
                 }
             };
-            row.push(Cell { value, line, column });
+            row.push(Cell {
+                value,
+                line,
+                column,
+            });
         }
         rows.push(row);
     }
@@ -476,19 +508,25 @@ fn parse_pipes(text: &str, n_branches: usize) -> Result<Vec<PipeSegment>, Hydrau
             ),
         ));
     }
-    let get = |r: usize, b: usize, what: &str, min: f64, strict: bool| -> Result<f64, HydraulicsError> {
-        let c = &rows[r][b];
-        let v = c.value.unwrap_or(f64::NAN);
-        let ok = if strict { v > min } else { v >= min };
-        if ok {
-            Ok(v)
-        } else {
-            let rel = if strict { ">" } else { ">=" };
-            Err(parse_err(PIPES_FILE, c.line, c.column, &format!("{what} must be {rel} {min}, found {v}")))
-        }
-    };
+    let get =
+        |r: usize, b: usize, what: &str, min: f64, strict: bool| -> Result<f64, HydraulicsError> {
+            let c = &rows[r][b];
+            let v = c.value.unwrap_or(f64::NAN);
+            let ok = if strict { v > min } else { v >= min };
+            if ok {
+                Ok(v)
+            } else {
+                let rel = if strict { ">" } else { ">=" };
+                Err(parse_err(
+                    PIPES_FILE,
+                    c.line,
+                    c.column,
+                    &format!("{what} must be {rel} {min}, found {v}"),
+                ))
+            }
+        };
     let mut pipes = Vec::with_capacity(n_branches);
-    for b in 0..n_branches {
+    for (b, area_cell) in rows[1].iter().enumerate() {
         let diameter_m = get(0, b, "diameter", 0.0, true)?;
         let area_m2 = get(1, b, "area", 0.0, true)?;
         let length_m = get(2, b, "length", 0.0, false)?;
@@ -496,11 +534,10 @@ fn parse_pipes(text: &str, n_branches: usize) -> Result<Vec<PipeSegment>, Hydrau
         let pipe_z_m = get(4, b, "pipe_z", f64::NEG_INFINITY, false)?;
         let circle = std::f64::consts::PI * diameter_m * diameter_m / 4.0;
         if (area_m2 / circle - 1.0).abs() > 0.02 {
-            let c = &rows[1][b];
             return Err(parse_err(
                 PIPES_FILE,
-                c.line,
-                c.column,
+                area_cell.line,
+                area_cell.column,
                 &format!("area {area_m2} m² does not match diameter {diameter_m} m (π d²/4 = {circle:.6})"),
             ));
         }

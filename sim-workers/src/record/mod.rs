@@ -17,8 +17,8 @@
 //!   `room_temp2` where both are present (5..45 °C), the one present otherwise, else `None`.
 //!   (The README says room 7's `room_temp1` is missing 53 % of the time and to use
 //!   `room_temp2`; in this export `room_temp2` is missing at exactly the same minutes — days
-//!   2021-08-07..15 — so nothing can be recovered from it. In rooms 4, 5, 6 the two columns
-//!   are identical.)
+//!   2021-08-07..15 — so nothing can be recovered from it. In rooms 4 and 5 the two columns
+//!   are identical, in room 6 they differ on 6 minutes by < 0.03 °C.)
 //! * **Applied fan level** ([`Record::fan_level`]): `FCU_onoff_feedback × FCU_fan_feedback`
 //!   (README; 0 = off, 1..3 = low..high). `onoff = 0` gives 0 even where the fan feedback is
 //!   absent; `onoff = 1` with an absent fan feedback, or an absent `onoff`, gives `None`.
@@ -232,7 +232,7 @@ const OCC_PROFILE: u16 = u16::MAX;
 const FAN_UNKNOWN: u8 = u8::MAX;
 
 /// The loaded record: days × 1440 minute grids, zone-major inside a day.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Record {
     days: Vec<Date>,
     rooms: Vec<RoomTable>,
@@ -260,6 +260,16 @@ pub struct Record {
     initial: Vec<[f64; ZONES]>,
     initial_src: Vec<[InitialTempSource; ZONES]>,
     quality: QualityReport,
+}
+
+impl std::fmt::Debug for Record {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Record")
+            .field("source", &self.quality.source)
+            .field("days", &self.days)
+            .field("zones", &ZONES)
+            .finish_non_exhaustive()
+    }
 }
 
 fn opt(v: f32) -> Option<f64> {
@@ -535,9 +545,13 @@ impl Record {
         }
         if !identical_sensors.is_empty() {
             notes.push(format!(
-                "zones {:?}: room_temp1 and room_temp2 are identical wherever both are present \
+                "zones {}: room_temp1 and room_temp2 are identical wherever both are present \
                  (one sensor exported twice); the air temperature is that sensor",
                 identical_sensors
+                    .iter()
+                    .map(|z| z.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             ));
         }
 
@@ -581,7 +595,7 @@ impl Record {
         if !swapped.is_empty() {
             notes.push(format!(
                 "supply_temp above return_temp while the FCU runs in {}: the sensors look \
-                 swapped (rooms 4, 5 read about equal); returned as recorded",
+                 swapped; returned as recorded",
                 swapped.join(", ")
             ));
         }
@@ -647,7 +661,7 @@ impl Record {
             })
             .collect();
         for z in 0..ZONES {
-            for d in 0..nd {
+            for (d, day_donors) in donors.iter().enumerate() {
                 for m in 0..MINUTES_PER_DAY {
                     let o = zi(d, z, m);
                     let work = (WORK_START_MINUTE..WORK_END_MINUTE).contains(&m);
@@ -656,7 +670,7 @@ impl Record {
                         zq.occupancy_all_day.measured += 1;
                         continue;
                     }
-                    if let Some(&e) = donors[d]
+                    if let Some(&e) = day_donors
                         .iter()
                         .find(|&&e| !occ_measured[zi(e, z, m)].is_nan())
                     {
@@ -683,7 +697,7 @@ impl Record {
         let mut outdoor = measured_ot.clone();
         let mut outdoor_src = vec![0u8; nd * MINUTES_PER_DAY];
         let mut of = OutdoorFill::default();
-        for d in 0..nd {
+        for (d, date) in days.iter().enumerate() {
             let base = d * MINUTES_PER_DAY;
             let day = &measured_ot[base..base + MINUTES_PER_DAY];
             let mut m = 0;
@@ -714,7 +728,7 @@ impl Record {
                         }
                         _ => {
                             of.weather += 1;
-                            (weather.at(days[d].day_of_year(), g).dry_bulb_c as f32, 3)
+                            (weather.at(date.day_of_year(), g).dry_bulb_c as f32, 3)
                         }
                     };
                     outdoor[base + g] = v;

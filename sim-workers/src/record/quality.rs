@@ -378,8 +378,8 @@ impl fmt::Display for QualityReport {
         )?;
         writeln!(
             f,
-            "{:<16} {:<28} {:>7} {:>7} {:>7} {:>7}  {}",
-            "file", "column", "empty", "non-num", "implaus", "missing", "details"
+            "{:<16} {:<28} {:>7} {:>7} {:>7} {:>7}  details",
+            "file", "column", "empty", "non-num", "implaus", "missing"
         )?;
         for q in &self.files {
             let grid = q.days.len() * super::MINUTES_PER_DAY;
@@ -419,7 +419,7 @@ impl fmt::Display for QualityReport {
         writeln!(f, "Zones, 09:00–19:00 of all record days")?;
         writeln!(
             f,
-            "{:<5} {:>8} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}  {}",
+            "{:<5} {:>8} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}  occupancy fills (other day / profile), days absent",
             "zone",
             "minutes",
             "occ meas",
@@ -428,7 +428,6 @@ impl fmt::Display for QualityReport {
             "FCU off",
             "T 2 sens",
             "T missing",
-            "occupancy fills (other day / profile), days absent"
         )?;
         for z in &self.zones {
             let w = z.working_minutes;

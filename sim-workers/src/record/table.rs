@@ -252,6 +252,95 @@ pub(crate) fn numbered_lines(text: &str) -> impl Iterator<Item = (usize, &str)> 
         .filter(move |_| !text.is_empty())
 }
 
+/// The comma-separated cells of a line (a byte scan: the hot path of the loader).
+pub(crate) struct Cells<'a> {
+    s: &'a str,
+    pos: usize,
+    done: bool,
+}
+
+impl<'a> Cells<'a> {
+    pub(crate) fn new(s: &'a str) -> Cells<'a> {
+        Cells {
+            s,
+            pos: 0,
+            done: false,
+        }
+    }
+}
+
+impl<'a> Iterator for Cells<'a> {
+    type Item = &'a str;
+    #[inline]
+    fn next(&mut self) -> Option<&'a str> {
+        if self.done {
+            return None;
+        }
+        let rest = &self.s.as_bytes()[self.pos..];
+        match rest.iter().position(|&b| b == b',') {
+            Some(i) => {
+                let cell = &self.s[self.pos..self.pos + i];
+                self.pos += i + 1;
+                Some(cell)
+            }
+            None => {
+                self.done = true;
+                Some(&self.s[self.pos..])
+            }
+        }
+    }
+}
+
+/// `str::trim`, skipped when the cell has no surrounding whitespace (the common case).
+#[inline]
+fn trim_cell(c: &str) -> &str {
+    match (c.as_bytes().first(), c.as_bytes().last()) {
+        (Some(a), Some(b)) if a.is_ascii_graphic() && b.is_ascii_graphic() => c,
+        _ => c.trim(),
+    }
+}
+
+/// Parses a cell as a finite number. Plain decimals (`-12.345`, at most 15 significant
+/// digits, no exponent) take a fast path that gives exactly what `str::parse::<f64>` gives
+/// (an integer below 2^53 divided by an exact power of ten is correctly rounded); anything
+/// else goes through `str::parse`. `None` for non-numbers and for `inf`/`NaN`.
+#[inline]
+pub(crate) fn parse_number(s: &str) -> Option<f64> {
+    const POW10: [f64; 16] = [
+        1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15,
+    ];
+    let b = s.as_bytes();
+    let (neg, digits) = match b.first() {
+        Some(b'-') => (true, &b[1..]),
+        Some(b'+') => (false, &b[1..]),
+        _ => (false, b),
+    };
+    let mut mant: u64 = 0;
+    let mut n_digits = 0usize;
+    let mut frac_digits = 0usize;
+    let mut seen_dot = false;
+    let mut ok = !digits.is_empty();
+    for &c in digits {
+        match c {
+            b'0'..=b'9' => {
+                mant = mant * 10 + u64::from(c - b'0');
+                n_digits += 1;
+                frac_digits += usize::from(seen_dot);
+            }
+            b'.' if !seen_dot => seen_dot = true,
+            _ => {
+                ok = false;
+                break;
+            }
+        }
+    }
+    if ok && n_digits > 0 && n_digits <= 15 {
+        let v = mant as f64 / POW10[frac_digits];
+        return Some(if neg { -v } else { v });
+    }
+    s.parse::<f64>().ok().filter(|v| v.is_finite())
+}
+
 pub(crate) fn field_count(line: &str) -> usize {
     line.bytes().filter(|&b| b == b',').count() + 1
 }
@@ -571,15 +660,15 @@ pub fn load_minute_csv(
         prev = Some((key, date, r.minute));
         placed_line[key] = r.line as u32;
         q.rows_used += 1;
-        for (c, cell) in r.text.split(',').skip(2).enumerate() {
+        for (c, cell) in Cells::new(r.text).skip(2).enumerate() {
             let a = &mut acc[c];
-            let cell = cell.trim();
+            let cell = trim_cell(cell);
             if cell.is_empty() {
                 a.empty += 1;
                 continue;
             }
-            match cell.parse::<f64>() {
-                Ok(v) if v.is_finite() => {
+            match parse_number(cell) {
+                Some(v) => {
                     if let Some(p) = ranges[c] {
                         if !p.accepts(v) {
                             a.implausible += 1;

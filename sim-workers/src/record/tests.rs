@@ -915,3 +915,59 @@ fn print_report() {
     println!("{}", r.quality());
     println!("load time {el:?}");
 }
+
+#[test]
+fn fast_number_parse_agrees_with_std() {
+    use super::table::parse_number;
+    let cases = [
+        "0",
+        "-0",
+        "1",
+        "25.0",
+        "-150.0",
+        "0.1",
+        "232889.68",
+        "2.5842105263157897",
+        "1.",
+        ".5",
+        "+3.25",
+        "-",
+        ".",
+        "",
+        "1e3",
+        "1.5E-2",
+        "nan",
+        "NaN",
+        "inf",
+        "-inf",
+        "1.2.3",
+        "12a",
+        "P_sup error",
+        "None",
+        "999999999999999",
+        "0.000000000000001",
+        "123456789.123456",
+        "9007199254740993",
+        "0.30000000000000004",
+    ];
+    for c in cases {
+        let std = c.parse::<f64>().ok().filter(|v| v.is_finite());
+        let fast = parse_number(c);
+        assert_eq!(fast.map(f64::to_bits), std.map(f64::to_bits), "{c:?}");
+    }
+    // Every decimal with up to 6 fraction digits in a sweep.
+    let mut x: u64 = 12345;
+    for _ in 0..100_000 {
+        x = x
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let int = (x >> 40) % 1_000_000;
+        let frac = (x >> 8) % 1_000_000;
+        let s = format!("{int}.{frac:06}");
+        assert_eq!(
+            parse_number(&s).map(f64::to_bits),
+            s.parse::<f64>().ok().map(f64::to_bits),
+            "{s}"
+        );
+    }
+}

@@ -1,0 +1,473 @@
+//! Calibration: fit the zone parameters to the record by least squares.
+//!
+//! The simulator replays each training day with the logged fan levels (minute by minute)
+//! and the recorded supply-water temperature, starting from the recorded 09:00 zone
+//! temperatures; the fitted parameters minimise the squared error between simulated and
+//! recorded zone air temperatures over 09:00–19:00 (output error, not one-step error: it
+//! is the free-running accuracy that RL training relies on).
+//!
+//! Parameters (per zone: thermal-mass factor, gain factor β, envelope factor, exchange
+//! with the surroundings; shared: surroundings temperature and the three inter-zone
+//! couplings of zones 5–7) are fitted jointly by projected Levenberg–Marquardt: each step
+//! solves the damped Gauss–Newton system as a least-squares problem with faer's QR, on a
+//! forward-difference Jacobian; bounds come from `[calibration]`.
+//!
+//! The air side does not depend on the fitted parameters' hydraulics: the coils' heat
+//! laws under the logged levels are traced once per day through the full building model
+//! (pipe network, coil ε-NTU), then only the zone equations are re-run per evaluation,
+//! so a Jacobian costs ~33 fast zone-only replays.
+//!
+//! Zones whose fan levels the record lacks (room 3 has no fan feedback at all) cannot be
+//! identified: they keep their configured parameters, are left out of the fit and of the
+//! headline mean, and are reported separately.
+
+use faer::linalg::solvers::SolveLstsq;
+use faer::Mat;
+use hvacrl_config::Config;
+use serde::Serialize;
+
+use crate::building::Building;
+use crate::episode::{DayDrivers, DayLibrary};
+use crate::thermal::{ZoneInputs, ZoneParams};
+use crate::{SimError, N_ZONES};
+
+/// A day's replay trace: drivers and coil laws per minute under the logged levels.
+#[derive(Clone, Debug)]
+pub struct ReplayTrace {
+    pub date: String,
+    inputs: Vec<ZoneInputs>,
+    coil_k: Vec<[f64; N_ZONES]>,
+    water_in_c: Vec<f64>,
+    record_temps: Vec<[Option<f64>; N_ZONES]>,
+    initial: [f64; N_ZONES],
+    /// Share of the day's minutes with a logged fan level, per zone.
+    pub level_coverage: [f64; N_ZONES],
+}
+
+/// The logged fan levels of a day, minute by minute: a missing minute holds the last known
+/// level of that zone (0 before the first one).
+pub fn logged_levels(day: &DayDrivers) -> Vec<[u8; N_ZONES]> {
+    let mut last = [0u8; N_ZONES];
+    day.record_levels
+        .iter()
+        .map(|row| {
+            for z in 0..N_ZONES {
+                if let Some(l) = row[z] {
+                    last[z] = l.min(3);
+                }
+            }
+            last
+        })
+        .collect()
+}
+
+impl ReplayTrace {
+    /// Trace `day` through the full building model with its logged levels.
+    pub fn build(cfg: &Config, day: &DayDrivers) -> Result<ReplayTrace, SimError> {
+        let mut b = Building::new(cfg)?;
+        let levels = logged_levels(day);
+        let mut coil_k = Vec::with_capacity(day.minutes());
+        for row in &levels {
+            b.set_levels(*row)?;
+            coil_k.push(std::array::from_fn(|z| b.coils()[z].k_w_per_k));
+        }
+        let mut coverage = [0.0; N_ZONES];
+        for row in &day.record_levels {
+            for z in 0..N_ZONES {
+                if row[z].is_some() {
+                    coverage[z] += 1.0;
+                }
+            }
+        }
+        for c in &mut coverage {
+            *c /= day.minutes().max(1) as f64;
+        }
+        Ok(ReplayTrace {
+            date: day.date.to_string(),
+            inputs: (0..day.minutes())
+                .map(|m| ZoneInputs {
+                    outdoor_c: day.outdoor_c[m],
+                    wall_irradiance_w_m2: day.wall_irradiance_w_m2[m],
+                    occupancy: day.occupancy[m],
+                })
+                .collect(),
+            coil_k,
+            // The supply side of this network carries no heat source, so every coil sees
+            // the plant's supply water.
+            water_in_c: day.record_supply_water_c.clone(),
+            record_temps: day.record_temps_c.clone(),
+            initial: day.initial_temps_c,
+            level_coverage: coverage,
+        })
+    }
+
+    /// Simulated zone temperatures, minute by minute (after each minute).
+    pub fn simulate(&self, zones: &ZoneParams, dt_s: f64) -> Vec<[f64; N_ZONES]> {
+        let mut t = self.initial;
+        let mut out = Vec::with_capacity(self.inputs.len());
+        for m in 0..self.inputs.len() {
+            let w = [self.water_in_c[m]; N_ZONES];
+            zones.step(&mut t, &self.inputs[m], &self.coil_k[m], &w, dt_s);
+            out.push(t);
+        }
+        out
+    }
+
+    /// Recorded zone temperatures, minute by minute.
+    pub fn recorded(&self) -> &[[Option<f64>; N_ZONES]] {
+        &self.record_temps
+    }
+}
+
+/// Zone temperature error of one set of days.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct RmseReport {
+    /// Days evaluated.
+    pub days: Vec<String>,
+    /// RMSE per zone, °C (None where the zone has no recorded temperature).
+    pub zone_rmse_c: [Option<f64>; N_ZONES],
+    /// Mean of the per-zone RMSE over the identifiable zones, °C.
+    pub mean_rmse_c: f64,
+    /// Mean over every zone with data, identifiable or not, °C.
+    pub mean_rmse_all_zones_c: f64,
+}
+
+/// The fitted parameters, as they go into `[zones]`.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct FittedZones {
+    pub thermal_mass_factor: [f64; N_ZONES],
+    pub beta: [f64; N_ZONES],
+    pub envelope_factor: [f64; N_ZONES],
+    pub surroundings_ua_w_per_k: [f64; N_ZONES],
+    pub surroundings_temp_c: f64,
+    pub eta_56_w_per_k: f64,
+    pub eta_67_w_per_k: f64,
+    pub eta_57_w_per_k: f64,
+}
+
+impl FittedZones {
+    fn from_config(cfg: &Config) -> FittedZones {
+        let z = &cfg.zones;
+        FittedZones {
+            thermal_mass_factor: z.thermal_mass_factor,
+            beta: z.beta,
+            envelope_factor: z.envelope_factor,
+            surroundings_ua_w_per_k: z.surroundings_ua_w_per_k,
+            surroundings_temp_c: z.surroundings_temp_c,
+            eta_56_w_per_k: z.eta_56_w_per_k,
+            eta_67_w_per_k: z.eta_67_w_per_k,
+            eta_57_w_per_k: z.eta_57_w_per_k,
+        }
+    }
+
+    /// Write into a config.
+    pub fn apply(&self, cfg: &mut Config) {
+        let z = &mut cfg.zones;
+        z.thermal_mass_factor = self.thermal_mass_factor;
+        z.beta = self.beta;
+        z.envelope_factor = self.envelope_factor;
+        z.surroundings_ua_w_per_k = self.surroundings_ua_w_per_k;
+        z.surroundings_temp_c = self.surroundings_temp_c;
+        z.eta_56_w_per_k = self.eta_56_w_per_k;
+        z.eta_67_w_per_k = self.eta_67_w_per_k;
+        z.eta_57_w_per_k = self.eta_57_w_per_k;
+    }
+
+    /// As a `[zones]` TOML overlay for `hvacrl.toml`.
+    pub fn to_toml(&self) -> String {
+        let arr = |v: &[f64; N_ZONES]| {
+            let items: Vec<String> = v.iter().map(|x| format!("{x:.6}")).collect();
+            format!("[{}]", items.join(", "))
+        };
+        format!(
+            "# Zone parameters fitted by `hvacrl calibrate` (least squares on the record).\n[zones]\nthermal_mass_factor = {}\nbeta = {}\nenvelope_factor = {}\nsurroundings_ua_w_per_k = {}\nsurroundings_temp_c = {:.6}\neta_56_w_per_k = {:.6}\neta_67_w_per_k = {:.6}\neta_57_w_per_k = {:.6}\n",
+            arr(&self.thermal_mass_factor),
+            arr(&self.beta),
+            arr(&self.envelope_factor),
+            arr(&self.surroundings_ua_w_per_k),
+            self.surroundings_temp_c,
+            self.eta_56_w_per_k,
+            self.eta_67_w_per_k,
+            self.eta_57_w_per_k
+        )
+    }
+}
+
+/// The outcome of [`calibrate`].
+#[derive(Clone, Debug, Serialize)]
+pub struct CalibrationReport {
+    /// Zones fitted (1-based), i.e. with logged fan levels.
+    pub identifiable_zones: Vec<usize>,
+    /// Zones left at their configured parameters, with the reason.
+    pub unidentifiable_zones: Vec<(usize, String)>,
+    pub train_before: RmseReport,
+    pub train: RmseReport,
+    pub heldout_before: RmseReport,
+    pub heldout: RmseReport,
+    pub iterations: u32,
+    pub initial_cost: f64,
+    pub final_cost: f64,
+    pub fitted: FittedZones,
+}
+
+/// A zone needs logged fan levels on at least this share of minutes to be fitted.
+const MIN_LEVEL_COVERAGE: f64 = 0.5;
+
+/// Parameter vector layout.
+const N_PARAMS: usize = 4 * N_ZONES + 4;
+
+fn to_vec(f: &FittedZones) -> Vec<f64> {
+    let mut v = Vec::with_capacity(N_PARAMS);
+    v.extend_from_slice(&f.thermal_mass_factor);
+    v.extend_from_slice(&f.beta);
+    v.extend_from_slice(&f.envelope_factor);
+    v.extend_from_slice(&f.surroundings_ua_w_per_k);
+    v.extend_from_slice(&[f.surroundings_temp_c, f.eta_56_w_per_k, f.eta_67_w_per_k, f.eta_57_w_per_k]);
+    v
+}
+
+fn from_vec(v: &[f64]) -> FittedZones {
+    let arr = |k: usize| -> [f64; N_ZONES] { std::array::from_fn(|z| v[k * N_ZONES + z]) };
+    let g = 4 * N_ZONES;
+    FittedZones {
+        thermal_mass_factor: arr(0),
+        beta: arr(1),
+        envelope_factor: arr(2),
+        surroundings_ua_w_per_k: arr(3),
+        surroundings_temp_c: v[g],
+        eta_56_w_per_k: v[g + 1],
+        eta_67_w_per_k: v[g + 2],
+        eta_57_w_per_k: v[g + 3],
+    }
+}
+
+/// Box bounds per parameter.
+fn bounds(cfg: &Config) -> Vec<(f64, f64)> {
+    let c = &cfg.calibration;
+    let mut b = Vec::with_capacity(N_PARAMS);
+    b.extend(std::iter::repeat_n((c.thermal_mass_factor_min, c.thermal_mass_factor_max), N_ZONES));
+    b.extend(std::iter::repeat_n((c.beta_min, c.beta_max), N_ZONES));
+    b.extend(std::iter::repeat_n((c.envelope_factor_min, c.envelope_factor_max), N_ZONES));
+    b.extend(std::iter::repeat_n((0.0, c.surroundings_ua_max_w_per_k), N_ZONES));
+    b.push((15.0, 40.0));
+    b.extend(std::iter::repeat_n((0.0, c.eta_max_w_per_k), 3));
+    b
+}
+
+struct Problem<'a> {
+    cfg: &'a Config,
+    traces: &'a [ReplayTrace],
+    /// Zones whose residuals count.
+    fit_zone: [bool; N_ZONES],
+    dt_s: f64,
+}
+
+impl Problem<'_> {
+    fn zone_params(&self, theta: &[f64]) -> ZoneParams {
+        let mut cfg = self.cfg.clone();
+        from_vec(theta).apply(&mut cfg);
+        ZoneParams::new(&cfg)
+    }
+
+    fn residuals(&self, theta: &[f64], out: &mut Vec<f64>) {
+        out.clear();
+        let zones = self.zone_params(theta);
+        for tr in self.traces {
+            let sim = tr.simulate(&zones, self.dt_s);
+            for (s, r) in sim.iter().zip(tr.recorded()) {
+                for z in 0..N_ZONES {
+                    if self.fit_zone[z] {
+                        // Missing records contribute a zero residual, keeping the layout fixed.
+                        out.push(r[z].map_or(0.0, |rec| s[z] - rec));
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn cost(r: &[f64]) -> f64 {
+    r.iter().map(|x| x * x).sum()
+}
+
+/// Per-zone RMSE of `zones` over `traces`.
+pub fn rmse(traces: &[ReplayTrace], zones: &ZoneParams, dt_s: f64, identifiable: &[bool; N_ZONES]) -> RmseReport {
+    let mut sq = [0.0; N_ZONES];
+    let mut n = [0usize; N_ZONES];
+    for tr in traces {
+        let sim = tr.simulate(zones, dt_s);
+        for (s, r) in sim.iter().zip(tr.recorded()) {
+            for z in 0..N_ZONES {
+                if let Some(rec) = r[z] {
+                    sq[z] += (s[z] - rec).powi(2);
+                    n[z] += 1;
+                }
+            }
+        }
+    }
+    let zone_rmse_c: [Option<f64>; N_ZONES] =
+        std::array::from_fn(|z| (n[z] > 0).then(|| (sq[z] / n[z] as f64).sqrt()));
+    let mean = |pred: &dyn Fn(usize) -> bool| {
+        let v: Vec<f64> = (0..N_ZONES).filter(|&z| pred(z)).filter_map(|z| zone_rmse_c[z]).collect();
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    RmseReport {
+        days: traces.iter().map(|t| t.date.clone()).collect(),
+        zone_rmse_c,
+        mean_rmse_c: mean(&|z| identifiable[z]),
+        mean_rmse_all_zones_c: mean(&|_| true),
+    }
+}
+
+/// Fit the zone parameters of `cfg` on the library's training days; report RMSE before
+/// and after on training and held-out days. `progress(iteration, cost)` is called after
+/// each LM iteration.
+pub fn calibrate(
+    cfg: &Config,
+    library: &DayLibrary,
+    mut progress: impl FnMut(u32, f64),
+) -> Result<CalibrationReport, SimError> {
+    let dt_s = cfg.episodes.physics_step_min as f64 * 60.0;
+    let trace = |idx: &[usize]| -> Result<Vec<ReplayTrace>, SimError> {
+        idx.iter().map(|&i| ReplayTrace::build(cfg, library.day(i))).collect()
+    };
+    let train = trace(library.train())?;
+    let heldout = trace(library.heldout())?;
+
+    // Identifiable zones: logged levels on most minutes of the training days.
+    let mut identifiable = [false; N_ZONES];
+    let mut unidentifiable = Vec::new();
+    for z in 0..N_ZONES {
+        let cov = train.iter().map(|t| t.level_coverage[z]).sum::<f64>() / train.len().max(1) as f64;
+        identifiable[z] = cov >= MIN_LEVEL_COVERAGE;
+        if !identifiable[z] {
+            unidentifiable.push((
+                z + 1,
+                format!(
+                    "fan levels logged on {:.0} % of training minutes (< {:.0} %): parameters left as configured",
+                    cov * 100.0,
+                    MIN_LEVEL_COVERAGE * 100.0
+                ),
+            ));
+        }
+    }
+    let problem = Problem {
+        cfg,
+        traces: &train,
+        fit_zone: identifiable,
+        dt_s,
+    };
+    let bounds = bounds(cfg);
+    let mut theta: Vec<f64> = to_vec(&FittedZones::from_config(cfg))
+        .iter()
+        .zip(&bounds)
+        .map(|(&x, &(lo, hi))| x.clamp(lo, hi))
+        .collect();
+    // Parameters that no fitted residual depends on stay fixed.
+    let free: Vec<usize> = (0..N_PARAMS)
+        .filter(|&p| {
+            if p < 4 * N_ZONES {
+                identifiable[p % N_ZONES]
+            } else {
+                match p - 4 * N_ZONES {
+                    0 => true,
+                    1 => identifiable[4] || identifiable[5],
+                    2 => identifiable[5] || identifiable[6],
+                    _ => identifiable[4] || identifiable[6],
+                }
+            }
+        })
+        .collect();
+
+    let before = problem.zone_params(&theta);
+    let train_before = rmse(&train, &before, dt_s, &identifiable);
+    let heldout_before = rmse(&heldout, &before, dt_s, &identifiable);
+
+    let mut r = Vec::new();
+    problem.residuals(&theta, &mut r);
+    let initial_cost = cost(&r);
+    let mut current = initial_cost;
+    let mut lambda: f64 = 1e-2;
+    let mut iterations = 0;
+    let mut r_try = Vec::new();
+    for it in 0..cfg.calibration.max_iterations {
+        iterations = it + 1;
+        // Forward-difference Jacobian over the free parameters.
+        let m = r.len();
+        let nf = free.len();
+        let mut jac = Mat::<f64>::zeros(m, nf);
+        for (c, &p) in free.iter().enumerate() {
+            let (_, hi) = bounds[p];
+            let mut h = 1e-4 * theta[p].abs().max(1.0);
+            if theta[p] + h > hi {
+                h = -h;
+            }
+            let mut t2 = theta.clone();
+            t2[p] += h;
+            problem.residuals(&t2, &mut r_try);
+            for i in 0..m {
+                jac[(i, c)] = (r_try[i] - r[i]) / h;
+            }
+        }
+        // Column scaling (Marquardt): damping proportional to diag(J^T J).
+        let col_norm: Vec<f64> = (0..nf)
+            .map(|c| (0..m).map(|i| jac[(i, c)].powi(2)).sum::<f64>().sqrt().max(1e-12))
+            .collect();
+        let mut improved = false;
+        for _ in 0..12 {
+            // Solve min || [J; sqrt(lambda) D] delta + [r; 0] ||.
+            let mut a = Mat::<f64>::zeros(m + nf, nf);
+            let mut rhs = Mat::<f64>::zeros(m + nf, 1);
+            for i in 0..m {
+                for c in 0..nf {
+                    a[(i, c)] = jac[(i, c)];
+                }
+                rhs[(i, 0)] = -r[i];
+            }
+            for c in 0..nf {
+                a[(m + c, c)] = lambda.sqrt() * col_norm[c];
+            }
+            a.qr().solve_lstsq_in_place(rhs.as_mut());
+            let mut t_new = theta.clone();
+            for (c, &p) in free.iter().enumerate() {
+                let (lo, hi) = bounds[p];
+                t_new[p] = (theta[p] + rhs[(c, 0)]).clamp(lo, hi);
+            }
+            problem.residuals(&t_new, &mut r_try);
+            let c_new = cost(&r_try);
+            if c_new.is_finite() && c_new < current {
+                let rel = (current - c_new) / current.max(1e-300);
+                theta = t_new;
+                std::mem::swap(&mut r, &mut r_try);
+                current = c_new;
+                lambda = (lambda / 3.0).max(1e-9);
+                improved = rel > 1e-7;
+                break;
+            }
+            lambda *= 4.0;
+        }
+        progress(iterations, current);
+        if !improved {
+            break;
+        }
+    }
+
+    let fitted = from_vec(&theta);
+    let after = problem.zone_params(&theta);
+    Ok(CalibrationReport {
+        identifiable_zones: (0..N_ZONES).filter(|&z| identifiable[z]).map(|z| z + 1).collect(),
+        unidentifiable_zones: unidentifiable,
+        train: rmse(&train, &after, dt_s, &identifiable),
+        heldout: rmse(&heldout, &after, dt_s, &identifiable),
+        train_before,
+        heldout_before,
+        iterations,
+        initial_cost,
+        final_cost: current,
+        fitted,
+    })
+}

@@ -1,0 +1,112 @@
+//! PNG figures of simulated days (plotters, bitmap backend, with an embedded font so no
+//! system font library is needed).
+
+use std::path::Path;
+use std::sync::Once;
+
+use plotters::prelude::*;
+use plotters::style::{register_font, FontStyle};
+
+use crate::{SimError, N_ZONES};
+
+static FONT: Once = Once::new();
+
+/// Register the embedded DejaVu Sans (Bitstream Vera licence, see assets/) once.
+pub fn ensure_font() {
+    FONT.call_once(|| {
+        let bytes: &'static [u8] = include_bytes!("../assets/DejaVuSans.ttf");
+        // A font that fails to register only loses the labels, never the plot.
+        let _ = register_font("sans-serif", FontStyle::Normal, bytes);
+    });
+}
+
+fn out_err(path: &Path, e: impl std::fmt::Display) -> SimError {
+    SimError::Output {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+/// One zone's series for [`plot_zone_temperatures`].
+pub struct ZoneSeries<'a> {
+    /// Minute of the day of each simulated point.
+    pub sim_minutes: &'a [f64],
+    /// Simulated temperatures per point, per zone.
+    pub sim_c: &'a [[f64; N_ZONES]],
+    /// Minute of the day of each recorded point.
+    pub rec_minutes: &'a [f64],
+    /// Recorded temperatures per point, per zone.
+    pub rec_c: &'a [[Option<f64>; N_ZONES]],
+}
+
+/// Seven panels, one per zone: simulated against recorded air temperature over the day.
+pub fn plot_zone_temperatures(path: &Path, title: &str, s: &ZoneSeries<'_>) -> Result<(), SimError> {
+    ensure_font();
+    let root = BitMapBackend::new(path, (1600, 1000)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| out_err(path, e))?;
+    let root = root
+        .titled(title, ("sans-serif", 26))
+        .map_err(|e| out_err(path, e))?;
+    let panels = root.split_evenly((2, 4));
+    let x0 = s.sim_minutes.first().copied().unwrap_or(540.0).min(s.rec_minutes.first().copied().unwrap_or(540.0));
+    let x1 = s.sim_minutes.last().copied().unwrap_or(1140.0).max(s.rec_minutes.last().copied().unwrap_or(1140.0));
+    for z in 0..N_ZONES {
+        let mut lo = f64::INFINITY;
+        let mut hi = f64::NEG_INFINITY;
+        for row in s.sim_c {
+            lo = lo.min(row[z]);
+            hi = hi.max(row[z]);
+        }
+        for t in s.rec_c.iter().filter_map(|r| r[z]) {
+            lo = lo.min(t);
+            hi = hi.max(t);
+        }
+        if !lo.is_finite() {
+            lo = 20.0;
+            hi = 30.0;
+        }
+        let pad = ((hi - lo) * 0.1).max(0.5);
+        let mut chart = ChartBuilder::on(&panels[z])
+            .caption(format!("Zone {}", z + 1), ("sans-serif", 20))
+            .margin(8)
+            .x_label_area_size(30)
+            .y_label_area_size(45)
+            .build_cartesian_2d(x0..x1, (lo - pad)..(hi + pad))
+            .map_err(|e| out_err(path, e))?;
+        chart
+            .configure_mesh()
+            .x_labels(6)
+            .x_label_formatter(&|m| format!("{:02}:{:02}", (*m as i64) / 60, (*m as i64) % 60))
+            .y_desc("°C")
+            .draw()
+            .map_err(|e| out_err(path, e))?;
+        let rec: Vec<(f64, f64)> = s
+            .rec_minutes
+            .iter()
+            .zip(s.rec_c)
+            .filter_map(|(&m, r)| r[z].map(|t| (m, t)))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(rec, RGBColor(120, 120, 120).stroke_width(2)))
+            .map_err(|e| out_err(path, e))?
+            .label("recorded")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(120, 120, 120)));
+        let sim: Vec<(f64, f64)> = s.sim_minutes.iter().zip(s.sim_c).map(|(&m, r)| (m, r[z])).collect();
+        chart
+            .draw_series(LineSeries::new(sim, BLUE.stroke_width(2)))
+            .map_err(|e| out_err(path, e))?
+            .label("simulated")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+        if z == 0 {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .draw()
+                .map_err(|e| out_err(path, e))?;
+        }
+    }
+    root.present().map_err(|e| out_err(path, e))?;
+    Ok(())
+}

@@ -1,0 +1,6 @@
+//! One module per subcommand.
+pub mod calibrate;
+pub mod comfort;
+pub mod config;
+pub mod data;
+pub mod sim;

@@ -1,0 +1,66 @@
+//! `hvacrl`: one command line for the whole system.
+
+mod commands;
+mod context;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// LLM-guided reinforcement-learning control of a 7-zone fan-coil office.
+#[derive(Parser, Debug)]
+#[command(name = "hvacrl", version, about, long_about = None)]
+struct Cli {
+    /// Configuration file (any subset of the keys `hvacrl config show` prints).
+    #[arg(long, global = true, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Building record directory (layout of data/building-2021-08); default: the copy
+    /// embedded in the binary, or `data.record_dir` of the config.
+    #[arg(long, global = true, value_name = "DIR")]
+    data: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Show or check the configuration.
+    #[command(subcommand)]
+    Config(commands::config::ConfigCmd),
+    /// The building record: data-quality report.
+    #[command(subcommand)]
+    Data(commands::data::DataCmd),
+    /// PMV and PPD (ISO 7730) for one set of conditions.
+    Comfort(commands::comfort::ComfortArgs),
+    /// Simulate one recorded day under a fixed policy.
+    Sim(commands::sim::SimArgs),
+    /// Fit the zone parameters to the record and report the temperature error.
+    Calibrate(commands::calibrate::CalibrateArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_env("HVACRL_LOG")
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let ctx = context::Context::new(cli.config, cli.data);
+    let result = match cli.command {
+        Command::Config(c) => commands::config::run(&ctx, c),
+        Command::Data(c) => commands::data::run(&ctx, c),
+        Command::Comfort(a) => commands::comfort::run(&ctx, a),
+        Command::Sim(a) => commands::sim::run(&ctx, a),
+        Command::Calibrate(a) => commands::calibrate::run(&ctx, a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
