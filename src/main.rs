@@ -37,6 +37,9 @@ enum Command {
     Sim(commands::sim::SimArgs),
     /// Fit the zone parameters to the record and report the temperature error.
     Calibrate(commands::calibrate::CalibrateArgs),
+    /// Benchmarks (simulator throughput).
+    #[command(subcommand)]
+    Bench(commands::bench::BenchCmd),
 }
 
 fn main() -> ExitCode {
@@ -55,6 +58,7 @@ fn main() -> ExitCode {
         Command::Comfort(a) => commands::comfort::run(&ctx, a),
         Command::Sim(a) => commands::sim::run(&ctx, a),
         Command::Calibrate(a) => commands::calibrate::run(&ctx, a),
+        Command::Bench(c) => commands::bench::run(&ctx, c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,1 +1,6 @@
-//! placeholder
+//! End-to-end benchmarks behind `hvacrl bench …`, shared with the criterion benches.
+//!
+//! Timings are wall-clock on one thread (the simulator step is single-threaded; run with
+//! nothing else on the core for stable numbers).
+
+pub mod sim;

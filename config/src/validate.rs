@@ -122,6 +122,7 @@ impl Config {
         each("zones.beta", &z.beta, |k, v| {
             within(k, v, c.beta_min, c.beta_max)
         })?;
+        each("zones.coil_factor", &z.coil_factor, |k, v| within(k, v, 0.0, 10.0))?;
         each("zones.envelope_factor", &z.envelope_factor, |k, v| {
             within(k, v, 0.0, 100.0)
         })?;

@@ -3,9 +3,13 @@
 //!
 //! A fan-level change sets the coil valves (they follow the fans, see
 //! [`hvacrl_config::FcuConfig::valve_opening`]) and the pump (running at its configured
-//! frequency while any FCU runs, stopped otherwise); only then is the pipe network
-//! re-solved (Newton, [`crate::hydraulics`]) and the coils' heat-transfer laws and the
-//! water loop's flow order rebuilt. Every physics step in between is a few hundred flops.
+//! frequency while any FCU runs, stopped otherwise); only a change of that hydraulic state
+//! needs the pipe network solved (Newton, [`crate::hydraulics`]) and the water loop's flow
+//! order rebuilt. Both depend on nothing else, so each distinct hydraulic state is solved
+//! once and kept (with on/off valves there are at most 2^7 of them); a later change back to
+//! it is a lookup. Every physics step in between is a few hundred flops.
+
+use std::collections::HashMap;
 
 use hvacrl_config::Config;
 
@@ -67,6 +71,16 @@ pub fn pump_curve(cfg: &Config) -> PumpCurve {
     }
 }
 
+/// Bit pattern of a hydraulic state (valve openings and pump frequency).
+type StateKey = [u64; N_ZONES + 1];
+
+/// Solved states kept; more than on/off valves can produce only with fractional openings.
+const MAX_SOLVED_STATES: usize = 4096;
+
+fn state_key(s: &NetworkState) -> StateKey {
+    std::array::from_fn(|i| if i < N_ZONES { s.valve_opening[i].to_bits() } else { s.pump_freq_hz.to_bits() })
+}
+
 /// The building's physical state and models.
 #[derive(Debug)]
 pub struct Building {
@@ -83,6 +97,8 @@ pub struct Building {
     /// Zone of each branch that is a zone coil.
     branch_zone: Vec<Option<usize>>,
     water: WaterLoop,
+    /// Solved hydraulic states: FCU flows and the water loop's flow order.
+    solved: HashMap<StateKey, ([f64; N_ZONES], WaterLoop)>,
     pump_w: f64,
     fan_w: f64,
     pump_on: bool,
@@ -114,6 +130,7 @@ impl Building {
             coils: [CoilConductance::default(); N_ZONES],
             branch_zone,
             water: WaterLoop::default(),
+            solved: HashMap::new(),
             pump_w: 0.0,
             fan_w: 0.0,
             pump_on: false,
@@ -181,12 +198,26 @@ impl Building {
         let pump_on = levels.iter().any(|&l| l > 0);
         let freq = if pump_on { self.pump_freq_hz } else { 0.0 };
         let state = NetworkState::from_fan_levels(freq, &levels, &self.hydraulics)?;
-        let fcu_flow = self.network.solve(&state)?.fcu_flow_m3_per_s;
+        let key = state_key(&state);
+        let fcu_flow = match self.solved.get(&key) {
+            Some((flow, water)) => {
+                self.water.clone_from(water);
+                *flow
+            }
+            None => {
+                let flow = self.network.solve(&state)?.fcu_flow_m3_per_s;
+                let network = &self.network;
+                self.water = WaterLoop::new(network.topology(), &network.solution().branch_flow_m3_per_s)?;
+                if self.solved.len() >= MAX_SOLVED_STATES {
+                    self.solved.clear();
+                }
+                self.solved.insert(key, (flow, self.water.clone()));
+                flow
+            }
+        };
         for z in 0..N_ZONES {
             self.coils[z] = self.fcu.coil(levels[z], fcu_flow[z]);
         }
-        let network = &self.network;
-        self.water = WaterLoop::new(network.topology(), &network.solution().branch_flow_m3_per_s)?;
         self.pump_w = if pump_on {
             self.network.pump().power_kw(freq) * 1000.0
         } else {
@@ -217,7 +248,7 @@ impl Building {
             let Some(z) = branch_zone[branch] else {
                 return 0.0;
             };
-            let k = coils[z].k_w_per_k;
+            let k = zones.effective_coil_k(z, coils[z].k_w_per_k);
             let t_new = zones.step_zone(z, old[z], inputs, (flow_in[z], conductance[z]), k, t_in, dt_s);
             temps[z] = t_new;
             updated[z] = true;
@@ -285,7 +316,7 @@ mod tests {
     }
 
     #[test]
-    fn network_is_solved_only_when_levels_change() {
+    fn network_is_solved_once_per_hydraulic_state() {
         let cfg = Config::defaults();
         let mut b = Building::new(&cfg).unwrap();
         let before = b.network().solves();
@@ -295,7 +326,36 @@ mod tests {
             b.step(&hot_inputs(), 7.0, 60.0);
         }
         assert_eq!(b.network().solves(), before + 1);
+        // Another fan speed with the same valves open: no new solve, but a new coil law.
+        let k2 = b.coils()[0].k_w_per_k;
+        b.set_levels([3; 7]).unwrap();
+        assert_eq!(b.network().solves(), before + 1);
+        assert!(b.coils()[0].k_w_per_k > k2);
+        // A new valve pattern solves once; returning to a known one is a lookup.
+        b.set_levels([3, 0, 3, 3, 3, 3, 3]).unwrap();
+        b.set_levels([1; 7]).unwrap();
+        b.set_levels([3, 0, 1, 1, 1, 1, 1]).unwrap();
+        assert_eq!(b.network().solves(), before + 2);
         assert!(b.set_levels([4, 0, 0, 0, 0, 0, 0]).is_err());
+    }
+
+    #[test]
+    fn cached_hydraulics_give_identical_physics() {
+        let cfg = Config::defaults();
+        let mut fresh = Building::new(&cfg).unwrap();
+        let mut warm = Building::new(&cfg).unwrap();
+        warm.set_levels([1, 2, 0, 3, 0, 1, 2]).unwrap();
+        warm.set_levels([0; 7]).unwrap();
+        for b in [&mut fresh, &mut warm] {
+            b.set_temps([27.0; N_ZONES]);
+            b.set_levels([1, 2, 0, 3, 0, 1, 2]).unwrap();
+        }
+        for _ in 0..20 {
+            let a = fresh.step(&hot_inputs(), 7.0, 60.0);
+            let b = warm.step(&hot_inputs(), 7.0, 60.0);
+            assert_eq!(a, b);
+        }
+        assert_eq!(fresh.temps(), warm.temps());
     }
 
     #[test]

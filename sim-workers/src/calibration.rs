@@ -6,8 +6,8 @@
 //! recorded zone air temperatures over 09:00–19:00 (output error, not one-step error: it
 //! is the free-running accuracy that RL training relies on).
 //!
-//! Parameters (per zone: thermal-mass factor, gain factor β, envelope factor, exchange
-//! with the surroundings; shared: surroundings temperature and the three inter-zone
+//! Parameters (per zone: thermal-mass factor, gain factor β, coil factor, envelope
+//! factor, exchange with the surroundings; shared: surroundings temperature and the three inter-zone
 //! couplings of zones 5–7) are fitted jointly by projected Levenberg–Marquardt: each step
 //! solves the damped Gauss–Newton system as a least-squares problem with faer's QR, on a
 //! forward-difference Jacobian; bounds come from `[calibration]`.
@@ -18,8 +18,11 @@
 //! so a Jacobian costs ~33 fast zone-only replays.
 //!
 //! Zones whose fan levels the record lacks (room 3 has no fan feedback at all) cannot be
-//! identified: they keep their configured parameters, are left out of the fit and of the
-//! headline mean, and are reported separately.
+//! identified: they are left out of the fit and of the headline mean, take the fitted
+//! per-zone parameters of the nearest fitted zone with the same wall orientation (room 3:
+//! room 2, its south-facing neighbour) so that the control environment has plausible
+//! physics there, and are reported separately. Their replay error stays large because
+//! their fans are replayed as off.
 
 use faer::linalg::solvers::SolveLstsq;
 use faer::Mat;
@@ -137,6 +140,7 @@ pub struct RmseReport {
 pub struct FittedZones {
     pub thermal_mass_factor: [f64; N_ZONES],
     pub beta: [f64; N_ZONES],
+    pub coil_factor: [f64; N_ZONES],
     pub envelope_factor: [f64; N_ZONES],
     pub surroundings_ua_w_per_k: [f64; N_ZONES],
     pub surroundings_temp_c: f64,
@@ -151,6 +155,7 @@ impl FittedZones {
         FittedZones {
             thermal_mass_factor: z.thermal_mass_factor,
             beta: z.beta,
+            coil_factor: z.coil_factor,
             envelope_factor: z.envelope_factor,
             surroundings_ua_w_per_k: z.surroundings_ua_w_per_k,
             surroundings_temp_c: z.surroundings_temp_c,
@@ -165,6 +170,7 @@ impl FittedZones {
         let z = &mut cfg.zones;
         z.thermal_mass_factor = self.thermal_mass_factor;
         z.beta = self.beta;
+        z.coil_factor = self.coil_factor;
         z.envelope_factor = self.envelope_factor;
         z.surroundings_ua_w_per_k = self.surroundings_ua_w_per_k;
         z.surroundings_temp_c = self.surroundings_temp_c;
@@ -180,9 +186,10 @@ impl FittedZones {
             format!("[{}]", items.join(", "))
         };
         format!(
-            "# Zone parameters fitted by `hvacrl calibrate` (least squares on the record).\n[zones]\nthermal_mass_factor = {}\nbeta = {}\nenvelope_factor = {}\nsurroundings_ua_w_per_k = {}\nsurroundings_temp_c = {:.6}\neta_56_w_per_k = {:.6}\neta_67_w_per_k = {:.6}\neta_57_w_per_k = {:.6}\n",
+            "# Zone parameters fitted by `hvacrl calibrate` (least squares on the record).\n[zones]\nthermal_mass_factor = {}\nbeta = {}\ncoil_factor = {}\nenvelope_factor = {}\nsurroundings_ua_w_per_k = {}\nsurroundings_temp_c = {:.6}\neta_56_w_per_k = {:.6}\neta_67_w_per_k = {:.6}\neta_57_w_per_k = {:.6}\n",
             arr(&self.thermal_mass_factor),
             arr(&self.beta),
+            arr(&self.coil_factor),
             arr(&self.envelope_factor),
             arr(&self.surroundings_ua_w_per_k),
             self.surroundings_temp_c,
@@ -214,12 +221,14 @@ pub struct CalibrationReport {
 const MIN_LEVEL_COVERAGE: f64 = 0.5;
 
 /// Parameter vector layout.
-const N_PARAMS: usize = 4 * N_ZONES + 4;
+const PER_ZONE: usize = 5;
+const N_PARAMS: usize = PER_ZONE * N_ZONES + 4;
 
 fn to_vec(f: &FittedZones) -> Vec<f64> {
     let mut v = Vec::with_capacity(N_PARAMS);
     v.extend_from_slice(&f.thermal_mass_factor);
     v.extend_from_slice(&f.beta);
+    v.extend_from_slice(&f.coil_factor);
     v.extend_from_slice(&f.envelope_factor);
     v.extend_from_slice(&f.surroundings_ua_w_per_k);
     v.extend_from_slice(&[f.surroundings_temp_c, f.eta_56_w_per_k, f.eta_67_w_per_k, f.eta_57_w_per_k]);
@@ -228,12 +237,13 @@ fn to_vec(f: &FittedZones) -> Vec<f64> {
 
 fn from_vec(v: &[f64]) -> FittedZones {
     let arr = |k: usize| -> [f64; N_ZONES] { std::array::from_fn(|z| v[k * N_ZONES + z]) };
-    let g = 4 * N_ZONES;
+    let g = PER_ZONE * N_ZONES;
     FittedZones {
         thermal_mass_factor: arr(0),
         beta: arr(1),
-        envelope_factor: arr(2),
-        surroundings_ua_w_per_k: arr(3),
+        coil_factor: arr(2),
+        envelope_factor: arr(3),
+        surroundings_ua_w_per_k: arr(4),
         surroundings_temp_c: v[g],
         eta_56_w_per_k: v[g + 1],
         eta_67_w_per_k: v[g + 2],
@@ -247,6 +257,7 @@ fn bounds(cfg: &Config) -> Vec<(f64, f64)> {
     let mut b = Vec::with_capacity(N_PARAMS);
     b.extend(std::iter::repeat_n((c.thermal_mass_factor_min, c.thermal_mass_factor_max), N_ZONES));
     b.extend(std::iter::repeat_n((c.beta_min, c.beta_max), N_ZONES));
+    b.extend(std::iter::repeat_n((c.coil_factor_min, c.coil_factor_max), N_ZONES));
     b.extend(std::iter::repeat_n((c.envelope_factor_min, c.envelope_factor_max), N_ZONES));
     b.extend(std::iter::repeat_n((0.0, c.surroundings_ua_max_w_per_k), N_ZONES));
     b.push((15.0, 40.0));
@@ -348,7 +359,7 @@ pub fn calibrate(
             unidentifiable.push((
                 z + 1,
                 format!(
-                    "fan levels logged on {:.0} % of training minutes (< {:.0} %): parameters left as configured",
+                    "fan levels logged on {:.0} % of training minutes (< {:.0} %): not fitted",
                     cov * 100.0,
                     MIN_LEVEL_COVERAGE * 100.0
                 ),
@@ -370,10 +381,10 @@ pub fn calibrate(
     // Parameters that no fitted residual depends on stay fixed.
     let free: Vec<usize> = (0..N_PARAMS)
         .filter(|&p| {
-            if p < 4 * N_ZONES {
+            if p < PER_ZONE * N_ZONES {
                 identifiable[p % N_ZONES]
             } else {
-                match p - 4 * N_ZONES {
+                match p - PER_ZONE * N_ZONES {
                     0 => true,
                     1 => identifiable[4] || identifiable[5],
                     2 => identifiable[5] || identifiable[6],
@@ -456,6 +467,25 @@ pub fn calibrate(
         }
     }
 
+    // Unidentifiable zones borrow the per-zone parameters of a fitted proxy.
+    let mut proxies = Vec::new();
+    for z in (0..N_ZONES).filter(|&z| !identifiable[z]) {
+        let orientation = cfg.zones.wall_orientation[z];
+        let proxy = (0..N_ZONES)
+            .filter(|&o| identifiable[o] && cfg.zones.wall_orientation[o] == orientation)
+            .min_by_key(|&o| o.abs_diff(z));
+        if let Some(o) = proxy {
+            for k in 0..PER_ZONE {
+                theta[k * N_ZONES + z] = theta[k * N_ZONES + o];
+            }
+            proxies.push((z + 1, o + 1));
+        }
+    }
+    for (z, why) in &mut unidentifiable {
+        if let Some((_, o)) = proxies.iter().find(|(p, _)| p == z) {
+            why.push_str(&format!("; takes zone {o}'s fitted parameters (same orientation)"));
+        }
+    }
     let fitted = from_vec(&theta);
     let after = problem.zone_params(&theta);
     Ok(CalibrationReport {

@@ -14,9 +14,10 @@ use crate::record::{Date, Record};
 use crate::thermal::Site;
 use crate::{SimError, N_ZONES};
 
-/// Recorded supply-water temperatures outside this range (°C) mean the heat pump was not
-/// chilling (the record shows 19–29 °C at night and when it idles): not used as supply.
-const PLAUSIBLE_SUPPLY_WATER_C: std::ops::RangeInclusive<f64> = 3.0..=20.0;
+/// Recorded supply-water temperatures outside this range (°C) are sensor faults; inside
+/// it they are used as they are, including the 19–29 °C of an idle heat pump (the coils
+/// then do little, as they did).
+const PLAUSIBLE_SUPPLY_WATER_C: std::ops::RangeInclusive<f64> = 3.0..=35.0;
 
 /// One recorded day's drivers, minute by minute from the episode start.
 #[derive(Clone, Debug)]

@@ -37,6 +37,8 @@ pub struct ZoneParams {
     pub capacitance_j_per_k: [f64; N_ZONES],
     /// Gain factor β.
     pub beta: [f64; N_ZONES],
+    /// Multiplier on each zone's coil law (calibrated).
+    pub coil_factor: [f64; N_ZONES],
     /// Envelope conductance (after the envelope factor), W/K.
     pub ua_envelope_w_per_k: [f64; N_ZONES],
     /// Solar aperture (after the envelope factor): W of gain per W/m² on the wall, m².
@@ -85,6 +87,7 @@ impl ZoneParams {
                 volume * AIR_RHO_CP * z.thermal_mass_factor[i]
             }),
             beta: z.beta,
+            coil_factor: z.coil_factor,
             ua_envelope_w_per_k: std::array::from_fn(|i| ua_nameplate * z.envelope_factor[i]),
             solar_aperture_m2: std::array::from_fn(|i| solar_nameplate * z.envelope_factor[i]),
             ua_surroundings_w_per_k: z.surroundings_ua_w_per_k,
@@ -118,9 +121,16 @@ impl ZoneParams {
         (flow_in, conductance)
     }
 
+    /// The coil conductance zone `i` applies for a design coil law `k` (W/K).
+    #[inline]
+    pub fn effective_coil_k(&self, i: usize, k: f64) -> f64 {
+        self.coil_factor[i] * k
+    }
+
     /// Advance zone `i` from `t_old` by `dt_s`, implicit in T_i. `coupling` is zone i's
-    /// entry of [`ZoneParams::couplings_at`]; `coil_k` (W/K) and `water_in_c` describe its
-    /// coil. The step's coil heat, consistent with the scheme, is `coil_k · (T_new − T_w,in)`.
+    /// entry of [`ZoneParams::couplings_at`]; `coil_k` (W/K, already through
+    /// [`ZoneParams::effective_coil_k`]) and `water_in_c` describe its coil. The step's
+    /// coil heat, consistent with the scheme, is `coil_k · (T_new − T_w,in)`.
     #[inline]
     #[allow(clippy::too_many_arguments)]
     pub fn step_zone(
@@ -151,7 +161,7 @@ impl ZoneParams {
         (c * t_old + dt_s * a) / (c + dt_s * b)
     }
 
-    /// Advance every zone by `dt_s` with the given coils (a convenience over
+    /// Advance every zone by `dt_s` with the given design coil laws (a convenience over
     /// [`ZoneParams::step_zone`] for coils whose entering water is known up front).
     pub fn step(
         &self,
@@ -169,7 +179,7 @@ impl ZoneParams {
                 old[i],
                 inputs,
                 (flow_in[i], conductance[i]),
-                coil_k[i],
+                self.effective_coil_k(i, coil_k[i]),
                 water_in_c[i],
                 dt_s,
             );

@@ -1,0 +1,131 @@
+//! Simulator throughput: control steps per second for one environment, and where the time
+//! goes (hydraulics, comfort, zones and water loop).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use hvacrl_config::Config;
+use hvacrl_schema::{JointAction, Mask, Rng};
+use hvacrl_sim::building::Building;
+use hvacrl_sim::comfort::ComfortModel;
+use hvacrl_sim::env::Env;
+use hvacrl_sim::episode::DayLibrary;
+use hvacrl_sim::policy::record_action;
+use hvacrl_sim::{SimError, N_ZONES};
+use serde::Serialize;
+
+/// Which actions drive the benchmark.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Workload {
+    /// A uniformly random joint action every step (the worst case for hydraulics: the
+    /// valve pattern changes almost every step).
+    Random,
+    /// The recorded operators' levels.
+    Record,
+}
+
+/// Result for one workload.
+#[derive(Clone, Debug, Serialize)]
+pub struct SimBench {
+    pub workload: Workload,
+    pub episodes: u32,
+    pub control_steps: u64,
+    /// Control steps per second on one core, hydraulics and comfort included.
+    pub control_steps_per_s: f64,
+    /// Mean time of one control step, µs.
+    pub step_us: f64,
+    /// Shares of the step time.
+    pub share_hydraulics: f64,
+    pub share_comfort: f64,
+    pub share_zones_and_water: f64,
+    /// Newton solves of the pipe network during the timed run (cache misses).
+    pub newton_solves: u64,
+}
+
+/// Run `episodes` episodes of `workload` on the training days and time them.
+pub fn sim_throughput(cfg: &Config, library: Arc<DayLibrary>, workload: Workload, episodes: u32, seed: u64) -> Result<SimBench, SimError> {
+    let mut env = Env::new(cfg, library.clone())?;
+    let train = library.train().to_vec();
+    let mut rng = Rng::seed_from_u64(seed);
+    // Pre-draw the action sequences so the timed loop only steps.
+    let mut plan: Vec<(usize, Vec<JointAction>)> = Vec::new();
+    for e in 0..episodes {
+        let day = train[e as usize % train.len()];
+        env.reset(day, seed)?;
+        let mut last = [0u8; N_ZONES];
+        let actions = (0..env.steps_per_episode())
+            .map(|k| match workload {
+                Workload::Random => Mask::FULL.sample(&mut rng),
+                Workload::Record => record_action(&env, k, &mut last),
+            })
+            .collect();
+        plan.push((day, actions));
+    }
+    // Warm-up episode (fills the hydraulic cache the way a long run does).
+    let mut env = Env::new(cfg, library.clone())?;
+    if let Some((day, actions)) = plan.first() {
+        env.reset(*day, seed)?;
+        for a in actions {
+            env.step(*a)?;
+        }
+    }
+    let solves_before = env.building().network().solves();
+    let mut temps_seen = Vec::new();
+    let t0 = Instant::now();
+    let mut steps = 0u64;
+    for (day, actions) in &plan {
+        env.reset(*day, seed)?;
+        for a in actions {
+            let out = env.step(*a)?;
+            steps += 1;
+            if temps_seen.len() < 100_000 {
+                temps_seen.push(out.info.zone_temps_c);
+            }
+        }
+    }
+    let total = t0.elapsed().as_secs_f64();
+    let newton_solves = env.building().network().solves() - solves_before;
+
+    // Hydraulics alone: the same level sequence on a building whose cache was warmed the same way.
+    let mut b = Building::new(cfg)?;
+    if let Some((_, actions)) = plan.first() {
+        for a in actions {
+            b.set_levels(a.levels())?;
+        }
+    }
+    let t1 = Instant::now();
+    for (_, actions) in &plan {
+        b.set_levels([0; N_ZONES])?;
+        for a in actions {
+            b.set_levels(a.levels())?;
+        }
+    }
+    let hyd = t1.elapsed().as_secs_f64();
+
+    // Comfort alone: seven PMV evaluations per step at the temperatures the run produced.
+    let comfort = ComfortModel::new(&cfg.comfort);
+    let t2 = Instant::now();
+    let mut sink = 0.0;
+    for t in &temps_seen {
+        for &tz in t {
+            sink += comfort.at(tz).ppd;
+        }
+    }
+    let comfort_s = t2.elapsed().as_secs_f64() * steps as f64 / temps_seen.len().max(1) as f64;
+    std::hint::black_box(sink);
+
+    let share_h = (hyd / total).min(1.0);
+    let share_c = (comfort_s / total).min(1.0 - share_h);
+    Ok(SimBench {
+        workload,
+        episodes,
+        control_steps: steps,
+        control_steps_per_s: steps as f64 / total,
+        step_us: total / steps as f64 * 1e6,
+        share_hydraulics: share_h,
+        share_comfort: share_c,
+        share_zones_and_water: 1.0 - share_h - share_c,
+        newton_solves,
+    })
+}
