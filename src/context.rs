@@ -68,7 +68,8 @@ impl Context {
     /// Load the record.
     pub fn record(&self, cfg: &Config) -> Result<Record> {
         let src = self.data_source(cfg);
-        Record::load(&src).with_context(|| format!("loading the building record from {}", describe(&src)))
+        Record::load(&src)
+            .with_context(|| format!("loading the building record from {}", describe(&src)))
     }
 }
 

@@ -45,10 +45,21 @@ fn bench(c: &mut Criterion) {
     });
 
     let hp = hvacrl_sim::building::hydraulic_params(&cfg);
-    let mut net = PipeNetwork::new(Topology::embedded(), hvacrl_sim::building::pump_curve(&cfg), &hp).expect("net");
+    let mut net = PipeNetwork::new(
+        Topology::embedded(),
+        hvacrl_sim::building::pump_curve(&cfg),
+        &hp,
+    )
+    .expect("net");
     let states: Vec<NetworkState> = (0..64u8)
         .map(|k| {
-            let levels: [u8; 7] = std::array::from_fn(|z| if (k >> (z % 6)) & 1 == 1 || z == 6 { 3 } else { 0 });
+            let levels: [u8; 7] = std::array::from_fn(|z| {
+                if (k >> (z % 6)) & 1 == 1 || z == 6 {
+                    3
+                } else {
+                    0
+                }
+            });
             NetworkState::from_fan_levels(cfg.pump.freq_hz, &levels, &hp).expect("state")
         })
         .collect();

@@ -44,7 +44,13 @@ pub struct SimBench {
 }
 
 /// Run `episodes` episodes of `workload` on the training days and time them.
-pub fn sim_throughput(cfg: &Config, library: Arc<DayLibrary>, workload: Workload, episodes: u32, seed: u64) -> Result<SimBench, SimError> {
+pub fn sim_throughput(
+    cfg: &Config,
+    library: Arc<DayLibrary>,
+    workload: Workload,
+    episodes: u32,
+    seed: u64,
+) -> Result<SimBench, SimError> {
     let mut env = Env::new(cfg, library.clone())?;
     let train = library.train().to_vec();
     let mut rng = Rng::seed_from_u64(seed);

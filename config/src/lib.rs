@@ -162,10 +162,11 @@ impl Config {
 }
 
 fn parse_table(text: &str, origin: &str) -> Result<toml::Table, ConfigError> {
-    text.parse().map_err(|e: toml::de::Error| ConfigError::Syntax {
-        origin: origin.to_string(),
-        message: e.to_string(),
-    })
+    text.parse()
+        .map_err(|e: toml::de::Error| ConfigError::Syntax {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })
 }
 
 /// Merge `over` into `base`: tables merge key by key, anything else replaces.

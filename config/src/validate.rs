@@ -122,7 +122,9 @@ impl Config {
         each("zones.beta", &z.beta, |k, v| {
             within(k, v, c.beta_min, c.beta_max)
         })?;
-        each("zones.coil_factor", &z.coil_factor, |k, v| within(k, v, 0.0, 10.0))?;
+        each("zones.coil_factor", &z.coil_factor, |k, v| {
+            within(k, v, 0.0, 10.0)
+        })?;
         each("zones.envelope_factor", &z.envelope_factor, |k, v| {
             within(k, v, 0.0, 100.0)
         })?;
@@ -231,8 +233,18 @@ impl Config {
         let h = &self.hydraulics;
         positive("hydraulics.pump_residual_tol_kpa", h.pump_residual_tol_kpa)?;
         positive("hydraulics.rel_flow_tol", h.rel_flow_tol)?;
-        int_within("hydraulics.max_iterations", h.max_iterations as u64, 1, 10_000)?;
-        within("hydraulics.extra_coil_opening", h.extra_coil_opening, 0.0, 1.0)?;
+        int_within(
+            "hydraulics.max_iterations",
+            h.max_iterations as u64,
+            1,
+            10_000,
+        )?;
+        within(
+            "hydraulics.extra_coil_opening",
+            h.extra_coil_opening,
+            0.0,
+            1.0,
+        )?;
 
         let pl = &self.plant;
         within("plant.supply_water_c", pl.supply_water_c, 0.0, 30.0)?;
@@ -278,21 +290,26 @@ impl Config {
             ep.physics_step_min as u64,
             60,
         )?;
-        if ep.control_step_min % ep.physics_step_min != 0 {
+        if !ep.control_step_min.is_multiple_of(ep.physics_step_min) {
             return fail(
                 "episodes.control_step_min",
                 ep.control_step_min,
                 "a multiple of episodes.physics_step_min",
             );
         }
-        if (ep.end_minute - ep.start_minute) % ep.control_step_min != 0 {
+        if !(ep.end_minute - ep.start_minute).is_multiple_of(ep.control_step_min) {
             return fail(
                 "episodes.end_minute",
                 ep.end_minute,
                 "start_minute plus a whole number of control steps",
             );
         }
-        within("episodes.initial_temp_noise_c", ep.initial_temp_noise_c, 0.0, 10.0)?;
+        within(
+            "episodes.initial_temp_noise_c",
+            ep.initial_temp_noise_c,
+            0.0,
+            10.0,
+        )?;
         dates("episodes.heldout_days", &ep.heldout_days)?;
         dates("episodes.excluded_days", &ep.excluded_days)?;
 
@@ -384,7 +401,7 @@ impl Config {
             d.batch_size as u64,
             1 << 32,
         )?;
-        if d.hidden.is_empty() || d.hidden.iter().any(|&h| h == 0) {
+        if d.hidden.is_empty() || d.hidden.contains(&0) {
             return fail(
                 "dqn.hidden",
                 format!("{:?}", d.hidden),

@@ -55,7 +55,11 @@ pub fn hydraulic_params(cfg: &Config) -> HydraulicParams {
     p.rel_flow_tol = h.rel_flow_tol;
     p.max_iterations = h.max_iterations;
     p.extra_coil_opening = h.extra_coil_opening;
-    p.pipe_data_swaps = h.pipe_data_swaps.iter().map(|s| (s[0] as usize, s[1] as usize)).collect();
+    p.pipe_data_swaps = h
+        .pipe_data_swaps
+        .iter()
+        .map(|s| (s[0] as usize, s[1] as usize))
+        .collect();
     p
 }
 
@@ -78,7 +82,13 @@ type StateKey = [u64; N_ZONES + 1];
 const MAX_SOLVED_STATES: usize = 4096;
 
 fn state_key(s: &NetworkState) -> StateKey {
-    std::array::from_fn(|i| if i < N_ZONES { s.valve_opening[i].to_bits() } else { s.pump_freq_hz.to_bits() })
+    std::array::from_fn(|i| {
+        if i < N_ZONES {
+            s.valve_opening[i].to_bits()
+        } else {
+            s.pump_freq_hz.to_bits()
+        }
+    })
 }
 
 /// The building's physical state and models.
@@ -205,9 +215,11 @@ impl Building {
                 *flow
             }
             None => {
-                let flow = self.network.solve(&state)?.fcu_flow_m3_per_s;
+                // Cold start: the cached solution must not depend on what was solved before.
+                let flow = self.network.solve_cold(&state)?.fcu_flow_m3_per_s;
                 let network = &self.network;
-                self.water = WaterLoop::new(network.topology(), &network.solution().branch_flow_m3_per_s)?;
+                self.water =
+                    WaterLoop::new(network.topology(), &network.solution().branch_flow_m3_per_s)?;
                 if self.solved.len() >= MAX_SOLVED_STATES {
                     self.solved.clear();
                 }
@@ -249,7 +261,15 @@ impl Building {
                 return 0.0;
             };
             let k = zones.effective_coil_k(z, coils[z].k_w_per_k);
-            let t_new = zones.step_zone(z, old[z], inputs, (flow_in[z], conductance[z]), k, t_in, dt_s);
+            let t_new = zones.step_zone(
+                z,
+                old[z],
+                inputs,
+                (flow_in[z], conductance[z]),
+                k,
+                t_in,
+                dt_s,
+            );
             temps[z] = t_new;
             updated[z] = true;
             let q = k * (t_new - t_in);
@@ -258,7 +278,15 @@ impl Building {
         });
         for z in 0..N_ZONES {
             if !updated[z] {
-                temps[z] = zones.step_zone(z, old[z], inputs, (flow_in[z], conductance[z]), 0.0, 0.0, dt_s);
+                temps[z] = zones.step_zone(
+                    z,
+                    old[z],
+                    inputs,
+                    (flow_in[z], conductance[z]),
+                    0.0,
+                    0.0,
+                    dt_s,
+                );
             }
         }
         let water_heat_w =
@@ -266,7 +294,10 @@ impl Building {
         StepPower {
             fan_w: self.fan_w,
             pump_w: self.pump_w,
-            plant_w: self.plant.power_kw(water_heat_w, inputs.outdoor_c, supply_water_c) * 1000.0,
+            plant_w: self
+                .plant
+                .power_kw(water_heat_w, inputs.outdoor_c, supply_water_c)
+                * 1000.0,
             coil_heat_w: coil_heat,
             water_heat_w,
             return_water_c: return_c,
@@ -288,7 +319,7 @@ mod tests {
 
     #[test]
     fn water_loop_conserves_energy() {
-        let cfg = Config::defaults();
+        let cfg = Config::nameplate();
         let mut b = Building::new(&cfg).unwrap();
         b.set_temps([28.0; N_ZONES]);
         for levels in [[3u8; 7], [1, 0, 2, 3, 0, 1, 3], [0, 0, 0, 0, 0, 0, 1]] {
@@ -298,7 +329,11 @@ mod tests {
                 let coils: f64 = p.coil_heat_w.iter().sum();
                 assert!(coils > 0.0, "coils must cool at {levels:?}");
                 let rel = (p.water_heat_w - coils).abs() / coils;
-                assert!(rel < 1e-3, "water {} vs coils {coils} ({rel:e}) at {levels:?}", p.water_heat_w);
+                assert!(
+                    rel < 1e-3,
+                    "water {} vs coils {coils} ({rel:e}) at {levels:?}",
+                    p.water_heat_w
+                );
                 assert!(p.return_water_c > 7.0);
             }
         }
@@ -360,7 +395,7 @@ mod tests {
 
     #[test]
     fn cooling_lowers_temperature_and_costs_power() {
-        let cfg = Config::defaults();
+        let cfg = Config::nameplate();
         let mut off = Building::new(&cfg).unwrap();
         let mut on = Building::new(&cfg).unwrap();
         off.set_temps([28.0; N_ZONES]);
@@ -372,7 +407,12 @@ mod tests {
             energy += on.step(&hot_inputs(), 7.0, 60.0).total_w();
         }
         for z in 0..N_ZONES {
-            assert!(on.temps()[z] < off.temps()[z] - 1.0, "zone {z}: {:?} vs {:?}", on.temps(), off.temps());
+            assert!(
+                on.temps()[z] < off.temps()[z] - 1.0,
+                "zone {z}: {:?} vs {:?}",
+                on.temps(),
+                off.temps()
+            );
         }
         assert!(energy > 0.0);
     }

@@ -182,11 +182,12 @@ impl FittedZones {
     /// As a `[zones]` TOML overlay for `hvacrl.toml`.
     pub fn to_toml(&self) -> String {
         let arr = |v: &[f64; N_ZONES]| {
-            let items: Vec<String> = v.iter().map(|x| format!("{x:.6}")).collect();
+            // Shortest round-trip form: the saved fit reloads bit for bit.
+            let items: Vec<String> = v.iter().map(|x| format!("{x:?}")).collect();
             format!("[{}]", items.join(", "))
         };
         format!(
-            "# Zone parameters fitted by `hvacrl calibrate` (least squares on the record).\n[zones]\nthermal_mass_factor = {}\nbeta = {}\ncoil_factor = {}\nenvelope_factor = {}\nsurroundings_ua_w_per_k = {}\nsurroundings_temp_c = {:.6}\neta_56_w_per_k = {:.6}\neta_67_w_per_k = {:.6}\neta_57_w_per_k = {:.6}\n",
+            "# Zone parameters fitted by `hvacrl calibrate` (least squares on the record).\n[zones]\nthermal_mass_factor = {}\nbeta = {}\ncoil_factor = {}\nenvelope_factor = {}\nsurroundings_ua_w_per_k = {}\nsurroundings_temp_c = {:?}\neta_56_w_per_k = {:?}\neta_67_w_per_k = {:?}\neta_57_w_per_k = {:?}\n",
             arr(&self.thermal_mass_factor),
             arr(&self.beta),
             arr(&self.coil_factor),
@@ -231,7 +232,12 @@ fn to_vec(f: &FittedZones) -> Vec<f64> {
     v.extend_from_slice(&f.coil_factor);
     v.extend_from_slice(&f.envelope_factor);
     v.extend_from_slice(&f.surroundings_ua_w_per_k);
-    v.extend_from_slice(&[f.surroundings_temp_c, f.eta_56_w_per_k, f.eta_67_w_per_k, f.eta_57_w_per_k]);
+    v.extend_from_slice(&[
+        f.surroundings_temp_c,
+        f.eta_56_w_per_k,
+        f.eta_67_w_per_k,
+        f.eta_57_w_per_k,
+    ]);
     v
 }
 
@@ -255,11 +261,23 @@ fn from_vec(v: &[f64]) -> FittedZones {
 fn bounds(cfg: &Config) -> Vec<(f64, f64)> {
     let c = &cfg.calibration;
     let mut b = Vec::with_capacity(N_PARAMS);
-    b.extend(std::iter::repeat_n((c.thermal_mass_factor_min, c.thermal_mass_factor_max), N_ZONES));
+    b.extend(std::iter::repeat_n(
+        (c.thermal_mass_factor_min, c.thermal_mass_factor_max),
+        N_ZONES,
+    ));
     b.extend(std::iter::repeat_n((c.beta_min, c.beta_max), N_ZONES));
-    b.extend(std::iter::repeat_n((c.coil_factor_min, c.coil_factor_max), N_ZONES));
-    b.extend(std::iter::repeat_n((c.envelope_factor_min, c.envelope_factor_max), N_ZONES));
-    b.extend(std::iter::repeat_n((0.0, c.surroundings_ua_max_w_per_k), N_ZONES));
+    b.extend(std::iter::repeat_n(
+        (c.coil_factor_min, c.coil_factor_max),
+        N_ZONES,
+    ));
+    b.extend(std::iter::repeat_n(
+        (c.envelope_factor_min, c.envelope_factor_max),
+        N_ZONES,
+    ));
+    b.extend(std::iter::repeat_n(
+        (0.0, c.surroundings_ua_max_w_per_k),
+        N_ZONES,
+    ));
     b.push((15.0, 40.0));
     b.extend(std::iter::repeat_n((0.0, c.eta_max_w_per_k), 3));
     b
@@ -302,7 +320,12 @@ fn cost(r: &[f64]) -> f64 {
 }
 
 /// Per-zone RMSE of `zones` over `traces`.
-pub fn rmse(traces: &[ReplayTrace], zones: &ZoneParams, dt_s: f64, identifiable: &[bool; N_ZONES]) -> RmseReport {
+pub fn rmse(
+    traces: &[ReplayTrace],
+    zones: &ZoneParams,
+    dt_s: f64,
+    identifiable: &[bool; N_ZONES],
+) -> RmseReport {
     let mut sq = [0.0; N_ZONES];
     let mut n = [0usize; N_ZONES];
     for tr in traces {
@@ -319,7 +342,10 @@ pub fn rmse(traces: &[ReplayTrace], zones: &ZoneParams, dt_s: f64, identifiable:
     let zone_rmse_c: [Option<f64>; N_ZONES] =
         std::array::from_fn(|z| (n[z] > 0).then(|| (sq[z] / n[z] as f64).sqrt()));
     let mean = |pred: &dyn Fn(usize) -> bool| {
-        let v: Vec<f64> = (0..N_ZONES).filter(|&z| pred(z)).filter_map(|z| zone_rmse_c[z]).collect();
+        let v: Vec<f64> = (0..N_ZONES)
+            .filter(|&z| pred(z))
+            .filter_map(|z| zone_rmse_c[z])
+            .collect();
         if v.is_empty() {
             f64::NAN
         } else {
@@ -344,7 +370,9 @@ pub fn calibrate(
 ) -> Result<CalibrationReport, SimError> {
     let dt_s = cfg.episodes.physics_step_min as f64 * 60.0;
     let trace = |idx: &[usize]| -> Result<Vec<ReplayTrace>, SimError> {
-        idx.iter().map(|&i| ReplayTrace::build(cfg, library.day(i))).collect()
+        idx.iter()
+            .map(|&i| ReplayTrace::build(cfg, library.day(i)))
+            .collect()
     };
     let train = trace(library.train())?;
     let heldout = trace(library.heldout())?;
@@ -353,7 +381,8 @@ pub fn calibrate(
     let mut identifiable = [false; N_ZONES];
     let mut unidentifiable = Vec::new();
     for z in 0..N_ZONES {
-        let cov = train.iter().map(|t| t.level_coverage[z]).sum::<f64>() / train.len().max(1) as f64;
+        let cov =
+            train.iter().map(|t| t.level_coverage[z]).sum::<f64>() / train.len().max(1) as f64;
         identifiable[z] = cov >= MIN_LEVEL_COVERAGE;
         if !identifiable[z] {
             unidentifiable.push((
@@ -426,7 +455,13 @@ pub fn calibrate(
         }
         // Column scaling (Marquardt): damping proportional to diag(J^T J).
         let col_norm: Vec<f64> = (0..nf)
-            .map(|c| (0..m).map(|i| jac[(i, c)].powi(2)).sum::<f64>().sqrt().max(1e-12))
+            .map(|c| {
+                (0..m)
+                    .map(|i| jac[(i, c)].powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+                    .max(1e-12)
+            })
             .collect();
         let mut improved = false;
         for _ in 0..12 {
@@ -483,13 +518,18 @@ pub fn calibrate(
     }
     for (z, why) in &mut unidentifiable {
         if let Some((_, o)) = proxies.iter().find(|(p, _)| p == z) {
-            why.push_str(&format!("; takes zone {o}'s fitted parameters (same orientation)"));
+            why.push_str(&format!(
+                "; takes zone {o}'s fitted parameters (same orientation)"
+            ));
         }
     }
     let fitted = from_vec(&theta);
     let after = problem.zone_params(&theta);
     Ok(CalibrationReport {
-        identifiable_zones: (0..N_ZONES).filter(|&z| identifiable[z]).map(|z| z + 1).collect(),
+        identifiable_zones: (0..N_ZONES)
+            .filter(|&z| identifiable[z])
+            .map(|z| z + 1)
+            .collect(),
         unidentifiable_zones: unidentifiable,
         train: rmse(&train, &after, dt_s, &identifiable),
         heldout: rmse(&heldout, &after, dt_s, &identifiable),
@@ -500,4 +540,81 @@ pub fn calibrate(
         final_cost: current,
         fitted,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::{DataSource, Record};
+
+    #[test]
+    fn a_few_iterations_lower_the_training_error() {
+        let mut cfg = Config::nameplate();
+        cfg.calibration.max_iterations = 3;
+        // Three training days keep the test quick.
+        cfg.episodes.excluded_days = [
+            "2021-08-07",
+            "2021-08-09",
+            "2021-08-10",
+            "2021-08-11",
+            "2021-08-13",
+            "2021-08-14",
+            "2021-08-15",
+            "2021-08-16",
+            "2021-08-22",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        let record = Record::load(&DataSource::Embedded).unwrap();
+        let lib = DayLibrary::build(&record, &cfg).unwrap();
+        assert_eq!(lib.train().len(), 3);
+        let mut costs = Vec::new();
+        let r = calibrate(&cfg, &lib, |_, c| costs.push(c)).unwrap();
+        assert!(r.final_cost < r.initial_cost);
+        assert!(
+            costs.windows(2).all(|w| w[1] <= w[0]),
+            "LM never accepts a worse step"
+        );
+        assert!(r.train.mean_rmse_c < r.train_before.mean_rmse_c);
+        assert!(
+            !r.identifiable_zones.contains(&3),
+            "room 3 has no fan record"
+        );
+        // Fitted values respect the bounds.
+        let c = &cfg.calibration;
+        assert!(r
+            .fitted
+            .beta
+            .iter()
+            .all(|b| (c.beta_min..=c.beta_max).contains(b)));
+        // The overlay is a valid config layer.
+        let layered = Config::from_toml_str(&r.fitted.to_toml()).unwrap();
+        assert_eq!(layered.zones.beta, r.fitted.beta);
+        assert_eq!(
+            layered.zones.thermal_mass_factor,
+            r.fitted.thermal_mass_factor
+        );
+    }
+
+    #[test]
+    fn shipped_calibration_meets_the_heldout_target() {
+        // The default config carries the shipped fit; re-measure its held-out error.
+        let cfg = Config::defaults();
+        let record = Record::load(&DataSource::Embedded).unwrap();
+        let lib = DayLibrary::build(&record, &cfg).unwrap();
+        let traces: Vec<_> = lib
+            .heldout()
+            .iter()
+            .map(|&i| ReplayTrace::build(&cfg, lib.day(i)).unwrap())
+            .collect();
+        let mut ident = [true; N_ZONES];
+        ident[2] = false;
+        let r = rmse(&traces, &ZoneParams::new(&cfg), 60.0, &ident);
+        assert!(
+            r.mean_rmse_c <= 1.0,
+            "held-out mean RMSE {:.3} °C",
+            r.mean_rmse_c
+        );
+    }
 }

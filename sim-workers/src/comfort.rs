@@ -123,7 +123,14 @@ impl Fixed {
             let hn = 2.38 * ad.powf(0.25);
             let (hc, dhc) = if hn > self.hc_forced {
                 // d(2.38 |d|^0.25)/dtcl = 0.595 |d|^-0.75 sign(d)
-                (hn, if ad > 1e-12 { 0.595 * ad.powf(-0.75) * d.signum() } else { 0.0 })
+                (
+                    hn,
+                    if ad > 1e-12 {
+                        0.595 * ad.powf(-0.75) * d.signum()
+                    } else {
+                        0.0
+                    },
+                )
             } else {
                 (self.hc_forced, 0.0)
             };
@@ -156,23 +163,57 @@ impl Fixed {
     }
 }
 
-fn check(name: &'static str, value: f64, lo: f64, hi: f64, allowed: &'static str) -> Result<(), ComfortError> {
+fn check(
+    name: &'static str,
+    value: f64,
+    lo: f64,
+    hi: f64,
+    allowed: &'static str,
+) -> Result<(), ComfortError> {
     if value.is_finite() && value >= lo && value <= hi {
         Ok(())
     } else {
-        Err(ComfortError::OutOfRange { name, value, allowed })
+        Err(ComfortError::OutOfRange {
+            name,
+            value,
+            allowed,
+        })
     }
 }
 
 /// PMV and PPD for any inputs (ISO 7730 §4). PMV outside -3..3 is returned as computed;
 /// the standard recommends using it only within -2..2.
 pub fn pmv_ppd(i: &ComfortInputs) -> Result<Comfort, ComfortError> {
-    check("ta", i.ta_c, -20.0, 60.0, "an air temperature in [-20, 60] °C")?;
-    check("tr", i.tr_c, -20.0, 80.0, "a mean radiant temperature in [-20, 80] °C")?;
+    check(
+        "ta",
+        i.ta_c,
+        -20.0,
+        60.0,
+        "an air temperature in [-20, 60] °C",
+    )?;
+    check(
+        "tr",
+        i.tr_c,
+        -20.0,
+        80.0,
+        "a mean radiant temperature in [-20, 80] °C",
+    )?;
     check("vr", i.vr_m_s, 0.0, 5.0, "an air speed in [0, 5] m/s")?;
-    check("rh", i.rh_pct, 0.0, 100.0, "a relative humidity in [0, 100] %")?;
+    check(
+        "rh",
+        i.rh_pct,
+        0.0,
+        100.0,
+        "a relative humidity in [0, 100] %",
+    )?;
     check("met", i.met, 0.5, 6.0, "a metabolic rate in [0.5, 6] met")?;
-    check("clo", i.clo, 0.0, 3.0, "a clothing insulation in [0, 3] clo")?;
+    check(
+        "clo",
+        i.clo,
+        0.0,
+        3.0,
+        "a clothing insulation in [0, 3] clo",
+    )?;
     check("wme", i.wme, 0.0, i.met, "external work in [0, met]")?;
     let fixed = Fixed::new(i.vr_m_s, i.met, i.clo, i.wme);
     let pa = vapour_pressure_pa(i.ta_c, i.rh_pct);
@@ -212,7 +253,11 @@ impl ComfortModel {
     /// are clamped to that range (the simulator never leaves it in practice).
     #[inline]
     pub fn at(&self, ta_c: f64) -> Comfort {
-        let ta = if ta_c.is_finite() { ta_c.clamp(-20.0, 60.0) } else { 25.0 };
+        let ta = if ta_c.is_finite() {
+            ta_c.clamp(-20.0, 60.0)
+        } else {
+            25.0
+        };
         let pa = vapour_pressure_pa(ta, self.rh_pct);
         let guess = ta + (35.5 - ta) / (3.5 * self.fixed.icl + 0.1);
         let pmv = match self.fixed.evaluate(ta, ta, pa, guess) {
@@ -258,12 +303,17 @@ mod tests {
     /// Transcription of the computer program in ISO 7730:2005 Annex D (damped fixed-point
     /// iteration for t_cl, tolerance 0.00015 on t_cl/100), as an independent reference.
     fn iso_annex_d_program(i: &ComfortInputs) -> f64 {
-        let (ta, tr, vel, rh, met, clo, wme) = (i.ta_c, i.tr_c, i.vr_m_s, i.rh_pct, i.met, i.clo, i.wme);
+        let (ta, tr, vel, rh, met, clo, wme) =
+            (i.ta_c, i.tr_c, i.vr_m_s, i.rh_pct, i.met, i.clo, i.wme);
         let pa = rh * 10.0 * (16.6536 - 4030.183 / (ta + 235.0)).exp();
         let icl = 0.155 * clo;
         let m = met * 58.15;
         let mw = m - wme * 58.15;
-        let fcl = if icl <= 0.078 { 1.0 + 1.29 * icl } else { 1.05 + 0.645 * icl };
+        let fcl = if icl <= 0.078 {
+            1.0 + 1.29 * icl
+        } else {
+            1.05 + 0.645 * icl
+        };
         let hcf = 12.1 * vel.sqrt();
         let taa = ta + 273.0;
         let tra = tr + 273.0;
@@ -299,7 +349,11 @@ mod tests {
         assert_eq!(rows.len(), 12);
         for (inputs, pmv, ppd) in &rows {
             let c = pmv_ppd(inputs).unwrap();
-            assert!((c.ppd - ppd).abs() <= 0.15, "PPD {:.3} vs printed {ppd} for {inputs:?}", c.ppd);
+            assert!(
+                (c.ppd - ppd).abs() <= 0.15,
+                "PPD {:.3} vs printed {ppd} for {inputs:?}",
+                c.ppd
+            );
             // Printed to 0.1: a correct value rounds to the printed one (|error| <= 0.05).
             // Two rows are printed off their own PPD column and off the standard's own
             // Annex D program: (22 °C, 1.6 met, v 0.1) printed 0.1 where the program gives
@@ -308,7 +362,11 @@ mod tests {
             // 0.06, and every row to the program itself in the next test.
             let misprinted = inputs.met == 1.6 && (inputs.ta_c == 22.0 || inputs.vr_m_s == 0.3);
             let tol = if misprinted { 0.06 } else { 0.05 };
-            assert!((c.pmv - pmv).abs() <= tol, "PMV {:.3} vs printed {pmv} for {inputs:?}", c.pmv);
+            assert!(
+                (c.pmv - pmv).abs() <= tol,
+                "PMV {:.3} vs printed {pmv} for {inputs:?}",
+                c.pmv
+            );
         }
     }
 
@@ -316,8 +374,20 @@ mod tests {
     fn agrees_with_the_iso7730_annex_d_program() {
         let mut cases: Vec<ComfortInputs> = annex_d_rows().into_iter().map(|r| r.0).collect();
         for ta in [16.0, 20.0, 24.0, 28.0, 32.0] {
-            for (vr, rh, met, clo) in [(0.05, 30.0, 1.0, 0.4), (0.15, 40.0, 1.1, 0.63), (0.5, 70.0, 2.0, 1.2)] {
-                cases.push(ComfortInputs { ta_c: ta, tr_c: ta + 1.0, vr_m_s: vr, rh_pct: rh, met, clo, wme: 0.0 });
+            for (vr, rh, met, clo) in [
+                (0.05, 30.0, 1.0, 0.4),
+                (0.15, 40.0, 1.1, 0.63),
+                (0.5, 70.0, 2.0, 1.2),
+            ] {
+                cases.push(ComfortInputs {
+                    ta_c: ta,
+                    tr_c: ta + 1.0,
+                    vr_m_s: vr,
+                    rh_pct: rh,
+                    met,
+                    clo,
+                    wme: 0.0,
+                });
             }
         }
         for i in &cases {
@@ -325,7 +395,10 @@ mod tests {
             let iso = iso_annex_d_program(i);
             // The program stops when t_cl/100 moves < 0.00015, i.e. up to ~0.015 K off the
             // root, worth up to ~0.005 PMV; our Newton solve converges to 1e-9 K.
-            assert!((ours - iso).abs() < 5e-3, "{ours} vs ISO program {iso} for {i:?}");
+            assert!(
+                (ours - iso).abs() < 5e-3,
+                "{ours} vs ISO program {iso} for {i:?}"
+            );
         }
     }
 

@@ -249,7 +249,9 @@ impl Env {
         let substeps = self.control_min / self.physics_min;
         for k in 0..substeps {
             let m = (m0 + k * self.physics_min).min(day.minutes() - 1);
-            let p = self.building.step(&Self::zone_inputs(&day, m), day.supply_water_c[m], dt);
+            let p = self
+                .building
+                .step(&Self::zone_inputs(&day, m), day.supply_water_c[m], dt);
             acc.fan_w += p.fan_w;
             acc.pump_w += p.pump_w;
             acc.plant_w += p.plant_w;
@@ -321,7 +323,12 @@ pub struct VecEnv {
 
 impl VecEnv {
     /// `n` environments; env `i` draws its days from stream `i` of `seed`.
-    pub fn new(cfg: &Config, library: Arc<DayLibrary>, n: usize, seed: u64) -> Result<VecEnv, SimError> {
+    pub fn new(
+        cfg: &Config,
+        library: Arc<DayLibrary>,
+        n: usize,
+        seed: u64,
+    ) -> Result<VecEnv, SimError> {
         let envs = (0..n)
             .map(|_| Env::new(cfg, library.clone()))
             .collect::<Result<Vec<_>, _>>()?;
@@ -383,4 +390,134 @@ fn reset_random(env: &mut Env, rng: &mut Rng) -> Result<ObsWindow, SimError> {
     let day = train[rng.below(train.len() as u64) as usize];
     let seed = rng.next_u64();
     env.reset(day, seed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::{DataSource, Record};
+    use hvacrl_schema::Mask;
+
+    fn library(cfg: &Config) -> Arc<DayLibrary> {
+        let record = Record::load(&DataSource::Embedded).unwrap();
+        Arc::new(DayLibrary::build(&record, cfg).unwrap())
+    }
+
+    fn run(env: &mut Env, day: usize, seed: u64) -> Vec<StepOut> {
+        env.reset(day, seed).unwrap();
+        let mut rng = Rng::seed_from_u64(seed);
+        let mut out = Vec::new();
+        loop {
+            let o = env.step(Mask::FULL.sample(&mut rng)).unwrap();
+            let done = o.done;
+            out.push(o);
+            if done {
+                return out;
+            }
+        }
+    }
+
+    #[test]
+    fn episodes_are_deterministic_for_a_seed() {
+        let mut cfg = Config::defaults();
+        cfg.episodes.initial_temp_noise_c = 0.3;
+        let lib = library(&cfg);
+        let mut a = Env::new(&cfg, lib.clone()).unwrap();
+        let mut b = Env::new(&cfg, lib.clone()).unwrap();
+        let day = lib.train()[1];
+        let ra = run(&mut a, day, 7);
+        // b has a different history first: determinism must not depend on it.
+        run(&mut b, lib.train()[0], 3);
+        let rb = run(&mut b, day, 7);
+        assert_eq!(ra, rb);
+        assert_eq!(ra.len(), 120);
+        let rc = run(&mut b, day, 8);
+        assert_ne!(ra, rc, "another seed changes the initial-temperature noise");
+    }
+
+    #[test]
+    fn reward_is_the_papers_formula() {
+        let cfg = Config::defaults();
+        let lib = library(&cfg);
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        for o in run(&mut env, lib.train()[2], 1) {
+            let i = o.info;
+            let expected = -i.ppd_mean - cfg.reward.lambda_p * i.total_kw;
+            assert!((o.reward - expected).abs() < 1e-9);
+            assert!((i.total_kw - (i.fan_kw + i.pump_kw + i.plant_kw)).abs() < 1e-12);
+            if i.occupancy.iter().all(|&n| n == 0.0) {
+                assert_eq!(i.ppd_mean, 0.0);
+            } else {
+                assert!(
+                    i.ppd_mean >= 5.0 - 1e-9,
+                    "PPD is at least 5 % when occupied"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn observation_follows_the_layout() {
+        let cfg = Config::defaults();
+        let lib = library(&cfg);
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        let day = lib.train()[0];
+        let obs0 = env.reset(day, 0).unwrap();
+        let d = lib.day(day);
+        let newest = layout::newest(&obs0);
+        for z in 0..N_ZONES {
+            assert_eq!(
+                newest[layout::ZONE_TEMP.offset + z],
+                d.initial_temps_c[z] as f32
+            );
+            assert_eq!(newest[layout::PREV_LEVELS.offset + z], 0.0);
+        }
+        let a = JointAction::from_levels([1, 2, 3, 0, 1, 2, 3]).unwrap();
+        let o = env.step(a).unwrap();
+        let newest = layout::newest(&o.obs);
+        assert_eq!(newest[layout::PREV_LEVELS.offset + 2], 3.0);
+        assert_eq!(newest[layout::OUTDOOR_TEMP.offset], d.outdoor_c[5] as f32);
+        assert_eq!(newest[layout::PLANT_PUMP_FREQ], cfg.pump.freq_hz as f32);
+        // The oldest block is still the reset state.
+        assert_eq!(o.obs[layout::PREV_LEVELS.range_in_window(0).start], 0.0);
+    }
+
+    #[test]
+    fn misuse_is_a_clear_error() {
+        let cfg = Config::defaults();
+        let lib = library(&cfg);
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        assert!(matches!(
+            env.step(JointAction::OFF),
+            Err(SimError::NotReset)
+        ));
+        let err = env.reset(99, 0).unwrap_err();
+        assert!(err.to_string().contains("99"), "{err}");
+        run(&mut env, 0, 0);
+        assert!(matches!(
+            env.step(JointAction::OFF),
+            Err(SimError::NotReset)
+        ));
+    }
+
+    #[test]
+    fn vec_env_steps_all_and_resets_finished_episodes() {
+        let cfg = Config::defaults();
+        let lib = library(&cfg);
+        let mut v = VecEnv::new(&cfg, lib.clone(), 3, 5).unwrap();
+        v.reset_all().unwrap();
+        let mut rng = Rng::seed_from_u64(0);
+        let mut dones = 0;
+        for _ in 0..130 {
+            let actions: Vec<_> = (0..3).map(|_| Mask::FULL.sample(&mut rng)).collect();
+            dones += v.step(&actions).unwrap().iter().filter(|o| o.done).count();
+        }
+        assert_eq!(dones, 3);
+        assert!(v.envs().iter().all(|e| e.step_index() == 10));
+        assert!(v
+            .envs()
+            .iter()
+            .all(|e| lib.train().contains(&e.day().unwrap().record_day)));
+        assert!(v.step(&[JointAction::OFF]).is_err());
+    }
 }

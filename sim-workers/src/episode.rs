@@ -80,9 +80,15 @@ impl DayDrivers {
             // Irradiance at the middle of the minute.
             let sun = site.sun(doy, m as f64 + 0.5);
             d.wall_irradiance_w_m2.push(std::array::from_fn(|z| {
-                site.vertical_irradiance(sun, w.global_horizontal_w_m2, w.diffuse_horizontal_w_m2, azimuths[z])
+                site.vertical_irradiance(
+                    sun,
+                    w.global_horizontal_w_m2,
+                    w.diffuse_horizontal_w_m2,
+                    azimuths[z],
+                )
             }));
-            d.occupancy.push(std::array::from_fn(|z| record.occupancy(record_day, z, m)));
+            d.occupancy
+                .push(std::array::from_fn(|z| record.occupancy(record_day, z, m)));
             let recorded = record
                 .supply_water_temp_c(record_day, m)
                 .filter(|t| PLAUSIBLE_SUPPLY_WATER_C.contains(t))
@@ -92,8 +98,11 @@ impl DayDrivers {
                 SupplyWaterSource::Fixed => fixed,
                 SupplyWaterSource::Record => recorded,
             });
-            d.record_levels.push(std::array::from_fn(|z| record.fan_level(record_day, z, m)));
-            d.record_temps_c.push(std::array::from_fn(|z| record.room_air_temp_c(record_day, z, m)));
+            d.record_levels
+                .push(std::array::from_fn(|z| record.fan_level(record_day, z, m)));
+            d.record_temps_c.push(std::array::from_fn(|z| {
+                record.room_air_temp_c(record_day, z, m)
+            }));
         }
         d
     }
@@ -178,17 +187,49 @@ impl DayLibrary {
 
     /// The day with this date.
     pub fn by_date(&self, date: Date) -> Result<usize, SimError> {
-        self.days.iter().position(|d| d.date == date).ok_or_else(|| {
-            let available: Vec<String> = self.days.iter().map(|d| d.date.to_string()).collect();
-            SimError::InvalidInput(format!(
-                "day {date} is not in the record; available days: {}",
-                available.join(", ")
-            ))
-        })
+        self.days
+            .iter()
+            .position(|d| d.date == date)
+            .ok_or_else(|| {
+                let available: Vec<String> = self.days.iter().map(|d| d.date.to_string()).collect();
+                SimError::InvalidInput(format!(
+                    "day {date} is not in the record; available days: {}",
+                    available.join(", ")
+                ))
+            })
     }
 
     /// Day `i`.
     pub fn day(&self, i: usize) -> &Arc<DayDrivers> {
         &self.days[i]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::DataSource;
+
+    #[test]
+    fn library_splits_days_by_config() {
+        let cfg = Config::defaults();
+        let record = Record::load(&DataSource::Embedded).unwrap();
+        let lib = DayLibrary::build(&record, &cfg).unwrap();
+        assert_eq!(lib.days().len(), 15);
+        assert_eq!(lib.heldout().len(), 3);
+        assert_eq!(lib.train().len(), 12);
+        let d = lib.day(lib.heldout()[0]);
+        assert_eq!(d.date.to_string(), "2021-08-12");
+        assert_eq!(d.minutes(), 600);
+        assert!(d.outdoor_c.iter().all(|t| (15.0..45.0).contains(t)));
+        // South walls (zones 1-3) get more sun than north walls (4-7) at noon.
+        let noon = 12 * 60 - 540;
+        assert!(d.wall_irradiance_w_m2[noon][0] > d.wall_irradiance_w_m2[noon][4]);
+
+        let mut bad = cfg.clone();
+        bad.episodes.heldout_days = vec!["2021-08-08".into()];
+        let err = DayLibrary::build(&record, &bad).unwrap_err().to_string();
+        assert!(err.contains("2021-08-08"), "{err}");
+        assert!(lib.by_date("2021-09-01".parse().unwrap()).is_err());
     }
 }

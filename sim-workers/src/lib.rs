@@ -20,6 +20,9 @@
 //! println!("reward {:.2}, PPD {:.1} %", out.reward, out.info.ppd_mean);
 //! ```
 
+// Zone-indexed physics reads clearer with explicit zone indices across parallel arrays.
+#![allow(clippy::needless_range_loop)]
+
 pub mod building;
 pub mod calibration;
 pub mod comfort;

@@ -40,7 +40,11 @@ pub struct ZoneSeries<'a> {
 }
 
 /// Seven panels, one per zone: simulated against recorded air temperature over the day.
-pub fn plot_zone_temperatures(path: &Path, title: &str, s: &ZoneSeries<'_>) -> Result<(), SimError> {
+pub fn plot_zone_temperatures(
+    path: &Path,
+    title: &str,
+    s: &ZoneSeries<'_>,
+) -> Result<(), SimError> {
     ensure_font();
     let root = BitMapBackend::new(path, (1600, 1000)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| out_err(path, e))?;
@@ -48,8 +52,18 @@ pub fn plot_zone_temperatures(path: &Path, title: &str, s: &ZoneSeries<'_>) -> R
         .titled(title, ("sans-serif", 26))
         .map_err(|e| out_err(path, e))?;
     let panels = root.split_evenly((2, 4));
-    let x0 = s.sim_minutes.first().copied().unwrap_or(540.0).min(s.rec_minutes.first().copied().unwrap_or(540.0));
-    let x1 = s.sim_minutes.last().copied().unwrap_or(1140.0).max(s.rec_minutes.last().copied().unwrap_or(1140.0));
+    let x0 = s
+        .sim_minutes
+        .first()
+        .copied()
+        .unwrap_or(540.0)
+        .min(s.rec_minutes.first().copied().unwrap_or(540.0));
+    let x1 = s
+        .sim_minutes
+        .last()
+        .copied()
+        .unwrap_or(1140.0)
+        .max(s.rec_minutes.last().copied().unwrap_or(1140.0));
     for z in 0..N_ZONES {
         let mut lo = f64::INFINITY;
         let mut hi = f64::NEG_INFINITY;
@@ -87,11 +101,19 @@ pub fn plot_zone_temperatures(path: &Path, title: &str, s: &ZoneSeries<'_>) -> R
             .filter_map(|(&m, r)| r[z].map(|t| (m, t)))
             .collect();
         chart
-            .draw_series(LineSeries::new(rec, RGBColor(120, 120, 120).stroke_width(2)))
+            .draw_series(LineSeries::new(
+                rec,
+                RGBColor(120, 120, 120).stroke_width(2),
+            ))
             .map_err(|e| out_err(path, e))?
             .label("recorded")
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(120, 120, 120)));
-        let sim: Vec<(f64, f64)> = s.sim_minutes.iter().zip(s.sim_c).map(|(&m, r)| (m, r[z])).collect();
+        let sim: Vec<(f64, f64)> = s
+            .sim_minutes
+            .iter()
+            .zip(s.sim_c)
+            .map(|(&m, r)| (m, r[z]))
+            .collect();
         chart
             .draw_series(LineSeries::new(sim, BLUE.stroke_width(2)))
             .map_err(|e| out_err(path, e))?

@@ -2,7 +2,7 @@
 
 use hvacrl_schema::{JointAction, Mask, Rng};
 
-use crate::env::{EpisodeSummary, Env, StepOut};
+use crate::env::{Env, EpisodeSummary, StepOut};
 use crate::{SimError, N_ZONES};
 
 /// A policy that needs no learning.
@@ -28,7 +28,9 @@ impl std::str::FromStr for FixedPolicy {
             "high" => Ok(FixedPolicy::High),
             "random" => Ok(FixedPolicy::Random),
             "record" => Ok(FixedPolicy::Record),
-            other => Err(format!("unknown policy {other:?}: expected off, high, random or record")),
+            other => Err(format!(
+                "unknown policy {other:?}: expected off, high, random or record"
+            )),
         }
     }
 }
@@ -69,7 +71,12 @@ pub fn record_action(env: &Env, step: u32, last: &mut [u8; N_ZONES]) -> JointAct
 }
 
 /// Run `policy` on record day `day` (library index) from reset to the end of the day.
-pub fn run_day(env: &mut Env, day: usize, policy: FixedPolicy, seed: u64) -> Result<DayRun, SimError> {
+pub fn run_day(
+    env: &mut Env,
+    day: usize,
+    policy: FixedPolicy,
+    seed: u64,
+) -> Result<DayRun, SimError> {
     env.reset(day, seed)?;
     let mut rng = Rng::derive(seed, 0x706f6c);
     let mut last = [0u8; N_ZONES];

@@ -48,7 +48,10 @@ pub enum WaterLoopError {
 
 impl WaterLoop {
     /// Build the traversal for signed branch flows (positive in the incidence direction).
-    pub fn new(topology: &Topology, branch_flow_m3_per_s: &[f64]) -> Result<WaterLoop, WaterLoopError> {
+    pub fn new(
+        topology: &Topology,
+        branch_flow_m3_per_s: &[f64],
+    ) -> Result<WaterLoop, WaterLoopError> {
         let n = topology.n_nodes();
         let pump = topology.pump_branch();
         let q_pump = branch_flow_m3_per_s[pump];
@@ -118,7 +121,11 @@ impl WaterLoop {
     /// Propagate the supply temperature through the network. `heat_w(branch, t_in, flow)`
     /// returns the heat the branch adds to its water (W; a coil's heat, 0 for a pipe); it
     /// is called once per flowing branch in flow order. Returns the return temperature.
-    pub fn propagate(&mut self, supply_c: f64, mut heat_w: impl FnMut(usize, f64, f64) -> f64) -> f64 {
+    pub fn propagate(
+        &mut self,
+        supply_c: f64,
+        mut heat_w: impl FnMut(usize, f64, f64) -> f64,
+    ) -> f64 {
         let Some(source) = self.source else {
             return supply_c;
         };

@@ -43,12 +43,16 @@ pub fn run(ctx: &Context, a: CalibrateArgs) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    std::fs::write(&path, report.fitted.to_toml()).with_context(|| format!("writing {}", path.display()))?;
+    std::fs::write(&path, report.fitted.to_toml())
+        .with_context(|| format!("writing {}", path.display()))?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());
     }
-    println!("calibration: {} LM iterations, squared error {:.1} -> {:.1} K²", report.iterations, report.initial_cost, report.final_cost);
+    println!(
+        "calibration: {} LM iterations, squared error {:.1} -> {:.1} K²",
+        report.iterations, report.initial_cost, report.final_cost
+    );
     println!("fitted zones: {:?}", report.identifiable_zones);
     for (z, why) in &report.unidentifiable_zones {
         println!("not fitted: zone {z}: {why}");
@@ -63,6 +67,9 @@ pub fn run(ctx: &Context, a: CalibrateArgs) -> Result<()> {
         println!("  {name}         {} | {:.3}", zones_line(r), r.mean_rmse_c);
     }
     println!("held-out days: {}", report.heldout.days.join(", "));
-    println!("fitted parameters written to {} (used by default from now on)", path.display());
+    println!(
+        "fitted parameters written to {} (used by default from now on)",
+        path.display()
+    );
     Ok(())
 }

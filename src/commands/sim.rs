@@ -61,7 +61,10 @@ struct Energy {
 
 pub fn run(ctx: &Context, a: SimArgs) -> Result<()> {
     let cfg = ctx.config()?;
-    let date: Date = a.day.parse().map_err(|e| anyhow::anyhow!("--day {:?}: {e}", a.day))?;
+    let date: Date = a
+        .day
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--day {:?}: {e}", a.day))?;
     let record = ctx.record(&cfg)?;
     let library = Arc::new(DayLibrary::build(&record, &cfg)?);
     let day = library.by_date(date)?;
@@ -84,7 +87,10 @@ pub fn run(ctx: &Context, a: SimArgs) -> Result<()> {
             .collect();
         plot_zone_temperatures(
             path,
-            &format!("{date}: simulated ({:?} policy) vs recorded zone air temperature", a.policy),
+            &format!(
+                "{date}: simulated ({:?} policy) vs recorded zone air temperature",
+                a.policy
+            ),
             &ZoneSeries {
                 sim_minutes: &sim_minutes,
                 sim_c: &sim_c,
@@ -116,8 +122,14 @@ pub fn run(ctx: &Context, a: SimArgs) -> Result<()> {
         println!("day {date}, policy {policy}, {} control steps", s.steps);
         println!("  mean PPD      {:8.2} %", s.mean_ppd);
         println!("  mean |PMV|    {:8.3}", s.mean_abs_pmv);
-        println!("  energy        {:8.2} kWh  (fans {:.2}, pump {:.2}, plant {:.2})", s.total_kwh, s.fan_kwh, s.pump_kwh, s.plant_kwh);
-        println!("  total reward  {:8.1}     (lambda_P = {})", s.total_reward, cfg.reward.lambda_p);
+        println!(
+            "  energy        {:8.2} kWh  (fans {:.2}, pump {:.2}, plant {:.2})",
+            s.total_kwh, s.fan_kwh, s.pump_kwh, s.plant_kwh
+        );
+        println!(
+            "  total reward  {:8.1}     (lambda_P = {})",
+            s.total_reward, cfg.reward.lambda_p
+        );
         if let Some(p) = &a.out {
             println!("  steps written to {}", p.display());
         }
@@ -130,7 +142,10 @@ pub fn run(ctx: &Context, a: SimArgs) -> Result<()> {
 
 fn write_csv(path: &std::path::Path, run: &DayRun) -> Result<()> {
     let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
-    write!(f, "minute,reward,ppd_mean,pmv_abs_mean,fan_kw,pump_kw,plant_kw,total_kw,cooling_kw")?;
+    write!(
+        f,
+        "minute,reward,ppd_mean,pmv_abs_mean,fan_kw,pump_kw,plant_kw,total_kw,cooling_kw"
+    )?;
     for z in 1..=7 {
         write!(f, ",level_{z}")?;
     }
@@ -146,7 +161,15 @@ fn write_csv(path: &std::path::Path, run: &DayRun) -> Result<()> {
         write!(
             f,
             "{},{:.4},{:.4},{:.4},{:.5},{:.5},{:.5},{:.5},{:.5}",
-            i.minute, o.reward, i.ppd_mean, i.pmv_abs_mean, i.fan_kw, i.pump_kw, i.plant_kw, i.total_kw, i.cooling_kw
+            i.minute,
+            o.reward,
+            i.ppd_mean,
+            i.pmv_abs_mean,
+            i.fan_kw,
+            i.pump_kw,
+            i.plant_kw,
+            i.total_kw,
+            i.cooling_kw
         )?;
         for l in i.levels {
             write!(f, ",{l}")?;

@@ -432,6 +432,16 @@ impl PipeNetwork {
         })
     }
 
+    /// Solve `state` from the cold start, ignoring any previous solution: the result is then
+    /// a function of `state` alone, bit for bit, whatever was solved before (a warm start
+    /// converges to the same flows only within the tolerances). Callers that cache
+    /// solutions per state use this so that runs are reproducible regardless of history.
+    pub fn solve_cold(&mut self, state: &NetworkState) -> Result<&FlowSolution, HydraulicsError> {
+        self.warm = false;
+        self.last_state = None;
+        self.solve(state)
+    }
+
     /// Solve for `state`. Returns the cached solution without a new Newton solve when `state`
     /// equals the last successfully solved state; otherwise Newton starts from the previous
     /// solution (or from a linearised network after an error or at first use).

@@ -46,7 +46,9 @@ impl Site {
         let b = (n - 1.0) * std::f64::consts::TAU / 365.0;
         // Spencer's equation of time, minutes.
         let eot = 229.2
-            * (0.000075 + 0.001868 * b.cos() - 0.032077 * b.sin() - 0.014615 * (2.0 * b).cos()
+            * (0.000075 + 0.001868 * b.cos()
+                - 0.032077 * b.sin()
+                - 0.014615 * (2.0 * b).cos()
                 - 0.04089 * (2.0 * b).sin());
         // Cooper's declination.
         let decl = (23.45f64).to_radians() * ((284.0 + n) * std::f64::consts::TAU / 365.0).sin();

@@ -202,7 +202,7 @@ mod tests {
 
     #[test]
     fn a_free_zone_relaxes_to_its_balance_temperature() {
-        let mut cfg = Config::defaults();
+        let mut cfg = Config::nameplate();
         cfg.zones.surroundings_ua_w_per_k = [0.0; N_ZONES];
         cfg.zones.eta_56_w_per_k = 0.0;
         cfg.zones.eta_67_w_per_k = 0.0;
@@ -224,7 +224,13 @@ mod tests {
     fn implicit_step_is_stable_for_huge_steps() {
         let p = ZoneParams::new(&Config::defaults());
         let mut t = [30.0; N_ZONES];
-        p.step(&mut t, &ZoneInputs::default(), &[1e6; N_ZONES], &[7.0; N_ZONES], 3600.0);
+        p.step(
+            &mut t,
+            &ZoneInputs::default(),
+            &[1e6; N_ZONES],
+            &[7.0; N_ZONES],
+            3600.0,
+        );
         for ti in t {
             assert!((7.0..30.0).contains(&ti), "{ti}");
         }

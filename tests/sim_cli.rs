@@ -1,0 +1,147 @@
+use crate::util::{hvacrl, stderr, stdout, Scratch};
+
+fn json(out: &std::process::Output) -> serde_json::Value {
+    assert!(out.status.success(), "{}", stderr(out));
+    serde_json::from_str(&stdout(out)).unwrap_or_else(|e| panic!("not JSON ({e}): {}", stdout(out)))
+}
+
+#[test]
+fn comfort_json_matches_iso_7730() {
+    let s = Scratch::new("comfort");
+    let v = json(&hvacrl(
+        &s.0,
+        &[
+            "comfort", "--ta", "22", "--vr", "0.1", "--rh", "60", "--met", "1.2", "--clo", "0.5",
+            "--json",
+        ],
+    ));
+    // ISO 7730 Annex D, first row: PMV -0.75 (printed -0.8), PPD 16.9 %.
+    assert!((v["pmv"].as_f64().unwrap() + 0.75).abs() < 0.01, "{v}");
+    assert!((v["ppd"].as_f64().unwrap() - 16.9).abs() < 0.15, "{v}");
+    let out = hvacrl(&s.0, &["comfort", "--ta", "25", "--rh", "150"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("rh"), "{}", stderr(&out));
+}
+
+#[test]
+fn sim_runs_a_recorded_day_and_writes_csv_and_png() {
+    let s = Scratch::new("sim");
+    let v = json(&hvacrl(
+        &s.0,
+        &[
+            "sim",
+            "--day",
+            "2021-08-12",
+            "--policy",
+            "record",
+            "--json",
+            "--out",
+            "day.csv",
+            "--plot",
+            "day.png",
+        ],
+    ));
+    assert_eq!(v["steps"], 120);
+    let e = &v["energy_kwh"];
+    let total = e["total"].as_f64().unwrap();
+    let parts =
+        e["fans"].as_f64().unwrap() + e["pump"].as_f64().unwrap() + e["plant"].as_f64().unwrap();
+    assert!(total > 0.0 && (total - parts).abs() < 1e-9, "{v}");
+    let ppd = v["mean_ppd"].as_f64().unwrap();
+    assert!((0.0..100.0).contains(&ppd), "{v}");
+    let csv = std::fs::read_to_string(s.path("day.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 121, "header + 120 steps");
+    assert!(csv.starts_with("minute,reward,ppd_mean"));
+    let png = std::fs::read(s.path("day.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+}
+
+#[test]
+fn sim_is_deterministic_and_policies_differ() {
+    let s = Scratch::new("det");
+    let args = [
+        "sim",
+        "--day",
+        "2021-08-10",
+        "--policy",
+        "random",
+        "--seed",
+        "3",
+        "--json",
+    ];
+    let a = stdout(&hvacrl(&s.0, &args));
+    let b = stdout(&hvacrl(&s.0, &args));
+    assert_eq!(a, b);
+    let off = json(&hvacrl(
+        &s.0,
+        &["sim", "--day", "2021-08-10", "--policy", "off", "--json"],
+    ));
+    let high = json(&hvacrl(
+        &s.0,
+        &["sim", "--day", "2021-08-10", "--policy", "high", "--json"],
+    ));
+    assert_eq!(off["energy_kwh"]["total"].as_f64().unwrap(), 0.0);
+    assert!(high["energy_kwh"]["total"].as_f64().unwrap() > 10.0);
+    assert!(
+        high["mean_ppd"].as_f64().unwrap() < off["mean_ppd"].as_f64().unwrap(),
+        "cooling a hot August day helps comfort"
+    );
+}
+
+#[test]
+fn sim_rejects_unknown_days_and_policies() {
+    let s = Scratch::new("bad");
+    let out = hvacrl(&s.0, &["sim", "--day", "2021-08-08"]);
+    assert!(!out.status.success());
+    let err = stderr(&out);
+    assert!(
+        err.contains("2021-08-08") && err.contains("2021-08-09"),
+        "lists the available days: {err}"
+    );
+    let out = hvacrl(&s.0, &["sim", "--policy", "smart"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("smart"));
+    let out = hvacrl(&s.0, &["--data", "no/such/dir", "sim"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("no/such/dir"), "{}", stderr(&out));
+}
+
+#[test]
+fn data_report_counts_what_was_filled_and_dropped() {
+    let s = Scratch::new("report");
+    let out = hvacrl(&s.0, &["data", "report", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(
+        text.contains("P_sup error"),
+        "non-numeric cells are counted by value"
+    );
+    let _: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let human = stdout(&hvacrl(&s.0, &["data", "report"]));
+    assert!(human.contains("room_3"), "{human}");
+}
+
+#[test]
+fn calibrate_saves_a_fit_that_later_commands_use() {
+    let s = Scratch::new("calib");
+    // A short fit: 2 iterations on 3 training days.
+    let cfg = s.write(
+        "quick.toml",
+        "[calibration]\nmax_iterations = 2\n[episodes]\nexcluded_days = [\"2021-08-07\", \"2021-08-09\", \"2021-08-10\", \"2021-08-11\", \"2021-08-13\", \"2021-08-14\", \"2021-08-15\", \"2021-08-16\", \"2021-08-22\"]\n",
+    );
+    let v = json(&hvacrl(
+        &s.0,
+        &["--config", cfg.to_str().unwrap(), "calibrate", "--json"],
+    ));
+    let before = v["train_before"]["mean_rmse_c"].as_f64().unwrap();
+    let after = v["train"]["mean_rmse_c"].as_f64().unwrap();
+    assert!(after < before, "{before} -> {after}");
+    assert!(v["heldout"]["mean_rmse_c"].as_f64().is_some());
+    assert!(s.path("runs/calibration.toml").exists());
+    let shown = stdout(&hvacrl(&s.0, &["config", "show"]));
+    let beta = v["fitted"]["beta"][0].as_f64().unwrap();
+    assert!(
+        shown.contains(&format!("{beta:?}")),
+        "saved fit is used by default: beta {beta} not in\n{shown}"
+    );
+}

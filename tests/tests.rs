@@ -1,0 +1,8 @@
+//! Whole-process tests: the `hvacrl` binary as a user runs it.
+
+mod util;
+
+// `hvacrl config show | check`: strict validation with messages that name the problem.
+mod config_cli;
+// `hvacrl comfort`, `hvacrl sim`, `hvacrl data report`, `hvacrl calibrate` end to end.
+mod sim_cli;
