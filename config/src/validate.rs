@@ -118,6 +118,14 @@ impl Config {
             &z.thermal_mass_factor,
             |k, v| within(k, v, 1.0, 1000.0),
         )?;
+        each("zones.mass_factor", &z.mass_factor, |k, v| {
+            within(k, v, 0.1, 10_000.0)
+        })?;
+        each(
+            "zones.mass_coupling_w_per_k",
+            &z.mass_coupling_w_per_k,
+            positive,
+        )?;
         let c = &self.calibration;
         each("zones.beta", &z.beta, |k, v| {
             within(k, v, c.beta_min, c.beta_max)

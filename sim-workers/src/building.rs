@@ -102,6 +102,8 @@ pub struct Building {
     pump_freq_hz: f64,
     /// Zone air temperatures, °C.
     temps: [f64; N_ZONES],
+    /// Zone mass-node temperatures, °C.
+    mass: [f64; N_ZONES],
     levels: [u8; N_ZONES],
     coils: [CoilConductance; N_ZONES],
     /// Zone of each branch that is a zone coil.
@@ -136,6 +138,7 @@ impl Building {
             hydraulics,
             pump_freq_hz: cfg.pump.freq_hz,
             temps: [cfg.zones.surroundings_temp_c; N_ZONES],
+            mass: [cfg.zones.surroundings_temp_c; N_ZONES],
             levels: [u8::MAX; N_ZONES],
             coils: [CoilConductance::default(); N_ZONES],
             branch_zone,
@@ -174,9 +177,16 @@ impl Building {
         &self.temps
     }
 
-    /// Set zone air temperatures, °C.
+    /// Set zone air temperatures, °C, with each zone's mass at its air temperature (the
+    /// record has no mass temperature; at the start of a day both are taken equal).
     pub fn set_temps(&mut self, temps: [f64; N_ZONES]) {
         self.temps = temps;
+        self.mass = temps;
+    }
+
+    /// Zone mass-node temperatures, °C.
+    pub fn mass_temps(&self) -> &[f64; N_ZONES] {
+        &self.mass
     }
 
     /// Current fan levels.
@@ -249,6 +259,7 @@ impl Building {
     /// Advance one physics step of `dt_s` seconds with supply water at `supply_water_c`.
     pub fn step(&mut self, inputs: &ZoneInputs, supply_water_c: f64, dt_s: f64) -> StepPower {
         let old = self.temps;
+        let old_mass = self.mass;
         let (flow_in, conductance) = self.zones.couplings_at(&old);
         let mut coil_heat = [0.0; N_ZONES];
         let mut updated = [false; N_ZONES];
@@ -256,14 +267,16 @@ impl Building {
         let coils = &self.coils;
         let branch_zone = &self.branch_zone;
         let temps = &mut self.temps;
+        let mass = &mut self.mass;
         let return_c = self.water.propagate(supply_water_c, |branch, t_in, _flow| {
             let Some(z) = branch_zone[branch] else {
                 return 0.0;
             };
             let k = zones.effective_coil_k(z, coils[z].k_w_per_k);
-            let t_new = zones.step_zone(
+            let (t_new, m_new) = zones.step_zone(
                 z,
                 old[z],
+                old_mass[z],
                 inputs,
                 (flow_in[z], conductance[z]),
                 k,
@@ -271,6 +284,7 @@ impl Building {
                 dt_s,
             );
             temps[z] = t_new;
+            mass[z] = m_new;
             updated[z] = true;
             let q = k * (t_new - t_in);
             coil_heat[z] = q;
@@ -278,9 +292,10 @@ impl Building {
         });
         for z in 0..N_ZONES {
             if !updated[z] {
-                temps[z] = zones.step_zone(
+                (temps[z], mass[z]) = zones.step_zone(
                     z,
                     old[z],
+                    old_mass[z],
                     inputs,
                     (flow_in[z], conductance[z]),
                     0.0,

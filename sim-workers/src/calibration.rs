@@ -6,8 +6,8 @@
 //! recorded zone air temperatures over 09:00–19:00 (output error, not one-step error: it
 //! is the free-running accuracy that RL training relies on).
 //!
-//! Parameters (per zone: thermal-mass factor, gain factor β, coil factor, envelope
-//! factor, exchange with the surroundings; shared: surroundings temperature and the three inter-zone
+//! Parameters (per zone: air-node factor, mass capacitance, air–mass coupling, gain
+//! factor β, coil factor, envelope factor, exchange with the surroundings; shared: surroundings temperature and the three inter-zone
 //! couplings of zones 5–7) are fitted jointly by projected Levenberg–Marquardt: each step
 //! solves the damped Gauss–Newton system as a least-squares problem with faer's QR, on a
 //! forward-difference Jacobian; bounds come from `[calibration]`.
@@ -107,10 +107,19 @@ impl ReplayTrace {
     /// Simulated zone temperatures, minute by minute (after each minute).
     pub fn simulate(&self, zones: &ZoneParams, dt_s: f64) -> Vec<[f64; N_ZONES]> {
         let mut t = self.initial;
+        // The mass starts at the air temperature, as in `Building::set_temps`.
+        let mut mass = self.initial;
         let mut out = Vec::with_capacity(self.inputs.len());
         for m in 0..self.inputs.len() {
             let w = [self.water_in_c[m]; N_ZONES];
-            zones.step(&mut t, &self.inputs[m], &self.coil_k[m], &w, dt_s);
+            zones.step(
+                &mut t,
+                &mut mass,
+                &self.inputs[m],
+                &self.coil_k[m],
+                &w,
+                dt_s,
+            );
             out.push(t);
         }
         out
@@ -139,6 +148,8 @@ pub struct RmseReport {
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct FittedZones {
     pub thermal_mass_factor: [f64; N_ZONES],
+    pub mass_factor: [f64; N_ZONES],
+    pub mass_coupling_w_per_k: [f64; N_ZONES],
     pub beta: [f64; N_ZONES],
     pub coil_factor: [f64; N_ZONES],
     pub envelope_factor: [f64; N_ZONES],
@@ -154,6 +165,8 @@ impl FittedZones {
         let z = &cfg.zones;
         FittedZones {
             thermal_mass_factor: z.thermal_mass_factor,
+            mass_factor: z.mass_factor,
+            mass_coupling_w_per_k: z.mass_coupling_w_per_k,
             beta: z.beta,
             coil_factor: z.coil_factor,
             envelope_factor: z.envelope_factor,
@@ -169,6 +182,8 @@ impl FittedZones {
     pub fn apply(&self, cfg: &mut Config) {
         let z = &mut cfg.zones;
         z.thermal_mass_factor = self.thermal_mass_factor;
+        z.mass_factor = self.mass_factor;
+        z.mass_coupling_w_per_k = self.mass_coupling_w_per_k;
         z.beta = self.beta;
         z.coil_factor = self.coil_factor;
         z.envelope_factor = self.envelope_factor;
@@ -187,8 +202,10 @@ impl FittedZones {
             format!("[{}]", items.join(", "))
         };
         format!(
-            "# Zone parameters fitted by `hvacrl calibrate` (least squares on the record).\n[zones]\nthermal_mass_factor = {}\nbeta = {}\ncoil_factor = {}\nenvelope_factor = {}\nsurroundings_ua_w_per_k = {}\nsurroundings_temp_c = {:?}\neta_56_w_per_k = {:?}\neta_67_w_per_k = {:?}\neta_57_w_per_k = {:?}\n",
+            "# Zone parameters fitted by `hvacrl calibrate` (least squares on the record).\n[zones]\nthermal_mass_factor = {}\nmass_factor = {}\nmass_coupling_w_per_k = {}\nbeta = {}\ncoil_factor = {}\nenvelope_factor = {}\nsurroundings_ua_w_per_k = {}\nsurroundings_temp_c = {:?}\neta_56_w_per_k = {:?}\neta_67_w_per_k = {:?}\neta_57_w_per_k = {:?}\n",
             arr(&self.thermal_mass_factor),
+            arr(&self.mass_factor),
+            arr(&self.mass_coupling_w_per_k),
             arr(&self.beta),
             arr(&self.coil_factor),
             arr(&self.envelope_factor),
@@ -222,12 +239,14 @@ pub struct CalibrationReport {
 const MIN_LEVEL_COVERAGE: f64 = 0.5;
 
 /// Parameter vector layout.
-const PER_ZONE: usize = 5;
+const PER_ZONE: usize = 7;
 const N_PARAMS: usize = PER_ZONE * N_ZONES + 4;
 
 fn to_vec(f: &FittedZones) -> Vec<f64> {
     let mut v = Vec::with_capacity(N_PARAMS);
     v.extend_from_slice(&f.thermal_mass_factor);
+    v.extend_from_slice(&f.mass_factor);
+    v.extend_from_slice(&f.mass_coupling_w_per_k);
     v.extend_from_slice(&f.beta);
     v.extend_from_slice(&f.coil_factor);
     v.extend_from_slice(&f.envelope_factor);
@@ -246,10 +265,12 @@ fn from_vec(v: &[f64]) -> FittedZones {
     let g = PER_ZONE * N_ZONES;
     FittedZones {
         thermal_mass_factor: arr(0),
-        beta: arr(1),
-        coil_factor: arr(2),
-        envelope_factor: arr(3),
-        surroundings_ua_w_per_k: arr(4),
+        mass_factor: arr(1),
+        mass_coupling_w_per_k: arr(2),
+        beta: arr(3),
+        coil_factor: arr(4),
+        envelope_factor: arr(5),
+        surroundings_ua_w_per_k: arr(6),
         surroundings_temp_c: v[g],
         eta_56_w_per_k: v[g + 1],
         eta_67_w_per_k: v[g + 2],
@@ -263,6 +284,14 @@ fn bounds(cfg: &Config) -> Vec<(f64, f64)> {
     let mut b = Vec::with_capacity(N_PARAMS);
     b.extend(std::iter::repeat_n(
         (c.thermal_mass_factor_min, c.thermal_mass_factor_max),
+        N_ZONES,
+    ));
+    b.extend(std::iter::repeat_n(
+        (c.mass_factor_min, c.mass_factor_max),
+        N_ZONES,
+    ));
+    b.extend(std::iter::repeat_n(
+        (c.mass_coupling_min_w_per_k, c.mass_coupling_max_w_per_k),
         N_ZONES,
     ));
     b.extend(std::iter::repeat_n((c.beta_min, c.beta_max), N_ZONES));

@@ -1,27 +1,34 @@
-//! The lumped-capacitance zone air model (paper: zone air heat balance; one node per zone).
+//! The zone model: two thermal nodes per zone, the air and the structure/furnishings it
+//! exchanges heat with (a 2R2C lumped model in the sense of ISO 13790's simple hourly
+//! method, reduced to what the record can identify).
 //!
 //! For zone i, with all heat flows in W:
 //!
 //! ```text
-//! C_i dT_i/dt = β_i [ f_i (UA_i (T_out − T_i) + S_i I_i(t)) + Q_occ,i ]
-//!             + UA_sur,i (T_sur − T_i) + Σ_j η_ij (T_j − T_i) − k_i (T_i − T_w,in,i)
-//! Q_occ,i     = ((37 − T_i)/(37 − 24) · q_p + q_d) · n_i            (paper)
+//! C_a,i dT_i/dt = β_i [ f_i UA_i (T_out − T_i) + Q_occ,i ] + UA_sur,i (T_sur − T_i)
+//!               + Σ_j η_ij (T_j − T_i) − k_i (T_i − T_w,in,i) + H_i (M_i − T_i)
+//! C_m,i dM_i/dt = β_i f_i S_i I_i(t) + H_i (T_i − M_i)
+//! Q_occ,i       = ((37 − T_i)/(37 − 24) · q_p + q_d) · n_i            (paper)
 //! ```
 //!
+//! - `T_i` air, `M_i` mass temperature; `C_a` the air capacitance times the air-node factor
+//!   (air plus light furnishings), `C_m` the mass capacitance, `H` their coupling — all
+//!   calibrated;
 //! - `UA_i`: conduction through the outer wall's opaque part, its window (OTTV method with
 //!   the record's U values and window-to-wall ratio) and any roof;
-//! - `S_i I_i`: solar gain with `I_i` the irradiance on the zone's wall orientation:
-//!   absorbed on the opaque wall (sol-air: `α R_so U A_opaque`) and transmitted through
-//!   the glass (`SC · SHGC_ref · A_window`);
+//! - `S_i I_i`: solar gain with `I_i` the irradiance on the zone's wall orientation,
+//!   absorbed on the opaque wall (sol-air: `α R_so U A_opaque`) and transmitted through the
+//!   glass (`SC · SHGC_ref · A_window`); it lands on the mass (floor, furniture) and reaches
+//!   the air through `H`;
 //! - `f_i`: envelope factor and `β_i`: gain factor (paper: β ∈ [0.8, 1.2]), both calibrated;
 //! - `UA_sur`: exchange with the unconditioned surroundings (corridors, neighbours,
 //!   infiltration) at `T_sur`, calibrated;
 //! - `η_ij`: exchange among the thermally coupled zones 5–7 (paper);
-//! - `k_i`: the FCU coil conductance from [`crate::fcu`].
+//! - `k_i`: the FCU coil conductance from [`crate::fcu`], times the zone's coil factor.
 //!
-//! Every term is linear in T_i, so each physics step is integrated semi-implicitly: T_i
-//! implicit in its own terms, neighbours at the start of the step. That is unconditionally
-//! stable for any capacitance and step.
+//! Every term is linear in the zone's own two temperatures, so each physics step solves
+//! the zone's 2×2 system implicitly (backward Euler), neighbours taken at the start of the
+//! step: unconditionally stable for any capacitance and step.
 
 use hvacrl_config::Config;
 
@@ -33,8 +40,12 @@ const AIR_RHO_CP: f64 = 1.2 * 1005.0;
 /// Per-zone parameters in SI units, derived from the config.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ZoneParams {
-    /// Effective heat capacitance, J/K.
+    /// Air-node heat capacitance, J/K.
     pub capacitance_j_per_k: [f64; N_ZONES],
+    /// Mass-node heat capacitance, J/K.
+    pub mass_capacitance_j_per_k: [f64; N_ZONES],
+    /// Air–mass coupling, W/K.
+    pub mass_coupling_w_per_k: [f64; N_ZONES],
     /// Gain factor β.
     pub beta: [f64; N_ZONES],
     /// Multiplier on each zone's coil law (calibrated).
@@ -86,6 +97,10 @@ impl ZoneParams {
             capacitance_j_per_k: std::array::from_fn(|i| {
                 volume * AIR_RHO_CP * z.thermal_mass_factor[i]
             }),
+            mass_capacitance_j_per_k: std::array::from_fn(|i| {
+                volume * AIR_RHO_CP * z.mass_factor[i]
+            }),
+            mass_coupling_w_per_k: z.mass_coupling_w_per_k,
             beta: z.beta,
             coil_factor: z.coil_factor,
             ua_envelope_w_per_k: std::array::from_fn(|i| ua_nameplate * z.envelope_factor[i]),
@@ -127,8 +142,9 @@ impl ZoneParams {
         self.coil_factor[i] * k
     }
 
-    /// Advance zone `i` from `t_old` by `dt_s`, implicit in T_i. `coupling` is zone i's
-    /// entry of [`ZoneParams::couplings_at`]; `coil_k` (W/K, already through
+    /// Advance zone `i` (air `t_old`, mass `m_old`) by `dt_s`, implicit in both of its
+    /// temperatures; returns the new (air, mass). `coupling` is zone i's entry of
+    /// [`ZoneParams::couplings_at`]; `coil_k` (W/K, already through
     /// [`ZoneParams::effective_coil_k`]) and `water_in_c` describe its coil. The step's
     /// coil heat, consistent with the scheme, is `coil_k · (T_new − T_w,in)`.
     #[inline]
@@ -137,18 +153,18 @@ impl ZoneParams {
         &self,
         i: usize,
         t_old: f64,
+        m_old: f64,
         inputs: &ZoneInputs,
         coupling: (f64, f64),
         coil_k: f64,
         water_in_c: f64,
         dt_s: f64,
-    ) -> f64 {
+    ) -> (f64, f64) {
         let n = inputs.occupancy[i];
         let beta = self.beta[i];
-        // C dT/dt = a - b T
+        // Air: C_a dT/dt = a - b T + H (M - T); mass: C_m dM/dt = s + H (T - M).
         let a = beta
             * (self.ua_envelope_w_per_k[i] * inputs.outdoor_c
-                + self.solar_aperture_m2[i] * inputs.wall_irradiance_w_m2[i]
                 + n * self.occupant_w_per_person_at_0c)
             + self.ua_surroundings_w_per_k[i] * self.surroundings_c
             + coupling.0
@@ -157,8 +173,17 @@ impl ZoneParams {
             + self.ua_surroundings_w_per_k[i]
             + coupling.1
             + coil_k;
-        let c = self.capacitance_j_per_k[i];
-        (c * t_old + dt_s * a) / (c + dt_s * b)
+        let s = beta * self.solar_aperture_m2[i] * inputs.wall_irradiance_w_m2[i];
+        let h = self.mass_coupling_w_per_k[i];
+        let ca = self.capacitance_j_per_k[i] / dt_s;
+        let cm = self.mass_capacitance_j_per_k[i] / dt_s;
+        // [ca + b + h, -h; -h, cm + h] [T; M] = [ca T0 + a; cm M0 + s]
+        let a11 = ca + b + h;
+        let a22 = cm + h;
+        let r1 = ca * t_old + a;
+        let r2 = cm * m_old + s;
+        let det = a11 * a22 - h * h;
+        ((r1 * a22 + h * r2) / det, (a11 * r2 + h * r1) / det)
     }
 
     /// Advance every zone by `dt_s` with the given design coil laws (a convenience over
@@ -166,17 +191,18 @@ impl ZoneParams {
     pub fn step(
         &self,
         temps: &mut [f64; N_ZONES],
+        mass: &mut [f64; N_ZONES],
         inputs: &ZoneInputs,
         coil_k: &[f64; N_ZONES],
         water_in_c: &[f64; N_ZONES],
         dt_s: f64,
     ) {
         let (flow_in, conductance) = self.couplings_at(temps);
-        let old = *temps;
         for i in 0..N_ZONES {
-            temps[i] = self.step_zone(
+            (temps[i], mass[i]) = self.step_zone(
                 i,
-                old[i],
+                temps[i],
+                mass[i],
                 inputs,
                 (flow_in[i], conductance[i]),
                 self.effective_coil_k(i, coil_k[i]),
@@ -208,15 +234,24 @@ mod tests {
         cfg.zones.eta_67_w_per_k = 0.0;
         let p = ZoneParams::new(&cfg);
         let mut t = [20.0; N_ZONES];
+        let mut m = [20.0; N_ZONES];
         let inputs = ZoneInputs {
             outdoor_c: 32.0,
             ..Default::default()
         };
-        for _ in 0..20_000 {
-            p.step(&mut t, &inputs, &[0.0; N_ZONES], &[7.0; N_ZONES], 60.0);
+        for _ in 0..200_000 {
+            p.step(
+                &mut t,
+                &mut m,
+                &inputs,
+                &[0.0; N_ZONES],
+                &[7.0; N_ZONES],
+                60.0,
+            );
         }
-        for ti in t {
+        for (ti, mi) in t.iter().zip(m) {
             assert!((ti - 32.0).abs() < 1e-6, "{ti}");
+            assert!((mi - 32.0).abs() < 1e-6, "{mi}");
         }
     }
 
@@ -224,15 +259,18 @@ mod tests {
     fn implicit_step_is_stable_for_huge_steps() {
         let p = ZoneParams::new(&Config::defaults());
         let mut t = [30.0; N_ZONES];
+        let mut m = [30.0; N_ZONES];
         p.step(
             &mut t,
+            &mut m,
             &ZoneInputs::default(),
             &[1e6; N_ZONES],
             &[7.0; N_ZONES],
             3600.0,
         );
-        for ti in t {
-            assert!((7.0..30.0).contains(&ti), "{ti}");
+        for (ti, mi) in t.iter().zip(m) {
+            assert!((7.0..30.0).contains(ti), "{ti}");
+            assert!((7.0..=30.0).contains(&mi), "{mi}");
         }
     }
 }
