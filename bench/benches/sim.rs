@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
+use criterion::{criterion_group, criterion_main, Criterion};
 use hvacrl_config::Config;
 use hvacrl_schema::{Mask, Rng};
 use hvacrl_sim::building::Building;
@@ -71,24 +71,16 @@ fn bench(c: &mut Criterion) {
         })
     });
 
+    let mut bld = Building::new(&cfg).expect("building");
+    bld.set_levels([1, 2, 3, 0, 1, 2, 3]).expect("levels");
+    bld.set_temps([27.0; 7]);
+    let inputs = ZoneInputs {
+        outdoor_c: 32.0,
+        wall_irradiance_w_m2: [200.0; 7],
+        occupancy: [1.0; 7],
+    };
     c.bench_function("building_physics_minute", |b| {
-        b.iter_batched_ref(
-            || {
-                let mut bld = Building::new(&cfg).expect("building");
-                bld.set_levels([1, 2, 3, 0, 1, 2, 3]).expect("levels");
-                bld.set_temps([27.0; 7]);
-                bld
-            },
-            |bld| {
-                let inputs = ZoneInputs {
-                    outdoor_c: 32.0,
-                    wall_irradiance_w_m2: [200.0; 7],
-                    occupancy: [1.0; 7],
-                };
-                bld.step(&inputs, 7.0, 60.0)
-            },
-            BatchSize::SmallInput,
-        )
+        b.iter(|| bld.step(std::hint::black_box(&inputs), 7.0, 60.0))
     });
 }
 
