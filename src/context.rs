@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, Result};
 use hvacrl_config::{Config, Layer};
-use hvacrl_sim::record::{DataSource, Record};
+use hvacrl_sim::record::{BadRowPolicy, DataSource, Record};
 
 /// Command-line context.
 pub struct Context {
@@ -65,10 +65,15 @@ impl Context {
         }
     }
 
-    /// Load the record.
+    /// Load the record (bad rows dropped and counted in its quality report).
     pub fn record(&self, cfg: &Config) -> Result<Record> {
+        self.record_with_policy(cfg, BadRowPolicy::DropAndCount)
+    }
+
+    /// Load the record with an explicit bad-row policy.
+    pub fn record_with_policy(&self, cfg: &Config, policy: BadRowPolicy) -> Result<Record> {
         let src = self.data_source(cfg);
-        Record::load(&src)
+        Record::load_with_policy(&src, policy)
             .with_context(|| format!("loading the building record from {}", describe(&src)))
     }
 }

@@ -37,6 +37,12 @@ enum Command {
     Sim(commands::sim::SimArgs),
     /// Fit the zone parameters to the record and report the temperature error.
     Calibrate(commands::calibrate::CalibrateArgs),
+    /// Feasible-action labels (kNN) and the fine-tuning dataset.
+    #[command(subcommand)]
+    Labels(commands::labels::LabelsCmd),
+    /// Mask tools: check a model output against the strict schema.
+    #[command(subcommand)]
+    Mask(commands::mask::MaskCmd),
     /// Benchmarks (simulator throughput).
     #[command(subcommand)]
     Bench(commands::bench::BenchCmd),
@@ -65,6 +71,8 @@ fn main() -> ExitCode {
         Command::Comfort(a) => commands::comfort::run(&ctx, a),
         Command::Sim(a) => commands::sim::run(&ctx, a),
         Command::Calibrate(a) => commands::calibrate::run(&ctx, a),
+        Command::Labels(c) => commands::labels::run(&ctx, c),
+        Command::Mask(c) => commands::mask::run(&ctx, c),
         Command::Bench(c) => commands::bench::run(&ctx, c),
     };
     match result {

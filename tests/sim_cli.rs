@@ -145,3 +145,53 @@ fn calibrate_saves_a_fit_that_later_commands_use() {
         "saved fit is used by default: beta {beta} not in\n{shown}"
     );
 }
+
+/// A copy of the shipped record in `dir`, with `history/room_1.csv.gz` replaced by the raw
+/// export (rows of 24, 28 and 29 fields after 2021-08-13).
+fn record_copy_with_raw_room_1(dir: &std::path::Path) {
+    let src = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("data/building-2021-08");
+    for sub in ["history", "weather", "occupancy", "topology"] {
+        let to = dir.join(sub);
+        std::fs::create_dir_all(&to).unwrap();
+        for e in std::fs::read_dir(src.join(sub)).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+    std::fs::copy(
+        src.join("history-raw/room_1.csv.gz"),
+        dir.join("history/room_1.csv.gz"),
+    )
+    .unwrap();
+}
+
+#[test]
+fn a_users_record_with_bad_rows_is_reported_or_refused() {
+    let s = Scratch::new("userdata");
+    record_copy_with_raw_room_1(&s.path("rec"));
+    let out = hvacrl(&s.0, &["--data", "rec", "data", "report", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).unwrap();
+    let text = v.to_string();
+    assert!(
+        text.contains("14400"),
+        "the 14,400 rows with 28 or 29 fields are counted as dropped: {text:.2000}"
+    );
+
+    let out = hvacrl(&s.0, &["--data", "rec", "data", "report", "--strict"]);
+    assert!(!out.status.success());
+    let err = stderr(&out);
+    assert!(
+        err.contains("room_1.csv.gz") && err.contains("7202") && err.contains("28"),
+        "names file, line and field count: {err}"
+    );
+
+    std::fs::remove_file(s.path("rec/history/pump_1.csv.gz")).unwrap();
+    let out = hvacrl(&s.0, &["--data", "rec", "sim"]);
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("pump_1.csv"),
+        "names the missing file: {}",
+        stderr(&out)
+    );
+}

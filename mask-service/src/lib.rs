@@ -1,7 +1,27 @@
 //! Feasible-action masks for the hierarchical controller (DESIGN.md, `mask-service/`).
 //!
-//! This crate will hold the kNN feasible-action labels mined from the record, the prompt
-//! and JSON formats with the strict mask parser, the Llama-architecture mask model
-//! (candle) with LoRA fine-tuning, the mask cache and the batched mask service. None of it
-//! exists yet: see the open issues for labels (#4), the language model (#5) and the
-//! service (#6). Until then masks come from [`hvacrl_schema::Mask`] directly.
+//! - [`dataset`]: the record's 5-minute state–action dataset, with a rule per column for
+//!   missing values;
+//! - [`knn`]: the kNN feasible-action sets (the paper's SFT labels) and their statistics;
+//! - [`prompt`]: the prompt (instruction, domain knowledge, the 5-step window, the schema)
+//!   and the rule-based analysis of the targets;
+//! - [`parse`]: the strict parser of model output, shared by everything that reads it;
+//! - [`export`]: the fine-tuning dataset (Alpaca JSONL for LLaMA-Factory, and binary);
+//! - [`source`]: the [`source::MaskSource`] trait and the kNN, full and fixed sources.
+//!
+//! Still to come: the mask language model (issue #5) and the mask service (issue #6).
+
+// Zone-indexed code reads clearer with explicit indices across parallel arrays.
+#![allow(clippy::needless_range_loop)]
+
+pub mod dataset;
+pub mod export;
+pub mod knn;
+pub mod parse;
+pub mod prompt;
+pub mod source;
+
+pub use parse::{
+    parse_action_output, parse_action_output_with, parse_mask_output, parse_mask_output_with,
+    render_action_output, render_mask_output, ParseError, ParseLimits, ParsedAction, ParsedOutput,
+};

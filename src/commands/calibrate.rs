@@ -6,6 +6,7 @@ use anyhow::{Context as _, Result};
 use clap::Args;
 use hvacrl_sim::calibration::{calibrate, RmseReport};
 use hvacrl_sim::episode::DayLibrary;
+use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::context::Context;
 
@@ -33,12 +34,23 @@ pub fn run(ctx: &Context, a: CalibrateArgs) -> Result<()> {
     let cfg = ctx.nameplate_config()?;
     let record = ctx.record(&cfg)?;
     let library = DayLibrary::build(&record, &cfg)?;
-    let quiet = a.json;
+    // A progress bar on a terminal; nothing when stderr is redirected or with --json.
+    let bar = if a.json {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(cfg.calibration.max_iterations as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "calibrating {bar:30} {pos}/{len} LM iterations, {msg} [{elapsed}]",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
     let report = calibrate(&cfg, &library, |it, cost| {
-        if !quiet {
-            eprintln!("  iteration {it:3}: squared error {cost:.1} K²");
-        }
+        bar.set_position(it as u64);
+        bar.set_message(format!("squared error {cost:.1} K²"));
     })?;
+    bar.finish_and_clear();
     let path = a.out.unwrap_or_else(|| ctx.fitted_path(&cfg));
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

@@ -4,4 +4,6 @@ pub mod calibrate;
 pub mod comfort;
 pub mod config;
 pub mod data;
+pub mod labels;
+pub mod mask;
 pub mod sim;

@@ -1,0 +1,284 @@
+//! `hvacrl labels build`: the fine-tuning dataset, written in the Alpaca layout that
+//! LLaMA-Factory reads (`instruction`, `input`, `output`, with a `dataset_info.json`), so a
+//! user with a GPU can fine-tune Llama-3-8B as the paper did, and in a compact binary form
+//! for the project's own training.
+//!
+//! Splits are by day: the episode config's held-out days form `test`; of the remaining
+//! days a share `1 - labels.train_share` (at least one day) forms `val`, picked by a fixed
+//! seed; the rest `train`.
+
+use std::io::Write;
+use std::path::Path;
+
+use hvacrl_config::Config;
+use hvacrl_schema::layout::OBS_DIM;
+use hvacrl_schema::{schema_fingerprint, Rng};
+use hvacrl_sim::record::{Date, Record};
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{Dataset, DatasetReport};
+use crate::knn::{label_stats, KnnIndex, KnnLabel, LabelStats};
+use crate::parse::render_mask_output;
+use crate::prompt::{analysis, instruction, serialize_window};
+
+/// Which split a sample belongs to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Train,
+    Val,
+    Test,
+}
+
+/// One labelled sample of the binary form.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LabelledSample {
+    pub date: String,
+    pub step: u32,
+    pub split: Split,
+    /// The 5-step window, oldest first (wire layout).
+    pub window: Vec<f32>,
+    /// The kNN mask (28 bits).
+    pub mask: u32,
+    /// The logged action per FCU (None = unknown).
+    pub action: [Option<u8>; 7],
+}
+
+/// The binary file's content (`labels.bin`, bincode 2).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LabelFile {
+    pub schema_fingerprint: u64,
+    pub samples: Vec<LabelledSample>,
+}
+
+/// What `labels build` reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct LabelsReport {
+    pub samples: usize,
+    pub train_samples: usize,
+    pub val_samples: usize,
+    pub test_samples: usize,
+    pub train_days: Vec<String>,
+    pub val_days: Vec<String>,
+    pub test_days: Vec<String>,
+    pub k: u32,
+    pub tau: f64,
+    #[serde(flatten)]
+    pub stats: LabelStats,
+    pub dataset: DatasetReport,
+}
+
+/// Errors of the export.
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    #[error("cannot write {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot encode {path}: {message}")]
+    Encode { path: String, message: String },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> ExportError + '_ {
+    move |source| ExportError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// Days of each split.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DaySplit {
+    pub train: Vec<Date>,
+    pub val: Vec<Date>,
+    pub test: Vec<Date>,
+}
+
+/// The splits by day.
+pub fn split_days(record: &Record, cfg: &Config) -> Result<DaySplit, ExportError> {
+    let mut test = Vec::new();
+    for s in &cfg.episodes.heldout_days {
+        let d: Date = s
+            .parse()
+            .map_err(|e| ExportError::Invalid(format!("episodes.heldout_days: {s:?}: {e}")))?;
+        test.push(d);
+    }
+    let mut rest: Vec<Date> = record
+        .days()
+        .iter()
+        .copied()
+        .filter(|d| !test.contains(d))
+        .collect();
+    let n_val = (((1.0 - cfg.labels.train_share) * rest.len() as f64).round() as usize)
+        .clamp(1, rest.len().saturating_sub(1).max(1));
+    let mut rng = Rng::seed_from_u64(0x6c6162656c73);
+    let mut val = Vec::new();
+    for _ in 0..n_val.min(rest.len()) {
+        let i = rng.below(rest.len() as u64) as usize;
+        val.push(rest.remove(i));
+    }
+    val.sort();
+    Ok(DaySplit {
+        train: rest,
+        val,
+        test,
+    })
+}
+
+/// Build the labels of the whole record.
+pub fn build_labels(record: &Record, cfg: &Config) -> (Dataset, KnnIndex, Vec<KnnLabel>) {
+    let data = Dataset::build(record, cfg);
+    let index = KnnIndex::build(&data, &cfg.labels);
+    let labels = index.label_all(&data);
+    (data, index, labels)
+}
+
+/// Write `train.jsonl`, `val.jsonl`, `test.jsonl`, `dataset_info.json` and `labels.bin`
+/// into `out`; return the report.
+pub fn write_dataset(
+    record: &Record,
+    cfg: &Config,
+    out: &Path,
+) -> Result<LabelsReport, ExportError> {
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let (data, _, labels) = build_labels(record, cfg);
+    let DaySplit { train, val, test } = split_days(record, cfg)?;
+    let split_of = |date: &str| -> Split {
+        if test.iter().any(|d| d.to_string() == date) {
+            Split::Test
+        } else if val.iter().any(|d| d.to_string() == date) {
+            Split::Val
+        } else {
+            Split::Train
+        }
+    };
+    let instr = instruction();
+    let mut files = Vec::new();
+    for name in ["train.jsonl", "val.jsonl", "test.jsonl"] {
+        let p = out.join(name);
+        let f = std::fs::File::create(&p).map_err(io(&p))?;
+        files.push((p, std::io::BufWriter::new(f)));
+    }
+    let mut counts = [0usize; 3];
+    let mut samples = Vec::with_capacity(data.samples.len());
+    for (i, (s, label)) in data.samples.iter().zip(&labels).enumerate() {
+        let window = data.window(i);
+        let split = split_of(&s.date);
+        let idx = split as usize;
+        let target = render_mask_output(label.mask, Some(&analysis(&window, label.mask)));
+        let row = serde_json::json!({
+            "instruction": instr,
+            "input": serialize_window(&window),
+            "output": target,
+        });
+        let (p, w) = &mut files[idx];
+        writeln!(w, "{row}").map_err(io(p))?;
+        counts[idx] += 1;
+        debug_assert_eq!(window.len(), OBS_DIM);
+        samples.push(LabelledSample {
+            date: s.date.clone(),
+            step: s.step,
+            split,
+            window: window.to_vec(),
+            mask: label.mask.bits(),
+            action: s.action,
+        });
+    }
+    for (p, w) in &mut files {
+        w.flush().map_err(io(p))?;
+    }
+    let info = serde_json::json!({
+        "hvacrl_train": {"file_name": "train.jsonl", "columns": {"prompt": "instruction", "query": "input", "response": "output"}},
+        "hvacrl_val": {"file_name": "val.jsonl", "columns": {"prompt": "instruction", "query": "input", "response": "output"}},
+        "hvacrl_test": {"file_name": "test.jsonl", "columns": {"prompt": "instruction", "query": "input", "response": "output"}},
+    });
+    let p = out.join("dataset_info.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&info).unwrap_or_default()).map_err(io(&p))?;
+    let p = out.join("labels.bin");
+    let file = LabelFile {
+        schema_fingerprint: schema_fingerprint(),
+        samples,
+    };
+    let bytes = bincode::serde::encode_to_vec(&file, bincode::config::standard()).map_err(|e| {
+        ExportError::Encode {
+            path: p.display().to_string(),
+            message: e.to_string(),
+        }
+    })?;
+    std::fs::write(&p, bytes).map_err(io(&p))?;
+    let names = |v: &[Date]| v.iter().map(|d| d.to_string()).collect::<Vec<_>>();
+    Ok(LabelsReport {
+        samples: data.samples.len(),
+        train_samples: counts[0],
+        val_samples: counts[1],
+        test_samples: counts[2],
+        train_days: names(&train),
+        val_days: names(&val),
+        test_days: names(&test),
+        k: cfg.labels.k,
+        tau: cfg.labels.tau,
+        stats: label_stats(&data, &labels),
+        dataset: data.report,
+    })
+}
+
+/// Read `labels.bin` back, checking the schema fingerprint.
+pub fn read_label_file(path: &Path) -> Result<LabelFile, ExportError> {
+    let bytes = std::fs::read(path).map_err(io(path))?;
+    let (file, _): (LabelFile, usize) =
+        bincode::serde::decode_from_slice(&bytes, bincode::config::standard()).map_err(|e| {
+            ExportError::Invalid(format!(
+                "{} is not an hvacrl labels file: {e}",
+                path.display()
+            ))
+        })?;
+    hvacrl_schema::check_fingerprint(file.schema_fingerprint)
+        .map_err(|e| ExportError::Invalid(format!("{}: {e}", path.display())))?;
+    Ok(file)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hvacrl_sim::record::DataSource;
+
+    #[test]
+    fn dataset_files_are_complete_and_reload() {
+        let cfg = Config::defaults();
+        let record = Record::load(&DataSource::Embedded).unwrap();
+        let dir = std::env::temp_dir().join(format!("hvacrl-labels-{}", std::process::id()));
+        let r = write_dataset(&record, &cfg, &dir).unwrap();
+        assert_eq!(r.train_samples + r.val_samples + r.test_samples, r.samples);
+        assert_eq!(r.test_days, cfg.episodes.heldout_days);
+        assert!(!r.val_days.is_empty() && r.val_days.iter().all(|d| !r.train_days.contains(d)));
+        // Every JSONL row has the Alpaca fields, and its output parses to the labelled mask.
+        let file = read_label_file(&dir.join("labels.bin")).unwrap();
+        assert_eq!(file.samples.len(), r.samples);
+        let train = std::fs::read_to_string(dir.join("train.jsonl")).unwrap();
+        let train_samples: Vec<&LabelledSample> = file
+            .samples
+            .iter()
+            .filter(|s| s.split == Split::Train)
+            .collect();
+        assert_eq!(train.lines().count(), train_samples.len());
+        for (line, s) in train.lines().zip(&train_samples).step_by(97) {
+            let v: serde_json::Value = serde_json::from_str(line).unwrap();
+            assert!(v["instruction"].as_str().unwrap().contains("FCU_7"));
+            assert_eq!(v["input"].as_str().unwrap().lines().count(), 5);
+            let parsed = crate::parse::parse_mask_output(v["output"].as_str().unwrap()).unwrap();
+            assert_eq!(parsed.mask.bits(), s.mask);
+        }
+        let info: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("dataset_info.json")).unwrap())
+                .unwrap();
+        assert_eq!(info["hvacrl_train"]["file_name"], "train.jsonl");
+        // A foreign file is refused.
+        std::fs::write(dir.join("bad.bin"), b"not labels").unwrap();
+        assert!(read_label_file(&dir.join("bad.bin")).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,398 @@
+//! kNN feasible-action sets (the paper's SFT labels): for a state, the k nearest recorded
+//! states by weighted Euclidean distance over standardised features; per FCU, the levels
+//! the operators applied in at least a share τ of those neighbours.
+//!
+//! Features (24): zone temperatures (7), occupancy (7), outdoor temperature (1), previous
+//! levels (7), time of day (sine, cosine). Each is standardised by the dataset's mean and
+//! standard deviation, then weighted by its group's weight from `[labels]`. A feature that
+//! is missing (NaN) in either state is left out and the remaining squared distance is
+//! scaled by (total weight / weight present), so states with a missing sensor stay
+//! comparable. The search is exact (every sample is scored; the k smallest are selected),
+//! and a labelled sample never counts itself as its own neighbour.
+//!
+//! Per FCU, the frequencies are taken over the neighbours whose action for that FCU is
+//! known; when none is (room 3 has no fan record at all), the set is every level — the
+//! record says nothing to restrict it.
+
+use hvacrl_config::LabelsConfig;
+use hvacrl_schema::layout::{self, StepFeatures};
+use hvacrl_schema::{Mask, N_LEVELS, N_ZONES};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::dataset::Dataset;
+
+/// Number of distance features.
+pub const N_FEATURES: usize = 24;
+
+/// The 24 distance features of a step, in order, and each one's group weight.
+fn raw_features(f: &[f32]) -> [f32; N_FEATURES] {
+    let mut out = [0f32; N_FEATURES];
+    let mut k = 0;
+    for range in [
+        layout::ZONE_TEMP.range(),
+        layout::OCCUPANCY.range(),
+        layout::OUTDOOR_TEMP.range(),
+        layout::PREV_LEVELS.range(),
+        layout::TIME.range(),
+    ] {
+        for i in range {
+            out[k] = f[i];
+            k += 1;
+        }
+    }
+    out
+}
+
+fn feature_weights(cfg: &LabelsConfig) -> [f32; N_FEATURES] {
+    let mut w = [0f32; N_FEATURES];
+    for (i, wi) in w.iter_mut().enumerate() {
+        *wi = match i {
+            0..=6 => cfg.weight_zone_temp,
+            7..=13 => cfg.weight_occupancy,
+            14 => cfg.weight_outdoor_temp,
+            15..=21 => cfg.weight_prev_levels,
+            _ => cfg.weight_time,
+        } as f32;
+    }
+    w
+}
+
+/// The labelled reference set and the search.
+#[derive(Clone, Debug)]
+pub struct KnnIndex {
+    /// Standardised features, row-major (samples × 24), NaN = missing.
+    rows: Vec<f32>,
+    /// Actions per sample.
+    actions: Vec<[Option<u8>; N_ZONES]>,
+    mean: [f32; N_FEATURES],
+    inv_std: [f32; N_FEATURES],
+    weight: [f32; N_FEATURES],
+    weight_total: f32,
+    k: usize,
+    tau: f64,
+}
+
+/// Feasible sets of one state.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct KnnLabel {
+    /// The mask (per-FCU level sets).
+    pub mask: Mask,
+    /// Level shares among the neighbours with a known action, per FCU.
+    pub shares: [[f32; N_LEVELS]; N_ZONES],
+}
+
+impl KnnIndex {
+    /// Index every sample of `data`.
+    pub fn build(data: &Dataset, cfg: &LabelsConfig) -> KnnIndex {
+        let raw: Vec<[f32; N_FEATURES]> = data
+            .samples
+            .iter()
+            .map(|s| raw_features(&s.features))
+            .collect();
+        let mut mean = [0f32; N_FEATURES];
+        let mut inv_std = [1f32; N_FEATURES];
+        for j in 0..N_FEATURES {
+            let vals: Vec<f64> = raw
+                .iter()
+                .map(|r| r[j] as f64)
+                .filter(|v| v.is_finite())
+                .collect();
+            if vals.is_empty() {
+                continue;
+            }
+            let m = vals.iter().sum::<f64>() / vals.len() as f64;
+            let var = vals.iter().map(|v| (v - m).powi(2)).sum::<f64>() / vals.len() as f64;
+            mean[j] = m as f32;
+            // A constant feature carries no information; any scale works for it.
+            inv_std[j] = if var > 1e-12 {
+                (1.0 / var.sqrt()) as f32
+            } else {
+                1.0
+            };
+        }
+        let weight = feature_weights(cfg);
+        let mut rows = Vec::with_capacity(raw.len() * N_FEATURES);
+        for r in &raw {
+            for j in 0..N_FEATURES {
+                rows.push((r[j] - mean[j]) * inv_std[j]);
+            }
+        }
+        KnnIndex {
+            rows,
+            actions: data.samples.iter().map(|s| s.action).collect(),
+            mean,
+            inv_std,
+            weight,
+            weight_total: weight.iter().sum(),
+            k: cfg.k as usize,
+            tau: cfg.tau,
+        }
+    }
+
+    /// Samples in the index.
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    /// True when the index holds no sample.
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    fn standardise(&self, f: &[f32]) -> [f32; N_FEATURES] {
+        let raw = raw_features(f);
+        std::array::from_fn(|j| (raw[j] - self.mean[j]) * self.inv_std[j])
+    }
+
+    #[inline]
+    fn distance2(&self, q: &[f32; N_FEATURES], row: &[f32]) -> f32 {
+        let mut d = 0f32;
+        let mut w_present = 0f32;
+        for j in 0..N_FEATURES {
+            let diff = q[j] - row[j];
+            // NaN in either side: the feature is left out.
+            if diff.is_finite() {
+                d += self.weight[j] * diff * diff;
+                w_present += self.weight[j];
+            }
+        }
+        if w_present > 0.0 {
+            d * (self.weight_total / w_present)
+        } else {
+            f32::INFINITY
+        }
+    }
+
+    /// Label the state `features` (one step, wire layout), leaving out sample `exclude`.
+    pub fn label(&self, features: &StepFeatures, exclude: Option<usize>) -> KnnLabel {
+        let q = self.standardise(features);
+        let mut scored: Vec<(f32, u32)> = Vec::with_capacity(self.len());
+        for (i, row) in self.rows.chunks_exact(N_FEATURES).enumerate() {
+            if Some(i) == exclude {
+                continue;
+            }
+            scored.push((self.distance2(&q, row), i as u32));
+        }
+        let k = self.k.min(scored.len());
+        if k > 0 && k < scored.len() {
+            scored.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        }
+        let mut counts = [[0u32; N_LEVELS]; N_ZONES];
+        for &(_, i) in &scored[..k] {
+            for z in 0..N_ZONES {
+                if let Some(l) = self.actions[i as usize][z] {
+                    counts[z][l as usize] += 1;
+                }
+            }
+        }
+        let mut sets = [0u8; N_ZONES];
+        let mut shares = [[0f32; N_LEVELS]; N_ZONES];
+        for z in 0..N_ZONES {
+            let n: u32 = counts[z].iter().sum();
+            if n == 0 {
+                sets[z] = 0xF;
+                continue;
+            }
+            let mut best = 0;
+            for l in 0..N_LEVELS {
+                let f = counts[z][l] as f64 / n as f64;
+                shares[z][l] = f as f32;
+                if f >= self.tau {
+                    sets[z] |= 1 << l;
+                }
+                if counts[z][l] > counts[z][best] {
+                    best = l;
+                }
+            }
+            if sets[z] == 0 {
+                // tau above every share: keep the most frequent level.
+                sets[z] = 1 << best;
+            }
+        }
+        // Every zone set is non-empty by construction.
+        let mask = Mask::from_zone_sets(sets).unwrap_or(Mask::FULL);
+        KnnLabel { mask, shares }
+    }
+
+    /// Label every sample of `data` (the index's own dataset), in parallel.
+    pub fn label_all(&self, data: &Dataset) -> Vec<KnnLabel> {
+        (0..data.samples.len())
+            .into_par_iter()
+            .map(|i| self.label(&data.samples[i].step_features(), Some(i)))
+            .collect()
+    }
+}
+
+/// The label statistics the paper's Table reports, re-measured.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct LabelStats {
+    pub samples: usize,
+    /// Mean number of allowed levels per FCU.
+    pub mean_set_size: [f64; N_ZONES],
+    /// Remaining joint-action share |Ã|/16,384.
+    pub mean_remaining_share: f64,
+    pub max_remaining_share: f64,
+    pub min_remaining_share: f64,
+    /// Share of steps whose logged action lies inside its own set (zones whose action is
+    /// unknown do not count against it).
+    pub logged_action_in_set: f64,
+    /// The same per FCU, over steps where that FCU's action is known.
+    pub logged_level_in_set: [f64; N_ZONES],
+}
+
+/// Statistics of `labels` against the logged actions of `data`.
+pub fn label_stats(data: &Dataset, labels: &[KnnLabel]) -> LabelStats {
+    let n = labels.len();
+    let mut s = LabelStats {
+        samples: n,
+        min_remaining_share: if n > 0 { f64::INFINITY } else { 0.0 },
+        ..Default::default()
+    };
+    let mut inside = 0usize;
+    let mut level_in = [0usize; N_ZONES];
+    let mut level_known = [0usize; N_ZONES];
+    for (sample, label) in data.samples.iter().zip(labels) {
+        let share = label.mask.remaining_share();
+        s.mean_remaining_share += share;
+        s.max_remaining_share = s.max_remaining_share.max(share);
+        s.min_remaining_share = s.min_remaining_share.min(share);
+        let mut all_in = true;
+        for z in 0..N_ZONES {
+            s.mean_set_size[z] += label.mask.zone_count(z) as f64;
+            if let Some(l) = sample.action[z] {
+                level_known[z] += 1;
+                if label.mask.allows(z, l) {
+                    level_in[z] += 1;
+                } else {
+                    all_in = false;
+                }
+            }
+        }
+        inside += all_in as usize;
+    }
+    if n > 0 {
+        s.mean_remaining_share /= n as f64;
+        for z in 0..N_ZONES {
+            s.mean_set_size[z] /= n as f64;
+        }
+        s.logged_action_in_set = inside as f64 / n as f64;
+    }
+    for z in 0..N_ZONES {
+        s.logged_level_in_set[z] = if level_known[z] > 0 {
+            level_in[z] as f64 / level_known[z] as f64
+        } else {
+            f64::NAN
+        };
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hvacrl_config::Config;
+    use hvacrl_sim::record::{DataSource, Record};
+
+    fn setup() -> (Config, Dataset, KnnIndex) {
+        let cfg = Config::defaults();
+        let record = Record::load(&DataSource::Embedded).unwrap();
+        let data = Dataset::build(&record, &cfg);
+        let index = KnnIndex::build(&data, &cfg.labels);
+        (cfg, data, index)
+    }
+
+    /// Independent brute force: full sort of every distance.
+    fn naive_counts(index: &KnnIndex, q: usize) -> [[u32; N_LEVELS]; N_ZONES] {
+        let qrow = &index.rows[q * N_FEATURES..(q + 1) * N_FEATURES];
+        let mut qa = [0f32; N_FEATURES];
+        qa.copy_from_slice(qrow);
+        let mut all: Vec<(f32, usize)> = (0..index.len())
+            .filter(|&i| i != q)
+            .map(|i| {
+                (
+                    index.distance2(&qa, &index.rows[i * N_FEATURES..(i + 1) * N_FEATURES]),
+                    i,
+                )
+            })
+            .collect();
+        all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        let mut counts = [[0u32; N_LEVELS]; N_ZONES];
+        for &(_, i) in &all[..index.k] {
+            for z in 0..N_ZONES {
+                if let Some(l) = index.actions[i][z] {
+                    counts[z][l as usize] += 1;
+                }
+            }
+        }
+        counts
+    }
+
+    #[test]
+    fn search_is_exact_and_excludes_the_query() {
+        let (_, data, index) = setup();
+        for q in [0, 17, 333, 901, 1799] {
+            let label = index.label(&data.samples[q].step_features(), Some(q));
+            let counts = naive_counts(&index, q);
+            for z in 0..N_ZONES {
+                let n: u32 = counts[z].iter().sum();
+                for l in 0..N_LEVELS {
+                    let share = if n > 0 {
+                        counts[z][l] as f32 / n as f32
+                    } else {
+                        0.0
+                    };
+                    assert!(
+                        (label.shares[z][l] - share).abs() < 1e-6,
+                        "sample {q} zone {z} level {l}"
+                    );
+                    if n > 0 {
+                        assert_eq!(
+                            label.mask.allows(z, l as u8),
+                            share as f64 >= index.tau,
+                            "sample {q} zone {z} level {l}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_zone_without_any_record_keeps_every_level() {
+        let (_, data, index) = setup();
+        let labels = index.label_all(&data);
+        // Room 3 has no fan feedback at all.
+        assert!(labels.iter().all(|l| l.mask.zone_set(2) == 0xF));
+        assert!(data.samples.iter().all(|s| s.action[2].is_none()));
+    }
+
+    #[test]
+    fn tau_controls_the_set_size() {
+        let (cfg, data, _) = setup();
+        let mut loose = cfg.labels.clone();
+        loose.tau = 0.0;
+        let mut strict = cfg.labels.clone();
+        strict.tau = 0.9;
+        let a = label_stats(&data, &KnnIndex::build(&data, &loose).label_all(&data));
+        let b = label_stats(&data, &KnnIndex::build(&data, &cfg.labels).label_all(&data));
+        let c = label_stats(&data, &KnnIndex::build(&data, &strict).label_all(&data));
+        assert!(a.mean_remaining_share >= b.mean_remaining_share);
+        assert!(b.mean_remaining_share >= c.mean_remaining_share);
+        assert!(
+            b.min_remaining_share <= b.mean_remaining_share
+                && b.mean_remaining_share <= b.max_remaining_share
+        );
+        assert!((0.0..=1.0).contains(&b.logged_action_in_set));
+    }
+
+    #[test]
+    fn missing_features_do_not_poison_distances() {
+        let (_, data, index) = setup();
+        let mut f = data.samples[500].step_features();
+        f[layout::ZONE_TEMP.offset + 3] = f32::NAN;
+        let with_nan = index.label(&f, None);
+        assert!(with_nan.shares.iter().flatten().all(|s| s.is_finite()));
+        assert_eq!(with_nan.mask.zone_set(2), 0xF);
+    }
+}

@@ -1,0 +1,96 @@
+//! Mask sources: whatever answers "which fan levels are worth considering in this state".
+//! The kNN labels, the language model (later), the full mask and fixed masks all sit
+//! behind [`MaskSource`], so the mask service and the learners never care which it is.
+
+use hvacrl_schema::layout::{self, ObsWindow, StepFeatures, STEP_DIM};
+use hvacrl_schema::{Mask, MaskSourceKind};
+
+use crate::knn::KnnIndex;
+
+/// Why a source could not produce a mask.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MaskSourceError {
+    /// The model's output did not parse under the strict schema.
+    #[error("mask source {source_name}: {message}")]
+    Failed {
+        source_name: &'static str,
+        message: String,
+    },
+}
+
+/// A source of feasible-action masks.
+pub trait MaskSource: Send + Sync {
+    /// What the wire calls it.
+    fn kind(&self) -> MaskSourceKind;
+
+    /// The mask for one observation window (oldest step first).
+    fn mask(&self, obs: &ObsWindow) -> Result<Mask, MaskSourceError>;
+
+    /// Masks for a batch; sources that batch (the language model) override this.
+    fn masks(&self, batch: &[ObsWindow]) -> Vec<Result<Mask, MaskSourceError>> {
+        batch.iter().map(|o| self.mask(o)).collect()
+    }
+}
+
+/// The newest step of a window.
+pub fn newest_step(obs: &ObsWindow) -> StepFeatures {
+    let mut f = [0f32; STEP_DIM];
+    f.copy_from_slice(layout::newest(obs));
+    f
+}
+
+/// kNN over the record for any new state.
+#[derive(Clone, Debug)]
+pub struct KnnSource {
+    index: KnnIndex,
+}
+
+impl KnnSource {
+    /// A source over a built index.
+    pub fn new(index: KnnIndex) -> KnnSource {
+        KnnSource { index }
+    }
+
+    /// The index.
+    pub fn index(&self) -> &KnnIndex {
+        &self.index
+    }
+}
+
+impl MaskSource for KnnSource {
+    fn kind(&self) -> MaskSourceKind {
+        MaskSourceKind::Knn
+    }
+
+    fn mask(&self, obs: &ObsWindow) -> Result<Mask, MaskSourceError> {
+        Ok(self.index.label(&newest_step(obs), None).mask)
+    }
+}
+
+/// No masking: every joint action allowed.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct FullSource;
+
+impl MaskSource for FullSource {
+    fn kind(&self) -> MaskSourceKind {
+        MaskSourceKind::Full
+    }
+
+    fn mask(&self, _: &ObsWindow) -> Result<Mask, MaskSourceError> {
+        Ok(Mask::FULL)
+    }
+}
+
+/// One fixed mask for every state (tests, ablations).
+#[derive(Clone, Copy, Debug)]
+pub struct FixedSource(pub Mask);
+
+impl MaskSource for FixedSource {
+    fn kind(&self) -> MaskSourceKind {
+        MaskSourceKind::Full
+    }
+
+    fn mask(&self, _: &ObsWindow) -> Result<Mask, MaskSourceError> {
+        Ok(self.0)
+    }
+}
