@@ -24,6 +24,7 @@ use crate::dataset::Dataset;
 
 /// Number of distance features.
 pub const N_FEATURES: usize = 24;
+const _: () = assert!(N_FEATURES % 8 == 0);
 
 /// The 24 distance features of a step, in order, and each one's group weight.
 fn raw_features(f: &[f32]) -> [f32; N_FEATURES] {
@@ -61,8 +62,13 @@ fn feature_weights(cfg: &LabelsConfig) -> [f32; N_FEATURES] {
 /// The labelled reference set and the search.
 #[derive(Clone, Debug)]
 pub struct KnnIndex {
-    /// Standardised features, row-major (samples × 24), NaN = missing.
-    rows: Vec<f32>,
+    /// Standardised features, feature-major (24 columns of one value per sample), missing
+    /// values stored as 0: the distance loop then runs down contiguous columns, every
+    /// sample independent, which the compiler vectorises.
+    cols: Vec<f32>,
+    /// Per feature and sample: the feature's weight where present, 0 where missing.
+    col_weights: Vec<f32>,
+    n: usize,
     /// Actions per sample.
     actions: Vec<[Option<u8>; N_ZONES]>,
     mean: [f32; N_FEATURES],
@@ -112,14 +118,22 @@ impl KnnIndex {
             };
         }
         let weight = feature_weights(cfg);
-        let mut rows = Vec::with_capacity(raw.len() * N_FEATURES);
-        for r in &raw {
+        let n = raw.len();
+        let mut cols = vec![0f32; N_FEATURES * n];
+        let mut col_weights = vec![0f32; N_FEATURES * n];
+        for (i, r) in raw.iter().enumerate() {
             for j in 0..N_FEATURES {
-                rows.push((r[j] - mean[j]) * inv_std[j]);
+                let z = (r[j] - mean[j]) * inv_std[j];
+                if z.is_finite() {
+                    cols[j * n + i] = z;
+                    col_weights[j * n + i] = weight[j];
+                }
             }
         }
         KnnIndex {
-            rows,
+            cols,
+            col_weights,
+            n,
             actions: data.samples.iter().map(|s| s.action).collect(),
             mean,
             inv_std,
@@ -140,48 +154,88 @@ impl KnnIndex {
         self.actions.is_empty()
     }
 
-    fn standardise(&self, f: &[f32]) -> [f32; N_FEATURES] {
+    /// The query's standardised features (missing as 0) and presence (1 or 0).
+    fn standardise(&self, f: &[f32]) -> ([f32; N_FEATURES], [f32; N_FEATURES]) {
         let raw = raw_features(f);
-        std::array::from_fn(|j| (raw[j] - self.mean[j]) * self.inv_std[j])
+        let z: [f32; N_FEATURES] =
+            std::array::from_fn(|j| (raw[j] - self.mean[j]) * self.inv_std[j]);
+        (
+            std::array::from_fn(|j| if z[j].is_finite() { z[j] } else { 0.0 }),
+            std::array::from_fn(|j| if z[j].is_finite() { 1.0 } else { 0.0 }),
+        )
     }
 
-    #[inline]
-    fn distance2(&self, q: &[f32; N_FEATURES], row: &[f32]) -> f32 {
-        let mut d = 0f32;
-        let mut w_present = 0f32;
+    /// Weighted squared distances from the query to every sample, over the features
+    /// present in both, rescaled to the total weight (infinite when nothing overlaps).
+    fn distances(
+        &self,
+        q: &[f32; N_FEATURES],
+        q_present: &[f32; N_FEATURES],
+        d: &mut Vec<f32>,
+        wp: &mut Vec<f32>,
+    ) {
+        let n = self.n;
+        d.clear();
+        d.resize(n, 0.0);
+        wp.clear();
+        wp.resize(n, 0.0);
         for j in 0..N_FEATURES {
-            let diff = q[j] - row[j];
-            // NaN in either side: the feature is left out.
-            if diff.is_finite() {
-                d += self.weight[j] * diff * diff;
-                w_present += self.weight[j];
+            if q_present[j] == 0.0 {
+                continue;
+            }
+            let qj = q[j];
+            let x = &self.cols[j * n..(j + 1) * n];
+            let w = &self.col_weights[j * n..(j + 1) * n];
+            for (((di, wi), &xi), &ww) in d.iter_mut().zip(wp.iter_mut()).zip(x).zip(w) {
+                let diff = qj - xi;
+                *di += ww * diff * diff;
+                *wi += ww;
             }
         }
-        if w_present > 0.0 {
-            d * (self.weight_total / w_present)
-        } else {
-            f32::INFINITY
+        let total = self.weight_total;
+        for (di, &wi) in d.iter_mut().zip(wp.iter()) {
+            *di = if wi > 0.0 {
+                *di * (total / wi)
+            } else {
+                f32::INFINITY
+            };
         }
     }
 
     /// Label the state `features` (one step, wire layout), leaving out sample `exclude`.
     pub fn label(&self, features: &StepFeatures, exclude: Option<usize>) -> KnnLabel {
-        let q = self.standardise(features);
-        let mut scored: Vec<(f32, u32)> = Vec::with_capacity(self.len());
-        for (i, row) in self.rows.chunks_exact(N_FEATURES).enumerate() {
-            if Some(i) == exclude {
-                continue;
+        let (q, q_present) = self.standardise(features);
+        // The k nearest by a bounded max-heap of (distance, index) keys: distances are
+        // non-negative, so their IEEE bits order like the values; ties go to the lower
+        // index. Most candidates cost one comparison with the current k-th distance.
+        let k = self
+            .k
+            .min(self.len() - usize::from(exclude.is_some_and(|e| e < self.len())));
+        let mut heap: std::collections::BinaryHeap<u64> =
+            std::collections::BinaryHeap::with_capacity(k + 1);
+        let (mut dist, mut wp) = (Vec::new(), Vec::new());
+        self.distances(&q, &q_present, &mut dist, &mut wp);
+        if k > 0 {
+            for (i, &d) in dist.iter().enumerate() {
+                if Some(i) == exclude {
+                    continue;
+                }
+                let d = d.max(0.0);
+                let key = (u64::from(d.to_bits()) << 32) | i as u64;
+                if heap.len() < k {
+                    heap.push(key);
+                } else if let Some(mut top) = heap.peek_mut() {
+                    if key < *top {
+                        *top = key;
+                    }
+                }
             }
-            scored.push((self.distance2(&q, row), i as u32));
-        }
-        let k = self.k.min(scored.len());
-        if k > 0 && k < scored.len() {
-            scored.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         }
         let mut counts = [[0u32; N_LEVELS]; N_ZONES];
-        for &(_, i) in &scored[..k] {
+        for key in heap {
+            let i = (key & 0xFFFF_FFFF) as usize;
             for z in 0..N_ZONES {
-                if let Some(l) = self.actions[i as usize][z] {
+                if let Some(l) = self.actions[i][z] {
                     counts[z][l as usize] += 1;
                 }
             }
@@ -303,17 +357,31 @@ mod tests {
     }
 
     /// Independent brute force: full sort of every distance.
-    fn naive_counts(index: &KnnIndex, q: usize) -> [[u32; N_LEVELS]; N_ZONES] {
-        let qrow = &index.rows[q * N_FEATURES..(q + 1) * N_FEATURES];
-        let mut qa = [0f32; N_FEATURES];
-        qa.copy_from_slice(qrow);
+    fn naive_counts(index: &KnnIndex, data: &Dataset, q: usize) -> [[u32; N_LEVELS]; N_ZONES] {
+        // Straight from the definition: standardise, leave out NaNs, rescale.
+        let z = |i: usize| -> [f32; N_FEATURES] {
+            let raw = raw_features(&data.samples[i].features);
+            std::array::from_fn(|j| (raw[j] - index.mean[j]) * index.inv_std[j])
+        };
+        let qa = z(q);
         let mut all: Vec<(f32, usize)> = (0..index.len())
             .filter(|&i| i != q)
             .map(|i| {
-                (
-                    index.distance2(&qa, &index.rows[i * N_FEATURES..(i + 1) * N_FEATURES]),
-                    i,
-                )
+                let r = z(i);
+                let (mut d, mut wp) = (0f32, 0f32);
+                for j in 0..N_FEATURES {
+                    let diff = qa[j] - r[j];
+                    if diff.is_finite() {
+                        d += index.weight[j] * diff * diff;
+                        wp += index.weight[j];
+                    }
+                }
+                let d = if wp > 0.0 {
+                    d * (index.weight_total / wp)
+                } else {
+                    f32::INFINITY
+                };
+                (d, i)
             })
             .collect();
         all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
@@ -333,7 +401,8 @@ mod tests {
         let (_, data, index) = setup();
         for q in [0, 17, 333, 901, 1799] {
             let label = index.label(&data.samples[q].step_features(), Some(q));
-            let counts = naive_counts(&index, q);
+            let counts = naive_counts(&index, &data, q);
+            let _ = &data;
             for z in 0..N_ZONES {
                 let n: u32 = counts[z].iter().sum();
                 for l in 0..N_LEVELS {
@@ -394,5 +463,34 @@ mod tests {
         let with_nan = index.label(&f, None);
         assert!(with_nan.shares.iter().flatten().all(|s| s.is_finite()));
         assert_eq!(with_nan.mask.zone_set(2), 0xF);
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+
+    #[test]
+    #[ignore = "timing, run by hand in release mode"]
+    fn knn_timing_breakdown() {
+        let cfg = hvacrl_config::Config::defaults();
+        let record =
+            hvacrl_sim::record::Record::load(&hvacrl_sim::record::DataSource::Embedded).unwrap();
+        let data = Dataset::build(&record, &cfg);
+        let index = KnnIndex::build(&data, &cfg.labels);
+        let f = data.samples[100].step_features();
+        let (q, qp) = index.standardise(&f);
+        let t = std::time::Instant::now();
+        let (mut d, mut w) = (Vec::new(), Vec::new());
+        for _ in 0..1000 {
+            index.distances(&q, &qp, &mut d, &mut w);
+            std::hint::black_box(&d);
+        }
+        eprintln!("distances: {:.1} µs/query", t.elapsed().as_secs_f64() * 1e3);
+        let t = std::time::Instant::now();
+        for _ in 0..1000 {
+            std::hint::black_box(index.label(&f, None));
+        }
+        eprintln!("label: {:.1} µs/query", t.elapsed().as_secs_f64() * 1e3);
     }
 }

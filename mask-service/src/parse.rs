@@ -484,9 +484,11 @@ impl<'a> Cursor<'a> {
 
     #[inline]
     fn skip_ws(&mut self) {
-        while let Some(b' ' | b'\t' | b'\n' | b'\r') = self.peek() {
-            self.pos += 1;
+        let mut i = self.pos;
+        while let Some(b' ' | b'\t' | b'\n' | b'\r') = self.b.get(i) {
+            i += 1;
         }
+        self.pos = i;
     }
 
     fn truncated(&self, expected: &'static str) -> ParseError {
@@ -556,12 +558,11 @@ impl<'a> Cursor<'a> {
             let start = self.pos;
             // Runs end only at ASCII bytes, never inside a multi-byte UTF-8 sequence, so
             // each run can be validated on its own.
-            while let Some(c) = self.peek() {
-                if c == b'"' || c == b'\\' || c < 0x20 {
-                    break;
-                }
-                self.pos += 1;
-            }
+            let run_end = self.b[start..]
+                .iter()
+                .position(|&c| c == b'"' || c == b'\\' || c < 0x20)
+                .map_or(self.b.len(), |n| start + n);
+            self.pos = run_end;
             if self.pos > start {
                 let run = std::str::from_utf8(&self.b[start..self.pos]).map_err(|e| {
                     let offset = start + e.valid_up_to();
@@ -656,8 +657,25 @@ impl<'a> Cursor<'a> {
     }
 
     /// A key (without its colon); `self.pos` is at the opening quote.
+    #[inline]
     fn key(&mut self) -> Result<KeyBuf, ParseError> {
         let mut key = KeyBuf::new();
+        // Fast path: a short key of printable ASCII without escapes (every schema key as
+        // a model writes it) is copied as is; anything else takes the general string path.
+        let start = self.pos + 1;
+        let rest = &self.b[start.min(self.b.len())..];
+        for (i, &c) in rest.iter().enumerate().take(key.buf.len() + 1) {
+            match c {
+                b'"' => {
+                    key.buf[..i].copy_from_slice(&rest[..i]);
+                    key.len = i;
+                    self.pos = start + i + 1;
+                    return Ok(key);
+                }
+                b'\\' | 0..=0x1F | 0x80..=0xFF => break,
+                _ => {}
+            }
+        }
         self.string(&mut key)?;
         Ok(key)
     }
@@ -786,10 +804,16 @@ where
             return Err(cur.unexpected(cur.pos, KEY));
         }
         let at = cur.pos;
-        let key = cur.key()?;
-        let fcu = match key.bytes() {
-            Some(&[b'F', b'C', b'U', b'_', d @ b'1'..=b'7']) => d - b'0',
-            _ => return Err(cur.unknown_key(at, KEY)),
+        let fcu = match cur.b.get(at..at + 7) {
+            // Fast path: the key as a model writes it.
+            Some(&[b'"', b'F', b'C', b'U', b'_', d @ b'1'..=b'7', b'"']) => {
+                cur.pos = at + 7;
+                d - b'0'
+            }
+            _ => match cur.key()?.bytes() {
+                Some(&[b'F', b'C', b'U', b'_', d @ b'1'..=b'7']) => d - b'0',
+                _ => return Err(cur.unknown_key(at, KEY)),
+            },
         };
         let bit = 1u8 << (fcu - 1);
         if seen & bit != 0 {
@@ -818,24 +842,28 @@ where
 
 /// One level: exactly `0`, `1`, `2` or `3`. Any number token is read to its end once
 /// (no overflow: the value saturates) so the error can say what is wrong with it.
+#[inline]
 fn level(cur: &mut Cursor<'_>, fcu: u8) -> Result<u8, ParseError> {
     let c = cur.next_token(EXPECT_LEVEL)?;
     let at = cur.pos;
+    // Fast path: a one-digit level not followed by more of a number.
+    if let b'0'..=b'3' = c {
+        if !cur.b.get(at + 1).is_some_and(|&n| is_number_byte(n)) {
+            cur.pos = at + 1;
+            return Ok(c - b'0');
+        }
+    }
     match c {
         b'0'..=b'9' | b'-' => {}
         b'"' => return Err(ParseError::LevelNotInteger { offset: at, fcu }),
         _ => return Err(cur.unexpected(at, EXPECT_LEVEL)),
     }
     let mut end = at + 1;
-    while let Some(b'0'..=b'9' | b'-' | b'+' | b'.' | b'e' | b'E') = cur.b.get(end) {
+    while cur.b.get(end).is_some_and(|&n| is_number_byte(n)) {
         end += 1;
     }
     cur.pos = end;
     let token = &cur.b[at..end];
-    // Fast path: the one-digit tokens.
-    if let [d @ b'0'..=b'3'] = token {
-        return Ok(d - b'0');
-    }
     let (negative, digits) = match token {
         [b'-', rest @ ..] => (true, rest),
         _ => (false, token),
@@ -860,6 +888,12 @@ fn level(cur: &mut Cursor<'_>, fcu: u8) -> Result<u8, ParseError> {
             level,
         })
     }
+}
+
+/// Can `c` continue a JSON number token?
+#[inline]
+fn is_number_byte(c: u8) -> bool {
+    matches!(c, b'0'..=b'9' | b'-' | b'+' | b'.' | b'e' | b'E')
 }
 
 /// A level list `[l, ...]`: non-empty, distinct levels, any order; returns the 4-bit set.
