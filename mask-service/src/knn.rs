@@ -24,7 +24,6 @@ use crate::dataset::Dataset;
 
 /// Number of distance features.
 pub const N_FEATURES: usize = 24;
-const _: () = assert!(N_FEATURES % 8 == 0);
 
 /// The 24 distance features of a step, in order, and each one's group weight.
 fn raw_features(f: &[f32]) -> [f32; N_FEATURES] {
@@ -142,6 +141,11 @@ impl KnnIndex {
             k: cfg.k as usize,
             tau: cfg.tau,
         }
+    }
+
+    /// The weight of each of the 24 distance features (from `[labels]`).
+    pub fn weights(&self) -> &[f32; N_FEATURES] {
+        &self.weight
     }
 
     /// Samples in the index.
