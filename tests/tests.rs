@@ -6,3 +6,5 @@ mod util;
 mod config_cli;
 // `hvacrl comfort`, `hvacrl sim`, `hvacrl data report`, `hvacrl calibrate` end to end.
 mod sim_cli;
+// `hvacrl labels build` and `hvacrl mask parse`.
+mod labels_cli;
