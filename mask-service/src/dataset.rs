@@ -20,6 +20,7 @@
 use hvacrl_config::Config;
 use hvacrl_schema::layout::{self, ObsWindow, StepFeatures, STEP_DIM, WINDOW};
 use hvacrl_schema::N_ZONES;
+use hvacrl_sim::policy::majority_level;
 use hvacrl_sim::record::{Date, Record};
 use serde::{Deserialize, Serialize};
 
@@ -82,24 +83,16 @@ pub struct Dataset {
     pub report: DatasetReport,
 }
 
-/// The level that ran most of minutes `from..to` of zone `z` (ties to the higher level).
-fn majority_level(record: &Record, day: usize, z: usize, from: usize, to: usize) -> Option<u8> {
+/// The level that ran most of minutes `from..to` of zone `z` (ties to the higher level),
+/// over the minutes with a logged level.
+fn logged_majority(record: &Record, day: usize, z: usize, from: usize, to: usize) -> Option<u8> {
     let mut counts = [0u32; 4];
     for m in from..to.min(1440) {
         if let Some(l) = record.fan_level(day, z, m) {
             counts[l.min(3) as usize] += 1;
         }
     }
-    if counts.iter().all(|&c| c == 0) {
-        return None;
-    }
-    let mut best = 0;
-    for l in 0..4 {
-        if counts[l] >= counts[best] {
-            best = l;
-        }
-    }
-    Some(best as u8)
+    majority_level(&counts)
 }
 
 fn temp_near(record: &Record, day: usize, z: usize, m: usize) -> (Option<f64>, bool) {
@@ -136,7 +129,7 @@ impl Dataset {
             let mut prev = [0u8; N_ZONES];
             for z in 0..N_ZONES {
                 if let Some(l) =
-                    majority_level(record, day, z, start.saturating_sub(step_min), start)
+                    logged_majority(record, day, z, start.saturating_sub(step_min), start)
                 {
                     prev[z] = l;
                 }
@@ -145,7 +138,7 @@ impl Dataset {
                 report.steps_considered += 1;
                 let m = start + k * step_min;
                 let action: [Option<u8>; N_ZONES] =
-                    std::array::from_fn(|z| majority_level(record, day, z, m, m + step_min));
+                    std::array::from_fn(|z| logged_majority(record, day, z, m, m + step_min));
                 let mut f = [f32::NAN; STEP_DIM];
                 let mut temp_fill = [(false, false); N_ZONES];
                 for z in 0..N_ZONES {

@@ -42,6 +42,22 @@ pub struct DayRun {
     pub summary: EpisodeSummary,
 }
 
+/// The most frequent level among per-level minute counts, ties to the higher level; `None`
+/// when every count is zero. Shared by every reader of the logged levels, so that "the
+/// level that ran most of a control step" means one thing everywhere.
+pub fn majority_level(counts: &[u32; 4]) -> Option<u8> {
+    if counts.iter().all(|&c| c == 0) {
+        return None;
+    }
+    let mut best = 0;
+    for l in 0..4 {
+        if counts[l] >= counts[best] {
+            best = l;
+        }
+    }
+    Some(best as u8)
+}
+
 /// The recorded operators' action for control step `step` of the env's current day.
 pub fn record_action(env: &Env, step: u32, last: &mut [u8; N_ZONES]) -> JointAction {
     let Some(day) = env.day() else {
@@ -58,14 +74,7 @@ pub fn record_action(env: &Env, step: u32, last: &mut [u8; N_ZONES]) -> JointAct
             }
             counts[last[z] as usize] += 1;
         }
-        // Most frequent level; ties go to the higher level.
-        let mut best = 0;
-        for l in 0..4 {
-            if counts[l] >= counts[best] {
-                best = l;
-            }
-        }
-        levels[z] = best as u8;
+        levels[z] = majority_level(&counts).unwrap_or(last[z]);
     }
     JointAction::from_levels(levels).unwrap_or(JointAction::OFF)
 }
