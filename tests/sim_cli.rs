@@ -138,12 +138,17 @@ fn calibrate_saves_a_fit_that_later_commands_use() {
     assert!(after < before, "{before} -> {after}");
     assert!(v["heldout"]["mean_rmse_c"].as_f64().is_some());
     assert!(s.path("runs/calibration.toml").exists());
-    let shown = stdout(&hvacrl(&s.0, &["config", "show"]));
-    let beta = v["fitted"]["beta"][0].as_f64().unwrap();
-    assert!(
-        shown.contains(&format!("{beta:?}")),
-        "saved fit is used by default: beta {beta} not in\n{shown}"
-    );
+    let shown: toml::Table = stdout(&hvacrl(&s.0, &["config", "show"])).parse().unwrap();
+    let fitted = v["fitted"]["beta"].as_array().unwrap();
+    let used = shown["zones"]["beta"].as_array().unwrap();
+    assert_eq!(fitted.len(), used.len());
+    for (f, u) in fitted.iter().zip(used) {
+        let (f, u) = (f.as_f64().unwrap(), u.as_float().unwrap());
+        assert!(
+            (f - u).abs() <= 1e-12 * f.abs(),
+            "saved fit is used by default: beta {f} vs {u}"
+        );
+    }
 }
 
 /// A copy of the shipped record in `dir`, with `history/room_1.csv.gz` replaced by the raw

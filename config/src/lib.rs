@@ -119,8 +119,8 @@ impl Config {
     }
 
     /// The defaults (with the shipped calibration when `calibrated`), then each layer in
-    /// order, later layers overriding earlier ones. Errors name the last layer's origin,
-    /// or all of them when several were merged.
+    /// order, later layers overriding earlier ones. Errors name the last layer that sets
+    /// the offending key.
     pub fn from_layers(calibrated: bool, layers: &[Layer]) -> Result<Config, ConfigError> {
         let mut all = Vec::with_capacity(layers.len() + 1);
         if calibrated {
@@ -128,26 +128,41 @@ impl Config {
         }
         all.extend_from_slice(layers);
         let mut base = parse_table(DEFAULTS_TOML, "embedded defaults.toml")?;
+        let mut tables = Vec::with_capacity(all.len());
         for layer in &all {
-            merge(&mut base, parse_table(&layer.text, &layer.origin)?);
+            let t = parse_table(&layer.text, &layer.origin)?;
+            merge(&mut base, t.clone());
+            tables.push(t);
         }
-        // The user's own layer is the one to blame in messages.
-        let origin = all
-            .last()
-            .map_or("embedded defaults.toml".to_string(), |l| l.origin.clone());
-        Self::finish(base, &origin)
+        // Blame the last layer that sets the offending key (the defaults if none does).
+        let origin_of = |key: &str| -> String {
+            all.iter()
+                .zip(&tables)
+                .rev()
+                .find(|(_, t)| has_key(t, key))
+                .map_or("embedded defaults.toml".to_string(), |(l, _)| {
+                    l.origin.clone()
+                })
+        };
+        Self::finish(base, origin_of)
     }
 
-    fn finish(base: toml::Table, origin: &str) -> Result<Config, ConfigError> {
+    fn finish(
+        base: toml::Table,
+        origin_of: impl Fn(&str) -> String,
+    ) -> Result<Config, ConfigError> {
         let cfg: Config = serde_path_to_error::deserialize(toml::Value::Table(base)).map_err(
-            |e: serde_path_to_error::Error<toml::de::Error>| ConfigError::Invalid {
-                origin: origin.to_string(),
-                key: e.path().to_string(),
-                message: e.inner().message().to_string(),
+            |e: serde_path_to_error::Error<toml::de::Error>| {
+                let key = e.path().to_string();
+                ConfigError::Invalid {
+                    origin: origin_of(&key),
+                    key,
+                    message: e.inner().message().to_string(),
+                }
             },
         )?;
         cfg.validate().map_err(|v| ConfigError::OutOfRange {
-            origin: origin.to_string(),
+            origin: origin_of(&v.key),
             key: v.key,
             value: v.value,
             allowed: v.allowed,
@@ -159,6 +174,23 @@ impl Config {
     pub fn to_toml_string(&self) -> String {
         toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot render config: {e}\n"))
     }
+}
+
+/// Does `table` set `key` (a dotted path such as `zones.beta[6]`; the index is ignored)?
+fn has_key(table: &toml::Table, key: &str) -> bool {
+    let mut t = table;
+    let parts: Vec<&str> = key
+        .split('.')
+        .map(|p| p.split('[').next().unwrap_or(p))
+        .collect();
+    for (i, part) in parts.iter().enumerate() {
+        match t.get(*part) {
+            Some(toml::Value::Table(inner)) if i + 1 < parts.len() => t = inner,
+            Some(_) => return true,
+            None => return false,
+        }
+    }
+    true
 }
 
 fn parse_table(text: &str, origin: &str) -> Result<toml::Table, ConfigError> {
@@ -240,6 +272,22 @@ mod tests {
             err.to_string().contains("episodes.heldout_days[0]"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn errors_blame_the_layer_that_sets_the_key() {
+        let layers = [
+            Layer::new(
+                "saved-fit.toml",
+                "[zones]\nbeta = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 3.0]\n",
+            ),
+            Layer::new("mine.toml", "[dqn]\ngamma = 0.9\n"),
+        ];
+        let err = Config::from_layers(true, &layers).unwrap_err().to_string();
+        assert!(err.starts_with("saved-fit.toml"), "{err}");
+        let layers = [Layer::new("mine.toml", "[dqn]\ngamma = 2.0\n")];
+        let err = Config::from_layers(true, &layers).unwrap_err().to_string();
+        assert!(err.starts_with("mine.toml"), "{err}");
     }
 
     #[test]

@@ -341,6 +341,35 @@ impl Config {
             c.thermal_mass_factor_min,
             1000.0,
         )?;
+        within("calibration.coil_factor_min", c.coil_factor_min, 0.0, 10.0)?;
+        within(
+            "calibration.coil_factor_max",
+            c.coil_factor_max,
+            c.coil_factor_min,
+            10.0,
+        )?;
+        within(
+            "calibration.mass_factor_min",
+            c.mass_factor_min,
+            0.1,
+            10_000.0,
+        )?;
+        within(
+            "calibration.mass_factor_max",
+            c.mass_factor_max,
+            c.mass_factor_min,
+            10_000.0,
+        )?;
+        positive(
+            "calibration.mass_coupling_min_w_per_k",
+            c.mass_coupling_min_w_per_k,
+        )?;
+        within(
+            "calibration.mass_coupling_max_w_per_k",
+            c.mass_coupling_max_w_per_k,
+            c.mass_coupling_min_w_per_k,
+            1e6,
+        )?;
         within(
             "calibration.envelope_factor_min",
             c.envelope_factor_min,

@@ -11,7 +11,7 @@
 //! | outdoor temperature | the record's filled outdoor temperature |
 //! | previous levels | the action of the previous step; at 09:00 the level that ran most of 08:55–08:59; a zone whose level is unknown holds its last known level (0 if none) |
 //! | time | sine and cosine of the time of day |
-//! | plant | the recorded heat-pump supply temperature (else the configured setpoint), the pump frequency while the pump is on (else 0) |
+//! | plant | the recorded heat-pump supply temperature where plausible (the simulator's rule, [`hvacrl_sim::episode::recorded_supply_water_c`]), else the configured setpoint; the pump frequency while the pump is on (else 0) |
 //! | action (per FCU) | the level (`onoff × fan` feedback) that ran most of the step's five minutes (ties to the higher level); unknown when the record has none of them |
 //!
 //! A step where no FCU's action is known cannot label anything and is dropped; the
@@ -20,6 +20,7 @@
 use hvacrl_config::Config;
 use hvacrl_schema::layout::{self, ObsWindow, StepFeatures, STEP_DIM, WINDOW};
 use hvacrl_schema::N_ZONES;
+use hvacrl_sim::episode::recorded_supply_water_c;
 use hvacrl_sim::policy::majority_level;
 use hvacrl_sim::record::{Date, Record};
 use serde::{Deserialize, Serialize};
@@ -72,7 +73,7 @@ pub struct DatasetReport {
     pub temp_missing: [usize; N_ZONES],
     /// Actions unknown, per FCU (over kept samples).
     pub action_unknown: [usize; N_ZONES],
-    /// Supply-water temperatures taken from the config (record missing).
+    /// Supply-water temperatures taken from the config (record missing or implausible).
     pub supply_water_from_config: usize,
 }
 
@@ -86,13 +87,7 @@ pub struct Dataset {
 /// The level that ran most of minutes `from..to` of zone `z` (ties to the higher level),
 /// over the minutes with a logged level.
 fn logged_majority(record: &Record, day: usize, z: usize, from: usize, to: usize) -> Option<u8> {
-    let mut counts = [0u32; 4];
-    for m in from..to.min(1440) {
-        if let Some(l) = record.fan_level(day, z, m) {
-            counts[l.min(3) as usize] += 1;
-        }
-    }
-    majority_level(&counts)
+    majority_level((from..to.min(1440)).map(|m| record.fan_level(day, z, m)))
 }
 
 fn temp_near(record: &Record, day: usize, z: usize, m: usize) -> (Option<f64>, bool) {
@@ -139,30 +134,31 @@ impl Dataset {
                 let m = start + k * step_min;
                 let action: [Option<u8>; N_ZONES] =
                     std::array::from_fn(|z| logged_majority(record, day, z, m, m + step_min));
-                let mut f = [f32::NAN; STEP_DIM];
                 let mut temp_fill = [(false, false); N_ZONES];
-                for z in 0..N_ZONES {
+                let zone_temp_c: [f32; N_ZONES] = std::array::from_fn(|z| {
                     let (t, filled) = temp_near(record, day, z, m);
                     temp_fill[z] = (filled, t.is_none());
-                    f[layout::ZONE_TEMP.offset + z] = t.map_or(f32::NAN, |t| t as f32);
-                    f[layout::OCCUPANCY.offset + z] = record.occupancy(day, z, m) as f32;
-                    f[layout::PREV_LEVELS.offset + z] = prev[z] as f32;
-                }
-                f[layout::OUTDOOR_TEMP.offset] = record.outdoor_temp_c(day, m) as f32;
-                let phase = m as f64 / 1440.0 * std::f64::consts::TAU;
-                f[layout::TIME.offset] = phase.sin() as f32;
-                f[layout::TIME.offset + 1] = phase.cos() as f32;
-                let supply = record.supply_water_temp_c(day, m);
-                if supply.is_none() {
+                    t.map_or(f32::NAN, |t| t as f32)
+                });
+                let fallback = cfg.plant.supply_water_c;
+                let supply = recorded_supply_water_c(record, day, m, f64::NAN);
+                if supply.is_nan() {
                     report.supply_water_from_config += 1;
                 }
-                f[layout::PLANT_SUPPLY_TEMP] = supply.unwrap_or(cfg.plant.supply_water_c) as f32;
                 let pump_hz = if record.pump_on(day, m) == Some(true) {
                     record.pump_freq_hz(day, m).unwrap_or(0.0)
                 } else {
                     0.0
                 };
-                f[layout::PLANT_PUMP_FREQ] = pump_hz as f32;
+                let f = layout::encode_step(&layout::StepValues {
+                    zone_temp_c,
+                    occupancy: std::array::from_fn(|z| record.occupancy(day, z, m) as f32),
+                    outdoor_temp_c: record.outdoor_temp_c(day, m) as f32,
+                    prev_levels: prev,
+                    minute_of_day: m as f64,
+                    supply_water_c: if supply.is_nan() { fallback } else { supply } as f32,
+                    pump_freq_hz: pump_hz as f32,
+                });
                 // The next step's previous levels: this action, unknown zones holding.
                 for z in 0..N_ZONES {
                     if let Some(l) = action[z] {

@@ -13,6 +13,7 @@ use std::path::Path;
 use hvacrl_config::Config;
 use hvacrl_schema::layout::OBS_DIM;
 use hvacrl_schema::{schema_fingerprint, Rng};
+use hvacrl_sim::episode::config_days;
 use hvacrl_sim::record::{Date, Record};
 use serde::{Deserialize, Serialize};
 
@@ -100,13 +101,8 @@ pub struct DaySplit {
 
 /// The splits by day.
 pub fn split_days(record: &Record, cfg: &Config) -> Result<DaySplit, ExportError> {
-    let mut test = Vec::new();
-    for s in &cfg.episodes.heldout_days {
-        let d: Date = s
-            .parse()
-            .map_err(|e| ExportError::Invalid(format!("episodes.heldout_days: {s:?}: {e}")))?;
-        test.push(d);
-    }
+    let test = config_days(record, "heldout_days", &cfg.episodes.heldout_days)
+        .map_err(|e| ExportError::Invalid(e.to_string()))?;
     let mut rest: Vec<Date> = record
         .days()
         .iter()

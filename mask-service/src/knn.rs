@@ -467,6 +467,11 @@ mod tests {
         let with_nan = index.label(&f, None);
         assert!(with_nan.shares.iter().flatten().all(|s| s.is_finite()));
         assert_eq!(with_nan.mask.zone_set(2), 0xF);
+        // Absurd values from the wire neither panic nor turn distances into NaN.
+        f[layout::OUTDOOR_TEMP.offset] = 1e30;
+        f[layout::ZONE_TEMP.offset] = f32::INFINITY;
+        let wild = index.label(&f, None);
+        assert!(wild.shares.iter().flatten().all(|s| s.is_finite()));
     }
 }
 

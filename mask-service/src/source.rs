@@ -81,13 +81,19 @@ impl MaskSource for FullSource {
     }
 }
 
-/// One fixed mask for every state (tests, ablations).
+/// One fixed mask for every state (tests, ablations). It reports itself as `full` when
+/// the mask allows everything and as `fallback` otherwise (the wire has no "fixed" tag; a
+/// fixed mask is what a client's fallback serves).
 #[derive(Clone, Copy, Debug)]
 pub struct FixedSource(pub Mask);
 
 impl MaskSource for FixedSource {
     fn kind(&self) -> MaskSourceKind {
-        MaskSourceKind::Full
+        if self.0 == Mask::FULL {
+            MaskSourceKind::Full
+        } else {
+            MaskSourceKind::Fallback
+        }
     }
 
     fn mask(&self, _: &ObsWindow) -> Result<Mask, MaskSourceError> {

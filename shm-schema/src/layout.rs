@@ -90,6 +90,43 @@ pub type StepFeatures = [f32; STEP_DIM];
 /// A whole observation window, oldest step first.
 pub type ObsWindow = [f32; OBS_DIM];
 
+/// The quantities of one step, in their units, before encoding.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepValues {
+    /// Zone air temperatures, °C (NaN where unknown).
+    pub zone_temp_c: [f32; N_ZONES],
+    /// Occupants per zone.
+    pub occupancy: [f32; N_ZONES],
+    /// Outdoor temperature, °C.
+    pub outdoor_temp_c: f32,
+    /// Fan levels applied during the previous step.
+    pub prev_levels: [u8; N_ZONES],
+    /// Minute of the day (0..1440).
+    pub minute_of_day: f64,
+    /// Chilled-water supply temperature, °C.
+    pub supply_water_c: f32,
+    /// Pump frequency, Hz (0 when stopped).
+    pub pump_freq_hz: f32,
+}
+
+/// Encode one step in the layout: the one encoder for the simulator's observations and
+/// the record's dataset, so a state means the same thing to every consumer.
+pub fn encode_step(v: &StepValues) -> StepFeatures {
+    let mut f = [0f32; STEP_DIM];
+    f[ZONE_TEMP.range()].copy_from_slice(&v.zone_temp_c);
+    f[OCCUPANCY.range()].copy_from_slice(&v.occupancy);
+    f[OUTDOOR_TEMP.offset] = v.outdoor_temp_c;
+    for (o, &l) in f[PREV_LEVELS.range()].iter_mut().zip(&v.prev_levels) {
+        *o = l as f32;
+    }
+    let phase = v.minute_of_day / 1440.0 * std::f64::consts::TAU;
+    f[TIME.offset] = phase.sin() as f32;
+    f[TIME.offset + 1] = phase.cos() as f32;
+    f[PLANT_SUPPLY_TEMP] = v.supply_water_c;
+    f[PLANT_PUMP_FREQ] = v.pump_freq_hz;
+    f
+}
+
 /// The newest step of a window.
 pub fn newest(obs: &ObsWindow) -> &[f32] {
     &obs[(WINDOW - 1) * STEP_DIM..]

@@ -10,6 +10,7 @@
 //! it is a lookup. Every physics step in between is a few hundred flops.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use hvacrl_config::Config;
 
@@ -17,7 +18,7 @@ use crate::fcu::{CoilConductance, FcuModel, WATER_RHO_CP_J_PER_M3K};
 use crate::hydraulics::{HydraulicParams, NetworkState, PipeNetwork, PumpCurve, Topology};
 use crate::plant::Plant;
 use crate::thermal::{ZoneInputs, ZoneParams};
-use crate::water::WaterLoop;
+use crate::water::{FlowPlan, WaterLoop};
 use crate::{SimError, N_ZONES};
 
 /// What the building did during one physics step (powers are means over the step).
@@ -106,11 +107,13 @@ pub struct Building {
     mass: [f64; N_ZONES],
     levels: [u8; N_ZONES],
     coils: [CoilConductance; N_ZONES],
+    /// Water flow through each zone's coil, m³/s.
+    fcu_flow: [f64; N_ZONES],
     /// Zone of each branch that is a zone coil.
     branch_zone: Vec<Option<usize>>,
     water: WaterLoop,
     /// Solved hydraulic states: FCU flows and the water loop's flow order.
-    solved: HashMap<StateKey, ([f64; N_ZONES], WaterLoop)>,
+    solved: HashMap<StateKey, ([f64; N_ZONES], Arc<FlowPlan>)>,
     pump_w: f64,
     fan_w: f64,
     pump_on: bool,
@@ -141,6 +144,7 @@ impl Building {
             mass: [cfg.zones.surroundings_temp_c; N_ZONES],
             levels: [u8::MAX; N_ZONES],
             coils: [CoilConductance::default(); N_ZONES],
+            fcu_flow: [0.0; N_ZONES],
             branch_zone,
             water: WaterLoop::default(),
             solved: HashMap::new(),
@@ -160,6 +164,21 @@ impl Building {
     /// Replace the zone parameters (calibration).
     pub fn set_zone_params(&mut self, zones: ZoneParams) {
         self.zones = zones;
+        self.update_coils();
+    }
+
+    /// Coil laws from the current levels, flows and the zones' coil factors.
+    fn update_coils(&mut self) {
+        for z in 0..N_ZONES {
+            self.coils[z] =
+                self.fcu
+                    .coil(self.levels[z], self.fcu_flow[z], self.zones.coil_factor[z]);
+        }
+    }
+
+    /// The coil law's ingredients at the current levels (for calibration traces).
+    pub fn coil_inputs(&self) -> [crate::fcu::CoilInputs; N_ZONES] {
+        std::array::from_fn(|z| self.fcu.coil_inputs(self.levels[z], self.fcu_flow[z]))
     }
 
     /// The plant model.
@@ -220,26 +239,29 @@ impl Building {
         let state = NetworkState::from_fan_levels(freq, &levels, &self.hydraulics)?;
         let key = state_key(&state);
         let fcu_flow = match self.solved.get(&key) {
-            Some((flow, water)) => {
-                self.water.clone_from(water);
+            Some((flow, plan)) => {
+                self.water.set_plan(plan.clone());
                 *flow
             }
             None => {
                 // Cold start: the cached solution must not depend on what was solved before.
                 let flow = self.network.solve_cold(&state)?.fcu_flow_m3_per_s;
                 let network = &self.network;
-                self.water =
-                    WaterLoop::new(network.topology(), &network.solution().branch_flow_m3_per_s)?;
+                let plan = Arc::new(FlowPlan::new(
+                    network.topology(),
+                    &network.solution().branch_flow_m3_per_s,
+                )?);
                 if self.solved.len() >= MAX_SOLVED_STATES {
                     self.solved.clear();
                 }
-                self.solved.insert(key, (flow, self.water.clone()));
+                self.solved.insert(key, (flow, plan.clone()));
+                self.water.set_plan(plan);
                 flow
             }
         };
-        for z in 0..N_ZONES {
-            self.coils[z] = self.fcu.coil(levels[z], fcu_flow[z]);
-        }
+        self.fcu_flow = fcu_flow;
+        self.levels = levels;
+        self.update_coils();
         self.pump_w = if pump_on {
             self.network.pump().power_kw(freq) * 1000.0
         } else {
@@ -247,7 +269,6 @@ impl Building {
         };
         self.fan_w = levels.iter().map(|&l| self.fcu.fan_power_w(l)).sum();
         self.pump_on = pump_on;
-        self.levels = levels;
         Ok(())
     }
 
@@ -272,7 +293,7 @@ impl Building {
             let Some(z) = branch_zone[branch] else {
                 return 0.0;
             };
-            let k = zones.effective_coil_k(z, coils[z].k_w_per_k);
+            let k = coils[z].k_w_per_k;
             let (t_new, m_new) = zones.step_zone(
                 z,
                 old[z],

@@ -15,7 +15,7 @@
 //! The air side does not depend on the fitted parameters' hydraulics: the coils' heat
 //! laws under the logged levels are traced once per day through the full building model
 //! (pipe network, coil ε-NTU), then only the zone equations are re-run per evaluation,
-//! so a Jacobian costs ~33 fast zone-only replays.
+//! so a Jacobian costs one fast zone-only replay per free parameter (46 with six fitted zones).
 //!
 //! Zones whose fan levels the record lacks (room 3 has no fan feedback at all) cannot be
 //! identified: they are left out of the fit and of the headline mean, take the fitted
@@ -31,18 +31,22 @@ use serde::Serialize;
 
 use crate::building::Building;
 use crate::episode::{DayDrivers, DayLibrary};
+use crate::fcu::CoilInputs;
 use crate::thermal::{ZoneInputs, ZoneParams};
 use crate::{SimError, N_ZONES};
 
-/// A day's replay trace: drivers and coil laws per minute under the logged levels.
+/// A day's replay trace: drivers and coil-law ingredients per physics step under the
+/// logged levels, and the recorded temperatures at the end of each step.
 #[derive(Clone, Debug)]
 pub struct ReplayTrace {
     pub date: String,
     inputs: Vec<ZoneInputs>,
-    coil_k: Vec<[f64; N_ZONES]>,
+    coils: Vec<[CoilInputs; N_ZONES]>,
     water_in_c: Vec<f64>,
+    /// Recorded temperatures at the end of each step.
     record_temps: Vec<[Option<f64>; N_ZONES]>,
     initial: [f64; N_ZONES],
+    dt_s: f64,
     /// Share of the day's minutes with a logged fan level, per zone.
     pub level_coverage: [f64; N_ZONES],
 }
@@ -56,7 +60,7 @@ pub fn logged_levels(day: &DayDrivers) -> Vec<[u8; N_ZONES]> {
         .map(|row| {
             for z in 0..N_ZONES {
                 if let Some(l) = row[z] {
-                    last[z] = l.min(3);
+                    last[z] = l;
                 }
             }
             last
@@ -65,14 +69,18 @@ pub fn logged_levels(day: &DayDrivers) -> Vec<[u8; N_ZONES]> {
 }
 
 impl ReplayTrace {
-    /// Trace `day` through the full building model with its logged levels.
+    /// Trace `day` through the full building model with its logged levels, one entry per
+    /// physics step (`episodes.physics_step_min`) from the episode start to its end.
     pub fn build(cfg: &Config, day: &DayDrivers) -> Result<ReplayTrace, SimError> {
         let mut b = Building::new(cfg)?;
         let levels = logged_levels(day);
-        let mut coil_k = Vec::with_capacity(day.minutes());
-        for row in &levels {
-            b.set_levels(*row)?;
-            coil_k.push(std::array::from_fn(|z| b.coils()[z].k_w_per_k));
+        let step = cfg.episodes.physics_step_min.max(1) as usize;
+        // The drivers cover start..=end; steps start at start, start + step, … < end.
+        let starts: Vec<usize> = (0..day.minutes().saturating_sub(1)).step_by(step).collect();
+        let mut coils = Vec::with_capacity(starts.len());
+        for &m in &starts {
+            b.set_levels(levels[m])?;
+            coils.push(b.coil_inputs());
         }
         let mut coverage = [0.0; N_ZONES];
         for row in &day.record_levels {
@@ -85,47 +93,51 @@ impl ReplayTrace {
         for c in &mut coverage {
             *c /= day.minutes().max(1) as f64;
         }
+        let last = day.minutes().saturating_sub(1);
         Ok(ReplayTrace {
             date: day.date.to_string(),
-            inputs: (0..day.minutes())
-                .map(|m| ZoneInputs {
+            inputs: starts
+                .iter()
+                .map(|&m| ZoneInputs {
                     outdoor_c: day.outdoor_c[m],
                     wall_irradiance_w_m2: day.wall_irradiance_w_m2[m],
                     occupancy: day.occupancy[m],
                 })
                 .collect(),
-            coil_k,
+            coils,
             // The supply side of this network carries no heat source, so every coil sees
             // the plant's supply water.
-            water_in_c: day.record_supply_water_c.clone(),
-            record_temps: day.record_temps_c.clone(),
+            water_in_c: starts
+                .iter()
+                .map(|&m| day.record_supply_water_c[m])
+                .collect(),
+            record_temps: starts
+                .iter()
+                .map(|&m| day.record_temps_c[(m + step).min(last)])
+                .collect(),
             initial: day.initial_temps_c,
+            dt_s: step as f64 * 60.0,
             level_coverage: coverage,
         })
     }
 
-    /// Simulated zone temperatures, minute by minute (after each minute).
-    pub fn simulate(&self, zones: &ZoneParams, dt_s: f64) -> Vec<[f64; N_ZONES]> {
+    /// Simulated zone temperatures at the end of each physics step.
+    pub fn simulate(&self, zones: &ZoneParams) -> Vec<[f64; N_ZONES]> {
         let mut t = self.initial;
         // The mass starts at the air temperature, as in `Building::set_temps`.
         let mut mass = self.initial;
         let mut out = Vec::with_capacity(self.inputs.len());
         for m in 0..self.inputs.len() {
             let w = [self.water_in_c[m]; N_ZONES];
-            zones.step(
-                &mut t,
-                &mut mass,
-                &self.inputs[m],
-                &self.coil_k[m],
-                &w,
-                dt_s,
-            );
+            let k: [f64; N_ZONES] =
+                std::array::from_fn(|z| self.coils[m][z].law(zones.coil_factor[z]).k_w_per_k);
+            zones.step(&mut t, &mut mass, &self.inputs[m], &k, &w, self.dt_s);
             out.push(t);
         }
         out
     }
 
-    /// Recorded zone temperatures, minute by minute.
+    /// Recorded zone temperatures at the end of each physics step.
     pub fn recorded(&self) -> &[[Option<f64>; N_ZONES]] {
         &self.record_temps
     }
@@ -223,7 +235,7 @@ impl FittedZones {
 pub struct CalibrationReport {
     /// Zones fitted (1-based), i.e. with logged fan levels.
     pub identifiable_zones: Vec<usize>,
-    /// Zones left at their configured parameters, with the reason.
+    /// Zones not fitted (they borrow a fitted zone's parameters), with the reason.
     pub unidentifiable_zones: Vec<(usize, String)>,
     pub train_before: RmseReport,
     pub train: RmseReport,
@@ -317,7 +329,6 @@ struct Problem<'a> {
     traces: &'a [ReplayTrace],
     /// Zones whose residuals count.
     fit_zone: [bool; N_ZONES],
-    dt_s: f64,
 }
 
 impl Problem<'_> {
@@ -331,7 +342,7 @@ impl Problem<'_> {
         out.clear();
         let zones = self.zone_params(theta);
         for tr in self.traces {
-            let sim = tr.simulate(&zones, self.dt_s);
+            let sim = tr.simulate(&zones);
             for (s, r) in sim.iter().zip(tr.recorded()) {
                 for z in 0..N_ZONES {
                     if self.fit_zone[z] {
@@ -352,13 +363,12 @@ fn cost(r: &[f64]) -> f64 {
 pub fn rmse(
     traces: &[ReplayTrace],
     zones: &ZoneParams,
-    dt_s: f64,
     identifiable: &[bool; N_ZONES],
 ) -> RmseReport {
     let mut sq = [0.0; N_ZONES];
     let mut n = [0usize; N_ZONES];
     for tr in traces {
-        let sim = tr.simulate(zones, dt_s);
+        let sim = tr.simulate(zones);
         for (s, r) in sim.iter().zip(tr.recorded()) {
             for z in 0..N_ZONES {
                 if let Some(rec) = r[z] {
@@ -397,7 +407,6 @@ pub fn calibrate(
     library: &DayLibrary,
     mut progress: impl FnMut(u32, f64),
 ) -> Result<CalibrationReport, SimError> {
-    let dt_s = cfg.episodes.physics_step_min as f64 * 60.0;
     let trace = |idx: &[usize]| -> Result<Vec<ReplayTrace>, SimError> {
         idx.iter()
             .map(|&i| ReplayTrace::build(cfg, library.day(i)))
@@ -428,7 +437,6 @@ pub fn calibrate(
         cfg,
         traces: &train,
         fit_zone: identifiable,
-        dt_s,
     };
     let bounds = bounds(cfg);
     let mut theta: Vec<f64> = to_vec(&FittedZones::from_config(cfg))
@@ -453,8 +461,8 @@ pub fn calibrate(
         .collect();
 
     let before = problem.zone_params(&theta);
-    let train_before = rmse(&train, &before, dt_s, &identifiable);
-    let heldout_before = rmse(&heldout, &before, dt_s, &identifiable);
+    let train_before = rmse(&train, &before, &identifiable);
+    let heldout_before = rmse(&heldout, &before, &identifiable);
 
     let mut r = Vec::new();
     problem.residuals(&theta, &mut r);
@@ -560,8 +568,8 @@ pub fn calibrate(
             .map(|z| z + 1)
             .collect(),
         unidentifiable_zones: unidentifiable,
-        train: rmse(&train, &after, dt_s, &identifiable),
-        heldout: rmse(&heldout, &after, dt_s, &identifiable),
+        train: rmse(&train, &after, &identifiable),
+        heldout: rmse(&heldout, &after, &identifiable),
         train_before,
         heldout_before,
         iterations,
@@ -639,7 +647,7 @@ mod tests {
             .collect();
         let mut ident = [true; N_ZONES];
         ident[2] = false;
-        let r = rmse(&traces, &ZoneParams::new(&cfg), 60.0, &ident);
+        let r = rmse(&traces, &ZoneParams::new(&cfg), &ident);
         assert!(
             r.mean_rmse_c <= 1.0,
             "held-out mean RMSE {:.3} °C",

@@ -91,7 +91,7 @@ impl EpisodeSummary {
         self.fan_kwh += i.fan_kw * hours;
         self.pump_kwh += i.pump_kw * hours;
         self.plant_kwh += i.plant_kw * hours;
-        self.total_kwh += i.energy_kwh;
+        self.total_kwh += i.total_kw * hours;
         self.total_reward += out.reward;
         self.steps += 1;
     }
@@ -212,26 +212,20 @@ impl Env {
 
     /// The step features at episode minute `m` (clamped to the day).
     fn features(&self, m: usize) -> StepFeatures {
-        let mut f = [0f32; layout::STEP_DIM];
         let Some(day) = &self.day else {
-            return f;
+            return [0f32; layout::STEP_DIM];
         };
         let m = m.min(day.minutes() - 1);
         let temps = self.building.temps();
-        let levels = self.building.levels();
-        for z in 0..N_ZONES {
-            f[layout::ZONE_TEMP.offset + z] = temps[z] as f32;
-            f[layout::OCCUPANCY.offset + z] = day.occupancy[m][z] as f32;
-            f[layout::PREV_LEVELS.offset + z] = levels[z] as f32;
-        }
-        f[layout::OUTDOOR_TEMP.offset] = day.outdoor_c[m] as f32;
-        let minute = (day.start_minute as usize + m) as f64;
-        let phase = minute / 1440.0 * std::f64::consts::TAU;
-        f[layout::TIME.offset] = phase.sin() as f32;
-        f[layout::TIME.offset + 1] = phase.cos() as f32;
-        f[layout::PLANT_SUPPLY_TEMP] = day.supply_water_c[m] as f32;
-        f[layout::PLANT_PUMP_FREQ] = self.building.pump_freq_hz() as f32;
-        f
+        layout::encode_step(&layout::StepValues {
+            zone_temp_c: std::array::from_fn(|z| temps[z] as f32),
+            occupancy: std::array::from_fn(|z| day.occupancy[m][z] as f32),
+            outdoor_temp_c: day.outdoor_c[m] as f32,
+            prev_levels: self.building.levels(),
+            minute_of_day: (day.start_minute as usize + m) as f64,
+            supply_water_c: day.supply_water_c[m] as f32,
+            pump_freq_hz: self.building.pump_freq_hz() as f32,
+        })
     }
 
     /// Apply `action` for one control step.
@@ -306,6 +300,11 @@ impl Env {
                 cooling_kw: acc.water_heat_w * inv / 1000.0,
             },
         })
+    }
+
+    /// Minutes per control step.
+    pub fn control_step_min(&self) -> usize {
+        self.control_min
     }
 
     /// Hours per control step.

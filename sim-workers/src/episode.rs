@@ -19,6 +19,32 @@ use crate::{SimError, N_ZONES};
 /// then do little, as they did).
 const PLAUSIBLE_SUPPLY_WATER_C: std::ops::RangeInclusive<f64> = 3.0..=35.0;
 
+/// The recorded supply-water temperature at `minute` of `day` where plausible, else
+/// `fallback` (°C). The one rule for every reader of the record's supply water.
+pub fn recorded_supply_water_c(record: &Record, day: usize, minute: usize, fallback: f64) -> f64 {
+    record
+        .supply_water_temp_c(day, minute)
+        .filter(|t| PLAUSIBLE_SUPPLY_WATER_C.contains(t))
+        .unwrap_or(fallback)
+}
+
+/// Zone temperatures at the episode start: the record's documented 09:00 values when the
+/// episode starts at 09:00; otherwise each zone's reading at `start` (or the nearest within
+/// 30 minutes), falling back to the 09:00 value.
+fn initial_temps(record: &Record, day: usize, start: usize) -> [f64; N_ZONES] {
+    let at_nine = record.initial_zone_temps_c(day);
+    if start == crate::record::WORK_START_MINUTE {
+        return at_nine;
+    }
+    std::array::from_fn(|z| {
+        (0..=30usize)
+            .flat_map(|d| [start.checked_sub(d), Some(start + d).filter(|&m| m < 1440)])
+            .flatten()
+            .find_map(|m| record.room_air_temp_c(day, z, m))
+            .unwrap_or(at_nine[z])
+    })
+}
+
 /// One recorded day's drivers, minute by minute from the episode start.
 #[derive(Clone, Debug)]
 pub struct DayDrivers {
@@ -55,7 +81,9 @@ impl DayDrivers {
         let doy = date.day_of_year();
         let site = Site::new(&cfg.site);
         let start = cfg.episodes.start_minute as usize;
-        let end = cfg.episodes.end_minute as usize;
+        // Drivers cover the episode's end minute too: the last control step's comfort and
+        // observation are evaluated there (19:00 by default).
+        let end = (cfg.episodes.end_minute as usize + 1).min(1440);
         let azimuths: [f64; N_ZONES] =
             std::array::from_fn(|z| cfg.zones.wall_orientation[z].azimuth_deg());
         let n = end - start;
@@ -71,7 +99,7 @@ impl DayDrivers {
             record_supply_water_c: Vec::with_capacity(n),
             record_levels: Vec::with_capacity(n),
             record_temps_c: Vec::with_capacity(n),
-            initial_temps_c: record.initial_zone_temps_c(record_day),
+            initial_temps_c: initial_temps(record, record_day, start),
         };
         let fixed = cfg.plant.supply_water_c;
         for m in start..end {
@@ -89,10 +117,7 @@ impl DayDrivers {
             }));
             d.occupancy
                 .push(std::array::from_fn(|z| record.occupancy(record_day, z, m)));
-            let recorded = record
-                .supply_water_temp_c(record_day, m)
-                .filter(|t| PLAUSIBLE_SUPPLY_WATER_C.contains(t))
-                .unwrap_or(fixed);
+            let recorded = recorded_supply_water_c(record, record_day, m, fixed);
             d.record_supply_water_c.push(recorded);
             d.supply_water_c.push(match cfg.plant.supply_water_source {
                 SupplyWaterSource::Fixed => fixed,
@@ -113,6 +138,22 @@ impl DayDrivers {
     }
 }
 
+/// The days an `[episodes]` list (`key`) names, each checked against the record; errors
+/// name the key.
+pub fn config_days(record: &Record, key: &str, list: &[String]) -> Result<Vec<Date>, SimError> {
+    list.iter()
+        .map(|s| {
+            let d: Date = s.parse().map_err(|e| {
+                SimError::InvalidInput(format!("episodes.{key}: {s:?} is not a date: {e}"))
+            })?;
+            record
+                .day_index(d)
+                .map_err(|e| SimError::InvalidInput(format!("episodes.{key}: {e}")))?;
+            Ok(d)
+        })
+        .collect()
+}
+
 /// Every recorded day, precomputed, with the training / held-out split of the config.
 #[derive(Clone, Debug)]
 pub struct DayLibrary {
@@ -124,25 +165,8 @@ pub struct DayLibrary {
 impl DayLibrary {
     /// Build every day of `record` and split by `cfg.episodes`.
     pub fn build(record: &Record, cfg: &Config) -> Result<DayLibrary, SimError> {
-        let parse = |key: &str, s: &String| -> Result<Date, SimError> {
-            let d: Date = s.parse().map_err(|e| {
-                SimError::InvalidInput(format!("episodes.{key}: {s:?} is not a date: {e}"))
-            })?;
-            record.day_index(d)?;
-            Ok(d)
-        };
-        let heldout: Vec<Date> = cfg
-            .episodes
-            .heldout_days
-            .iter()
-            .map(|s| parse("heldout_days", s))
-            .collect::<Result<_, _>>()?;
-        let excluded: Vec<Date> = cfg
-            .episodes
-            .excluded_days
-            .iter()
-            .map(|s| parse("excluded_days", s))
-            .collect::<Result<_, _>>()?;
+        let heldout = config_days(record, "heldout_days", &cfg.episodes.heldout_days)?;
+        let excluded = config_days(record, "excluded_days", &cfg.episodes.excluded_days)?;
         let days: Vec<Arc<DayDrivers>> = (0..record.days().len())
             .map(|i| Arc::new(DayDrivers::build(record, i, cfg)))
             .collect();
@@ -220,7 +244,8 @@ mod tests {
         assert_eq!(lib.train().len(), 12);
         let d = lib.day(lib.heldout()[0]);
         assert_eq!(d.date.to_string(), "2021-08-12");
-        assert_eq!(d.minutes(), 600);
+        // 09:00 through 19:00 inclusive: the last step is evaluated at 19:00.
+        assert_eq!(d.minutes(), 601);
         assert!(d.outdoor_c.iter().all(|t| (15.0..45.0).contains(t)));
         // South walls (zones 1-3) get more sun than north walls (4-7) at noon.
         let noon = 12 * 60 - 540;

@@ -68,6 +68,39 @@ impl CoilConductance {
     }
 }
 
+/// UA and capacity rates of one coil at one operating point.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct CoilInputs {
+    pub ua_w_per_k: f64,
+    pub air_capacity_w_per_k: f64,
+    pub water_capacity_w_per_k: f64,
+}
+
+impl CoilInputs {
+    /// The ε-NTU law with UA scaled by `ua_factor`. Scaling UA (not the heat rate) keeps
+    /// the effectiveness ≤ 1: the coil never cools the air below the entering water.
+    #[inline]
+    pub fn law(&self, ua_factor: f64) -> CoilConductance {
+        let c_air = self.air_capacity_w_per_k;
+        let c_water = self.water_capacity_w_per_k;
+        let c_min = c_air.min(c_water);
+        if c_min <= 0.0 {
+            return CoilConductance {
+                k_w_per_k: 0.0,
+                air_capacity_w_per_k: c_air,
+                water_capacity_w_per_k: c_water,
+            };
+        }
+        let c_max = c_air.max(c_water);
+        let ntu = self.ua_w_per_k * ua_factor.max(0.0) / c_min;
+        CoilConductance {
+            k_w_per_k: counterflow_effectiveness(ntu, c_min / c_max) * c_min,
+            air_capacity_w_per_k: c_air,
+            water_capacity_w_per_k: c_water,
+        }
+    }
+}
+
 impl FcuModel {
     /// From the config; the design point must be feasible (validated by the config).
     pub fn new(cfg: &FcuConfig) -> FcuModel {
@@ -111,25 +144,20 @@ impl FcuModel {
         self.ua_w_per_k[level as usize & 3]
     }
 
-    /// The coil's linear heat-transfer law at `level` with `water_flow_m3_per_s` through it.
-    pub fn coil(&self, level: u8, water_flow_m3_per_s: f64) -> CoilConductance {
-        let c_air = self.air_capacity_w_per_k[level as usize & 3];
-        let c_water = water_flow_m3_per_s.max(0.0) * WATER_RHO_CP_J_PER_M3K;
-        let c_min = c_air.min(c_water);
-        if c_min <= 0.0 {
-            return CoilConductance {
-                k_w_per_k: 0.0,
-                air_capacity_w_per_k: c_air,
-                water_capacity_w_per_k: c_water,
-            };
+    /// What the coil law at `level` with `water_flow_m3_per_s` through it is made of: UA,
+    /// air and water capacity rates (W/K).
+    pub fn coil_inputs(&self, level: u8, water_flow_m3_per_s: f64) -> CoilInputs {
+        CoilInputs {
+            ua_w_per_k: self.ua_w_per_k[level as usize & 3],
+            air_capacity_w_per_k: self.air_capacity_w_per_k[level as usize & 3],
+            water_capacity_w_per_k: water_flow_m3_per_s.max(0.0) * WATER_RHO_CP_J_PER_M3K,
         }
-        let c_max = c_air.max(c_water);
-        let ntu = self.ua_w_per_k[level as usize & 3] / c_min;
-        CoilConductance {
-            k_w_per_k: counterflow_effectiveness(ntu, c_min / c_max) * c_min,
-            air_capacity_w_per_k: c_air,
-            water_capacity_w_per_k: c_water,
-        }
+    }
+
+    /// The coil's linear heat-transfer law at `level` with `water_flow_m3_per_s` through it,
+    /// its UA scaled by `ua_factor` (the zone's calibrated coil factor).
+    pub fn coil(&self, level: u8, water_flow_m3_per_s: f64, ua_factor: f64) -> CoilConductance {
+        self.coil_inputs(level, water_flow_m3_per_s).law(ua_factor)
     }
 }
 
@@ -155,7 +183,7 @@ mod tests {
     #[test]
     fn design_point_gives_14c_supply_air() {
         let (m, cfg) = model();
-        let coil = m.coil(3, cfg.rated_water_flow_l_per_h / 3.6e6);
+        let coil = m.coil(3, cfg.rated_water_flow_l_per_h / 3.6e6, 1.0);
         let t_sa = coil.supply_air_c(27.0, 7.0);
         assert!((t_sa - 14.0).abs() < 1e-9, "supply air {t_sa}");
         // Sensible capacity at design: C_air * 13 K = 4.4 kW, below the record's total
@@ -176,9 +204,23 @@ mod tests {
     fn less_water_or_air_means_less_cooling() {
         let (m, cfg) = model();
         let rated = cfg.rated_water_flow_l_per_h / 3.6e6;
-        assert!(m.coil(3, rated).k_w_per_k > m.coil(3, rated * 0.3).k_w_per_k);
-        assert!(m.coil(3, rated).k_w_per_k > m.coil(1, rated).k_w_per_k);
-        assert_eq!(m.coil(0, rated).k_w_per_k, 0.0);
-        assert_eq!(m.coil(3, 0.0).k_w_per_k, 0.0);
+        assert!(m.coil(3, rated, 1.0).k_w_per_k > m.coil(3, rated * 0.3, 1.0).k_w_per_k);
+        assert!(m.coil(3, rated, 1.0).k_w_per_k > m.coil(1, rated, 1.0).k_w_per_k);
+        assert_eq!(m.coil(0, rated, 1.0).k_w_per_k, 0.0);
+        assert_eq!(m.coil(3, 0.0, 1.0).k_w_per_k, 0.0);
+    }
+
+    #[test]
+    fn a_stronger_coil_never_beats_the_entering_water() {
+        let (m, cfg) = model();
+        let rated = cfg.rated_water_flow_l_per_h / 3.6e6;
+        for factor in [0.5, 1.0, 2.0, 10.0, 1000.0] {
+            for (level, flow) in [(3u8, rated), (1, rated), (3, rated * 0.1)] {
+                let c = m.coil(level, flow, factor);
+                let c_min = c.air_capacity_w_per_k.min(c.water_capacity_w_per_k);
+                assert!(c.k_w_per_k <= c_min * (1.0 + 1e-12), "factor {factor}");
+                assert!(c.supply_air_c(27.0, 7.0) >= 7.0 - 1e-9);
+            }
+        }
     }
 }

@@ -15,7 +15,8 @@ pub enum FixedPolicy {
     /// A uniformly random joint action every step.
     Random,
     /// The recorded operators: the logged fan levels, per control step the level that ran
-    /// most of the step's minutes (missing minutes hold the last logged level; 0 before any).
+    /// most of the step's logged minutes (a step with none holds the last logged level; 0
+    /// before any).
     Record,
 }
 
@@ -42,10 +43,14 @@ pub struct DayRun {
     pub summary: EpisodeSummary,
 }
 
-/// The most frequent level among per-level minute counts, ties to the higher level; `None`
-/// when every count is zero. Shared by every reader of the logged levels, so that "the
-/// level that ran most of a control step" means one thing everywhere.
-pub fn majority_level(counts: &[u32; 4]) -> Option<u8> {
+/// The level that ran most of a run of minutes, over the minutes with a logged level
+/// (ties to the higher level); `None` when none is logged. The one rule for "the level of a
+/// control step" wherever the logged levels are read.
+pub fn majority_level(levels: impl IntoIterator<Item = Option<u8>>) -> Option<u8> {
+    let mut counts = [0u32; 4];
+    for l in levels.into_iter().flatten() {
+        counts[(l as usize).min(3)] += 1;
+    }
     if counts.iter().all(|&c| c == 0) {
         return None;
     }
@@ -58,25 +63,22 @@ pub fn majority_level(counts: &[u32; 4]) -> Option<u8> {
     Some(best as u8)
 }
 
-/// The recorded operators' action for control step `step` of the env's current day.
+/// The recorded operators' action for control step `step` of the env's current day: per
+/// zone the [`majority_level`] of the step's minutes; a zone with no logged minute in the
+/// step holds `last` (its last logged level, updated here).
 pub fn record_action(env: &Env, step: u32, last: &mut [u8; N_ZONES]) -> JointAction {
     let Some(day) = env.day() else {
         return JointAction::OFF;
     };
-    let per = (day.minutes() as u32 / env.steps_per_episode().max(1)) as usize;
-    let m0 = step as usize * per;
-    let mut levels = [0u8; N_ZONES];
+    let per = env.control_step_min();
+    let m0 = (step as usize * per).min(day.minutes());
+    let m1 = (m0 + per).min(day.minutes());
     for z in 0..N_ZONES {
-        let mut counts = [0u32; 4];
-        for m in m0..(m0 + per).min(day.minutes()) {
-            if let Some(l) = day.record_levels[m][z] {
-                last[z] = l.min(3);
-            }
-            counts[last[z] as usize] += 1;
+        if let Some(l) = majority_level(day.record_levels[m0..m1].iter().map(|r| r[z])) {
+            last[z] = l;
         }
-        levels[z] = majority_level(&counts).unwrap_or(last[z]);
     }
-    JointAction::from_levels(levels).unwrap_or(JointAction::OFF)
+    JointAction::from_levels(*last).unwrap_or(JointAction::OFF)
 }
 
 /// Run `policy` on record day `day` (library index) from reset to the end of the day.

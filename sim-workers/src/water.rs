@@ -9,15 +9,18 @@
 //! temperature is that of the pump's suction node. Heat taken up by the water at the plant
 //! then equals the sum of the coil heats exactly (up to rounding), which a test checks.
 
+use std::sync::Arc;
+
 use crate::fcu::WATER_RHO_CP_J_PER_M3K;
 use crate::hydraulics::Topology;
 
 /// Flows below this, m³/s (0.0036 L/h), carry no heat and impose no order.
 const MIN_FLOW_M3_PER_S: f64 = 1e-9;
 
-/// The flow-ordered traversal for one hydraulic solution.
+/// The flow-ordered traversal for one hydraulic solution (immutable; shared between the
+/// states that produced it).
 #[derive(Clone, Debug, Default)]
-pub struct WaterLoop {
+pub struct FlowPlan {
     /// Node fed at the supply temperature (pump discharge); `None` when nothing flows.
     source: Option<usize>,
     /// Pump suction node (return temperature).
@@ -30,11 +33,17 @@ pub struct WaterLoop {
     outflows: Vec<Vec<usize>>,
     /// Directed edges: (branch, from node, to node, |flow| m³/s).
     edges: Vec<(usize, usize, usize, f64)>,
-    /// Scratch: node temperatures and edge outlet temperatures.
-    node_c: Vec<f64>,
-    edge_out_c: Vec<f64>,
     /// Pump flow, m³/s.
     pump_flow_m3_per_s: f64,
+}
+
+/// A [`FlowPlan`] with the scratch space to propagate temperatures through it.
+#[derive(Clone, Debug, Default)]
+pub struct WaterLoop {
+    plan: Arc<FlowPlan>,
+    /// Node temperatures and edge outlet temperatures of the last propagation.
+    node_c: Vec<f64>,
+    edge_out_c: Vec<f64>,
 }
 
 /// Why the flow graph cannot be traversed.
@@ -46,20 +55,19 @@ pub enum WaterLoopError {
     Cycle { nodes: Vec<usize> },
 }
 
-impl WaterLoop {
+impl FlowPlan {
     /// Build the traversal for signed branch flows (positive in the incidence direction).
     pub fn new(
         topology: &Topology,
         branch_flow_m3_per_s: &[f64],
-    ) -> Result<WaterLoop, WaterLoopError> {
+    ) -> Result<FlowPlan, WaterLoopError> {
         let n = topology.n_nodes();
         let pump = topology.pump_branch();
         let q_pump = branch_flow_m3_per_s[pump];
         let (pu, pd) = topology.branch_ends(pump);
-        let mut lp = WaterLoop {
+        let mut lp = FlowPlan {
             inflows: vec![Vec::new(); n],
             outflows: vec![Vec::new(); n],
-            node_c: vec![0.0; n],
             ..Default::default()
         };
         if q_pump.abs() < MIN_FLOW_M3_PER_S {
@@ -109,13 +117,36 @@ impl WaterLoop {
         if !stuck.is_empty() {
             return Err(WaterLoopError::Cycle { nodes: stuck });
         }
-        lp.edge_out_c = vec![0.0; lp.edges.len()];
         Ok(lp)
     }
 
     /// Pump flow, m³/s (0 when stopped).
     pub fn pump_flow_m3_per_s(&self) -> f64 {
         self.pump_flow_m3_per_s
+    }
+}
+
+impl WaterLoop {
+    /// Build the traversal for signed branch flows (positive in the incidence direction).
+    pub fn new(
+        topology: &Topology,
+        branch_flow_m3_per_s: &[f64],
+    ) -> Result<WaterLoop, WaterLoopError> {
+        let mut w = WaterLoop::default();
+        w.set_plan(Arc::new(FlowPlan::new(topology, branch_flow_m3_per_s)?));
+        Ok(w)
+    }
+
+    /// Switch to another plan, reusing the scratch space.
+    pub fn set_plan(&mut self, plan: Arc<FlowPlan>) {
+        self.node_c.resize(plan.inflows.len(), 0.0);
+        self.edge_out_c.resize(plan.edges.len(), 0.0);
+        self.plan = plan;
+    }
+
+    /// Pump flow, m³/s (0 when stopped).
+    pub fn pump_flow_m3_per_s(&self) -> f64 {
+        self.plan.pump_flow_m3_per_s
     }
 
     /// Propagate the supply temperature through the network. `heat_w(branch, t_in, flow)`
@@ -126,18 +157,18 @@ impl WaterLoop {
         supply_c: f64,
         mut heat_w: impl FnMut(usize, f64, f64) -> f64,
     ) -> f64 {
-        let Some(source) = self.source else {
+        let plan = &*self.plan;
+        let Some(source) = plan.source else {
             return supply_c;
         };
-        for k in 0..self.order.len() {
-            let node = self.order[k];
+        for &node in &plan.order {
             let t = if node == source {
                 supply_c
             } else {
                 let mut q_sum = 0.0;
                 let mut qt_sum = 0.0;
-                for &e in &self.inflows[node] {
-                    let q = self.edges[e].3;
+                for &e in &plan.inflows[node] {
+                    let q = plan.edges[e].3;
                     q_sum += q;
                     qt_sum += q * self.edge_out_c[e];
                 }
@@ -148,13 +179,13 @@ impl WaterLoop {
                 }
             };
             self.node_c[node] = t;
-            for &e in &self.outflows[node] {
-                let (b, _, _, q) = self.edges[e];
+            for &e in &plan.outflows[node] {
+                let (b, _, _, q) = plan.edges[e];
                 let heat = heat_w(b, t, q);
                 self.edge_out_c[e] = t + heat / (WATER_RHO_CP_J_PER_M3K * q);
             }
         }
-        self.node_c[self.return_node]
+        self.node_c[plan.return_node]
     }
 
     /// Node temperatures of the last propagation, °C.

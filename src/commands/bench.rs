@@ -15,7 +15,7 @@ pub enum BenchCmd {
     /// and the share of time in hydraulics, comfort and zones.
     Sim {
         /// Episodes per workload (120 control steps each).
-        #[arg(long, default_value_t = 200)]
+        #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u32).range(1..))]
         episodes: u32,
         /// Print JSON.
         #[arg(long)]

@@ -51,7 +51,8 @@ pub fn run(ctx: &Context, a: CalibrateArgs) -> Result<()> {
         bar.set_message(format!("squared error {cost:.1} K²"));
     })?;
     bar.finish_and_clear();
-    let path = a.out.unwrap_or_else(|| ctx.fitted_path(&cfg));
+    let default_path = ctx.fitted_path(&cfg);
+    let path = a.out.unwrap_or_else(|| default_path.clone());
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -79,9 +80,17 @@ pub fn run(ctx: &Context, a: CalibrateArgs) -> Result<()> {
         println!("  {name}         {} | {:.3}", zones_line(r), r.mean_rmse_c);
     }
     println!("held-out days: {}", report.heldout.days.join(", "));
-    println!(
-        "fitted parameters written to {} (used by default from now on)",
-        path.display()
-    );
+    if path == default_path {
+        println!(
+            "fitted parameters written to {} (used by default from now on)",
+            path.display()
+        );
+    } else {
+        println!(
+            "fitted parameters written to {} (use them with --config {0}, or save to {} to make them the default)",
+            path.display(),
+            default_path.display()
+        );
+    }
     Ok(())
 }

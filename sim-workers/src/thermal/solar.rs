@@ -86,7 +86,8 @@ impl Site {
         wall_azimuth_deg: f64,
     ) -> f64 {
         let ghi = global_horizontal.max(0.0);
-        let dhi = diffuse_horizontal.clamp(0.0, ghi.max(diffuse_horizontal.max(0.0)));
+        // Diffuse is part of global: a record with diffuse > global is capped at global.
+        let dhi = diffuse_horizontal.clamp(0.0, ghi);
         let beam_h = (ghi - dhi).max(0.0);
         let beam = if sun.sin_elevation > MIN_SIN_ELEVATION {
             let dni = beam_h / sun.sin_elevation;

@@ -24,7 +24,8 @@
 //! - `UA_sur`: exchange with the unconditioned surroundings (corridors, neighbours,
 //!   infiltration) at `T_sur`, calibrated;
 //! - `η_ij`: exchange among the thermally coupled zones 5–7 (paper);
-//! - `k_i`: the FCU coil conductance from [`crate::fcu`], times the zone's coil factor.
+//! - `k_i`: the FCU coil conductance from [`crate::fcu`] (its UA scaled by the zone's
+//!   calibrated coil factor).
 //!
 //! Every term is linear in the zone's own two temperatures, so each physics step solves
 //! the zone's 2×2 system implicitly (backward Euler), neighbours taken at the start of the
@@ -48,7 +49,7 @@ pub struct ZoneParams {
     pub mass_coupling_w_per_k: [f64; N_ZONES],
     /// Gain factor β.
     pub beta: [f64; N_ZONES],
-    /// Multiplier on each zone's coil law (calibrated).
+    /// Multiplier on each zone's coil UA (calibrated; applied by [`crate::fcu::CoilInputs::law`]).
     pub coil_factor: [f64; N_ZONES],
     /// Envelope conductance (after the envelope factor), W/K.
     pub ua_envelope_w_per_k: [f64; N_ZONES],
@@ -136,16 +137,10 @@ impl ZoneParams {
         (flow_in, conductance)
     }
 
-    /// The coil conductance zone `i` applies for a design coil law `k` (W/K).
-    #[inline]
-    pub fn effective_coil_k(&self, i: usize, k: f64) -> f64 {
-        self.coil_factor[i] * k
-    }
-
     /// Advance zone `i` (air `t_old`, mass `m_old`) by `dt_s`, implicit in both of its
     /// temperatures; returns the new (air, mass). `coupling` is zone i's entry of
-    /// [`ZoneParams::couplings_at`]; `coil_k` (W/K, already through
-    /// [`ZoneParams::effective_coil_k`]) and `water_in_c` describe its coil. The step's
+    /// [`ZoneParams::couplings_at`]; `coil_k` (W/K, the coil law's conductance) and
+    /// `water_in_c` describe its coil. The step's
     /// coil heat, consistent with the scheme, is `coil_k · (T_new − T_w,in)`.
     #[inline]
     #[allow(clippy::too_many_arguments)]
@@ -186,7 +181,7 @@ impl ZoneParams {
         ((r1 * a22 + h * r2) / det, (a11 * r2 + h * r1) / det)
     }
 
-    /// Advance every zone by `dt_s` with the given design coil laws (a convenience over
+    /// Advance every zone by `dt_s` with the given coil conductances (a convenience over
     /// [`ZoneParams::step_zone`] for coils whose entering water is known up front).
     pub fn step(
         &self,
@@ -205,7 +200,7 @@ impl ZoneParams {
                 mass[i],
                 inputs,
                 (flow_in[i], conductance[i]),
-                self.effective_coil_k(i, coil_k[i]),
+                coil_k[i],
                 water_in_c[i],
                 dt_s,
             );
