@@ -200,3 +200,23 @@ fn a_users_record_with_bad_rows_is_reported_or_refused() {
         stderr(&out)
     );
 }
+
+#[test]
+fn bench_sim_reports_throughput_and_shares() {
+    let s = Scratch::new("bench");
+    let v = json(&hvacrl(
+        &s.0,
+        &["bench", "sim", "--episodes", "1", "--json"],
+    ));
+    for r in v.as_array().unwrap() {
+        assert_eq!(r["control_steps"], 120);
+        assert!(r["control_steps_per_s"].as_f64().unwrap() > 0.0);
+        let shares: f64 = ["share_hydraulics", "share_comfort", "share_zones_and_water"]
+            .iter()
+            .map(|k| r[*k].as_f64().unwrap())
+            .sum();
+        assert!((shares - 1.0).abs() < 1e-9, "{r}");
+    }
+    let out = hvacrl(&s.0, &["bench", "sim", "--episodes", "0"]);
+    assert!(!out.status.success(), "zero episodes is refused");
+}

@@ -208,24 +208,15 @@ impl FittedZones {
 
     /// As a `[zones]` TOML overlay for `hvacrl.toml`.
     pub fn to_toml(&self) -> String {
-        let arr = |v: &[f64; N_ZONES]| {
-            // Shortest round-trip form: the saved fit reloads bit for bit.
-            let items: Vec<String> = v.iter().map(|x| format!("{x:?}")).collect();
-            format!("[{}]", items.join(", "))
-        };
+        #[derive(Serialize)]
+        struct Overlay<'a> {
+            zones: &'a FittedZones,
+        }
+        // toml writes floats in their shortest round-trip form: the fit reloads bit for bit.
+        let body = toml::to_string(&Overlay { zones: self })
+            .unwrap_or_else(|e| format!("# cannot render the fit: {e}\n"));
         format!(
-            "# Zone parameters fitted by `hvacrl calibrate` (least squares on the record).\n[zones]\nthermal_mass_factor = {}\nmass_factor = {}\nmass_coupling_w_per_k = {}\nbeta = {}\ncoil_factor = {}\nenvelope_factor = {}\nsurroundings_ua_w_per_k = {}\nsurroundings_temp_c = {:?}\neta_56_w_per_k = {:?}\neta_67_w_per_k = {:?}\neta_57_w_per_k = {:?}\n",
-            arr(&self.thermal_mass_factor),
-            arr(&self.mass_factor),
-            arr(&self.mass_coupling_w_per_k),
-            arr(&self.beta),
-            arr(&self.coil_factor),
-            arr(&self.envelope_factor),
-            arr(&self.surroundings_ua_w_per_k),
-            self.surroundings_temp_c,
-            self.eta_56_w_per_k,
-            self.eta_67_w_per_k,
-            self.eta_57_w_per_k
+            "# Zone parameters fitted by `hvacrl calibrate` (least squares on the record).\n{body}"
         )
     }
 }
