@@ -43,6 +43,9 @@ enum Command {
     /// Mask tools: check a model output against the strict schema.
     #[command(subcommand)]
     Mask(commands::mask::MaskCmd),
+    /// The memory-mapped replay file: check its integrity.
+    #[command(subcommand)]
+    Replay(commands::replay::ReplayCmd),
     /// Benchmarks (simulator throughput).
     #[command(subcommand)]
     Bench(commands::bench::BenchCmd),
@@ -73,6 +76,7 @@ fn main() -> ExitCode {
         Command::Calibrate(a) => commands::calibrate::run(&ctx, a),
         Command::Labels(c) => commands::labels::run(&ctx, c),
         Command::Mask(c) => commands::mask::run(&ctx, c),
+        Command::Replay(c) => commands::replay::run(&ctx, c),
         Command::Bench(c) => commands::bench::run(&ctx, c),
     };
     match result {

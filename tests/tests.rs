@@ -8,3 +8,5 @@ mod config_cli;
 mod sim_cli;
 // `hvacrl labels build` and `hvacrl mask parse`.
 mod labels_cli;
+// `hvacrl replay check` on good, foreign and damaged files.
+mod replay_cli;

@@ -6,4 +6,5 @@ pub mod config;
 pub mod data;
 pub mod labels;
 pub mod mask;
+pub mod replay;
 pub mod sim;
