@@ -25,6 +25,13 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// The main job: train masked DQN and DQN on the record, evaluate them with the
+    /// baselines on the held-out days, print the comparison and write the report.
+    Train(commands::train::TrainArgs),
+    /// Re-evaluate a run's checkpoints and the baselines on the held-out days.
+    Eval(commands::train::EvalArgs),
+    /// Rebuild a run's tables (Markdown, CSV) and figures (PNG) from its saved results.
+    Report(commands::train::ReportArgs),
     /// Show or check the configuration.
     #[command(subcommand)]
     Config(commands::config::ConfigCmd),
@@ -46,7 +53,7 @@ enum Command {
     /// The memory-mapped replay file: check its integrity.
     #[command(subcommand)]
     Replay(commands::replay::ReplayCmd),
-    /// Benchmarks (simulator throughput).
+    /// Benchmarks (simulator throughput, learner updates).
     #[command(subcommand)]
     Bench(commands::bench::BenchCmd),
 }
@@ -69,6 +76,9 @@ fn main() -> ExitCode {
         .init();
     let ctx = context::Context::new(cli.config, cli.data);
     let result = match cli.command {
+        Command::Train(a) => commands::train::train(&ctx, a),
+        Command::Eval(a) => commands::train::eval(&ctx, a),
+        Command::Report(a) => commands::train::report(&ctx, a),
         Command::Config(c) => commands::config::run(&ctx, c),
         Command::Data(c) => commands::data::run(&ctx, c),
         Command::Comfort(a) => commands::comfort::run(&ctx, a),

@@ -3,4 +3,5 @@
 //! Timings are wall-clock on one thread (the simulator step is single-threaded; run with
 //! nothing else on the core for stable numbers).
 
+pub mod learner;
 pub mod sim;

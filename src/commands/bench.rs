@@ -21,6 +21,16 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// DQN gradient updates per second over the 16,384-way head at batch 64 and 256, with
+    /// full masks (plain DQN) and narrow masks (masked DQN).
+    Learner {
+        /// Updates timed per configuration.
+        #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u32).range(1..))]
+        updates: u32,
+        /// Print JSON (`batch_64.updates_per_s` is the plain-DQN figure).
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
@@ -47,6 +57,39 @@ pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
                         100.0 * r.share_comfort,
                         100.0 * r.share_zones_and_water,
                         r.newton_solves
+                    );
+                }
+            }
+        }
+        BenchCmd::Learner { updates, json } => {
+            use hvacrl_bench::learner::{learner_updates, narrow_mask};
+            use hvacrl_schema::Mask;
+            let mut out = serde_json::Map::new();
+            let mut rows = Vec::new();
+            for b in [64usize, 256] {
+                let full = learner_updates(b, Mask::FULL, updates);
+                let narrow = learner_updates(b, narrow_mask(), updates);
+                out.insert(
+                    format!("batch_{b}"),
+                    serde_json::json!({
+                        "updates_per_s": full.updates_per_s,
+                        "ms_per_update": full.ms_per_update,
+                        "masked_updates_per_s": narrow.updates_per_s,
+                        "masked_ms_per_update": narrow.ms_per_update,
+                        "threads": full.threads,
+                    }),
+                );
+                rows.push(full);
+                rows.push(narrow);
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            } else {
+                println!("batch  masks   updates/s  ms/update  threads");
+                for r in &rows {
+                    println!(
+                        "{:5}  {:6}  {:9.1}  {:9.2}  {}",
+                        r.batch, r.masks, r.updates_per_s, r.ms_per_update, r.threads
                     );
                 }
             }

@@ -8,3 +8,4 @@ pub mod labels;
 pub mod mask;
 pub mod replay;
 pub mod sim;
+pub mod train;

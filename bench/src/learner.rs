@@ -1,0 +1,80 @@
+//! Learner speed: DQN gradient updates per second over the 16,384-way head, at a given
+//! batch size, with full masks (plain DQN: the target max needs the whole head) and with
+//! narrow masks (masked DQN: the target max is taken inside the mask).
+
+use std::time::Instant;
+
+use hvacrl_learner::dqn::{Dqn, DqnParams, Normalizer, QNetwork};
+use hvacrl_schema::{Mask, Rng, Transition};
+use serde::Serialize;
+
+/// One measured configuration.
+#[derive(Clone, Debug, Serialize)]
+pub struct LearnerBench {
+    pub batch: usize,
+    /// "full" (plain DQN) or "narrow" (masked DQN with a 12-action next-state mask).
+    pub masks: String,
+    pub updates: u32,
+    pub updates_per_s: f64,
+    pub ms_per_update: f64,
+    pub threads: usize,
+}
+
+/// A fixed narrow mask like the kNN labels (2 × 2 × 3 × 1 × 1 × 1 × 1 = 12 actions).
+pub fn narrow_mask() -> Mask {
+    Mask::from_zone_sets([0b0011, 0b0110, 0b0111, 0b0001, 0b0010, 0b0100, 0b1000])
+        .unwrap_or(Mask::FULL)
+}
+
+/// Random transitions whose masks are `mask`.
+pub fn batch(rng: &mut Rng, n: usize, mask: Mask) -> Vec<Transition> {
+    (0..n)
+        .map(|_| {
+            let mut t = Transition::zeroed();
+            for v in t.obs.iter_mut().chain(t.next_obs.iter_mut()) {
+                *v = rng.normal() as f32;
+            }
+            t.action = mask.sample(rng).index();
+            t.reward = -10.0 * rng.uniform() as f32;
+            t.mask = mask.bits();
+            t.next_mask = mask.bits();
+            t
+        })
+        .collect()
+}
+
+/// A learner with the paper's network (130 → 256 → 256 → 16,384).
+pub fn learner(hidden: &[usize]) -> Dqn {
+    let mut rng = Rng::seed_from_u64(1);
+    Dqn::new(
+        QNetwork::new(hidden, Normalizer::identity(), &mut rng),
+        DqnParams {
+            gamma: 0.99,
+            learning_rate: 2.3e-3,
+            max_grad_norm: 10.0,
+        },
+    )
+}
+
+/// Time `updates` updates (after 5 warm-up updates) at `batch_size`.
+pub fn learner_updates(batch_size: usize, mask: Mask, updates: u32) -> LearnerBench {
+    let mut dqn = learner(&[256, 256]);
+    let mut rng = Rng::seed_from_u64(2);
+    let batches: Vec<Vec<Transition>> = (0..8).map(|_| batch(&mut rng, batch_size, mask)).collect();
+    for b in batches.iter().take(5) {
+        dqn.update(b);
+    }
+    let t0 = Instant::now();
+    for k in 0..updates {
+        dqn.update(&batches[k as usize % batches.len()]);
+    }
+    let s = t0.elapsed().as_secs_f64();
+    LearnerBench {
+        batch: batch_size,
+        masks: if mask == Mask::FULL { "full" } else { "narrow" }.to_string(),
+        updates,
+        updates_per_s: updates as f64 / s,
+        ms_per_update: 1e3 * s / updates as f64,
+        threads: rayon::current_num_threads(),
+    }
+}

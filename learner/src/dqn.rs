@@ -1,0 +1,497 @@
+//! Masked DQN (the paper's Algorithm 1) and plain DQN, which is the same learner fed full
+//! masks.
+//!
+//! - Q-network: an MLP over the normalised 130-feature window to the 16,384 joint actions.
+//! - Action selection: ε-greedy; exploration draws uniformly from the allowed set and the
+//!   greedy action is the argmax over allowed actions only (Q-value masking with −C is
+//!   the same as taking the max inside the mask, which is how it is computed).
+//! - Bellman target: `r + γ (1 − done) max_{a' ∈ M(s')} Q_target(s', a')` with the next
+//!   state's mask carried in the transition. Time-limit ends (`truncated`) bootstrap, as
+//!   Stable-Baselines3 does with `handle_timeout_termination`.
+//! - Loss: Huber (smooth L1) on Q(s, a) − target, Adam, global gradient-norm clip 10
+//!   (SB3's DQN defaults); the target network is copied every `target_update_interval`
+//!   environment steps.
+//!
+//! Speed (DESIGN.md, "Where the time goes"): the online Q(s, a) uses only the taken
+//! action's head row; the target max inside a small mask is a few hundred dot products
+//! instead of the full 0.5 GFLOP head (the full head GEMM is used when the mask is large).
+
+use hvacrl_schema::layout::{ObsWindow, OBS_DIM};
+use hvacrl_schema::{JointAction, Mask, Rng, Transition, N_ACTIONS};
+
+use crate::nn::{clip_scale, Adam, Grads, Mlp, Workspace};
+
+/// Masks allowing at most this many actions take the target max by dot products.
+const SPARSE_MAX: u32 = 2048;
+
+/// Per-feature affine normalisation of the observation window, fixed before training
+/// (from the record's states) and saved with the network.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Normalizer {
+    pub mean: Vec<f32>,
+    pub inv_std: Vec<f32>,
+}
+
+impl Normalizer {
+    /// The identity.
+    pub fn identity() -> Normalizer {
+        Normalizer {
+            mean: vec![0.0; OBS_DIM],
+            inv_std: vec![1.0; OBS_DIM],
+        }
+    }
+
+    /// Mean and standard deviation of each feature over `windows` (a constant feature
+    /// gets unit scale).
+    pub fn fit(windows: &[ObsWindow]) -> Normalizer {
+        let n = windows.len().max(1) as f64;
+        let mut mean = vec![0f64; OBS_DIM];
+        let mut m2 = vec![0f64; OBS_DIM];
+        for w in windows {
+            for (k, &v) in w.iter().enumerate() {
+                mean[k] += v as f64 / n;
+            }
+        }
+        for w in windows {
+            for (k, &v) in w.iter().enumerate() {
+                m2[k] += (v as f64 - mean[k]).powi(2) / n;
+            }
+        }
+        Normalizer {
+            mean: mean.iter().map(|&m| m as f32).collect(),
+            inv_std: m2
+                .iter()
+                .map(|&v| {
+                    let s = v.sqrt();
+                    if s > 1e-6 {
+                        (1.0 / s) as f32
+                    } else {
+                        1.0
+                    }
+                })
+                .collect(),
+        }
+    }
+
+    /// Write the normalised window into `out` (length `OBS_DIM`). Non-finite features
+    /// (missing data on the wire) become 0, the feature's mean.
+    #[inline]
+    pub fn apply(&self, obs: &[f32], out: &mut [f32]) {
+        for k in 0..OBS_DIM {
+            let v = (obs[k] - self.mean[k]) * self.inv_std[k];
+            out[k] = if v.is_finite() { v } else { 0.0 };
+        }
+    }
+}
+
+/// Hyperparameters of the DQN update (config `[dqn]`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DqnParams {
+    pub gamma: f64,
+    pub learning_rate: f64,
+    pub max_grad_norm: f64,
+}
+
+/// A Q-network with its normaliser: what acts, and what a checkpoint holds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct QNetwork {
+    pub mlp: Mlp,
+    pub norm: Normalizer,
+}
+
+impl QNetwork {
+    /// A fresh network `OBS_DIM → hidden… → N_ACTIONS`.
+    pub fn new(hidden: &[usize], norm: Normalizer, rng: &mut Rng) -> QNetwork {
+        let mut sizes = vec![OBS_DIM];
+        sizes.extend_from_slice(hidden);
+        sizes.push(N_ACTIONS);
+        QNetwork {
+            mlp: Mlp::new(&sizes, rng),
+            norm,
+        }
+    }
+
+    /// Load the batch's observations into the workspace input.
+    fn load<'a>(&self, ws: &mut Workspace, obs: impl ExactSizeIterator<Item = &'a ObsWindow>) {
+        let batch = obs.len();
+        let input = ws.input_mut(&self.mlp, batch);
+        for (o, col) in obs.zip(input.chunks_exact_mut(OBS_DIM)) {
+            self.norm.apply(o, col);
+        }
+    }
+
+    /// Max over the mask's actions of the head outputs for hidden vector `h`; returns
+    /// (value, action). `scratch` is reused.
+    fn masked_max_sparse(&self, h: &[f32], mask: Mask, scratch: &mut Vec<f32>) -> (f32, u16) {
+        self.mlp
+            .head_rows(h, mask.iter().map(|a| a.index() as usize), scratch);
+        let mut best = (f32::NEG_INFINITY, 0u16);
+        for (a, &q) in mask.iter().zip(scratch.iter()) {
+            if q > best.0 {
+                best = (q, a.index());
+            }
+        }
+        best
+    }
+
+    /// Greedy actions inside the masks for a batch of observations.
+    pub fn greedy(
+        &self,
+        obs: &[ObsWindow],
+        masks: &[Mask],
+        ws: &mut Workspace,
+    ) -> Vec<JointAction> {
+        self.load(ws, obs.iter());
+        self.mlp.forward_hidden(ws);
+        let n_h = self.mlp.head().n_in;
+        let mut scratch = Vec::new();
+        let mut full = vec![0f32; N_ACTIONS];
+        masks
+            .iter()
+            .enumerate()
+            .map(|(i, &m)| {
+                let h = &ws.hidden()[i * n_h..(i + 1) * n_h];
+                let a = if m.product_size() <= SPARSE_MAX {
+                    self.masked_max_sparse(h, m, &mut scratch).1
+                } else {
+                    self.mlp.head_forward_one(h, &mut full);
+                    argmax_in_mask(&full, m).1
+                };
+                JointAction::from_index(a as u32).unwrap_or(JointAction::OFF)
+            })
+            .collect()
+    }
+
+    /// All Q-values of one observation (diagnostics, tests).
+    pub fn q_values(&self, obs: &ObsWindow, ws: &mut Workspace) -> Vec<f32> {
+        self.load(ws, std::iter::once(obs));
+        self.mlp.forward(ws);
+        ws.output().to_vec()
+    }
+}
+
+/// (max, argmax) of `q` over the allowed actions of `m`.
+fn argmax_in_mask(q: &[f32], m: Mask) -> (f32, u16) {
+    let mut best = (f32::NEG_INFINITY, 0u16);
+    if m == Mask::FULL {
+        for (a, &v) in q.iter().enumerate() {
+            if v > best.0 {
+                best = (v, a as u16);
+            }
+        }
+    } else {
+        for a in m.iter() {
+            let v = q[a.index() as usize];
+            if v > best.0 {
+                best = (v, a.index());
+            }
+        }
+    }
+    best
+}
+
+/// Statistics of one gradient update.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct UpdateStats {
+    pub loss: f64,
+    pub mean_q: f64,
+    pub grad_norm: f64,
+}
+
+/// The learner's state: online and target networks, optimizer, buffers.
+#[derive(Debug)]
+pub struct Dqn {
+    pub online: QNetwork,
+    pub target: QNetwork,
+    pub opt: Adam,
+    pub params: DqnParams,
+    /// Gradient updates done.
+    pub updates: u64,
+    grads: Grads,
+    ws_online: Workspace,
+    ws_target: Workspace,
+    scratch: Vec<f32>,
+    dense_idx: Vec<usize>,
+    dense_h: Vec<f32>,
+    dense_q: Vec<f32>,
+    targets: Vec<f32>,
+    rows: Vec<usize>,
+    d: Vec<f32>,
+}
+
+impl Dqn {
+    pub fn new(online: QNetwork, params: DqnParams) -> Dqn {
+        let target = online.clone();
+        let opt = Adam::new(&online.mlp, params.learning_rate);
+        let grads = online.mlp.zero_grads();
+        Dqn {
+            online,
+            target,
+            opt,
+            params,
+            updates: 0,
+            grads,
+            ws_online: Workspace::default(),
+            ws_target: Workspace::default(),
+            scratch: Vec::new(),
+            dense_idx: Vec::new(),
+            dense_h: Vec::new(),
+            dense_q: Vec::new(),
+            targets: Vec::new(),
+            rows: Vec::new(),
+            d: Vec::new(),
+        }
+    }
+
+    /// Copy the online network into the target network.
+    pub fn sync_target(&mut self) {
+        self.target.mlp.copy_from(&self.online.mlp);
+    }
+
+    /// Greedy actions of the online network.
+    pub fn greedy(&mut self, obs: &[ObsWindow], masks: &[Mask]) -> Vec<JointAction> {
+        self.online.greedy(obs, masks, &mut self.ws_online)
+    }
+
+    /// ε-greedy action for one observation: with probability ε uniform inside the mask.
+    pub fn act(&mut self, obs: &ObsWindow, mask: Mask, eps: f64, rng: &mut Rng) -> JointAction {
+        if rng.uniform() < eps {
+            mask.sample(rng)
+        } else {
+            self.greedy(std::slice::from_ref(obs), &[mask])[0]
+        }
+    }
+
+    /// The masked Bellman targets of a batch (target network).
+    fn compute_targets(&mut self, batch: &[Transition]) {
+        let gamma = self.params.gamma as f32;
+        let tgt = &self.target;
+        tgt.load(&mut self.ws_target, batch.iter().map(|t| &t.next_obs));
+        tgt.mlp.forward_hidden(&mut self.ws_target);
+        let n_h = tgt.mlp.head().n_in;
+        self.targets.clear();
+        self.dense_idx.clear();
+        for (i, t) in batch.iter().enumerate() {
+            let m = Mask::new(t.next_mask).unwrap_or(Mask::FULL);
+            let next = if m.product_size() <= SPARSE_MAX {
+                let h = &self.ws_target.hidden()[i * n_h..(i + 1) * n_h];
+                tgt.masked_max_sparse(h, m, &mut self.scratch).0
+            } else {
+                self.dense_idx.push(i);
+                0.0
+            };
+            self.targets.push(next);
+        }
+        if !self.dense_idx.is_empty() {
+            // One GEMM over the samples whose masks are large.
+            let nd = self.dense_idx.len();
+            self.dense_h.clear();
+            for &i in &self.dense_idx {
+                self.dense_h
+                    .extend_from_slice(&self.ws_target.hidden()[i * n_h..(i + 1) * n_h]);
+            }
+            self.dense_q.resize(nd * N_ACTIONS, 0.0);
+            tgt.mlp.head_forward(&self.dense_h, nd, &mut self.dense_q);
+            for (k, &i) in self.dense_idx.iter().enumerate() {
+                let m = Mask::new(batch[i].next_mask).unwrap_or(Mask::FULL);
+                self.targets[i] =
+                    argmax_in_mask(&self.dense_q[k * N_ACTIONS..(k + 1) * N_ACTIONS], m).0;
+            }
+        }
+        for (y, t) in self.targets.iter_mut().zip(batch) {
+            let cont = if t.done != 0 { 0.0 } else { 1.0 };
+            *y = t.reward + gamma * cont * *y;
+        }
+    }
+
+    /// One gradient step on a batch of transitions.
+    pub fn update(&mut self, batch: &[Transition]) -> UpdateStats {
+        self.compute_targets(batch);
+        let net = &self.online;
+        net.load(&mut self.ws_online, batch.iter().map(|t| &t.obs));
+        net.mlp.forward_hidden(&mut self.ws_online);
+        let n_h = net.mlp.head().n_in;
+        let head = net.mlp.head();
+        let b = batch.len() as f32;
+        self.rows.clear();
+        self.d.clear();
+        let (mut loss, mut mean_q) = (0f64, 0f64);
+        for (i, t) in batch.iter().enumerate() {
+            let a = (t.action as usize).min(N_ACTIONS - 1);
+            let h = &self.ws_online.hidden()[i * n_h..(i + 1) * n_h];
+            let q = crate::nn::dot(head.row(a), h) + head.b[a];
+            let e = q - self.targets[i];
+            // Huber with δ = 1: gradient clipped to ±1.
+            loss += if e.abs() <= 1.0 {
+                0.5 * (e * e) as f64
+            } else {
+                (e.abs() - 0.5) as f64
+            };
+            mean_q += q as f64;
+            self.rows.push(a);
+            self.d.push(e.clamp(-1.0, 1.0) / b);
+        }
+        net.mlp
+            .backward_rows(&mut self.ws_online, &self.rows, &self.d, &mut self.grads);
+        let norm = self.grads.norm_sq().sqrt();
+        let scale = clip_scale(&self.grads, self.params.max_grad_norm);
+        self.opt.step(&mut self.online.mlp, &self.grads, scale);
+        self.updates += 1;
+        UpdateStats {
+            loss: loss / batch.len() as f64,
+            mean_q: mean_q / batch.len() as f64,
+            grad_norm: norm,
+        }
+    }
+}
+
+/// Linear ε schedule: from 1 to `final_eps` over the first `fraction` of `total` steps.
+pub fn epsilon(step: u64, total: u64, fraction: f64, final_eps: f64) -> f64 {
+    let span = (fraction * total as f64).max(1.0);
+    let p = (step as f64 / span).min(1.0);
+    1.0 + p * (final_eps - 1.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn transition(rng: &mut Rng, mask: Mask, next_mask: Mask) -> Transition {
+        let mut t = Transition::zeroed();
+        for v in t.obs.iter_mut().chain(t.next_obs.iter_mut()) {
+            *v = rng.uniform() as f32;
+        }
+        t.action = mask.sample(rng).index();
+        t.reward = -(rng.uniform() as f32) * 10.0;
+        t.mask = mask.bits();
+        t.next_mask = next_mask.bits();
+        t
+    }
+
+    fn small_mask() -> Mask {
+        Mask::from_zone_sets([0b0011, 0b0110, 0b1111, 0b0001, 0b1000, 0b0011, 0b0101])
+            .expect("valid")
+    }
+
+    fn dqn(seed: u64) -> Dqn {
+        let mut rng = Rng::seed_from_u64(seed);
+        let net = QNetwork::new(&[32, 32], Normalizer::identity(), &mut rng);
+        Dqn::new(
+            net,
+            DqnParams {
+                gamma: 0.99,
+                learning_rate: 1e-3,
+                max_grad_norm: 10.0,
+            },
+        )
+    }
+
+    /// The sparse (dot-product) and dense (GEMM) target maxima agree with a brute-force
+    /// max over the full Q-vector with −C on disallowed actions.
+    #[test]
+    fn masked_targets_equal_penalised_full_max() {
+        let mut d = dqn(1);
+        let mut rng = Rng::seed_from_u64(2);
+        let masks = [
+            small_mask(),
+            Mask::FULL,
+            small_mask(),
+            Mask::singleton(JointAction::ALL_HIGH),
+        ];
+        let batch: Vec<Transition> = masks
+            .iter()
+            .map(|&m| transition(&mut rng, Mask::FULL, m))
+            .collect();
+        d.compute_targets(&batch);
+        let mut ws = Workspace::default();
+        for (t, &y) in batch.iter().zip(&d.targets) {
+            let q = d.target.q_values(&t.next_obs, &mut ws);
+            let mut add = vec![0f32; N_ACTIONS];
+            let m = Mask::new(t.next_mask).expect("valid");
+            for (a, v) in add.iter_mut().enumerate() {
+                let act = JointAction::from_index(a as u32).expect("in range");
+                *v = if m.contains(act) { 0.0 } else { -1e9 };
+            }
+            let best = q
+                .iter()
+                .zip(&add)
+                .map(|(q, a)| q + a)
+                .fold(f32::NEG_INFINITY, f32::max);
+            let expect = t.reward + 0.99 * best;
+            assert!((y - expect).abs() < 1e-3, "{y} vs {expect}");
+        }
+    }
+
+    #[test]
+    fn greedy_stays_inside_the_mask() {
+        let mut d = dqn(3);
+        let mut rng = Rng::seed_from_u64(4);
+        for _ in 0..20 {
+            let t = transition(&mut rng, Mask::FULL, Mask::FULL);
+            let m = small_mask();
+            let a = d.greedy(&[t.obs], &[m])[0];
+            assert!(m.contains(a));
+            // It is the best allowed action.
+            let mut ws = Workspace::default();
+            let q = d.online.q_values(&t.obs, &mut ws);
+            let best = m
+                .iter()
+                .map(|a| q[a.index() as usize])
+                .fold(f32::NEG_INFINITY, f32::max);
+            assert!((q[a.index() as usize] - best).abs() < 1e-5);
+            let e = d.act(&t.obs, m, 1.0, &mut rng);
+            assert!(m.contains(e));
+        }
+    }
+
+    /// With γ = 0 the network regresses the reward of a fixed (state, action): Q(s, a)
+    /// approaches it.
+    #[test]
+    fn updates_regress_the_reward() {
+        let mut d = dqn(5);
+        d.params.gamma = 0.0;
+        let mut rng = Rng::seed_from_u64(6);
+        let batch: Vec<Transition> = (0..16)
+            .map(|_| {
+                let mut t = transition(&mut rng, small_mask(), Mask::FULL);
+                t.reward = 3.0;
+                t
+            })
+            .collect();
+        let first = d.update(&batch).loss;
+        let mut last = first;
+        for _ in 0..300 {
+            last = d.update(&batch).loss;
+        }
+        assert!(last < 0.01 && last < first, "loss {first} -> {last}");
+        assert_eq!(d.updates, 301);
+    }
+
+    #[test]
+    fn epsilon_schedule() {
+        assert_eq!(epsilon(0, 1000, 0.16, 0.04), 1.0);
+        assert!((epsilon(80, 1000, 0.16, 0.04) - 0.52).abs() < 1e-12);
+        assert!((epsilon(160, 1000, 0.16, 0.04) - 0.04).abs() < 1e-12);
+        assert!((epsilon(999, 1000, 0.16, 0.04) - 0.04).abs() < 1e-12);
+    }
+
+    #[test]
+    fn normalizer_standardises() {
+        let mut rng = Rng::seed_from_u64(8);
+        let ws: Vec<ObsWindow> = (0..500)
+            .map(|_| std::array::from_fn(|k| 20.0 + k as f32 + 3.0 * rng.normal() as f32))
+            .collect();
+        let n = Normalizer::fit(&ws);
+        let mut out = [0f32; OBS_DIM];
+        let mut mean = 0.0;
+        for w in &ws {
+            n.apply(w, &mut out);
+            mean += out[7] as f64 / 500.0;
+        }
+        assert!(mean.abs() < 1e-4);
+        let mut bad = ws[0];
+        bad[3] = f32::NAN;
+        n.apply(&bad, &mut out);
+        assert_eq!(out[3], 0.0);
+    }
+}

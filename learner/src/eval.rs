@@ -1,0 +1,117 @@
+//! Evaluation: run controllers on days × seeds and collect the report's inputs.
+
+use std::sync::Arc;
+
+use hvacrl_config::Config;
+use hvacrl_mask::source::MaskSource;
+use hvacrl_sim::env::{Env, EpisodeSummary};
+use hvacrl_sim::episode::DayLibrary;
+use rayon::prelude::*;
+
+use crate::agents::{mask_for, Controller};
+use crate::error::LearnError;
+use crate::results::{EvalEpisode, StepTrace};
+
+/// Makes a fresh controller for each evaluated episode (controllers are stateful).
+pub type ControllerFactory<'a> = dyn Fn() -> Box<dyn Controller> + Sync + 'a;
+
+/// What one evaluation produced.
+#[derive(Clone, Debug, Default)]
+pub struct EvalOutput {
+    pub episodes: Vec<EvalEpisode>,
+    pub traces: Vec<StepTrace>,
+}
+
+/// Run one episode of `ctl` on library day `day` with `seed`.
+pub fn run_episode(
+    env: &mut Env,
+    source: &dyn MaskSource,
+    ctl: &mut dyn Controller,
+    day: usize,
+    seed: u64,
+    want_trace: bool,
+) -> Result<(EvalEpisode, Vec<StepTrace>), LearnError> {
+    let mut obs = env.reset(day, seed)?;
+    ctl.reset(seed);
+    let date = env.library().day(day).date.to_string();
+    let hours = env.step_hours();
+    let mut summary = EpisodeSummary::default();
+    let mut share_sum = 0.0;
+    let mut traces = Vec::new();
+    let masked = ctl.masked();
+    for k in 0..env.steps_per_episode() {
+        let mask = mask_for(source, masked, &obs)?;
+        let action = ctl.act(env, &obs, mask);
+        let out = env.step(action)?;
+        summary.add(&out, hours);
+        share_sum += mask.remaining_share();
+        if want_trace {
+            let i = &out.info;
+            traces.push(StepTrace {
+                algo: ctl.name().to_string(),
+                seed,
+                day: date.clone(),
+                step: k,
+                minute: i.minute,
+                reward: out.reward,
+                ppd: i.ppd_mean,
+                total_kw: i.total_kw,
+                mask_share: mask.remaining_share(),
+                zone_temps_c: i.zone_temps_c,
+                occupancy: i.occupancy,
+                levels: i.levels,
+            });
+        }
+        obs = out.obs;
+        if out.done {
+            break;
+        }
+    }
+    let ep = EvalEpisode {
+        algo: ctl.name().to_string(),
+        seed,
+        day: date,
+        mean_ppd: summary.mean_ppd,
+        mean_abs_pmv: summary.mean_abs_pmv,
+        energy_kwh: summary.total_kwh,
+        fan_kwh: summary.fan_kwh,
+        pump_kwh: summary.pump_kwh,
+        plant_kwh: summary.plant_kwh,
+        reward: summary.total_reward,
+        mean_mask_share: share_sum / summary.steps.max(1) as f64,
+    };
+    Ok((ep, traces))
+}
+
+/// Evaluate the controllers that `make` builds on every (seed, day), in parallel over
+/// episodes. Traces are kept for the first day only (the figures need one day).
+pub fn evaluate(
+    cfg: &Config,
+    library: &Arc<DayLibrary>,
+    source: &dyn MaskSource,
+    make: &ControllerFactory<'_>,
+    seeds: &[u64],
+    days: &[usize],
+    traces: bool,
+) -> Result<EvalOutput, LearnError> {
+    let jobs: Vec<(u64, usize)> = seeds
+        .iter()
+        .flat_map(|&s| days.iter().map(move |&d| (s, d)))
+        .collect();
+    let results: Vec<Result<(EvalEpisode, Vec<StepTrace>), LearnError>> = jobs
+        .par_iter()
+        .map(|&(seed, day)| {
+            let mut env = Env::new(cfg, library.clone())?;
+            let mut ctl = make();
+            let want = traces && Some(&day) == days.first();
+            run_episode(&mut env, source, ctl.as_mut(), day, seed, want)
+        })
+        .collect();
+    let mut out = EvalOutput::default();
+    for r in results {
+        let (ep, tr) = r?;
+        out.episodes.push(ep);
+        out.traces.extend(tr);
+    }
+    Ok(out)
+}

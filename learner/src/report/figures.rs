@@ -1,0 +1,599 @@
+//! The report's PNG figures (plotters, bitmap backend, the embedded sans-serif font).
+//!
+//! Each function draws one figure into the given path, or returns [`Drawn::Skipped`] with
+//! the reason when its inputs are missing; only a failure to draw or encode is an error.
+//! Non-finite values are left out of the axis ranges and the series.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use plotters::coord::types::RangedCoordf64;
+use plotters::prelude::*;
+
+use super::stats::{algo_order, mean_std, seed_means, MeanCurve, KNOWN_ALGOS};
+use super::ReportError;
+use crate::results::{EvalEpisode, StepTrace};
+
+/// Zone index of Room 6 in the seven-zone arrays.
+pub const ROOM6: usize = 5;
+
+/// Size of the single-panel figures, pixels.
+const SIZE: (u32, u32) = (1200, 750);
+
+/// Curves longer than this are averaged in consecutive chunks before drawing.
+const MAX_DRAWN_POINTS: usize = 400;
+
+/// What a figure function did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Drawn {
+    /// The PNG was written.
+    Written,
+    /// The figure was not drawn, for the given reason (its inputs are missing).
+    Skipped(String),
+}
+
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+fn perr(path: &Path, e: impl std::fmt::Display) -> ReportError {
+    ReportError::Plot {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// Tableau-10 colours plus two, one per known algorithm.
+const PALETTE: [RGBColor; 12] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+    RGBColor(0, 0, 0),
+    RGBColor(100, 100, 220),
+];
+
+/// A fixed colour per algorithm: known names by position, others by a hash of the name.
+pub fn algo_color(algo: &str) -> RGBColor {
+    let i = KNOWN_ALGOS
+        .iter()
+        .position(|a| *a == algo)
+        .unwrap_or_else(|| algo.bytes().map(usize::from).sum::<usize>());
+    PALETTE[i % PALETTE.len()]
+}
+
+/// Finite min and max of `vals`, padded by `frac` of the span (at least `min_pad`);
+/// `default` when there is no finite value.
+fn padded_range(
+    vals: impl IntoIterator<Item = f64>,
+    frac: f64,
+    min_pad: f64,
+    default: (f64, f64),
+) -> (f64, f64) {
+    let (lo, hi) = vals
+        .into_iter()
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+            (lo.min(v), hi.max(v))
+        });
+    if !lo.is_finite() {
+        return default;
+    }
+    let pad = ((hi - lo) * frac).max(min_pad);
+    (lo - pad, hi + pad)
+}
+
+/// "HH:MM" of a minute of the day.
+fn hhmm(m: &f64) -> String {
+    let m = m.round() as i64;
+    format!("{:02}:{:02}", m.div_euclid(60), m.rem_euclid(60))
+}
+
+/// A mean series with its spread.
+#[derive(Debug, Default)]
+struct Band {
+    xs: Vec<f64>,
+    mean: Vec<f64>,
+    std: Vec<f64>,
+}
+
+impl Band {
+    /// Averages consecutive chunks so that at most [`MAX_DRAWN_POINTS`] remain.
+    fn thin(xs: &[f64], mean: &[f64], std: &[f64]) -> Band {
+        let chunk = xs.len().div_ceil(MAX_DRAWN_POINTS).max(1);
+        let avg = |v: &[f64]| -> Vec<f64> {
+            v.chunks(chunk)
+                .map(|c| c.iter().sum::<f64>() / c.len() as f64)
+                .collect()
+        };
+        Band {
+            xs: avg(xs),
+            mean: avg(mean),
+            std: avg(std),
+        }
+    }
+
+    /// Mean ± std bounds, for axis ranges.
+    fn bounds(&self) -> impl Iterator<Item = f64> + '_ {
+        self.mean
+            .iter()
+            .zip(&self.std)
+            .flat_map(|(m, s)| [m + s, m - s])
+    }
+}
+
+/// Draws the band's mean with a ±std area (when any std is non-zero) in `color`.
+fn band_line(
+    chart: &mut Chart<'_, '_>,
+    path: &Path,
+    band: &Band,
+    color: RGBColor,
+    label: String,
+) -> Result<(), ReportError> {
+    let (xs, mean, std) = (&band.xs, &band.mean, &band.std);
+    let ok = |i: &usize| xs[*i].is_finite() && mean[*i].is_finite() && std[*i].is_finite();
+    let idx: Vec<usize> = (0..xs.len()).filter(ok).collect();
+    if idx.iter().any(|&i| std[i] > 0.0) {
+        let mut poly: Vec<(f64, f64)> = idx.iter().map(|&i| (xs[i], mean[i] + std[i])).collect();
+        poly.extend(idx.iter().rev().map(|&i| (xs[i], mean[i] - std[i])));
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                poly,
+                color.mix(0.18).filled(),
+            )))
+            .map_err(|e| perr(path, e))?;
+    }
+    let line: Vec<(f64, f64)> = idx.iter().map(|&i| (xs[i], mean[i])).collect();
+    let series = if line.len() == 1 {
+        chart.draw_series(std::iter::once(Circle::new(line[0], 5, color.filled())))
+    } else {
+        chart.draw_series(std::iter::once(PathElement::new(
+            line,
+            color.stroke_width(2),
+        )))
+    };
+    series
+        .map_err(|e| perr(path, e))?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3)));
+    Ok(())
+}
+
+/// Draws the legend of `chart` at `pos`.
+fn legend<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    path: &Path,
+    pos: SeriesLabelPosition,
+) -> Result<(), ReportError> {
+    chart
+        .configure_series_labels()
+        .position(pos)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 16))
+        .draw()
+        .map_err(|e| perr(path, e))
+}
+
+/// `training_curves.png`: mean episode reward against environment steps per algorithm,
+/// ±1 std band over seeds, AUC in the legend.
+pub fn training_curves(path: &Path, curves: &[MeanCurve]) -> Result<Drawn, ReportError> {
+    if curves.iter().all(|c| c.steps.is_empty()) {
+        return Ok(Drawn::Skipped("no training curves".into()));
+    }
+    hvacrl_sim::plot::ensure_font();
+    let (x0, x1) = padded_range(
+        curves.iter().flat_map(|c| c.steps.iter().copied()),
+        0.02,
+        1.0,
+        (0.0, 1.0),
+    );
+    let bands: Vec<(&MeanCurve, Band)> = curves
+        .iter()
+        .filter(|c| !c.steps.is_empty())
+        .map(|c| (c, Band::thin(&c.steps, &c.mean, &c.std)))
+        .collect();
+    let (y0, y1) = padded_range(
+        bands.iter().flat_map(|(_, b)| b.bounds()),
+        0.05,
+        0.5,
+        (0.0, 1.0),
+    );
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            "Training curves (mean ± std over seeds)",
+            ("sans-serif", 26),
+        )
+        .margin(16)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0.max(0.0)..x1, y0..y1)
+        .map_err(|e| perr(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc("environment steps")
+        .y_desc("episode reward")
+        .x_label_formatter(&|v| format!("{v:.0}"))
+        .label_style(("sans-serif", 16))
+        .draw()
+        .map_err(|e| perr(path, e))?;
+    for (c, band) in &bands {
+        let label = format!(
+            "{} (AUC {:.1} ± {:.1}, {} seeds)",
+            c.algo, c.auc.mean, c.auc.std, c.seeds
+        );
+        band_line(&mut chart, path, band, algo_color(&c.algo), label)?;
+    }
+    legend(&mut chart, path, SeriesLabelPosition::LowerRight)?;
+    root.present().map_err(|e| perr(path, e))?;
+    Ok(Drawn::Written)
+}
+
+/// Mean and std over the traces' values per minute of the day.
+fn by_minute<'a>(
+    traces: impl Iterator<Item = &'a StepTrace>,
+    value: fn(&StepTrace) -> f64,
+) -> Band {
+    let mut m: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
+    for t in traces {
+        let v = value(t);
+        if v.is_finite() {
+            m.entry(t.minute).or_default().push(v);
+        }
+    }
+    let mut out = Band::default();
+    for (minute, vals) in m {
+        if let Some(ms) = mean_std(&vals) {
+            out.xs.push(f64::from(minute));
+            out.mean.push(ms.mean);
+            out.std.push(ms.std);
+        }
+    }
+    out
+}
+
+/// Below this share (fraction) a trace counts as masked.
+const UNMASKED: f64 = 1.0 - 1e-9;
+
+/// `action_share_day.png`: remaining action share (%, log scale) against the minute of
+/// the day, for every algorithm whose traces are masked, mean over seeds and days.
+pub fn action_share_day(path: &Path, traces: &[StepTrace]) -> Result<Drawn, ReportError> {
+    if traces.is_empty() {
+        return Ok(Drawn::Skipped("no step traces".into()));
+    }
+    let masked = algo_order(
+        traces
+            .iter()
+            .filter(|t| t.mask_share < UNMASKED)
+            .map(|t| t.algo.as_str()),
+    );
+    if masked.is_empty() {
+        return Ok(Drawn::Skipped(
+            "no masked algorithm in the traces (every mask share is 1)".into(),
+        ));
+    }
+    hvacrl_sim::plot::ensure_font();
+    let series: Vec<(String, Vec<(f64, f64)>)> = masked
+        .iter()
+        .map(|a| {
+            let b = by_minute(traces.iter().filter(|t| &t.algo == a), |t| {
+                t.mask_share * 100.0
+            });
+            (a.clone(), b.xs.into_iter().zip(b.mean).collect())
+        })
+        .collect();
+    let pts = || series.iter().flat_map(|(_, p)| p.iter().copied());
+    let (x0, x1) = padded_range(pts().map(|p| p.0), 0.0, 5.0, (540.0, 1140.0));
+    let positive = pts().map(|p| p.1).filter(|v| *v > 0.0 && v.is_finite());
+    let (lo, hi) = positive.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| {
+        (lo.min(v), hi.max(v))
+    });
+    let (lo, hi) = if lo.is_finite() {
+        ((lo / 2.0).max(1e-4), (hi * 2.0).min(200.0))
+    } else {
+        (1e-2, 200.0)
+    };
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            "Remaining action share over the day (mean over seeds and days)",
+            ("sans-serif", 26),
+        )
+        .margin(16)
+        .x_label_area_size(50)
+        .y_label_area_size(80)
+        .build_cartesian_2d(x0..x1, (lo..hi).log_scale())
+        .map_err(|e| perr(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc("time of day")
+        .y_desc("allowed share of 16,384 actions (%)")
+        .x_label_formatter(&hhmm)
+        .y_label_formatter(&|v| format!("{v}"))
+        .label_style(("sans-serif", 16))
+        .draw()
+        .map_err(|e| perr(path, e))?;
+    for (algo, p) in series {
+        let color = algo_color(&algo);
+        let p: Vec<(f64, f64)> = p.into_iter().map(|(x, y)| (x, y.max(lo))).collect();
+        chart
+            .draw_series(LineSeries::new(p, color.stroke_width(2)))
+            .map_err(|e| perr(path, e))?
+            .label(algo)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 16))
+        .draw()
+        .map_err(|e| perr(path, e))?;
+    root.present().map_err(|e| perr(path, e))?;
+    Ok(Drawn::Written)
+}
+
+/// The two algorithms of the cold-start comparison.
+const COLD_START: [&str; 2] = ["full-random", "masked-random"];
+
+/// `cold_start.png`: per-step reward against the minute of the day for full-random and
+/// masked-random, mean ± std over seeds, on one representative day (the earliest day both
+/// have traces of, else the earliest day either has).
+pub fn cold_start(path: &Path, traces: &[StepTrace]) -> Result<Drawn, ReportError> {
+    let days = |a: &str| -> BTreeSet<&str> {
+        traces
+            .iter()
+            .filter(|t| t.algo == a)
+            .map(|t| t.day.as_str())
+            .collect()
+    };
+    let (full, masked) = (days(COLD_START[0]), days(COLD_START[1]));
+    let day = match full.intersection(&masked).next() {
+        Some(d) => *d,
+        None => match full.union(&masked).next() {
+            Some(d) => *d,
+            None => {
+                return Ok(Drawn::Skipped(
+                    "no full-random or masked-random traces".into(),
+                ))
+            }
+        },
+    };
+    hvacrl_sim::plot::ensure_font();
+    let series: Vec<(&str, Band)> = COLD_START
+        .iter()
+        .map(|a| {
+            let sel = traces.iter().filter(|t| t.algo == *a && t.day == day);
+            (*a, by_minute(sel, |t| t.reward))
+        })
+        .filter(|(_, b)| !b.xs.is_empty())
+        .collect();
+    let (x0, x1) = padded_range(
+        series.iter().flat_map(|(_, b)| b.xs.iter().copied()),
+        0.0,
+        5.0,
+        (540.0, 1140.0),
+    );
+    let (y0, y1) = padded_range(
+        series.iter().flat_map(|(_, b)| b.bounds()),
+        0.05,
+        0.05,
+        (-1.0, 0.0),
+    );
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("Cold start: per-step reward on {day} (mean ± std over seeds)"),
+            ("sans-serif", 26),
+        )
+        .margin(16)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| perr(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc("time of day")
+        .y_desc("step reward")
+        .x_label_formatter(&hhmm)
+        .label_style(("sans-serif", 16))
+        .draw()
+        .map_err(|e| perr(path, e))?;
+    for (algo, band) in &series {
+        band_line(&mut chart, path, band, algo_color(algo), algo.to_string())?;
+    }
+    legend(&mut chart, path, SeriesLabelPosition::LowerRight)?;
+    root.present().map_err(|e| perr(path, e))?;
+    Ok(Drawn::Written)
+}
+
+/// `pareto.png`: energy (kWh/day) against mean PPD (%), one small point per algorithm and
+/// seed (its mean over days), a large labelled marker per algorithm (mean over seeds).
+pub fn pareto(path: &Path, episodes: &[EvalEpisode]) -> Result<Drawn, ReportError> {
+    if episodes.is_empty() {
+        return Ok(Drawn::Skipped("no evaluated episodes".into()));
+    }
+    hvacrl_sim::plot::ensure_font();
+    let algos = algo_order(episodes.iter().map(|e| e.algo.as_str()));
+    let seeds: Vec<(String, Vec<(f64, f64)>)> = algos
+        .iter()
+        .map(|a| {
+            let pts = seed_means(episodes, a)
+                .iter()
+                .map(|s| (s.energy_kwh, s.mean_ppd))
+                .filter(|p| p.0.is_finite() && p.1.is_finite())
+                .collect();
+            (a.clone(), pts)
+        })
+        .collect();
+    let all = || seeds.iter().flat_map(|(_, p)| p.iter().copied());
+    let (x0, x1) = padded_range(all().map(|p| p.0), 0.08, 0.5, (0.0, 1.0));
+    let (y0, y1) = padded_range(all().map(|p| p.1), 0.08, 0.5, (0.0, 1.0));
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            "Energy against comfort (small: seeds, large: algorithm mean)",
+            ("sans-serif", 26),
+        )
+        .margin(16)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| perr(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc("energy (kWh/day)")
+        .y_desc("mean PPD (%)")
+        .label_style(("sans-serif", 16))
+        .draw()
+        .map_err(|e| perr(path, e))?;
+    for (algo, pts) in &seeds {
+        if pts.is_empty() {
+            continue;
+        }
+        let color = algo_color(algo);
+        chart
+            .draw_series(
+                pts.iter()
+                    .map(|p| Circle::new(*p, 4, color.mix(0.6).filled())),
+            )
+            .map_err(|e| perr(path, e))?;
+        let n = pts.len() as f64;
+        let centre = (
+            pts.iter().map(|p| p.0).sum::<f64>() / n,
+            pts.iter().map(|p| p.1).sum::<f64>() / n,
+        );
+        chart
+            .draw_series(std::iter::once(
+                EmptyElement::at(centre)
+                    + Circle::new((0, 0), 10, color.filled())
+                    + Circle::new((0, 0), 10, BLACK.stroke_width(1))
+                    + Text::new(algo.clone(), (13, -18), ("sans-serif", 17).into_font()),
+            ))
+            .map_err(|e| perr(path, e))?;
+    }
+    root.present().map_err(|e| perr(path, e))?;
+    Ok(Drawn::Written)
+}
+
+/// `room6_day.png`: three stacked panels against the minute of the day for Room 6 (zone
+/// index 5): occupancy, FCU fan level 0–3 and air temperature, for "masked-dqn" if it has
+/// traces, else the first algorithm in the traces; its smallest seed, its earliest day.
+///
+/// Occupancy and fan level hold during a step (drawn as steps ending at the step's
+/// minute); the temperature is the value at the step's end.
+pub fn room6_day(path: &Path, traces: &[StepTrace]) -> Result<Drawn, ReportError> {
+    let algo = match traces.iter().find(|t| t.algo == "masked-dqn") {
+        Some(t) => t.algo.as_str(),
+        None => match traces.first() {
+            Some(t) => t.algo.as_str(),
+            None => return Ok(Drawn::Skipped("no step traces".into())),
+        },
+    };
+    let of_algo = || traces.iter().filter(move |t| t.algo == algo);
+    let Some(seed) = of_algo().map(|t| t.seed).min() else {
+        return Ok(Drawn::Skipped("no step traces".into()));
+    };
+    let Some(day) = of_algo()
+        .filter(|t| t.seed == seed)
+        .map(|t| t.day.as_str())
+        .min()
+    else {
+        return Ok(Drawn::Skipped("no step traces".into()));
+    };
+    let mut day_traces: Vec<&StepTrace> = of_algo()
+        .filter(|t| t.seed == seed && t.day == day)
+        .collect();
+    day_traces.sort_by_key(|t| t.step);
+    hvacrl_sim::plot::ensure_font();
+
+    let ends: Vec<f64> = day_traces.iter().map(|t| f64::from(t.minute)).collect();
+    let dt = match ends.as_slice() {
+        [a, b, ..] if b > a => b - a,
+        _ => 5.0,
+    };
+    let starts: Vec<f64> = (0..ends.len())
+        .map(|i| if i == 0 { ends[0] - dt } else { ends[i - 1] })
+        .collect();
+    let steps = |v: &dyn Fn(&StepTrace) -> f64| -> Vec<(f64, f64)> {
+        day_traces
+            .iter()
+            .enumerate()
+            .flat_map(|(i, t)| [(starts[i], v(t)), (ends[i], v(t))])
+            .filter(|p| p.1.is_finite())
+            .collect()
+    };
+    let occupancy = steps(&|t| t.occupancy[ROOM6]);
+    let levels = steps(&|t| f64::from(t.levels[ROOM6]));
+    let temps: Vec<(f64, f64)> = day_traces
+        .iter()
+        .map(|t| (f64::from(t.minute), t.zone_temps_c[ROOM6]))
+        .filter(|p| p.1.is_finite())
+        .collect();
+    let x0 = starts.first().copied().unwrap_or(540.0);
+    let x1 = ends.last().copied().unwrap_or(1140.0).max(x0 + 1.0);
+
+    let root = BitMapBackend::new(path, (1200, 1000)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let root = root
+        .titled(
+            &format!("Room 6 on {day}: {algo}, seed {seed}"),
+            ("sans-serif", 26),
+        )
+        .map_err(|e| perr(path, e))?;
+    let panels = root.split_evenly((3, 1));
+    let (o0, o1) = padded_range(occupancy.iter().map(|p| p.1), 0.1, 0.5, (0.0, 1.0));
+    let (t0, t1) = padded_range(temps.iter().map(|p| p.1), 0.1, 0.5, (20.0, 30.0));
+    /// One stacked panel: y label, y range, points, colour.
+    struct Panel(&'static str, (f64, f64), Vec<(f64, f64)>, RGBColor);
+    let specs = [
+        Panel(
+            "occupancy",
+            (o0.min(0.0), o1),
+            occupancy,
+            RGBColor(44, 160, 44),
+        ),
+        Panel("fan level", (-0.2, 3.2), levels, RGBColor(31, 119, 180)),
+        Panel(
+            "air temperature (°C)",
+            (t0, t1),
+            temps,
+            RGBColor(214, 39, 40),
+        ),
+    ];
+    for (panel, Panel(name, (lo, hi), pts, color)) in panels.iter().zip(specs) {
+        let mut chart = ChartBuilder::on(panel)
+            .margin(10)
+            .margin_right(30)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(x0..x1, lo..hi)
+            .map_err(|e| perr(path, e))?;
+        let mut mesh = chart.configure_mesh();
+        mesh.x_label_formatter(&hhmm)
+            .y_desc(name)
+            .label_style(("sans-serif", 16));
+        if name == "fan level" {
+            mesh.y_labels(4).y_label_formatter(&|v| format!("{v:.0}"));
+        }
+        mesh.draw().map_err(|e| perr(path, e))?;
+        chart
+            .draw_series(LineSeries::new(pts, color.stroke_width(2)))
+            .map_err(|e| perr(path, e))?;
+    }
+    root.present().map_err(|e| perr(path, e))?;
+    Ok(Drawn::Written)
+}

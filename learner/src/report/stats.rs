@@ -1,0 +1,665 @@
+//! The numbers behind the report's tables, computed from [`ReportInputs`] alone.
+//!
+//! Conventions, used throughout:
+//! - a seed's value is the mean over its evaluated (held-out) days; an algorithm's value is
+//!   the mean over its seeds, ± the sample standard deviation over seeds (n − 1; 0 for a
+//!   single seed);
+//! - a relative change of `x` against a baseline `b` is `(x − b) / |b| · 100 %`; against a
+//!   zero baseline it is not measured.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use serde::Serialize;
+
+use crate::results::{CurvePoint, EvalEpisode, ReportInputs, ShareStats};
+
+/// The producer's algorithm names, in the order the tables list them; other names follow
+/// in alphabetical order.
+pub const KNOWN_ALGOS: [&str; 11] = [
+    "masked-dqn",
+    "dqn",
+    "ppo",
+    "a2c",
+    "masked-ppo",
+    "masked-a2c",
+    "llm",
+    "masked-random",
+    "full-random",
+    "rule",
+    "record",
+];
+
+/// The vanilla (unmasked) RL algorithms that claim (b) compares the masked DQN against.
+pub const VANILLA_RL: [&str; 3] = ["dqn", "ppo", "a2c"];
+
+/// The distinct names among `names`, known ones first in [`KNOWN_ALGOS`] order.
+pub fn algo_order<'a>(names: impl IntoIterator<Item = &'a str>) -> Vec<String> {
+    let set: BTreeSet<&str> = names.into_iter().collect();
+    let mut out: Vec<String> = KNOWN_ALGOS
+        .iter()
+        .filter(|a| set.contains(**a))
+        .map(|a| a.to_string())
+        .collect();
+    out.extend(
+        set.iter()
+            .filter(|a| !KNOWN_ALGOS.contains(*a))
+            .map(|a| a.to_string()),
+    );
+    out
+}
+
+/// A mean with its spread.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MeanStd {
+    /// The mean.
+    pub mean: f64,
+    /// Sample standard deviation (n − 1); 0 when `n` is 1.
+    pub std: f64,
+    /// Number of values.
+    pub n: usize,
+}
+
+/// Mean and sample standard deviation of `xs`; `None` when empty.
+pub fn mean_std(xs: &[f64]) -> Option<MeanStd> {
+    if xs.is_empty() {
+        return None;
+    }
+    let n = xs.len();
+    let mean = xs.iter().sum::<f64>() / n as f64;
+    let std = if n > 1 {
+        (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
+    } else {
+        0.0
+    };
+    Some(MeanStd { mean, std, n })
+}
+
+/// `(x − base) / |base| · 100`, or `None` when the baseline is zero or either is not finite.
+pub fn relative_change_pct(x: f64, base: f64) -> Option<f64> {
+    if base == 0.0 || !base.is_finite() || !x.is_finite() {
+        return None;
+    }
+    Some((x - base) / base.abs() * 100.0)
+}
+
+/// One seed's means over its evaluated days.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SeedMeans {
+    /// The seed.
+    pub seed: u64,
+    /// Number of evaluated episodes (days).
+    pub episodes: usize,
+    /// Mean PPD, %.
+    pub mean_ppd: f64,
+    /// Mean |PMV|.
+    pub mean_abs_pmv: f64,
+    /// Energy, kWh/day.
+    pub energy_kwh: f64,
+    /// Episode reward.
+    pub reward: f64,
+    /// Allowed action share (fraction).
+    pub mask_share: f64,
+}
+
+/// Per-seed means of one algorithm's episodes, by ascending seed.
+pub fn seed_means(episodes: &[EvalEpisode], algo: &str) -> Vec<SeedMeans> {
+    let mut by_seed: BTreeMap<u64, Vec<&EvalEpisode>> = BTreeMap::new();
+    for e in episodes.iter().filter(|e| e.algo == algo) {
+        by_seed.entry(e.seed).or_default().push(e);
+    }
+    by_seed
+        .into_iter()
+        .map(|(seed, eps)| {
+            let n = eps.len() as f64;
+            let avg = |f: fn(&EvalEpisode) -> f64| eps.iter().map(|e| f(e)).sum::<f64>() / n;
+            SeedMeans {
+                seed,
+                episodes: eps.len(),
+                mean_ppd: avg(|e| e.mean_ppd),
+                mean_abs_pmv: avg(|e| e.mean_abs_pmv),
+                energy_kwh: avg(|e| e.energy_kwh),
+                reward: avg(|e| e.reward),
+                mask_share: avg(|e| e.mean_mask_share),
+            }
+        })
+        .collect()
+}
+
+/// One row of the "Overall performance" table.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OverallRow {
+    /// Algorithm name.
+    pub algo: String,
+    /// Number of seeds.
+    pub seeds: usize,
+    /// Number of distinct evaluated days.
+    pub days: usize,
+    /// Number of evaluated episodes.
+    pub episodes: usize,
+    /// Mean PPD, %.
+    pub mean_ppd: MeanStd,
+    /// Mean |PMV|.
+    pub mean_abs_pmv: MeanStd,
+    /// Energy, kWh/day.
+    pub energy_kwh: MeanStd,
+    /// Episode reward.
+    pub reward: MeanStd,
+    /// Allowed share of the joint actions (fraction; 1 unmasked).
+    pub mask_share: MeanStd,
+}
+
+/// The "Overall performance" rows, one per algorithm with episodes.
+pub fn overall_rows(episodes: &[EvalEpisode]) -> Vec<OverallRow> {
+    algo_order(episodes.iter().map(|e| e.algo.as_str()))
+        .into_iter()
+        .filter_map(|algo| {
+            let seeds = seed_means(episodes, &algo);
+            let col = |f: fn(&SeedMeans) -> f64| {
+                let xs: Vec<f64> = seeds.iter().map(f).collect();
+                mean_std(&xs)
+            };
+            let days: BTreeSet<&str> = episodes
+                .iter()
+                .filter(|e| e.algo == algo)
+                .map(|e| e.day.as_str())
+                .collect();
+            Some(OverallRow {
+                seeds: seeds.len(),
+                days: days.len(),
+                episodes: seeds.iter().map(|s| s.episodes).sum(),
+                mean_ppd: col(|s| s.mean_ppd)?,
+                mean_abs_pmv: col(|s| s.mean_abs_pmv)?,
+                energy_kwh: col(|s| s.energy_kwh)?,
+                reward: col(|s| s.reward)?,
+                mask_share: col(|s| s.mask_share)?,
+                algo,
+            })
+        })
+        .collect()
+}
+
+/// One row of the "Paper claims re-measured" table.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClaimRow {
+    /// Stable identifier: "a", "b:dqn", "b:ppo", "b:a2c", "b", "c", "d:<source>", "d".
+    pub id: String,
+    /// What is compared.
+    pub claim: String,
+    /// What the paper reports.
+    pub paper: String,
+    /// The re-measured number, in `unit`; `None` when not measured.
+    pub measured: Option<f64>,
+    /// Unit of `measured`.
+    pub unit: String,
+    /// The inputs of the number, or "not measured (… missing)".
+    pub detail: String,
+}
+
+/// The claims table's numbers by name, for a CLI's `--json` (all in %).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct ClaimNumbers {
+    /// (a) masked-dqn mean PPD relative to dqn (paper: −39 %).
+    pub ppd_masked_dqn_vs_dqn_pct: Option<f64>,
+    /// (b) masked-dqn energy relative to dqn.
+    pub energy_masked_dqn_vs_dqn_pct: Option<f64>,
+    /// (b) masked-dqn energy relative to ppo.
+    pub energy_masked_dqn_vs_ppo_pct: Option<f64>,
+    /// (b) masked-dqn energy relative to a2c.
+    pub energy_masked_dqn_vs_a2c_pct: Option<f64>,
+    /// (c) masked-random episode reward improvement over full-random (paper: +24 %).
+    pub reward_masked_random_vs_full_random_pct: Option<f64>,
+    /// (d) mean remaining action share of the first mask source (paper: 18.44 %).
+    pub share_mean_pct: Option<f64>,
+    /// (d) its largest remaining share (paper: 42.19 %).
+    pub share_max_pct: Option<f64>,
+    /// (d) its smallest remaining share (paper: 5.27 %).
+    pub share_min_pct: Option<f64>,
+}
+
+/// A claims row that could not be measured, with why.
+fn not_measured(id: &str, claim: &str, paper: &str, unit: &str, why: &str) -> ClaimRow {
+    ClaimRow {
+        id: id.to_string(),
+        claim: claim.to_string(),
+        paper: paper.to_string(),
+        measured: None,
+        unit: unit.to_string(),
+        detail: format!("not measured ({why})"),
+    }
+}
+
+/// "x missing" or "x, y missing" for the algorithms of `names` absent from `rows`.
+fn missing(rows: &BTreeMap<&str, &OverallRow>, names: &[&str]) -> Option<String> {
+    let absent: Vec<&str> = names
+        .iter()
+        .copied()
+        .filter(|n| !rows.contains_key(n))
+        .collect();
+    (!absent.is_empty()).then(|| format!("{} missing", absent.join(", ")))
+}
+
+/// Relative-change claim row of `metric(x)` against `metric(base)`.
+fn compare(
+    rows: &BTreeMap<&str, &OverallRow>,
+    id: &str,
+    claim: &str,
+    paper: &str,
+    (x, base): (&str, &str),
+    metric: fn(&OverallRow) -> f64,
+    what: &str,
+) -> ClaimRow {
+    if let Some(why) = missing(rows, &[x, base]) {
+        return not_measured(id, claim, paper, "%", &why);
+    }
+    let (vx, vb) = (metric(rows[x]), metric(rows[base]));
+    match relative_change_pct(vx, vb) {
+        Some(pct) => ClaimRow {
+            id: id.to_string(),
+            claim: claim.to_string(),
+            paper: paper.to_string(),
+            measured: Some(pct),
+            unit: "%".to_string(),
+            detail: format!("{x} {vx:.4} vs {base} {vb:.4} ({what})"),
+        },
+        None => not_measured(id, claim, paper, "%", &format!("{base} {what} is {vb}")),
+    }
+}
+
+/// The "Paper claims re-measured" rows and their numbers by name.
+pub fn claims(overall: &[OverallRow], shares: &[ShareStats]) -> (Vec<ClaimRow>, ClaimNumbers) {
+    let rows: BTreeMap<&str, &OverallRow> = overall.iter().map(|r| (r.algo.as_str(), r)).collect();
+    let mut out = Vec::new();
+    let mut nums = ClaimNumbers::default();
+
+    let a = compare(
+        &rows,
+        "a",
+        "(a) masked-dqn mean PPD vs dqn",
+        "−39 %",
+        ("masked-dqn", "dqn"),
+        |r| r.mean_ppd.mean,
+        "mean PPD, %",
+    );
+    nums.ppd_masked_dqn_vs_dqn_pct = a.measured;
+    out.push(a);
+
+    let vanilla: Vec<&str> = VANILLA_RL
+        .iter()
+        .copied()
+        .filter(|v| rows.contains_key(v))
+        .collect();
+    let b_claim = "(b) masked-dqn energy vs vanilla RL";
+    if !rows.contains_key("masked-dqn") {
+        out.push(not_measured(
+            "b",
+            b_claim,
+            "lower",
+            "%",
+            "masked-dqn missing",
+        ));
+    } else if vanilla.is_empty() {
+        out.push(not_measured(
+            "b",
+            b_claim,
+            "lower",
+            "%",
+            "dqn, ppo, a2c missing",
+        ));
+    }
+    if rows.contains_key("masked-dqn") {
+        for v in vanilla {
+            let row = compare(
+                &rows,
+                &format!("b:{v}"),
+                &format!("(b) masked-dqn energy vs {v}"),
+                "lower",
+                ("masked-dqn", v),
+                |r| r.energy_kwh.mean,
+                "kWh/day",
+            );
+            match v {
+                "dqn" => nums.energy_masked_dqn_vs_dqn_pct = row.measured,
+                "ppo" => nums.energy_masked_dqn_vs_ppo_pct = row.measured,
+                _ => nums.energy_masked_dqn_vs_a2c_pct = row.measured,
+            }
+            out.push(row);
+        }
+    }
+
+    let c = compare(
+        &rows,
+        "c",
+        "(c) masked-random vs full-random episode reward",
+        "+24 %",
+        ("masked-random", "full-random"),
+        |r| r.reward.mean,
+        "episode reward",
+    );
+    nums.reward_masked_random_vs_full_random_pct = c.measured;
+    out.push(c);
+
+    let d_paper = "18.44 % (max 42.19 %, min 5.27 %)";
+    if shares.is_empty() {
+        out.push(not_measured(
+            "d",
+            "(d) mean remaining action share",
+            d_paper,
+            "%",
+            "action-share statistics missing",
+        ));
+    }
+    for (i, s) in shares.iter().enumerate() {
+        if i == 0 {
+            nums.share_mean_pct = Some(s.mean * 100.0);
+            nums.share_max_pct = Some(s.max * 100.0);
+            nums.share_min_pct = Some(s.min * 100.0);
+        }
+        out.push(ClaimRow {
+            id: format!("d:{}", s.source),
+            claim: format!("(d) mean remaining action share, {}", s.source),
+            paper: d_paper.to_string(),
+            measured: Some(s.mean * 100.0),
+            unit: "%".to_string(),
+            detail: format!(
+                "max {:.2} %, min {:.2} % over {} states",
+                s.max * 100.0,
+                s.min * 100.0,
+                s.states
+            ),
+        });
+    }
+    (out, nums)
+}
+
+/// One row of the "Cold start" table: a metric for full-random and masked-random.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ColdStartRow {
+    /// The metric ("episode reward", "mean PPD (%)", "energy (kWh/day)").
+    pub metric: String,
+    /// full-random's value over seeds.
+    pub full_random: Option<MeanStd>,
+    /// masked-random's value over seeds.
+    pub masked_random: Option<MeanStd>,
+    /// masked-random relative to full-random, %.
+    pub relative_diff_pct: Option<f64>,
+}
+
+/// The "Cold start" rows: reward, PPD and energy of full-random against masked-random.
+pub fn cold_start(overall: &[OverallRow]) -> Vec<ColdStartRow> {
+    let find = |name: &str| overall.iter().find(|r| r.algo == name);
+    let (full, masked) = (find("full-random"), find("masked-random"));
+    type Metric = fn(&OverallRow) -> MeanStd;
+    let metrics: [(&str, Metric); 3] = [
+        ("episode reward", |r| r.reward),
+        ("mean PPD (%)", |r| r.mean_ppd),
+        ("energy (kWh/day)", |r| r.energy_kwh),
+    ];
+    metrics
+        .iter()
+        .map(|(name, f)| {
+            let fr = full.map(f);
+            let mr = masked.map(f);
+            ColdStartRow {
+                metric: name.to_string(),
+                full_random: fr,
+                masked_random: mr,
+                relative_diff_pct: match (mr, fr) {
+                    (Some(m), Some(b)) => relative_change_pct(m.mean, b.mean),
+                    _ => None,
+                },
+            }
+        })
+        .collect()
+}
+
+/// One algorithm's learning curve over seeds on a common grid of environment steps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MeanCurve {
+    /// Algorithm name.
+    pub algo: String,
+    /// Number of seeds.
+    pub seeds: usize,
+    /// The grid of environment steps.
+    pub steps: Vec<f64>,
+    /// Mean episode reward over seeds at each grid step.
+    pub mean: Vec<f64>,
+    /// Sample standard deviation over seeds at each grid step.
+    pub std: Vec<f64>,
+    /// Area under the mean curve divided by the step span (the mean episode reward over
+    /// training), ± the standard deviation of the seeds' own normalised areas.
+    pub auc: MeanStd,
+}
+
+/// One row of the training-curve AUC table.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AucRow {
+    /// Algorithm name.
+    pub algo: String,
+    /// Number of seeds.
+    pub seeds: usize,
+    /// First environment step of the common grid.
+    pub first_step: f64,
+    /// Last environment step of the common grid.
+    pub last_step: f64,
+    /// Normalised area under the mean curve.
+    pub auc: f64,
+    /// Its standard deviation over seeds.
+    pub std: f64,
+}
+
+impl From<&MeanCurve> for AucRow {
+    fn from(c: &MeanCurve) -> AucRow {
+        AucRow {
+            algo: c.algo.clone(),
+            seeds: c.seeds,
+            first_step: c.steps.first().copied().unwrap_or(0.0),
+            last_step: c.steps.last().copied().unwrap_or(0.0),
+            auc: c.auc.mean,
+            std: c.auc.std,
+        }
+    }
+}
+
+/// One seed's curve: points by ascending step, episodes ending on the same step averaged.
+fn seed_curve(points: &[&CurvePoint]) -> Vec<(f64, f64)> {
+    let mut by_step: BTreeMap<u64, (f64, usize)> = BTreeMap::new();
+    for p in points {
+        let e = by_step.entry(p.env_step).or_insert((0.0, 0));
+        e.0 += p.episode_reward;
+        e.1 += 1;
+    }
+    by_step
+        .into_iter()
+        .map(|(s, (sum, n))| (s as f64, sum / n as f64))
+        .collect()
+}
+
+/// Linear interpolation of a sorted, non-empty curve at `x`, held constant outside it.
+fn interp(curve: &[(f64, f64)], x: f64) -> f64 {
+    let i = curve.partition_point(|p| p.0 < x);
+    if i == 0 {
+        return curve[0].1;
+    }
+    if i == curve.len() {
+        return curve[curve.len() - 1].1;
+    }
+    let (x0, y0) = curve[i - 1];
+    let (x1, y1) = curve[i];
+    if x1 == x0 {
+        return y1;
+    }
+    y0 + (y1 - y0) * (x - x0) / (x1 - x0)
+}
+
+/// Trapezoid area of `ys` over `xs` divided by the span; the mean of `ys` for a zero span.
+fn normalised_area(xs: &[f64], ys: &[f64]) -> f64 {
+    let span = xs.last().copied().unwrap_or(0.0) - xs.first().copied().unwrap_or(0.0);
+    if span <= 0.0 {
+        return ys.iter().sum::<f64>() / ys.len().max(1) as f64;
+    }
+    let area: f64 = xs
+        .windows(2)
+        .zip(ys.windows(2))
+        .map(|(x, y)| (x[1] - x[0]) * (y[0] + y[1]) / 2.0)
+        .sum();
+    area / span
+}
+
+/// Mean learning curves, one per algorithm with curve points.
+///
+/// The common grid is the union of all seeds' episode-end steps inside the span every
+/// seed covers (from the latest first step to the earliest last step); each seed is
+/// linearly interpolated onto it, so a seed's trapezoid area over that span is exact. When
+/// the seeds' spans do not overlap, the grid is the union of all steps and a seed is held
+/// at its end values outside its own span.
+pub fn mean_curves(curves: &[CurvePoint]) -> Vec<MeanCurve> {
+    algo_order(curves.iter().map(|c| c.algo.as_str()))
+        .into_iter()
+        .filter_map(|algo| {
+            let mut by_seed: BTreeMap<u64, Vec<&CurvePoint>> = BTreeMap::new();
+            for p in curves.iter().filter(|p| p.algo == algo) {
+                by_seed.entry(p.seed).or_default().push(p);
+            }
+            let seeds: Vec<Vec<(f64, f64)>> = by_seed.values().map(|v| seed_curve(v)).collect();
+            let lo = seeds
+                .iter()
+                .map(|c| c[0].0)
+                .fold(f64::NEG_INFINITY, f64::max);
+            let hi = seeds
+                .iter()
+                .map(|c| c[c.len() - 1].0)
+                .fold(f64::INFINITY, f64::min);
+            let inside = |x: f64| lo >= hi || (lo..=hi).contains(&x);
+            let grid: Vec<f64> = seeds
+                .iter()
+                .flatten()
+                .map(|p| p.0 as u64)
+                .collect::<BTreeSet<u64>>()
+                .into_iter()
+                .map(|s| s as f64)
+                .filter(|&x| inside(x))
+                .collect();
+            let per_seed: Vec<Vec<f64>> = seeds
+                .iter()
+                .map(|c| grid.iter().map(|&x| interp(c, x)).collect())
+                .collect();
+            let mut mean = Vec::with_capacity(grid.len());
+            let mut std = Vec::with_capacity(grid.len());
+            for i in 0..grid.len() {
+                let col: Vec<f64> = per_seed.iter().map(|v| v[i]).collect();
+                let ms = mean_std(&col)?;
+                mean.push(ms.mean);
+                std.push(ms.std);
+            }
+            let areas: Vec<f64> = per_seed.iter().map(|v| normalised_area(&grid, v)).collect();
+            let mut auc = mean_std(&areas)?;
+            // By linearity this equals the mean of the seeds' areas; computed on the mean
+            // curve itself, as the table says.
+            auc.mean = normalised_area(&grid, &mean);
+            Some(MeanCurve {
+                algo,
+                seeds: seeds.len(),
+                steps: grid,
+                mean,
+                std,
+                auc,
+            })
+        })
+        .collect()
+}
+
+/// Everything the tables need, computed once.
+#[derive(Debug, Clone)]
+pub struct Tables {
+    /// "Overall performance" rows.
+    pub overall: Vec<OverallRow>,
+    /// "Paper claims re-measured" rows.
+    pub claims: Vec<ClaimRow>,
+    /// The claims' numbers by name.
+    pub claim_numbers: ClaimNumbers,
+    /// "Cold start" rows.
+    pub cold_start: Vec<ColdStartRow>,
+    /// Mean learning curves (for the AUC table and the training-curve figure).
+    pub curves: Vec<MeanCurve>,
+}
+
+impl Tables {
+    /// Computes every table from the inputs.
+    pub fn compute(inputs: &ReportInputs) -> Tables {
+        let overall = overall_rows(&inputs.episodes);
+        let (claims, claim_numbers) = claims(&overall, &inputs.shares);
+        let cold_start = cold_start(&overall);
+        Tables {
+            claims,
+            claim_numbers,
+            cold_start,
+            curves: mean_curves(&inputs.curves),
+            overall,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: f64, b: f64) -> bool {
+        (a - b).abs() < 1e-9 * (1.0 + b.abs())
+    }
+
+    #[test]
+    fn mean_std_is_sample_std() {
+        let ms = mean_std(&[1.0, 2.0, 3.0, 4.0]).expect("non-empty");
+        assert!(close(ms.mean, 2.5));
+        assert!(close(ms.std, (5.0f64 / 3.0).sqrt()));
+        assert_eq!(mean_std(&[7.0]).map(|m| m.std), Some(0.0));
+        assert!(mean_std(&[]).is_none());
+    }
+
+    #[test]
+    fn relative_change_uses_abs_baseline() {
+        assert_eq!(relative_change_pct(6.0, 10.0), Some(-40.0));
+        assert_eq!(relative_change_pct(-76.0, -100.0), Some(24.0));
+        assert_eq!(relative_change_pct(1.0, 0.0), None);
+    }
+
+    #[test]
+    fn order_puts_known_names_first() {
+        let o = algo_order(["zeta", "dqn", "alpha", "masked-dqn", "dqn"]);
+        assert_eq!(o, vec!["masked-dqn", "dqn", "alpha", "zeta"]);
+    }
+
+    fn pt(seed: u64, env_step: u64, r: f64) -> CurvePoint {
+        CurvePoint {
+            algo: "x".into(),
+            seed,
+            env_step,
+            episode_reward: r,
+        }
+    }
+
+    #[test]
+    fn auc_is_exact_trapezoid_over_overlap() {
+        // Seed 1: 0→0, 100→10, 200→10: area over [0,200] = 500 + 1000 = 1500 → 7.5.
+        // Seed 2: 0→2, 200→6 (interpolated 4 at 100): area = 800 → 4.0.
+        let pts = vec![
+            pt(1, 0, 0.0),
+            pt(1, 100, 10.0),
+            pt(1, 200, 10.0),
+            pt(2, 0, 2.0),
+            pt(2, 200, 6.0),
+        ];
+        let c = &mean_curves(&pts)[0];
+        assert_eq!(c.steps, vec![0.0, 100.0, 200.0]);
+        assert!(close(c.mean[1], 7.0));
+        assert!(close(c.auc.mean, 5.75));
+        assert!(close(c.auc.std, (2.0f64 * 1.75 * 1.75).sqrt()));
+    }
+
+    #[test]
+    fn auc_single_point_is_its_value() {
+        let c = &mean_curves(&[pt(1, 50, -3.0)])[0];
+        assert!(close(c.auc.mean, -3.0));
+        assert_eq!(c.auc.std, 0.0);
+    }
+}

@@ -1,0 +1,348 @@
+//! The one-process DQN training loop (masked DQN and plain DQN), with the memory-mapped
+//! replay file, periodic checkpoints and `--resume`.
+//!
+//! Schedule (Stable-Baselines3's DQN, which the paper's code used): one environment; every
+//! step's transition goes to the replay; ε decays linearly to `exploration_final_eps` over
+//! `exploration_fraction` of the run; after `learning_starts` steps, every `train_freq`
+//! steps run `gradient_steps` updates at `batch_size`; the target network is copied every
+//! `target_update_interval` steps.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use hvacrl_config::Config;
+use hvacrl_mask::source::MaskSource;
+use hvacrl_schema::{Rng, Transition};
+use hvacrl_sim::env::Env;
+use hvacrl_sim::episode::DayLibrary;
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{Loaded, TensorSet};
+use crate::dqn::{epsilon, Dqn, DqnParams, Normalizer, QNetwork};
+use crate::error::LearnError;
+use crate::replay::ReplayFile;
+use crate::results::CurvePoint;
+
+/// What to train and where its files go.
+#[derive(Clone, Debug)]
+pub struct TrainSpec {
+    /// Name in tables ("masked-dqn" or "dqn").
+    pub algo: String,
+    pub seed: u64,
+    /// Environment steps of the run (overrides `[dqn] total_timesteps`).
+    pub total_timesteps: u64,
+    /// Directory for the replay file and checkpoints.
+    pub dir: PathBuf,
+    /// Checkpoint every this many environment steps (0: only at the end).
+    pub checkpoint_every: u64,
+    /// Continue from `dir`'s checkpoint and replay.
+    pub resume: bool,
+}
+
+/// Progress, for bars and logs.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Progress {
+    pub env_steps: u64,
+    pub total: u64,
+    pub updates: u64,
+    pub episodes: u64,
+    pub last_episode_reward: f64,
+    pub epsilon: f64,
+    pub loss: f64,
+}
+
+/// Where the time went, seconds.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+pub struct Timings {
+    pub total_s: f64,
+    pub env_s: f64,
+    pub mask_s: f64,
+    pub act_s: f64,
+    pub update_s: f64,
+    pub replay_s: f64,
+}
+
+/// The result of a run.
+#[derive(Debug)]
+pub struct TrainOutcome {
+    pub net: QNetwork,
+    pub curves: Vec<CurvePoint>,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub timings: Timings,
+}
+
+/// Checkpoint metadata.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    pub algo: String,
+    pub seed: u64,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub adam_t: u64,
+    pub total_timesteps: u64,
+    pub hidden: Vec<usize>,
+    pub schema_fingerprint: u64,
+}
+
+/// The checkpoint file of a run directory.
+pub fn checkpoint_path(dir: &Path) -> PathBuf {
+    dir.join("checkpoint.safetensors")
+}
+
+fn curves_path(dir: &Path) -> PathBuf {
+    dir.join("train_curve.json")
+}
+
+/// Write the learner's state.
+fn save(
+    dqn: &Dqn,
+    meta: &CheckpointMeta,
+    curves: &[CurvePoint],
+    dir: &Path,
+) -> Result<(), LearnError> {
+    let mut set = TensorSet::new();
+    set.add_mlp("online", &dqn.online.mlp);
+    set.add_norm("online", &dqn.online.norm);
+    set.add_mlp("target", &dqn.target.mlp);
+    let (m, v) = dqn.opt.moments();
+    set.add_grads("adam.m", &dqn.online.mlp, m);
+    set.add_grads("adam.v", &dqn.online.mlp, v);
+    let json = serde_json::to_vec(curves).map_err(|e| LearnError::Invalid(e.to_string()))?;
+    let cp = curves_path(dir);
+    let tmp = cp.with_extension("json.tmp");
+    std::fs::write(&tmp, json)
+        .and_then(|_| std::fs::rename(&tmp, &cp))
+        .map_err(|e| LearnError::Invalid(format!("writing {}: {e}", cp.display())))?;
+    set.save(&checkpoint_path(dir), meta)?;
+    Ok(())
+}
+
+/// Load a Q-network (online, with its normaliser) from a checkpoint file.
+pub fn load_qnetwork(path: &Path) -> Result<(QNetwork, CheckpointMeta), LearnError> {
+    let l = Loaded::open(path)?;
+    let meta: CheckpointMeta = l.meta()?;
+    hvacrl_schema::check_fingerprint(meta.schema_fingerprint)
+        .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", path.display())))?;
+    Ok((
+        QNetwork {
+            mlp: l.mlp("online")?,
+            norm: l.norm("online")?,
+        },
+        meta,
+    ))
+}
+
+/// Train (masked) DQN with masks from `source` (a full-mask source makes it plain DQN).
+pub fn train_dqn(
+    cfg: &Config,
+    library: &Arc<DayLibrary>,
+    source: &dyn MaskSource,
+    norm: Normalizer,
+    spec: &TrainSpec,
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<TrainOutcome, LearnError> {
+    let d = &cfg.dqn;
+    let train_days = library.train().to_vec();
+    if train_days.is_empty() {
+        return Err(LearnError::Invalid(
+            "no training days: every day is held out or excluded ([episodes] heldout_days / excluded_days)".into(),
+        ));
+    }
+    std::fs::create_dir_all(&spec.dir)
+        .map_err(|e| LearnError::Invalid(format!("creating {}: {e}", spec.dir.display())))?;
+    let hidden: Vec<usize> = d.hidden.iter().map(|&h| h as usize).collect();
+    let params = DqnParams {
+        gamma: d.gamma,
+        learning_rate: d.learning_rate,
+        max_grad_norm: 10.0,
+    };
+    let mut rng = Rng::derive(spec.seed, 0x7472_6169);
+    let mut dqn = Dqn::new(QNetwork::new(&hidden, norm, &mut rng), params.clone());
+    let mut env_steps = 0u64;
+    let mut curves = Vec::new();
+    let ckpt = checkpoint_path(&spec.dir);
+    if spec.resume && ckpt.exists() {
+        let l = Loaded::open(&ckpt)?;
+        let meta: CheckpointMeta = l.meta()?;
+        if meta.algo != spec.algo || meta.hidden != hidden {
+            return Err(LearnError::Invalid(format!(
+                "cannot resume {}: it holds {} with hidden layers {:?}, this run is {} with {:?}",
+                ckpt.display(),
+                meta.algo,
+                meta.hidden,
+                spec.algo,
+                hidden
+            )));
+        }
+        dqn.online = QNetwork {
+            mlp: l.mlp("online")?,
+            norm: l.norm("online")?,
+        };
+        dqn.target.mlp = l.mlp("target")?;
+        dqn.target.norm = dqn.online.norm.clone();
+        let (m, v) = dqn.opt.moments_mut();
+        l.grads_into("adam.m", m)?;
+        l.grads_into("adam.v", v)?;
+        dqn.opt.t = meta.adam_t;
+        dqn.updates = meta.updates;
+        env_steps = meta.env_steps;
+        if let Ok(bytes) = std::fs::read(curves_path(&spec.dir)) {
+            curves = serde_json::from_slice(&bytes).unwrap_or_default();
+        }
+        // A resumed run draws a fresh stream (the generator's state is not saved).
+        rng = Rng::derive(spec.seed ^ env_steps, 0x7265_7375);
+        tracing::info!(
+            "resuming {} from {} at step {env_steps} ({} updates)",
+            spec.algo,
+            ckpt.display(),
+            meta.updates
+        );
+    }
+    let replay_path = spec.dir.join("replay.bin");
+    if !spec.resume && replay_path.exists() {
+        std::fs::remove_file(&replay_path)
+            .map_err(|e| LearnError::Invalid(format!("removing {}: {e}", replay_path.display())))?;
+    }
+    let (mut replay, report) = ReplayFile::create_or_open(&replay_path, d.buffer_size)?;
+    if let Some(r) = report {
+        tracing::info!(
+            "replay {}: {} transitions kept, {} discarded",
+            replay_path.display(),
+            r.kept,
+            r.discarded
+        );
+    }
+
+    let mut env = Env::new(cfg, library.clone())?;
+    let total = spec.total_timesteps;
+    let mut t = Timings::default();
+    let started = Instant::now();
+    let mut batch = Vec::with_capacity(d.batch_size as usize);
+    let mut episode = 0u64;
+    let mut ep_reward = 0.0;
+    let mut last_ep_reward = f64::NAN;
+    let mut last_loss = f64::NAN;
+    let new_episode = |env: &mut Env, rng: &mut Rng, episode: u64| {
+        let day = train_days[rng.below(train_days.len() as u64) as usize];
+        env.reset(day, spec.seed.wrapping_mul(1_000_003).wrapping_add(episode))
+    };
+    let mut obs = new_episode(&mut env, &mut rng, episode)?;
+    let timer = Instant::now();
+    let mut mask = source.mask(&obs)?;
+    t.mask_s += timer.elapsed().as_secs_f64();
+    let every = (total / 200).max(1);
+    while env_steps < total {
+        let eps = epsilon(
+            env_steps,
+            total,
+            d.exploration_fraction,
+            d.exploration_final_eps,
+        );
+        let timer = Instant::now();
+        let action = dqn.act(&obs, mask, eps, &mut rng);
+        t.act_s += timer.elapsed().as_secs_f64();
+        let timer = Instant::now();
+        let out = env.step(action)?;
+        t.env_s += timer.elapsed().as_secs_f64();
+        let timer = Instant::now();
+        let next_mask = source.mask(&out.obs)?;
+        t.mask_s += timer.elapsed().as_secs_f64();
+        let tr = Transition {
+            obs,
+            next_obs: out.obs,
+            reward: out.reward as f32,
+            mask: mask.bits(),
+            next_mask: next_mask.bits(),
+            env_id: 0,
+            step: out.info.minute,
+            action: action.index(),
+            done: (out.done && !out.truncated) as u8,
+            truncated: out.truncated as u8,
+            episode_id: episode,
+            policy_version: dqn.updates,
+        };
+        let timer = Instant::now();
+        replay.push(&tr)?;
+        t.replay_s += timer.elapsed().as_secs_f64();
+        env_steps += 1;
+        ep_reward += out.reward;
+        if out.done {
+            curves.push(CurvePoint {
+                algo: spec.algo.clone(),
+                seed: spec.seed,
+                env_step: env_steps,
+                episode_reward: ep_reward,
+            });
+            last_ep_reward = ep_reward;
+            ep_reward = 0.0;
+            episode += 1;
+            obs = new_episode(&mut env, &mut rng, episode)?;
+            let timer = Instant::now();
+            mask = source.mask(&obs)?;
+            t.mask_s += timer.elapsed().as_secs_f64();
+        } else {
+            obs = out.obs;
+            mask = next_mask;
+        }
+        if env_steps.is_multiple_of(d.target_update_interval.max(1) as u64) {
+            dqn.sync_target();
+        }
+        if env_steps >= d.learning_starts && env_steps.is_multiple_of(d.train_freq.max(1) as u64) {
+            let timer = Instant::now();
+            for _ in 0..d.gradient_steps {
+                replay.sample_uniform(&mut rng, d.batch_size as usize, &mut batch);
+                last_loss = dqn.update(&batch).loss;
+            }
+            t.update_s += timer.elapsed().as_secs_f64();
+        }
+        if spec.checkpoint_every > 0 && env_steps.is_multiple_of(spec.checkpoint_every) {
+            save(
+                &dqn,
+                &meta_of(spec, &dqn, env_steps, &hidden),
+                &curves,
+                &spec.dir,
+            )?;
+        }
+        if env_steps.is_multiple_of(every) || env_steps == total {
+            progress(&Progress {
+                env_steps,
+                total,
+                updates: dqn.updates,
+                episodes: episode,
+                last_episode_reward: last_ep_reward,
+                epsilon: eps,
+                loss: last_loss,
+            });
+        }
+    }
+    replay.flush()?;
+    save(
+        &dqn,
+        &meta_of(spec, &dqn, env_steps, &hidden),
+        &curves,
+        &spec.dir,
+    )?;
+    t.total_s = started.elapsed().as_secs_f64();
+    Ok(TrainOutcome {
+        net: dqn.online,
+        curves,
+        env_steps,
+        updates: dqn.updates,
+        timings: t,
+    })
+}
+
+fn meta_of(spec: &TrainSpec, dqn: &Dqn, env_steps: u64, hidden: &[usize]) -> CheckpointMeta {
+    CheckpointMeta {
+        algo: spec.algo.clone(),
+        seed: spec.seed,
+        env_steps,
+        updates: dqn.updates,
+        adam_t: dqn.opt.t,
+        total_timesteps: spec.total_timesteps,
+        hidden: hidden.to_vec(),
+        schema_fingerprint: hvacrl_schema::schema_fingerprint(),
+    }
+}

@@ -1,0 +1,518 @@
+//! `hvacrl train`, `hvacrl eval`, `hvacrl report`: the main job.
+//!
+//! `hvacrl train` with no arguments trains masked DQN (kNN masks) and plain DQN in one
+//! process on the shipped record, evaluates them beside the cold-start baselines
+//! (Full-Random, Masked-Random), the recorded operators and a rule-based controller on the
+//! held-out days, prints the comparison, and writes the report under `runs/<run>/`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Args, ValueEnum};
+use hvacrl_config::Config;
+use hvacrl_learner::agents::{
+    Controller, FullRandom, MaskedRandom, QPolicy, RecordPolicy, RuleController,
+};
+use hvacrl_learner::dqn::{Normalizer, QNetwork};
+use hvacrl_learner::eval::evaluate;
+use hvacrl_learner::report::write_report;
+use hvacrl_learner::results::{ReportInputs, ShareStats};
+use hvacrl_learner::train::{checkpoint_path, load_qnetwork, train_dqn, Progress, TrainSpec};
+use hvacrl_mask::dataset::Dataset;
+use hvacrl_mask::knn::KnnIndex;
+use hvacrl_mask::source::{FullSource, KnnSource, MaskSource};
+use hvacrl_sim::episode::{config_days, DayLibrary};
+use hvacrl_sim::record::Record;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::context::Context;
+
+/// Training schedules.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Preset {
+    /// 30,000 control steps per algorithm (≈ 250 simulated days, 15,000 updates): the
+    /// whole job fits in about ten minutes on 2 cores.
+    Quick,
+    /// The paper code's schedule: `[dqn] total_timesteps` (5e5 steps, ≈ 250,000 updates).
+    Paper,
+}
+
+/// The learned algorithms `hvacrl train` knows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Algo {
+    /// DQN acting and bootstrapping inside the kNN feasible sets (Algorithm 1).
+    MaskedDqn,
+    /// DQN over all 16,384 actions.
+    Dqn,
+}
+
+impl Algo {
+    fn name(self) -> &'static str {
+        match self {
+            Algo::MaskedDqn => "masked-dqn",
+            Algo::Dqn => "dqn",
+        }
+    }
+    fn masked(self) -> bool {
+        matches!(self, Algo::MaskedDqn)
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Schedule.
+    #[arg(long, value_enum, default_value_t = Preset::Quick)]
+    preset: Preset,
+    /// Environment steps per algorithm and seed (overrides the preset).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    steps: Option<u64>,
+    /// Algorithms to train, comma-separated.
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Algo::MaskedDqn, Algo::Dqn])]
+    algos: Vec<Algo>,
+    /// Training seeds: one number or a range `A..B` (end exclusive).
+    #[arg(long, default_value = "0")]
+    seeds: String,
+    /// Evaluation seeds per held-out day (initial-temperature noise).
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
+    eval_seeds: u32,
+    /// Run name: files go to `<output_dir>/<run>/`.
+    #[arg(long, default_value = "main")]
+    run: String,
+    /// Continue each algorithm from its checkpoint and replay file in the run directory.
+    #[arg(long)]
+    resume: bool,
+    /// Checkpoint every this many environment steps.
+    #[arg(long, default_value_t = 10_000)]
+    checkpoint_every: u64,
+    /// No progress bars.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Run name (its checkpoints are evaluated).
+    #[arg(long, default_value = "main")]
+    run: String,
+    /// Evaluation seeds per held-out day.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
+    seeds: u32,
+}
+
+#[derive(Args, Debug)]
+pub struct ReportArgs {
+    /// Run name.
+    #[arg(long, default_value = "main")]
+    run: String,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Everything the jobs share: record, days, normaliser and mask source.
+struct Setup {
+    cfg: Config,
+    library: Arc<DayLibrary>,
+    knn: KnnSource,
+    norm: Normalizer,
+    /// Windows of the record's held-out days (for the share statistics).
+    heldout_windows: Vec<hvacrl_schema::layout::ObsWindow>,
+}
+
+fn setup(ctx: &Context) -> Result<Setup> {
+    let cfg = ctx.config()?;
+    let record: Record = ctx.record(&cfg)?;
+    let library = Arc::new(DayLibrary::build(&record, &cfg)?);
+    let heldout = config_days(&record, "heldout_days", &cfg.episodes.heldout_days)?;
+    let data = Dataset::build(&record, &cfg);
+    // The kNN index and the normaliser see the training days only: the held-out days'
+    // operator actions must not leak into the masks the controllers are evaluated with.
+    let names: Vec<String> = heldout.iter().map(|d| d.to_string()).collect();
+    let (train_samples, test_samples): (Vec<_>, Vec<_>) = data
+        .samples
+        .iter()
+        .cloned()
+        .partition(|s| !names.contains(&s.date));
+    let train = Dataset {
+        samples: train_samples,
+        report: data.report.clone(),
+    };
+    let test = Dataset {
+        samples: test_samples,
+        report: data.report.clone(),
+    };
+    if train.samples.is_empty() {
+        bail!("the record has no training states outside the held-out days {names:?}");
+    }
+    let knn = KnnSource::new(KnnIndex::build(&train, &cfg.labels));
+    let windows: Vec<_> = (0..train.samples.len()).map(|i| train.window(i)).collect();
+    let norm = Normalizer::fit(&windows);
+    let heldout_windows = (0..test.samples.len()).map(|i| test.window(i)).collect();
+    Ok(Setup {
+        cfg,
+        library,
+        knn,
+        norm,
+        heldout_windows,
+    })
+}
+
+fn parse_seeds(s: &str) -> Result<Vec<u64>> {
+    let bad = || format!("--seeds {s:?}: expected a number like 3 or a range like 0..5");
+    if let Some((a, b)) = s.split_once("..") {
+        let a: u64 = a.trim().parse().with_context(bad)?;
+        let b: u64 = b.trim().parse().with_context(bad)?;
+        if b <= a {
+            bail!("--seeds {s:?}: the range is empty (end is exclusive)");
+        }
+        Ok((a..b).collect())
+    } else {
+        Ok(vec![s.trim().parse().with_context(bad)?])
+    }
+}
+
+fn run_dir(cfg: &Config, run: &str) -> Result<PathBuf> {
+    if run.is_empty() || run.contains(['/', '\\']) || run == "." || run == ".." {
+        bail!("--run {run:?}: expected a plain name (letters, digits, '-', '_')");
+    }
+    Ok(Path::new(&cfg.data.output_dir).join(run))
+}
+
+fn algo_dir(run: &Path, algo: &str, seed: u64) -> PathBuf {
+    run.join(format!("{algo}-s{seed}"))
+}
+
+pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
+    let started = Instant::now();
+    let s = setup(ctx)?;
+    let seeds = parse_seeds(&a.seeds)?;
+    let dir = run_dir(&s.cfg, &a.run)?;
+    let steps = a.steps.unwrap_or(match a.preset {
+        Preset::Quick => 30_000,
+        Preset::Paper => s.cfg.dqn.total_timesteps,
+    });
+    let mut inputs = ReportInputs::default();
+    inputs.notes.push(format!(
+        "mask source: kNN over the record's training days (k = {}, tau = {}); schedule: {steps} control steps per algorithm and seed, seeds {:?}; evaluation on held-out days {} with {} seeds each",
+        s.cfg.labels.k,
+        s.cfg.labels.tau,
+        seeds,
+        s.cfg.episodes.heldout_days.join(", "),
+        a.eval_seeds
+    ));
+    let full = FullSource;
+    let mut nets: Vec<(Algo, u64, Arc<QNetwork>)> = Vec::new();
+    for &algo in &a.algos {
+        for &seed in &seeds {
+            let source: &dyn MaskSource = if algo.masked() { &s.knn } else { &full };
+            let spec = TrainSpec {
+                algo: algo.name().to_string(),
+                seed,
+                total_timesteps: steps,
+                dir: algo_dir(&dir, algo.name(), seed),
+                checkpoint_every: a.checkpoint_every,
+                resume: a.resume,
+            };
+            let bar = bar(a.quiet, steps, &format!("{} seed {seed}", algo.name()));
+            let mut on_progress = |p: &Progress| {
+                bar.set_position(p.env_steps);
+                bar.set_message(format!(
+                    "eps {:.2}  updates {}  last day reward {:.0}  loss {:.3}",
+                    p.epsilon, p.updates, p.last_episode_reward, p.loss
+                ));
+            };
+            let out = train_dqn(
+                &s.cfg,
+                &s.library,
+                source,
+                s.norm.clone(),
+                &spec,
+                &mut on_progress,
+            )
+            .with_context(|| format!("training {} (seed {seed})", algo.name()))?;
+            bar.finish_and_clear();
+            let t = out.timings;
+            eprintln!(
+                "{} seed {seed}: {} steps, {} updates in {:.0} s (updates {:.0} s, acting {:.0} s, masks {:.1} s, simulator {:.1} s)",
+                algo.name(),
+                out.env_steps,
+                out.updates,
+                t.total_s,
+                t.update_s,
+                t.act_s,
+                t.mask_s,
+                t.env_s
+            );
+            inputs.curves.extend(out.curves);
+            nets.push((algo, seed, Arc::new(out.net)));
+        }
+    }
+    let eval = evaluate_all(&s, &nets, a.eval_seeds, a.quiet)?;
+    inputs.merge(eval);
+    finish(&s, &dir, inputs, started)
+}
+
+/// Evaluate learned networks and the baselines on the held-out days.
+fn evaluate_all(
+    s: &Setup,
+    nets: &[(Algo, u64, Arc<QNetwork>)],
+    eval_seeds: u32,
+    quiet: bool,
+) -> Result<ReportInputs> {
+    let days = s.library.heldout().to_vec();
+    if days.is_empty() {
+        bail!("no held-out days to evaluate on ([episodes] heldout_days)");
+    }
+    let seeds: Vec<u64> = (0..eval_seeds as u64).collect();
+    let mut inputs = ReportInputs::default();
+    type Make = Box<dyn Fn() -> Box<dyn Controller> + Sync>;
+    let mut jobs: Vec<(String, Make, Vec<u64>)> = Vec::new();
+    for (algo, seed, net) in nets {
+        let (net, masked, name) = (net.clone(), algo.masked(), algo.name());
+        let train_seed = *seed;
+        jobs.push((
+            name.to_string(),
+            Box::new(move || {
+                Box::new(QPolicy::new(name, net.clone(), masked)) as Box<dyn Controller>
+            }),
+            vec![train_seed],
+        ));
+    }
+    jobs.push((
+        "full-random".into(),
+        Box::new(|| Box::new(FullRandom::new()) as Box<dyn Controller>),
+        seeds.clone(),
+    ));
+    jobs.push((
+        "masked-random".into(),
+        Box::new(|| Box::new(MaskedRandom::new()) as Box<dyn Controller>),
+        seeds.clone(),
+    ));
+    jobs.push((
+        "record".into(),
+        Box::new(|| Box::<RecordPolicy>::default() as Box<dyn Controller>),
+        seeds.clone(),
+    ));
+    jobs.push((
+        "rule".into(),
+        Box::new(|| Box::new(RuleController::default()) as Box<dyn Controller>),
+        seeds.clone(),
+    ));
+    let bar = bar(quiet, jobs.len() as u64, "evaluating");
+    for (name, make, job_seeds) in &jobs {
+        bar.set_message(name.clone());
+        let (eval_seeds_here, relabel) = if nets.iter().any(|(a, _, _)| a.name() == name) {
+            (seeds.clone(), Some(job_seeds[0]))
+        } else {
+            (job_seeds.clone(), None)
+        };
+        let mut out = evaluate(
+            &s.cfg,
+            &s.library,
+            &s.knn,
+            make.as_ref(),
+            &eval_seeds_here,
+            &days,
+            true,
+        )?;
+        if let Some(train_seed) = relabel {
+            // A learned policy is reported under its training seed; its rows are the
+            // held-out days × evaluation seeds (start-temperature noise), its traces
+            // those of evaluation seed 0.
+            out.traces.retain(|t| t.seed == 0);
+            for e in &mut out.episodes {
+                e.seed = train_seed;
+            }
+            for t in &mut out.traces {
+                t.seed = train_seed;
+            }
+        }
+        inputs.episodes.extend(out.episodes);
+        inputs.traces.extend(out.traces);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    // How much of the action space the kNN masks leave, over the held-out record states.
+    let shares: Vec<f64> = s
+        .heldout_windows
+        .iter()
+        .map(|w| s.knn.mask(w).map(|m| m.remaining_share()))
+        .collect::<Result<_, _>>()?;
+    if !shares.is_empty() {
+        inputs.shares.push(ShareStats {
+            source: "knn (held-out record states)".into(),
+            states: shares.len() as u64,
+            max: shares.iter().copied().fold(f64::MIN, f64::max),
+            min: shares.iter().copied().fold(f64::MAX, f64::min),
+            mean: shares.iter().sum::<f64>() / shares.len() as f64,
+        });
+    }
+    Ok(inputs)
+}
+
+fn finish(s: &Setup, dir: &Path, inputs: ReportInputs, started: Instant) -> Result<()> {
+    let results = dir.join("results");
+    inputs.save(&results)?;
+    let summary = write_report(&inputs, &dir.join("report"))?;
+    print_table(&inputs);
+    println!();
+    for c in &summary.claims {
+        let measured = c
+            .measured
+            .map(|v| format!("{v:+.1} {}", c.unit))
+            .unwrap_or_else(|| "not measured".into());
+        println!(
+            "{:<58} paper {:<10} measured {measured}  {}",
+            c.claim, c.paper, c.detail
+        );
+    }
+    println!();
+    println!(
+        "report: {} (tables, CSV, figures); results: {}; {:.0} s in all",
+        dir.join("report").join("report.md").display(),
+        results.display(),
+        started.elapsed().as_secs_f64()
+    );
+    let _ = s;
+    Ok(())
+}
+
+fn print_table(inputs: &ReportInputs) {
+    use std::collections::BTreeMap;
+    // algo → per-seed means
+    let mut by: BTreeMap<String, BTreeMap<u64, Vec<&hvacrl_learner::results::EvalEpisode>>> =
+        BTreeMap::new();
+    for e in &inputs.episodes {
+        by.entry(e.algo.clone())
+            .or_default()
+            .entry(e.seed)
+            .or_default()
+            .push(e);
+    }
+    println!(
+        "{:<14} {:>6} {:>10} {:>8} {:>12} {:>12} {:>8}",
+        "algorithm", "seeds", "PPD %", "|PMV|", "energy kWh", "reward", "share %"
+    );
+    let order = [
+        "masked-dqn",
+        "dqn",
+        "masked-ppo",
+        "ppo",
+        "masked-a2c",
+        "a2c",
+        "llm",
+        "masked-random",
+        "full-random",
+        "record",
+        "rule",
+    ];
+    let mut names: Vec<&String> = by.keys().collect();
+    names.sort_by_key(|n| order.iter().position(|o| o == n).unwrap_or(order.len()));
+    for name in names {
+        let seeds = &by[name];
+        let m = |f: &dyn Fn(&hvacrl_learner::results::EvalEpisode) -> f64| {
+            let per: Vec<f64> = seeds
+                .values()
+                .map(|v| v.iter().map(|e| f(e)).sum::<f64>() / v.len() as f64)
+                .collect();
+            per.iter().sum::<f64>() / per.len() as f64
+        };
+        println!(
+            "{:<14} {:>6} {:>10.2} {:>8.3} {:>12.2} {:>12.1} {:>8.2}",
+            name,
+            seeds.len(),
+            m(&|e| e.mean_ppd),
+            m(&|e| e.mean_abs_pmv),
+            m(&|e| e.energy_kwh),
+            m(&|e| e.reward),
+            100.0 * m(&|e| e.mean_mask_share)
+        );
+    }
+}
+
+fn bar(quiet: bool, len: u64, prefix: &str) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let b = ProgressBar::new(len);
+    b.set_style(
+        ProgressStyle::with_template(
+            "{prefix:>18} [{elapsed_precise}] {bar:30} {pos}/{len} (eta {eta}) {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    b.set_prefix(prefix.to_string());
+    b
+}
+
+/// `hvacrl eval`: re-evaluate a run's checkpoints and the baselines.
+pub fn eval(ctx: &Context, a: EvalArgs) -> Result<()> {
+    let started = Instant::now();
+    let s = setup(ctx)?;
+    let dir = run_dir(&s.cfg, &a.run)?;
+    let mut nets = Vec::new();
+    let entries = std::fs::read_dir(&dir).with_context(|| {
+        format!(
+            "reading run directory {} (train first: hvacrl train --run {})",
+            dir.display(),
+            a.run
+        )
+    })?;
+    for e in entries {
+        let e = e?;
+        let ckpt = checkpoint_path(&e.path());
+        if !ckpt.exists() {
+            continue;
+        }
+        let (net, meta) = load_qnetwork(&ckpt)?;
+        let algo = match meta.algo.as_str() {
+            "masked-dqn" => Algo::MaskedDqn,
+            "dqn" => Algo::Dqn,
+            other => {
+                eprintln!(
+                    "skipping {}: algorithm {other} is not evaluated by hvacrl eval yet",
+                    ckpt.display()
+                );
+                continue;
+            }
+        };
+        nets.push((algo, meta.seed, Arc::new(net)));
+    }
+    if nets.is_empty() {
+        bail!(
+            "no checkpoints under {} (expected <algo>-s<seed>/checkpoint.safetensors)",
+            dir.display()
+        );
+    }
+    let mut inputs = ReportInputs::load(&dir.join("results")).unwrap_or_default();
+    inputs.episodes.clear();
+    inputs.traces.clear();
+    inputs.shares.clear();
+    inputs.merge(evaluate_all(&s, &nets, a.seeds, false)?);
+    finish(&s, &dir, inputs, started)
+}
+
+/// `hvacrl report`: rebuild the tables and figures from a run's saved results.
+pub fn report(ctx: &Context, a: ReportArgs) -> Result<()> {
+    let cfg = ctx.config()?;
+    let dir = run_dir(&cfg, &a.run)?;
+    let results = dir.join("results");
+    if !results.exists() {
+        bail!(
+            "no results in {} (run hvacrl train --run {} first)",
+            results.display(),
+            a.run
+        );
+    }
+    let inputs = ReportInputs::load(&results)?;
+    let summary = write_report(&inputs, &dir.join("report"))?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        print_table(&inputs);
+        println!("report written to {}", dir.join("report").display());
+    }
+    Ok(())
+}
