@@ -6,6 +6,7 @@ mod util;
 mod config_cli;
 // `hvacrl comfort`, `hvacrl sim`, `hvacrl data report`, `hvacrl calibrate` end to end.
 mod sim_cli;
+mod train_cli;
 // `hvacrl labels build` and `hvacrl mask parse`.
 mod labels_cli;
 // `hvacrl replay check` on good, foreign and damaged files.

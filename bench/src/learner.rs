@@ -52,6 +52,7 @@ pub fn learner(hidden: &[usize]) -> Dqn {
             gamma: 0.99,
             learning_rate: 2.3e-3,
             max_grad_norm: 10.0,
+            reward_scale: 1.0,
         },
     )
 }

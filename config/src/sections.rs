@@ -320,6 +320,8 @@ pub struct DqnConfig {
     pub learning_starts: u64,
     pub total_timesteps: u64,
     pub mask_penalty: f64,
+    pub reward_scale: f64,
+    pub max_grad_norm: f64,
 }
 
 /// Process layout of a training run.

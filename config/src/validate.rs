@@ -461,6 +461,8 @@ impl Config {
         )?;
         int_within("dqn.train_freq", d.train_freq as u64, 1, u32::MAX as u64)?;
         positive("dqn.mask_penalty", d.mask_penalty)?;
+        within("dqn.reward_scale", d.reward_scale, 1e-9, 1e9)?;
+        within("dqn.max_grad_norm", d.max_grad_norm, 0.0, 1e12)?;
 
         let pp = &self.pipeline;
         int_within("pipeline.workers", pp.workers as u64, 1, 1024)?;

@@ -90,6 +90,8 @@ pub struct DqnParams {
     pub gamma: f64,
     pub learning_rate: f64,
     pub max_grad_norm: f64,
+    /// Multiplies rewards in the target.
+    pub reward_scale: f64,
 }
 
 /// A Q-network with its normaliser: what acts, and what a checkpoint holds.
@@ -265,6 +267,7 @@ impl Dqn {
     /// The masked Bellman targets of a batch (target network).
     fn compute_targets(&mut self, batch: &[Transition]) {
         let gamma = self.params.gamma as f32;
+        let scale = self.params.reward_scale as f32;
         let tgt = &self.target;
         tgt.load(&mut self.ws_target, batch.iter().map(|t| &t.next_obs));
         tgt.mlp.forward_hidden(&mut self.ws_target);
@@ -300,7 +303,7 @@ impl Dqn {
         }
         for (y, t) in self.targets.iter_mut().zip(batch) {
             let cont = if t.done != 0 { 0.0 } else { 1.0 };
-            *y = t.reward + gamma * cont * *y;
+            *y = scale * t.reward + gamma * cont * *y;
         }
     }
 
@@ -382,6 +385,7 @@ mod tests {
                 gamma: 0.99,
                 learning_rate: 1e-3,
                 max_grad_norm: 10.0,
+                reward_scale: 1.0,
             },
         )
     }
@@ -493,5 +497,46 @@ mod tests {
         bad[3] = f32::NAN;
         n.apply(&bad, &mut out);
         assert_eq!(out[3], 0.0);
+    }
+}
+
+#[cfg(test)]
+mod bootstrap_tests {
+    use super::*;
+
+    /// Value iteration through the target network: a self-loop with reward −1 and
+    /// γ = 0.8 converges to Q = −1 / (1 − γ) = −5.
+    #[test]
+    fn bootstrapping_reaches_the_fixed_point() {
+        let mut rng = Rng::seed_from_u64(11);
+        let net = QNetwork::new(&[32, 32], Normalizer::identity(), &mut rng);
+        let mut d = Dqn::new(
+            net,
+            DqnParams {
+                gamma: 0.8,
+                learning_rate: 1e-3,
+                max_grad_norm: 10.0,
+                reward_scale: 1.0,
+            },
+        );
+        let mut t = Transition::zeroed();
+        for (k, v) in t.obs.iter_mut().enumerate() {
+            *v = (k as f32 * 0.37).sin();
+        }
+        t.next_obs = t.obs;
+        t.reward = -1.0;
+        let m = Mask::singleton(JointAction::from_index(5).expect("valid"));
+        t.action = 5;
+        t.mask = m.bits();
+        t.next_mask = m.bits();
+        let batch = vec![t; 8];
+        for _ in 0..60 {
+            d.sync_target();
+            for _ in 0..30 {
+                d.update(&batch);
+            }
+        }
+        let q = d.update(&batch).mean_q;
+        assert!((q + 5.0).abs() < 0.3, "Q = {q}, expected -5");
     }
 }

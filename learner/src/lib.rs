@@ -8,6 +8,7 @@ pub mod dqn;
 pub mod error;
 pub mod eval;
 pub mod nn;
+pub mod pg;
 pub mod replay;
 pub mod report;
 pub mod results;

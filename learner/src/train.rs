@@ -50,6 +50,8 @@ pub struct Progress {
     pub last_episode_reward: f64,
     pub epsilon: f64,
     pub loss: f64,
+    /// Mean Q(s, a) of the last update's batch (scaled units).
+    pub mean_q: f64,
 }
 
 /// Where the time went, seconds.
@@ -156,7 +158,8 @@ pub fn train_dqn(
     let params = DqnParams {
         gamma: d.gamma,
         learning_rate: d.learning_rate,
-        max_grad_norm: 10.0,
+        max_grad_norm: d.max_grad_norm,
+        reward_scale: d.reward_scale,
     };
     let mut rng = Rng::derive(spec.seed, 0x7472_6169);
     let mut dqn = Dqn::new(QNetwork::new(&hidden, norm, &mut rng), params.clone());
@@ -224,6 +227,7 @@ pub fn train_dqn(
     let mut ep_reward = 0.0;
     let mut last_ep_reward = f64::NAN;
     let mut last_loss = f64::NAN;
+    let mut last_q = f64::NAN;
     let new_episode = |env: &mut Env, rng: &mut Rng, episode: u64| {
         let day = train_days[rng.below(train_days.len() as u64) as usize];
         env.reset(day, spec.seed.wrapping_mul(1_000_003).wrapping_add(episode))
@@ -293,7 +297,9 @@ pub fn train_dqn(
             let timer = Instant::now();
             for _ in 0..d.gradient_steps {
                 replay.sample_uniform(&mut rng, d.batch_size as usize, &mut batch);
-                last_loss = dqn.update(&batch).loss;
+                let u = dqn.update(&batch);
+                last_loss = u.loss;
+                last_q = u.mean_q;
             }
             t.update_s += timer.elapsed().as_secs_f64();
         }
@@ -314,6 +320,7 @@ pub fn train_dqn(
                 last_episode_reward: last_ep_reward,
                 epsilon: eps,
                 loss: last_loss,
+                mean_q: last_q,
             });
         }
     }

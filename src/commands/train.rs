@@ -5,6 +5,7 @@
 //! (Full-Random, Masked-Random), the recorded operators and a rule-based controller on the
 //! held-out days, prints the comparison, and writes the report under `runs/<run>/`.
 
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -17,6 +18,7 @@ use hvacrl_learner::agents::{
 };
 use hvacrl_learner::dqn::{Normalizer, QNetwork};
 use hvacrl_learner::eval::evaluate;
+use hvacrl_learner::pg::{load_pg_policy, train_pg, PgParams, PgPolicy, PgPolicyNet};
 use hvacrl_learner::report::write_report;
 use hvacrl_learner::results::{ReportInputs, ShareStats};
 use hvacrl_learner::train::{checkpoint_path, load_qnetwork, train_dqn, Progress, TrainSpec};
@@ -46,6 +48,14 @@ pub enum Algo {
     MaskedDqn,
     /// DQN over all 16,384 actions.
     Dqn,
+    /// PPO (Stable-Baselines3 defaults) over all actions.
+    Ppo,
+    /// PPO sampling inside the kNN masks.
+    MaskedPpo,
+    /// A2C (Stable-Baselines3 defaults) over all actions.
+    A2c,
+    /// A2C sampling inside the kNN masks.
+    MaskedA2c,
 }
 
 impl Algo {
@@ -53,10 +63,38 @@ impl Algo {
         match self {
             Algo::MaskedDqn => "masked-dqn",
             Algo::Dqn => "dqn",
+            Algo::Ppo => "ppo",
+            Algo::MaskedPpo => "masked-ppo",
+            Algo::A2c => "a2c",
+            Algo::MaskedA2c => "masked-a2c",
         }
     }
     fn masked(self) -> bool {
-        matches!(self, Algo::MaskedDqn)
+        matches!(self, Algo::MaskedDqn | Algo::MaskedPpo | Algo::MaskedA2c)
+    }
+    /// The policy-gradient parameters, for PPO and A2C.
+    fn pg(self) -> Option<PgParams> {
+        match self {
+            Algo::Ppo | Algo::MaskedPpo => Some(PgParams::ppo()),
+            Algo::A2c | Algo::MaskedA2c => Some(PgParams::a2c()),
+            Algo::MaskedDqn | Algo::Dqn => None,
+        }
+    }
+}
+
+/// A trained policy, ready for evaluation.
+#[derive(Clone)]
+enum Learned {
+    Q(Arc<QNetwork>),
+    Pg(Arc<PgPolicyNet>),
+}
+
+impl Learned {
+    fn controller(&self, name: &'static str, masked: bool) -> Box<dyn Controller> {
+        match self {
+            Learned::Q(net) => Box::new(QPolicy::new(name, net.clone(), masked)),
+            Learned::Pg(net) => Box::new(PgPolicy::new(name, net.clone())),
+        }
     }
 }
 
@@ -203,7 +241,7 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
         a.eval_seeds
     ));
     let full = FullSource;
-    let mut nets: Vec<(Algo, u64, Arc<QNetwork>)> = Vec::new();
+    let mut nets: Vec<(Algo, u64, Learned)> = Vec::new();
     for &algo in &a.algos {
         for &seed in &seeds {
             let source: &dyn MaskSource = if algo.masked() { &s.knn } else { &full };
@@ -216,37 +254,81 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
                 resume: a.resume,
             };
             let bar = bar(a.quiet, steps, &format!("{} seed {seed}", algo.name()));
+            let tty = !a.quiet && std::io::stderr().is_terminal();
+            let mut next_line = 0u64;
             let mut on_progress = |p: &Progress| {
+                // Without a terminal (logs, CI) a line every tenth of the run instead.
+                if !tty && !a.quiet && p.env_steps >= next_line {
+                    eprintln!(
+                        "{} seed {seed}: step {}/{}  eps {:.2}  updates {}  last day reward {:.0}  mean Q {:.1}",
+                        algo.name(),
+                        p.env_steps,
+                        p.total,
+                        p.epsilon,
+                        p.updates,
+                        p.last_episode_reward,
+                        p.mean_q
+                    );
+                    next_line = p.env_steps + (p.total / 10).max(1);
+                }
                 bar.set_position(p.env_steps);
                 bar.set_message(format!(
                     "eps {:.2}  updates {}  last day reward {:.0}  loss {:.3}",
                     p.epsilon, p.updates, p.last_episode_reward, p.loss
                 ));
             };
-            let out = train_dqn(
-                &s.cfg,
-                &s.library,
-                source,
-                s.norm.clone(),
-                &spec,
-                &mut on_progress,
-            )
-            .with_context(|| format!("training {} (seed {seed})", algo.name()))?;
+            let what = || format!("training {} (seed {seed})", algo.name());
+            let (learned, curves, env_steps, updates, t) = match algo.pg() {
+                None => {
+                    let out = train_dqn(
+                        &s.cfg,
+                        &s.library,
+                        source,
+                        s.norm.clone(),
+                        &spec,
+                        &mut on_progress,
+                    )
+                    .with_context(what)?;
+                    (
+                        Learned::Q(Arc::new(out.net)),
+                        out.curves,
+                        out.env_steps,
+                        out.updates,
+                        out.timings,
+                    )
+                }
+                Some(params) => {
+                    let out = train_pg(
+                        &s.cfg,
+                        &s.library,
+                        source,
+                        s.norm.clone(),
+                        &params,
+                        &spec,
+                        &mut on_progress,
+                    )
+                    .with_context(what)?;
+                    (
+                        Learned::Pg(Arc::new(out.policy)),
+                        out.curves,
+                        out.env_steps,
+                        out.updates,
+                        out.timings,
+                    )
+                }
+            };
             bar.finish_and_clear();
-            let t = out.timings;
             eprintln!(
-                "{} seed {seed}: {} steps, {} updates in {:.0} s (updates {:.0} s, acting {:.0} s, masks {:.1} s, simulator {:.1} s)",
+                "{} seed {seed}: {env_steps} steps, {updates} updates in {:.0} s (updates {:.0} s, acting {:.0} s, masks {:.1} s, simulator {:.1} s)",
                 algo.name(),
-                out.env_steps,
-                out.updates,
                 t.total_s,
                 t.update_s,
                 t.act_s,
                 t.mask_s,
                 t.env_s
             );
-            inputs.curves.extend(out.curves);
-            nets.push((algo, seed, Arc::new(out.net)));
+            inputs.curves.extend(curves);
+            nets.push((algo, seed, learned));
         }
     }
     let eval = evaluate_all(&s, &nets, a.eval_seeds, a.quiet)?;
@@ -257,7 +339,7 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
 /// Evaluate learned networks and the baselines on the held-out days.
 fn evaluate_all(
     s: &Setup,
-    nets: &[(Algo, u64, Arc<QNetwork>)],
+    nets: &[(Algo, u64, Learned)],
     eval_seeds: u32,
     quiet: bool,
 ) -> Result<ReportInputs> {
@@ -274,9 +356,7 @@ fn evaluate_all(
         let train_seed = *seed;
         jobs.push((
             name.to_string(),
-            Box::new(move || {
-                Box::new(QPolicy::new(name, net.clone(), masked)) as Box<dyn Controller>
-            }),
+            Box::new(move || net.controller(name, masked)),
             vec![train_seed],
         ));
     }
@@ -361,7 +441,13 @@ fn finish(s: &Setup, dir: &Path, inputs: ReportInputs, started: Instant) -> Resu
     for c in &summary.claims {
         let measured = c
             .measured
-            .map(|v| format!("{v:+.1} {}", c.unit))
+            .map(|v| {
+                if c.id.starts_with('d') {
+                    format!("{v:.2} {}", c.unit)
+                } else {
+                    format!("{v:+.1} {}", c.unit)
+                }
+            })
             .unwrap_or_else(|| "not measured".into());
         println!(
             "{:<58} paper {:<10} measured {measured}  {}",
@@ -466,19 +552,26 @@ pub fn eval(ctx: &Context, a: EvalArgs) -> Result<()> {
         if !ckpt.exists() {
             continue;
         }
-        let (net, meta) = load_qnetwork(&ckpt)?;
-        let algo = match meta.algo.as_str() {
-            "masked-dqn" => Algo::MaskedDqn,
-            "dqn" => Algo::Dqn,
-            other => {
-                eprintln!(
-                    "skipping {}: algorithm {other} is not evaluated by hvacrl eval yet",
-                    ckpt.display()
-                );
-                continue;
-            }
+        let algo_name = hvacrl_learner::checkpoint::Loaded::open(&ckpt)?
+            .meta::<serde_json::Value>()?
+            .get("algo")
+            .and_then(|a| a.as_str())
+            .unwrap_or_default()
+            .to_string();
+        let Ok(algo) = Algo::from_str(&algo_name, true) else {
+            eprintln!(
+                "skipping {}: unknown algorithm {algo_name:?}",
+                ckpt.display()
+            );
+            continue;
         };
-        nets.push((algo, meta.seed, Arc::new(net)));
+        if algo.pg().is_some() {
+            let (net, meta) = load_pg_policy(&ckpt)?;
+            nets.push((algo, meta.seed, Learned::Pg(Arc::new(net))));
+        } else {
+            let (net, meta) = load_qnetwork(&ckpt)?;
+            nets.push((algo, meta.seed, Learned::Q(Arc::new(net))));
+        }
     }
     if nets.is_empty() {
         bail!(
