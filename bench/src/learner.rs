@@ -18,6 +18,7 @@ pub struct LearnerBench {
     pub updates_per_s: f64,
     pub ms_per_update: f64,
     pub threads: usize,
+    pub warmup: u32,
 }
 
 /// A fixed narrow mask like the kNN labels (2 × 2 × 3 × 1 × 1 × 1 × 1 = 12 actions).
@@ -57,13 +58,15 @@ pub fn learner(hidden: &[usize]) -> Dqn {
     )
 }
 
-/// Time `updates` updates (after 5 warm-up updates) at `batch_size`.
-pub fn learner_updates(batch_size: usize, mask: Mask, updates: u32) -> LearnerBench {
+/// Time `updates` updates at `batch_size` after `warmup` untimed ones (a long warm-up
+/// reaches the steady state of a training run, where most head rows' Adam moments have
+/// decayed for hundreds of steps).
+pub fn learner_updates(batch_size: usize, mask: Mask, updates: u32, warmup: u32) -> LearnerBench {
     let mut dqn = learner(&[256, 256]);
     let mut rng = Rng::seed_from_u64(2);
     let batches: Vec<Vec<Transition>> = (0..8).map(|_| batch(&mut rng, batch_size, mask)).collect();
-    for b in batches.iter().take(5) {
-        dqn.update(b);
+    for k in 0..warmup.max(1) {
+        dqn.update(&batches[k as usize % batches.len()]);
     }
     let t0 = Instant::now();
     for k in 0..updates {
@@ -77,5 +80,6 @@ pub fn learner_updates(batch_size: usize, mask: Mask, updates: u32) -> LearnerBe
         updates_per_s: updates as f64 / s,
         ms_per_update: 1e3 * s / updates as f64,
         threads: rayon::current_num_threads(),
+        warmup,
     }
 }

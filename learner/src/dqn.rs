@@ -13,15 +13,17 @@
 //!   environment steps.
 //!
 //! Speed (DESIGN.md, "Where the time goes"): the online Q(s, a) uses only the taken
-//! action's head row; the target max inside a small mask is a few hundred dot products
-//! instead of the full 0.5 GFLOP head (the full head GEMM is used when the mask is large).
+//! action's head row; the target max is taken inside the masks: the head rows of the
+//! union of the batch's allowed next actions are gathered once and multiplied in one GEMM
+//! (the full 0.5 GFLOP head is used only when that union covers half the actions or more).
 
 use hvacrl_schema::layout::{ObsWindow, OBS_DIM};
 use hvacrl_schema::{JointAction, Mask, Rng, Transition, N_ACTIONS};
 
 use crate::nn::{clip_scale, Adam, Grads, Mlp, Workspace};
 
-/// Masks allowing at most this many actions take the target max by dot products.
+/// Greedy actions inside masks of at most this many actions come from dot products with
+/// the allowed head rows; larger masks use the whole head.
 const SPARSE_MAX: u32 = 2048;
 
 /// Per-feature affine normalisation of the observation window, fixed before training
@@ -212,9 +214,9 @@ pub struct Dqn {
     grads: Grads,
     ws_online: Workspace,
     ws_target: Workspace,
-    scratch: Vec<f32>,
-    dense_idx: Vec<usize>,
-    dense_h: Vec<f32>,
+    col_of: Vec<u32>,
+    union_w: Vec<f32>,
+    union_b: Vec<f32>,
     dense_q: Vec<f32>,
     targets: Vec<f32>,
     rows: Vec<usize>,
@@ -235,9 +237,9 @@ impl Dqn {
             grads,
             ws_online: Workspace::default(),
             ws_target: Workspace::default(),
-            scratch: Vec::new(),
-            dense_idx: Vec::new(),
-            dense_h: Vec::new(),
+            col_of: Vec::new(),
+            union_w: Vec::new(),
+            union_b: Vec::new(),
             dense_q: Vec::new(),
             targets: Vec::new(),
             rows: Vec::new(),
@@ -273,32 +275,67 @@ impl Dqn {
         tgt.mlp.forward_hidden(&mut self.ws_target);
         let n_h = tgt.mlp.head().n_in;
         self.targets.clear();
-        self.dense_idx.clear();
-        for (i, t) in batch.iter().enumerate() {
-            let m = Mask::new(t.next_mask).unwrap_or(Mask::FULL);
-            let next = if m.product_size() <= SPARSE_MAX {
-                let h = &self.ws_target.hidden()[i * n_h..(i + 1) * n_h];
-                tgt.masked_max_sparse(h, m, &mut self.scratch).0
-            } else {
-                self.dense_idx.push(i);
-                0.0
-            };
-            self.targets.push(next);
-        }
-        if !self.dense_idx.is_empty() {
-            // One GEMM over the samples whose masks are large.
-            let nd = self.dense_idx.len();
-            self.dense_h.clear();
-            for &i in &self.dense_idx {
-                self.dense_h
-                    .extend_from_slice(&self.ws_target.hidden()[i * n_h..(i + 1) * n_h]);
+        // The union of the batch's allowed next actions: one GEMM over those head rows
+        // (gathered once) serves every sample, instead of a row gather per sample and
+        // allowed action. When the union covers most of the head, the head itself is used.
+        let masks: Vec<Mask> = batch
+            .iter()
+            .map(|t| Mask::new(t.next_mask).unwrap_or(Mask::FULL))
+            .collect();
+        self.col_of.clear();
+        self.col_of.resize(N_ACTIONS, u32::MAX);
+        let mut n_union = 0u32;
+        for m in &masks {
+            if *m == Mask::FULL {
+                n_union = N_ACTIONS as u32;
+                break;
             }
-            self.dense_q.resize(nd * N_ACTIONS, 0.0);
-            tgt.mlp.head_forward(&self.dense_h, nd, &mut self.dense_q);
-            for (k, &i) in self.dense_idx.iter().enumerate() {
-                let m = Mask::new(batch[i].next_mask).unwrap_or(Mask::FULL);
-                self.targets[i] =
-                    argmax_in_mask(&self.dense_q[k * N_ACTIONS..(k + 1) * N_ACTIONS], m).0;
+            for a in m.iter() {
+                let c = &mut self.col_of[a.index() as usize];
+                if *c == u32::MAX {
+                    *c = n_union;
+                    n_union += 1;
+                }
+            }
+        }
+        let b = batch.len();
+        let hidden = self.ws_target.hidden();
+        if n_union as usize * 2 >= N_ACTIONS {
+            self.dense_q.resize(b * N_ACTIONS, 0.0);
+            tgt.mlp.head_forward(hidden, b, &mut self.dense_q);
+            for (i, &m) in masks.iter().enumerate() {
+                let q = &self.dense_q[i * N_ACTIONS..(i + 1) * N_ACTIONS];
+                self.targets.push(argmax_in_mask(q, m).0);
+            }
+        } else {
+            let nu = n_union as usize;
+            let head = tgt.mlp.head();
+            self.union_w.resize(nu * n_h, 0.0);
+            self.union_b.resize(nu, 0.0);
+            for (a, &c) in self.col_of.iter().enumerate() {
+                if c != u32::MAX {
+                    let c = c as usize;
+                    self.union_w[c * n_h..(c + 1) * n_h].copy_from_slice(head.row(a));
+                    self.union_b[c] = head.b[a];
+                }
+            }
+            self.dense_q.resize(b * nu, 0.0);
+            crate::nn::affine(
+                &self.union_w,
+                &self.union_b,
+                n_h,
+                nu,
+                hidden,
+                b,
+                &mut self.dense_q,
+            );
+            for (i, &m) in masks.iter().enumerate() {
+                let q = &self.dense_q[i * nu..(i + 1) * nu];
+                let best = m
+                    .iter()
+                    .map(|a| q[self.col_of[a.index() as usize] as usize])
+                    .fold(f32::NEG_INFINITY, f32::max);
+                self.targets.push(best);
             }
         }
         for (y, t) in self.targets.iter_mut().zip(batch) {
@@ -396,17 +433,30 @@ mod tests {
     fn masked_targets_equal_penalised_full_max() {
         let mut d = dqn(1);
         let mut rng = Rng::seed_from_u64(2);
-        let masks = [
+        // With a full mask in the batch (whole-head GEMM) and without (union of rows).
+        let with_full = [
             small_mask(),
             Mask::FULL,
             small_mask(),
             Mask::singleton(JointAction::ALL_HIGH),
         ];
-        let batch: Vec<Transition> = masks
-            .iter()
-            .map(|&m| transition(&mut rng, Mask::FULL, m))
-            .collect();
-        d.compute_targets(&batch);
+        let union_only = [
+            small_mask(),
+            Mask::singleton(JointAction::ALL_HIGH),
+            Mask::from_zone_sets([0b1111, 0b1111, 0b0001, 0b1111, 0b0011, 0b0001, 0b0110])
+                .expect("valid"),
+        ];
+        for masks in [&with_full[..], &union_only[..]] {
+            let batch: Vec<Transition> = masks
+                .iter()
+                .map(|&m| transition(&mut rng, Mask::FULL, m))
+                .collect();
+            check_targets(&mut d, &batch);
+        }
+    }
+
+    fn check_targets(d: &mut Dqn, batch: &[Transition]) {
+        d.compute_targets(batch);
         let mut ws = Workspace::default();
         for (t, &y) in batch.iter().zip(&d.targets) {
             let q = d.target.q_values(&t.next_obs, &mut ws);

@@ -405,6 +405,26 @@ fn input_grad(layer: &Linear, d: &[f32], batch: usize, dx: &mut [f32]) {
     matmul(xm, Accum::Replace, layer.wt(), dm, 1.0, par());
 }
 
+/// `out (n_out × batch) = W x + b` for a row-major `W` (`n_out × n_in`) given as slices.
+pub fn affine(
+    w: &[f32],
+    b: &[f32],
+    n_in: usize,
+    n_out: usize,
+    x: &[f32],
+    batch: usize,
+    out: &mut [f32],
+) {
+    debug_assert_eq!(w.len(), n_in * n_out);
+    for col in out.chunks_exact_mut(n_out) {
+        col.copy_from_slice(b);
+    }
+    let wt = MatRef::from_column_major_slice(w, n_in, n_out);
+    let xm = MatRef::from_column_major_slice(x, n_in, batch);
+    let om = MatMut::from_column_major_slice_mut(out, n_out, batch);
+    matmul(om, Accum::Add, wt.transpose(), xm, 1.0, par());
+}
+
 /// Dot product with four accumulators (vectorises).
 #[inline]
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
@@ -561,12 +581,28 @@ fn adam_rows(
     }
 }
 
+/// Moments below this are flushed to zero. A head row without gradient decays its first
+/// moment by β1 = 0.9 per step and reaches the subnormal range (< 1.2e-38) after ~800
+/// steps; x86 computes on subnormals up to ~100× slower, which made long runs' updates
+/// about twice as slow as short benchmarks. The flushed values are far below anything an
+/// f32 parameter update can resolve.
+const FLUSH: f32 = 1e-30;
+
+#[inline]
+fn flush(x: f32) -> f32 {
+    if x.abs() < FLUSH {
+        0.0
+    } else {
+        x
+    }
+}
+
 #[inline]
 fn adam_dense(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], c: &Coeffs) {
     for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
         let g = g * c.scale;
-        *m = c.b1 * *m + (1.0 - c.b1) * g;
-        *v = c.b2 * *v + (1.0 - c.b2) * g * g;
+        *m = flush(c.b1 * *m + (1.0 - c.b1) * g);
+        *v = flush(c.b2 * *v + (1.0 - c.b2) * g * g);
         *p -= c.step * *m / (v.sqrt() + c.eps);
     }
 }
@@ -574,8 +610,8 @@ fn adam_dense(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], c: &Coeffs
 #[inline]
 fn adam_zero(p: &mut [f32], m: &mut [f32], v: &mut [f32], c: &Coeffs) {
     for ((p, m), v) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()) {
-        *m *= c.b1;
-        *v *= c.b2;
+        *m = flush(*m * c.b1);
+        *v = flush(*v * c.b2);
         *p -= c.step * *m / (v.sqrt() + c.eps);
     }
 }

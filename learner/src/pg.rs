@@ -1295,12 +1295,7 @@ fn save_pg(
     set.add_mlp("policy", &agent.policy);
     set.add_norm("policy", norm);
     set.add_mlp("value", &agent.value);
-    let json = serde_json::to_vec(curves).map_err(|e| LearnError::Invalid(e.to_string()))?;
-    let cp = dir.join("train_curve.json");
-    let tmp = cp.with_extension("json.tmp");
-    std::fs::write(&tmp, json)
-        .and_then(|_| std::fs::rename(&tmp, &cp))
-        .map_err(|e| LearnError::Invalid(format!("writing {}: {e}", cp.display())))?;
+    crate::train::write_curves(dir, curves)?;
     set.save(&checkpoint_path(dir), meta)?;
     Ok(())
 }
@@ -1309,8 +1304,7 @@ fn save_pg(
 pub fn load_pg_policy(path: &Path) -> Result<(PgPolicyNet, PgCheckpointMeta), LearnError> {
     let l = Loaded::open(path)?;
     let meta: PgCheckpointMeta = l.meta()?;
-    hvacrl_schema::check_fingerprint(meta.schema_fingerprint)
-        .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", path.display())))?;
+    crate::train::check_checkpoint_fingerprint(path, meta.schema_fingerprint)?;
     let mlp = l.mlp("policy")?;
     if mlp.n_in() != OBS_DIM || mlp.n_out() != N_ACTIONS {
         return Err(LearnError::Invalid(format!(

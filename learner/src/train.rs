@@ -111,22 +111,32 @@ fn save(
     let (m, v) = dqn.opt.moments();
     set.add_grads("adam.m", &dqn.online.mlp, m);
     set.add_grads("adam.v", &dqn.online.mlp, v);
+    write_curves(dir, curves)?;
+    set.save(&checkpoint_path(dir), meta)?;
+    Ok(())
+}
+
+/// Write a run's training curve (`train_curve.json`) atomically.
+pub(crate) fn write_curves(dir: &Path, curves: &[CurvePoint]) -> Result<(), LearnError> {
     let json = serde_json::to_vec(curves).map_err(|e| LearnError::Invalid(e.to_string()))?;
     let cp = curves_path(dir);
     let tmp = cp.with_extension("json.tmp");
     std::fs::write(&tmp, json)
         .and_then(|_| std::fs::rename(&tmp, &cp))
-        .map_err(|e| LearnError::Invalid(format!("writing {}: {e}", cp.display())))?;
-    set.save(&checkpoint_path(dir), meta)?;
-    Ok(())
+        .map_err(|e| LearnError::Invalid(format!("writing {}: {e}", cp.display())))
+}
+
+/// Refuse a checkpoint written with another wire schema.
+pub(crate) fn check_checkpoint_fingerprint(path: &Path, theirs: u64) -> Result<(), LearnError> {
+    hvacrl_schema::check_fingerprint(theirs)
+        .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", path.display())))
 }
 
 /// Load a Q-network (online, with its normaliser) from a checkpoint file.
 pub fn load_qnetwork(path: &Path) -> Result<(QNetwork, CheckpointMeta), LearnError> {
     let l = Loaded::open(path)?;
     let meta: CheckpointMeta = l.meta()?;
-    hvacrl_schema::check_fingerprint(meta.schema_fingerprint)
-        .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", path.display())))?;
+    check_checkpoint_fingerprint(path, meta.schema_fingerprint)?;
     Ok((
         QNetwork {
             mlp: l.mlp("online")?,

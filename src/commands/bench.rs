@@ -27,6 +27,9 @@ pub enum BenchCmd {
         /// Updates timed per configuration.
         #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u32).range(1..))]
         updates: u32,
+        /// Untimed updates first (1,000 reaches a training run's steady state).
+        #[arg(long, default_value_t = 1000)]
+        warmup: u32,
         /// Print JSON (`batch_64.updates_per_s` is the plain-DQN figure).
         #[arg(long)]
         json: bool,
@@ -61,14 +64,18 @@ pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
                 }
             }
         }
-        BenchCmd::Learner { updates, json } => {
+        BenchCmd::Learner {
+            updates,
+            warmup,
+            json,
+        } => {
             use hvacrl_bench::learner::{learner_updates, narrow_mask};
             use hvacrl_schema::Mask;
             let mut out = serde_json::Map::new();
             let mut rows = Vec::new();
             for b in [64usize, 256] {
-                let full = learner_updates(b, Mask::FULL, updates);
-                let narrow = learner_updates(b, narrow_mask(), updates);
+                let full = learner_updates(b, Mask::FULL, updates, warmup);
+                let narrow = learner_updates(b, narrow_mask(), updates, warmup);
                 out.insert(
                     format!("batch_{b}"),
                     serde_json::json!({
