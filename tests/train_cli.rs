@@ -137,6 +137,17 @@ fn train_evaluates_reports_and_resumes() {
     let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
     assert!(v["claims"].as_array().is_some_and(|c| !c.is_empty()));
 
+    // Runs combine into one report.
+    let out = hvacrl(&s.0, &["report", "--run", "both", "--from", "t", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(s.path("runs/both/report/report.md").exists());
+    let out = hvacrl(
+        &s.0,
+        &["report", "--run", "both", "--from", "t,missing-run"],
+    );
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("missing-run"), "{}", stderr(&out));
+
     // Errors name what was wrong.
     let out = hvacrl(&s.0, &["report", "--run", "nothing-here"]);
     assert!(!out.status.success());

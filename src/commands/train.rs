@@ -144,6 +144,10 @@ pub struct ReportArgs {
     /// Run name.
     #[arg(long, default_value = "main")]
     run: String,
+    /// Combine the results of these runs (comma-separated) into `--run`'s results first;
+    /// an algorithm present in several runs is taken from the first run that has it.
+    #[arg(long, value_delimiter = ',')]
+    from: Vec<String>,
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
@@ -258,7 +262,17 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
             let mut next_line = 0u64;
             let mut on_progress = |p: &Progress| {
                 // Without a terminal (logs, CI) a line every tenth of the run instead.
-                if !tty && !a.quiet && p.env_steps >= next_line {
+                if !tty && !a.quiet && p.env_steps >= next_line && algo.pg().is_some() {
+                    eprintln!(
+                        "{} seed {seed}: step {}/{}  updates {}  last day reward {:.0}",
+                        algo.name(),
+                        p.env_steps,
+                        p.total,
+                        p.updates,
+                        p.last_episode_reward
+                    );
+                    next_line = p.env_steps + (p.total / 10).max(1);
+                } else if !tty && !a.quiet && p.env_steps >= next_line {
                     eprintln!(
                         "{} seed {seed}: step {}/{}  eps {:.2}  updates {}  last day reward {:.0}  mean Q {:.1}",
                         algo.name(),
@@ -592,6 +606,10 @@ pub fn report(ctx: &Context, a: ReportArgs) -> Result<()> {
     let cfg = ctx.config()?;
     let dir = run_dir(&cfg, &a.run)?;
     let results = dir.join("results");
+    if !a.from.is_empty() {
+        let combined = combine_runs(&cfg, &a.from)?;
+        combined.save(&results)?;
+    }
     if !results.exists() {
         bail!(
             "no results in {} (run hvacrl train --run {} first)",
@@ -608,4 +626,40 @@ pub fn report(ctx: &Context, a: ReportArgs) -> Result<()> {
         println!("report written to {}", dir.join("report").display());
     }
     Ok(())
+}
+
+/// The results of several runs as one: each algorithm's rows (episodes, traces, curves)
+/// from the first run listed that has it, so shared baselines are not counted twice.
+fn combine_runs(cfg: &Config, runs: &[String]) -> Result<ReportInputs> {
+    let mut out = ReportInputs::default();
+    let mut taken: Vec<String> = Vec::new();
+    for run in runs {
+        let results = run_dir(cfg, run)?.join("results");
+        if !results.exists() {
+            bail!("--from {run}: no results in {}", results.display());
+        }
+        let r = ReportInputs::load(&results)?;
+        let mut algos: Vec<String> = r.episodes.iter().map(|e| e.algo.clone()).collect();
+        algos.sort();
+        algos.dedup();
+        let new: Vec<String> = algos.into_iter().filter(|a| !taken.contains(a)).collect();
+        let keep = |a: &String| new.contains(a);
+        out.episodes
+            .extend(r.episodes.into_iter().filter(|e| keep(&e.algo)));
+        out.traces
+            .extend(r.traces.into_iter().filter(|t| keep(&t.algo)));
+        out.curves
+            .extend(r.curves.into_iter().filter(|c| keep(&c.algo)));
+        for sh in r.shares {
+            if !out.shares.iter().any(|o| o.source == sh.source) {
+                out.shares.push(sh);
+            }
+        }
+        out.cache.extend(r.cache);
+        for n in r.notes {
+            out.notes.push(format!("{run}: {n}"));
+        }
+        taken.extend(new);
+    }
+    Ok(out)
 }
