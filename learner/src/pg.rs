@@ -1409,8 +1409,7 @@ pub fn train_pg(
         schema_fingerprint: hvacrl_schema::schema_fingerprint(),
     };
     let new_episode = |env: &mut Env, rng: &mut Rng, episode: u64| {
-        let day = train_days[rng.below(train_days.len() as u64) as usize];
-        env.reset(day, spec.seed.wrapping_mul(1_000_003).wrapping_add(episode))
+        crate::train::start_episode(env, rng, &train_days, spec.seed, episode)
     };
 
     let mut obs = new_episode(&mut env, &mut rng, episode)?;

@@ -116,6 +116,19 @@ fn save(
     Ok(())
 }
 
+/// Reset `env` to a training day drawn uniformly by `rng`, with a start-temperature seed
+/// fixed by the run's seed and the episode number.
+pub(crate) fn start_episode(
+    env: &mut Env,
+    rng: &mut Rng,
+    train_days: &[usize],
+    seed: u64,
+    episode: u64,
+) -> Result<hvacrl_schema::layout::ObsWindow, hvacrl_sim::SimError> {
+    let day = train_days[rng.below(train_days.len() as u64) as usize];
+    env.reset(day, seed.wrapping_mul(1_000_003).wrapping_add(episode))
+}
+
 /// Write a run's training curve (`train_curve.json`) atomically.
 pub(crate) fn write_curves(dir: &Path, curves: &[CurvePoint]) -> Result<(), LearnError> {
     let json = serde_json::to_vec(curves).map_err(|e| LearnError::Invalid(e.to_string()))?;
@@ -239,8 +252,7 @@ pub fn train_dqn(
     let mut last_loss = f64::NAN;
     let mut last_q = f64::NAN;
     let new_episode = |env: &mut Env, rng: &mut Rng, episode: u64| {
-        let day = train_days[rng.below(train_days.len() as u64) as usize];
-        env.reset(day, spec.seed.wrapping_mul(1_000_003).wrapping_add(episode))
+        start_episode(env, rng, &train_days, spec.seed, episode)
     };
     let mut obs = new_episode(&mut env, &mut rng, episode)?;
     let timer = Instant::now();
