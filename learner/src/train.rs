@@ -214,8 +214,14 @@ pub fn train_dqn(
         dqn.opt.t = meta.adam_t;
         dqn.updates = meta.updates;
         env_steps = meta.env_steps;
-        if let Ok(bytes) = std::fs::read(curves_path(&spec.dir)) {
-            curves = serde_json::from_slice(&bytes).unwrap_or_default();
+        let cp = curves_path(&spec.dir);
+        if let Ok(bytes) = std::fs::read(&cp) {
+            curves = serde_json::from_slice(&bytes).map_err(|e| {
+                LearnError::Invalid(format!(
+                    "cannot resume: the training curve {} does not parse ({e}); move it away to resume without the earlier curve",
+                    cp.display()
+                ))
+            })?;
         }
         // A resumed run draws a fresh stream (the generator's state is not saved).
         rng = Rng::derive(spec.seed ^ env_steps, 0x7265_7375);
