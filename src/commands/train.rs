@@ -231,6 +231,12 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     let s = setup(ctx)?;
     let seeds = parse_seeds(&a.seeds)?;
     let dir = run_dir(&s.cfg, &a.run)?;
+    if dir.exists() && !a.resume {
+        eprintln!(
+            "note: {} exists; its checkpoints and replay files for these algorithms are replaced (--resume continues them)",
+            dir.display()
+        );
+    }
     let steps = a.steps.unwrap_or(match a.preset {
         Preset::Quick => 30_000,
         Preset::Paper => s.cfg.dqn.total_timesteps,
@@ -347,7 +353,7 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     }
     let eval = evaluate_all(&s, &nets, a.eval_seeds, a.quiet)?;
     inputs.merge(eval);
-    finish(&s, &dir, inputs, started)
+    finish(&dir, inputs, started)
 }
 
 /// Evaluate learned networks and the baselines on the held-out days.
@@ -446,7 +452,7 @@ fn evaluate_all(
     Ok(inputs)
 }
 
-fn finish(s: &Setup, dir: &Path, inputs: ReportInputs, started: Instant) -> Result<()> {
+fn finish(dir: &Path, inputs: ReportInputs, started: Instant) -> Result<()> {
     let results = dir.join("results");
     inputs.save(&results)?;
     let summary = write_report(&inputs, &dir.join("report"))?;
@@ -475,7 +481,6 @@ fn finish(s: &Setup, dir: &Path, inputs: ReportInputs, started: Instant) -> Resu
         results.display(),
         started.elapsed().as_secs_f64()
     );
-    let _ = s;
     Ok(())
 }
 
@@ -598,7 +603,7 @@ pub fn eval(ctx: &Context, a: EvalArgs) -> Result<()> {
     inputs.traces.clear();
     inputs.shares.clear();
     inputs.merge(evaluate_all(&s, &nets, a.seeds, false)?);
-    finish(&s, &dir, inputs, started)
+    finish(&dir, inputs, started)
 }
 
 /// `hvacrl report`: rebuild the tables and figures from a run's saved results.
