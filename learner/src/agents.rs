@@ -145,11 +145,10 @@ impl Controller for RuleController {
         false
     }
     fn reset(&mut self, _: u64) {}
-    fn act(&mut self, env: &Env, obs: &ObsWindow, _: Mask) -> JointAction {
+    fn act(&mut self, _: &Env, obs: &ObsWindow, _: Mask) -> JointAction {
         let newest = hvacrl_schema::layout::newest(obs);
         let temps = &newest[hvacrl_schema::layout::ZONE_TEMP.range()];
         let occ = &newest[hvacrl_schema::layout::OCCUPANCY.range()];
-        let _ = env;
         let levels: [u8; N_ZONES] = std::array::from_fn(|z| {
             if occ[z] <= 0.0 {
                 0
@@ -196,7 +195,8 @@ impl Controller for QPolicy {
     }
 }
 
-/// A mask source that always allows everything, for unmasked controllers.
+/// The mask a controller acts under: the source's mask for masked controllers, the full
+/// mask otherwise.
 pub fn mask_for(
     source: &dyn MaskSource,
     masked: bool,

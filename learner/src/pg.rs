@@ -1375,14 +1375,7 @@ pub fn train_pg(
             source.kind().name()
         )));
     }
-    let train_days = library.train().to_vec();
-    if train_days.is_empty() {
-        return Err(LearnError::Invalid(
-            "no training days: every day is held out or excluded ([episodes] heldout_days / excluded_days)".into(),
-        ));
-    }
-    std::fs::create_dir_all(&spec.dir)
-        .map_err(|e| LearnError::Invalid(format!("creating {}: {e}", spec.dir.display())))?;
+    let train_days = crate::train::prepare_run(library, spec)?;
 
     let mut init_rng = Rng::derive(spec.seed, 0x7067_696e);
     let mut agent = PgAgent::init(OBS_DIM, N_ACTIONS, params.clone(), &mut init_rng)?;

@@ -116,6 +116,23 @@ fn save(
     Ok(())
 }
 
+/// The training days of a run (an error when there are none), after creating the run's
+/// directory.
+pub(crate) fn prepare_run(
+    library: &DayLibrary,
+    spec: &TrainSpec,
+) -> Result<Vec<usize>, LearnError> {
+    let train_days = library.train().to_vec();
+    if train_days.is_empty() {
+        return Err(LearnError::Invalid(
+            "no training days: every day is held out or excluded ([episodes] heldout_days / excluded_days)".into(),
+        ));
+    }
+    std::fs::create_dir_all(&spec.dir)
+        .map_err(|e| LearnError::Invalid(format!("creating {}: {e}", spec.dir.display())))?;
+    Ok(train_days)
+}
+
 /// Reset `env` to a training day drawn uniformly by `rng`, with a start-temperature seed
 /// fixed by the run's seed and the episode number.
 pub(crate) fn start_episode(
@@ -169,14 +186,7 @@ pub fn train_dqn(
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<TrainOutcome, LearnError> {
     let d = &cfg.dqn;
-    let train_days = library.train().to_vec();
-    if train_days.is_empty() {
-        return Err(LearnError::Invalid(
-            "no training days: every day is held out or excluded ([episodes] heldout_days / excluded_days)".into(),
-        ));
-    }
-    std::fs::create_dir_all(&spec.dir)
-        .map_err(|e| LearnError::Invalid(format!("creating {}: {e}", spec.dir.display())))?;
+    let train_days = prepare_run(library, spec)?;
     let hidden: Vec<usize> = d.hidden.iter().map(|&h| h as usize).collect();
     let params = DqnParams {
         gamma: d.gamma,

@@ -370,54 +370,49 @@ fn evaluate_all(
     let seeds: Vec<u64> = (0..eval_seeds as u64).collect();
     let mut inputs = ReportInputs::default();
     type Make = Box<dyn Fn() -> Box<dyn Controller> + Sync>;
-    let mut jobs: Vec<(String, Make, Vec<u64>)> = Vec::new();
+    // (name, controller factory, training seed of a learned policy).
+    let mut jobs: Vec<(String, Make, Option<u64>)> = Vec::new();
     for (algo, seed, net) in nets {
         let (net, masked, name) = (net.clone(), algo.masked(), algo.name());
-        let train_seed = *seed;
         jobs.push((
             name.to_string(),
             Box::new(move || net.controller(name, masked)),
-            vec![train_seed],
+            Some(*seed),
         ));
     }
     jobs.push((
         "full-random".into(),
         Box::new(|| Box::new(FullRandom::new()) as Box<dyn Controller>),
-        seeds.clone(),
+        None,
     ));
     jobs.push((
         "masked-random".into(),
         Box::new(|| Box::new(MaskedRandom::new()) as Box<dyn Controller>),
-        seeds.clone(),
+        None,
     ));
     jobs.push((
         "record".into(),
         Box::new(|| Box::<RecordPolicy>::default() as Box<dyn Controller>),
-        seeds.clone(),
+        None,
     ));
     jobs.push((
         "rule".into(),
         Box::new(|| Box::new(RuleController::default()) as Box<dyn Controller>),
-        seeds.clone(),
+        None,
     ));
     let bar = bar(quiet, jobs.len() as u64, "evaluating");
-    for (name, make, job_seeds) in &jobs {
+    for (name, make, train_seed) in &jobs {
         bar.set_message(name.clone());
-        let (eval_seeds_here, relabel) = if nets.iter().any(|(a, _, _)| a.name() == name) {
-            (seeds.clone(), Some(job_seeds[0]))
-        } else {
-            (job_seeds.clone(), None)
-        };
         let mut out = evaluate(
             &s.cfg,
             &s.library,
             &s.knn,
             make.as_ref(),
-            &eval_seeds_here,
+            &seeds,
             &days,
             true,
         )?;
-        if let Some(train_seed) = relabel {
+        if let Some(train_seed) = *train_seed {
             // A learned policy is reported under its training seed; its rows are the
             // held-out days × evaluation seeds (start-temperature noise), its traces
             // those of evaluation seed 0.
