@@ -47,6 +47,9 @@ enum Command {
     /// Feasible-action labels (kNN) and the fine-tuning dataset.
     #[command(subcommand)]
     Labels(commands::labels::LabelsCmd),
+    /// The mask language model: pretrain, LoRA fine-tune, evaluate.
+    #[command(subcommand)]
+    Llm(commands::llm::LlmCmd),
     /// Mask tools: check a model output against the strict schema.
     #[command(subcommand)]
     Mask(commands::mask::MaskCmd),
@@ -65,6 +68,15 @@ fn main() -> ExitCode {
     // output is written; no Rust state depends on the handler.
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+    // Keep freed memory in the heap: candle allocates and frees tensors of several MB per
+    // op, and glibc's default (mmap above 128 KiB, trim on free) turned every one into
+    // page faults, 30 % of the language model's training time.
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only tunes glibc's allocator; called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
     }
     let cli = Cli::parse();
     tracing_subscriber::fmt()
@@ -85,6 +97,7 @@ fn main() -> ExitCode {
         Command::Sim(a) => commands::sim::run(&ctx, a),
         Command::Calibrate(a) => commands::calibrate::run(&ctx, a),
         Command::Labels(c) => commands::labels::run(&ctx, c),
+        Command::Llm(c) => commands::llm::run(&ctx, c),
         Command::Mask(c) => commands::mask::run(&ctx, c),
         Command::Replay(c) => commands::replay::run(&ctx, c),
         Command::Bench(c) => commands::bench::run(&ctx, c),

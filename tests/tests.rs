@@ -9,5 +9,7 @@ mod sim_cli;
 mod train_cli;
 // `hvacrl labels build` and `hvacrl mask parse`.
 mod labels_cli;
+// `hvacrl llm pretrain | finetune | eval`: the mask language model end to end.
+mod llm_cli;
 // `hvacrl replay check` on good, foreign and damaged files.
 mod replay_cli;

@@ -4,4 +4,5 @@
 //! nothing else on the core for stable numbers).
 
 pub mod learner;
+pub mod mask;
 pub mod sim;

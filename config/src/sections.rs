@@ -262,6 +262,20 @@ pub struct LlmConfig {
     pub validation_share: f64,
     pub learning_rate: f64,
     pub skip_analysis: bool,
+    pub max_analysis_bytes: u32,
+    pub prompt_steps: u32,
+    pub analysis_share: f64,
+    pub hidden_size: u32,
+    pub num_layers: u32,
+    pub num_heads: u32,
+    pub num_kv_heads: u32,
+    pub intermediate_size: u32,
+    pub max_positions: u32,
+    pub pretrain_epochs: u32,
+    pub pretrain_learning_rate: f64,
+    pub pretrain_sim_days: u32,
+    pub sim_explore: f64,
+    pub seed: u64,
 }
 
 /// Which mask source serves requests.

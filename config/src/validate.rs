@@ -413,6 +413,58 @@ impl Config {
         int_within("llm.effective_batch", m.effective_batch as u64, 1, 65_536)?;
         within("llm.validation_share", m.validation_share, 0.0, 0.9)?;
         within("llm.learning_rate", m.learning_rate, 1e-9, 1.0)?;
+        int_within(
+            "llm.max_analysis_bytes",
+            m.max_analysis_bytes as u64,
+            1,
+            4096,
+        )?;
+        int_within("llm.prompt_steps", m.prompt_steps as u64, 1, 5)?;
+        within("llm.analysis_share", m.analysis_share, 0.0, 1.0)?;
+        int_within("llm.hidden_size", m.hidden_size as u64, 8, 8192)?;
+        int_within("llm.num_layers", m.num_layers as u64, 1, 128)?;
+        int_within("llm.num_heads", m.num_heads as u64, 1, 128)?;
+        int_within("llm.num_kv_heads", m.num_kv_heads as u64, 1, 128)?;
+        if !m.hidden_size.is_multiple_of(m.num_heads)
+            || !(m.hidden_size / m.num_heads).is_multiple_of(2)
+        {
+            return fail(
+                "llm.hidden_size",
+                m.hidden_size,
+                format!(
+                    "a multiple of 2 x llm.num_heads = {} (heads of even width)",
+                    m.num_heads
+                ),
+            );
+        }
+        if !m.num_heads.is_multiple_of(m.num_kv_heads) {
+            return fail(
+                "llm.num_kv_heads",
+                m.num_kv_heads,
+                format!("a divisor of llm.num_heads = {}", m.num_heads),
+            );
+        }
+        int_within(
+            "llm.intermediate_size",
+            m.intermediate_size as u64,
+            1,
+            1 << 20,
+        )?;
+        int_within("llm.max_positions", m.max_positions as u64, 64, 1 << 20)?;
+        int_within("llm.pretrain_epochs", m.pretrain_epochs as u64, 1, 10_000)?;
+        within(
+            "llm.pretrain_learning_rate",
+            m.pretrain_learning_rate,
+            1e-9,
+            1.0,
+        )?;
+        int_within(
+            "llm.pretrain_sim_days",
+            m.pretrain_sim_days as u64,
+            0,
+            100_000,
+        )?;
+        within("llm.sim_explore", m.sim_explore, 0.0, 1.0)?;
 
         let ms = &self.mask_service;
         int_within("mask_service.max_batch", ms.max_batch as u64, 1, 4096)?;

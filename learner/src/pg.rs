@@ -59,6 +59,7 @@
 //! (release, two threads, machine shared): a 2048-step PPO update (320 minibatches) ≈ 2.8 s,
 //! sampling one action ≈ 0.2 ms, one A2C update ≈ 3 ms.
 
+use hvacrl_schema::math::exp_nonpos;
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
@@ -318,39 +319,6 @@ pub fn masked_softmax(logits: &[f32], support: Support<'_>, probs: &mut [f32]) -
             probs.fill(0.0);
             softmax_sparse(logits, ix, probs)
         }
-    }
-}
-
-/// `e^x` for `x ≤ 0` (the max-shifted logits of a softmax): Cephes' `expf` (range
-/// reduction by ln 2 and a degree-6 polynomial), relative error ≈ 1e-7 down to −87 and 0
-/// below.
-///
-/// Plain arithmetic on purpose: it vectorises, and it avoids libm's `expf`, which runs
-/// ~60× slower here after faer's AVX-512 kernels leave the upper vector state dirty
-/// (SSE/AVX transition penalties on every call; measured on the project's Xeon).
-#[inline(always)]
-fn exp_nonpos(x: f32) -> f32 {
-    // Adding 1.5 · 2^23 rounds to an integer held in the low mantissa bits.
-    const MAGIC: f32 = 12_582_912.0;
-    let xc = x.max(-87.0);
-    let t = xc * std::f32::consts::LOG2_E + MAGIC;
-    let n = t - MAGIC;
-    let k = t.to_bits().wrapping_sub(MAGIC.to_bits()) as i32;
-    // r = x − n ln 2 in two parts (Cody–Waite).
-    let r = xc - n * 0.693_359_4 + n * 2.121_944_4e-4;
-    let y = (((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2)
-        * r
-        + 1.666_666_5e-1)
-        * r
-        + 0.5)
-        * (r * r)
-        + r
-        + 1.0;
-    let e = y * f32::from_bits(((k + 127) as u32) << 23);
-    if x < -87.0 {
-        0.0
-    } else {
-        e
     }
 }
 

@@ -188,6 +188,25 @@ impl Dataset {
         Dataset { samples, report }
     }
 
+    /// Split into (the samples outside `days`, the samples of `days`), keeping the report.
+    pub fn split_off_days(&self, days: &[String]) -> (Dataset, Dataset) {
+        let (rest, picked): (Vec<_>, Vec<_>) = self
+            .samples
+            .iter()
+            .cloned()
+            .partition(|s| !days.contains(&s.date));
+        (
+            Dataset {
+                samples: rest,
+                report: self.report.clone(),
+            },
+            Dataset {
+                samples: picked,
+                report: self.report.clone(),
+            },
+        )
+    }
+
     /// The 5-step window ending at sample `i` (oldest first), repeating the day's first
     /// sample before 09:00 and skipping nothing: samples of one day are consecutive steps
     /// unless a step was dropped, in which case the window holds the nearest earlier ones.

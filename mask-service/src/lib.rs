@@ -17,6 +17,7 @@
 pub mod dataset;
 pub mod export;
 pub mod knn;
+pub mod llm;
 pub mod parse;
 pub mod prompt;
 pub mod source;

@@ -51,8 +51,15 @@ fn clock(sin: f32, cos: f32) -> String {
 /// `09:25 31.2|27.1,26.8,…|0,1,…|0200100` (zone °C, occupants, the seven levels that ran
 /// during the previous step as one digit each).
 pub fn serialize_window(obs: &ObsWindow) -> String {
-    let mut s = String::with_capacity(WINDOW * 80);
-    for k in 0..WINDOW {
+    serialize_recent(obs, WINDOW)
+}
+
+/// The newest `steps` steps of the window (1..=5), in [`serialize_window`]'s format, oldest
+/// first.
+pub fn serialize_recent(obs: &ObsWindow, steps: usize) -> String {
+    let steps = steps.clamp(1, WINDOW);
+    let mut s = String::with_capacity(steps * 80);
+    for k in WINDOW - steps..WINDOW {
         let step = &obs[k * STEP_DIM..(k + 1) * STEP_DIM];
         let _ = write!(
             s,

@@ -21,6 +21,7 @@ pub mod error;
 pub mod fingerprint;
 pub mod layout;
 pub mod mask;
+pub mod math;
 pub mod rng;
 pub mod wire;
 

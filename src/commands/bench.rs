@@ -34,10 +34,70 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// The mask language model: latency of one uncached mask at batch 1 (p50, p99) and
+    /// masks/s at batch 8, 32 and 128, on the held-out days' states, beside the kNN source.
+    Mask {
+        /// Multiplies the timed queries (100) and batches.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+        scale: u32,
+        /// Base model directory (default: the embedded model).
+        #[arg(long)]
+        base: Option<std::path::PathBuf>,
+        /// LoRA adapter directory.
+        #[arg(long)]
+        adapter: Option<std::path::PathBuf>,
+        /// Print JSON (`batch_1.p50_ms`, `batch_32.masks_per_s`, ...).
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
     match cmd {
+        BenchCmd::Mask {
+            scale,
+            base,
+            adapter,
+            json,
+        } => {
+            use crate::commands::llm::{decode_options, load_model, LlmData};
+            use hvacrl_mask::llm::corpus::Task;
+            let data = LlmData::load(ctx)?;
+            let model = load_model(base.as_deref(), adapter.as_deref(), Task::Mask)?;
+            let lm = hvacrl_mask::llm::decode::LlmModel::new(
+                &model,
+                Task::Mask,
+                decode_options(&data.cfg),
+            )?;
+            let knn = hvacrl_mask::source::KnnSource::new(data.index.clone());
+            let windows: Vec<_> = data.test.iter().map(|l| l.obs).collect();
+            if windows.is_empty() {
+                anyhow::bail!("no held-out states to benchmark on");
+            }
+            let r = hvacrl_bench::mask::bench_mask(&lm, &knn, &windows, scale as usize);
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "mask model ({} parameters, {} threads, {}-token cached prefix, prompt of {} window step(s)):",
+                    model.cfg.parameters(),
+                    r.threads,
+                    r.prefix_tokens,
+                    data.cfg.llm.prompt_steps
+                );
+                println!(
+                    "  batch 1: p50 {:.2} ms, p99 {:.2} ms, {:.0} masks/s ({} queries)",
+                    r.batch_1.p50_ms, r.batch_1.p99_ms, r.batch_1.masks_per_s, r.batch_1.queries
+                );
+                for b in [&r.batch_8, &r.batch_32, &r.batch_128] {
+                    println!(
+                        "  batch {:3}: {:.0} masks/s ({:.1} ms per batch)",
+                        b.batch, b.masks_per_s, b.ms_per_batch
+                    );
+                }
+                println!("  kNN source: {:.1} µs per mask", r.knn_us_per_mask);
+            }
+        }
         BenchCmd::Sim { episodes, json } => {
             let cfg = ctx.config()?;
             let record = ctx.record(&cfg)?;

@@ -5,6 +5,7 @@ pub mod comfort;
 pub mod config;
 pub mod data;
 pub mod labels;
+pub mod llm;
 pub mod mask;
 pub mod replay;
 pub mod sim;

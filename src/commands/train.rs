@@ -13,8 +13,9 @@ use std::time::Instant;
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 use hvacrl_config::Config;
+use hvacrl_config::MaskSourceName;
 use hvacrl_learner::agents::{
-    Controller, FullRandom, MaskedRandom, QPolicy, RecordPolicy, RuleController,
+    Controller, FullRandom, LlmDirect, MaskedRandom, QPolicy, RecordPolicy, RuleController,
 };
 use hvacrl_learner::dqn::{Normalizer, QNetwork};
 use hvacrl_learner::eval::evaluate;
@@ -24,6 +25,9 @@ use hvacrl_learner::results::{ReportInputs, ShareStats};
 use hvacrl_learner::train::{checkpoint_path, load_qnetwork, train_dqn, Progress, TrainSpec};
 use hvacrl_mask::dataset::Dataset;
 use hvacrl_mask::knn::KnnIndex;
+use hvacrl_mask::llm::corpus::Task;
+use hvacrl_mask::llm::decode::LlmModel;
+use hvacrl_mask::llm::embedded;
 use hvacrl_mask::source::{FullSource, KnnSource, MaskSource};
 use hvacrl_sim::episode::{config_days, DayLibrary};
 use hvacrl_sim::record::Record;
@@ -157,7 +161,12 @@ pub struct ReportArgs {
 struct Setup {
     cfg: Config,
     library: Arc<DayLibrary>,
-    knn: KnnSource,
+    /// The masks the masked learners train and act with (`[mask_service] source`).
+    masks: Arc<dyn MaskSource>,
+    /// Its name in tables.
+    mask_name: String,
+    /// The direct-LLM baseline (the embedded direct-control model).
+    llm_direct: Arc<LlmModel>,
     norm: Normalizer,
     /// Windows of the record's held-out days (for the share statistics).
     heldout_windows: Vec<hvacrl_schema::layout::ObsWindow>,
@@ -172,30 +181,32 @@ fn setup(ctx: &Context) -> Result<Setup> {
     // The kNN index and the normaliser see the training days only: the held-out days'
     // operator actions must not leak into the masks the controllers are evaluated with.
     let names: Vec<String> = heldout.iter().map(|d| d.to_string()).collect();
-    let (train_samples, test_samples): (Vec<_>, Vec<_>) = data
-        .samples
-        .iter()
-        .cloned()
-        .partition(|s| !names.contains(&s.date));
-    let train = Dataset {
-        samples: train_samples,
-        report: data.report.clone(),
-    };
-    let test = Dataset {
-        samples: test_samples,
-        report: data.report.clone(),
-    };
+    let (train, test) = data.split_off_days(&names);
     if train.samples.is_empty() {
         bail!("the record has no training states outside the held-out days {names:?}");
     }
     let knn = KnnSource::new(KnnIndex::build(&train, &cfg.labels));
+    let opts = crate::commands::llm::decode_options(&cfg);
+    let (masks, mask_name): (Arc<dyn MaskSource>, &str) = match cfg.mask_service.source {
+        MaskSourceName::Knn => (Arc::new(knn), "knn"),
+        MaskSourceName::Llm => (Arc::new(embedded::llm(Task::Mask, opts.clone())?), "llm"),
+        MaskSourceName::Full => (Arc::new(FullSource), "full"),
+        MaskSourceName::CacheLlm | MaskSourceName::Fixed => bail!(
+            "[mask_service] source = {:?}: `hvacrl train` runs one process with `knn`, `llm` \
+             or `full` masks (the cache comes with the mask service)",
+            cfg.mask_service.source
+        ),
+    };
+    let llm_direct = Arc::new(embedded::llm(Task::Direct, opts)?);
     let windows: Vec<_> = (0..train.samples.len()).map(|i| train.window(i)).collect();
     let norm = Normalizer::fit(&windows);
     let heldout_windows = (0..test.samples.len()).map(|i| test.window(i)).collect();
     Ok(Setup {
         cfg,
         library,
-        knn,
+        masks,
+        mask_name: mask_name.to_string(),
+        llm_direct,
         norm,
         heldout_windows,
     })
@@ -254,7 +265,11 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     let mut nets: Vec<(Algo, u64, Learned)> = Vec::new();
     for &algo in &a.algos {
         for &seed in &seeds {
-            let source: &dyn MaskSource = if algo.masked() { &s.knn } else { &full };
+            let source: &dyn MaskSource = if algo.masked() {
+                s.masks.as_ref()
+            } else {
+                &full
+            };
             let spec = TrainSpec {
                 algo: algo.name().to_string(),
                 seed,
@@ -395,6 +410,12 @@ fn evaluate_all(
         Box::new(|| Box::<RecordPolicy>::default() as Box<dyn Controller>),
         None,
     ));
+    let direct = s.llm_direct.clone();
+    jobs.push((
+        "llm".into(),
+        Box::new(move || Box::new(LlmDirect::new(direct.clone())) as Box<dyn Controller>),
+        None,
+    ));
     jobs.push((
         "rule".into(),
         Box::new(|| Box::new(RuleController::default()) as Box<dyn Controller>),
@@ -406,7 +427,7 @@ fn evaluate_all(
         let mut out = evaluate(
             &s.cfg,
             &s.library,
-            &s.knn,
+            s.masks.as_ref(),
             make.as_ref(),
             &seeds,
             &days,
@@ -433,11 +454,11 @@ fn evaluate_all(
     let shares: Vec<f64> = s
         .heldout_windows
         .iter()
-        .map(|w| s.knn.mask(w).map(|m| m.remaining_share()))
+        .map(|w| s.masks.mask(w).map(|m| m.remaining_share()))
         .collect::<Result<_, _>>()?;
     if !shares.is_empty() {
         inputs.shares.push(ShareStats {
-            source: "knn (held-out record states)".into(),
+            source: format!("{} (held-out record states)", s.mask_name),
             states: shares.len() as u64,
             max: shares.iter().copied().fold(f64::MIN, f64::max),
             min: shares.iter().copied().fold(f64::MAX, f64::min),

@@ -597,3 +597,64 @@ pub fn room6_day(path: &Path, traces: &[StepTrace]) -> Result<Drawn, ReportError
     root.present().map_err(|e| perr(path, e))?;
     Ok(Drawn::Written)
 }
+
+/// `loss.png` of a language-model training run: training loss per step (thin) and
+/// validation loss per epoch end (dots and line), against the optimiser step.
+pub fn loss_curves(
+    path: &Path,
+    title: &str,
+    train: &[(f64, f64)],
+    val: &[(f64, f64)],
+) -> Result<Drawn, ReportError> {
+    if train.is_empty() {
+        return Ok(Drawn::Skipped("no training steps".into()));
+    }
+    hvacrl_sim::plot::ensure_font();
+    let (x0, x1) = padded_range(train.iter().map(|p| p.0), 0.02, 1.0, (0.0, 1.0));
+    let (y0, y1) = padded_range(train.iter().chain(val).map(|p| p.1), 0.05, 0.1, (0.0, 1.0));
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 26))
+        .margin(16)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0.max(0.0)..x1, y0.max(0.0)..y1)
+        .map_err(|e| perr(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc("optimiser step")
+        .y_desc("cross-entropy (nats per token)")
+        .x_label_formatter(&|v| format!("{v:.0}"))
+        .label_style(("sans-serif", 16))
+        .draw()
+        .map_err(|e| perr(path, e))?;
+    let blue = PALETTE[0];
+    let orange = PALETTE[1];
+    chart
+        .draw_series(LineSeries::new(
+            train.iter().copied().filter(|p| p.1.is_finite()),
+            blue.stroke_width(1),
+        ))
+        .map_err(|e| perr(path, e))?
+        .label("training loss (per step)")
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], blue.stroke_width(2)));
+    if !val.is_empty() {
+        chart
+            .draw_series(LineSeries::new(val.iter().copied(), orange.stroke_width(3)))
+            .map_err(|e| perr(path, e))?
+            .label("validation loss (per epoch)")
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], orange.stroke_width(3))
+            });
+        chart
+            .draw_series(
+                val.iter()
+                    .map(|&(x, y)| Circle::new((x, y), 5, orange.filled())),
+            )
+            .map_err(|e| perr(path, e))?;
+    }
+    legend(&mut chart, path, SeriesLabelPosition::UpperRight)?;
+    root.present().map_err(|e| perr(path, e))?;
+    Ok(Drawn::Written)
+}

@@ -1,0 +1,297 @@
+//! The embedded model's prompts and its training text.
+//!
+//! # Prompt template
+//!
+//! `BOS` + task header + the state window ([`crate::prompt::serialize_window`], the 5-step
+//! window of the paper's prompt) + `=>`, then the answer in the strict schema with the
+//! level sets as set tokens, then `EOS`. The header is the constant prefix whose keys and
+//! values are cached once. The embedded model's header is one short line per task instead
+//! of the paper's 1,000-byte instruction and domain knowledge: a byte-level model this
+//! small cannot use the prose, and training on it would cost 3× the tokens per example
+//! (`hvacrl labels build` still exports the paper's full prompts for fine-tuning a real
+//! Llama; [`super::decode`] takes any prefix).
+//!
+//! # Examples
+//!
+//! - **record**: every 5-minute state of the record's non-held-out days, labelled with the
+//!   kNN sets of the index over those days (leave-one-out, as `hvacrl labels build`), and
+//!   for the direct-control task with the operators' logged levels;
+//! - **simulator days**: episodes of the calibrated simulator over the same days, driven by
+//!   a behaviour that acts inside the kNN mask on most steps and uniformly at random on the
+//!   rest (so the states a learning controller visits are covered), each state labelled by
+//!   the same kNN index; direct targets are the most frequent neighbour level per FCU.
+//!
+//! Unknown logged levels (room 3 has no fan record) get the rule "1 if occupied, else 0".
+
+use std::sync::Arc;
+
+use hvacrl_config::Config;
+use hvacrl_schema::layout::{self, ObsWindow};
+use hvacrl_schema::{JointAction, Mask, Rng, N_LEVELS, N_ZONES};
+use hvacrl_sim::env::Env;
+use hvacrl_sim::episode::DayLibrary;
+
+use super::tokenizer::{ByteTokenizer, Tokenizer, BOS_ID, EOS_ID};
+use crate::dataset::Dataset;
+use crate::knn::{KnnIndex, KnnLabel};
+use crate::parse::{render_action_output, render_mask_output};
+use crate::prompt::{analysis, serialize_recent};
+
+/// What the model is asked for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Task {
+    /// Feasible level sets per FCU (the hierarchical method).
+    Mask,
+    /// One level per FCU (the paper's direct-LLM control baseline).
+    Direct,
+}
+
+impl Task {
+    /// The constant header of the embedded model's prompt.
+    pub fn header(self) -> &'static str {
+        match self {
+            Task::Mask => "hvacrl: feasible fan-level sets per FCU for the state below\n",
+            Task::Direct => "hvacrl: one fan level per FCU for the state below\n",
+        }
+    }
+
+    /// Name on the command line and in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::Mask => "mask",
+            Task::Direct => "direct",
+        }
+    }
+}
+
+/// Ends the prompt; the answer follows.
+pub const ANSWER_MARK: &str = "=>";
+
+/// The cached part of a prompt: BOS and the header.
+pub fn prefix_tokens(task: Task) -> Vec<u32> {
+    let mut v = vec![BOS_ID];
+    v.extend(ByteTokenizer.encode(task.header()));
+    v
+}
+
+/// The per-query part of a prompt: the newest `steps` steps of the window and the answer
+/// mark.
+pub fn window_tokens(obs: &ObsWindow, steps: usize) -> Vec<u32> {
+    let mut v = ByteTokenizer.encode(&serialize_recent(obs, steps));
+    v.extend(ByteTokenizer.encode(ANSWER_MARK));
+    v
+}
+
+/// One training sequence: prefix + window (prompt) and the answer (target).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Example {
+    pub task: Task,
+    pub prompt: Vec<u32>,
+    pub target: Vec<u32>,
+}
+
+impl Example {
+    /// Prompt then target.
+    pub fn tokens(&self) -> Vec<u32> {
+        let mut v = self.prompt.clone();
+        v.extend_from_slice(&self.target);
+        v
+    }
+}
+
+/// The answer tokens of a mask target (set tokens), optionally with the analysis.
+pub fn mask_target(mask: Mask, analysis: Option<&str>) -> Vec<u32> {
+    let mut v = ByteTokenizer.encode_with_sets(&render_mask_output(mask, analysis));
+    v.push(EOS_ID);
+    v
+}
+
+/// The answer tokens of a direct-control target.
+pub fn action_target(action: JointAction, analysis: Option<&str>) -> Vec<u32> {
+    let mut v = ByteTokenizer.encode(&render_action_output(action, analysis));
+    v.push(EOS_ID);
+    v
+}
+
+/// One example for `task` from a window and its labels.
+pub fn example(
+    task: Task,
+    obs: &ObsWindow,
+    mask: Mask,
+    action: JointAction,
+    with_analysis: bool,
+    steps: usize,
+) -> Example {
+    let mut prompt = prefix_tokens(task);
+    prompt.extend(window_tokens(obs, steps));
+    let text = with_analysis.then(|| analysis(obs, mask));
+    let target = match task {
+        Task::Mask => mask_target(mask, text.as_deref()),
+        Task::Direct => action_target(action, text.as_deref()),
+    };
+    Example {
+        task,
+        prompt,
+        target,
+    }
+}
+
+fn rule_level(obs: &ObsWindow, zone: usize) -> u8 {
+    u8::from(layout::newest(obs)[layout::OCCUPANCY.offset + zone] >= 0.5)
+}
+
+/// The logged levels, unknown ones by the rule.
+pub fn logged_or_rule(obs: &ObsWindow, action: &[Option<u8>; N_ZONES]) -> JointAction {
+    let mut lv = [0u8; N_ZONES];
+    for z in 0..N_ZONES {
+        lv[z] = action[z].unwrap_or_else(|| rule_level(obs, z)).min(3);
+    }
+    JointAction::from_levels(lv).unwrap_or_default()
+}
+
+/// The most frequent neighbour level per FCU (ties: the lower level); FCUs without any
+/// known neighbour action by the rule.
+pub fn modal_action(obs: &ObsWindow, label: &KnnLabel) -> JointAction {
+    let mut lv = [0u8; N_ZONES];
+    for z in 0..N_ZONES {
+        let sh = &label.shares[z];
+        if sh.iter().all(|&s| s <= 0.0) {
+            lv[z] = rule_level(obs, z);
+        } else {
+            let mut best = 0;
+            for l in 1..N_LEVELS {
+                if sh[l] > sh[best] {
+                    best = l;
+                }
+            }
+            lv[z] = best as u8;
+        }
+    }
+    JointAction::from_levels(lv).unwrap_or_default()
+}
+
+/// A state with its labels.
+#[derive(Clone, Debug)]
+pub struct Labelled {
+    pub obs: ObsWindow,
+    pub mask: Mask,
+    /// Direct-control target.
+    pub action: JointAction,
+}
+
+/// The record's states of `data` labelled by `index`; `leave_one_out` when `index` was
+/// built on `data` itself.
+pub fn record_states(data: &Dataset, index: &KnnIndex, leave_one_out: bool) -> Vec<Labelled> {
+    (0..data.samples.len())
+        .map(|i| {
+            let obs = data.window(i);
+            let label = index.label(&data.samples[i].step_features(), leave_one_out.then_some(i));
+            Labelled {
+                obs,
+                mask: label.mask,
+                action: logged_or_rule(&obs, &data.samples[i].action),
+            }
+        })
+        .collect()
+}
+
+/// States of `days` simulated episodes over the library's training days, labelled by
+/// `index`. `explore` is the share of steps with a uniformly random joint action.
+pub fn simulated_states(
+    cfg: &Config,
+    library: Arc<DayLibrary>,
+    index: &KnnIndex,
+    days: usize,
+    explore: f64,
+    seed: u64,
+) -> Result<Vec<Labelled>, hvacrl_sim::SimError> {
+    let train: Vec<usize> = library.train().to_vec();
+    if train.is_empty() || days == 0 {
+        return Ok(Vec::new());
+    }
+    let mut env = Env::new(cfg, library)?;
+    let mut rng = Rng::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(days * env.steps_per_episode() as usize);
+    for ep in 0..days {
+        let day = train[rng.below(train.len() as u64) as usize];
+        let mut obs = env.reset(day, Rng::derive(seed, ep as u64).below(u64::MAX))?;
+        loop {
+            let label = index.label(&layout_newest(&obs), None);
+            let action = modal_action(&obs, &label);
+            out.push(Labelled {
+                obs,
+                mask: label.mask,
+                action,
+            });
+            let act = if rng.uniform() < explore {
+                Mask::FULL.sample(&mut rng)
+            } else {
+                label.mask.sample(&mut rng)
+            };
+            let step = env.step(act)?;
+            if step.done {
+                break;
+            }
+            obs = step.obs;
+        }
+    }
+    Ok(out)
+}
+
+fn layout_newest(obs: &ObsWindow) -> layout::StepFeatures {
+    let mut f = [0f32; layout::STEP_DIM];
+    f.copy_from_slice(layout::newest(obs));
+    f
+}
+
+/// Examples for both tasks from labelled states; a share `analysis_share` of them carry the
+/// rule-based analysis text.
+pub fn examples(
+    states: &[Labelled],
+    tasks: &[Task],
+    analysis_share: f64,
+    steps: usize,
+    seed: u64,
+) -> Vec<Example> {
+    let mut rng = Rng::seed_from_u64(seed);
+    let mut out = Vec::with_capacity(states.len() * tasks.len());
+    for s in states {
+        for &t in tasks {
+            let with = rng.uniform() < analysis_share;
+            out.push(example(t, &s.obs, s.mask, s.action, with, steps));
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::parse::{parse_action_output, parse_mask_output};
+
+    #[test]
+    fn examples_decode_to_strict_outputs_and_prefixes_are_constant() {
+        let obs = [0.5f32; layout::OBS_DIM];
+        let mask = Mask::from_zone_sets([1, 3, 15, 2, 6, 8, 9]).unwrap();
+        let action = JointAction::from_levels([0, 1, 3, 1, 2, 3, 0]).unwrap();
+        for with in [false, true] {
+            let e = example(Task::Mask, &obs, mask, action, with, 5);
+            assert!(e.prompt.starts_with(&prefix_tokens(Task::Mask)));
+            assert_eq!(*e.target.last().unwrap(), EOS_ID);
+            let text = ByteTokenizer.decode(&e.target);
+            assert_eq!(parse_mask_output(&text).unwrap().mask, mask);
+            // one set token per FCU
+            assert_eq!(e.target.iter().filter(|&&t| t > 258 && t < 274).count(), 7);
+            let d = example(Task::Direct, &obs, mask, action, with, 1);
+            let text = ByteTokenizer.decode(&d.target);
+            assert_eq!(parse_action_output(&text).unwrap().levels, action.levels());
+        }
+        let mut unknown = [Some(2u8); N_ZONES];
+        unknown[2] = None;
+        let mut o = obs;
+        o[4 * layout::STEP_DIM + layout::OCCUPANCY.offset + 2] = 0.0;
+        assert_eq!(logged_or_rule(&o, &unknown).level(2), 0);
+        assert_eq!(logged_or_rule(&obs, &unknown).level(2), 1);
+    }
+}

@@ -1,0 +1,378 @@
+//! Constrained, batched decoding: every output parses under the strict schema.
+//!
+//! Per batch row a [`Constraint`] (the output grammar) says what comes next: a forced run
+//! of the JSON skeleton, a choice, or the end. The forced runs are fed to the model in
+//! chunks together with the chosen token before them, so the mask schema without the
+//! analysis costs one prefill (state window + the opening skeleton) and one chunk per FCU
+//! after the first — 7 forward passes for a whole batch, each FCU's set being one set token
+//! ([`super::tokenizer::ByteTokenizer`]). At a choice, logits outside the grammar's allowed
+//! tokens are ignored and the best allowed token is taken (greedy). The constant prompt
+//! prefix (BOS and the task header) is computed once ([`EnginePrefix`]) and copied into
+//! every batch's cache. Rows whose chunks differ in length (the analysis text, finished
+//! rows) are left-padded inside the chunk; padding takes no position and no attention.
+
+use std::sync::Arc;
+
+use hvacrl_schema::layout::ObsWindow;
+use hvacrl_schema::{JointAction, Mask, MaskSourceKind};
+
+use super::corpus::{prefix_tokens, window_tokens, Task};
+use super::engine::{Engine, EnginePrefix};
+use super::grammar::{Constraint, GrammarOptions, Next, OutputSchema};
+use super::model::{Llama, LlmError, Result};
+use super::tokenizer::{ByteTokenizer, Tokenizer};
+use crate::parse::{parse_action_output, parse_mask_output};
+use crate::source::{MaskSource, MaskSourceError};
+
+/// Decoding settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DecodeOptions {
+    /// Generate the analysis text, at most this many bytes (None: skip it, faster).
+    pub analysis: Option<usize>,
+    /// Steps of the window in the prompt (1..=5; the model's training setting).
+    pub prompt_steps: usize,
+    /// Largest batch run at once (bigger requests are split).
+    pub max_batch: usize,
+}
+
+impl Default for DecodeOptions {
+    fn default() -> Self {
+        DecodeOptions {
+            analysis: None,
+            prompt_steps: 1,
+            max_batch: 128,
+        }
+    }
+}
+
+/// One decoded answer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decoded {
+    /// The JSON text (always valid under the schema).
+    pub text: String,
+    /// Tokens generated or forced after the prompt.
+    pub output_tokens: usize,
+}
+
+/// A language model ready to answer one task.
+pub struct LlmModel {
+    engine: Engine,
+    tok: Arc<dyn Tokenizer>,
+    task: Task,
+    prefix: EnginePrefix,
+    opts: DecodeOptions,
+}
+
+impl LlmModel {
+    /// Wrap a candle model (LoRA merged into the engine's weights) for `task`, with the
+    /// embedded prompt template and the byte tokenizer.
+    pub fn new(model: &Llama, task: Task, opts: DecodeOptions) -> Result<LlmModel> {
+        Self::with_tokenizer(
+            model,
+            Arc::new(ByteTokenizer),
+            task,
+            prefix_tokens(task),
+            opts,
+        )
+    }
+
+    /// Any tokenizer and constant prompt prefix (e.g. a real Llama with its chat header).
+    pub fn with_tokenizer(
+        model: &Llama,
+        tok: Arc<dyn Tokenizer>,
+        task: Task,
+        prefix: Vec<u32>,
+        opts: DecodeOptions,
+    ) -> Result<LlmModel> {
+        if tok.vocab_size() > model.cfg.vocab_size {
+            return Err(LlmError::Invalid(format!(
+                "the tokenizer has {} ids but the model only {} embedding rows",
+                tok.vocab_size(),
+                model.cfg.vocab_size
+            )));
+        }
+        if !(1..=5).contains(&opts.prompt_steps) || opts.max_batch == 0 {
+            return Err(LlmError::Invalid(format!(
+                "decode options: prompt_steps {} (expected 1..=5), max_batch {} (> 0)",
+                opts.prompt_steps, opts.max_batch
+            )));
+        }
+        let engine = Engine::from_model(model)?;
+        let prefix = engine.prefix(&prefix)?;
+        Ok(LlmModel {
+            engine,
+            tok,
+            task,
+            prefix,
+            opts,
+        })
+    }
+
+    /// The task this model answers.
+    pub fn task(&self) -> Task {
+        self.task
+    }
+
+    /// Settings.
+    pub fn options(&self) -> &DecodeOptions {
+        &self.opts
+    }
+
+    /// Tokens in the cached prefix.
+    pub fn prefix_len(&self) -> usize {
+        self.prefix.len()
+    }
+
+    fn grammar(&self) -> GrammarOptions {
+        GrammarOptions {
+            schema: match self.task {
+                Task::Mask => OutputSchema::Mask,
+                Task::Direct => OutputSchema::Action,
+            },
+            max_analysis_bytes: self.opts.analysis,
+        }
+    }
+
+    /// Decode answers for a batch of windows (split into `max_batch` pieces).
+    pub fn generate(&self, windows: &[ObsWindow]) -> Result<Vec<Decoded>> {
+        let mut out = Vec::with_capacity(windows.len());
+        for chunk in windows.chunks(self.opts.max_batch) {
+            out.extend(self.generate_batch(chunk)?);
+        }
+        Ok(out)
+    }
+
+    fn generate_batch(&self, windows: &[ObsWindow]) -> Result<Vec<Decoded>> {
+        let b = windows.len();
+        if b == 0 {
+            return Ok(Vec::new());
+        }
+        let g = self.grammar();
+        let tok = self.tok.as_ref();
+        let prefer_sets = tok.set_token(1).is_some();
+        let mut cons: Vec<Constraint> = (0..b).map(|_| Constraint::new(&g)).collect();
+        let mut counts = vec![0usize; b];
+        // first chunk: the window, then the forced opening of the answer
+        let mut chunks: Vec<Vec<u32>> = Vec::with_capacity(b);
+        for (r, w) in windows.iter().enumerate() {
+            let mut c = if self.tok.set_token(1).is_some() {
+                window_tokens(w, self.opts.prompt_steps)
+            } else {
+                let text = crate::prompt::serialize_recent(w, self.opts.prompt_steps);
+                let mut v = tok.encode(&text);
+                v.extend(tok.encode(super::corpus::ANSWER_MARK));
+                v
+            };
+            self.push_forced(&mut cons[r], &mut c, &mut counts[r])?;
+            chunks.push(c);
+        }
+        let first = chunks.iter().map(Vec::len).max().unwrap_or(1);
+        let max_out = 16 + 24 * hvacrl_schema::N_ZONES + self.opts.analysis.unwrap_or(0) * 2;
+        let cap = (self.prefix.len() + first + max_out).min(self.engine.max_positions());
+        let mut cache = self.engine.new_cache(b, cap, Some(&self.prefix))?;
+        let mut allowed = Vec::new();
+        loop {
+            let t = chunks.iter().map(Vec::len).max().unwrap_or(0);
+            if t == 0 {
+                break;
+            }
+            if cache.len() + t > cap {
+                return Err(LlmError::Invalid(format!(
+                    "decoding ran past {cap} positions (prompt too long for the model?)"
+                )));
+            }
+            let mut tokens = Vec::with_capacity(b * t);
+            let mut pads = Vec::with_capacity(b);
+            for c in &chunks {
+                pads.push(t - c.len());
+                tokens.extend(std::iter::repeat_n(tok.pad(), t - c.len()));
+                tokens.extend_from_slice(c);
+            }
+            let logits = self.engine.forward(&mut cache, &tokens, &pads)?;
+            let v = self.engine.vocab_size();
+            for r in 0..b {
+                chunks[r].clear();
+                if cons[r].is_done() {
+                    continue;
+                }
+                cons[r].allowed_tokens(tok, prefer_sets, &mut allowed);
+                let row = &logits[r * v..(r + 1) * v];
+                let Some(&best) = allowed
+                    .iter()
+                    .filter(|&&id| (id as usize) < v)
+                    .max_by(|&&a, &&b| row[a as usize].total_cmp(&row[b as usize]))
+                else {
+                    return Err(LlmError::Invalid(format!(
+                        "no token of the vocabulary continues the output `{}`",
+                        cons[r].output()
+                    )));
+                };
+                let bytes = tok.token_bytes(best).unwrap_or_default();
+                cons[r]
+                    .push_bytes(bytes)
+                    .map_err(|e| LlmError::Invalid(format!("grammar: {e}")))?;
+                counts[r] += 1;
+                let mut c = vec![best];
+                self.push_forced(&mut cons[r], &mut c, &mut counts[r])?;
+                if cons[r].is_done() {
+                    // nothing after the end needs the model
+                    c.clear();
+                }
+                chunks[r] = c;
+            }
+        }
+        Ok(cons
+            .into_iter()
+            .zip(counts)
+            .map(|(c, n)| Decoded {
+                text: c.output().to_string(),
+                output_tokens: n,
+            })
+            .collect())
+    }
+
+    /// Append the grammar's forced run (if any) to `chunk`.
+    fn push_forced(
+        &self,
+        c: &mut Constraint,
+        chunk: &mut Vec<u32>,
+        count: &mut usize,
+    ) -> Result<()> {
+        if let Next::Forced(s) = c.next() {
+            let s = s.to_string();
+            let ids = self.tok.encode(&s);
+            c.push_bytes(s.as_bytes())
+                .map_err(|e| LlmError::Invalid(format!("grammar: {e}")))?;
+            *count += ids.len();
+            chunk.extend(ids);
+        }
+        Ok(())
+    }
+
+    /// Masks for a batch (mask task).
+    pub fn masks(&self, windows: &[ObsWindow]) -> Result<Vec<Mask>> {
+        if self.task != Task::Mask {
+            return Err(LlmError::Invalid(
+                "this model answers the direct task, not masks".into(),
+            ));
+        }
+        self.generate(windows)?
+            .into_iter()
+            .map(|d| {
+                parse_mask_output(&d.text)
+                    .map(|p| p.mask)
+                    .map_err(|e| LlmError::Invalid(format!("output `{}`: {e}", d.text)))
+            })
+            .collect()
+    }
+
+    /// Joint actions for a batch (direct task).
+    pub fn actions(&self, windows: &[ObsWindow]) -> Result<Vec<JointAction>> {
+        if self.task != Task::Direct {
+            return Err(LlmError::Invalid(
+                "this model answers masks, not actions".into(),
+            ));
+        }
+        self.generate(windows)?
+            .into_iter()
+            .map(|d| {
+                parse_action_output(&d.text)
+                    .map_err(|e| LlmError::Invalid(format!("output `{}`: {e}", d.text)))
+                    .and_then(|p| {
+                        JointAction::from_levels(p.levels)
+                            .map_err(|e| LlmError::Invalid(e.to_string()))
+                    })
+            })
+            .collect()
+    }
+}
+
+impl MaskSource for LlmModel {
+    fn kind(&self) -> MaskSourceKind {
+        MaskSourceKind::Llm
+    }
+
+    fn mask(&self, obs: &ObsWindow) -> std::result::Result<Mask, MaskSourceError> {
+        self.masks(std::slice::from_ref(obs))
+            .map_err(|e| MaskSourceError::Failed {
+                source_name: "llm",
+                message: e.to_string(),
+            })
+            .and_then(|v| {
+                v.into_iter().next().ok_or(MaskSourceError::Failed {
+                    source_name: "llm",
+                    message: "no output".into(),
+                })
+            })
+    }
+
+    fn masks(&self, batch: &[ObsWindow]) -> Vec<std::result::Result<Mask, MaskSourceError>> {
+        match LlmModel::masks(self, batch) {
+            Ok(v) => v.into_iter().map(Ok).collect(),
+            Err(e) => batch
+                .iter()
+                .map(|_| {
+                    Err(MaskSourceError::Failed {
+                        source_name: "llm",
+                        message: e.to_string(),
+                    })
+                })
+                .collect(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::llm::model::LlamaConfig;
+    use crate::llm::tokenizer::VOCAB_SIZE;
+    use hvacrl_schema::layout::OBS_DIM;
+    use hvacrl_schema::Rng;
+
+    fn windows(n: usize, seed: u64) -> Vec<ObsWindow> {
+        let mut rng = Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|_| {
+                let mut w = [0f32; OBS_DIM];
+                for v in w.iter_mut() {
+                    *v = (rng.uniform() * 30.0) as f32;
+                }
+                w
+            })
+            .collect()
+    }
+
+    fn model() -> Llama {
+        let mut c = LlamaConfig::embedded(VOCAB_SIZE);
+        c.hidden_size = 32;
+        c.intermediate_size = 48;
+        c.num_hidden_layers = 2;
+        Llama::init(c, 9).unwrap().0
+    }
+
+    #[test]
+    fn untrained_model_still_gives_valid_masks_and_actions_batched_or_not() {
+        let m = model();
+        let ws = windows(5, 1);
+        for analysis in [None, Some(40)] {
+            let opts = DecodeOptions {
+                analysis,
+                prompt_steps: 2,
+                max_batch: 3,
+            };
+            let lm = LlmModel::new(&m, Task::Mask, opts.clone()).unwrap();
+            let batched = lm.generate(&ws).unwrap();
+            for (w, d) in ws.iter().zip(&batched) {
+                assert!(parse_mask_output(&d.text).is_ok(), "{}", d.text);
+                // the same answer alone as in a batch (left padding is exact)
+                let alone = lm.generate(std::slice::from_ref(w)).unwrap();
+                assert_eq!(alone[0].text, d.text);
+                assert_eq!(d.text.contains("analysis"), analysis.is_some());
+            }
+            let lm = LlmModel::new(&m, Task::Direct, opts).unwrap();
+            let acts = lm.actions(&ws).unwrap();
+            assert_eq!(acts.len(), 5);
+        }
+    }
+}

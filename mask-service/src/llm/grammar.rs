@@ -1,0 +1,866 @@
+//! Constrained decoding: an automaton over the output **bytes** that accepts exactly the
+//! canonical rendering of the two schemas of [`crate::parse`] (the spacing of
+//! [`crate::render_mask_output`] / [`crate::render_action_output`]), so that every
+//! finished output parses, and parses to what was decoded.
+//!
+//! ```text
+//! mask    = "{" [analysis] "\"recommendations\": {" fcus(SET) "}}"
+//! action  = "{" [analysis] "\"actions\": {" fcus(D) "}}"
+//! fcus(V) = "\"FCU_1\": " V ", \"FCU_2\": " V ... ", \"FCU_7\": " V
+//! SET     = "[" D (", " D)* "]"        -- levels strictly ascending: 1 to 4 distinct
+//! D       = "0" | "1" | "2" | "3"
+//! analysis = "\"analysis\": \"" TEXT "\", "
+//! TEXT    = 0 ..= max_analysis_bytes bytes of 0x20..=0x7E except '"' and '\'
+//! ```
+//!
+//! The analysis field is there exactly when [`GrammarOptions::max_analysis_bytes`] is
+//! `Some` (the decoder decides, not the model). Analysis text counts raw bytes, which equal
+//! the parser's decoded bytes (no escapes are possible), so a cap within
+//! [`crate::parse::ParseLimits::max_analysis_bytes`] (4096 by default) always parses.
+//!
+//! The decoder keeps one [`Constraint`] per sequence and at each step asks
+//! [`Constraint::next`]: a [`Next::Forced`] literal (the JSON skeleton) is fed without
+//! sampling, at a [`Next::Choice`] it picks among [`Constraint::allowed_tokens`], and both
+//! advance the constraint with [`Constraint::push_bytes`]. One exception to "forced means
+//! one possible byte": the `[` opening a level set is never part of a forced run, because a
+//! token may start there that spells more (a set token `[0, 2]`, or `[0` in a BPE
+//! vocabulary). So with set tokens the mask schema without analysis is exactly 7 choices.
+
+use super::tokenizer::Tokenizer;
+use thiserror::Error;
+
+/// Which of the two output schemas to decode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum OutputSchema {
+    /// `"recommendations"`: a level set per FCU ([`crate::parse_mask_output`]).
+    Mask,
+    /// `"actions"`: one level per FCU ([`crate::parse_action_output`]).
+    Action,
+}
+
+/// What the grammar accepts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct GrammarOptions {
+    /// The schema.
+    pub schema: OutputSchema,
+    /// `None`: no analysis field at all; `Some(n)`: the output starts with an analysis of
+    /// at most `n` bytes.
+    pub max_analysis_bytes: Option<usize>,
+}
+
+/// Bytes that the grammar does not allow where they were pushed.
+#[derive(Clone, Debug, PartialEq, Eq, Error)]
+pub enum GrammarError {
+    /// `byte` would have been output byte `offset`, where only `expected` is allowed.
+    #[error("byte 0x{byte:02x} is not allowed at output byte {offset}: expected {expected}")]
+    Rejected {
+        /// Offset in the output of the refused byte.
+        offset: usize,
+        /// The refused byte.
+        byte: u8,
+        /// What the grammar allows there.
+        expected: &'static str,
+    },
+}
+
+/// What the grammar wants next (see [`Constraint::next`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Next<'a> {
+    /// These bytes (ASCII) are the only way on: feed them without sampling.
+    Forced(&'a str),
+    /// More than one continuation: pick among [`Constraint::allowed_tokens`].
+    Choice,
+    /// The output is complete: nothing more is accepted.
+    Done,
+}
+
+/// The fixed pieces of the skeleton.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Lit {
+    /// From `{` to the first value, or to the analysis text.
+    Head,
+    /// After the analysis's closing quote, to the first value.
+    Tail,
+    /// `, "FCU_n": ` (n from the state's FCU).
+    Key,
+    /// `[`, opening a level set.
+    Open,
+    /// `}}`.
+    End,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Pos {
+    /// Byte `at` of a literal (always `< len`).
+    Lit {
+        lit: Lit,
+        at: u8,
+    },
+    /// Inside the analysis, `len` bytes written.
+    Text {
+        len: usize,
+    },
+    /// A level `>= min`.
+    Level {
+        min: u8,
+    },
+    /// After level `last` in a set: `]`, or `,` when `last < 3`.
+    AfterLevel {
+        last: u8,
+    },
+    /// After `,` in a set: the space.
+    Space {
+        last: u8,
+    },
+    Done,
+}
+
+/// Automaton state: the position and the FCU (0-based) whose value comes or is written.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct St {
+    pos: Pos,
+    fcu: u8,
+}
+
+/// Longest forced run (the head with an empty analysis is 47 bytes).
+const FORCED_CAP: usize = 64;
+
+/// A 256-bit byte set.
+#[derive(Clone, Copy, Default)]
+struct ByteSet([u64; 4]);
+
+impl ByteSet {
+    fn insert(&mut self, b: u8) {
+        self.0[(b >> 6) as usize] |= 1 << (b & 63);
+    }
+    fn contains(&self, b: u8) -> bool {
+        self.0[(b >> 6) as usize] >> (b & 63) & 1 == 1
+    }
+    fn iter(self) -> impl Iterator<Item = u8> {
+        (0..=255u8).filter(move |&b| self.contains(b))
+    }
+}
+
+/// The grammar state of one sequence being decoded: small, cloned with one allocation
+/// (the output text), and no allocation per step once the output's capacity is reserved.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Constraint {
+    opts: GrammarOptions,
+    st: St,
+    out: String,
+    forced: [u8; FORCED_CAP],
+    forced_len: u8,
+}
+
+fn analysis_cap(opts: &GrammarOptions) -> usize {
+    opts.max_analysis_bytes.unwrap_or(0)
+}
+
+fn lit_text(lit: Lit, opts: &GrammarOptions) -> &'static [u8] {
+    match (lit, opts.schema, opts.max_analysis_bytes.is_some()) {
+        (Lit::Head, _, true) => b"{\"analysis\": \"",
+        (Lit::Head, OutputSchema::Mask, false) => b"{\"recommendations\": {\"FCU_1\": ",
+        (Lit::Head, OutputSchema::Action, false) => b"{\"actions\": {\"FCU_1\": ",
+        (Lit::Tail, OutputSchema::Mask, _) => b", \"recommendations\": {\"FCU_1\": ",
+        (Lit::Tail, OutputSchema::Action, _) => b", \"actions\": {\"FCU_1\": ",
+        (Lit::Key, _, _) => b", \"FCU_#\": ",
+        (Lit::Open, _, _) => b"[",
+        (Lit::End, _, _) => b"}}",
+    }
+}
+
+/// Byte `at` of a literal, `#` in a key being the FCU's number.
+fn lit_byte(lit: Lit, at: u8, fcu: u8, opts: &GrammarOptions) -> Option<u8> {
+    let b = *lit_text(lit, opts).get(at as usize)?;
+    Some(if lit == Lit::Key && b == b'#' {
+        b'1' + fcu
+    } else {
+        b
+    })
+}
+
+fn is_text_byte(b: u8) -> bool {
+    (0x20..=0x7E).contains(&b) && b != b'"' && b != b'\\'
+}
+
+impl St {
+    /// The position where a value starts.
+    fn value_start(fcu: u8, opts: &GrammarOptions) -> St {
+        let pos = match opts.schema {
+            OutputSchema::Mask => Pos::Lit {
+                lit: Lit::Open,
+                at: 0,
+            },
+            OutputSchema::Action => Pos::Level { min: 0 },
+        };
+        St { pos, fcu }
+    }
+
+    /// The position after a value.
+    fn value_end(self) -> St {
+        if self.fcu < 6 {
+            St {
+                pos: Pos::Lit {
+                    lit: Lit::Key,
+                    at: 0,
+                },
+                fcu: self.fcu + 1,
+            }
+        } else {
+            St {
+                pos: Pos::Lit {
+                    lit: Lit::End,
+                    at: 0,
+                },
+                fcu: self.fcu,
+            }
+        }
+    }
+
+    fn start(opts: &GrammarOptions) -> St {
+        St {
+            pos: Pos::Lit {
+                lit: Lit::Head,
+                at: 0,
+            },
+            fcu: 0,
+        }
+        .settle(opts)
+    }
+
+    /// Leave a finished literal for what follows it.
+    fn settle(self, opts: &GrammarOptions) -> St {
+        let Pos::Lit { lit, at } = self.pos else {
+            return self;
+        };
+        if (at as usize) < lit_text(lit, opts).len() {
+            return self;
+        }
+        let pos = match lit {
+            Lit::Head if opts.max_analysis_bytes.is_some() => Pos::Text { len: 0 },
+            Lit::Head | Lit::Tail | Lit::Key => return St::value_start(self.fcu, opts),
+            Lit::Open => Pos::Level { min: 0 },
+            Lit::End => Pos::Done,
+        };
+        St { pos, ..self }
+    }
+
+    /// The state after byte `b`, or None when `b` is not allowed.
+    fn step(self, b: u8, opts: &GrammarOptions) -> Option<St> {
+        let pos = match self.pos {
+            Pos::Lit { lit, at } => {
+                if lit_byte(lit, at, self.fcu, opts)? != b {
+                    return None;
+                }
+                return Some(
+                    St {
+                        pos: Pos::Lit { lit, at: at + 1 },
+                        ..self
+                    }
+                    .settle(opts),
+                );
+            }
+            Pos::Text { .. } if b == b'"' => {
+                return Some(
+                    St {
+                        pos: Pos::Lit {
+                            lit: Lit::Tail,
+                            at: 0,
+                        },
+                        ..self
+                    }
+                    .settle(opts),
+                )
+            }
+            Pos::Text { len } if len < analysis_cap(opts) && is_text_byte(b) => {
+                Pos::Text { len: len + 1 }
+            }
+            Pos::Level { min } if (b'0' + min..=b'3').contains(&b) => match opts.schema {
+                OutputSchema::Mask => Pos::AfterLevel { last: b - b'0' },
+                OutputSchema::Action => return Some(self.value_end()),
+            },
+            Pos::AfterLevel { .. } if b == b']' => return Some(self.value_end()),
+            Pos::AfterLevel { last } if b == b',' && last < 3 => Pos::Space { last },
+            Pos::Space { last } if b == b' ' => Pos::Level { min: last + 1 },
+            _ => return None,
+        };
+        Some(St { pos, ..self })
+    }
+
+    /// The bytes allowed here.
+    fn allowed(self, opts: &GrammarOptions) -> ByteSet {
+        let mut set = ByteSet::default();
+        match self.pos {
+            Pos::Lit { lit, at } => {
+                if let Some(b) = lit_byte(lit, at, self.fcu, opts) {
+                    set.insert(b);
+                }
+            }
+            Pos::Text { len } => {
+                set.insert(b'"');
+                if len < analysis_cap(opts) {
+                    (0x20..=0x7E)
+                        .filter(|&b| is_text_byte(b))
+                        .for_each(|b| set.insert(b));
+                }
+            }
+            Pos::Level { min } => (b'0' + min..=b'3').for_each(|b| set.insert(b)),
+            Pos::AfterLevel { last } => {
+                set.insert(b']');
+                if last < 3 {
+                    set.insert(b',');
+                }
+            }
+            Pos::Space { .. } => set.insert(b' '),
+            Pos::Done => {}
+        }
+        set
+    }
+
+    /// The one byte allowed here, if exactly one is.
+    fn only_byte(self, opts: &GrammarOptions) -> Option<u8> {
+        match self.pos {
+            Pos::Lit { lit, at } => lit_byte(lit, at, self.fcu, opts),
+            Pos::Text { len } if len >= analysis_cap(opts) => Some(b'"'),
+            Pos::Level { min: 3 } => Some(b'3'),
+            Pos::AfterLevel { last: 3 } => Some(b']'),
+            Pos::Space { .. } => Some(b' '),
+            _ => None,
+        }
+    }
+
+    fn is_set_start(self) -> bool {
+        self.pos
+            == Pos::Lit {
+                lit: Lit::Open,
+                at: 0,
+            }
+    }
+
+    fn expected(self) -> &'static str {
+        match self.pos {
+            Pos::Lit { lit: Lit::Open, .. } => "'[' opening a level set",
+            Pos::Lit { .. } => "the JSON skeleton of the schema",
+            Pos::Text { .. } => "analysis text (printable ASCII, no '\"' or '\\') or '\"'",
+            Pos::Level { min: 0 } => "a level 0..=3",
+            Pos::Level { .. } => "a level above the previous one",
+            Pos::AfterLevel { last: 3 } => "']'",
+            Pos::AfterLevel { .. } => "']' or ','",
+            Pos::Space { .. } => "' '",
+            Pos::Done => "nothing (the output is complete)",
+        }
+    }
+}
+
+impl Constraint {
+    /// The state at the start of an output.
+    pub fn new(opts: &GrammarOptions) -> Constraint {
+        let mut c = Constraint {
+            opts: *opts,
+            st: St::start(opts),
+            out: String::with_capacity(256 + analysis_cap(opts)),
+            forced: [0; FORCED_CAP],
+            forced_len: 0,
+        };
+        c.update_forced();
+        c
+    }
+
+    /// The options this constraint was made with.
+    pub fn options(&self) -> &GrammarOptions {
+        &self.opts
+    }
+
+    /// The maximal run of bytes the grammar forces from here (the JSON skeleton between
+    /// choices, stopping before a set's `[`: see the module docs), or Choice when more than
+    /// one byte is possible, or Done.
+    pub fn next(&self) -> Next<'_> {
+        if self.forced_len > 0 {
+            // The forced bytes come from the ASCII skeleton.
+            let s = std::str::from_utf8(&self.forced[..self.forced_len as usize]).unwrap_or("");
+            Next::Forced(s)
+        } else if self.is_done() {
+            Next::Done
+        } else {
+            Next::Choice
+        }
+    }
+
+    /// Advance by bytes (a forced literal, or a token's bytes). Err if any byte is not
+    /// allowed; the state is unchanged then.
+    pub fn push_bytes(&mut self, bytes: &[u8]) -> Result<(), GrammarError> {
+        let mut st = self.st;
+        for (i, &b) in bytes.iter().enumerate() {
+            st = st
+                .step(b, &self.opts)
+                .ok_or_else(|| GrammarError::Rejected {
+                    offset: self.out.len() + i,
+                    byte: b,
+                    expected: st.expected(),
+                })?;
+        }
+        self.st = st;
+        // Every accepted byte is ASCII, so this is the same text byte for byte.
+        self.out.extend(bytes.iter().map(|&b| char::from(b)));
+        self.update_forced();
+        Ok(())
+    }
+
+    /// Would these bytes be accepted from here (without changing state)?
+    pub fn accepts(&self, bytes: &[u8]) -> bool {
+        let mut st = self.st;
+        for &b in bytes {
+            match st.step(b, &self.opts) {
+                Some(s) => st = s,
+                None => return false,
+            }
+        }
+        true
+    }
+
+    /// Token ids allowed here, written into `out` (cleared first): every token whose
+    /// bytes (non-empty) are accepted; a multi-byte token may run on into the skeleton.
+    /// Two narrowings: with `prefer_set_tokens` and a tokenizer that has set tokens, at the
+    /// start of a level set only the 15 set tokens; in the action schema at a level, only
+    /// the one-digit tokens. Empty when done. Fast for a byte tokenizer
+    /// ([`Tokenizer::is_byte_tokenizer`]: no vocabulary scan); otherwise one pass over the
+    /// vocabulary that rejects most tokens on their first byte.
+    pub fn allowed_tokens(&self, tok: &dyn Tokenizer, prefer_set_tokens: bool, out: &mut Vec<u32>) {
+        out.clear();
+        if self.is_done() {
+            return;
+        }
+        let set_tokens = || (1..=15u8).filter_map(|bits| tok.set_token(bits));
+        if prefer_set_tokens && self.st.is_set_start() && tok.set_token(1).is_some() {
+            out.extend(set_tokens().filter(|&id| self.token_ok(tok, id)));
+            return;
+        }
+        let allowed = self.st.allowed(&self.opts);
+        if tok.is_byte_tokenizer() {
+            out.extend(allowed.iter().map(u32::from));
+            if allowed.contains(b'[') {
+                out.extend(set_tokens().filter(|&id| self.token_ok(tok, id)));
+            }
+            return;
+        }
+        let one_digit =
+            self.opts.schema == OutputSchema::Action && matches!(self.st.pos, Pos::Level { .. });
+        for id in 0..tok.vocab_size() as u32 {
+            if let Some(b) = tok.token_bytes(id) {
+                if !b.is_empty()
+                    && allowed.contains(b[0])
+                    && (!one_digit || b.len() == 1)
+                    && self.accepts(b)
+                {
+                    out.push(id);
+                }
+            }
+        }
+    }
+
+    fn token_ok(&self, tok: &dyn Tokenizer, id: u32) -> bool {
+        tok.token_bytes(id)
+            .is_some_and(|b| !b.is_empty() && self.accepts(b))
+    }
+
+    /// True when the output is complete.
+    pub fn is_done(&self) -> bool {
+        self.st.pos == Pos::Done
+    }
+
+    /// The bytes accepted so far (always ASCII).
+    pub fn output(&self) -> &str {
+        &self.out
+    }
+
+    fn update_forced(&mut self) {
+        let mut st = self.st;
+        let mut n = 0;
+        while n < FORCED_CAP && !st.is_set_start() {
+            let Some(b) = st.only_byte(&self.opts) else {
+                break;
+            };
+            let Some(next) = st.step(b, &self.opts) else {
+                break;
+            };
+            self.forced[n] = b;
+            n += 1;
+            st = next;
+        }
+        debug_assert!(n < FORCED_CAP, "forced run longer than the buffer");
+        self.forced_len = n as u8;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::llm::tokenizer::ByteTokenizer;
+    use crate::{parse_action_output, parse_mask_output, render_action_output, render_mask_output};
+    use hvacrl_schema::{JointAction, Mask, Rng};
+
+    const MASK: GrammarOptions = GrammarOptions {
+        schema: OutputSchema::Mask,
+        max_analysis_bytes: None,
+    };
+
+    fn random_sets(rng: &mut Rng) -> [u8; 7] {
+        std::array::from_fn(|_| rng.below(15) as u8 + 1)
+    }
+
+    fn random_text(rng: &mut Rng, max: usize) -> String {
+        let len = rng.below(max as u64 + 1) as usize;
+        (0..len)
+            .map(|_| loop {
+                let b = 0x20 + rng.below(95) as u8;
+                if is_text_byte(b) {
+                    break char::from(b);
+                }
+            })
+            .collect()
+    }
+
+    /// Feed byte by byte, checking `next` agrees with what comes.
+    fn feed_bytes(opts: &GrammarOptions, text: &str) -> Constraint {
+        let mut c = Constraint::new(opts);
+        let mut i = 0;
+        let bytes = text.as_bytes();
+        while i < bytes.len() {
+            if let Next::Forced(f) = c.next() {
+                assert!(bytes[i..].starts_with(f.as_bytes()), "{text} at {i}: {f}");
+            }
+            assert!(c.accepts(&bytes[i..]), "{text} at {i}");
+            c.push_bytes(&bytes[i..=i])
+                .unwrap_or_else(|e| panic!("{text}: {e}"));
+            i += 1;
+        }
+        assert!(c.is_done(), "{text}");
+        assert_eq!(c.next(), Next::Done);
+        assert_eq!(c.output(), text);
+        c
+    }
+
+    #[test]
+    fn renderings_are_accepted() {
+        let mut rng = Rng::seed_from_u64(11);
+        for _ in 0..500 {
+            let mask = Mask::from_zone_sets(random_sets(&mut rng)).unwrap();
+            let action = JointAction::from_index(rng.below(1 << 14) as u32).unwrap();
+            let cap = rng.below(60) as usize;
+            let text = random_text(&mut rng, cap);
+            for schema in [OutputSchema::Mask, OutputSchema::Action] {
+                let render = |a: Option<&str>| match schema {
+                    OutputSchema::Mask => render_mask_output(mask, a),
+                    OutputSchema::Action => render_action_output(action, a),
+                };
+                let no = GrammarOptions {
+                    schema,
+                    max_analysis_bytes: None,
+                };
+                let with = GrammarOptions {
+                    schema,
+                    max_analysis_bytes: Some(cap),
+                };
+                feed_bytes(&no, &render(None));
+                feed_bytes(&with, &render(Some(&text)));
+                // The analysis is required when configured, and absent otherwise.
+                assert!(!Constraint::new(&no).accepts(render(Some(&text)).as_bytes()));
+                assert!(!Constraint::new(&with).accepts(render(None).as_bytes()));
+                // Whole strings at once.
+                let mut c = Constraint::new(&with);
+                c.push_bytes(render(Some(&text)).as_bytes()).unwrap();
+                assert!(c.is_done());
+            }
+        }
+        // Set-like text in the analysis, and the paper's example shape.
+        let text = "Zones 2 and 6: [0, 2] are {occupied}, 'warm'.";
+        feed_bytes(
+            &GrammarOptions {
+                schema: OutputSchema::Mask,
+                max_analysis_bytes: Some(4096),
+            },
+            &render_mask_output(Mask::FULL, Some(text)),
+        );
+    }
+
+    /// What a walk chose: the values per FCU and the analysis, read off the automaton's
+    /// state as each byte goes in (independently of the output text).
+    #[derive(Default)]
+    struct Chosen {
+        values: [u8; 7],
+        analysis: Option<String>,
+    }
+
+    fn push_tracked(c: &mut Constraint, bytes: &[u8], chosen: &mut Chosen) {
+        for &b in bytes {
+            match c.st.pos {
+                Pos::Level { .. } => {
+                    let d = b - b'0';
+                    chosen.values[c.st.fcu as usize] |= match c.opts.schema {
+                        OutputSchema::Mask => 1 << d,
+                        OutputSchema::Action => d,
+                    };
+                }
+                Pos::Text { .. } if b != b'"' => chosen
+                    .analysis
+                    .get_or_insert_with(String::new)
+                    .push(char::from(b)),
+                Pos::Text { .. } => {
+                    chosen.analysis.get_or_insert_with(String::new);
+                }
+                _ => {}
+            }
+            c.push_bytes(&[b]).unwrap();
+        }
+    }
+
+    /// One random walk; returns the output and the number of choices made.
+    fn walk(rng: &mut Rng, opts: &GrammarOptions, prefer: bool) -> (String, usize) {
+        let tok = ByteTokenizer;
+        let mut c = Constraint::new(opts);
+        let mut chosen = Chosen::default();
+        let mut allowed = Vec::new();
+        let mut choices = 0;
+        for _ in 0..10_000 {
+            match c.next() {
+                Next::Forced(f) => {
+                    let f = f.to_owned();
+                    assert!(!f.is_empty());
+                    push_tracked(&mut c, f.as_bytes(), &mut chosen);
+                }
+                Next::Choice => {
+                    choices += 1;
+                    c.allowed_tokens(&tok, prefer, &mut allowed);
+                    assert!(!allowed.is_empty());
+                    let id = allowed[rng.below(allowed.len() as u64) as usize];
+                    let bytes = tok.token_bytes(id).unwrap().to_vec();
+                    push_tracked(&mut c, &bytes, &mut chosen);
+                }
+                Next::Done => break,
+            }
+        }
+        assert!(c.is_done(), "walk did not finish: {}", c.output());
+        let text = c.output().to_owned();
+        match opts.schema {
+            OutputSchema::Mask => {
+                let p = parse_mask_output(&text).unwrap_or_else(|e| panic!("{text}: {e}"));
+                assert_eq!(p.sets, chosen.values, "{text}");
+                assert_eq!(p.analysis, chosen.analysis, "{text}");
+                assert_eq!(render_mask_output(p.mask, p.analysis.as_deref()), text);
+            }
+            OutputSchema::Action => {
+                let p = parse_action_output(&text).unwrap_or_else(|e| panic!("{text}: {e}"));
+                assert_eq!(p.levels, chosen.values, "{text}");
+                assert_eq!(p.analysis, chosen.analysis, "{text}");
+                let again = render_action_output(p.joint_action(), p.analysis.as_deref());
+                assert_eq!(again, text);
+            }
+        }
+        if let Some(cap) = opts.max_analysis_bytes {
+            assert!(chosen.analysis.is_some_and(|a| a.len() <= cap));
+        }
+        (text, choices)
+    }
+
+    #[test]
+    fn random_walks_parse_to_what_they_chose() {
+        let mut rng = Rng::seed_from_u64(7);
+        let mut seen_levels = [0u32; 16];
+        for i in 0..2000 {
+            let schema = [OutputSchema::Mask, OutputSchema::Action][i % 2];
+            let max_analysis_bytes = (i / 2 % 2 == 1).then(|| rng.below(40) as usize);
+            let prefer = i / 4 % 2 == 1;
+            let opts = GrammarOptions {
+                schema,
+                max_analysis_bytes,
+            };
+            let (text, choices) = walk(&mut rng, &opts, prefer);
+            if schema == OutputSchema::Mask {
+                let p = parse_mask_output(&text).unwrap();
+                p.sets.iter().for_each(|&s| seen_levels[s as usize] += 1);
+                if prefer && max_analysis_bytes.is_none() {
+                    assert_eq!(choices, 7, "{text}");
+                }
+            } else if max_analysis_bytes.is_none() {
+                assert_eq!(choices, 7, "{text}");
+            }
+        }
+        // Every level set comes up.
+        assert!(seen_levels[1..].iter().all(|&n| n > 0), "{seen_levels:?}");
+    }
+
+    #[test]
+    fn set_tokens_make_seven_choices() {
+        let tok = ByteTokenizer;
+        let mut c = Constraint::new(&MASK);
+        let mut allowed = Vec::new();
+        let mut choices = 0;
+        loop {
+            match c.next() {
+                Next::Done => break,
+                Next::Forced(f) => {
+                    let f = f.to_owned();
+                    c.push_bytes(f.as_bytes()).unwrap();
+                }
+                Next::Choice => {
+                    choices += 1;
+                    c.allowed_tokens(&tok, true, &mut allowed);
+                    assert_eq!(allowed, (259..=273).collect::<Vec<_>>());
+                    let id = allowed[choices * 2 % 15];
+                    c.push_bytes(tok.token_bytes(id).unwrap()).unwrap();
+                }
+            }
+        }
+        assert_eq!(choices, 7);
+        // Without preferring, the byte `[` and the set tokens are offered.
+        let mut c = Constraint::new(&MASK);
+        c.push_bytes(b"{\"recommendations\": {\"FCU_1\": ").unwrap();
+        c.allowed_tokens(&tok, false, &mut allowed);
+        assert_eq!(allowed.len(), 16);
+        assert_eq!(allowed[0], u32::from(b'['));
+        // The action schema offers exactly the four digits.
+        let c = Constraint::new(&GrammarOptions {
+            schema: OutputSchema::Action,
+            max_analysis_bytes: None,
+        });
+        assert_eq!(c.next(), Next::Forced("{\"actions\": {\"FCU_1\": "));
+        let mut c = c.clone();
+        c.push_bytes(b"{\"actions\": {\"FCU_1\": ").unwrap();
+        c.allowed_tokens(&tok, true, &mut allowed);
+        assert_eq!(allowed, vec![48, 49, 50, 51]);
+    }
+
+    #[test]
+    fn wrong_bytes_are_refused_and_change_nothing() {
+        let refused = |c: &mut Constraint, bytes: &[u8]| {
+            let before = c.clone();
+            assert!(!c.accepts(bytes));
+            assert!(
+                c.push_bytes(bytes).is_err(),
+                "{:?}",
+                String::from_utf8_lossy(bytes)
+            );
+            assert_eq!(*c, before);
+        };
+        let mut c = Constraint::new(&MASK);
+        assert_eq!(c.next(), Next::Forced("{\"recommendations\": {\"FCU_1\": "));
+        refused(&mut c, b"{ ");
+        refused(&mut c, b"{\"analysis\"");
+        c.push_bytes(b"{\"recommendations\": {\"FCU_1\": ").unwrap();
+        assert_eq!(c.next(), Next::Choice);
+        refused(&mut c, b"[2, 1]");
+        refused(&mut c, b"[1, 1]");
+        refused(&mut c, b"[4]");
+        refused(&mut c, b"[]");
+        refused(&mut c, b"[1,2]");
+        refused(&mut c, b"[0, 1, 2, 3, ");
+        refused(&mut c, b"[0, 1]}");
+        c.push_bytes(b"[2").unwrap();
+        refused(&mut c, b", 2");
+        refused(&mut c, b", 1");
+        let e = c.push_bytes(b", 0").unwrap_err();
+        assert_eq!(
+            e,
+            GrammarError::Rejected {
+                offset: 34,
+                byte: b'0',
+                expected: "a level above the previous one"
+            }
+        );
+        // After `2`, a comma forces the 3.
+        c.push_bytes(b",").unwrap();
+        assert_eq!(c.next(), Next::Forced(" 3], \"FCU_2\": "));
+
+        let mut a = Constraint::new(&GrammarOptions {
+            schema: OutputSchema::Action,
+            max_analysis_bytes: Some(3),
+        });
+        assert_eq!(a.next(), Next::Forced("{\"analysis\": \""));
+        a.push_bytes(b"{\"analysis\": \"a").unwrap();
+        refused(&mut a, b"\\");
+        refused(&mut a, "\u{e9}".as_bytes());
+        refused(&mut a, b"\n");
+        a.push_bytes(b"bc").unwrap();
+        // The cap is reached: only the closing quote.
+        refused(&mut a, b"d");
+        refused(&mut a, b"d\"");
+        assert_eq!(a.next(), Next::Forced("\", \"actions\": {\"FCU_1\": "));
+        a.push_bytes(b"\", \"actions\": {\"FCU_1\": ").unwrap();
+        refused(&mut a, b"4");
+        refused(&mut a, b"[1]");
+        refused(&mut a, b"\"1\"");
+        a.push_bytes(b"1, \"FCU_2\": 0, \"FCU_3\": 0, \"FCU_4\": 0, \"FCU_5\": 0, \"FCU_6\": 0")
+            .unwrap();
+        refused(&mut a, b", \"FCU_8\"");
+        a.push_bytes(b", \"FCU_7\": 3}}").unwrap();
+        assert!(a.is_done());
+        refused(&mut a, b" ");
+        let mut out = vec![1];
+        a.allowed_tokens(&ByteTokenizer, true, &mut out);
+        assert!(out.is_empty());
+        assert!(parse_action_output(a.output()).is_ok());
+
+        // An empty analysis cap forces the whole head.
+        let z = Constraint::new(&GrammarOptions {
+            schema: OutputSchema::Mask,
+            max_analysis_bytes: Some(0),
+        });
+        assert_eq!(
+            z.next(),
+            Next::Forced("{\"analysis\": \"\", \"recommendations\": {\"FCU_1\": ")
+        );
+    }
+
+    /// A byte tokenizer that hides that it is one, so the generic path runs.
+    struct Scanned;
+    impl Tokenizer for Scanned {
+        fn vocab_size(&self) -> usize {
+            ByteTokenizer.vocab_size()
+        }
+        fn encode(&self, text: &str) -> Vec<u32> {
+            ByteTokenizer.encode(text)
+        }
+        fn decode(&self, ids: &[u32]) -> String {
+            ByteTokenizer.decode(ids)
+        }
+        fn token_bytes(&self, id: u32) -> Option<&[u8]> {
+            ByteTokenizer.token_bytes(id)
+        }
+        fn bos(&self) -> Option<u32> {
+            None
+        }
+        fn eos(&self) -> Option<u32> {
+            None
+        }
+        fn pad(&self) -> u32 {
+            0
+        }
+        fn set_token(&self, bits: u8) -> Option<u32> {
+            ByteTokenizer.set_token(bits)
+        }
+    }
+
+    #[test]
+    fn fast_path_equals_vocabulary_scan() {
+        let mut rng = Rng::seed_from_u64(3);
+        let (mut fast, mut slow) = (Vec::new(), Vec::new());
+        for i in 0..200 {
+            let opts = GrammarOptions {
+                schema: [OutputSchema::Mask, OutputSchema::Action][i % 2],
+                max_analysis_bytes: (i % 3 == 0).then_some(8),
+            };
+            let mut c = Constraint::new(&opts);
+            while !c.is_done() {
+                for prefer in [false, true] {
+                    c.allowed_tokens(&ByteTokenizer, prefer, &mut fast);
+                    c.allowed_tokens(&Scanned, prefer, &mut slow);
+                    fast.sort_unstable();
+                    assert_eq!(fast, slow, "{}", c.output());
+                }
+                let id = slow[rng.below(slow.len() as u64) as usize];
+                c.push_bytes(ByteTokenizer.token_bytes(id).unwrap())
+                    .unwrap();
+            }
+        }
+    }
+}

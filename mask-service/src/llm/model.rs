@@ -1,0 +1,1227 @@
+//! A Llama-architecture decoder in candle: RMSNorm, rotary position embeddings (the
+//! Hugging Face "rotate half" convention), grouped-query attention and a SwiGLU MLP.
+//!
+//! Parameter names and shapes are exactly those of Hugging Face `LlamaForCausalLM`
+//! safetensors (`model.embed_tokens.weight`, `model.layers.{i}.self_attn.q_proj.weight`
+//! `[out, in]`, …, `model.norm.weight`, `lm_head.weight` unless the embeddings are tied),
+//! and the configuration is read from the same `config.json`, so real Llama / TinyLlama
+//! checkpoints load as they are (converted to f32 on the CPU).
+//!
+//! Two forward paths share the weights:
+//! - [`Llama::forward_train`]: a whole right-padded batch with a causal mask, built only
+//!   from differentiable candle ops (training, validation loss);
+//! - [`Llama::forward_cached`]: incremental decoding into a preallocated [`KvCache`] with
+//!   per-row positions and a slot-validity mask, so a batch of prompts of different
+//!   lengths runs left-padded and gives the same result as each prompt alone; the fused
+//!   candle kernels (RMSNorm, rope, softmax) are used here. A [`PrefixCache`] holds the
+//!   keys and values of a constant prompt prefix, computed once and copied into every
+//!   batch's cache.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor, Var, D};
+use hvacrl_schema::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Errors of the language model.
+#[derive(Debug, thiserror::Error)]
+pub enum LlmError {
+    #[error("{0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("cannot read {path}: {message}")]
+    Read { path: String, message: String },
+    #[error("cannot write {path}: {message}")]
+    Write { path: String, message: String },
+    #[error("{path}: {message}")]
+    Config { path: String, message: String },
+    #[error("weights {path}: tensor `{name}` {message}")]
+    Weight {
+        path: String,
+        name: String,
+        message: String,
+    },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// Result of the language model's functions.
+pub type Result<T> = std::result::Result<T, LlmError>;
+
+fn default_eps() -> f64 {
+    1e-5
+}
+fn default_theta() -> f64 {
+    10_000.0
+}
+fn default_max_pos() -> usize {
+    2048
+}
+fn default_act() -> String {
+    "silu".to_string()
+}
+
+/// The model's shape, read from (and written as) a Hugging Face `config.json`; fields the
+/// decoder does not need are ignored on reading.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LlamaConfig {
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    /// Grouped-query attention: key/value heads (defaults to the attention heads).
+    #[serde(default)]
+    pub num_key_value_heads: Option<usize>,
+    pub vocab_size: usize,
+    #[serde(default = "default_eps")]
+    pub rms_norm_eps: f64,
+    #[serde(default = "default_theta")]
+    pub rope_theta: f64,
+    #[serde(default = "default_max_pos")]
+    pub max_position_embeddings: usize,
+    #[serde(default)]
+    pub tie_word_embeddings: bool,
+    #[serde(default = "default_act")]
+    pub hidden_act: String,
+    /// Only `null` / absent is supported (Llama 3.1's "llama3" scaling is refused).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rope_scaling: Option<serde_json::Value>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_type: Option<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub architectures: Vec<String>,
+}
+
+impl LlamaConfig {
+    /// The embedded mask model's shape (see the README for the measured trade-off).
+    pub fn embedded(vocab_size: usize) -> LlamaConfig {
+        LlamaConfig {
+            hidden_size: 128,
+            intermediate_size: 344,
+            num_hidden_layers: 3,
+            num_attention_heads: 4,
+            num_key_value_heads: Some(2),
+            vocab_size,
+            rms_norm_eps: 1e-5,
+            rope_theta: 10_000.0,
+            max_position_embeddings: 1024,
+            tie_word_embeddings: true,
+            hidden_act: "silu".to_string(),
+            rope_scaling: None,
+            model_type: Some("llama".to_string()),
+            architectures: vec!["LlamaForCausalLM".to_string()],
+        }
+    }
+
+    /// Key/value heads.
+    pub fn kv_heads(&self) -> usize {
+        self.num_key_value_heads.unwrap_or(self.num_attention_heads)
+    }
+
+    /// Width of one head.
+    pub fn head_dim(&self) -> usize {
+        self.hidden_size / self.num_attention_heads
+    }
+
+    /// Check the shape is one this decoder runs.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if let Some(t) = &self.model_type {
+            if t != "llama" {
+                return Err(format!("model_type `{t}`: only `llama` is supported"));
+            }
+        }
+        if self.hidden_act != "silu" {
+            return Err(format!(
+                "hidden_act `{}`: only `silu` (SwiGLU) is supported",
+                self.hidden_act
+            ));
+        }
+        if self.rope_scaling.as_ref().is_some_and(|v| !v.is_null()) {
+            return Err("rope_scaling is not supported (expected null)".to_string());
+        }
+        let h = self.num_attention_heads;
+        if h == 0 || !self.hidden_size.is_multiple_of(h) || !self.head_dim().is_multiple_of(2) {
+            return Err(format!(
+                "hidden_size {} must split into {h} heads of even width",
+                self.hidden_size
+            ));
+        }
+        if self.kv_heads() == 0 || !h.is_multiple_of(self.kv_heads()) {
+            return Err(format!(
+                "num_attention_heads {h} must be a multiple of num_key_value_heads {}",
+                self.kv_heads()
+            ));
+        }
+        if self.vocab_size == 0 || self.num_hidden_layers == 0 || self.intermediate_size == 0 {
+            return Err("vocab_size, num_hidden_layers and intermediate_size must be > 0".into());
+        }
+        Ok(())
+    }
+
+    /// Read `config.json`.
+    pub fn load(path: &Path) -> Result<LlamaConfig> {
+        let text = std::fs::read_to_string(path).map_err(|e| LlmError::Read {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let cfg: LlamaConfig = serde_json::from_str(&text).map_err(|e| LlmError::Config {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        cfg.validate().map_err(|message| LlmError::Config {
+            path: path.display().to_string(),
+            message,
+        })?;
+        Ok(cfg)
+    }
+
+    /// Number of parameters.
+    pub fn parameters(&self) -> usize {
+        let d = self.hidden_size;
+        let kv = self.kv_heads() * self.head_dim();
+        let layer = d * d * 2 + d * kv * 2 + 3 * d * self.intermediate_size + 2 * d;
+        let head = if self.tie_word_embeddings {
+            0
+        } else {
+            self.vocab_size * d
+        };
+        self.vocab_size * d + self.num_hidden_layers * layer + d + head
+    }
+}
+
+/// A LoRA adapter on one projection: `y = W x + scale · B (A dropout(x))`.
+#[derive(Clone, Debug)]
+pub struct LoraWeights {
+    /// `[rank, in]` (PEFT `lora_A.weight`).
+    pub a: Tensor,
+    /// `[out, rank]` (PEFT `lora_B.weight`).
+    pub b: Tensor,
+    pub scale: f64,
+    pub dropout: f32,
+    /// Folded into the base weight (inference).
+    pub merged: bool,
+}
+
+/// A bias-free projection with an optional LoRA adapter.
+#[derive(Clone, Debug)]
+pub struct Proj {
+    /// `[out, in]`.
+    pub weight: Tensor,
+    pub lora: Option<LoraWeights>,
+}
+
+impl Proj {
+    fn forward(&self, x: &Tensor, drop: Option<&mut Rng>) -> Result<Tensor> {
+        let y = x.matmul(&self.weight.t()?)?;
+        match &self.lora {
+            Some(l) if !l.merged => {
+                let xd = match drop {
+                    Some(rng) if l.dropout > 0.0 => dropout(x, l.dropout, rng)?,
+                    _ => x.clone(),
+                };
+                let low = xd.matmul(&l.a.t()?)?.matmul(&l.b.t()?)?;
+                Ok((y + low.affine(l.scale, 0.0)?)?)
+            }
+            _ => Ok(y),
+        }
+    }
+
+    /// Fold the adapter into the base weight.
+    pub fn merge(&mut self) -> Result<()> {
+        if let Some(l) = &mut self.lora {
+            if !l.merged {
+                let delta = l.b.matmul(&l.a)?.affine(l.scale, 0.0)?;
+                self.weight = (&self.weight + delta)?;
+                l.merged = true;
+            }
+        }
+        Ok(())
+    }
+
+    /// Take the adapter back out of the base weight.
+    pub fn unmerge(&mut self) -> Result<()> {
+        if let Some(l) = &mut self.lora {
+            if l.merged {
+                let delta = l.b.matmul(&l.a)?.affine(l.scale, 0.0)?;
+                self.weight = (&self.weight - delta)?;
+                l.merged = false;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Inverted dropout with the project's seeded RNG.
+fn dropout(x: &Tensor, p: f32, rng: &mut Rng) -> Result<Tensor> {
+    let n = x.elem_count();
+    let keep = 1.0 / (1.0 - p);
+    let m: Vec<f32> = (0..n)
+        .map(|_| if rng.uniform() < p as f64 { 0.0 } else { keep })
+        .collect();
+    let m = Tensor::from_vec(m, x.shape(), x.device())?;
+    Ok((x * m)?)
+}
+
+/// One decoder block.
+#[derive(Clone, Debug)]
+pub struct Layer {
+    pub q_proj: Proj,
+    pub k_proj: Proj,
+    pub v_proj: Proj,
+    pub o_proj: Proj,
+    pub gate_proj: Proj,
+    pub up_proj: Proj,
+    pub down_proj: Proj,
+    pub input_layernorm: Tensor,
+    pub post_attention_layernorm: Tensor,
+}
+
+/// The projections LoRA may adapt, with their Hugging Face module names.
+pub const PROJ_NAMES: [&str; 7] = [
+    "q_proj",
+    "k_proj",
+    "v_proj",
+    "o_proj",
+    "gate_proj",
+    "up_proj",
+    "down_proj",
+];
+
+impl Layer {
+    /// A projection by module name.
+    pub fn proj_mut(&mut self, name: &str) -> Option<&mut Proj> {
+        Some(match name {
+            "q_proj" => &mut self.q_proj,
+            "k_proj" => &mut self.k_proj,
+            "v_proj" => &mut self.v_proj,
+            "o_proj" => &mut self.o_proj,
+            "gate_proj" => &mut self.gate_proj,
+            "up_proj" => &mut self.up_proj,
+            "down_proj" => &mut self.down_proj,
+            _ => return None,
+        })
+    }
+
+    /// A projection by module name.
+    pub fn proj(&self, name: &str) -> Option<&Proj> {
+        Some(match name {
+            "q_proj" => &self.q_proj,
+            "k_proj" => &self.k_proj,
+            "v_proj" => &self.v_proj,
+            "o_proj" => &self.o_proj,
+            "gate_proj" => &self.gate_proj,
+            "up_proj" => &self.up_proj,
+            "down_proj" => &self.down_proj,
+            _ => return None,
+        })
+    }
+
+    fn module_path(name: &str) -> &'static str {
+        match name {
+            "q_proj" | "k_proj" | "v_proj" | "o_proj" => "self_attn",
+            _ => "mlp",
+        }
+    }
+}
+
+/// Hugging Face name of layer `i`'s projection `name`, without `.weight`.
+pub fn proj_path(i: usize, name: &str) -> String {
+    format!("model.layers.{i}.{}.{name}", Layer::module_path(name))
+}
+
+/// Keys and values of every layer for a batch, preallocated to a capacity in slots.
+#[derive(Debug)]
+pub struct KvCache {
+    k: Vec<Tensor>,
+    v: Vec<Tensor>,
+    batch: usize,
+    cap: usize,
+    /// Slots written.
+    len: usize,
+    /// Per row and slot: does the slot hold a real token (not left padding)?
+    valid: Vec<bool>,
+    /// Per row: the position of the next real token.
+    next_pos: Vec<u32>,
+}
+
+impl KvCache {
+    /// Rows.
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+    /// Slots written so far.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    /// Nothing written yet.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+    /// Capacity in slots.
+    pub fn capacity(&self) -> usize {
+        self.cap
+    }
+}
+
+/// The keys and values of a constant prompt prefix, computed once.
+#[derive(Clone, Debug)]
+pub struct PrefixCache {
+    /// Per layer `[1, kv_heads, len, head_dim]`.
+    k: Vec<Tensor>,
+    v: Vec<Tensor>,
+    len: usize,
+    /// The prefix's tokens (to check a cache is used with its own prompt).
+    pub tokens: Vec<u32>,
+}
+
+impl PrefixCache {
+    /// Tokens in the prefix.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+    /// An empty prefix.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// The decoder.
+#[derive(Clone, Debug)]
+pub struct Llama {
+    pub cfg: LlamaConfig,
+    pub embed_tokens: Tensor,
+    pub layers: Vec<Layer>,
+    pub norm: Tensor,
+    /// None when tied to the embeddings.
+    pub lm_head: Option<Tensor>,
+    cos: Tensor,
+    sin: Tensor,
+    device: Device,
+}
+
+fn rope_tables(cfg: &LlamaConfig, dev: &Device) -> Result<(Tensor, Tensor)> {
+    let hd = cfg.head_dim();
+    let n = cfg.max_position_embeddings;
+    let mut cos = Vec::with_capacity(n * hd / 2);
+    let mut sin = Vec::with_capacity(n * hd / 2);
+    for p in 0..n {
+        for i in 0..hd / 2 {
+            let inv = 1.0 / cfg.rope_theta.powf(2.0 * i as f64 / hd as f64);
+            let a = p as f64 * inv;
+            cos.push(a.cos() as f32);
+            sin.push(a.sin() as f32);
+        }
+    }
+    Ok((
+        Tensor::from_vec(cos, (n, hd / 2), dev)?,
+        Tensor::from_vec(sin, (n, hd / 2), dev)?,
+    ))
+}
+
+/// The named trainable variables of a freshly initialised model.
+pub type NamedVars = Vec<(String, Var)>;
+
+impl Llama {
+    /// Build from named tensors (Hugging Face names); missing or mis-shaped tensors are
+    /// errors naming the tensor and `origin`.
+    pub fn from_tensors(
+        cfg: LlamaConfig,
+        tensors: &HashMap<String, Tensor>,
+        origin: &str,
+    ) -> Result<Llama> {
+        cfg.validate().map_err(|message| LlmError::Config {
+            path: origin.to_string(),
+            message,
+        })?;
+        let dev = Device::Cpu;
+        let d = cfg.hidden_size;
+        let kv = cfg.kv_heads() * cfg.head_dim();
+        let get = |name: &str, shape: &[usize]| -> Result<Tensor> {
+            let t = tensors.get(name).ok_or_else(|| LlmError::Weight {
+                path: origin.to_string(),
+                name: name.to_string(),
+                message: "is missing".to_string(),
+            })?;
+            if t.dims() != shape {
+                return Err(LlmError::Weight {
+                    path: origin.to_string(),
+                    name: name.to_string(),
+                    message: format!("has shape {:?}, expected {shape:?}", t.dims()),
+                });
+            }
+            Ok(t.to_dtype(DType::F32)?.to_device(&dev)?)
+        };
+        let proj = |i: usize, name: &str, shape: &[usize]| -> Result<Proj> {
+            Ok(Proj {
+                weight: get(&format!("{}.weight", proj_path(i, name)), shape)?,
+                lora: None,
+            })
+        };
+        let f = cfg.intermediate_size;
+        let mut layers = Vec::with_capacity(cfg.num_hidden_layers);
+        for i in 0..cfg.num_hidden_layers {
+            layers.push(Layer {
+                q_proj: proj(i, "q_proj", &[d, d])?,
+                k_proj: proj(i, "k_proj", &[kv, d])?,
+                v_proj: proj(i, "v_proj", &[kv, d])?,
+                o_proj: proj(i, "o_proj", &[d, d])?,
+                gate_proj: proj(i, "gate_proj", &[f, d])?,
+                up_proj: proj(i, "up_proj", &[f, d])?,
+                down_proj: proj(i, "down_proj", &[d, f])?,
+                input_layernorm: get(&format!("model.layers.{i}.input_layernorm.weight"), &[d])?,
+                post_attention_layernorm: get(
+                    &format!("model.layers.{i}.post_attention_layernorm.weight"),
+                    &[d],
+                )?,
+            });
+        }
+        let embed_tokens = get("model.embed_tokens.weight", &[cfg.vocab_size, d])?;
+        let lm_head = if cfg.tie_word_embeddings && !tensors.contains_key("lm_head.weight") {
+            None
+        } else {
+            Some(get("lm_head.weight", &[cfg.vocab_size, d])?)
+        };
+        let norm = get("model.norm.weight", &[d])?;
+        let (cos, sin) = rope_tables(&cfg, &dev)?;
+        Ok(Llama {
+            cfg,
+            embed_tokens,
+            layers,
+            norm,
+            lm_head,
+            cos,
+            sin,
+            device: dev,
+        })
+    }
+
+    /// A freshly initialised model (normal(0, 0.02) matrices, the output projections scaled
+    /// by 1/√(2·layers) as in GPT-2, unit norms), with its parameters as named variables.
+    pub fn init(cfg: LlamaConfig, seed: u64) -> Result<(Llama, NamedVars)> {
+        cfg.validate()
+            .map_err(|m| LlmError::Invalid(format!("model config: {m}")))?;
+        let mut rng = Rng::seed_from_u64(seed);
+        let dev = Device::Cpu;
+        let d = cfg.hidden_size;
+        let kv = cfg.kv_heads() * cfg.head_dim();
+        let f = cfg.intermediate_size;
+        let mut vars: NamedVars = Vec::new();
+        let mut tensors = HashMap::new();
+        let resid = 0.02 / (2.0 * cfg.num_hidden_layers as f64).sqrt();
+        let mut add = |name: String, shape: &[usize], std: f64| -> Result<()> {
+            let n: usize = shape.iter().product();
+            let data: Vec<f32> = if std == 0.0 {
+                vec![1.0; n]
+            } else {
+                (0..n).map(|_| (rng.normal() * std) as f32).collect()
+            };
+            let var = Var::from_tensor(&Tensor::from_vec(data, shape, &dev)?)?;
+            tensors.insert(name.clone(), var.as_tensor().clone());
+            vars.push((name, var));
+            Ok(())
+        };
+        add(
+            "model.embed_tokens.weight".into(),
+            &[cfg.vocab_size, d],
+            0.02,
+        )?;
+        for i in 0..cfg.num_hidden_layers {
+            for (name, shape, std) in [
+                ("q_proj", [d, d], 0.02),
+                ("k_proj", [kv, d], 0.02),
+                ("v_proj", [kv, d], 0.02),
+                ("o_proj", [d, d], resid),
+                ("gate_proj", [f, d], 0.02),
+                ("up_proj", [f, d], 0.02),
+                ("down_proj", [d, f], resid),
+            ] {
+                add(format!("{}.weight", proj_path(i, name)), &shape, std)?;
+            }
+            add(
+                format!("model.layers.{i}.input_layernorm.weight"),
+                &[d],
+                0.0,
+            )?;
+            add(
+                format!("model.layers.{i}.post_attention_layernorm.weight"),
+                &[d],
+                0.0,
+            )?;
+        }
+        add("model.norm.weight".into(), &[d], 0.0)?;
+        if !cfg.tie_word_embeddings {
+            add("lm_head.weight".into(), &[cfg.vocab_size, d], 0.02)?;
+        }
+        let model = Llama::from_tensors(cfg, &tensors, "initialisation")?;
+        Ok((model, vars))
+    }
+
+    /// Load `config.json` and `model.safetensors` (or every `*.safetensors` shard) from a
+    /// Hugging Face model directory.
+    pub fn load_dir(dir: &Path) -> Result<Llama> {
+        let cfg = LlamaConfig::load(&dir.join("config.json"))?;
+        let mut tensors = HashMap::new();
+        let single = dir.join("model.safetensors");
+        let files: Vec<std::path::PathBuf> = if single.exists() {
+            vec![single]
+        } else {
+            let mut v: Vec<_> = std::fs::read_dir(dir)
+                .map_err(|e| LlmError::Read {
+                    path: dir.display().to_string(),
+                    message: e.to_string(),
+                })?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+                .collect();
+            v.sort();
+            v
+        };
+        if files.is_empty() {
+            return Err(LlmError::Read {
+                path: dir.display().to_string(),
+                message: "no model.safetensors (or *.safetensors shards) in the directory"
+                    .to_string(),
+            });
+        }
+        for f in &files {
+            tensors.extend(load_safetensors(f)?);
+        }
+        Llama::from_tensors(cfg, &tensors, &dir.display().to_string())
+    }
+
+    /// Load from safetensors bytes (the embedded weights).
+    pub fn from_bytes(cfg: LlamaConfig, bytes: &[u8], origin: &str) -> Result<Llama> {
+        let tensors = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)?;
+        Llama::from_tensors(cfg, &tensors, origin)
+    }
+
+    /// The base weights by Hugging Face name (LoRA adapters excluded; merged adapters are
+    /// part of the weights).
+    pub fn named_tensors(&self) -> HashMap<String, Tensor> {
+        let mut m = HashMap::new();
+        m.insert(
+            "model.embed_tokens.weight".to_string(),
+            self.embed_tokens.clone(),
+        );
+        for (i, l) in self.layers.iter().enumerate() {
+            for name in PROJ_NAMES {
+                if let Some(p) = l.proj(name) {
+                    m.insert(format!("{}.weight", proj_path(i, name)), p.weight.clone());
+                }
+            }
+            m.insert(
+                format!("model.layers.{i}.input_layernorm.weight"),
+                l.input_layernorm.clone(),
+            );
+            m.insert(
+                format!("model.layers.{i}.post_attention_layernorm.weight"),
+                l.post_attention_layernorm.clone(),
+            );
+        }
+        m.insert("model.norm.weight".to_string(), self.norm.clone());
+        if let Some(h) = &self.lm_head {
+            m.insert("lm_head.weight".to_string(), h.clone());
+        }
+        m
+    }
+
+    /// Write `config.json` and `model.safetensors` into `dir` (Hugging Face layout).
+    pub fn save_dir(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| LlmError::Write {
+            path: dir.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let cfg = serde_json::to_string_pretty(&self.cfg)
+            .map_err(|e| LlmError::Invalid(e.to_string()))?;
+        write_atomic(&dir.join("config.json"), cfg.as_bytes())?;
+        save_safetensors(&self.named_tensors(), &dir.join("model.safetensors"))
+    }
+
+    /// Fold every LoRA adapter into its base weight.
+    pub fn merge_lora(&mut self) -> Result<()> {
+        for l in &mut self.layers {
+            for name in PROJ_NAMES {
+                if let Some(p) = l.proj_mut(name) {
+                    p.merge()?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Take every merged adapter back out.
+    pub fn unmerge_lora(&mut self) -> Result<()> {
+        for l in &mut self.layers {
+            for name in PROJ_NAMES {
+                if let Some(p) = l.proj_mut(name) {
+                    p.unmerge()?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Drop every adapter (after merging, the weights keep its effect).
+    pub fn drop_lora(&mut self) {
+        for l in &mut self.layers {
+            for name in PROJ_NAMES {
+                if let Some(p) = l.proj_mut(name) {
+                    p.lora = None;
+                }
+            }
+        }
+    }
+
+    fn head(&self) -> &Tensor {
+        self.lm_head.as_ref().unwrap_or(&self.embed_tokens)
+    }
+
+    /// Logits `[batch, seq, vocab]` of a right-padded batch `[batch, seq]` (u32 ids), causal
+    /// attention, differentiable. `dropout` drives the LoRA dropout (None: evaluation).
+    pub fn forward_train(&self, ids: &Tensor, mut dropout: Option<&mut Rng>) -> Result<Tensor> {
+        let (b, t) = ids.dims2()?;
+        if t > self.cfg.max_position_embeddings {
+            return Err(LlmError::Invalid(format!(
+                "sequence of {t} tokens exceeds max_position_embeddings {}",
+                self.cfg.max_position_embeddings
+            )));
+        }
+        let cfg = &self.cfg;
+        let (h, kvh, hd) = (cfg.num_attention_heads, cfg.kv_heads(), cfg.head_dim());
+        let g = h / kvh;
+        let d = cfg.hidden_size;
+        let eps = cfg.rms_norm_eps as f32;
+        let cos = self.cos.narrow(0, 0, t)?;
+        let sin = self.sin.narrow(0, 0, t)?;
+        let mut mask = vec![0f32; t * t];
+        for i in 0..t {
+            for j in i + 1..t {
+                mask[i * t + j] = f32::NEG_INFINITY;
+            }
+        }
+        let mask = Tensor::from_vec(mask, (1, 1, 1, t, t), &self.device)?;
+        let scale = 1.0 / (hd as f64).sqrt();
+        let mut x = self.embed_tokens.index_select(&ids.flatten_all()?, 0)?; // [b*t, d]
+        for l in &self.layers {
+            let hn = candle_nn::ops::rms_norm_slow(&x, &l.input_layernorm, eps)?;
+            let q = l.q_proj.forward(&hn, dropout.as_deref_mut())?;
+            let k = l.k_proj.forward(&hn, dropout.as_deref_mut())?;
+            let v = l.v_proj.forward(&hn, dropout.as_deref_mut())?;
+            let q = q.reshape((b, t, h, hd))?.transpose(1, 2)?.contiguous()?;
+            let k = k.reshape((b, t, kvh, hd))?.transpose(1, 2)?.contiguous()?;
+            let v = v.reshape((b, t, kvh, hd))?.transpose(1, 2)?.contiguous()?;
+            let q = candle_nn::rotary_emb::rope_slow(&q, &cos, &sin)?;
+            let k = candle_nn::rotary_emb::rope_slow(&k, &cos, &sin)?;
+            let q = q.reshape((b, kvh, g * t, hd))?;
+            let att = (q.matmul(&k.t()?)? * scale)?;
+            let att = att.reshape((b, kvh, g, t, t))?.broadcast_add(&mask)?;
+            let att = candle_nn::ops::softmax(&att, D::Minus1)?.reshape((b, kvh, g * t, t))?;
+            let y = att.matmul(&v)?; // [b, kvh, g*t, hd]
+            let y = y
+                .reshape((b, h, t, hd))?
+                .transpose(1, 2)?
+                .contiguous()?
+                .reshape((b * t, d))?;
+            x = (x + l.o_proj.forward(&y, dropout.as_deref_mut())?)?;
+            let hn = candle_nn::ops::rms_norm_slow(&x, &l.post_attention_layernorm, eps)?;
+            let gate = l.gate_proj.forward(&hn, dropout.as_deref_mut())?;
+            let up = l.up_proj.forward(&hn, dropout.as_deref_mut())?;
+            let m = (candle_nn::ops::silu(&gate)? * up)?;
+            x = (x + l.down_proj.forward(&m, dropout.as_deref_mut())?)?;
+        }
+        let x = candle_nn::ops::rms_norm_slow(&x, &self.norm, eps)?;
+        let logits = x.matmul(&self.head().t()?)?;
+        Ok(logits.reshape((b, t, cfg.vocab_size))?)
+    }
+
+    /// An empty cache for `batch` rows and `cap` slots, with `prefix` (if any) already in
+    /// every row.
+    pub fn new_cache(
+        &self,
+        batch: usize,
+        cap: usize,
+        prefix: Option<&PrefixCache>,
+    ) -> Result<KvCache> {
+        let (kvh, hd) = (self.cfg.kv_heads(), self.cfg.head_dim());
+        let p = prefix.map_or(0, |p| p.len);
+        if cap < p || cap > self.cfg.max_position_embeddings {
+            return Err(LlmError::Invalid(format!(
+                "cache of {cap} slots: must hold the {p}-token prefix and stay within \
+                 max_position_embeddings {}",
+                self.cfg.max_position_embeddings
+            )));
+        }
+        let mut k = Vec::with_capacity(self.layers.len());
+        let mut v = Vec::with_capacity(self.layers.len());
+        for li in 0..self.layers.len() {
+            let kc = Tensor::zeros((batch, kvh, cap, hd), DType::F32, &self.device)?;
+            let vc = Tensor::zeros((batch, kvh, cap, hd), DType::F32, &self.device)?;
+            if let Some(pre) = prefix {
+                if p > 0 {
+                    let pk = pre.k[li].broadcast_as((batch, kvh, p, hd))?.contiguous()?;
+                    let pv = pre.v[li].broadcast_as((batch, kvh, p, hd))?.contiguous()?;
+                    kc.slice_set(&pk, 2, 0)?;
+                    vc.slice_set(&pv, 2, 0)?;
+                }
+            }
+            k.push(kc);
+            v.push(vc);
+        }
+        let mut valid = vec![false; batch * cap];
+        for r in 0..batch {
+            for s in 0..p {
+                valid[r * cap + s] = true;
+            }
+        }
+        Ok(KvCache {
+            k,
+            v,
+            batch,
+            cap,
+            len: p,
+            valid,
+            next_pos: vec![p as u32; batch],
+        })
+    }
+
+    /// Run a constant prefix once and keep its keys and values.
+    pub fn prefix_cache(&self, tokens: &[u32]) -> Result<PrefixCache> {
+        let n = tokens.len();
+        let mut cache = self.new_cache(1, n.max(1), None)?;
+        if n > 0 {
+            self.forward_cached(&mut cache, tokens, &[0])?;
+        }
+        let k = cache
+            .k
+            .iter()
+            .map(|t| t.narrow(2, 0, n)?.contiguous())
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let v = cache
+            .v
+            .iter()
+            .map(|t| t.narrow(2, 0, n)?.contiguous())
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(PrefixCache {
+            k,
+            v,
+            len: n,
+            tokens: tokens.to_vec(),
+        })
+    }
+
+    /// Feed a chunk of `tokens.len() / batch` slots to every row (row-major), the first
+    /// `pad[r]` slots of row `r` being left padding (ignored, no position consumed), and
+    /// return the logits of each row's last slot, `[batch × vocab]` row-major.
+    pub fn forward_cached(
+        &self,
+        cache: &mut KvCache,
+        tokens: &[u32],
+        pad: &[usize],
+    ) -> Result<Vec<f32>> {
+        let b = cache.batch;
+        if b == 0 || tokens.is_empty() || !tokens.len().is_multiple_of(b) || pad.len() != b {
+            return Err(LlmError::Invalid(format!(
+                "forward_cached: {} tokens and {} pads for {b} rows",
+                tokens.len(),
+                pad.len()
+            )));
+        }
+        let t = tokens.len() / b;
+        let (start, cap) = (cache.len, cache.cap);
+        if start + t > cap {
+            return Err(LlmError::Invalid(format!(
+                "KV cache full: {start} + {t} slots exceed its capacity {cap}"
+            )));
+        }
+        if let Some(&bad) = tokens.iter().find(|&&x| x as usize >= self.cfg.vocab_size) {
+            return Err(LlmError::Invalid(format!(
+                "token id {bad} outside the vocabulary of {}",
+                self.cfg.vocab_size
+            )));
+        }
+        let cfg = &self.cfg;
+        let (h, kvh, hd) = (cfg.num_attention_heads, cfg.kv_heads(), cfg.head_dim());
+        let g = h / kvh;
+        let d = cfg.hidden_size;
+        let eps = cfg.rms_norm_eps as f32;
+        let s_len = start + t;
+        let mut pos = Vec::with_capacity(b * t);
+        for r in 0..b {
+            for i in 0..t {
+                if i < pad[r] {
+                    pos.push(0u32);
+                } else {
+                    pos.push(cache.next_pos[r]);
+                    cache.valid[r * cap + start + i] = true;
+                    cache.next_pos[r] += 1;
+                }
+            }
+            if cache.next_pos[r] as usize > cfg.max_position_embeddings {
+                return Err(LlmError::Invalid(format!(
+                    "row {r} exceeds max_position_embeddings {}",
+                    cfg.max_position_embeddings
+                )));
+            }
+        }
+        // Mask: a query sees the real slots up to itself (and itself, so padding stays
+        // finite).
+        let mut mask = vec![f32::NEG_INFINITY; b * t * s_len];
+        for r in 0..b {
+            for i in 0..t {
+                let row = &mut mask[(r * t + i) * s_len..(r * t + i + 1) * s_len];
+                for (s, m) in row.iter_mut().enumerate().take(start + i + 1) {
+                    if cache.valid[r * cap + s] || s == start + i {
+                        *m = 0.0;
+                    }
+                }
+            }
+        }
+        let mask = Tensor::from_vec(mask, (b, 1, 1, t, s_len), &self.device)?;
+        let pos = Tensor::from_vec(pos, b * t, &self.device)?;
+        let cos = self.cos.index_select(&pos, 0)?.reshape((b, t, hd / 2))?;
+        let sin = self.sin.index_select(&pos, 0)?.reshape((b, t, hd / 2))?;
+        let ids = Tensor::from_slice(tokens, b * t, &self.device)?;
+        let scale = 1.0 / (hd as f64).sqrt();
+        let mut x = self.embed_tokens.index_select(&ids, 0)?;
+        for (li, l) in self.layers.iter().enumerate() {
+            let hn = candle_nn::ops::rms_norm(&x, &l.input_layernorm, eps)?;
+            let q = l.q_proj.forward(&hn, None)?;
+            let k = l.k_proj.forward(&hn, None)?;
+            let v = l.v_proj.forward(&hn, None)?;
+            let q = q.reshape((b, t, h, hd))?.transpose(1, 2)?.contiguous()?;
+            let k = k.reshape((b, t, kvh, hd))?.transpose(1, 2)?.contiguous()?;
+            let v = v.reshape((b, t, kvh, hd))?.transpose(1, 2)?.contiguous()?;
+            let q = candle_nn::rotary_emb::rope(&q, &cos, &sin)?;
+            let k = candle_nn::rotary_emb::rope(&k, &cos, &sin)?;
+            cache.k[li].slice_set(&k, 2, start)?;
+            cache.v[li].slice_set(&v, 2, start)?;
+            let kk = cache.k[li].narrow(2, 0, s_len)?;
+            let vv = cache.v[li].narrow(2, 0, s_len)?;
+            let q = q.reshape((b, kvh, g * t, hd))?;
+            let att = (q.matmul(&kk.t()?)? * scale)?;
+            let att = att.reshape((b, kvh, g, t, s_len))?.broadcast_add(&mask)?;
+            let att = candle_nn::ops::softmax_last_dim(&att)?.reshape((b, kvh, g * t, s_len))?;
+            let y = att.matmul(&vv)?;
+            let y = y
+                .reshape((b, h, t, hd))?
+                .transpose(1, 2)?
+                .contiguous()?
+                .reshape((b * t, d))?;
+            x = (x + l.o_proj.forward(&y, None)?)?;
+            let hn = candle_nn::ops::rms_norm(&x, &l.post_attention_layernorm, eps)?;
+            let gate = l.gate_proj.forward(&hn, None)?;
+            let up = l.up_proj.forward(&hn, None)?;
+            let m = (candle_nn::ops::silu(&gate)? * up)?;
+            x = (x + l.down_proj.forward(&m, None)?)?;
+        }
+        cache.len = s_len;
+        let last = x.reshape((b, t, d))?.narrow(1, t - 1, 1)?.reshape((b, d))?;
+        let last = candle_nn::ops::rms_norm(&last.contiguous()?, &self.norm, eps)?;
+        let logits = last.matmul(&self.head().t()?)?;
+        Ok(logits.flatten_all()?.to_vec1::<f32>()?)
+    }
+}
+
+/// Read a safetensors file into named tensors.
+pub fn load_safetensors(path: &Path) -> Result<HashMap<String, Tensor>> {
+    let bytes = std::fs::read(path).map_err(|e| LlmError::Read {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|e| LlmError::Read {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })
+}
+
+/// Write named tensors as safetensors (temp file + rename).
+pub fn save_safetensors(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<()> {
+    let tmp = path.with_extension("safetensors.tmp");
+    candle_core::safetensors::save(tensors, &tmp).map_err(|e| LlmError::Write {
+        path: tmp.display().to_string(),
+        message: e.to_string(),
+    })?;
+    std::fs::rename(&tmp, path).map_err(|e| LlmError::Write {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })
+}
+
+/// Write a file via a temp file and rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|e| LlmError::Write {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn tiny_cfg(tied: bool) -> LlamaConfig {
+        LlamaConfig {
+            hidden_size: 16,
+            intermediate_size: 24,
+            num_hidden_layers: 2,
+            num_attention_heads: 4,
+            num_key_value_heads: Some(2),
+            vocab_size: 40,
+            rms_norm_eps: 1e-5,
+            rope_theta: 10_000.0,
+            max_position_embeddings: 64,
+            tie_word_embeddings: tied,
+            hidden_act: "silu".into(),
+            rope_scaling: None,
+            model_type: Some("llama".into()),
+            architectures: vec![],
+        }
+    }
+
+    fn mat(t: &Tensor) -> Vec<Vec<f32>> {
+        t.to_vec2::<f32>().unwrap()
+    }
+
+    /// Hugging Face `modeling_llama` written out with loops: RMSNorm, rotate-half rope,
+    /// repeat_kv grouped-query attention, SwiGLU. Logits of every position.
+    fn reference_logits(m: &Llama, ids: &[u32]) -> Vec<Vec<f32>> {
+        let c = &m.cfg;
+        let (d, h, kvh, hd) = (
+            c.hidden_size,
+            c.num_attention_heads,
+            c.kv_heads(),
+            c.head_dim(),
+        );
+        let t = ids.len();
+        let emb = mat(&m.embed_tokens);
+        let lin = |w: &Vec<Vec<f32>>, x: &[f32]| -> Vec<f32> {
+            w.iter()
+                .map(|row| row.iter().zip(x).map(|(a, b)| a * b).sum())
+                .collect()
+        };
+        let rms = |x: &[f32], g: &[f32]| -> Vec<f32> {
+            let ms = x.iter().map(|v| v * v).sum::<f32>() / x.len() as f32;
+            let r = 1.0 / (ms + c.rms_norm_eps as f32).sqrt();
+            x.iter().zip(g).map(|(v, g)| v * r * g).collect()
+        };
+        let rope = |x: &mut [f32], p: usize| {
+            let half = hd / 2;
+            let orig = x.to_vec();
+            for i in 0..hd {
+                let j = i % half;
+                let inv = 1.0 / c.rope_theta.powf(2.0 * j as f64 / hd as f64);
+                let (s, co) = ((p as f64 * inv).sin() as f32, (p as f64 * inv).cos() as f32);
+                let rot = if i < half {
+                    -orig[i + half]
+                } else {
+                    orig[i - half]
+                };
+                x[i] = orig[i] * co + rot * s;
+            }
+        };
+        let mut xs: Vec<Vec<f32>> = ids.iter().map(|&i| emb[i as usize].clone()).collect();
+        for l in &m.layers {
+            let g1 = l.input_layernorm.to_vec1::<f32>().unwrap();
+            let g2 = l.post_attention_layernorm.to_vec1::<f32>().unwrap();
+            let (wq, wk, wv, wo) = (
+                mat(&l.q_proj.weight),
+                mat(&l.k_proj.weight),
+                mat(&l.v_proj.weight),
+                mat(&l.o_proj.weight),
+            );
+            let (wg, wu, wd) = (
+                mat(&l.gate_proj.weight),
+                mat(&l.up_proj.weight),
+                mat(&l.down_proj.weight),
+            );
+            let hn: Vec<Vec<f32>> = xs.iter().map(|x| rms(x, &g1)).collect();
+            let mut q: Vec<Vec<f32>> = hn.iter().map(|x| lin(&wq, x)).collect();
+            let mut k: Vec<Vec<f32>> = hn.iter().map(|x| lin(&wk, x)).collect();
+            let v: Vec<Vec<f32>> = hn.iter().map(|x| lin(&wv, x)).collect();
+            for p in 0..t {
+                for hh in 0..h {
+                    rope(&mut q[p][hh * hd..(hh + 1) * hd], p);
+                }
+                for hh in 0..kvh {
+                    rope(&mut k[p][hh * hd..(hh + 1) * hd], p);
+                }
+            }
+            let mut out = vec![vec![0f32; d]; t];
+            for hh in 0..h {
+                let kv = hh / (h / kvh);
+                for i in 0..t {
+                    let scores: Vec<f32> = (0..=i)
+                        .map(|j| {
+                            (0..hd)
+                                .map(|e| q[i][hh * hd + e] * k[j][kv * hd + e])
+                                .sum::<f32>()
+                                / (hd as f32).sqrt()
+                        })
+                        .collect();
+                    let mx = scores.iter().cloned().fold(f32::MIN, f32::max);
+                    let ex: Vec<f32> = scores.iter().map(|s| (s - mx).exp()).collect();
+                    let z: f32 = ex.iter().sum();
+                    for (j, e) in ex.iter().enumerate() {
+                        for f in 0..hd {
+                            out[i][hh * hd + f] += e / z * v[j][kv * hd + f];
+                        }
+                    }
+                }
+            }
+            for i in 0..t {
+                let o = lin(&wo, &out[i]);
+                for e in 0..d {
+                    xs[i][e] += o[e];
+                }
+                let hn = rms(&xs[i], &g2);
+                let gt = lin(&wg, &hn);
+                let up = lin(&wu, &hn);
+                let a: Vec<f32> = gt
+                    .iter()
+                    .zip(&up)
+                    .map(|(g, u)| g / (1.0 + (-g).exp()) * u)
+                    .collect();
+                let dn = lin(&wd, &a);
+                for e in 0..d {
+                    xs[i][e] += dn[e];
+                }
+            }
+        }
+        let gn = m.norm.to_vec1::<f32>().unwrap();
+        let head = mat(m.head());
+        xs.iter().map(|x| lin(&head, &rms(x, &gn))).collect()
+    }
+
+    fn close(a: &[f32], b: &[f32], tol: f32) {
+        assert_eq!(a.len(), b.len());
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!((x - y).abs() <= tol * (1.0 + y.abs()), "{i}: {x} vs {y}");
+        }
+    }
+
+    fn train_logits(m: &Llama, ids: &[u32]) -> Vec<Vec<f32>> {
+        let t = Tensor::from_slice(ids, (1, ids.len()), &Device::Cpu).unwrap();
+        let l = m.forward_train(&t, None).unwrap();
+        l.squeeze(0).unwrap().to_vec2::<f32>().unwrap()
+    }
+
+    #[test]
+    fn forward_matches_hugging_face_reference_loops() {
+        for tied in [false, true] {
+            let (m, _) = Llama::init(tiny_cfg(tied), 3).unwrap();
+            let ids = [1u32, 7, 3, 39, 0, 12, 5];
+            let want = reference_logits(&m, &ids);
+            let got = train_logits(&m, &ids);
+            for (g, w) in got.iter().zip(&want) {
+                close(g, w, 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn cached_decoding_equals_the_full_forward_pass() {
+        let (m, _) = Llama::init(tiny_cfg(false), 5).unwrap();
+        let ids = [2u32, 9, 4, 4, 30, 1, 17, 8];
+        let want = train_logits(&m, &ids);
+        // chunks of 3, 1, 4 tokens
+        let mut cache = m.new_cache(1, 16, None).unwrap();
+        let mut at = 0;
+        for n in [3usize, 1, 4] {
+            let got = m
+                .forward_cached(&mut cache, &ids[at..at + n], &[0])
+                .unwrap();
+            at += n;
+            close(&got, &want[at - 1], 1e-4);
+        }
+        assert_eq!(cache.len(), 8);
+        // the prefix cache gives the same
+        let pre = m.prefix_cache(&ids[..5]).unwrap();
+        let mut cache = m.new_cache(1, 16, Some(&pre)).unwrap();
+        let got = m.forward_cached(&mut cache, &ids[5..], &[0]).unwrap();
+        close(&got, &want[7], 1e-4);
+    }
+
+    #[test]
+    fn left_padded_batches_equal_each_prompt_alone() {
+        let (m, _) = Llama::init(tiny_cfg(true), 8).unwrap();
+        let prefix = [1u32, 2, 3];
+        let prompts: [&[u32]; 3] = [&[5, 6, 7, 8, 9], &[10], &[11, 12, 13]];
+        let next = [20u32, 21, 22];
+        let pre = m.prefix_cache(&prefix).unwrap();
+        let longest = prompts.iter().map(|p| p.len()).max().unwrap();
+        let mut tokens = Vec::new();
+        let mut pads = Vec::new();
+        for p in &prompts {
+            pads.push(longest - p.len());
+            tokens.extend(std::iter::repeat_n(0u32, longest - p.len()));
+            tokens.extend_from_slice(p);
+        }
+        let mut cache = m.new_cache(3, 16, Some(&pre)).unwrap();
+        let first = m.forward_cached(&mut cache, &tokens, &pads).unwrap();
+        let second = m.forward_cached(&mut cache, &next, &[0, 0, 0]).unwrap();
+        let v = m.cfg.vocab_size;
+        for (r, p) in prompts.iter().enumerate() {
+            let mut whole: Vec<u32> = prefix.to_vec();
+            whole.extend_from_slice(p);
+            let want = train_logits(&m, &whole);
+            close(&first[r * v..(r + 1) * v], want.last().unwrap(), 1e-4);
+            whole.push(next[r]);
+            let want = train_logits(&m, &whole);
+            close(&second[r * v..(r + 1) * v], want.last().unwrap(), 1e-4);
+        }
+    }
+
+    #[test]
+    fn hugging_face_directory_round_trip_and_clear_errors() {
+        let dir = std::env::temp_dir().join(format!("hvacrl-llama-{}", std::process::id()));
+        let (m, _) = Llama::init(tiny_cfg(false), 11).unwrap();
+        m.save_dir(&dir).unwrap();
+        let cfg: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap())
+                .unwrap();
+        assert_eq!(cfg["num_key_value_heads"], 2);
+        assert_eq!(cfg["model_type"], "llama");
+        let back = Llama::load_dir(&dir).unwrap();
+        let ids = [3u32, 1, 4, 1, 5];
+        assert_eq!(train_logits(&m, &ids), train_logits(&back, &ids));
+        // HF names, bf16 weights load too (converted to f32)
+        let mut t = m.named_tensors();
+        assert!(t.contains_key("model.layers.1.mlp.down_proj.weight"));
+        assert!(t.contains_key("lm_head.weight"));
+        let bf: HashMap<String, Tensor> = t
+            .iter()
+            .map(|(k, v)| (k.clone(), v.to_dtype(DType::BF16).unwrap()))
+            .collect();
+        save_safetensors(&bf, &dir.join("model.safetensors")).unwrap();
+        let back = Llama::load_dir(&dir).unwrap();
+        close(
+            &train_logits(&back, &ids)[4],
+            &train_logits(&m, &ids)[4],
+            0.05,
+        );
+        // a mis-shaped tensor is named
+        t.insert(
+            "model.norm.weight".into(),
+            Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+        );
+        let err = Llama::from_tensors(tiny_cfg(false), &t, "x")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("model.norm.weight") && err.contains("[16]"),
+            "{err}"
+        );
+        t.remove("model.layers.0.self_attn.k_proj.weight");
+        let err = Llama::from_tensors(tiny_cfg(false), &t, "x")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("k_proj") && err.contains("missing"), "{err}");
+        let mut bad = tiny_cfg(false);
+        bad.rope_scaling = Some(serde_json::json!({"rope_type": "llama3"}));
+        assert!(bad.validate().unwrap_err().contains("rope_scaling"));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

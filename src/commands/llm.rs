@@ -1,0 +1,666 @@
+//! `hvacrl llm …`: pretrain the small base model, LoRA fine-tune it (mask sets or direct
+//! control), evaluate it against the kNN labels on the held-out days.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Subcommand, ValueEnum};
+use hvacrl_config::Config;
+use hvacrl_learner::report::figures::loss_curves;
+use hvacrl_mask::dataset::Dataset;
+use hvacrl_mask::knn::KnnIndex;
+use hvacrl_mask::llm::corpus::{
+    examples, record_states, simulated_states, Example, Labelled, Task,
+};
+use hvacrl_mask::llm::decode::{DecodeOptions, LlmModel};
+use hvacrl_mask::llm::embedded;
+use hvacrl_mask::llm::eval::{direct_quality, mask_quality, EvalState};
+use hvacrl_mask::llm::lora::{self, LoraConfig};
+use hvacrl_mask::llm::model::{Llama, LlamaConfig};
+use hvacrl_mask::llm::tokenizer::VOCAB_SIZE;
+use hvacrl_mask::llm::train::{train, CurvePoint, LossOn, TrainOptions};
+use hvacrl_schema::Rng;
+use hvacrl_sim::episode::{config_days, DayLibrary};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+use crate::context::Context;
+
+/// Which output the model is trained for.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum TaskArg {
+    /// Feasible level sets per FCU (the hierarchical method's masks).
+    Mask,
+    /// One level per FCU (the direct-LLM control baseline).
+    Direct,
+}
+
+impl From<TaskArg> for Task {
+    fn from(t: TaskArg) -> Task {
+        match t {
+            TaskArg::Mask => Task::Mask,
+            TaskArg::Direct => Task::Direct,
+        }
+    }
+}
+
+#[derive(Subcommand, Debug)]
+pub enum LlmCmd {
+    /// Pretrain the small Llama-architecture base model on CPU on text the project
+    /// generates: prompts and answers (both tasks) from the record's training days and
+    /// from simulated days, language-model loss on every token.
+    Pretrain {
+        /// Output directory (Hugging Face layout: config.json, model.safetensors).
+        #[arg(long, default_value = "runs/llm/base")]
+        out: PathBuf,
+        /// Epochs (default: [llm] pretrain_epochs).
+        #[arg(long)]
+        epochs: Option<u32>,
+        /// Simulated days added to the record's (default: [llm] pretrain_sim_days).
+        #[arg(long)]
+        sim_days: Option<u32>,
+        /// Train on at most this many examples (a random subset; for smoke runs).
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Print the summary as JSON.
+        #[arg(long)]
+        json: bool,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// LoRA supervised fine-tuning of a base model with the paper's recipe (cosine
+    /// schedule, warm-up, epochs, effective batch and learning rate from [llm]; loss on the
+    /// answer tokens only); writes a PEFT adapter.
+    Finetune {
+        /// Base model directory.
+        #[arg(long, default_value = "runs/llm/base")]
+        base: PathBuf,
+        /// What to train for.
+        #[arg(long, value_enum, default_value = "mask")]
+        task: TaskArg,
+        /// Adapter output directory (default: runs/llm/<task>-lora).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Epochs (default: [llm] epochs).
+        #[arg(long)]
+        epochs: Option<u32>,
+        /// Train on at most this many examples (a random subset; for smoke runs).
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Print the summary as JSON.
+        #[arg(long)]
+        json: bool,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Quality on the held-out days against the kNN labels: per-FCU exact-set match,
+    /// precision and recall of allowed levels, the share of steps whose logged action lies
+    /// inside the model's mask, the valid-output rate, the remaining action share.
+    Eval {
+        /// Which model: the mask sets or the direct-control answers.
+        #[arg(long, value_enum, default_value = "mask")]
+        task: TaskArg,
+        /// Base model directory (default: the embedded model).
+        #[arg(long)]
+        base: Option<PathBuf>,
+        /// LoRA adapter directory (default: the embedded adapter of the task when the base
+        /// is the embedded one, none otherwise).
+        #[arg(long)]
+        adapter: Option<PathBuf>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Decoding settings from the config.
+pub fn decode_options(cfg: &Config) -> DecodeOptions {
+    DecodeOptions {
+        analysis: (!cfg.llm.skip_analysis).then_some(cfg.llm.max_analysis_bytes as usize),
+        prompt_steps: cfg.llm.prompt_steps as usize,
+        max_batch: 128,
+    }
+}
+
+/// The base (embedded when `base` is None) with the task's adapter.
+pub fn load_model(base: Option<&Path>, adapter: Option<&Path>, task: Task) -> Result<Llama> {
+    let mut m = match base {
+        None if adapter.is_none() => return Ok(embedded::model(task)?),
+        None => embedded::base()?,
+        Some(dir) => Llama::load_dir(dir)
+            .with_context(|| format!("loading the base model from {}", dir.display()))?,
+    };
+    if let Some(dir) = adapter {
+        lora::load(&mut m, dir)
+            .with_context(|| format!("loading the LoRA adapter from {}", dir.display()))?;
+    }
+    Ok(m)
+}
+
+/// The record split the language model trains and is evaluated on.
+pub struct LlmData {
+    pub cfg: Config,
+    pub library: Arc<DayLibrary>,
+    /// kNN over the non-held-out days (the index `hvacrl train` uses).
+    pub index: KnnIndex,
+    pub train: Vec<Labelled>,
+    pub val: Vec<Labelled>,
+    /// The held-out days' states, with their kNN labels and logged actions.
+    pub test: Vec<Labelled>,
+    /// Held-out days' raw dataset (logged actions with unknowns).
+    pub test_data: Dataset,
+    pub val_days: Vec<String>,
+}
+
+impl LlmData {
+    pub fn load(ctx: &Context) -> Result<LlmData> {
+        let cfg = ctx.config()?;
+        let record = ctx.record(&cfg)?;
+        let library = Arc::new(DayLibrary::build(&record, &cfg)?);
+        let heldout = config_days(&record, "heldout_days", &cfg.episodes.heldout_days)?;
+        let names: Vec<String> = heldout.iter().map(|d| d.to_string()).collect();
+        let data = Dataset::build(&record, &cfg);
+        let (fit, test_data) = data.split_off_days(&names);
+        if fit.samples.is_empty() {
+            bail!("the record has no states outside the held-out days {names:?}");
+        }
+        let index = KnnIndex::build(&fit, &cfg.labels);
+        let all = record_states(&fit, &index, true);
+        // validation: a share of the non-held-out days (by day, so neighbouring 5-minute
+        // states do not sit on both sides), fixed seed
+        let mut days: Vec<String> = fit.samples.iter().map(|s| s.date.clone()).collect();
+        days.dedup();
+        let n_val = ((cfg.llm.validation_share * days.len() as f64).round() as usize).clamp(
+            usize::from(cfg.llm.validation_share > 0.0),
+            days.len().saturating_sub(1),
+        );
+        let mut rng = Rng::seed_from_u64(0x006c_6c6d_7661);
+        let mut val_days = Vec::new();
+        for _ in 0..n_val {
+            let i = rng.below(days.len() as u64) as usize;
+            val_days.push(days.remove(i));
+        }
+        val_days.sort();
+        let (mut train, mut val) = (Vec::new(), Vec::new());
+        for (s, l) in fit.samples.iter().zip(all) {
+            if val_days.contains(&s.date) {
+                val.push(l);
+            } else {
+                train.push(l);
+            }
+        }
+        let test = record_states(&test_data, &index, false);
+        Ok(LlmData {
+            cfg,
+            library,
+            index,
+            train,
+            val,
+            test,
+            test_data,
+            val_days,
+        })
+    }
+}
+
+impl LlmData {
+    /// The held-out states for `llm eval`.
+    pub fn eval_states(&self) -> Vec<EvalState> {
+        self.test
+            .iter()
+            .zip(&self.test_data.samples)
+            .map(|(l, s)| EvalState {
+                obs: l.obs,
+                knn: l.mask,
+                logged: s.action,
+            })
+            .collect()
+    }
+}
+
+fn bar(quiet: bool, len: u64, prefix: &str) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let b = ProgressBar::new(len);
+    b.set_style(
+        ProgressStyle::with_template(
+            "{prefix:>12} [{elapsed_precise}] {bar:30} {pos}/{len} (eta {eta}) {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    b.set_prefix(prefix.to_string());
+    b
+}
+
+/// What a training command reports.
+#[derive(Serialize)]
+struct TrainSummary {
+    what: String,
+    out: String,
+    parameters: usize,
+    trainable_parameters: usize,
+    train_examples: usize,
+    val_examples: usize,
+    val_days: Vec<String>,
+    steps: usize,
+    epochs: u32,
+    seconds: f64,
+    tokens_per_s: f64,
+    first_train_loss: f64,
+    final_train_loss: f64,
+    /// Mean of the last epoch's step losses.
+    last_epoch_train_loss: f64,
+    final_val_loss: Option<f64>,
+    val_losses: Vec<f64>,
+}
+
+fn write_curve(dir: &Path, title: &str, curve: &[CurvePoint]) -> Result<()> {
+    let mut csv = String::from("step,epoch,learning_rate,train_loss,val_loss,tokens_per_s\n");
+    for p in curve {
+        csv.push_str(&format!(
+            "{},{:.4},{:.6e},{:.5},{},{:.0}\n",
+            p.step,
+            p.epoch,
+            p.learning_rate,
+            p.train_loss,
+            p.val_loss.map(|v| format!("{v:.5}")).unwrap_or_default(),
+            p.tokens_per_s
+        ));
+    }
+    std::fs::write(dir.join("curve.csv"), csv)
+        .with_context(|| format!("writing {}", dir.join("curve.csv").display()))?;
+    let tr: Vec<(f64, f64)> = curve
+        .iter()
+        .map(|p| (p.step as f64, p.train_loss))
+        .collect();
+    let va: Vec<(f64, f64)> = curve
+        .iter()
+        .filter_map(|p| p.val_loss.map(|v| (p.step as f64, v)))
+        .collect();
+    loss_curves(&dir.join("loss.png"), title, &tr, &va)?;
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn summarize(
+    what: &str,
+    out: &Path,
+    parameters: usize,
+    trainable: usize,
+    n_train: usize,
+    n_val: usize,
+    data: &LlmData,
+    epochs: u32,
+    curve: &[CurvePoint],
+    seconds: f64,
+) -> TrainSummary {
+    let per_epoch = curve.len() / epochs.max(1) as usize;
+    let last: Vec<f64> = curve[curve.len().saturating_sub(per_epoch.max(1))..]
+        .iter()
+        .map(|p| p.train_loss)
+        .collect();
+    let val_losses: Vec<f64> = curve.iter().filter_map(|p| p.val_loss).collect();
+    TrainSummary {
+        what: what.to_string(),
+        out: out.display().to_string(),
+        parameters,
+        trainable_parameters: trainable,
+        train_examples: n_train,
+        val_examples: n_val,
+        val_days: data.val_days.clone(),
+        steps: curve.len(),
+        epochs,
+        seconds,
+        tokens_per_s: curve.iter().map(|p| p.tokens_per_s).sum::<f64>() / curve.len().max(1) as f64,
+        first_train_loss: curve.first().map_or(f64::NAN, |p| p.train_loss),
+        final_train_loss: curve.last().map_or(f64::NAN, |p| p.train_loss),
+        last_epoch_train_loss: last.iter().sum::<f64>() / last.len().max(1) as f64,
+        final_val_loss: val_losses.last().copied(),
+        val_losses,
+    }
+}
+
+fn print_summary(s: &TrainSummary, json: bool) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(s)?);
+        return Ok(());
+    }
+    println!(
+        "{}: {} steps ({} epochs) over {} examples in {:.0} s ({:.0} tokens/s); {} trainable of {} parameters",
+        s.what,
+        s.steps,
+        s.epochs,
+        s.train_examples,
+        s.seconds,
+        s.tokens_per_s,
+        s.trainable_parameters,
+        s.parameters
+    );
+    println!(
+        "training loss {:.4} -> {:.4} (last epoch mean {:.4}); validation loss per epoch: {}",
+        s.first_train_loss,
+        s.final_train_loss,
+        s.last_epoch_train_loss,
+        s.val_losses
+            .iter()
+            .map(|v| format!("{v:.4}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    println!("written to {} (curve.csv, loss.png)", s.out);
+    Ok(())
+}
+
+/// At most `limit` training examples (a seeded random subset) and a proportional share
+/// of the validation examples.
+fn limited(
+    mut train: Vec<Example>,
+    mut val: Vec<Example>,
+    limit: Option<usize>,
+    seed: u64,
+) -> (Vec<Example>, Vec<Example>) {
+    let Some(n) = limit else {
+        return (train, val);
+    };
+    let mut rng = Rng::seed_from_u64(seed ^ 0x6c696d);
+    for v in [&mut train, &mut val] {
+        for i in (1..v.len()).rev() {
+            let j = rng.below(i as u64 + 1) as usize;
+            v.swap(i, j);
+        }
+    }
+    let keep_val = if train.is_empty() {
+        0
+    } else {
+        (val.len() * n).div_ceil(train.len()).min(val.len())
+    };
+    train.truncate(n.max(1));
+    val.truncate(keep_val);
+    (train, val)
+}
+
+fn base_config(cfg: &Config) -> LlamaConfig {
+    let m = &cfg.llm;
+    let mut c = LlamaConfig::embedded(VOCAB_SIZE);
+    c.hidden_size = m.hidden_size as usize;
+    c.num_hidden_layers = m.num_layers as usize;
+    c.num_attention_heads = m.num_heads as usize;
+    c.num_key_value_heads = Some(m.num_kv_heads as usize);
+    c.intermediate_size = m.intermediate_size as usize;
+    c.max_position_embeddings = m.max_positions as usize;
+    c
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_training(
+    model: &Llama,
+    vars: &hvacrl_mask::llm::model::NamedVars,
+    train_ex: &[Example],
+    val_ex: &[Example],
+    opts: &TrainOptions,
+    quiet: bool,
+    label: &str,
+    save: &mut dyn FnMut() -> hvacrl_mask::llm::model::Result<()>,
+) -> Result<Vec<CurvePoint>> {
+    let steps = train_ex.len().div_ceil(opts.batch) * opts.epochs;
+    let pb = bar(quiet, steps as u64, label);
+    let mut log_every = (steps / 10).max(1);
+    if !quiet {
+        log_every = usize::MAX;
+    }
+    let curve = train(
+        model,
+        vars,
+        train_ex,
+        val_ex,
+        opts,
+        &mut |p| {
+            pb.inc(1);
+            pb.set_message(format!("loss {:.4}", p.train_loss));
+            if let Some(v) = p.val_loss {
+                pb.println(format!("epoch {:.0}: validation loss {v:.4}", p.epoch));
+            }
+            if p.step % log_every == 0 {
+                eprintln!("{label}: step {}/{steps}, loss {:.4}", p.step, p.train_loss);
+            }
+        },
+        &mut |_, _| save(),
+    )?;
+    pb.finish_and_clear();
+    Ok(curve)
+}
+
+pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
+    match cmd {
+        LlmCmd::Pretrain {
+            out,
+            epochs,
+            sim_days,
+            limit,
+            json,
+            quiet,
+        } => {
+            let started = Instant::now();
+            let data = LlmData::load(ctx)?;
+            let m = &data.cfg.llm;
+            let steps = m.prompt_steps as usize;
+            let sim = simulated_states(
+                &data.cfg,
+                data.library.clone(),
+                &data.index,
+                sim_days.unwrap_or(m.pretrain_sim_days) as usize,
+                m.sim_explore,
+                m.seed,
+            )?;
+            let tasks = [Task::Mask, Task::Direct];
+            let mut train_ex = examples(&data.train, &tasks, m.analysis_share, steps, m.seed);
+            train_ex.extend(examples(&sim, &tasks, m.analysis_share, steps, m.seed + 1));
+            let val_ex = examples(&data.val, &tasks, m.analysis_share, steps, m.seed + 2);
+            let (train_ex, val_ex) = limited(train_ex, val_ex, limit, m.seed);
+            let (model, vars) = Llama::init(base_config(&data.cfg), m.seed)?;
+            let epochs = epochs.unwrap_or(m.pretrain_epochs);
+            let opts = TrainOptions {
+                epochs: epochs as usize,
+                batch: m.effective_batch as usize,
+                learning_rate: m.pretrain_learning_rate,
+                warmup_steps: m.warmup_steps as usize,
+                weight_decay: 0.0,
+                max_grad_norm: 1.0,
+                loss_on: LossOn::All,
+                seed: m.seed,
+            };
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            if !quiet {
+                eprintln!(
+                    "pretraining a {}-parameter model on {} examples ({} record states, {} simulated) ...",
+                    model.cfg.parameters(),
+                    train_ex.len(),
+                    data.train.len(),
+                    sim.len()
+                );
+            }
+            let curve = run_training(
+                &model,
+                &vars,
+                &train_ex,
+                &val_ex,
+                &opts,
+                quiet,
+                "pretrain",
+                &mut || model.save_dir(&out),
+            )?;
+            model.save_dir(&out)?;
+            write_curve(&out, "Base model pretraining (all tokens)", &curve)?;
+            let params = model.cfg.parameters();
+            let s = summarize(
+                "pretrain",
+                &out,
+                params,
+                params,
+                train_ex.len(),
+                val_ex.len(),
+                &data,
+                epochs,
+                &curve,
+                started.elapsed().as_secs_f64(),
+            );
+            std::fs::write(out.join("train.json"), serde_json::to_string_pretty(&s)?)?;
+            print_summary(&s, json)
+        }
+        LlmCmd::Finetune {
+            base,
+            task,
+            out,
+            epochs,
+            limit,
+            json,
+            quiet,
+        } => {
+            let started = Instant::now();
+            let task: Task = task.into();
+            let out =
+                out.unwrap_or_else(|| PathBuf::from(format!("runs/llm/{}-lora", task.name())));
+            let data = LlmData::load(ctx)?;
+            let m = &data.cfg.llm;
+            let steps = m.prompt_steps as usize;
+            let mut model = Llama::load_dir(&base)
+                .with_context(|| format!("loading the base model from {}", base.display()))?;
+            let lc = LoraConfig {
+                base_model_name_or_path: Some(base.display().to_string()),
+                ..LoraConfig::all_projections(m.lora_rank as usize, m.lora_alpha, m.lora_dropout)
+            };
+            let vars = lora::attach(&mut model, &lc, m.seed)?;
+            let trainable: usize = vars.iter().map(|(_, v)| v.elem_count()).sum();
+            let train_ex = examples(&data.train, &[task], m.analysis_share, steps, m.seed + 3);
+            let val_ex = examples(&data.val, &[task], m.analysis_share, steps, m.seed + 4);
+            let (train_ex, val_ex) = limited(train_ex, val_ex, limit, m.seed);
+            let epochs = epochs.unwrap_or(m.epochs);
+            let opts = TrainOptions {
+                epochs: epochs as usize,
+                batch: m.effective_batch as usize,
+                learning_rate: m.learning_rate,
+                warmup_steps: m.warmup_steps as usize,
+                weight_decay: 0.0,
+                max_grad_norm: 1.0,
+                loss_on: LossOn::Target,
+                seed: m.seed,
+            };
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let curve = run_training(
+                &model,
+                &vars,
+                &train_ex,
+                &val_ex,
+                &opts,
+                quiet,
+                "finetune",
+                &mut || lora::save(&model, &lc, &out),
+            )?;
+            lora::save(&model, &lc, &out)?;
+            write_curve(
+                &out,
+                &format!("LoRA fine-tuning, {} task (answer tokens)", task.name()),
+                &curve,
+            )?;
+            let s = summarize(
+                &format!("finetune ({})", task.name()),
+                &out,
+                model.cfg.parameters(),
+                trainable,
+                train_ex.len(),
+                val_ex.len(),
+                &data,
+                epochs,
+                &curve,
+                started.elapsed().as_secs_f64(),
+            );
+            std::fs::write(out.join("train.json"), serde_json::to_string_pretty(&s)?)?;
+            print_summary(&s, json)
+        }
+        LlmCmd::Eval {
+            task,
+            base,
+            adapter,
+            json,
+        } => {
+            let task: Task = task.into();
+            let data = LlmData::load(ctx)?;
+            let model = load_model(base.as_deref(), adapter.as_deref(), task)?;
+            let lm = LlmModel::new(&model, task, decode_options(&data.cfg))?;
+            let states = data.eval_states();
+            match task {
+                Task::Mask => {
+                    let q = mask_quality(&lm, &states)?;
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&q)?);
+                        return Ok(());
+                    }
+                    println!(
+                        "mask model on {} held-out states (days {}):",
+                        q.states,
+                        data.cfg.episodes.heldout_days.join(", ")
+                    );
+                    println!(
+                        "  valid outputs            {:.1} %",
+                        100.0 * q.valid_output_rate
+                    );
+                    println!(
+                        "  logged action in mask    {:.1} %  (kNN teacher: {:.1} %; target >= 90 %)",
+                        100.0 * q.logged_action_in_mask,
+                        100.0 * q.logged_action_in_knn_mask
+                    );
+                    println!(
+                        "  per-FCU exact set match  {:.1} %  ({})",
+                        100.0 * q.fcu_exact_set_match,
+                        q.fcu_exact_set_match_per_fcu
+                            .iter()
+                            .map(|v| format!("{:.0}", 100.0 * v))
+                            .collect::<Vec<_>>()
+                            .join(" ")
+                    );
+                    println!(
+                        "  level precision / recall {:.1} % / {:.1} %",
+                        100.0 * q.level_precision,
+                        100.0 * q.level_recall
+                    );
+                    println!(
+                        "  remaining action share   {:.2} %  (kNN: {:.2} %)",
+                        100.0 * q.mean_remaining_share,
+                        100.0 * q.knn_mean_remaining_share
+                    );
+                    println!("  decoding                 {:.0} masks/s", q.masks_per_s);
+                }
+                Task::Direct => {
+                    let q = direct_quality(&lm, &states)?;
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&q)?);
+                        return Ok(());
+                    }
+                    println!("direct-control model on {} held-out states:", q.states);
+                    println!(
+                        "  valid outputs              {:.1} %",
+                        100.0 * q.valid_output_rate
+                    );
+                    println!(
+                        "  per-FCU logged level match {:.1} %",
+                        100.0 * q.fcu_level_accuracy
+                    );
+                    println!(
+                        "  action inside kNN mask     {:.1} %",
+                        100.0 * q.action_in_knn_mask
+                    );
+                    println!(
+                        "  decoding                   {:.0} actions/s",
+                        q.actions_per_s
+                    );
+                }
+            }
+            Ok(())
+        }
+    }
+}

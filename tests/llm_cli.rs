@@ -1,0 +1,99 @@
+use crate::util::{hvacrl, stderr, stdout, Scratch};
+
+fn json(out: &std::process::Output) -> serde_json::Value {
+    assert!(out.status.success(), "{}", stderr(out));
+    serde_json::from_str(&stdout(out)).unwrap_or_else(|e| panic!("{e}: {}", stdout(out)))
+}
+
+/// The embedded model answers every held-out state with a valid mask and a valid action.
+#[test]
+fn llm_eval_of_the_embedded_model_gives_only_valid_outputs() {
+    let s = Scratch::new("llm-eval");
+    let v = json(&hvacrl(&s.0, &["llm", "eval", "--json"]));
+    assert_eq!(v["valid_output_rate"], 1.0, "{v}");
+    assert_eq!(v["states"], 360, "{v}");
+    for key in [
+        "logged_action_in_mask",
+        "fcu_exact_set_match",
+        "level_precision",
+        "level_recall",
+        "mean_remaining_share",
+    ] {
+        let x = v[key].as_f64().unwrap_or(f64::NAN);
+        assert!((0.0..=1.0).contains(&x), "{key} = {x}: {v}");
+    }
+    let v = json(&hvacrl(
+        &s.0,
+        &["llm", "eval", "--task", "direct", "--json"],
+    ));
+    assert_eq!(v["valid_output_rate"], 1.0, "{v}");
+}
+
+/// pretrain → finetune → eval on a few examples: the files a user gets, in the formats
+/// Hugging Face and PEFT read, and a model that loads back and decodes.
+#[test]
+fn pretrain_then_finetune_then_eval_round_trip() {
+    let s = Scratch::new("llm-train");
+    let out = hvacrl(
+        &s.0,
+        &[
+            "llm",
+            "pretrain",
+            "--out",
+            "base",
+            "--limit",
+            "32",
+            "--epochs",
+            "1",
+            "--sim-days",
+            "1",
+            "--quiet",
+            "--json",
+        ],
+    );
+    let v = json(&out);
+    assert_eq!(v["steps"], 2, "{v}");
+    assert!(v["final_train_loss"].as_f64().unwrap().is_finite(), "{v}");
+    for f in [
+        "config.json",
+        "model.safetensors",
+        "curve.csv",
+        "loss.png",
+        "train.json",
+    ] {
+        assert!(s.path(&format!("base/{f}")).exists(), "{f}");
+    }
+    let out = hvacrl(
+        &s.0,
+        &[
+            "llm", "finetune", "--base", "base", "--task", "mask", "--out", "lora", "--limit",
+            "16", "--epochs", "1", "--quiet", "--json",
+        ],
+    );
+    let v = json(&out);
+    assert_eq!(v["steps"], 1, "{v}");
+    assert!(v["trainable_parameters"].as_u64().unwrap() < v["parameters"].as_u64().unwrap());
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(s.path("lora/adapter_config.json")).unwrap())
+            .unwrap();
+    assert_eq!(cfg["peft_type"], "LORA");
+    assert_eq!(cfg["r"], 8);
+    assert!(s.path("lora/adapter_model.safetensors").exists());
+    let v = json(&hvacrl(
+        &s.0,
+        &[
+            "llm",
+            "eval",
+            "--base",
+            "base",
+            "--adapter",
+            "lora",
+            "--json",
+        ],
+    ));
+    assert_eq!(v["valid_output_rate"], 1.0, "{v}");
+    // a wrong directory is named
+    let out = hvacrl(&s.0, &["llm", "eval", "--base", "nowhere"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("nowhere"), "{}", stderr(&out));
+}
