@@ -264,6 +264,7 @@ pub struct LlmConfig {
     pub skip_analysis: bool,
     pub max_analysis_bytes: u32,
     pub prompt_steps: u32,
+    pub sft_include_logged: bool,
     pub analysis_share: f64,
     pub hidden_size: u32,
     pub num_layers: u32,

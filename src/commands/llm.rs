@@ -12,7 +12,7 @@ use hvacrl_learner::report::figures::loss_curves;
 use hvacrl_mask::dataset::Dataset;
 use hvacrl_mask::knn::KnnIndex;
 use hvacrl_mask::llm::corpus::{
-    examples, record_states, simulated_states, Example, Labelled, Task,
+    examples, record_states, simulated_states, with_logged, Example, Labelled, Task,
 };
 use hvacrl_mask::llm::decode::{DecodeOptions, LlmModel};
 use hvacrl_mask::llm::embedded;
@@ -154,6 +154,9 @@ pub struct LlmData {
     /// Held-out days' raw dataset (logged actions with unknowns).
     pub test_data: Dataset,
     pub val_days: Vec<String>,
+    /// The logged levels (None = unknown) of `train` and `val`, in order.
+    pub train_logged: Vec<[Option<u8>; 7]>,
+    pub val_logged: Vec<[Option<u8>; 7]>,
 }
 
 impl LlmData {
@@ -186,11 +189,14 @@ impl LlmData {
         }
         val_days.sort();
         let (mut train, mut val) = (Vec::new(), Vec::new());
+        let (mut train_logged, mut val_logged) = (Vec::new(), Vec::new());
         for (s, l) in fit.samples.iter().zip(all) {
             if val_days.contains(&s.date) {
                 val.push(l);
+                val_logged.push(s.action);
             } else {
                 train.push(l);
+                train_logged.push(s.action);
             }
         }
         let test = record_states(&test_data, &index, false);
@@ -203,6 +209,8 @@ impl LlmData {
             test,
             test_data,
             val_days,
+            train_logged,
+            val_logged,
         })
     }
 }
@@ -535,9 +543,20 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
                 ..LoraConfig::all_projections(m.lora_rank as usize, m.lora_alpha, m.lora_dropout)
             };
             let vars = lora::attach(&mut model, &lc, m.seed)?;
+            let (mut train_states, mut val_states) = (data.train.clone(), data.val.clone());
+            if m.sft_include_logged && task == Task::Mask {
+                for (states, raw) in [
+                    (&mut train_states, &data.train_logged),
+                    (&mut val_states, &data.val_logged),
+                ] {
+                    for (s, logged) in states.iter_mut().zip(raw) {
+                        s.mask = with_logged(s.mask, logged);
+                    }
+                }
+            }
             let trainable: usize = vars.iter().map(|(_, v)| v.elem_count()).sum();
-            let train_ex = examples(&data.train, &[task], m.analysis_share, steps, m.seed + 3);
-            let val_ex = examples(&data.val, &[task], m.analysis_share, steps, m.seed + 4);
+            let train_ex = examples(&train_states, &[task], m.analysis_share, steps, m.seed + 3);
+            let val_ex = examples(&val_states, &[task], m.analysis_share, steps, m.seed + 4);
             let (train_ex, val_ex) = limited(train_ex, val_ex, limit, m.seed);
             let epochs = epochs.unwrap_or(m.epochs);
             let opts = TrainOptions {

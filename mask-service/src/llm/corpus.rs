@@ -180,6 +180,15 @@ pub struct Labelled {
     pub action: JointAction,
 }
 
+/// `mask` with each FCU's logged level (where known) added to its set.
+pub fn with_logged(mask: Mask, logged: &[Option<u8>; N_ZONES]) -> Mask {
+    let mut sets = [0u8; N_ZONES];
+    for z in 0..N_ZONES {
+        sets[z] = mask.zone_set(z) | logged[z].map_or(0, |l| 1 << l.min(3));
+    }
+    Mask::from_zone_sets(sets).unwrap_or(mask)
+}
+
 /// The record's states of `data` labelled by `index`; `leave_one_out` when `index` was
 /// built on `data` itself.
 pub fn record_states(data: &Dataset, index: &KnnIndex, leave_one_out: bool) -> Vec<Labelled> {
