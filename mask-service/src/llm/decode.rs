@@ -67,6 +67,15 @@ impl LlmModel {
     /// Wrap a candle model (LoRA merged into the engine's weights) for `task`, with the
     /// embedded prompt template and the byte tokenizer.
     pub fn new(model: &Llama, task: Task, opts: DecodeOptions) -> Result<LlmModel> {
+        if model.cfg.vocab_size != super::tokenizer::VOCAB_SIZE {
+            return Err(LlmError::Invalid(format!(
+                "the model has a vocabulary of {} tokens, the byte-level template needs {}: \
+                 a real Llama checkpoint decodes through `LlmModel::with_tokenizer` with its \
+                 tokenizer.json (cargo feature `hf-tokenizer`)",
+                model.cfg.vocab_size,
+                super::tokenizer::VOCAB_SIZE
+            )));
+        }
         Self::with_tokenizer(
             model,
             Arc::new(ByteTokenizer),
