@@ -23,9 +23,9 @@ use hvacrl_mask::llm::tokenizer::VOCAB_SIZE;
 use hvacrl_mask::llm::train::{train, CurvePoint, LossOn, TrainOptions};
 use hvacrl_schema::Rng;
 use hvacrl_sim::episode::{config_days, DayLibrary};
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
+use crate::commands::train::bar;
 use crate::context::Context;
 
 /// Which output the model is trained for.
@@ -230,21 +230,6 @@ impl LlmData {
     }
 }
 
-fn bar(quiet: bool, len: u64, prefix: &str) -> ProgressBar {
-    if quiet {
-        return ProgressBar::hidden();
-    }
-    let b = ProgressBar::new(len);
-    b.set_style(
-        ProgressStyle::with_template(
-            "{prefix:>12} [{elapsed_precise}] {bar:30} {pos}/{len} (eta {eta}) {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    b.set_prefix(prefix.to_string());
-    b
-}
-
 /// What a training command reports.
 #[derive(Serialize)]
 struct TrainSummary {
@@ -333,7 +318,11 @@ fn summarize(
     }
 }
 
-fn print_summary(s: &TrainSummary, json: bool) -> Result<()> {
+/// Write `train.json` next to the weights and print the summary.
+fn print_summary(out: &Path, s: &TrainSummary, json: bool) -> Result<()> {
+    let path = out.join("train.json");
+    std::fs::write(&path, serde_json::to_string_pretty(s)?)
+        .with_context(|| format!("writing {}", path.display()))?;
     if json {
         println!("{}", serde_json::to_string_pretty(s)?);
         return Ok(());
@@ -517,8 +506,7 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
                 &curve,
                 started.elapsed().as_secs_f64(),
             );
-            std::fs::write(out.join("train.json"), serde_json::to_string_pretty(&s)?)?;
-            print_summary(&s, json)
+            print_summary(&out, &s, json)
         }
         LlmCmd::Finetune {
             base,
@@ -598,8 +586,7 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
                 &curve,
                 started.elapsed().as_secs_f64(),
             );
-            std::fs::write(out.join("train.json"), serde_json::to_string_pretty(&s)?)?;
-            print_summary(&s, json)
+            print_summary(&out, &s, json)
         }
         LlmCmd::Eval {
             task,

@@ -553,7 +553,7 @@ fn print_table(inputs: &ReportInputs) {
     }
 }
 
-fn bar(quiet: bool, len: u64, prefix: &str) -> ProgressBar {
+pub(crate) fn bar(quiet: bool, len: u64, prefix: &str) -> ProgressBar {
     if quiet {
         return ProgressBar::hidden();
     }

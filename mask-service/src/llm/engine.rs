@@ -17,7 +17,7 @@ use faer::{Accum, MatMut, MatRef, Par};
 use hvacrl_schema::math::exp_nonpos;
 use rayon::prelude::*;
 
-use super::model::{Llama, LlmError, Result};
+use super::model::{check_chunk, Llama, LlmError, Result};
 
 struct ELayer {
     /// `[(d + 2·kv) × d]` row-major: q, k, v rows stacked.
@@ -515,26 +515,8 @@ impl Engine {
         pad: &[usize],
     ) -> Result<Vec<f32>> {
         let b = cache.batch;
-        if b == 0 || tokens.is_empty() || !tokens.len().is_multiple_of(b) || pad.len() != b {
-            return Err(LlmError::Invalid(format!(
-                "engine forward: {} tokens and {} pads for {b} rows",
-                tokens.len(),
-                pad.len()
-            )));
-        }
-        let t = tokens.len() / b;
         let (start, cap) = (cache.len, cache.cap);
-        if start + t > cap {
-            return Err(LlmError::Invalid(format!(
-                "KV cache full: {start} + {t} slots exceed its capacity {cap}"
-            )));
-        }
-        if let Some(&bad) = tokens.iter().find(|&&x| x as usize >= self.vocab) {
-            return Err(LlmError::Invalid(format!(
-                "token id {bad} outside the vocabulary of {}",
-                self.vocab
-            )));
-        }
+        let t = check_chunk(tokens, pad, b, start, cap, self.vocab)?;
         let (d, h, kvh, hd, f) = (self.d, self.h, self.kvh, self.hd, self.f);
         let n = b * t;
         let half = hd / 2;

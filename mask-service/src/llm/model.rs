@@ -819,26 +819,8 @@ impl Llama {
         pad: &[usize],
     ) -> Result<Vec<f32>> {
         let b = cache.batch;
-        if b == 0 || tokens.is_empty() || !tokens.len().is_multiple_of(b) || pad.len() != b {
-            return Err(LlmError::Invalid(format!(
-                "forward_cached: {} tokens and {} pads for {b} rows",
-                tokens.len(),
-                pad.len()
-            )));
-        }
-        let t = tokens.len() / b;
         let (start, cap) = (cache.len, cache.cap);
-        if start + t > cap {
-            return Err(LlmError::Invalid(format!(
-                "KV cache full: {start} + {t} slots exceed its capacity {cap}"
-            )));
-        }
-        if let Some(&bad) = tokens.iter().find(|&&x| x as usize >= self.cfg.vocab_size) {
-            return Err(LlmError::Invalid(format!(
-                "token id {bad} outside the vocabulary of {}",
-                self.cfg.vocab_size
-            )));
-        }
+        let t = check_chunk(tokens, pad, b, start, cap, self.cfg.vocab_size)?;
         let cfg = &self.cfg;
         let (h, kvh, hd) = (cfg.num_attention_heads, cfg.kv_heads(), cfg.head_dim());
         let g = h / kvh;
@@ -920,6 +902,38 @@ impl Llama {
         let logits = last.matmul(&self.head().t()?)?;
         Ok(logits.flatten_all()?.to_vec1::<f32>()?)
     }
+}
+
+/// Check a chunk for a cached forward pass (both decoders): `tokens` row-major for `b` rows
+/// with one pad count each, room in the cache, ids inside the vocabulary. Returns the
+/// chunk length per row.
+pub(crate) fn check_chunk(
+    tokens: &[u32],
+    pad: &[usize],
+    b: usize,
+    start: usize,
+    cap: usize,
+    vocab: usize,
+) -> Result<usize> {
+    if b == 0 || tokens.is_empty() || !tokens.len().is_multiple_of(b) || pad.len() != b {
+        return Err(LlmError::Invalid(format!(
+            "forward pass: {} tokens and {} pads for {b} rows",
+            tokens.len(),
+            pad.len()
+        )));
+    }
+    let t = tokens.len() / b;
+    if start + t > cap {
+        return Err(LlmError::Invalid(format!(
+            "KV cache full: {start} + {t} slots exceed its capacity {cap}"
+        )));
+    }
+    if let Some(&bad) = tokens.iter().find(|&&x| x as usize >= vocab) {
+        return Err(LlmError::Invalid(format!(
+            "token id {bad} outside the vocabulary of {vocab}"
+        )));
+    }
+    Ok(t)
 }
 
 /// Read a safetensors file into named tensors.
