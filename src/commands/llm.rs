@@ -177,10 +177,11 @@ impl LlmData {
         // states do not sit on both sides), fixed seed
         let mut days: Vec<String> = fit.samples.iter().map(|s| s.date.clone()).collect();
         days.dedup();
-        let n_val = ((cfg.llm.validation_share * days.len() as f64).round() as usize).clamp(
-            usize::from(cfg.llm.validation_share > 0.0),
-            days.len().saturating_sub(1),
-        );
+        // at least one validation day when asked for, never every day
+        let wanted = (cfg.llm.validation_share * days.len() as f64).round() as usize;
+        let n_val = wanted
+            .max(usize::from(cfg.llm.validation_share > 0.0))
+            .min(days.len().saturating_sub(1));
         let mut rng = Rng::seed_from_u64(0x006c_6c6d_7661);
         let mut val_days = Vec::new();
         for _ in 0..n_val {
