@@ -93,11 +93,12 @@ pub struct LlamaConfig {
 }
 
 impl LlamaConfig {
-    /// The embedded mask model's shape (see the README for the measured trade-off).
+    /// The shipped model's shape (`[llm]` defaults): d = 64, 3 layers, 4 heads over 2
+    /// key/value heads, SwiGLU 172. d = 128 measured 3× slower per mask on 2 cores.
     pub fn embedded(vocab_size: usize) -> LlamaConfig {
         LlamaConfig {
-            hidden_size: 128,
-            intermediate_size: 344,
+            hidden_size: 64,
+            intermediate_size: 172,
             num_hidden_layers: 3,
             num_attention_heads: 4,
             num_key_value_heads: Some(2),
