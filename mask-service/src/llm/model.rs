@@ -94,7 +94,8 @@ pub struct LlamaConfig {
 
 impl LlamaConfig {
     /// The shipped model's shape (`[llm]` defaults): d = 64, 3 layers, 4 heads over 2
-    /// key/value heads, SwiGLU 172. d = 128 measured 3× slower per mask on 2 cores.
+    /// key/value heads, SwiGLU 172. On the development harness (5-step window) d = 128 with
+    /// 3 layers took 19.6 ms per mask at batch 1, d = 64 with 2 layers 5.2 ms.
     pub fn embedded(vocab_size: usize) -> LlamaConfig {
         LlamaConfig {
             hidden_size: 64,
