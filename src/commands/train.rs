@@ -253,10 +253,17 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
         Preset::Paper => s.cfg.dqn.total_timesteps,
     });
     let mut inputs = ReportInputs::default();
+    let source_note = match s.mask_name.as_str() {
+        "knn" => format!(
+            "kNN over the record's training days (k = {}, tau = {})",
+            s.cfg.labels.k, s.cfg.labels.tau
+        ),
+        "llm" => "the embedded language model (LoRA mask adapter, kNN-labelled training days)"
+            .to_string(),
+        other => other.to_string(),
+    };
     inputs.notes.push(format!(
-        "mask source: kNN over the record's training days (k = {}, tau = {}); schedule: {steps} control steps per algorithm and seed, seeds {:?}; evaluation on held-out days {} with {} seeds each",
-        s.cfg.labels.k,
-        s.cfg.labels.tau,
+        "mask source: {source_note}; schedule: {steps} control steps per algorithm and seed, seeds {:?}; evaluation on held-out days {} with {} seeds each",
         seeds,
         s.cfg.episodes.heldout_days.join(", "),
         a.eval_seeds
