@@ -382,6 +382,22 @@ fn limited(
     (train, val)
 }
 
+/// The `[llm]` recipe shared by pretraining and fine-tuning (batch, warm-up, seed; no
+/// weight decay, gradient-norm clip 1.0).
+fn train_options(cfg: &Config, epochs: u32, learning_rate: f64, loss_on: LossOn) -> TrainOptions {
+    let m = &cfg.llm;
+    TrainOptions {
+        epochs: epochs as usize,
+        batch: m.effective_batch as usize,
+        learning_rate,
+        warmup_steps: m.warmup_steps as usize,
+        weight_decay: 0.0,
+        max_grad_norm: 1.0,
+        loss_on,
+        seed: m.seed,
+    }
+}
+
 fn base_config(cfg: &Config) -> LlamaConfig {
     let m = &cfg.llm;
     let mut c = LlamaConfig::embedded(VOCAB_SIZE);
@@ -462,16 +478,7 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             let (train_ex, val_ex) = limited(train_ex, val_ex, limit, m.seed);
             let (model, vars) = Llama::init(base_config(&data.cfg), m.seed)?;
             let epochs = epochs.unwrap_or(m.pretrain_epochs);
-            let opts = TrainOptions {
-                epochs: epochs as usize,
-                batch: m.effective_batch as usize,
-                learning_rate: m.pretrain_learning_rate,
-                warmup_steps: m.warmup_steps as usize,
-                weight_decay: 0.0,
-                max_grad_norm: 1.0,
-                loss_on: LossOn::All,
-                seed: m.seed,
-            };
+            let opts = train_options(&data.cfg, epochs, m.pretrain_learning_rate, LossOn::All);
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             if !quiet {
                 eprintln!(
@@ -548,16 +555,7 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             let val_ex = examples(&val_states, &[task], m.analysis_share, steps, m.seed + 4);
             let (train_ex, val_ex) = limited(train_ex, val_ex, limit, m.seed);
             let epochs = epochs.unwrap_or(m.epochs);
-            let opts = TrainOptions {
-                epochs: epochs as usize,
-                batch: m.effective_batch as usize,
-                learning_rate: m.learning_rate,
-                warmup_steps: m.warmup_steps as usize,
-                weight_decay: 0.0,
-                max_grad_norm: 1.0,
-                loss_on: LossOn::Target,
-                seed: m.seed,
-            };
+            let opts = train_options(&data.cfg, epochs, m.learning_rate, LossOn::Target);
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let curve = run_training(
                 &model,

@@ -36,6 +36,7 @@ use crate::dataset::Dataset;
 use crate::knn::{KnnIndex, KnnLabel};
 use crate::parse::{render_action_output, render_mask_output};
 use crate::prompt::{analysis, serialize_recent};
+use crate::source::newest_step;
 
 /// What the model is asked for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -226,7 +227,7 @@ pub fn simulated_states(
         let day = train[rng.below(train.len() as u64) as usize];
         let mut obs = env.reset(day, Rng::derive(seed, ep as u64).below(u64::MAX))?;
         loop {
-            let label = index.label(&layout_newest(&obs), None);
+            let label = index.label(&newest_step(&obs), None);
             let action = modal_action(&obs, &label);
             out.push(Labelled {
                 obs,
@@ -246,12 +247,6 @@ pub fn simulated_states(
         }
     }
     Ok(out)
-}
-
-fn layout_newest(obs: &ObsWindow) -> layout::StepFeatures {
-    let mut f = [0f32; layout::STEP_DIM];
-    f.copy_from_slice(layout::newest(obs));
-    f
 }
 
 /// Examples for both tasks from labelled states; a share `analysis_share` of them carry the

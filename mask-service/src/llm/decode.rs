@@ -16,12 +16,13 @@ use std::sync::Arc;
 use hvacrl_schema::layout::ObsWindow;
 use hvacrl_schema::{JointAction, Mask, MaskSourceKind};
 
-use super::corpus::{prefix_tokens, window_tokens, Task};
+use super::corpus::{prefix_tokens, Task, ANSWER_MARK};
 use super::engine::{Engine, EnginePrefix};
 use super::grammar::{Constraint, GrammarOptions, Next, OutputSchema};
 use super::model::{Llama, LlmError, Result};
 use super::tokenizer::{ByteTokenizer, Tokenizer};
 use crate::parse::{parse_action_output, parse_mask_output};
+use crate::prompt::serialize_recent;
 use crate::source::{MaskSource, MaskSourceError};
 
 /// Decoding settings.
@@ -164,14 +165,9 @@ impl LlmModel {
         // first chunk: the window, then the forced opening of the answer
         let mut chunks: Vec<Vec<u32>> = Vec::with_capacity(b);
         for (r, w) in windows.iter().enumerate() {
-            let mut c = if self.tok.set_token(1).is_some() {
-                window_tokens(w, self.opts.prompt_steps)
-            } else {
-                let text = crate::prompt::serialize_recent(w, self.opts.prompt_steps);
-                let mut v = tok.encode(&text);
-                v.extend(tok.encode(super::corpus::ANSWER_MARK));
-                v
-            };
+            // the byte tokenizer gives exactly `corpus::window_tokens`
+            let mut c = tok.encode(&serialize_recent(w, self.opts.prompt_steps));
+            c.extend(tok.encode(ANSWER_MARK));
             self.push_forced(&mut cons[r], &mut c, &mut counts[r])?;
             chunks.push(c);
         }

@@ -389,16 +389,8 @@ impl Engine {
                 ln2: to_vec(&l.post_attention_layernorm)?,
             });
         }
-        let half = hd / 2;
-        let mut cos = Vec::with_capacity(c.max_position_embeddings * half);
-        let mut sin = Vec::with_capacity(c.max_position_embeddings * half);
-        for p in 0..c.max_position_embeddings {
-            for i in 0..half {
-                let a = p as f64 / c.rope_theta.powf(2.0 * i as f64 / hd as f64);
-                cos.push(a.cos() as f32);
-                sin.push(a.sin() as f32);
-            }
-        }
+        let (cos, sin) = m.rope();
+        let (cos, sin) = (to_vec(cos)?, to_vec(sin)?);
         Ok(Engine {
             d,
             h,

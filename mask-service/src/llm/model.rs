@@ -674,6 +674,11 @@ impl Llama {
         }
     }
 
+    /// The rotary tables `[max_positions, head_dim / 2]` (cos, sin).
+    pub(crate) fn rope(&self) -> (&Tensor, &Tensor) {
+        (&self.cos, &self.sin)
+    }
+
     fn head(&self) -> &Tensor {
         self.lm_head.as_ref().unwrap_or(&self.embed_tokens)
     }
