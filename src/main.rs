@@ -53,6 +53,8 @@ enum Command {
     /// Mask tools: check a model output against the strict schema.
     #[command(subcommand)]
     Mask(commands::mask::MaskCmd),
+    /// The batched mask service of a run (iceoryx2 request/response on `<run>/mask`).
+    MaskService(commands::maskservice::MaskServiceArgs),
     /// The memory-mapped replay file: check its integrity.
     #[command(subcommand)]
     Replay(commands::replay::ReplayCmd),
@@ -99,6 +101,7 @@ fn main() -> ExitCode {
         Command::Labels(c) => commands::labels::run(&ctx, c),
         Command::Llm(c) => commands::llm::run(&ctx, c),
         Command::Mask(c) => commands::mask::run(&ctx, c),
+        Command::MaskService(a) => commands::maskservice::run(&ctx, a),
         Command::Replay(c) => commands::replay::run(&ctx, c),
         Command::Bench(c) => commands::bench::run(&ctx, c),
     };

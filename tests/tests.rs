@@ -13,3 +13,5 @@ mod labels_cli;
 mod llm_cli;
 // `hvacrl replay check` on good, foreign and damaged files.
 mod replay_cli;
+// The mask service: many clients, refusal, timeouts and fallbacks, restarts, dead clients.
+mod mask_service;

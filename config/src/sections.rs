@@ -316,6 +316,11 @@ pub struct MaskServiceConfig {
     pub cache_temp_step_c: f64,
     pub cache_occupancy_step: f64,
     pub cache_outdoor_step_c: f64,
+    pub cache_time_step_min: f64,
+    pub cache_file: String,
+    pub cache_max_entries: u64,
+    pub max_requests_per_client: u32,
+    pub fixed_zone_sets: Vec<u8>,
 }
 
 /// DQN hyperparameters.

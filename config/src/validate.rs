@@ -478,6 +478,32 @@ impl Config {
         positive("mask_service.cache_temp_step_c", ms.cache_temp_step_c)?;
         positive("mask_service.cache_occupancy_step", ms.cache_occupancy_step)?;
         positive("mask_service.cache_outdoor_step_c", ms.cache_outdoor_step_c)?;
+        within(
+            "mask_service.cache_time_step_min",
+            ms.cache_time_step_min,
+            1.0,
+            1440.0,
+        )?;
+        int_within(
+            "mask_service.cache_max_entries",
+            ms.cache_max_entries,
+            1,
+            1 << 32,
+        )?;
+        int_within(
+            "mask_service.max_requests_per_client",
+            ms.max_requests_per_client as u64,
+            1,
+            4096,
+        )?;
+        if ms.fixed_zone_sets.len() != 7 || ms.fixed_zone_sets.iter().any(|&s| s == 0 || s > 0b1111)
+        {
+            return fail(
+                "mask_service.fixed_zone_sets",
+                format!("{:?}", ms.fixed_zone_sets),
+                "7 level sets, one per FCU, each a bit set of levels 0..3 in 1..=15 (15 = all levels)",
+            );
+        }
 
         let d = &self.dqn;
         if !(d.gamma > 0.0 && d.gamma <= 1.0) {

@@ -7,20 +7,27 @@
 //!   and the rule-based analysis of the targets;
 //! - [`parse`]: the strict parser of model output, shared by everything that reads it;
 //! - [`export`]: the fine-tuning dataset (Alpaca JSONL for LLaMA-Factory, and binary);
-//! - [`source`]: the [`source::MaskSource`] trait and the kNN, full and fixed sources.
-//!
-//! Still to come: the mask language model (issue #5) and the mask service (issue #6).
+//! - [`source`]: the [`source::MaskSource`] trait and the kNN, full and fixed sources;
+//! - [`llm`]: the mask language model (candle), LoRA fine-tuning, constrained decoding;
+//! - [`cache`]: the discretised-state mask cache and [`cache::CachedSource`];
+//! - [`service`]: the batched mask service over iceoryx2 or a thread, and [`client`], its
+//!   client with timeout and fallback;
+//! - [`stats`]: lock-free latency histograms.
 
 // Zone-indexed code reads clearer with explicit indices across parallel arrays.
 #![allow(clippy::needless_range_loop)]
 
+pub mod cache;
+pub mod client;
 pub mod dataset;
 pub mod export;
 pub mod knn;
 pub mod llm;
 pub mod parse;
 pub mod prompt;
+pub mod service;
 pub mod source;
+pub mod stats;
 
 pub use parse::{
     parse_action_output, parse_action_output_with, parse_mask_output, parse_mask_output_with,

@@ -18,10 +18,46 @@ pub enum MaskSourceError {
     },
 }
 
+/// A mask and the source that produced it (a cache answers some states itself and passes
+/// others to its model).
+pub type TaggedMask = (Mask, MaskSourceKind);
+
 /// A source of feasible-action masks.
 pub trait MaskSource: Send + Sync {
     /// What the wire calls it.
     fn kind(&self) -> MaskSourceKind;
+
+    /// Version of the model behind the masks (a checksum of its weights, 0 when the source
+    /// has no model); the service sends it with every answer and caches record it.
+    fn model_version(&self) -> u64 {
+        0
+    }
+
+    /// Whether one call on a batch is much cheaper than calls on its states (a language
+    /// model). The service waits up to `max_wait_us` to fill batches only for such sources.
+    fn batches(&self) -> bool {
+        false
+    }
+
+    /// An answer without calling a model, when the source has one at hand (a cache hit).
+    fn lookup(&self, _obs: &ObsWindow) -> Option<Mask> {
+        None
+    }
+
+    /// Masks for states that [`MaskSource::lookup`] did not answer (a cache sends them to its
+    /// model without looking them up again).
+    fn answer_misses(&self, batch: &[ObsWindow]) -> Vec<Result<TaggedMask, MaskSourceError>> {
+        self.masks_tagged(batch)
+    }
+
+    /// Masks for a batch with the source of each.
+    fn masks_tagged(&self, batch: &[ObsWindow]) -> Vec<Result<TaggedMask, MaskSourceError>> {
+        let kind = self.kind();
+        self.masks(batch)
+            .into_iter()
+            .map(|r| r.map(|m| (m, kind)))
+            .collect()
+    }
 
     /// The mask for one observation window (oldest step first).
     fn mask(&self, obs: &ObsWindow) -> Result<Mask, MaskSourceError>;

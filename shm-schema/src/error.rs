@@ -20,6 +20,9 @@ pub enum SchemaError {
     /// An unknown mask-source tag on the wire.
     #[error("unknown mask source tag {tag}: expected 0 (llm), 1 (cache), 2 (knn), 3 (full) or 4 (fallback)")]
     UnknownMaskSource { tag: u8 },
+    /// An unknown mask-status tag on the wire.
+    #[error("unknown mask status tag {tag}: expected 0 (ok), 1 (fingerprint mismatch) or 2 (source failed)")]
+    UnknownMaskStatus { tag: u8 },
     /// The peer was built with another wire schema.
     #[error("schema fingerprint mismatch: this process has {ours:#018x}, the peer sent {theirs:#018x}; rebuild both from the same hvacrl version")]
     FingerprintMismatch { ours: u64, theirs: u64 },

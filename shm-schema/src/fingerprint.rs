@@ -73,6 +73,8 @@ const fn compute() -> u64 {
     h = mix(h, offset_of!(MaskResponse, mask));
     h = mix(h, offset_of!(MaskResponse, service_latency_us));
     h = mix(h, offset_of!(MaskResponse, source));
+    h = mix(h, offset_of!(MaskResponse, status));
+    h = mix(h, offset_of!(MaskResponse, service_fingerprint));
     // PolicyHeader.
     h = fnv1a(h, b"PolicyHeader");
     h = mix(h, size_of::<PolicyHeader>());

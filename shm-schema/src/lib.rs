@@ -31,4 +31,6 @@ pub use fingerprint::checksum64;
 pub use fingerprint::{check_fingerprint, schema_fingerprint, SCHEMA_VERSION};
 pub use mask::Mask;
 pub use rng::Rng;
-pub use wire::{MaskRequest, MaskResponse, MaskSourceKind, PolicyHeader, Transition, ZeroCopySend};
+pub use wire::{
+    MaskRequest, MaskResponse, MaskSourceKind, MaskStatus, PolicyHeader, Transition, ZeroCopySend,
+};

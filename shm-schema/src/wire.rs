@@ -155,8 +155,36 @@ pub struct MaskResponse {
     pub service_latency_us: u32,
     /// [`MaskSourceKind`] tag.
     pub source: u8,
+    /// [`MaskStatus`] tag: whether `mask` is an answer or the request was refused.
+    pub status: u8,
     /// Explicit padding, always zero.
-    pub _pad: [u8; 7],
+    pub _pad: [u8; 6],
+    /// The service's schema fingerprint (so a refused client can name both).
+    pub service_fingerprint: u64,
+}
+
+/// Whether a [`MaskResponse`] answers the request.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum MaskStatus {
+    /// `mask` is the answer.
+    Ok = 0,
+    /// The request's schema fingerprint differs from the service's; `mask` is meaningless.
+    FingerprintMismatch = 1,
+    /// The mask source failed on this state; `mask` is meaningless.
+    SourceFailed = 2,
+}
+
+impl MaskStatus {
+    /// Decode a wire tag.
+    pub fn from_tag(tag: u8) -> Result<Self, SchemaError> {
+        Ok(match tag {
+            0 => MaskStatus::Ok,
+            1 => MaskStatus::FingerprintMismatch,
+            2 => MaskStatus::SourceFailed,
+            _ => return Err(SchemaError::UnknownMaskStatus { tag }),
+        })
+    }
 }
 
 impl MaskResponse {
@@ -168,6 +196,11 @@ impl MaskResponse {
     /// The source, validated.
     pub fn source(&self) -> Result<MaskSourceKind, SchemaError> {
         MaskSourceKind::from_tag(self.source)
+    }
+
+    /// The status, validated.
+    pub fn status(&self) -> Result<MaskStatus, SchemaError> {
+        MaskStatus::from_tag(self.status)
     }
 }
 
@@ -197,7 +230,7 @@ const _: () = {
     assert!(align_of::<Transition>() == 8);
     assert!(size_of::<MaskRequest>() == 8 + 8 + 4 * 4 + OBS_DIM * 4);
     assert!(align_of::<MaskRequest>() == 8);
-    assert!(size_of::<MaskResponse>() == 32);
+    assert!(size_of::<MaskResponse>() == 40);
     assert!(size_of::<PolicyHeader>() == 40);
 };
 

@@ -1,11 +1,28 @@
 //! `hvacrl mask parse`: check one model output against the strict schema.
+//! `hvacrl mask warm-cache`: fill the mask cache offline from the record's states.
+//! `hvacrl mask request`: ask a running mask service for the record's states' masks.
 
-use std::io::Read;
+use std::collections::{BTreeMap, HashSet};
+use std::io::{IsTerminal, Read};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
 
-use anyhow::{Context as _, Result};
+use anyhow::{bail, Context as _, Result};
 use clap::Subcommand;
+use hvacrl_mask::cache::CachedSource;
+use hvacrl_mask::client::{Fallback, MaskClient, MaskQuery};
+use hvacrl_mask::llm::corpus::{simulated_states, Task};
+use hvacrl_mask::llm::embedded;
 use hvacrl_mask::parse::parse_mask_output_with;
+use hvacrl_mask::service::ipc::IpcClient;
+use hvacrl_mask::service::ServiceSettings;
+use hvacrl_mask::source::MaskSource;
+use hvacrl_schema::layout::ObsWindow;
+use hvacrl_sim::episode::DayLibrary;
+use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::commands::maskservice::{knn_source, open_cache, split_dataset};
 use crate::context::Context;
 
 #[derive(Subcommand, Debug)]
@@ -16,10 +33,228 @@ pub enum MaskCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Fill the mask cache offline: run the embedded mask model over the record's states
+    /// (and optionally simulated days) and save the cache for `[mask_service] cache_file`.
+    WarmCache {
+        /// Where to write the cache [default: <output_dir>/mask-cache.bin].
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Also run this many simulated training days (kNN-masked policy with exploration,
+        /// as in pretraining) and cache their states.
+        #[arg(long, default_value_t = 0)]
+        sim_days: usize,
+        /// Use only the first N states (tests).
+        #[arg(long)]
+        limit: Option<usize>,
+    },
+    /// Ask a running mask service (`hvacrl mask-service --run RUN`) for the masks of the
+    /// record's states and print what came back (answers, fallbacks, round trips).
+    Request {
+        /// Run id of the service.
+        #[arg(long)]
+        run: String,
+        /// States to ask about.
+        #[arg(long, default_value_t = 16)]
+        count: usize,
+        /// States per request round (one client, requests in flight at once).
+        #[arg(long, default_value_t = 1)]
+        batch: usize,
+        /// Override `[mask_service] request_timeout_ms`.
+        #[arg(long)]
+        timeout_ms: Option<u64>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
-pub fn run(_ctx: &Context, cmd: MaskCmd) -> Result<()> {
+fn bar(len: u64, what: &str) -> ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+fn warm_cache(
+    ctx: &Context,
+    out: Option<PathBuf>,
+    sim_days: usize,
+    limit: Option<usize>,
+) -> Result<()> {
+    let cfg = ctx.config()?;
+    let record = ctx.record(&cfg)?;
+    let t0 = Instant::now();
+    let (train, test) = split_dataset(&cfg, &record)?;
+    // States only (no labels): every recorded state, the held-out days' too.
+    let mut states: Vec<ObsWindow> = (0..train.samples.len())
+        .map(|i| train.window(i))
+        .chain((0..test.samples.len()).map(|i| test.window(i)))
+        .collect();
+    let n_record = states.len();
+    if sim_days > 0 {
+        let library = Arc::new(DayLibrary::build(&record, &cfg)?);
+        let knn = knn_source(&cfg, &record)?;
+        let sim = simulated_states(
+            &cfg,
+            library,
+            knn.index(),
+            sim_days,
+            cfg.llm.sim_explore,
+            cfg.llm.seed,
+        )?;
+        states.extend(sim.into_iter().map(|l| l.obs));
+    }
+    if let Some(n) = limit {
+        states.truncate(n);
+    }
+    let out = out.unwrap_or_else(|| PathBuf::from(&cfg.data.output_dir).join("mask-cache.bin"));
+    let cache = open_cache(&cfg, None)?;
+    let model: Arc<dyn MaskSource> = Arc::new(embedded::llm(
+        Task::Mask,
+        crate::commands::llm::decode_options(&cfg),
+    )?);
+    let src = CachedSource::new(model, cache.clone());
+    // One model call per distinct key.
+    let mut seen = HashSet::new();
+    let unique: Vec<ObsWindow> = states
+        .iter()
+        .filter(|o| seen.insert(cache.key(o)))
+        .copied()
+        .collect();
+    let batch = cfg.mask_service.max_batch.max(1) as usize;
+    let pb = bar(unique.len() as u64, "warming");
+    let t = Instant::now();
+    let mut failed = 0usize;
+    for chunk in unique.chunks(batch) {
+        failed += src.fill(chunk).iter().filter(|r| r.is_err()).count();
+        pb.inc(chunk.len() as u64);
+    }
+    pb.finish_and_clear();
+    let model_s = t.elapsed().as_secs_f64();
+    cache.save(&out)?;
+    println!(
+        "mask cache {}: {} entries from {} states ({} recorded, {} simulated; {} distinct keys), \
+         {:.1} s of model time ({:.0} masks/s), {} failed, {:.1} s in all",
+        out.display(),
+        cache.len(),
+        states.len(),
+        n_record.min(states.len()),
+        states.len().saturating_sub(n_record),
+        unique.len(),
+        model_s,
+        unique.len() as f64 / model_s.max(1e-9),
+        failed,
+        t0.elapsed().as_secs_f64()
+    );
+    println!(
+        "use it with [mask_service] source = \"cache+llm\" and cache_file = {:?}",
+        out.display().to_string()
+    );
+    Ok(())
+}
+
+fn request(
+    ctx: &Context,
+    run: &str,
+    count: usize,
+    batch: usize,
+    timeout_ms: Option<u64>,
+    json: bool,
+) -> Result<()> {
+    if batch == 0 {
+        bail!("--batch 0: expected at least 1");
+    }
+    let mut cfg = ctx.config()?;
+    if let Some(t) = timeout_ms {
+        cfg.mask_service.request_timeout_ms = t.max(1);
+    }
+    let settings = ServiceSettings::from_config(&cfg.mask_service);
+    if batch > settings.max_requests_per_client {
+        bail!(
+            "--batch {batch}: at most [mask_service] max_requests_per_client = {} in flight",
+            settings.max_requests_per_client
+        );
+    }
+    let record = ctx.record(&cfg)?;
+    let (train, _) = split_dataset(&cfg, &record)?;
+    let knn: Option<Arc<dyn MaskSource>> = match cfg.mask_service.fallback {
+        hvacrl_config::FallbackPolicy::Knn => Some(Arc::new(knn_source(&cfg, &record)?)),
+        _ => None,
+    };
+    let fallback = Fallback::from_policy(cfg.mask_service.fallback, knn)?;
+    let transport = IpcClient::connect(run, &settings)?;
+    let mut client = MaskClient::new(Box::new(transport), &settings, fallback);
+    let windows: Vec<ObsWindow> = (0..count.min(train.samples.len()))
+        .map(|i| train.window(i))
+        .collect();
+    let mut sources: BTreeMap<&'static str, u64> = BTreeMap::new();
+    eprintln!("asking {run}/mask about {} states", windows.len());
+    let t = Instant::now();
+    for (c, chunk) in windows.chunks(batch).enumerate() {
+        let queries: Vec<MaskQuery<'_>> = chunk
+            .iter()
+            .enumerate()
+            .map(|(k, obs)| MaskQuery {
+                env_id: (c * batch + k) as u32,
+                day_of_year: 0,
+                minute_of_day: 0,
+                obs,
+            })
+            .collect();
+        for a in client.request_many(&queries)? {
+            *sources.entry(a.source.name()).or_default() += 1;
+        }
+    }
+    let elapsed = t.elapsed();
+    let rep = client.stats().report();
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "run": run,
+                "states": windows.len(),
+                "seconds": elapsed.as_secs_f64(),
+                "sources": sources,
+                "client": rep,
+            })
+        );
+    } else {
+        println!(
+            "{} states from {run}/mask in {:.3} s: answered {}, timeouts {}, no service {}, failed {}; sources {:?}; round trip p50 {:.0} µs, p99 {:.0} µs",
+            windows.len(),
+            elapsed.as_secs_f64(),
+            rep.answered,
+            rep.timeouts,
+            rep.no_service,
+            rep.source_failed + rep.send_failed,
+            sources,
+            rep.round_trip.p50_us,
+            rep.round_trip.p99_us
+        );
+    }
+    Ok(())
+}
+
+pub fn run(ctx: &Context, cmd: MaskCmd) -> Result<()> {
     match cmd {
+        MaskCmd::WarmCache {
+            out,
+            sim_days,
+            limit,
+        } => warm_cache(ctx, out, sim_days, limit)?,
+        MaskCmd::Request {
+            run,
+            count,
+            batch,
+            timeout_ms,
+            json,
+        } => request(ctx, &run, count, batch, timeout_ms, json)?,
         MaskCmd::Parse { json } => {
             let mut input = Vec::new();
             std::io::stdin()

@@ -7,6 +7,7 @@ pub mod data;
 pub mod labels;
 pub mod llm;
 pub mod mask;
+pub mod maskservice;
 pub mod replay;
 pub mod sim;
 pub mod train;

@@ -13,7 +13,6 @@ use std::time::Instant;
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, ValueEnum};
 use hvacrl_config::Config;
-use hvacrl_config::MaskSourceName;
 use hvacrl_learner::agents::{
     Controller, FullRandom, LlmDirect, MaskedRandom, QPolicy, RecordPolicy, RuleController,
 };
@@ -187,16 +186,9 @@ fn setup(ctx: &Context) -> Result<Setup> {
     }
     let knn = KnnSource::new(KnnIndex::build(&train, &cfg.labels));
     let opts = crate::commands::llm::decode_options(&cfg);
-    let (masks, mask_name): (Arc<dyn MaskSource>, &str) = match cfg.mask_service.source {
-        MaskSourceName::Knn => (Arc::new(knn), "knn"),
-        MaskSourceName::Llm => (Arc::new(embedded::llm(Task::Mask, opts.clone())?), "llm"),
-        MaskSourceName::Full => (Arc::new(FullSource), "full"),
-        MaskSourceName::CacheLlm | MaskSourceName::Fixed => bail!(
-            "[mask_service] source = {:?}: `hvacrl train` runs one process with `knn`, `llm` \
-             or `full` masks (the cache comes with the mask service)",
-            cfg.mask_service.source
-        ),
-    };
+    // `cache+llm` runs the cache in this process, in front of the embedded model.
+    let built = crate::commands::maskservice::build_source(&cfg, || Ok(knn.clone()), None)?;
+    let (masks, mask_name) = (built.source, built.name);
     let llm_direct = Arc::new(embedded::llm(Task::Direct, opts)?);
     let windows: Vec<_> = (0..train.samples.len()).map(|i| train.window(i)).collect();
     let norm = Normalizer::fit(&windows);
@@ -226,7 +218,7 @@ fn parse_seeds(s: &str) -> Result<Vec<u64>> {
     }
 }
 
-fn run_dir(cfg: &Config, run: &str) -> Result<PathBuf> {
+pub fn run_dir(cfg: &Config, run: &str) -> Result<PathBuf> {
     if run.is_empty() || run.contains(['/', '\\']) || run == "." || run == ".." {
         bail!("--run {run:?}: expected a plain name (letters, digits, '-', '_')");
     }

@@ -62,6 +62,7 @@ pub struct LlmModel {
     task: Task,
     prefix: EnginePrefix,
     opts: DecodeOptions,
+    version: u64,
 }
 
 impl LlmModel {
@@ -114,8 +115,17 @@ impl LlmModel {
             tok,
             task,
             prefix,
+            version: model_version(0, &opts),
             opts,
         })
+    }
+
+    /// Name the weights' version (a checksum of the weight files: caches filled by this
+    /// model record it and refuse another model's). The decode options are mixed in, since
+    /// they change the answers too.
+    pub fn with_version(mut self, weights_checksum: u64) -> LlmModel {
+        self.version = model_version(weights_checksum, &self.opts);
+        self
     }
 
     /// The task this model answers.
@@ -292,9 +302,23 @@ impl LlmModel {
     }
 }
 
+/// The version a model reports: its weights' checksum with the decode options mixed in.
+pub fn model_version(weights_checksum: u64, opts: &DecodeOptions) -> u64 {
+    weights_checksum
+        ^ ((opts.prompt_steps as u64) << 56 | opts.analysis.map_or(0, |a| a as u64 + 1))
+}
+
 impl MaskSource for LlmModel {
     fn kind(&self) -> MaskSourceKind {
         MaskSourceKind::Llm
+    }
+
+    fn model_version(&self) -> u64 {
+        self.version
+    }
+
+    fn batches(&self) -> bool {
+        true
     }
 
     fn mask(&self, obs: &ObsWindow) -> std::result::Result<Mask, MaskSourceError> {

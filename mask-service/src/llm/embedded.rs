@@ -46,7 +46,21 @@ pub fn model(task: Task) -> Result<Llama> {
 
 /// The embedded model ready to decode `task`.
 pub fn llm(task: Task, opts: DecodeOptions) -> Result<LlmModel> {
-    LlmModel::new(&model(task)?, task, opts)
+    Ok(LlmModel::new(&model(task)?, task, opts)?.with_version(weights_checksum(task)))
+}
+
+/// The version [`llm`] reports for `task` with `opts`, without loading the model.
+pub fn llm_version(task: Task, opts: &DecodeOptions) -> u64 {
+    super::decode::model_version(weights_checksum(task), opts)
+}
+
+/// FNV-1a over the embedded base and `task`'s adapter weights.
+pub fn weights_checksum(task: Task) -> u64 {
+    let adapter = match task {
+        Task::Mask => MASK_WEIGHTS,
+        Task::Direct => DIRECT_WEIGHTS,
+    };
+    hvacrl_schema::checksum64(BASE_WEIGHTS) ^ hvacrl_schema::checksum64(adapter).rotate_left(1)
 }
 
 #[cfg(test)]

@@ -1,0 +1,350 @@
+//! The mask service over iceoryx2 request/response, service `<run>/mask`.
+//!
+//! Server and clients open the service with the same limits from `[mask_service]`
+//! (clients, requests in flight per client, nodes), so either may start first; a service
+//! left with other limits by another configuration is refused with a message naming the
+//! keys. Before that, [`check_limits`] checks that the machine can provide them: open files
+//! (iceoryx2 maps one shared-memory segment per connection) and `/dev/shm` space.
+//!
+//! Crashed processes leave their iceoryx2 nodes behind; the server cleans dead nodes at
+//! start and every half second, so a `kill -9`'d client frees its slot and a restarted
+//! server can take over the service of one that died.
+
+use std::collections::HashMap;
+use std::time::Duration;
+
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::node::Node;
+use iceoryx2::pending_response::PendingResponse;
+use iceoryx2::port::client::Client;
+use iceoryx2::port::server::Server;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::request_response::PortFactory;
+
+use hvacrl_schema::{MaskRequest, MaskResponse};
+
+use super::{Queued, ServerPort, ServiceError, ServiceSettings};
+use crate::client::{ClientTransport, Sent};
+
+type Factory = PortFactory<ipc::Service, MaskRequest, (), MaskResponse, ()>;
+type IoxServer = Server<ipc::Service, MaskRequest, (), MaskResponse, ()>;
+type IoxActive = ActiveRequest<ipc::Service, MaskRequest, (), MaskResponse, ()>;
+type IoxClient = Client<ipc::Service, MaskRequest, (), MaskResponse, ()>;
+type IoxPending = PendingResponse<ipc::Service, MaskRequest, (), MaskResponse, ()>;
+
+/// The iceoryx2 service name of a run's mask service.
+pub fn service_name(run: &str) -> String {
+    format!("{run}/mask")
+}
+
+fn ipc_err(what: impl Into<String>, detail: impl std::fmt::Debug, hint: &str) -> ServiceError {
+    ServiceError::Ipc {
+        what: what.into(),
+        detail: format!("{detail:?}"),
+        hint: hint.to_string(),
+    }
+}
+
+/// File descriptors and `/dev/shm` bytes the limits need (rough upper bounds).
+pub fn needed_resources(s: &ServiceSettings) -> (u64, u64) {
+    let fds = 64 + 6 * s.max_clients as u64;
+    let per_request =
+        (std::mem::size_of::<MaskRequest>() + std::mem::size_of::<MaskResponse>()) as u64 + 256;
+    let shm = s.max_clients as u64 * s.max_requests_per_client as u64 * per_request * 4 + (8 << 20);
+    (fds, shm)
+}
+
+/// Check (and where allowed raise) the machine's limits for these settings. The error names
+/// what is missing and the config keys that size it.
+pub fn check_limits(s: &ServiceSettings) -> Result<(), ServiceError> {
+    let (fds, shm) = needed_resources(s);
+    // Open files.
+    let mut lim = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit/setrlimit only read/write the struct we pass.
+    unsafe {
+        if libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) == 0 && lim.rlim_cur < fds {
+            if lim.rlim_max < fds {
+                return Err(ServiceError::Limits(format!(
+                    "the mask service needs about {fds} open files for [mask_service] max_clients = {}, \
+                     but this process may open at most {} (hard limit); raise it (`ulimit -Hn`) or lower max_clients",
+                    s.max_clients, lim.rlim_max
+                )));
+            }
+            let raised = libc::rlimit {
+                rlim_cur: fds as libc::rlim_t,
+                rlim_max: lim.rlim_max,
+            };
+            if libc::setrlimit(libc::RLIMIT_NOFILE, &raised) != 0 {
+                return Err(ServiceError::Limits(format!(
+                    "the mask service needs about {fds} open files for [mask_service] max_clients = {}, \
+                     the soft limit is {} and could not be raised",
+                    s.max_clients, lim.rlim_cur
+                )));
+            }
+        }
+    }
+    // Shared memory.
+    #[cfg(target_os = "linux")]
+    {
+        let path = c"/dev/shm";
+        // SAFETY: statvfs writes into the zeroed struct we pass.
+        let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+        if unsafe { libc::statvfs(path.as_ptr(), &mut st) } == 0 {
+            let free = st.f_bavail as u64 * st.f_frsize as u64;
+            if free < shm {
+                return Err(ServiceError::Limits(format!(
+                    "the mask service needs about {} MiB of shared memory in /dev/shm for [mask_service] \
+                     max_clients = {} × max_requests_per_client = {}, only {} MiB are free; free some \
+                     (stale iceoryx2 files of crashed runs: `hvacrl mask-service --cleanup`) or lower those keys",
+                    shm >> 20,
+                    s.max_clients,
+                    s.max_requests_per_client,
+                    free >> 20
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// iceoryx2 logs to stderr at warning level by default (e.g. that no iceoryx2 config file
+/// exists, which is how this project runs); keep errors only unless `IOX2_LOG_LEVEL` says
+/// otherwise.
+fn quiet_iceoryx2_logs() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| set_log_level_from_env_or(LogLevel::Error));
+}
+
+fn node(role: &str, run: &str, signals: bool) -> Result<Node<ipc::Service>, ServiceError> {
+    quiet_iceoryx2_logs();
+    let raw = format!("hvacrl-{role}-{run}");
+    let name = NodeName::new(&raw).map_err(|e| ipc_err(format!("node name {raw:?}"), e, ""))?;
+    NodeBuilder::new()
+        .name(&name)
+        .signal_handling_mode(if signals {
+            SignalHandlingMode::HandleTerminationRequests
+        } else {
+            SignalHandlingMode::Disabled
+        })
+        .create::<ipc::Service>()
+        .map_err(|e| ipc_err("cannot create an iceoryx2 node", e, ""))
+}
+
+fn open(
+    node: &Node<ipc::Service>,
+    run: &str,
+    s: &ServiceSettings,
+) -> Result<Factory, ServiceError> {
+    let raw = service_name(run);
+    let name: ServiceName = raw
+        .as_str()
+        .try_into()
+        .map_err(|e| ipc_err(format!("service name {raw:?} (from the run id)"), e, ""))?;
+    node.service_builder(&name)
+        .request_response::<MaskRequest, MaskResponse>()
+        .max_clients(s.max_clients)
+        .max_servers(2)
+        .max_nodes(s.max_clients + 4)
+        .max_active_requests_per_client(s.max_requests_per_client)
+        .max_loaned_requests(2)
+        .max_response_buffer_size(2)
+        .open_or_create()
+        .map_err(|e| {
+            ipc_err(
+                format!("cannot open the mask service {raw:?}"),
+                e,
+                " (it exists with other limits: every process of a run must use the same \
+                 [mask_service] max_clients and max_requests_per_client)",
+            )
+        })
+}
+
+/// Remove what crashed processes left in iceoryx2's shared memory; returns how many dead
+/// nodes were cleaned.
+pub fn cleanup_dead_nodes() -> u64 {
+    quiet_iceoryx2_logs();
+    let mut n = 0;
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::<ipc::Service>::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                n += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    n
+}
+
+/// The server side of `<run>/mask`.
+pub struct IpcServer {
+    node: Node<ipc::Service>,
+    _service: Factory,
+    server: IoxServer,
+    terminated: bool,
+    idle_polls: u32,
+}
+
+impl IpcServer {
+    /// Create the server for `run`. With `signals`, SIGINT/SIGTERM end [`IpcServer::terminated`]
+    /// (the `hvacrl mask-service` process); threads in other programs pass false.
+    pub fn create(
+        run: &str,
+        s: &ServiceSettings,
+        signals: bool,
+    ) -> Result<IpcServer, ServiceError> {
+        check_limits(s)?;
+        let node = node("mask-service", run, signals)?;
+        let cleaned = cleanup_dead_nodes();
+        if cleaned > 0 {
+            tracing::info!("cleaned {cleaned} dead iceoryx2 node(s) left by crashed processes");
+        }
+        let service = open(&node, run, s)?;
+        let server = service.server_builder().create().map_err(|e| {
+            ipc_err(
+                format!("cannot create the server of {:?}", service_name(run)),
+                e,
+                " (is another mask service already serving this run?)",
+            )
+        })?;
+        Ok(IpcServer {
+            node,
+            _service: service,
+            server,
+            terminated: false,
+            idle_polls: 0,
+        })
+    }
+
+    /// Whether SIGINT or SIGTERM arrived.
+    pub fn terminated(&self) -> bool {
+        self.terminated
+    }
+}
+
+impl ServerPort for IpcServer {
+    type Reply = IoxActive;
+
+    fn poll(&mut self, out: &mut Vec<Queued<IoxActive>>) -> Result<(), ServiceError> {
+        loop {
+            match self.server.receive() {
+                Ok(Some(active)) => {
+                    let req = *active.payload();
+                    out.push(Queued {
+                        req,
+                        reply_to: active,
+                        arrived: std::time::Instant::now(),
+                    });
+                    self.idle_polls = 0;
+                }
+                Ok(None) => return Ok(()),
+                Err(e) => {
+                    // A connection to a dead client fails; the cleanup removes it.
+                    tracing::debug!("mask service receive: {e:?}");
+                    return Ok(());
+                }
+            }
+        }
+    }
+
+    fn reply(&mut self, to: IoxActive, resp: &MaskResponse) -> bool {
+        if !to.is_connected() {
+            return false;
+        }
+        to.send_copy(*resp).is_ok()
+    }
+
+    fn idle(&mut self, timeout: Duration) {
+        // Yield first (answers within microseconds when busy), then sleep.
+        self.idle_polls = self.idle_polls.saturating_add(1);
+        if self.idle_polls < 64 {
+            std::thread::yield_now();
+            return;
+        }
+        let nap = timeout.min(Duration::from_micros(50));
+        if self.node.wait(nap).is_err() {
+            self.terminated = true;
+        }
+    }
+
+    fn housekeeping(&mut self) -> u64 {
+        cleanup_dead_nodes()
+    }
+
+    fn should_stop(&self) -> bool {
+        self.terminated
+    }
+}
+
+/// The client side of `<run>/mask`.
+pub struct IpcClient {
+    _node: Node<ipc::Service>,
+    _service: Factory,
+    client: IoxClient,
+    pending: HashMap<u64, IoxPending>,
+    polls: u32,
+}
+
+impl IpcClient {
+    /// Connect to `run`'s mask service (creating the service if no server is up yet, so a
+    /// client may start first and be answered once the server comes).
+    pub fn connect(run: &str, s: &ServiceSettings) -> Result<IpcClient, ServiceError> {
+        let node = node("mask-client", run, false)?;
+        let service = open(&node, run, s)?;
+        let client = service.client_builder().create().map_err(|e| {
+            ipc_err(
+                format!("cannot create a client of {:?}", service_name(run)),
+                e,
+                " (more clients than [mask_service] max_clients? dead ones are cleaned by the service)",
+            )
+        })?;
+        Ok(IpcClient {
+            _node: node,
+            _service: service,
+            client,
+            pending: HashMap::new(),
+            polls: 0,
+        })
+    }
+}
+
+impl ClientTransport for IpcClient {
+    fn send(&mut self, req: &MaskRequest) -> Result<Sent, String> {
+        let pending = self.client.send_copy(*req).map_err(|e| format!("{e:?}"))?;
+        if pending.number_of_server_connections() == 0 {
+            return Ok(Sent::NoServer);
+        }
+        self.pending.insert(req.request_id, pending);
+        self.polls = 0;
+        Ok(Sent::Queued)
+    }
+
+    fn poll(&mut self, out: &mut Vec<MaskResponse>) {
+        self.pending.retain(|_, p| match p.receive() {
+            Ok(Some(resp)) => {
+                out.push(*resp);
+                false
+            }
+            _ => true,
+        });
+    }
+
+    fn abandon(&mut self, request_id: u64) {
+        self.pending.remove(&request_id);
+    }
+
+    fn wait(&mut self, remaining: Duration) {
+        self.polls = self.polls.saturating_add(1);
+        if self.polls < 32 {
+            std::thread::yield_now();
+        } else {
+            std::thread::sleep(remaining.min(Duration::from_micros(20)));
+        }
+    }
+
+    fn recover(&mut self) {
+        cleanup_dead_nodes();
+    }
+}

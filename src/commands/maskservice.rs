@@ -1,0 +1,264 @@
+//! `hvacrl mask-service`: the batched mask service of a run, and the source builder that
+//! `hvacrl train`, `hvacrl mask warm-cache` and the benchmarks share.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Context as _, Result};
+use clap::Args;
+use hvacrl_config::{Config, MaskSourceName};
+use hvacrl_mask::cache::{CachedSource, MaskCache, Quantisation};
+use hvacrl_mask::dataset::Dataset;
+use hvacrl_mask::knn::KnnIndex;
+use hvacrl_mask::llm::corpus::Task;
+use hvacrl_mask::llm::embedded;
+use hvacrl_mask::service::ipc::{cleanup_dead_nodes, IpcServer};
+use hvacrl_mask::service::{Service, ServiceSettings};
+use hvacrl_mask::source::{FixedSource, FullSource, KnnSource, MaskSource};
+use hvacrl_schema::Mask;
+use hvacrl_sim::episode::config_days;
+use hvacrl_sim::record::Record;
+
+use crate::context::Context;
+
+/// A mask source built from config.
+pub struct BuiltSource {
+    /// The source the service (or trainer) calls.
+    pub source: Arc<dyn MaskSource>,
+    /// Its config name.
+    pub name: &'static str,
+    /// The cache, for `cache+llm`.
+    pub cache: Option<Arc<MaskCache>>,
+}
+
+/// The record's states outside the held-out days, and the held-out ones.
+pub fn split_dataset(cfg: &Config, record: &Record) -> Result<(Dataset, Dataset)> {
+    let heldout = config_days(record, "heldout_days", &cfg.episodes.heldout_days)?;
+    let data = Dataset::build(record, cfg);
+    let names: Vec<String> = heldout.iter().map(|d| d.to_string()).collect();
+    let (train, test) = data.split_off_days(&names);
+    if train.samples.is_empty() {
+        bail!("the record has no training states outside the held-out days {names:?}");
+    }
+    Ok((train, test))
+}
+
+/// The kNN source over the training days (never the held-out days' operator actions).
+pub fn knn_source(cfg: &Config, record: &Record) -> Result<KnnSource> {
+    let (train, _) = split_dataset(cfg, record)?;
+    Ok(KnnSource::new(KnnIndex::build(&train, &cfg.labels)))
+}
+
+/// The embedded mask model's cache: loaded from `file` (or `[mask_service] cache_file`)
+/// when one is named, else empty.
+pub fn open_cache(cfg: &Config, file: Option<&Path>) -> Result<Arc<MaskCache>> {
+    let ms = &cfg.mask_service;
+    let quant = Quantisation::from_config(ms);
+    let version = embedded::llm_version(Task::Mask, &crate::commands::llm::decode_options(cfg));
+    let path: Option<PathBuf> = file
+        .map(Path::to_path_buf)
+        .or_else(|| (!ms.cache_file.is_empty()).then(|| PathBuf::from(&ms.cache_file)));
+    let cache = match path {
+        Some(p) => {
+            let c = MaskCache::load(&p, quant, "llm", version, ms.cache_max_entries as usize)?;
+            tracing::info!("mask cache {}: {} entries", p.display(), c.len());
+            c
+        }
+        None => MaskCache::new(quant, "llm", version, ms.cache_max_entries as usize),
+    };
+    Ok(Arc::new(cache))
+}
+
+/// The source `[mask_service] source` names (`knn` is built over the training days).
+pub fn build_source(
+    cfg: &Config,
+    knn: impl FnOnce() -> Result<KnnSource>,
+    cache_file: Option<&Path>,
+) -> Result<BuiltSource> {
+    let opts = crate::commands::llm::decode_options(cfg);
+    let ms = &cfg.mask_service;
+    Ok(match ms.source {
+        MaskSourceName::Knn => BuiltSource {
+            source: Arc::new(knn()?),
+            name: "knn",
+            cache: None,
+        },
+        MaskSourceName::Llm => BuiltSource {
+            source: Arc::new(embedded::llm(Task::Mask, opts)?),
+            name: "llm",
+            cache: None,
+        },
+        MaskSourceName::CacheLlm => {
+            let cache = open_cache(cfg, cache_file)?;
+            let model: Arc<dyn MaskSource> = Arc::new(embedded::llm(Task::Mask, opts)?);
+            BuiltSource {
+                source: Arc::new(CachedSource::new(model, cache.clone())),
+                name: "cache+llm",
+                cache: Some(cache),
+            }
+        }
+        MaskSourceName::Full => BuiltSource {
+            source: Arc::new(FullSource),
+            name: "full",
+            cache: None,
+        },
+        MaskSourceName::Fixed => {
+            let mut sets = [0u8; 7];
+            sets.copy_from_slice(&ms.fixed_zone_sets);
+            BuiltSource {
+                source: Arc::new(FixedSource(Mask::from_zone_sets(sets)?)),
+                name: "fixed",
+                cache: None,
+            }
+        }
+    })
+}
+
+/// `hvacrl mask-service`.
+#[derive(Args, Debug)]
+pub struct MaskServiceArgs {
+    /// Run id: the service is `<run>/mask`.
+    #[arg(long)]
+    pub run: String,
+    /// Override `[mask_service] source` (llm, knn, cache+llm, full, fixed).
+    #[arg(long)]
+    pub source: Option<String>,
+    /// Override `[mask_service] max_batch`.
+    #[arg(long)]
+    pub max_batch: Option<u32>,
+    /// Override `[mask_service] max_wait_us`.
+    #[arg(long)]
+    pub max_wait_us: Option<u64>,
+    /// Cache file to load (overrides `[mask_service] cache_file`; `cache+llm` only).
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+    /// Write the statistics (counts, latency histograms, cache hit rate) as JSON here,
+    /// every 5 s and at exit [default: <output_dir>/<run>/mask-service.json].
+    #[arg(long)]
+    pub stats: Option<PathBuf>,
+    /// Save the cache here at exit (`cache+llm`), so its misses are kept for the next start.
+    #[arg(long)]
+    pub save_cache: Option<PathBuf>,
+}
+
+/// Apply `--source`, `--max-batch` and `--max-wait-us`.
+pub fn apply_overrides(cfg: &mut Config, a: &MaskServiceArgs) -> Result<()> {
+    if let Some(s) = &a.source {
+        cfg.mask_service.source = serde_json::from_value(serde_json::Value::String(s.clone()))
+            .map_err(|_| {
+                anyhow::anyhow!("--source {s:?}: expected one of llm, knn, cache+llm, full, fixed")
+            })?;
+    }
+    if let Some(b) = a.max_batch {
+        if b == 0 {
+            bail!("--max-batch 0: expected at least 1");
+        }
+        cfg.mask_service.max_batch = b;
+    }
+    if let Some(w) = a.max_wait_us {
+        cfg.mask_service.max_wait_us = w;
+    }
+    Ok(())
+}
+
+pub fn run(ctx: &Context, a: MaskServiceArgs) -> Result<()> {
+    let mut cfg = ctx.config()?;
+    apply_overrides(&mut cfg, &a)?;
+    let run_dir = crate::commands::train::run_dir(&cfg, &a.run)?;
+    let settings = ServiceSettings::from_config(&cfg.mask_service);
+    let t = Instant::now();
+    let built = build_source(
+        &cfg,
+        || {
+            let record = ctx.record(&cfg)?;
+            knn_source(&cfg, &record)
+        },
+        a.cache.as_deref(),
+    )?;
+    let mut server = IpcServer::create(&a.run, &settings, true)
+        .with_context(|| format!("starting the mask service of run {:?}", a.run))?;
+    let service = Service::new(
+        built.source.clone(),
+        built.name,
+        built.cache.clone(),
+        settings.clone(),
+    );
+    let stats_path = a
+        .stats
+        .clone()
+        .unwrap_or_else(|| run_dir.join("mask-service.json"));
+    eprintln!(
+        "mask service {:?}: source {}, max_batch {}, max_wait {} µs, up to {} clients × {} requests (ready in {:.2} s; Ctrl-C stops)",
+        hvacrl_mask::service::ipc::service_name(&a.run),
+        built.name,
+        settings.max_batch,
+        settings.max_wait.as_micros(),
+        settings.max_clients,
+        settings.max_requests_per_client,
+        t.elapsed().as_secs_f64()
+    );
+    let stop = AtomicBool::new(false);
+    let result = std::thread::scope(|scope| {
+        let writer = scope.spawn(|| {
+            let mut last = Instant::now();
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                std::thread::sleep(std::time::Duration::from_millis(100));
+                if last.elapsed().as_secs() >= 5 {
+                    let _ = write_stats(&stats_path, &service);
+                    last = Instant::now();
+                }
+            }
+        });
+        let r = service.run(&mut server, &stop);
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let _ = writer.join();
+        r
+    });
+    result?;
+    write_stats(&stats_path, &service)?;
+    if let (Some(path), Some(cache)) = (&a.save_cache, &built.cache) {
+        cache.save(path)?;
+        eprintln!("saved {} cache entries to {}", cache.len(), path.display());
+    }
+    let rep = service.report();
+    eprintln!(
+        "mask service stopped: {} requests, {} answered, {} refused, {} undeliverable, {} batches (mean {:.1}), request p50 {:.0} µs p99 {:.0} µs; statistics in {}",
+        rep.requests,
+        rep.answered,
+        rep.refused,
+        rep.undeliverable,
+        rep.batches,
+        rep.mean_batch,
+        rep.request_latency.p50_us,
+        rep.request_latency.p99_us,
+        stats_path.display()
+    );
+    if let Some(c) = &rep.cache {
+        eprintln!(
+            "cache: {} entries, {} hits, {} misses ({:.1} % hits), hit p50 {:.2} µs",
+            c.entries,
+            c.hits,
+            c.misses,
+            100.0 * c.hit_rate,
+            c.hit_latency.p50_us
+        );
+    }
+    let cleaned = cleanup_dead_nodes();
+    if cleaned > 0 {
+        tracing::info!("cleaned {cleaned} dead iceoryx2 node(s) at exit");
+    }
+    Ok(())
+}
+
+fn write_stats(path: &Path, service: &Service) -> Result<()> {
+    if let Some(d) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(&service.report())?)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
