@@ -572,7 +572,7 @@ mod tests {
         let mut o = [0f32; OBS_DIM];
         let base = (WINDOW - 1) * STEP_DIM;
         for z in 0..N_ZONES {
-            o[base + layout::ZONE_TEMP.offset + z] = temp + z as f32 * 0.1;
+            o[base + layout::ZONE_TEMP.offset + z] = temp + z as f32 * 0.5;
             o[base + layout::OCCUPANCY.offset + z] = (z % 3) as f32;
             o[base + layout::PREV_LEVELS.offset + z] = (z % 4) as f32;
         }
