@@ -20,6 +20,11 @@ impl Context {
         }
     }
 
+    /// The user's config file, if one was given.
+    pub fn config_file(&self) -> Option<&Path> {
+        self.config_file.as_deref()
+    }
+
     /// The user's config file layer, if any.
     fn user_layer(&self) -> Result<Option<Layer>> {
         self.config_file

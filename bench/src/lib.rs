@@ -5,4 +5,5 @@
 
 pub mod learner;
 pub mod mask;
+pub mod mask_service;
 pub mod sim;

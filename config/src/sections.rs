@@ -317,6 +317,7 @@ pub struct MaskServiceConfig {
     pub cache_occupancy_step: f64,
     pub cache_outdoor_step_c: f64,
     pub cache_time_step_min: f64,
+    pub cache_key_prev_levels: bool,
     pub cache_file: String,
     pub cache_max_entries: u64,
     pub max_requests_per_client: u32,

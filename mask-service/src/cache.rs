@@ -46,6 +46,8 @@ pub struct Quantisation {
     pub outdoor_step_c: f64,
     /// Time-of-day step, minutes.
     pub time_step_min: f64,
+    /// Whether the previous fan levels are part of the key.
+    pub prev_levels: bool,
 }
 
 impl Quantisation {
@@ -56,6 +58,7 @@ impl Quantisation {
             occupancy_step: cfg.cache_occupancy_step,
             outdoor_step_c: cfg.cache_outdoor_step_c,
             time_step_min: cfg.cache_time_step_min,
+            prev_levels: cfg.cache_key_prev_levels,
         }
     }
 
@@ -74,7 +77,9 @@ impl Quantisation {
         for z in 0..N_ZONES {
             k[z] = q(f[layout::ZONE_TEMP.offset + z], self.temp_step_c);
             k[N_ZONES + z] = q(f[layout::OCCUPANCY.offset + z], self.occupancy_step);
-            k[2 * N_ZONES + 1 + z] = q(f[layout::PREV_LEVELS.offset + z], 1.0);
+            if self.prev_levels {
+                k[2 * N_ZONES + 1 + z] = q(f[layout::PREV_LEVELS.offset + z], 1.0);
+            }
         }
         k[2 * N_ZONES] = q(f[layout::OUTDOOR_TEMP.offset], self.outdoor_step_c);
         let (s, c) = (f[layout::TIME.offset], f[layout::TIME.offset + 1]);
@@ -86,8 +91,8 @@ impl Quantisation {
         CacheKey(k)
     }
 
-    fn to_bytes(self) -> [u8; 32] {
-        let mut b = [0u8; 32];
+    fn to_bytes(self) -> [u8; 40] {
+        let mut b = [0u8; 40];
         for (i, v) in [
             self.temp_step_c,
             self.occupancy_step,
@@ -99,10 +104,11 @@ impl Quantisation {
         {
             b[i * 8..i * 8 + 8].copy_from_slice(&v.to_le_bytes());
         }
+        b[32] = self.prev_levels as u8;
         b
     }
 
-    fn from_bytes(b: &[u8; 32]) -> Quantisation {
+    fn from_bytes(b: &[u8; 40]) -> Quantisation {
         let f = |i: usize| {
             let mut a = [0u8; 8];
             a.copy_from_slice(&b[i * 8..i * 8 + 8]);
@@ -113,6 +119,7 @@ impl Quantisation {
             occupancy_step: f(1),
             outdoor_step_c: f(2),
             time_step_min: f(3),
+            prev_levels: b[32] != 0,
         }
     }
 }
@@ -300,8 +307,12 @@ impl MaskCache {
 
     fn describe(quant: &Quantisation, name: &str, id: u64) -> String {
         format!(
-            "by model {name} (version {id:#018x}) with steps temp {} °C, occupancy {}, outdoor {} °C, time {} min",
-            quant.temp_step_c, quant.occupancy_step, quant.outdoor_step_c, quant.time_step_min
+            "by model {name} (version {id:#018x}) with steps temp {} °C, occupancy {}, outdoor {} °C, time {} min, previous levels {}",
+            quant.temp_step_c,
+            quant.occupancy_step,
+            quant.outdoor_step_c,
+            quant.time_step_min,
+            if quant.prev_levels { "in the key" } else { "not in the key" }
         )
     }
 
@@ -364,7 +375,7 @@ impl MaskCache {
             path: path.to_path_buf(),
             message,
         };
-        if buf.len() < 8 + 8 + 32 + 8 + 4 + 8 + 8 || &buf[..8] != MAGIC {
+        if buf.len() < 8 + 8 + 40 + 8 + 4 + 8 + 8 || &buf[..8] != MAGIC {
             return Err(bad(
                 "not an hvacrl mask cache (bad magic or too short)".into()
             ));
@@ -382,8 +393,8 @@ impl MaskCache {
                 hvacrl_schema::schema_fingerprint()
             )));
         }
-        let qb: [u8; 32] = r
-            .take(32)
+        let qb: [u8; 40] = r
+            .take(40)
             .and_then(|s| s.try_into().ok())
             .ok_or_else(|| bad("truncated header".into()))?;
         let their_quant = Quantisation::from_bytes(&qb);
@@ -565,6 +576,7 @@ mod tests {
             occupancy_step: 1.0,
             outdoor_step_c: 1.0,
             time_step_min: 60.0,
+            prev_levels: true,
         }
     }
 

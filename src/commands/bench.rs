@@ -34,6 +34,23 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// The mask service end to end over iceoryx2: requests/s and round-trip p50/p99 against
+    /// concurrent clients and the batch limit, for the language model, the cache (all hits)
+    /// and the kNN source, beside the same sources called in-process.
+    MaskService {
+        /// Timed seconds per point.
+        #[arg(long, default_value_t = 1.5)]
+        seconds: f64,
+        /// Concurrent clients (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "1,4,16,64")]
+        clients: Vec<usize>,
+        /// Batch limits for the language model (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "1,32")]
+        batches: Vec<u32>,
+        /// Print JSON (`points[]`, `in_process[]`, `ipc_overhead`, `cache`).
+        #[arg(long)]
+        json: bool,
+    },
     /// The mask language model: latency of one uncached mask at batch 1 (p50, p99) and
     /// masks/s at batch 8, 32 and 128, on the held-out days' states, beside the kNN source.
     Mask {
@@ -54,6 +71,12 @@ pub enum BenchCmd {
 
 pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
     match cmd {
+        BenchCmd::MaskService {
+            seconds,
+            clients,
+            batches,
+            json,
+        } => bench_mask_service(ctx, seconds, &clients, &batches, json)?,
         BenchCmd::Mask {
             scale,
             base,
@@ -160,6 +183,153 @@ pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
                     );
                 }
             }
+        }
+    }
+    Ok(())
+}
+
+fn bench_mask_service(
+    ctx: &Context,
+    seconds: f64,
+    clients: &[usize],
+    batches: &[u32],
+    json: bool,
+) -> Result<()> {
+    use hvacrl_bench::mask_service::{in_process, measure, Plan, ServicePoint, ServiceProcess};
+    use hvacrl_mask::cache::CachedSource;
+    use hvacrl_mask::llm::corpus::Task;
+    use hvacrl_mask::llm::embedded;
+    use hvacrl_mask::service::ServiceSettings;
+    use hvacrl_mask::source::MaskSource;
+
+    if !(seconds > 0.0) || clients.is_empty() || clients.contains(&0) || batches.contains(&0) {
+        anyhow::bail!("--seconds must be > 0, --clients and --batches lists of positive numbers");
+    }
+    let cfg = ctx.config()?;
+    let max_clients = *clients.iter().max().unwrap_or(&1);
+    if max_clients > cfg.mask_service.max_clients as usize {
+        anyhow::bail!(
+            "--clients {max_clients} exceeds [mask_service] max_clients = {}",
+            cfg.mask_service.max_clients
+        );
+    }
+    let record = ctx.record(&cfg)?;
+    let (_, test) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
+    let windows: Vec<_> = (0..test.samples.len()).map(|i| test.window(i)).collect();
+    let exe = std::env::current_exe()?;
+    let scratch = std::env::temp_dir().join(format!("hvacrl-bench-mask-service-{}", std::process::id()));
+    std::fs::create_dir_all(&scratch)?;
+    let plan = Plan {
+        exe: &exe,
+        config: ctx.config_file(),
+        settings: ServiceSettings::from_config(&cfg.mask_service),
+        windows: &windows,
+        seconds,
+        scratch: &scratch,
+    };
+    let wait = cfg.mask_service.max_wait_us;
+
+    // In-process references, and a cache holding every state asked about.
+    let opts = crate::commands::llm::decode_options(&cfg);
+    let llm: std::sync::Arc<dyn MaskSource> = std::sync::Arc::new(embedded::llm(Task::Mask, opts)?);
+    let cache = crate::commands::maskservice::open_cache(&cfg, None)?;
+    let cached = CachedSource::new(llm.clone(), cache.clone());
+    for chunk in windows.chunks(32) {
+        cached.fill(chunk);
+    }
+    let cache_file = scratch.join("cache.bin");
+    cache.save(&cache_file)?;
+    let knn = crate::commands::maskservice::knn_source(&cfg, &record)?;
+    let inproc = vec![
+        in_process("llm", llm.as_ref(), &windows, 100),
+        in_process("cache+llm", &cached, &windows, 20_000),
+        in_process("knn", &knn, &windows, 2_000),
+    ];
+
+    let mut points: Vec<ServicePoint> = Vec::new();
+    let mut cache_stats = serde_json::Value::Null;
+    let mut runs: Vec<(&str, u32, Option<&std::path::Path>)> =
+        batches.iter().map(|&b| ("llm", b, None)).collect();
+    runs.push(("cache+llm", 32, Some(cache_file.as_path())));
+    runs.push(("knn", 32, None));
+    for (source, b, file) in runs {
+        let svc = ServiceProcess::start(&plan, source, b, wait, file).map_err(anyhow::Error::msg)?;
+        for &n in clients {
+            let p = measure(&plan, &svc, source, b, wait, n);
+            if !json {
+                eprintln!(
+                    "  {source:>9} max_batch {b:>3}, {n:>2} clients: {:>8.0} req/s, round trip p50 {:>8.1} µs, p99 {:>8.1} µs{}",
+                    p.requests_per_s,
+                    p.round_trip.p50_us,
+                    p.round_trip.p99_us,
+                    if p.fallbacks > 0 { format!(", {} fallbacks", p.fallbacks) } else { String::new() }
+                );
+            }
+            points.push(p);
+        }
+        if let Some(stats) = svc.stop() {
+            if source == "cache+llm" {
+                cache_stats = stats["cache"].clone();
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(&scratch);
+
+    let overhead: Vec<serde_json::Value> = inproc
+        .iter()
+        .filter_map(|ip| {
+            let p = points
+                .iter()
+                .filter(|p| p.source == ip.source && p.clients == 1)
+                .min_by(|a, b| a.round_trip.p50_us.total_cmp(&b.round_trip.p50_us))?;
+            Some(serde_json::json!({
+                "source": ip.source,
+                "in_process_p50_us": ip.latency.p50_us,
+                "ipc_round_trip_p50_us": p.round_trip.p50_us,
+                "ratio": p.round_trip.p50_us / ip.latency.p50_us.max(1e-9),
+                "added_us": p.round_trip.p50_us - ip.latency.p50_us,
+            }))
+        })
+        .collect();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "cores": threads,
+                "max_wait_us": wait,
+                "points": points,
+                "in_process": inproc,
+                "ipc_overhead": overhead,
+                "cache": cache_stats,
+            })
+        );
+    } else {
+        println!("in-process, one state per call:");
+        for ip in &inproc {
+            println!(
+                "  {:>9}: p50 {:.2} µs, p99 {:.2} µs",
+                ip.source, ip.latency.p50_us, ip.latency.p99_us
+            );
+        }
+        println!("IPC overhead at 1 client (round trip p50 / in-process p50):");
+        for o in &overhead {
+            println!(
+                "  {:>9}: {:.1} µs vs {:.1} µs in-process: ×{:.2} (+{:.1} µs)",
+                o["source"].as_str().unwrap_or(""),
+                o["ipc_round_trip_p50_us"].as_f64().unwrap_or(f64::NAN),
+                o["in_process_p50_us"].as_f64().unwrap_or(f64::NAN),
+                o["ratio"].as_f64().unwrap_or(f64::NAN),
+                o["added_us"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+        if !cache_stats.is_null() {
+            println!(
+                "cache in the service: hit rate {:.1} %, per-hit latency p50 {:.2} µs, p99 {:.2} µs",
+                100.0 * cache_stats["hit_rate"].as_f64().unwrap_or(0.0),
+                cache_stats["hit_latency"]["p50_us"].as_f64().unwrap_or(f64::NAN),
+                cache_stats["hit_latency"]["p99_us"].as_f64().unwrap_or(f64::NAN)
+            );
         }
     }
     Ok(())

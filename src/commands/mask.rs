@@ -47,6 +47,27 @@ pub enum MaskCmd {
         #[arg(long)]
         limit: Option<usize>,
     },
+    /// The paper's cache table: one 120-step held-out episode driven by the embedded mask
+    /// model, without and with the mask cache (pre-warmed from the record), timing every
+    /// control step (mask + decision + simulation). Writes `results/cache.json` of the run,
+    /// which `hvacrl report --run RUN` turns into the report's cache-efficiency table.
+    CacheTable {
+        /// Run id (its `<algo>-s0` checkpoint acts, if present).
+        #[arg(long)]
+        run: String,
+        /// The controller: a trained algorithm of the run (masked-dqn), else masked-random.
+        #[arg(long, default_value = "masked-dqn")]
+        algo: String,
+        /// The held-out day (YYYY-MM-DD) [default: the first held-out day].
+        #[arg(long)]
+        day: Option<String>,
+        /// Also warm the cache with this many simulated days (see `warm-cache`).
+        #[arg(long, default_value_t = 0)]
+        sim_days: usize,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Ask a running mask service (`hvacrl mask-service --run RUN`) for the masks of the
     /// record's states and print what came back (answers, fallbacks, round trips).
     Request {
@@ -248,6 +269,13 @@ pub fn run(ctx: &Context, cmd: MaskCmd) -> Result<()> {
             sim_days,
             limit,
         } => warm_cache(ctx, out, sim_days, limit)?,
+        MaskCmd::CacheTable {
+            run,
+            algo,
+            day,
+            sim_days,
+            json,
+        } => cache_table(ctx, &run, &algo, day.as_deref(), sim_days, json)?,
         MaskCmd::Request {
             run,
             count,
@@ -283,6 +311,172 @@ pub fn run(ctx: &Context, cmd: MaskCmd) -> Result<()> {
                 );
             }
         }
+    }
+    Ok(())
+}
+
+/// Fill `cache` from the record's states and `sim_days` simulated days; returns the states.
+fn warm_states(
+    cfg: &hvacrl_config::Config,
+    record: &hvacrl_sim::record::Record,
+    sim_days: usize,
+) -> Result<Vec<ObsWindow>> {
+    let (train, test) = split_dataset(cfg, record)?;
+    let mut states: Vec<ObsWindow> = (0..train.samples.len())
+        .map(|i| train.window(i))
+        .chain((0..test.samples.len()).map(|i| test.window(i)))
+        .collect();
+    if sim_days > 0 {
+        let library = Arc::new(DayLibrary::build(record, cfg)?);
+        let knn = knn_source(cfg, record)?;
+        let sim = simulated_states(
+            cfg,
+            library,
+            knn.index(),
+            sim_days,
+            cfg.llm.sim_explore,
+            cfg.llm.seed,
+        )?;
+        states.extend(sim.into_iter().map(|l| l.obs));
+    }
+    Ok(states)
+}
+
+fn cache_table(
+    ctx: &Context,
+    run: &str,
+    algo: &str,
+    day: Option<&str>,
+    sim_days: usize,
+    json: bool,
+) -> Result<()> {
+    use hvacrl_learner::agents::{Controller, MaskedRandom, QPolicy};
+    use hvacrl_learner::results::{CacheRow, ReportInputs};
+    use hvacrl_learner::train::{checkpoint_path, load_qnetwork};
+    use hvacrl_sim::env::Env;
+
+    let cfg = ctx.config()?;
+    let record = ctx.record(&cfg)?;
+    let library = Arc::new(DayLibrary::build(&record, &cfg)?);
+    let day_index = match day {
+        Some(d) => {
+            let date = d
+                .parse()
+                .map_err(|_| anyhow::anyhow!("--day {d:?}: expected YYYY-MM-DD"))?;
+            library.by_date(date)?
+        }
+        None => *library
+            .heldout()
+            .first()
+            .ok_or_else(|| anyhow::anyhow!("no held-out days in [episodes] heldout_days"))?,
+    };
+    let dir = crate::commands::train::run_dir(&cfg, run)?;
+    let ckpt = checkpoint_path(&dir.join(format!("{algo}-s0")));
+    let (controller_name, net) = if ckpt.exists() {
+        let (net, _) = load_qnetwork(&ckpt)?;
+        (algo.to_string(), Some(Arc::new(net)))
+    } else {
+        eprintln!(
+            "note: no {} (train one with `hvacrl train --run {run}`); the table uses masked-random",
+            ckpt.display()
+        );
+        ("masked-random".to_string(), None)
+    };
+    let make_controller = || -> Box<dyn Controller> {
+        match &net {
+            Some(n) => Box::new(QPolicy::new(controller_name.clone(), n.clone(), true)),
+            None => Box::new(MaskedRandom::new()),
+        }
+    };
+    let opts = crate::commands::llm::decode_options(&cfg);
+    let llm: Arc<dyn MaskSource> = Arc::new(embedded::llm(Task::Mask, opts)?);
+
+    // The cache, pre-warmed offline from the record's states (as `hvacrl mask warm-cache`).
+    let t = Instant::now();
+    let cache = open_cache(&cfg, None)?;
+    let cached = CachedSource::new(llm.clone(), cache.clone());
+    let states = warm_states(&cfg, &record, sim_days)?;
+    let mut seen = HashSet::new();
+    let unique: Vec<ObsWindow> = states
+        .iter()
+        .filter(|o| seen.insert(cache.key(o)))
+        .copied()
+        .collect();
+    for chunk in unique.chunks(cfg.mask_service.max_batch.max(1) as usize) {
+        cached.fill(chunk);
+    }
+    let warm_s = t.elapsed().as_secs_f64();
+    let warm_entries = cache.len();
+    let (hits0, misses0) = (cache.stats.hits.get(), cache.stats.misses.get());
+
+    let episode = |source: &dyn MaskSource| -> Result<(Vec<f64>, f64)> {
+        let mut env = Env::new(&cfg, library.clone())?;
+        let mut ctrl = make_controller();
+        ctrl.reset(cfg.llm.seed);
+        let mut obs = env.reset(day_index, cfg.llm.seed)?;
+        let mut times = Vec::with_capacity(120);
+        let mut reward = 0.0;
+        for _ in 0..env.steps_per_episode() {
+            let t = Instant::now();
+            let mask = source.mask(&obs).unwrap_or(hvacrl_schema::Mask::FULL);
+            let action = ctrl.act(&env, &obs, mask);
+            let out = env.step(action)?;
+            times.push(t.elapsed().as_secs_f64());
+            reward += out.reward;
+            obs = out.obs;
+            if out.done {
+                break;
+            }
+        }
+        Ok((times, reward))
+    };
+    let row = |mode: &str, (times, reward): (Vec<f64>, f64)| CacheRow {
+        mode: mode.to_string(),
+        steps: times.len() as u32,
+        total_s: times.iter().sum(),
+        mean_step_s: times.iter().sum::<f64>() / times.len().max(1) as f64,
+        max_step_s: times.iter().copied().fold(0.0, f64::max),
+        min_step_s: times.iter().copied().fold(f64::INFINITY, f64::min),
+        episode_reward: reward,
+    };
+    let no_cache = row("no cache", episode(llm.as_ref())?);
+    let with_cache = row("cache", episode(&cached)?);
+    let hits = cache.stats.hits.get() - hits0;
+    let misses = cache.stats.misses.get() - misses0;
+    let rows = vec![no_cache, with_cache];
+
+    let results = dir.join("results");
+    let mut inputs = ReportInputs::load(&results).unwrap_or_default();
+    inputs.cache = rows.clone();
+    inputs.save(&results)?;
+    let date = library.day(day_index).date.to_string();
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "run": run,
+                "controller": controller_name,
+                "day": date,
+                "rows": rows,
+                "warm": {"states": states.len(), "entries": warm_entries, "seconds": warm_s, "sim_days": sim_days},
+                "episode_cache": {"hits": hits, "misses": misses,
+                    "hit_rate": hits as f64 / (hits + misses).max(1) as f64},
+            })
+        );
+    } else {
+        println!(
+            "cache efficiency, one {}-step episode on {date} ({controller_name}; cache warmed from {} states into {} entries in {:.1} s):",
+            rows[0].steps,
+            states.len(),
+            warm_entries,
+            warm_s
+        );
+        print!("{}", hvacrl_learner::report::tables::cache_md(&rows));
+        println!(
+            "cache during the episode: {hits} hits, {misses} misses ({:.1} % hits); written to {}",
+            100.0 * hits as f64 / (hits + misses).max(1) as f64,
+            results.join("cache.json").display()
+        );
     }
     Ok(())
 }

@@ -32,6 +32,11 @@ type IoxActive = ActiveRequest<ipc::Service, MaskRequest, (), MaskResponse, ()>;
 type IoxClient = Client<ipc::Service, MaskRequest, (), MaskResponse, ()>;
 type IoxPending = PendingResponse<ipc::Service, MaskRequest, (), MaskResponse, ()>;
 
+/// How long a waiting side yields the CPU before it starts to sleep: long enough to cover
+/// a cache hit or a kNN answer (tens of µs), short against the language model (ms), whose
+/// waiters then sleep instead of taking turns on the cores it needs.
+const SPIN: Duration = Duration::from_micros(200);
+
 /// The iceoryx2 service name of a run's mask service.
 pub fn service_name(run: &str) -> String {
     format!("{run}/mask")
@@ -184,7 +189,7 @@ pub struct IpcServer {
     _service: Factory,
     server: IoxServer,
     terminated: bool,
-    idle_polls: u32,
+    last_request: Option<std::time::Instant>,
 }
 
 impl IpcServer {
@@ -214,7 +219,7 @@ impl IpcServer {
             _service: service,
             server,
             terminated: false,
-            idle_polls: 0,
+            last_request: None,
         })
     }
 
@@ -237,7 +242,7 @@ impl ServerPort for IpcServer {
                         reply_to: active,
                         arrived: std::time::Instant::now(),
                     });
-                    self.idle_polls = 0;
+                    self.last_request = Some(std::time::Instant::now());
                 }
                 Ok(None) => return Ok(()),
                 Err(e) => {
@@ -257,9 +262,10 @@ impl ServerPort for IpcServer {
     }
 
     fn idle(&mut self, timeout: Duration) {
-        // Yield first (answers within microseconds when busy), then sleep.
-        self.idle_polls = self.idle_polls.saturating_add(1);
-        if self.idle_polls < 64 {
+        // Yield for the first SPIN after the last request (a busy service answers within
+        // microseconds), then sleep in short naps (an idle one costs no CPU).
+        let since = *self.last_request.get_or_insert_with(std::time::Instant::now);
+        if since.elapsed() < SPIN {
             std::thread::yield_now();
             return;
         }
@@ -284,7 +290,7 @@ pub struct IpcClient {
     _service: Factory,
     client: IoxClient,
     pending: HashMap<u64, IoxPending>,
-    polls: u32,
+    sent_at: std::time::Instant,
 }
 
 impl IpcClient {
@@ -305,7 +311,7 @@ impl IpcClient {
             _service: service,
             client,
             pending: HashMap::new(),
-            polls: 0,
+            sent_at: std::time::Instant::now(),
         })
     }
 }
@@ -317,7 +323,7 @@ impl ClientTransport for IpcClient {
             return Ok(Sent::NoServer);
         }
         self.pending.insert(req.request_id, pending);
-        self.polls = 0;
+        self.sent_at = std::time::Instant::now();
         Ok(Sent::Queued)
     }
 
@@ -336,11 +342,15 @@ impl ClientTransport for IpcClient {
     }
 
     fn wait(&mut self, remaining: Duration) {
-        self.polls = self.polls.saturating_add(1);
-        if self.polls < 32 {
+        let waited = self.sent_at.elapsed();
+        if waited < SPIN {
             std::thread::yield_now();
         } else {
-            std::thread::sleep(remaining.min(Duration::from_micros(20)));
+            // Naps grow with the wait (a tenth of it, 20 µs to 1 ms): a client waiting for
+            // the language model wakes a few times per answer, so 64 waiting clients do
+            // not crowd out the service on 2 cores.
+            let nap = (waited / 10).clamp(Duration::from_micros(20), Duration::from_millis(1));
+            std::thread::sleep(remaining.min(nap));
         }
     }
 

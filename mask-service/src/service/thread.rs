@@ -296,6 +296,7 @@ mod tests {
             occupancy_step: 1.0,
             outdoor_step_c: 1.0,
             time_step_min: 60.0,
+            prev_levels: true,
         };
         let cache = Arc::new(MaskCache::new(quant, "fixed", 1, 1000));
         let src = Arc::new(CachedSource::new(Arc::new(FixedSource(m)), cache.clone()));
