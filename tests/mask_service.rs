@@ -355,9 +355,10 @@ fn a_restarted_service_is_picked_up_by_running_clients() {
 #[test]
 fn clients_killed_mid_request_neither_block_nor_leak_the_service() {
     let dir = Scratch::new("mask-dead");
-    // The language model waits up to 2 s to fill a batch: every request is still pending
-    // when its client is killed. Only 3 clients fit; 6 die, then a 7th must still connect.
-    let cfg_text = "[mask_service]\nsource = \"llm\"\nmax_clients = 3\nmax_wait_us = 2000000\nrequest_timeout_ms = 20000\n";
+    // The language model waits up to 60 s to fill a batch of 7: every victim's request is
+    // still pending when its client is killed. Only 3 clients fit; 6 die, then a 7th must
+    // still connect, and its request, completing the batch, is answered at once.
+    let cfg_text = "[mask_service]\nsource = \"llm\"\nmax_clients = 3\nmax_batch = 7\nmax_wait_us = 60000000\nrequest_timeout_ms = 60000\n";
     dir.write("c.toml", cfg_text);
     let run = run_id("dead");
     let stats = dir.path("stats.json");
@@ -416,5 +417,85 @@ fn clients_killed_mid_request_neither_block_nor_leak_the_service() {
         serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats written"))
             .expect("json");
     assert_eq!(rep["answered"], 7, "{rep}");
-    assert!(rep["undeliverable"].as_u64().unwrap_or(0) >= 5, "{rep}");
+    assert_eq!(rep["batches"], 1, "{rep}");
+    assert_eq!(rep["undeliverable"], 6, "{rep}");
+}
+
+#[test]
+fn a_warmed_cache_file_is_loaded_at_start_and_answers_hits() {
+    let dir = Scratch::new("mask-warm");
+    let out = crate::util::hvacrl(
+        &dir.0,
+        &["mask", "warm-cache", "--limit", "40", "--out", "warm.bin"],
+    );
+    assert!(out.status.success(), "{}", crate::util::stderr(&out));
+    let text = crate::util::stdout(&out);
+    assert!(text.contains("entries from 40 states"), "{text}");
+
+    dir.write(
+        "c.toml",
+        "[mask_service]\nsource = \"cache+llm\"\ncache_file = \"warm.bin\"\n",
+    );
+    let run = run_id("warm");
+    let service = spawn_service(&dir, "c.toml", &run, &[]);
+    // The same first 40 recorded states: every answer comes from the cache.
+    let out = crate::util::hvacrl(
+        &dir.0,
+        &[
+            "--config", "c.toml", "mask", "request", "--run", &run, "--count", "40", "--batch",
+            "8", "--json",
+        ],
+    );
+    stop(service);
+    assert!(out.status.success(), "{}", crate::util::stderr(&out));
+    let rep: serde_json::Value = serde_json::from_str(&crate::util::stdout(&out)).expect("json");
+    assert_eq!(rep["sources"]["cache"], 40, "{rep}");
+    assert_eq!(rep["client"]["cache_hits"], 40, "{rep}");
+
+    // A cache file from another quantisation is refused at start, naming both.
+    dir.write(
+        "other.toml",
+        "[mask_service]\nsource = \"cache+llm\"\ncache_file = \"warm.bin\"\ncache_temp_step_c = 0.25\n",
+    );
+    let out = crate::util::hvacrl(
+        &dir.0,
+        &[
+            "--config",
+            "other.toml",
+            "mask-service",
+            "--run",
+            &run_id("warm2"),
+        ],
+    );
+    assert!(!out.status.success());
+    let err = crate::util::stderr(&out);
+    assert!(
+        err.contains("temp 0.25") && err.contains("temp 0.5") && err.contains("warm-cache"),
+        "{err}"
+    );
+}
+
+#[test]
+fn limits_the_machine_cannot_provide_are_refused_at_start_by_name() {
+    let dir = Scratch::new("mask-limits");
+    dir.write(
+        "big.toml",
+        "[mask_service]\nsource = \"full\"\nmax_clients = 65536\nmax_requests_per_client = 4096\n",
+    );
+    let out = crate::util::hvacrl(
+        &dir.0,
+        &[
+            "--config",
+            "big.toml",
+            "mask-service",
+            "--run",
+            &run_id("big"),
+        ],
+    );
+    assert!(!out.status.success());
+    let err = crate::util::stderr(&out);
+    assert!(
+        err.contains("max_clients") && (err.contains("open files") || err.contains("/dev/shm")),
+        "{err}"
+    );
 }

@@ -76,7 +76,13 @@ pub struct ServiceProcess {
 
 impl ServiceProcess {
     /// Start one and wait for its banner.
-    pub fn start(plan: &Plan<'_>, source: &str, max_batch: u32, max_wait_us: u64, cache: Option<&Path>) -> Result<ServiceProcess, String> {
+    pub fn start(
+        plan: &Plan<'_>,
+        source: &str,
+        max_batch: u32,
+        max_wait_us: u64,
+        cache: Option<&Path>,
+    ) -> Result<ServiceProcess, String> {
         let run = format!(
             "bench-{}-{}-{}",
             std::process::id(),
@@ -146,7 +152,14 @@ impl ServiceProcess {
 }
 
 /// Closed-loop clients against a running service for `plan.seconds`.
-pub fn measure(plan: &Plan<'_>, svc: &ServiceProcess, source: &str, max_batch: u32, max_wait_us: u64, clients: usize) -> ServicePoint {
+pub fn measure(
+    plan: &Plan<'_>,
+    svc: &ServiceProcess,
+    source: &str,
+    max_batch: u32,
+    max_wait_us: u64,
+    clients: usize,
+) -> ServicePoint {
     let hist = Arc::new(Histogram::new());
     let done = Arc::new(AtomicU64::new(0));
     let fallbacks = Arc::new(AtomicU64::new(0));
@@ -226,7 +239,12 @@ pub fn measure(plan: &Plan<'_>, svc: &ServiceProcess, source: &str, max_batch: u
 }
 
 /// One source called in-process, one state at a time.
-pub fn in_process(name: &str, source: &dyn MaskSource, windows: &[ObsWindow], calls: usize) -> InProcess {
+pub fn in_process(
+    name: &str,
+    source: &dyn MaskSource,
+    windows: &[ObsWindow],
+    calls: usize,
+) -> InProcess {
     let h = Histogram::new();
     for w in windows.iter().take(calls.min(8)) {
         let _ = source.mask(w);

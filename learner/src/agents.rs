@@ -210,33 +210,6 @@ pub fn mask_for(
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn rule_controller_follows_occupancy_and_temperature() {
-        use hvacrl_schema::layout::{encode_step, window_of, StepValues};
-        let v = StepValues {
-            zone_temp_c: [22.0, 24.5, 25.5, 26.5, 30.0, 27.0, 23.0],
-            occupancy: [3.0, 1.0, 1.0, 1.0, 1.0, 0.0, 2.0],
-            outdoor_temp_c: 30.0,
-            prev_levels: [0; N_ZONES],
-            minute_of_day: 600.0,
-            supply_water_c: 10.0,
-            pump_freq_hz: 40.0,
-        };
-        let obs = window_of(&encode_step(&v));
-        let cfg = hvacrl_config::Config::defaults();
-        let record = hvacrl_sim::record::Record::load(&hvacrl_sim::record::DataSource::Embedded)
-            .expect("embedded record");
-        let lib = Arc::new(hvacrl_sim::episode::DayLibrary::build(&record, &cfg).expect("days"));
-        let env = Env::new(&cfg, lib).expect("env");
-        let a = RuleController::default().act(&env, &obs, Mask::FULL);
-        assert_eq!(a.levels(), [1, 1, 2, 3, 3, 0, 1]);
-    }
-}
-
 /// The paper's direct-LLM control baseline: the language model answers one level per FCU
 /// (the action schema, constrained decoding) and that is the action. A decoding failure
 /// (never expected: the grammar makes every output valid) keeps the previous levels and
@@ -279,5 +252,32 @@ impl Controller for LlmDirect {
             _ => self.failures += 1,
         }
         self.last
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rule_controller_follows_occupancy_and_temperature() {
+        use hvacrl_schema::layout::{encode_step, window_of, StepValues};
+        let v = StepValues {
+            zone_temp_c: [22.0, 24.5, 25.5, 26.5, 30.0, 27.0, 23.0],
+            occupancy: [3.0, 1.0, 1.0, 1.0, 1.0, 0.0, 2.0],
+            outdoor_temp_c: 30.0,
+            prev_levels: [0; N_ZONES],
+            minute_of_day: 600.0,
+            supply_water_c: 10.0,
+            pump_freq_hz: 40.0,
+        };
+        let obs = window_of(&encode_step(&v));
+        let cfg = hvacrl_config::Config::defaults();
+        let record = hvacrl_sim::record::Record::load(&hvacrl_sim::record::DataSource::Embedded)
+            .expect("embedded record");
+        let lib = Arc::new(hvacrl_sim::episode::DayLibrary::build(&record, &cfg).expect("days"));
+        let env = Env::new(&cfg, lib).expect("env");
+        let a = RuleController::default().act(&env, &obs, Mask::FULL);
+        assert_eq!(a.levels(), [1, 1, 2, 3, 3, 0, 1]);
     }
 }

@@ -26,7 +26,7 @@ use hvacrl_schema::{Mask, MaskSourceKind};
 use serde::Serialize;
 
 use crate::source::{MaskSource, MaskSourceError, TaggedMask};
-use crate::stats::{Counter, Histogram, LatencySummary};
+use crate::stats::{Counter, Histogram, HistogramExport};
 
 /// Values in a key: 7 temperatures, 7 occupancies, outdoor, 7 levels, time slot.
 pub const KEY_LEN: usize = 3 * N_ZONES + 2;
@@ -196,9 +196,9 @@ pub struct CacheReport {
     /// hits / (hits + misses), 0 when unused.
     pub hit_rate: f64,
     /// Per-hit latency.
-    pub hit_latency: LatencySummary,
+    pub hit_latency: HistogramExport,
     /// Per-batch model latency on misses.
-    pub miss_batch_latency: LatencySummary,
+    pub miss_batch_latency: HistogramExport,
 }
 
 const MAGIC: &[u8; 8] = b"HVRLMC01";
@@ -300,8 +300,8 @@ impl MaskCache {
             } else {
                 0.0
             },
-            hit_latency: self.stats.hit_latency.summary(),
-            miss_batch_latency: self.stats.miss_batch_latency.summary(),
+            hit_latency: self.stats.hit_latency.export(),
+            miss_batch_latency: self.stats.miss_batch_latency.export(),
         }
     }
 
@@ -629,8 +629,8 @@ mod tests {
         let rep = cache.report();
         assert_eq!((rep.hits, rep.misses, rep.entries), (3, 3, 2));
         assert!((rep.hit_rate - 0.5).abs() < 1e-12);
-        assert_eq!(rep.hit_latency.count, 3);
-        assert_eq!(rep.miss_batch_latency.count, 1);
+        assert_eq!(rep.hit_latency.summary.count, 3);
+        assert_eq!(rep.miss_batch_latency.summary.count, 1);
     }
 
     #[test]

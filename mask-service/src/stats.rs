@@ -160,6 +160,30 @@ impl Histogram {
     }
 }
 
+/// A histogram for export: the summary and the non-empty buckets.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct HistogramExport {
+    /// Count, mean and quantiles, µs.
+    #[serde(flatten)]
+    pub summary: LatencySummary,
+    /// Non-empty buckets: `[lower ns, upper ns, count]`.
+    pub buckets_ns: Vec<[u64; 3]>,
+}
+
+impl Histogram {
+    /// Summary and buckets.
+    pub fn export(&self) -> HistogramExport {
+        HistogramExport {
+            summary: self.summary(),
+            buckets_ns: self
+                .buckets()
+                .into_iter()
+                .map(|(a, b, c)| [a, b, c])
+                .collect(),
+        }
+    }
+}
+
 /// A relaxed atomic counter.
 #[derive(Debug, Default)]
 pub struct Counter(AtomicU64);

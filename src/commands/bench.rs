@@ -202,7 +202,12 @@ fn bench_mask_service(
     use hvacrl_mask::service::ServiceSettings;
     use hvacrl_mask::source::MaskSource;
 
-    if !(seconds > 0.0) || clients.is_empty() || clients.contains(&0) || batches.contains(&0) {
+    if seconds.is_nan()
+        || seconds <= 0.0
+        || clients.is_empty()
+        || clients.contains(&0)
+        || batches.contains(&0)
+    {
         anyhow::bail!("--seconds must be > 0, --clients and --batches lists of positive numbers");
     }
     let cfg = ctx.config()?;
@@ -217,7 +222,8 @@ fn bench_mask_service(
     let (_, test) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
     let windows: Vec<_> = (0..test.samples.len()).map(|i| test.window(i)).collect();
     let exe = std::env::current_exe()?;
-    let scratch = std::env::temp_dir().join(format!("hvacrl-bench-mask-service-{}", std::process::id()));
+    let scratch =
+        std::env::temp_dir().join(format!("hvacrl-bench-mask-service-{}", std::process::id()));
     std::fs::create_dir_all(&scratch)?;
     let plan = Plan {
         exe: &exe,
@@ -253,7 +259,8 @@ fn bench_mask_service(
     runs.push(("cache+llm", 32, Some(cache_file.as_path())));
     runs.push(("knn", 32, None));
     for (source, b, file) in runs {
-        let svc = ServiceProcess::start(&plan, source, b, wait, file).map_err(anyhow::Error::msg)?;
+        let svc =
+            ServiceProcess::start(&plan, source, b, wait, file).map_err(anyhow::Error::msg)?;
         for &n in clients {
             let p = measure(&plan, &svc, source, b, wait, n);
             if !json {

@@ -231,8 +231,8 @@ pub fn run(ctx: &Context, a: MaskServiceArgs) -> Result<()> {
         rep.undeliverable,
         rep.batches,
         rep.mean_batch,
-        rep.request_latency.p50_us,
-        rep.request_latency.p99_us,
+        rep.request_latency.summary.p50_us,
+        rep.request_latency.summary.p99_us,
         stats_path.display()
     );
     if let Some(c) = &rep.cache {
@@ -242,7 +242,7 @@ pub fn run(ctx: &Context, a: MaskServiceArgs) -> Result<()> {
             c.hits,
             c.misses,
             100.0 * c.hit_rate,
-            c.hit_latency.p50_us
+            c.hit_latency.summary.p50_us
         );
     }
     let cleaned = cleanup_dead_nodes();

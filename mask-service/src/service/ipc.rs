@@ -264,7 +264,9 @@ impl ServerPort for IpcServer {
     fn idle(&mut self, timeout: Duration) {
         // Yield for the first SPIN after the last request (a busy service answers within
         // microseconds), then sleep in short naps (an idle one costs no CPU).
-        let since = *self.last_request.get_or_insert_with(std::time::Instant::now);
+        let since = *self
+            .last_request
+            .get_or_insert_with(std::time::Instant::now);
         if since.elapsed() < SPIN {
             std::thread::yield_now();
             return;

@@ -22,7 +22,7 @@ use serde::Serialize;
 
 use crate::cache::{CacheReport, MaskCache};
 use crate::source::MaskSource;
-use crate::stats::{Counter, Histogram, LatencySummary};
+use crate::stats::{Counter, Histogram, HistogramExport};
 
 /// The service's settings, from `[mask_service]`.
 #[derive(Clone, Debug, PartialEq)]
@@ -102,9 +102,9 @@ pub struct ServiceReport {
     /// Dead nodes cleaned.
     pub dead_nodes_cleaned: u64,
     /// Arrival to answer.
-    pub request_latency: LatencySummary,
+    pub request_latency: HistogramExport,
     /// Source time per batch.
-    pub batch_latency: LatencySummary,
+    pub batch_latency: HistogramExport,
     /// The cache, when there is one.
     pub cache: Option<CacheReport>,
 }
@@ -344,8 +344,8 @@ pub fn report(stats: &ServiceStats, source: &str, cache: Option<&MaskCache>) -> 
             0.0
         },
         dead_nodes_cleaned: stats.dead_nodes_cleaned.get(),
-        request_latency: stats.request_latency.summary(),
-        batch_latency: stats.batch_latency.summary(),
+        request_latency: stats.request_latency.export(),
+        batch_latency: stats.batch_latency.export(),
         cache: cache.map(|c| c.report()),
     }
 }

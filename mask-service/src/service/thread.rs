@@ -347,7 +347,7 @@ mod tests {
         assert_eq!(cache_rep.entries, 40);
         assert_eq!(cache_rep.hits, 40);
         assert_eq!(cache_rep.misses, 40);
-        assert!(cache_rep.hit_latency.p50_us < 50.0, "{cache_rep:?}");
+        assert!(cache_rep.hit_latency.summary.p50_us < 50.0, "{cache_rep:?}");
     }
 
     #[test]
