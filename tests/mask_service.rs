@@ -262,8 +262,29 @@ fn a_client_without_a_service_falls_back_at_once() {
     );
 }
 
+/// A child process that is stopped (SIGINT, then SIGKILL) when dropped, so a failing test
+/// never leaves a service behind.
+struct Proc(Option<Child>);
+
+impl Proc {
+    fn kill9(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(c) = self.0.take() {
+            stop(c);
+        }
+    }
+}
+
 /// `hvacrl mask-service` as a child process, up once it printed its banner.
-fn spawn_service(dir: &Scratch, config: &str, run: &str, extra: &[&str]) -> Child {
+fn spawn_service(dir: &Scratch, config: &str, run: &str, extra: &[&str]) -> Proc {
     let log = dir.path(&format!(
         "service-{}.log",
         Instant::now().elapsed().as_nanos()
@@ -282,15 +303,16 @@ fn spawn_service(dir: &Scratch, config: &str, run: &str, extra: &[&str]) -> Chil
     loop {
         let text = std::fs::read_to_string(&log).unwrap_or_default();
         if text.contains("Ctrl-C stops") {
-            return child;
+            return Proc(Some(child));
         }
         if let Ok(Some(status)) = child.try_wait() {
             panic!("mask-service exited with {status}: {text}");
         }
-        assert!(
-            t.elapsed() < Duration::from_secs(60),
-            "service did not start: {text}"
-        );
+        if t.elapsed() > Duration::from_secs(60) {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("service did not start: {text}");
+        }
         std::thread::sleep(Duration::from_millis(50));
     }
 }
@@ -327,8 +349,7 @@ fn a_restarted_service_is_picked_up_by_running_clients() {
 
     // kill -9: no cleanup at all; the client falls back.
     let mut first = first;
-    first.kill().expect("kill");
-    first.wait().expect("reap");
+    first.kill9();
     let a = c.request(query(0, &o)).expect("fallback");
     assert_eq!(a.mask, Mask::FULL);
     assert!(a.fallback.is_some());
@@ -349,7 +370,7 @@ fn a_restarted_service_is_picked_up_by_running_clients() {
     assert_eq!(a.mask, narrow());
     let rep = c.stats().report();
     assert!(rep.timeouts + rep.no_service >= 1, "{rep:?}");
-    stop(second);
+    drop(second);
 }
 
 #[test]
@@ -412,7 +433,7 @@ fn clients_killed_mid_request_neither_block_nor_leak_the_service() {
         t.elapsed()
     );
     drop(c);
-    stop(service);
+    drop(service);
     let rep: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats written"))
             .expect("json");
@@ -446,7 +467,7 @@ fn a_warmed_cache_file_is_loaded_at_start_and_answers_hits() {
             "8", "--json",
         ],
     );
-    stop(service);
+    drop(service);
     assert!(out.status.success(), "{}", crate::util::stderr(&out));
     let rep: serde_json::Value = serde_json::from_str(&crate::util::stdout(&out)).expect("json");
     assert_eq!(rep["sources"]["cache"], 40, "{rep}");

@@ -37,6 +37,11 @@ type IoxPending = PendingResponse<ipc::Service, MaskRequest, (), MaskResponse, (
 /// waiters then sleep instead of taking turns on the cores it needs.
 const SPIN: Duration = Duration::from_micros(200);
 
+/// A client yields for less: many clients yielding on 2 cores would take turns with the
+/// one service thread that answers them (measured: 64 clients took the cache's throughput
+/// from 150,000 to 11,000 requests/s).
+const CLIENT_SPIN: Duration = Duration::from_micros(50);
+
 /// The iceoryx2 service name of a run's mask service.
 pub fn service_name(run: &str) -> String {
     format!("{run}/mask")
@@ -345,7 +350,7 @@ impl ClientTransport for IpcClient {
 
     fn wait(&mut self, remaining: Duration) {
         let waited = self.sent_at.elapsed();
-        if waited < SPIN {
+        if waited < CLIENT_SPIN {
             std::thread::yield_now();
         } else {
             // Naps grow with the wait (a tenth of it, 20 µs to 1 ms): a client waiting for
