@@ -164,6 +164,8 @@ struct Setup {
     masks: Arc<dyn MaskSource>,
     /// Its name in tables.
     mask_name: String,
+    /// The in-process mask cache (`cache+llm`).
+    mask_cache: Option<Arc<hvacrl_mask::cache::MaskCache>>,
     /// The direct-LLM baseline (the embedded direct-control model).
     llm_direct: Arc<LlmModel>,
     norm: Normalizer,
@@ -188,7 +190,7 @@ fn setup(ctx: &Context) -> Result<Setup> {
     let opts = crate::commands::llm::decode_options(&cfg);
     // `cache+llm` runs the cache in this process, in front of the embedded model.
     let built = crate::commands::maskservice::build_source(&cfg, || Ok(knn.clone()), None)?;
-    let (masks, mask_name) = (built.source, built.name);
+    let (masks, mask_name, mask_cache) = (built.source, built.name, built.cache);
     let llm_direct = Arc::new(embedded::llm(Task::Direct, opts)?);
     let windows: Vec<_> = (0..train.samples.len()).map(|i| train.window(i)).collect();
     let norm = Normalizer::fit(&windows);
@@ -198,6 +200,7 @@ fn setup(ctx: &Context) -> Result<Setup> {
         library,
         masks,
         mask_name: mask_name.to_string(),
+        mask_cache,
         llm_direct,
         norm,
         heldout_windows,
@@ -251,6 +254,8 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
             s.cfg.labels.k, s.cfg.labels.tau
         ),
         "llm" => "the embedded language model (LoRA mask adapter, kNN-labelled training days)"
+            .to_string(),
+        "cache+llm" => "the embedded language model behind the mask cache (LoRA mask adapter, kNN-labelled training days)"
             .to_string(),
         other => other.to_string(),
     };
@@ -367,6 +372,17 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     }
     let eval = evaluate_all(&s, &nets, a.eval_seeds, a.quiet)?;
     inputs.merge(eval);
+    if let Some(c) = &s.mask_cache {
+        let r = c.report();
+        eprintln!(
+            "mask cache: {} entries, {} hits, {} misses ({:.1} % hits), hit p50 {:.2} µs",
+            r.entries,
+            r.hits,
+            r.misses,
+            100.0 * r.hit_rate,
+            r.hit_latency.summary.p50_us
+        );
+    }
     finish(&dir, inputs, started)
 }
 
