@@ -302,7 +302,9 @@ impl MaskClient {
     }
 
     /// Masks for several states at once (one per environment of a worker): all requests
-    /// go out before the client waits, so the service can batch them.
+    /// go out before the client waits, so the service can batch them. More than
+    /// `[mask_service] max_requests_per_client` at once: the excess falls back
+    /// (`SendFailed`).
     pub fn request_many(
         &mut self,
         queries: &[MaskQuery<'_>],
@@ -366,8 +368,15 @@ impl MaskClient {
                         }
                     }
                     (Ok(MaskStatus::FingerprintMismatch), _, _) => {
+                        // Not a fallback: the whole call is an error (below).
                         refused = Some(r.service_fingerprint);
-                        self.fall_back(q, FallbackReason::SourceFailed, start)
+                        MaskAnswer {
+                            mask: Mask::FULL,
+                            source: MaskSourceKind::Fallback,
+                            model_version: 0,
+                            round_trip: start.elapsed(),
+                            fallback: None,
+                        }
                     }
                     _ => self.fall_back(q, FallbackReason::SourceFailed, start),
                 };

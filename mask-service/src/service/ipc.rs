@@ -87,6 +87,11 @@ pub fn check_limits(s: &ServiceSettings) -> Result<(), ServiceError> {
                 rlim_cur: fds as libc::rlim_t,
                 rlim_max: lim.rlim_max,
             };
+            tracing::info!(
+                "raising the open-file limit from {} to {fds} for {} clients",
+                lim.rlim_cur,
+                s.max_clients
+            );
             if libc::setrlimit(libc::RLIMIT_NOFILE, &raised) != 0 {
                 return Err(ServiceError::Limits(format!(
                     "the mask service needs about {fds} open files for [mask_service] max_clients = {}, \
@@ -166,7 +171,7 @@ fn open(
             ipc_err(
                 format!("cannot open the mask service {raw:?}"),
                 e,
-                " (it exists with other limits: every process of a run must use the same \
+                " (it exists with other limits or another build's payload types: every process of a run must come from one hvacrl build and use the same \
                  [mask_service] max_clients and max_requests_per_client)",
             )
         })

@@ -157,6 +157,9 @@ pub enum ServiceError {
     /// The machine cannot provide what the config asks for.
     #[error("{0}")]
     Limits(String),
+    /// The one-process service thread died.
+    #[error("the mask service thread {0}")]
+    Thread(String),
 }
 
 /// The batched mask service over any transport.

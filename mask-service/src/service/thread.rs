@@ -129,9 +129,7 @@ impl ThreadService {
         self.tx = None;
         match self.handle.take().map(|h| h.join()) {
             Some(Ok(r)) => r,
-            Some(Err(_)) => Err(ServiceError::Limits(
-                "the mask service thread panicked".into(),
-            )),
+            Some(Err(_)) => Err(ServiceError::Thread("panicked".into())),
             None => Ok(()),
         }
     }
