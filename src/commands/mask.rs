@@ -111,26 +111,8 @@ fn warm_cache(
     let cfg = ctx.config()?;
     let record = ctx.record(&cfg)?;
     let t0 = Instant::now();
-    let (train, test) = split_dataset(&cfg, &record)?;
     // States only (no labels): every recorded state, the held-out days' too.
-    let mut states: Vec<ObsWindow> = (0..train.samples.len())
-        .map(|i| train.window(i))
-        .chain((0..test.samples.len()).map(|i| test.window(i)))
-        .collect();
-    let n_record = states.len();
-    if sim_days > 0 {
-        let library = Arc::new(DayLibrary::build(&record, &cfg)?);
-        let knn = knn_source(&cfg, &record)?;
-        let sim = simulated_states(
-            &cfg,
-            library,
-            knn.index(),
-            sim_days,
-            cfg.llm.sim_explore,
-            cfg.llm.seed,
-        )?;
-        states.extend(sim.into_iter().map(|l| l.obs));
-    }
+    let (mut states, n_record) = warm_states(&cfg, &record, sim_days)?;
     if let Some(n) = limit {
         states.truncate(n);
     }
@@ -141,22 +123,9 @@ fn warm_cache(
         crate::commands::llm::decode_options(&cfg),
     )?);
     let src = CachedSource::new(model, cache.clone());
-    // One model call per distinct key.
-    let mut seen = HashSet::new();
-    let unique: Vec<ObsWindow> = states
-        .iter()
-        .filter(|o| seen.insert(cache.key(o)))
-        .copied()
-        .collect();
     let batch = cfg.mask_service.max_batch.max(1) as usize;
-    let pb = bar(unique.len() as u64, "warming");
     let t = Instant::now();
-    let mut failed = 0usize;
-    for chunk in unique.chunks(batch) {
-        failed += src.fill(chunk).iter().filter(|r| r.is_err()).count();
-        pb.inc(chunk.len() as u64);
-    }
-    pb.finish_and_clear();
+    let (unique, failed) = fill_distinct(&src, &states, batch, true);
     let model_s = t.elapsed().as_secs_f64();
     cache.save(&out)?;
     println!(
@@ -167,9 +136,9 @@ fn warm_cache(
         states.len(),
         n_record.min(states.len()),
         states.len().saturating_sub(n_record),
-        unique.len(),
+        unique,
         model_s,
-        unique.len() as f64 / model_s.max(1e-9),
+        unique as f64 / model_s.max(1e-9),
         failed,
         t0.elapsed().as_secs_f64()
     );
@@ -315,17 +284,20 @@ pub fn run(ctx: &Context, cmd: MaskCmd) -> Result<()> {
     Ok(())
 }
 
-/// Fill `cache` from the record's states and `sim_days` simulated days; returns the states.
+/// The states to warm a cache with: the record's (training and held-out days; states only,
+/// no labels), then `sim_days` simulated training days. Returns them and how many are
+/// recorded.
 fn warm_states(
     cfg: &hvacrl_config::Config,
     record: &hvacrl_sim::record::Record,
     sim_days: usize,
-) -> Result<Vec<ObsWindow>> {
+) -> Result<(Vec<ObsWindow>, usize)> {
     let (train, test) = split_dataset(cfg, record)?;
     let mut states: Vec<ObsWindow> = (0..train.samples.len())
         .map(|i| train.window(i))
         .chain((0..test.samples.len()).map(|i| test.window(i)))
         .collect();
+    let n_record = states.len();
     if sim_days > 0 {
         let library = Arc::new(DayLibrary::build(record, cfg)?);
         let knn = knn_source(cfg, record)?;
@@ -339,7 +311,36 @@ fn warm_states(
         )?;
         states.extend(sim.into_iter().map(|l| l.obs));
     }
-    Ok(states)
+    Ok((states, n_record))
+}
+
+/// Run the model once per distinct cache key of `states` (in batches) and insert the
+/// answers; returns the distinct keys and the failures.
+fn fill_distinct(
+    src: &CachedSource,
+    states: &[ObsWindow],
+    batch: usize,
+    progress: bool,
+) -> (usize, usize) {
+    let cache = src.cache();
+    let mut seen = HashSet::new();
+    let unique: Vec<ObsWindow> = states
+        .iter()
+        .filter(|o| seen.insert(cache.key(o)))
+        .copied()
+        .collect();
+    let pb = if progress {
+        bar(unique.len() as u64, "warming")
+    } else {
+        ProgressBar::hidden()
+    };
+    let mut failed = 0usize;
+    for chunk in unique.chunks(batch.max(1)) {
+        failed += src.fill(chunk).iter().filter(|r| r.is_err()).count();
+        pb.inc(chunk.len() as u64);
+    }
+    pb.finish_and_clear();
+    (unique.len(), failed)
 }
 
 fn cache_table(
@@ -395,16 +396,8 @@ fn cache_table(
     let t = Instant::now();
     let cache = open_cache(&cfg, None)?;
     let cached = CachedSource::new(llm.clone(), cache.clone());
-    let states = warm_states(&cfg, &record, sim_days)?;
-    let mut seen = HashSet::new();
-    let unique: Vec<ObsWindow> = states
-        .iter()
-        .filter(|o| seen.insert(cache.key(o)))
-        .copied()
-        .collect();
-    for chunk in unique.chunks(cfg.mask_service.max_batch.max(1) as usize) {
-        cached.fill(chunk);
-    }
+    let (states, _) = warm_states(&cfg, &record, sim_days)?;
+    fill_distinct(&cached, &states, cfg.mask_service.max_batch as usize, false);
     let warm_s = t.elapsed().as_secs_f64();
     let warm_entries = cache.len();
     let (hits0, misses0) = (cache.stats.hits.get(), cache.stats.misses.get());
