@@ -285,9 +285,10 @@ impl Drop for Proc {
 
 /// `hvacrl mask-service` as a child process, up once it printed its banner.
 fn spawn_service(dir: &Scratch, config: &str, run: &str, extra: &[&str]) -> Proc {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
     let log = dir.path(&format!(
         "service-{}.log",
-        Instant::now().elapsed().as_nanos()
+        NEXT.fetch_add(1, Ordering::Relaxed)
     ));
     let err = std::fs::File::create(&log).expect("log");
     let mut child = Command::new(env!("CARGO_BIN_EXE_hvacrl"))

@@ -83,11 +83,12 @@ impl ServiceProcess {
         max_wait_us: u64,
         cache: Option<&Path>,
     ) -> Result<ServiceProcess, String> {
+        static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
         let run = format!(
-            "bench-{}-{}-{}",
+            "bench-{}-{}-b{max_batch}-{}",
             std::process::id(),
             source.replace('+', "-"),
-            Instant::now().elapsed().as_nanos() ^ (max_batch as u128) << 8
+            NEXT.fetch_add(1, Ordering::Relaxed)
         );
         let log = plan.scratch.join(format!("{run}.log"));
         let stats = plan.scratch.join(format!("{run}.json"));
