@@ -254,6 +254,11 @@ mod tests {
             assert_eq!(MaskSourceKind::from_tag(tag).unwrap() as u8, tag);
         }
         assert!(MaskSourceKind::from_tag(5).is_err());
+        for tag in 0..3u8 {
+            assert_eq!(MaskStatus::from_tag(tag).unwrap() as u8, tag);
+        }
+        let err = MaskStatus::from_tag(3).unwrap_err().to_string();
+        assert!(err.contains("unknown mask status tag 3"), "{err}");
     }
 
     #[test]
