@@ -49,6 +49,18 @@ pub trait ClientTransport {
     /// Something went wrong with the server (a timeout): clean up after dead processes so a
     /// restarted service can take over.
     fn recover(&mut self) {}
+
+    /// The client id the transport registered with the service (its wake-up channel), if
+    /// it chose one.
+    fn client_id(&self) -> Option<u32> {
+        None
+    }
+}
+
+/// A client id unique within this host: the process id and a counter.
+pub fn next_client_id() -> u32 {
+    let n = NEXT_CLIENT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    std::process::id().wrapping_mul(1024).wrapping_add(n)
 }
 
 /// One state to ask about.
@@ -237,13 +249,13 @@ impl MaskClient {
         settings: &ServiceSettings,
         fallback: Fallback,
     ) -> MaskClient {
-        let n = NEXT_CLIENT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let client_id = transport.client_id().unwrap_or_else(next_client_id);
         MaskClient {
             transport,
             timeout: settings.request_timeout,
             fallback,
             fingerprint: hvacrl_schema::schema_fingerprint(),
-            client_id: std::process::id().wrapping_mul(1024).wrapping_add(n),
+            client_id,
             next_id: 1,
             last: HashMap::new(),
             stats: Arc::new(ClientStats::default()),

@@ -17,6 +17,8 @@ use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::node::Node;
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::request_response::PortFactory;
@@ -31,6 +33,28 @@ type IoxServer = Server<ipc::Service, MaskRequest, (), MaskResponse, ()>;
 type IoxActive = ActiveRequest<ipc::Service, MaskRequest, (), MaskResponse, ()>;
 type IoxClient = Client<ipc::Service, MaskRequest, (), MaskResponse, ()>;
 type IoxPending = PendingResponse<ipc::Service, MaskRequest, (), MaskResponse, ()>;
+type EventFactory = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
+
+/// The event service a client waits on: the server notifies it after each answer, so a
+/// waiting client sleeps in the kernel instead of polling.
+fn wake_service(
+    node: &Node<ipc::Service>,
+    run: &str,
+    client_id: u32,
+) -> Result<EventFactory, ServiceError> {
+    let raw = format!("{run}/mask/wake/{client_id}");
+    let name: ServiceName = raw
+        .as_str()
+        .try_into()
+        .map_err(|e| ipc_err(format!("service name {raw:?}"), e, ""))?;
+    node.service_builder(&name)
+        .event()
+        .max_listeners(2)
+        .max_notifiers(4)
+        .max_nodes(6)
+        .open_or_create()
+        .map_err(|e| ipc_err(format!("cannot open the wake-up event {raw:?}"), e, ""))
+}
 
 /// How long a waiting side yields the CPU before it starts to sleep: long enough to cover
 /// a cache hit or a kNN answer (tens of µs), short against the language model (ms), whose
@@ -196,6 +220,10 @@ pub fn cleanup_dead_nodes() -> u64 {
 /// The server side of `<run>/mask`.
 pub struct IpcServer {
     node: Node<ipc::Service>,
+    run: String,
+    /// Wake-up notifiers by client id (created at a client's first request).
+    wakers: HashMap<u32, Option<(EventFactory, Notifier<ipc::Service>)>>,
+    max_wakers: usize,
     _service: Factory,
     server: IoxServer,
     terminated: bool,
@@ -226,6 +254,9 @@ impl IpcServer {
         })?;
         Ok(IpcServer {
             node,
+            run: run.to_string(),
+            wakers: HashMap::new(),
+            max_wakers: 2 * s.max_clients + 16,
             _service: service,
             server,
             terminated: false,
@@ -264,11 +295,26 @@ impl ServerPort for IpcServer {
         }
     }
 
-    fn reply(&mut self, to: IoxActive, resp: &MaskResponse) -> bool {
-        if !to.is_connected() {
+    fn reply(&mut self, to: IoxActive, client_id: u32, resp: &MaskResponse) -> bool {
+        if !to.is_connected() || to.send_copy(*resp).is_err() {
+            // Gone: forget its wake-up channel too.
+            self.wakers.remove(&client_id);
             return false;
         }
-        to.send_copy(*resp).is_ok()
+        drop(to);
+        if self.wakers.len() >= self.max_wakers && !self.wakers.contains_key(&client_id) {
+            self.wakers.clear();
+        }
+        let (node, run) = (&self.node, &self.run);
+        let waker = self.wakers.entry(client_id).or_insert_with(|| {
+            let f = wake_service(node, run, client_id).ok()?;
+            let n = f.notifier_builder().create().ok()?;
+            Some((f, n))
+        });
+        if let Some((_, n)) = waker {
+            let _ = n.notify();
+        }
+        true
     }
 
     fn idle(&mut self, timeout: Duration) {
@@ -301,6 +347,10 @@ pub struct IpcClient {
     _node: Node<ipc::Service>,
     _service: Factory,
     client: IoxClient,
+    client_id: u32,
+    /// Woken by the server after each answer (None: the event could not be made; the
+    /// client then naps).
+    wake: Option<(EventFactory, Listener<ipc::Service>)>,
     pending: HashMap<u64, IoxPending>,
     sent_at: std::time::Instant,
 }
@@ -318,10 +368,19 @@ impl IpcClient {
                 " (more clients than [mask_service] max_clients? dead ones are cleaned by the service)",
             )
         })?;
+        let client_id = crate::client::next_client_id();
+        let wake = wake_service(&node, run, client_id)
+            .ok()
+            .and_then(|f| f.listener_builder().create().ok().map(|l| (f, l)));
+        if wake.is_none() {
+            tracing::debug!("mask client {client_id}: no wake-up event, polling instead");
+        }
         Ok(IpcClient {
             _node: node,
             _service: service,
             client,
+            client_id,
+            wake,
             pending: HashMap::new(),
             sent_at: std::time::Instant::now(),
         })
@@ -357,6 +416,10 @@ impl ClientTransport for IpcClient {
         let waited = self.sent_at.elapsed();
         if waited < CLIENT_SPIN {
             std::thread::yield_now();
+        } else if let Some((_, l)) = &self.wake {
+            // Sleep until the server says an answer is there (or a short timeout, in case
+            // the server is another build without wake-ups, or restarting).
+            let _ = l.timed_wait(|_| {}, remaining.min(Duration::from_millis(2)));
         } else {
             // Naps grow with the wait (a tenth of it, 20 µs to 1 ms): a client waiting for
             // the language model wakes a few times per answer, so 64 waiting clients do
@@ -368,5 +431,9 @@ impl ClientTransport for IpcClient {
 
     fn recover(&mut self) {
         cleanup_dead_nodes();
+    }
+
+    fn client_id(&self) -> Option<u32> {
+        Some(self.client_id)
     }
 }

@@ -127,8 +127,8 @@ pub trait ServerPort {
     /// Move every waiting request into `out`.
     fn poll(&mut self, out: &mut Vec<Queued<Self::Reply>>) -> Result<(), ServiceError>;
 
-    /// Answer one request; false when the client is gone.
-    fn reply(&mut self, to: Self::Reply, resp: &MaskResponse) -> bool;
+    /// Answer one request of client `client_id`; false when the client is gone.
+    fn reply(&mut self, to: Self::Reply, client_id: u32, resp: &MaskResponse) -> bool;
 
     /// Wait up to `timeout` for requests (may return early).
     fn idle(&mut self, timeout: Duration);
@@ -230,7 +230,7 @@ impl Service {
         let waited = q.arrived.elapsed();
         resp.service_latency_us = waited.as_micros().min(u32::MAX as u128) as u32;
         self.stats.request_latency.record(waited);
-        if !port.reply(q.reply_to, &resp) {
+        if !port.reply(q.reply_to, q.req.client_id, &resp) {
             self.stats.undeliverable.add(1);
         }
     }

@@ -48,7 +48,7 @@ impl ServerPort for ChannelPort {
         }
     }
 
-    fn reply(&mut self, to: Self::Reply, resp: &MaskResponse) -> bool {
+    fn reply(&mut self, to: Self::Reply, _client_id: u32, resp: &MaskResponse) -> bool {
         to.send(*resp).is_ok()
     }
 
