@@ -5,11 +5,12 @@
 //! Every test uses its own run id (so its own iceoryx2 service), and the services clean the
 //! nodes that killed processes leave behind.
 
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use hvacrl_bench::mask_service::ServiceProcess;
 use hvacrl_config::{Config, FallbackPolicy};
 use hvacrl_mask::client::{Fallback, FallbackReason, MaskClient, MaskClientError, MaskQuery};
 use hvacrl_mask::service::ipc::{IpcClient, IpcServer};
@@ -262,77 +263,20 @@ fn a_client_without_a_service_falls_back_at_once() {
     );
 }
 
-/// A child process that is stopped (SIGINT, then SIGKILL) when dropped, so a failing test
-/// never leaves a service behind.
-struct Proc(Option<Child>);
-
-impl Proc {
-    fn kill9(&mut self) {
-        if let Some(mut c) = self.0.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        if let Some(c) = self.0.take() {
-            stop(c);
-        }
-    }
-}
-
-/// `hvacrl mask-service` as a child process, up once it printed its banner.
-fn spawn_service(dir: &Scratch, config: &str, run: &str, extra: &[&str]) -> Proc {
+/// `hvacrl mask-service` as a child process, up once it printed its banner; stopped when
+/// dropped (the benchmark's [`ServiceProcess`]), so a failing test leaves no service behind.
+fn spawn_service(dir: &Scratch, config: &str, run: &str, extra: &[&str]) -> ServiceProcess {
     static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
     let log = dir.path(&format!(
         "service-{}.log",
         NEXT.fetch_add(1, Ordering::Relaxed)
     ));
-    let err = std::fs::File::create(&log).expect("log");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_hvacrl"))
-        .args(["--config", config, "mask-service", "--run", run])
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_hvacrl"));
+    cmd.args(["--config", config, "mask-service", "--run", run])
         .args(extra)
         .current_dir(&dir.0)
-        .env("RAYON_NUM_THREADS", "1")
-        .stdout(Stdio::null())
-        .stderr(err)
-        .spawn()
-        .expect("spawn mask-service");
-    let t = Instant::now();
-    loop {
-        let text = std::fs::read_to_string(&log).unwrap_or_default();
-        if text.contains("Ctrl-C stops") {
-            return Proc(Some(child));
-        }
-        if let Ok(Some(status)) = child.try_wait() {
-            panic!("mask-service exited with {status}: {text}");
-        }
-        if t.elapsed() > Duration::from_secs(60) {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("service did not start: {text}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-fn stop(mut child: Child) {
-    // SIGINT: the service answers what is queued, writes its statistics and cleans up.
-    // SAFETY: signalling our own child by its pid.
-    unsafe {
-        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
-    }
-    let t = Instant::now();
-    while t.elapsed() < Duration::from_secs(20) {
-        if let Ok(Some(_)) = child.try_wait() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
+        .env("RAYON_NUM_THREADS", "1");
+    ServiceProcess::spawn(cmd, run, &log, None, Duration::from_secs(60)).expect("mask-service")
 }
 
 #[test]

@@ -65,17 +65,18 @@ pub struct Plan<'a> {
     pub scratch: &'a Path,
 }
 
-/// A running `hvacrl mask-service` child.
+/// A running `hvacrl mask-service` child, stopped (SIGINT, then SIGKILL) when dropped so
+/// that no caller, a failing test included, leaves one behind.
 pub struct ServiceProcess {
-    child: Child,
+    child: Option<Child>,
     /// Its run id.
     pub run: String,
-    /// Where it writes its statistics.
-    pub stats: PathBuf,
+    /// Where it writes its statistics (when the command line says so).
+    pub stats: Option<PathBuf>,
 }
 
 impl ServiceProcess {
-    /// Start one and wait for its banner.
+    /// Start one for the benchmark and wait for its banner.
     pub fn start(
         plan: &Plan<'_>,
         source: &str,
@@ -92,7 +93,6 @@ impl ServiceProcess {
         );
         let log = plan.scratch.join(format!("{run}.log"));
         let stats = plan.scratch.join(format!("{run}.json"));
-        let err = std::fs::File::create(&log).map_err(|e| format!("{}: {e}", log.display()))?;
         let mut cmd = Command::new(plan.exe);
         if let Some(c) = plan.config {
             cmd.arg("--config").arg(c);
@@ -107,48 +107,88 @@ impl ServiceProcess {
         if let Some(c) = cache {
             cmd.arg("--cache").arg(c);
         }
+        Self::spawn(cmd, &run, &log, Some(stats), Duration::from_secs(120))
+    }
+
+    /// Spawn `cmd` (an `hvacrl … mask-service --run RUN …` command line) with its stderr in
+    /// `log`, and wait up to `start_timeout` for its banner.
+    pub fn spawn(
+        mut cmd: Command,
+        run: &str,
+        log: &Path,
+        stats: Option<PathBuf>,
+        start_timeout: Duration,
+    ) -> Result<ServiceProcess, String> {
+        let err = std::fs::File::create(log).map_err(|e| format!("{}: {e}", log.display()))?;
         let mut child = cmd
             .stdout(Stdio::null())
             .stderr(err)
             .spawn()
-            .map_err(|e| format!("starting {}: {e}", plan.exe.display()))?;
+            .map_err(|e| format!("starting {:?}: {e}", cmd.get_program()))?;
         let t = Instant::now();
         loop {
-            let text = std::fs::read_to_string(&log).unwrap_or_default();
+            let text = std::fs::read_to_string(log).unwrap_or_default();
             if text.contains("Ctrl-C stops") {
-                return Ok(ServiceProcess { child, run, stats });
+                return Ok(ServiceProcess {
+                    child: Some(child),
+                    run: run.to_string(),
+                    stats,
+                });
             }
             if let Ok(Some(status)) = child.try_wait() {
                 return Err(format!("mask-service exited with {status}: {text}"));
             }
-            if t.elapsed() > Duration::from_secs(120) {
+            if t.elapsed() > start_timeout {
                 let _ = child.kill();
-                return Err(format!("mask-service did not start in 120 s: {text}"));
+                let _ = child.wait();
+                return Err(format!(
+                    "mask-service did not start in {start_timeout:?}: {text}"
+                ));
             }
             std::thread::sleep(Duration::from_millis(20));
         }
     }
 
-    /// Stop it with SIGINT (it writes its statistics) and wait.
-    pub fn stop(mut self) -> Option<serde_json::Value> {
+    /// `kill -9` it: no cleanup at all (what a crash leaves behind).
+    pub fn kill9(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    fn interrupt(&mut self) {
+        let Some(mut child) = self.child.take() else {
+            return;
+        };
         // SAFETY: signalling our own child by its pid.
         unsafe {
-            libc::kill(self.child.id() as libc::pid_t, libc::SIGINT);
+            libc::kill(child.id() as libc::pid_t, libc::SIGINT);
         }
         let t = Instant::now();
         while t.elapsed() < Duration::from_secs(30) {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                break;
+            if let Ok(Some(_)) = child.try_wait() {
+                return;
             }
             std::thread::sleep(Duration::from_millis(20));
         }
-        if let Ok(None) = self.child.try_wait() {
-            let _ = self.child.kill();
-            let _ = self.child.wait();
-        }
-        std::fs::read_to_string(&self.stats)
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+
+    /// Stop it with SIGINT (it answers what is queued and writes its statistics), wait, and
+    /// read the statistics.
+    pub fn stop(mut self) -> Option<serde_json::Value> {
+        self.interrupt();
+        std::fs::read_to_string(self.stats.as_ref()?)
             .ok()
             .and_then(|t| serde_json::from_str(&t).ok())
+    }
+}
+
+impl Drop for ServiceProcess {
+    fn drop(&mut self) {
+        self.interrupt();
     }
 }
 

@@ -219,7 +219,7 @@ fn bench_mask_service(
         );
     }
     let record = ctx.record(&cfg)?;
-    let (_, test) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
+    let (train, test) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
     let windows: Vec<_> = (0..test.samples.len()).map(|i| test.window(i)).collect();
     let exe = std::env::current_exe()?;
     let scratch =
@@ -240,12 +240,10 @@ fn bench_mask_service(
     let llm: std::sync::Arc<dyn MaskSource> = std::sync::Arc::new(embedded::llm(Task::Mask, opts)?);
     let cache = crate::commands::maskservice::open_cache(&cfg, None)?;
     let cached = CachedSource::new(llm.clone(), cache.clone());
-    for chunk in windows.chunks(32) {
-        cached.fill(chunk);
-    }
+    crate::commands::mask::fill_distinct(&cached, &windows, 32, false);
     let cache_file = scratch.join("cache.bin");
     cache.save(&cache_file)?;
-    let knn = crate::commands::maskservice::knn_source(&cfg, &record)?;
+    let knn = crate::commands::maskservice::knn_over(&cfg, &train);
     let inproc = vec![
         in_process("llm", llm.as_ref(), &windows, 100),
         in_process("cache+llm", &cached, &windows, 20_000),

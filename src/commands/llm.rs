@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{bail, Context as _, Result};
+use anyhow::{Context as _, Result};
 use clap::{Subcommand, ValueEnum};
 use hvacrl_config::Config;
 use hvacrl_learner::report::figures::loss_curves;
@@ -22,7 +22,7 @@ use hvacrl_mask::llm::model::{Llama, LlamaConfig};
 use hvacrl_mask::llm::tokenizer::VOCAB_SIZE;
 use hvacrl_mask::llm::train::{train, CurvePoint, LossOn, TrainOptions};
 use hvacrl_schema::Rng;
-use hvacrl_sim::episode::{config_days, DayLibrary};
+use hvacrl_sim::episode::DayLibrary;
 use serde::Serialize;
 
 use crate::commands::train::bar;
@@ -164,13 +164,7 @@ impl LlmData {
         let cfg = ctx.config()?;
         let record = ctx.record(&cfg)?;
         let library = Arc::new(DayLibrary::build(&record, &cfg)?);
-        let heldout = config_days(&record, "heldout_days", &cfg.episodes.heldout_days)?;
-        let names: Vec<String> = heldout.iter().map(|d| d.to_string()).collect();
-        let data = Dataset::build(&record, &cfg);
-        let (fit, test_data) = data.split_off_days(&names);
-        if fit.samples.is_empty() {
-            bail!("the record has no states outside the held-out days {names:?}");
-        }
+        let (fit, test_data) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
         let index = KnnIndex::build(&fit, &cfg.labels);
         let all = record_states(&fit, &index, true);
         // validation: a share of the non-held-out days (by day, so neighbouring 5-minute

@@ -20,9 +20,8 @@ use hvacrl_mask::service::ServiceSettings;
 use hvacrl_mask::source::MaskSource;
 use hvacrl_schema::layout::ObsWindow;
 use hvacrl_sim::episode::DayLibrary;
-use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::commands::maskservice::{knn_source, open_cache, split_dataset};
+use crate::commands::maskservice::{knn_over, open_cache, split_dataset};
 use crate::context::Context;
 
 #[derive(Subcommand, Debug)]
@@ -87,19 +86,6 @@ pub enum MaskCmd {
         #[arg(long)]
         json: bool,
     },
-}
-
-fn bar(len: u64, what: &str) -> ProgressBar {
-    if !std::io::stderr().is_terminal() {
-        return ProgressBar::hidden();
-    }
-    let pb = ProgressBar::new(len);
-    pb.set_style(
-        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    pb.set_message(what.to_string());
-    pb
 }
 
 fn warm_cache(
@@ -174,7 +160,7 @@ fn request(
     let record = ctx.record(&cfg)?;
     let (train, _) = split_dataset(&cfg, &record)?;
     let knn: Option<Arc<dyn MaskSource>> = match cfg.mask_service.fallback {
-        hvacrl_config::FallbackPolicy::Knn => Some(Arc::new(knn_source(&cfg, &record)?)),
+        hvacrl_config::FallbackPolicy::Knn => Some(Arc::new(knn_over(&cfg, &train))),
         _ => None,
     };
     let fallback = Fallback::from_policy(cfg.mask_service.fallback, knn)?;
@@ -300,7 +286,7 @@ fn warm_states(
     let n_record = states.len();
     if sim_days > 0 {
         let library = Arc::new(DayLibrary::build(record, cfg)?);
-        let knn = knn_source(cfg, record)?;
+        let knn = knn_over(cfg, &train);
         let sim = simulated_states(
             cfg,
             library,
@@ -316,7 +302,7 @@ fn warm_states(
 
 /// Run the model once per distinct cache key of `states` (in batches) and insert the
 /// answers; returns the distinct keys and the failures.
-fn fill_distinct(
+pub(crate) fn fill_distinct(
     src: &CachedSource,
     states: &[ObsWindow],
     batch: usize,
@@ -329,11 +315,8 @@ fn fill_distinct(
         .filter(|o| seen.insert(cache.key(o)))
         .copied()
         .collect();
-    let pb = if progress {
-        bar(unique.len() as u64, "warming")
-    } else {
-        ProgressBar::hidden()
-    };
+    let quiet = !progress || !std::io::stderr().is_terminal();
+    let pb = crate::commands::train::bar(quiet, unique.len() as u64, "warming");
     let mut failed = 0usize;
     for chunk in unique.chunks(batch.max(1)) {
         failed += src.fill(chunk).iter().filter(|r| r.is_err()).count();

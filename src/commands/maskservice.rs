@@ -48,7 +48,12 @@ pub fn split_dataset(cfg: &Config, record: &Record) -> Result<(Dataset, Dataset)
 /// The kNN source over the training days (never the held-out days' operator actions).
 pub fn knn_source(cfg: &Config, record: &Record) -> Result<KnnSource> {
     let (train, _) = split_dataset(cfg, record)?;
-    Ok(KnnSource::new(KnnIndex::build(&train, &cfg.labels)))
+    Ok(knn_over(cfg, &train))
+}
+
+/// The kNN source over an already split-off training set (see [`split_dataset`]).
+pub fn knn_over(cfg: &Config, train: &Dataset) -> KnnSource {
+    KnnSource::new(KnnIndex::build(train, &cfg.labels))
 }
 
 /// The embedded mask model's cache: loaded from `file` (or `[mask_service] cache_file`)

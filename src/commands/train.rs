@@ -22,13 +22,11 @@ use hvacrl_learner::pg::{load_pg_policy, train_pg, PgParams, PgPolicy, PgPolicyN
 use hvacrl_learner::report::write_report;
 use hvacrl_learner::results::{ReportInputs, ShareStats};
 use hvacrl_learner::train::{checkpoint_path, load_qnetwork, train_dqn, Progress, TrainSpec};
-use hvacrl_mask::dataset::Dataset;
-use hvacrl_mask::knn::KnnIndex;
 use hvacrl_mask::llm::corpus::Task;
 use hvacrl_mask::llm::decode::LlmModel;
 use hvacrl_mask::llm::embedded;
-use hvacrl_mask::source::{FullSource, KnnSource, MaskSource};
-use hvacrl_sim::episode::{config_days, DayLibrary};
+use hvacrl_mask::source::{FullSource, MaskSource};
+use hvacrl_sim::episode::DayLibrary;
 use hvacrl_sim::record::Record;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -177,16 +175,10 @@ fn setup(ctx: &Context) -> Result<Setup> {
     let cfg = ctx.config()?;
     let record: Record = ctx.record(&cfg)?;
     let library = Arc::new(DayLibrary::build(&record, &cfg)?);
-    let heldout = config_days(&record, "heldout_days", &cfg.episodes.heldout_days)?;
-    let data = Dataset::build(&record, &cfg);
     // The kNN index and the normaliser see the training days only: the held-out days'
     // operator actions must not leak into the masks the controllers are evaluated with.
-    let names: Vec<String> = heldout.iter().map(|d| d.to_string()).collect();
-    let (train, test) = data.split_off_days(&names);
-    if train.samples.is_empty() {
-        bail!("the record has no training states outside the held-out days {names:?}");
-    }
-    let knn = KnnSource::new(KnnIndex::build(&train, &cfg.labels));
+    let (train, test) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
+    let knn = crate::commands::maskservice::knn_over(&cfg, &train);
     let opts = crate::commands::llm::decode_options(&cfg);
     // `cache+llm` runs the cache in this process, in front of the embedded model.
     let built = crate::commands::maskservice::build_source(&cfg, || Ok(knn.clone()), None)?;
