@@ -25,6 +25,11 @@ impl Context {
         self.config_file.as_deref()
     }
 
+    /// The `--data` directory, if one was given.
+    pub fn data_dir(&self) -> Option<&Path> {
+        self.data_dir.as_deref()
+    }
+
     /// The user's config file layer, if any.
     fn user_layer(&self) -> Result<Option<Layer>> {
         self.config_file

@@ -55,6 +55,9 @@ enum Command {
     Mask(commands::mask::MaskCmd),
     /// The batched mask service of a run (iceoryx2 request/response on `<run>/mask`).
     MaskService(commands::maskservice::MaskServiceArgs),
+    /// One simulator worker process of a pipeline run (started by `hvacrl train --workers N
+    /// --processes`).
+    SimWorker(commands::pipeline::SimWorkerArgs),
     /// The memory-mapped replay file: check its integrity.
     #[command(subcommand)]
     Replay(commands::replay::ReplayCmd),
@@ -102,6 +105,7 @@ fn main() -> ExitCode {
         Command::Llm(c) => commands::llm::run(&ctx, c),
         Command::Mask(c) => commands::mask::run(&ctx, c),
         Command::MaskService(a) => commands::maskservice::run(&ctx, a),
+        Command::SimWorker(a) => commands::pipeline::sim_worker(&ctx, a),
         Command::Replay(c) => commands::replay::run(&ctx, c),
         Command::Bench(c) => commands::bench::run(&ctx, c),
     };

@@ -149,6 +149,18 @@ impl ServiceProcess {
         }
     }
 
+    /// Its process id, while it runs.
+    pub fn pid(&self) -> Option<u32> {
+        self.child.as_ref().map(|c| c.id())
+    }
+
+    /// Its exit status, once it has exited (the supervisor's liveness check).
+    pub fn exited(&mut self) -> Option<std::process::ExitStatus> {
+        let status = self.child.as_mut()?.try_wait().ok().flatten()?;
+        self.child = None;
+        Some(status)
+    }
+
     /// `kill -9` it: no cleanup at all (what a crash leaves behind).
     pub fn kill9(&mut self) {
         if let Some(mut c) = self.child.take() {

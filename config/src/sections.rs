@@ -351,6 +351,24 @@ pub struct DqnConfig {
 pub struct PipelineConfig {
     pub workers: u32,
     pub envs_per_worker: u32,
-    pub one_process: bool,
+    pub mode: PipelineMode,
     pub replay_ratio: f64,
+    pub batch_steps: u32,
+    pub queue_batches: u32,
+    pub snapshot_interval_ms: u64,
+    pub lockstep: bool,
+    pub max_restarts: u32,
+    pub stall_timeout_s: f64,
+}
+
+/// How the pipeline's components run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PipelineMode {
+    /// One process on machines with at most 2 cores, processes otherwise.
+    Auto,
+    /// Workers, mask service and learner as threads of one process (crossbeam channels).
+    OneProcess,
+    /// Worker and mask-service processes, iceoryx2 shared memory.
+    Processes,
 }

@@ -551,6 +551,15 @@ impl Config {
             65_536,
         )?;
         positive("pipeline.replay_ratio", pp.replay_ratio)?;
+        int_within("pipeline.batch_steps", pp.batch_steps as u64, 1, 4096)?;
+        int_within("pipeline.queue_batches", pp.queue_batches as u64, 1, 4096)?;
+        int_within(
+            "pipeline.snapshot_interval_ms",
+            pp.snapshot_interval_ms,
+            1,
+            3_600_000,
+        )?;
+        positive("pipeline.stall_timeout_s", pp.stall_timeout_s)?;
         Ok(())
     }
 }

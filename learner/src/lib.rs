@@ -1,6 +1,6 @@
 //! Learning and evaluation (DESIGN.md, `learner/`): the masked DQN and the paper's
 //! baselines, the memory-mapped replay buffer, checkpoints, evaluation and the paper's
-//! tables and figures. The multi-process orchestrator is issue #8.
+//! tables and figures, and the training pipeline's workers, learner and transports.
 
 pub mod agents;
 pub mod checkpoint;
@@ -9,6 +9,7 @@ pub mod error;
 pub mod eval;
 pub mod nn;
 pub mod pg;
+pub mod pipeline;
 pub mod replay;
 pub mod report;
 pub mod results;

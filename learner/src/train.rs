@@ -98,7 +98,7 @@ fn curves_path(dir: &Path) -> PathBuf {
 }
 
 /// Write the learner's state.
-fn save(
+pub(crate) fn save(
     dqn: &Dqn,
     meta: &CheckpointMeta,
     curves: &[CurvePoint],
@@ -176,17 +176,23 @@ pub fn load_qnetwork(path: &Path) -> Result<(QNetwork, CheckpointMeta), LearnErr
     ))
 }
 
-/// Train (masked) DQN with masks from `source` (a full-mask source makes it plain DQN).
-pub fn train_dqn(
+/// A learner's starting state: fresh, or resumed from the run directory's checkpoint.
+pub(crate) struct Resumed {
+    pub dqn: Dqn,
+    pub env_steps: u64,
+    pub curves: Vec<CurvePoint>,
+    pub rng: Rng,
+    pub hidden: Vec<usize>,
+}
+
+/// A fresh DQN learner for `spec`, or (with `spec.resume` and a checkpoint in its
+/// directory) the one the checkpoint holds.
+pub(crate) fn new_or_resumed(
     cfg: &Config,
-    library: &Arc<DayLibrary>,
-    source: &dyn MaskSource,
     norm: Normalizer,
     spec: &TrainSpec,
-    progress: &mut dyn FnMut(&Progress),
-) -> Result<TrainOutcome, LearnError> {
+) -> Result<Resumed, LearnError> {
     let d = &cfg.dqn;
-    let train_days = prepare_run(library, spec)?;
     let hidden: Vec<usize> = d.hidden.iter().map(|&h| h as usize).collect();
     let params = DqnParams {
         gamma: d.gamma,
@@ -242,12 +248,23 @@ pub fn train_dqn(
             meta.updates
         );
     }
+    Ok(Resumed {
+        dqn,
+        env_steps,
+        curves,
+        rng,
+        hidden,
+    })
+}
+
+/// The run directory's replay file: kept with `spec.resume`, replaced otherwise.
+pub(crate) fn open_replay(cfg: &Config, spec: &TrainSpec) -> Result<ReplayFile, LearnError> {
     let replay_path = spec.dir.join("replay.bin");
     if !spec.resume && replay_path.exists() {
         std::fs::remove_file(&replay_path)
             .map_err(|e| LearnError::Invalid(format!("removing {}: {e}", replay_path.display())))?;
     }
-    let (mut replay, report) = ReplayFile::create_or_open(&replay_path, d.buffer_size)?;
+    let (replay, report) = ReplayFile::create_or_open(&replay_path, cfg.dqn.buffer_size)?;
     if let Some(r) = report {
         tracing::info!(
             "replay {}: {} transitions kept, {} discarded",
@@ -256,6 +273,28 @@ pub fn train_dqn(
             r.discarded
         );
     }
+    Ok(replay)
+}
+
+/// Train (masked) DQN with masks from `source` (a full-mask source makes it plain DQN).
+pub fn train_dqn(
+    cfg: &Config,
+    library: &Arc<DayLibrary>,
+    source: &dyn MaskSource,
+    norm: Normalizer,
+    spec: &TrainSpec,
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<TrainOutcome, LearnError> {
+    let d = &cfg.dqn;
+    let train_days = prepare_run(library, spec)?;
+    let Resumed {
+        mut dqn,
+        mut env_steps,
+        mut curves,
+        mut rng,
+        hidden,
+    } = new_or_resumed(cfg, norm, spec)?;
+    let mut replay = open_replay(cfg, spec)?;
 
     let mut env = Env::new(cfg, library.clone())?;
     let total = spec.total_timesteps;
@@ -379,7 +418,12 @@ pub fn train_dqn(
     })
 }
 
-fn meta_of(spec: &TrainSpec, dqn: &Dqn, env_steps: u64, hidden: &[usize]) -> CheckpointMeta {
+pub(crate) fn meta_of(
+    spec: &TrainSpec,
+    dqn: &Dqn,
+    env_steps: u64,
+    hidden: &[usize],
+) -> CheckpointMeta {
     CheckpointMeta {
         algo: spec.algo.clone(),
         seed: spec.seed,

@@ -5,7 +5,7 @@
 use core::mem::{align_of, offset_of, size_of};
 
 use crate::layout::{FIELDS, STEP_DIM, WINDOW};
-use crate::wire::{MaskRequest, MaskResponse, PolicyHeader, Transition};
+use crate::wire::{MaskRequest, MaskResponse, PolicyHeader, Transition, TransitionBatchHeader};
 use crate::SchemaError;
 
 /// Bump on any change of meaning that the layout hash cannot see (units, orderings).
@@ -82,7 +82,21 @@ const fn compute() -> u64 {
     h = mix(h, offset_of!(PolicyHeader, version));
     h = mix(h, offset_of!(PolicyHeader, byte_len));
     h = mix(h, offset_of!(PolicyHeader, checksum));
+    h = mix(h, offset_of!(PolicyHeader, transitions_consumed));
+    h = mix(h, offset_of!(PolicyHeader, updates));
+    h = mix(h, offset_of!(PolicyHeader, run_tag));
     h = mix(h, offset_of!(PolicyHeader, tensor_count));
+    h = mix(h, offset_of!(PolicyHeader, flags));
+    // TransitionBatchHeader.
+    h = fnv1a(h, b"TransitionBatchHeader");
+    h = mix(h, size_of::<TransitionBatchHeader>());
+    h = mix(h, offset_of!(TransitionBatchHeader, seq));
+    h = mix(h, offset_of!(TransitionBatchHeader, env_steps));
+    h = mix(h, offset_of!(TransitionBatchHeader, mask_requests));
+    h = mix(h, offset_of!(TransitionBatchHeader, policy_version));
+    h = mix(h, offset_of!(TransitionBatchHeader, worker_id));
+    h = mix(h, offset_of!(TransitionBatchHeader, generation));
+    h = mix(h, offset_of!(TransitionBatchHeader, count));
     h
 }
 
@@ -110,6 +124,20 @@ pub fn checksum64(bytes: &[u8]) -> u64 {
     fnv1a(0xCBF2_9CE4_8422_2325, bytes)
 }
 
+/// A fast checksum of a large payload (policy snapshots, megabytes): FNV-1a 64 over
+/// little-endian 8-byte words, then over the remaining bytes.
+pub fn checksum_words(bytes: &[u8]) -> u64 {
+    let mut h = 0xCBF2_9CE4_8422_2325u64;
+    let mut words = bytes.chunks_exact(8);
+    for w in &mut words {
+        let mut b = [0u8; 8];
+        b.copy_from_slice(w);
+        h ^= u64::from_le_bytes(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01B3);
+    }
+    fnv1a(h, words.remainder())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -131,5 +159,7 @@ mod tests {
         assert_eq!(schema_fingerprint(), compute());
         assert_ne!(schema_fingerprint(), 0);
         assert_ne!(checksum64(b"a"), checksum64(b"b"));
+        assert_ne!(checksum_words(&[0; 17]), checksum_words(&[0; 16]));
+        assert_ne!(checksum_words(&[1; 16]), checksum_words(&[2; 16]));
     }
 }

@@ -27,10 +27,11 @@ pub mod wire;
 
 pub use action::{JointAction, N_ACTIONS, N_LEVELS, N_ZONES};
 pub use error::SchemaError;
-pub use fingerprint::checksum64;
 pub use fingerprint::{check_fingerprint, schema_fingerprint, SCHEMA_VERSION};
+pub use fingerprint::{checksum64, checksum_words};
 pub use mask::Mask;
 pub use rng::Rng;
 pub use wire::{
-    MaskRequest, MaskResponse, MaskSourceKind, MaskStatus, PolicyHeader, Transition, ZeroCopySend,
+    run_tag, MaskRequest, MaskResponse, MaskSourceKind, MaskStatus, PolicyHeader, Transition,
+    TransitionBatchHeader, ZeroCopySend,
 };

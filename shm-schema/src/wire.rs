@@ -204,23 +204,78 @@ impl MaskResponse {
     }
 }
 
-/// Header of a policy (Q-network weights) snapshot; the weights follow as a byte payload.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
+/// Header of a policy (Q-network weights) snapshot; the weights follow as a byte payload
+/// (see `hvacrl_learner::pipeline::snapshot` for their layout).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, ZeroCopySend)]
 #[type_name("hvacrl::PolicyHeader")]
 #[repr(C)]
 pub struct PolicyHeader {
     /// Schema fingerprint of the publisher.
     pub schema_fingerprint: u64,
-    /// Monotonic snapshot version.
+    /// Snapshot version: 1, 2, … in the order the learner published them.
     pub version: u64,
     /// Bytes of weight data that follow.
     pub byte_len: u64,
-    /// FNV-1a 64 checksum of the weight bytes.
+    /// [`crate::checksum_words`] of the weight bytes.
     pub checksum: u64,
+    /// Transitions the learner had taken into its replay when the snapshot was taken
+    /// (drives the workers' exploration schedule and the lock-step mode).
+    pub transitions_consumed: u64,
+    /// Gradient updates done by then.
+    pub updates: u64,
+    /// [`run_tag`] of the run that published it.
+    pub run_tag: u64,
     /// Number of tensors in the snapshot.
     pub tensor_count: u32,
+    /// [`PolicyHeader::FLAG_DONE`] when the run is over and workers should stop.
+    pub flags: u32,
+}
+
+impl PolicyHeader {
+    /// The run has taken all its transitions: workers finish.
+    pub const FLAG_DONE: u32 = 1;
+
+    /// True when the run is over.
+    pub fn done(&self) -> bool {
+        self.flags & Self::FLAG_DONE != 0
+    }
+}
+
+/// Header of one batch of transitions a worker publishes (the transitions follow as a
+/// slice). It carries the worker's running counters, so the learner sees the workers'
+/// state (mask cache, fallbacks) without another channel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("hvacrl::TransitionBatchHeader")]
+#[repr(C)]
+pub struct TransitionBatchHeader {
+    /// Schema fingerprint of the publisher.
+    pub schema_fingerprint: u64,
+    /// [`run_tag`] of the publisher's run.
+    pub run_tag: u64,
+    /// Batch number of this worker process, from 0: a gap is a lost batch.
+    pub seq: u64,
+    /// Environment steps this worker process has taken.
+    pub env_steps: u64,
+    /// Mask requests made, answered from the service's cache, and fallen back.
+    pub mask_requests: u64,
+    pub mask_cache_hits: u64,
+    pub mask_fallbacks: u64,
+    /// Newest policy version the worker held when it sent the batch.
+    pub policy_version: u64,
+    /// Worker index in the run.
+    pub worker_id: u32,
+    /// How many times this worker has been started (0 first, +1 per restart).
+    pub generation: u32,
+    /// Transitions in the batch.
+    pub count: u32,
     /// Explicit padding, always zero.
     pub _pad: u32,
+}
+
+/// A run's 64-bit tag (FNV-1a of its id): stamped on transitions and policies so a
+/// process can prove it only ever saw its own run's data.
+pub fn run_tag(run: &str) -> u64 {
+    crate::checksum64(run.as_bytes())
 }
 
 // Compile-time layout checks: sizes and alignments are part of the protocol.
@@ -231,7 +286,8 @@ const _: () = {
     assert!(size_of::<MaskRequest>() == 8 + 8 + 4 * 4 + OBS_DIM * 4);
     assert!(align_of::<MaskRequest>() == 8);
     assert!(size_of::<MaskResponse>() == 40);
-    assert!(size_of::<PolicyHeader>() == 40);
+    assert!(size_of::<PolicyHeader>() == 64);
+    assert!(size_of::<TransitionBatchHeader>() == 80);
 };
 
 #[cfg(test)]
@@ -246,6 +302,7 @@ mod tests {
         needs_zero_copy::<MaskRequest>();
         needs_zero_copy::<MaskResponse>();
         needs_zero_copy::<PolicyHeader>();
+        needs_zero_copy::<TransitionBatchHeader>();
     }
 
     #[test]

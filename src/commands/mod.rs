@@ -8,6 +8,7 @@ pub mod labels;
 pub mod llm;
 pub mod mask;
 pub mod maskservice;
+pub mod pipeline;
 pub mod replay;
 pub mod sim;
 pub mod train;

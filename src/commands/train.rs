@@ -128,6 +128,12 @@ pub struct TrainArgs {
     /// No progress bars.
     #[arg(long)]
     quiet: bool,
+    /// Train only: no evaluation, no report (the checkpoints and training curves are
+    /// written; `hvacrl eval --run RUN` evaluates them later).
+    #[arg(long)]
+    no_eval: bool,
+    #[command(flatten)]
+    pipeline: crate::commands::pipeline::PipelineArgs,
 }
 
 #[derive(Args, Debug)]
@@ -169,6 +175,8 @@ struct Setup {
     norm: Normalizer,
     /// Windows of the record's held-out days (for the share statistics).
     heldout_windows: Vec<hvacrl_schema::layout::ObsWindow>,
+    /// The kNN source over the training days (the pipeline's `knn` fallback).
+    knn: Arc<dyn MaskSource>,
 }
 
 fn setup(ctx: &Context) -> Result<Setup> {
@@ -182,6 +190,7 @@ fn setup(ctx: &Context) -> Result<Setup> {
     let opts = crate::commands::llm::decode_options(&cfg);
     // `cache+llm` runs the cache in this process, in front of the embedded model.
     let built = crate::commands::maskservice::build_source(&cfg, || Ok(knn.clone()), None)?;
+    let knn: Arc<dyn MaskSource> = Arc::new(knn);
     let (masks, mask_name, mask_cache) = (built.source, built.name, built.cache);
     let llm_direct = Arc::new(embedded::llm(Task::Direct, opts)?);
     let windows: Vec<_> = (0..train.samples.len()).map(|i| train.window(i)).collect();
@@ -196,6 +205,7 @@ fn setup(ctx: &Context) -> Result<Setup> {
         llm_direct,
         norm,
         heldout_windows,
+        knn,
     })
 }
 
@@ -260,6 +270,16 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     let full = FullSource;
     let mut nets: Vec<(Algo, u64, Learned)> = Vec::new();
     for &algo in &a.algos {
+        if a.pipeline.wanted() && seeds.len() > 1 && algo.pg().is_none() {
+            // Seeds side by side, one `hvacrl train` child each.
+            for (seed, learned, curves) in
+                seeds_side_by_side(ctx, &s, &a, algo, &seeds, steps, &dir)?
+            {
+                inputs.curves.extend(curves);
+                nets.push((algo, seed, learned));
+            }
+            continue;
+        }
         for &seed in &seeds {
             let source: &dyn MaskSource = if algo.masked() {
                 s.masks.as_ref()
@@ -309,6 +329,14 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
                 ));
             };
             let what = || format!("training {} (seed {seed})", algo.name());
+            if a.pipeline.wanted() {
+                bar.finish_and_clear();
+                let (learned, curves) =
+                    train_in_pipeline(ctx, &s, &a, algo, seed, steps, &dir).with_context(what)?;
+                inputs.curves.extend(curves);
+                nets.push((algo, seed, learned));
+                continue;
+            }
             let (learned, curves, env_steps, updates, t) = match algo.pg() {
                 None => {
                     let out = train_dqn(
@@ -362,6 +390,15 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
             nets.push((algo, seed, learned));
         }
     }
+    if a.no_eval {
+        eprintln!(
+            "trained {} network(s) in {:.0} s; evaluate them with: hvacrl eval --run {}",
+            nets.len(),
+            started.elapsed().as_secs_f64(),
+            a.run
+        );
+        return Ok(());
+    }
     let eval = evaluate_all(&s, &nets, a.eval_seeds, a.quiet)?;
     inputs.merge(eval);
     if let Some(c) = &s.mask_cache {
@@ -376,6 +413,242 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
         );
     }
     finish(&dir, inputs, started)
+}
+
+/// Train one DQN-family algorithm and seed through the pipeline (`--workers N`).
+fn train_in_pipeline(
+    ctx: &Context,
+    s: &Setup,
+    a: &TrainArgs,
+    algo: Algo,
+    seed: u64,
+    steps: u64,
+    dir: &Path,
+) -> Result<(Learned, Vec<hvacrl_learner::results::CurvePoint>)> {
+    use crate::commands::pipeline::{run_id, run_job, Job, Layout, Masks};
+    if algo.pg().is_some() {
+        bail!(
+            "--workers/--one-process/--processes: the pipeline trains masked-dqn and dqn; {} trains in the one-environment loop (drop the pipeline flags for it)",
+            algo.name()
+        );
+    }
+    let masks = algo.masked().then(|| Masks {
+        source: s.masks.clone(),
+        name: s.mask_name.clone(),
+        cache: s.mask_cache.clone(),
+        knn: s.knn.clone(),
+    });
+    let job = Job {
+        ctx,
+        cfg: &s.cfg,
+        library: &s.library,
+        masks,
+        norm: s.norm.clone(),
+        algo: algo.name().to_string(),
+        seed,
+        steps,
+        dir: algo_dir(dir, algo.name(), seed),
+        run_id: run_id(&a.run, algo.name(), seed),
+        layout: Layout::resolve(&s.cfg, &a.pipeline),
+        checkpoint_every: a.checkpoint_every,
+        resume: a.resume,
+        quiet: a.quiet,
+    };
+    let out = run_job(&job)?;
+    let p = &out.progress;
+    let (req, hits, fb) = p.workers.iter().fold((0, 0, 0), |acc, w| {
+        (
+            acc.0 + w.mask_requests,
+            acc.1 + w.mask_cache_hits,
+            acc.2 + w.mask_fallbacks,
+        )
+    });
+    eprintln!(
+        "{} seed {seed}: {} transitions, {} updates (ratio {:.3}) in {:.1} s: {:.0} transitions/s, {:.0} updates/s; learner {:.1} s updating, {:.1} s idle; {} batches, {} lost, {} foreign; {} snapshots ({} skipped); {} restarts; masks: {req} requests, {hits} cache hits, {fb} fallbacks",
+        algo.name(),
+        p.consumed,
+        p.updates,
+        p.replay_ratio,
+        p.elapsed_s,
+        p.consumed as f64 / p.elapsed_s.max(1e-9),
+        p.updates as f64 / p.elapsed_s.max(1e-9),
+        p.update_s,
+        p.idle_s,
+        p.batches,
+        p.lost_batches,
+        p.foreign_batches,
+        p.snapshots,
+        p.snapshots_skipped,
+        out.restarts
+    );
+    let summary = serde_json::json!({
+        "algo": algo.name(),
+        "seed": seed,
+        "layout": { "workers": job.layout.workers, "envs_per_worker": job.layout.envs, "processes": job.layout.processes },
+        "learner": p,
+        "workers": out.workers,
+        "restarts": out.restarts,
+    });
+    std::fs::write(
+        job.dir.join("pipeline.json"),
+        serde_json::to_vec_pretty(&summary)?,
+    )
+    .with_context(|| format!("writing {}", job.dir.join("pipeline.json").display()))?;
+    Ok((Learned::Q(Arc::new(out.net)), out.curves))
+}
+
+/// Train one DQN-family algorithm for several seeds at once: one `hvacrl train --seeds S
+/// --no-eval` child per seed, each with its own pipeline run id and an equal share of the
+/// cores; then a table across seeds.
+fn seeds_side_by_side(
+    ctx: &Context,
+    s: &Setup,
+    a: &TrainArgs,
+    algo: Algo,
+    seeds: &[u64],
+    steps: u64,
+    dir: &Path,
+) -> Result<Vec<(u64, Learned, Vec<hvacrl_learner::results::CurvePoint>)>> {
+    let exe = std::env::current_exe().context("locating the hvacrl executable")?;
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let share = (cores / seeds.len()).max(1);
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut children = Vec::new();
+    for &seed in seeds {
+        let log_path = dir.join(format!("{}-s{seed}.log", algo.name()));
+        let log = std::fs::File::create(&log_path)
+            .with_context(|| format!("creating {}", log_path.display()))?;
+        let mut c = std::process::Command::new(&exe);
+        if let Some(f) = ctx.config_file() {
+            c.arg("--config").arg(f);
+        }
+        if let Some(d) = ctx.data_dir() {
+            c.arg("--data").arg(d);
+        }
+        c.args(["train", "--no-eval", "--quiet", "--run", &a.run])
+            .arg("--algos")
+            .arg(algo.name())
+            .arg("--seeds")
+            .arg(seed.to_string())
+            .arg("--steps")
+            .arg(steps.to_string())
+            .arg("--checkpoint-every")
+            .arg(a.checkpoint_every.to_string());
+        let p = &a.pipeline;
+        c.arg("--workers")
+            .arg(p.workers.unwrap_or(s.cfg.pipeline.workers).to_string());
+        if let Some(m) = p.envs_per_worker {
+            c.arg("--envs-per-worker").arg(m.to_string());
+        }
+        if p.one_process {
+            c.arg("--one-process");
+        }
+        if p.processes {
+            c.arg("--processes");
+        }
+        if a.resume {
+            c.arg("--resume");
+        }
+        c.env("RAYON_NUM_THREADS", share.to_string())
+            .stdout(std::process::Stdio::null())
+            .stderr(log);
+        let child = c.spawn().context("starting a per-seed hvacrl train")?;
+        eprintln!(
+            "{} seed {seed}: pid {}, run id {:?}, log {}",
+            algo.name(),
+            child.id(),
+            crate::commands::pipeline::run_id(&a.run, algo.name(), seed),
+            log_path.display()
+        );
+        children.push((seed, child, log_path));
+    }
+    let bar = bar(
+        a.quiet,
+        seeds.len() as u64,
+        &format!("{} seeds", algo.name()),
+    );
+    let mut failed = Vec::new();
+    for (seed, mut child, log) in children {
+        let status = child.wait().context("waiting for a per-seed run")?;
+        bar.inc(1);
+        if !status.success() {
+            let tail: String = std::fs::read_to_string(&log)
+                .unwrap_or_default()
+                .lines()
+                .rev()
+                .take(3)
+                .collect::<Vec<_>>()
+                .join(" | ");
+            failed.push(format!(
+                "seed {seed}: {status} ({tail}; log {})",
+                log.display()
+            ));
+        }
+    }
+    bar.finish_and_clear();
+    if !failed.is_empty() {
+        bail!(
+            "{} of {} seeds failed: {}",
+            failed.len(),
+            seeds.len(),
+            failed.join("; ")
+        );
+    }
+    println!(
+        "{:<12} {:>6} {:>12} {:>10} {:>12} {:>10} {:>16}",
+        "algorithm", "seed", "transitions", "updates", "transit./s", "wall s", "last 5 days rew."
+    );
+    let mut out = Vec::new();
+    let mut finals = Vec::new();
+    for &seed in seeds {
+        let d = algo_dir(dir, algo.name(), seed);
+        let (net, _) = load_qnetwork(&checkpoint_path(&d))?;
+        let curves: Vec<hvacrl_learner::results::CurvePoint> =
+            std::fs::read(d.join("train_curve.json"))
+                .ok()
+                .and_then(|b| serde_json::from_slice(&b).ok())
+                .unwrap_or_default();
+        let summary: serde_json::Value = std::fs::read(d.join("pipeline.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok())
+            .unwrap_or_default();
+        let l = &summary["learner"];
+        let last: Vec<f64> = curves
+            .iter()
+            .rev()
+            .take(5)
+            .map(|c| c.episode_reward)
+            .collect();
+        let last_mean = last.iter().sum::<f64>() / last.len().max(1) as f64;
+        finals.push(last_mean);
+        let (consumed, elapsed) = (
+            l["consumed"].as_u64().unwrap_or(0),
+            l["elapsed_s"].as_f64().unwrap_or(f64::NAN),
+        );
+        println!(
+            "{:<12} {:>6} {:>12} {:>10} {:>12.0} {:>10.1} {:>16.1}",
+            algo.name(),
+            seed,
+            consumed,
+            l["updates"].as_u64().unwrap_or(0),
+            consumed as f64 / elapsed,
+            elapsed,
+            last_mean
+        );
+        out.push((seed, Learned::Q(Arc::new(net)), curves));
+    }
+    let n = finals.len() as f64;
+    let mean = finals.iter().sum::<f64>() / n;
+    let sd = (finals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
+    println!(
+        "{:<12} {:>6} {:>66}",
+        algo.name(),
+        "mean",
+        format!("{mean:.1} ± {sd:.1} (sd over seeds)")
+    );
+    Ok(out)
 }
 
 /// Evaluate learned networks and the baselines on the held-out days.

@@ -157,7 +157,10 @@ fn quiet_iceoryx2_logs() {
     ONCE.call_once(|| set_log_level_from_env_or(LogLevel::Error));
 }
 
-fn node(role: &str, run: &str, signals: bool) -> Result<Node<ipc::Service>, ServiceError> {
+/// An iceoryx2 node named `hvacrl-<role>-<run>` (so `iox2 node list` shows who is who).
+/// With `signals`, SIGINT/SIGTERM are caught by iceoryx2 (the process polls for them);
+/// otherwise they keep their default action.
+pub fn node(role: &str, run: &str, signals: bool) -> Result<Node<ipc::Service>, ServiceError> {
     quiet_iceoryx2_logs();
     let raw = format!("hvacrl-{role}-{run}");
     let name = NodeName::new(&raw).map_err(|e| ipc_err(format!("node name {raw:?}"), e, ""))?;

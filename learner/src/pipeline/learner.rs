@@ -1,0 +1,337 @@
+//! The learner of the pipeline: drains the workers' transition batches into the
+//! memory-mapped replay, does the gradient updates the replay ratio asks for, and publishes
+//! versioned policy snapshots. Checkpoints and `--resume` as in the one-environment loop
+//! (`crate::train`).
+//!
+//! The replay ratio holds whatever the number of workers: the learner takes the next batch
+//! only after the updates the transitions so far owe (`replay_ratio` per transition after
+//! `learning_starts`), so when workers produce faster than it learns, its queue fills and
+//! the workers wait ([`super::transport::Delivery::Full`]). Nothing is dropped: a batch
+//! missing from a worker's sequence, or one from another run, is counted and reported.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use hvacrl_config::Config;
+use hvacrl_schema::{schema_fingerprint, PolicyHeader, Transition, TransitionBatchHeader};
+use serde::Serialize;
+
+use super::snapshot;
+use super::transport::{PolicyPublisher, TransitionReceiver};
+use super::PipeError;
+use crate::dqn::{epsilon, Dqn, Normalizer, QNetwork};
+use crate::results::CurvePoint;
+use crate::train::{meta_of, new_or_resumed, open_replay, save, Resumed, TrainSpec};
+
+/// The learner's settings beyond the DQN's.
+#[derive(Clone, Debug)]
+pub struct LearnerSpec {
+    pub train: TrainSpec,
+    pub run_tag: u64,
+    /// Updates per transition.
+    pub replay_ratio: f64,
+    /// Snapshot at most this often (and after every batch in lock step).
+    pub snapshot_interval: Duration,
+    pub lockstep: bool,
+    /// Stop with an error when no batch arrives for this long.
+    pub stall_timeout: Duration,
+}
+
+/// The newest state seen from one worker (from its batch headers).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct WorkerSeen {
+    pub worker_id: u32,
+    pub generation: u32,
+    pub env_steps: u64,
+    pub batches: u64,
+    pub transitions: u64,
+    pub mask_requests: u64,
+    pub mask_cache_hits: u64,
+    pub mask_fallbacks: u64,
+    pub policy_version: u64,
+    /// Next expected batch number of the current generation.
+    #[serde(skip)]
+    next_seq: u64,
+}
+
+/// The learner's live counters.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct LearnerProgress {
+    pub consumed: u64,
+    pub total: u64,
+    pub updates: u64,
+    pub episodes: u64,
+    pub last_episode_reward: f64,
+    pub epsilon: f64,
+    pub loss: f64,
+    pub mean_q: f64,
+    pub batches: u64,
+    pub snapshots: u64,
+    /// Snapshots the transport could not place (all its buffers in use).
+    pub snapshots_skipped: u64,
+    /// Batches missing from a worker's sequence (never expected: the transport does not drop).
+    pub lost_batches: u64,
+    /// Batches of another run or schema (never expected).
+    pub foreign_batches: u64,
+    /// Updates per transition taken since the start of learning.
+    pub replay_ratio: f64,
+    pub elapsed_s: f64,
+    /// Seconds spent in updates, in taking batches into the replay, in snapshots, idle.
+    pub update_s: f64,
+    pub replay_s: f64,
+    pub snapshot_s: f64,
+    pub idle_s: f64,
+    pub workers: Vec<WorkerSeen>,
+}
+
+/// The result of a pipeline run's learner.
+#[derive(Debug)]
+pub struct LearnerOutcome {
+    pub net: QNetwork,
+    pub curves: Vec<CurvePoint>,
+    pub progress: LearnerProgress,
+}
+
+/// Run the learner until `spec.train.total_timesteps` transitions are in the replay (or
+/// `stop`), then tell the workers the run is done.
+pub fn run_learner(
+    cfg: &Config,
+    norm: Normalizer,
+    spec: &LearnerSpec,
+    rx: &mut dyn TransitionReceiver,
+    pol: &mut dyn PolicyPublisher,
+    stop: &AtomicBool,
+    progress: &mut dyn FnMut(&LearnerProgress),
+) -> Result<LearnerOutcome, PipeError> {
+    let d = &cfg.dqn;
+    let ts = &spec.train;
+    std::fs::create_dir_all(&ts.dir)
+        .map_err(|e| PipeError::Invalid(format!("creating {}: {e}", ts.dir.display())))?;
+    let Resumed {
+        mut dqn,
+        env_steps,
+        mut curves,
+        mut rng,
+        hidden,
+    } = new_or_resumed(cfg, norm, ts)?;
+    let mut replay = open_replay(cfg, ts)?;
+    let started = Instant::now();
+    let mut p = LearnerProgress {
+        consumed: env_steps,
+        total: ts.total_timesteps,
+        updates: dqn.updates,
+        last_episode_reward: f64::NAN,
+        loss: f64::NAN,
+        mean_q: f64::NAN,
+        ..LearnerProgress::default()
+    };
+    let start_updates = dqn.updates;
+    let start_consumed = env_steps;
+    let mut buf = Vec::new();
+    publish(pol, &dqn, spec.run_tag, &mut p, 0, &mut buf)?;
+    let mut last_snapshot = Instant::now();
+    let mut workers: HashMap<u32, WorkerSeen> = HashMap::new();
+    // Running episode reward per environment: (episode id, sum).
+    let mut episodes: HashMap<u32, (u64, f64)> = HashMap::new();
+    let mut sample = Vec::with_capacity(d.batch_size as usize);
+    let interval = d.target_update_interval.max(1) as u64;
+    let mut syncs = p.consumed / interval;
+    let mut last_batch = Instant::now();
+    let mut last_report = Instant::now();
+    let mut next_checkpoint = if ts.checkpoint_every > 0 {
+        (p.consumed / ts.checkpoint_every + 1) * ts.checkpoint_every
+    } else {
+        u64::MAX
+    };
+    while p.consumed < ts.total_timesteps {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        // Take one batch.
+        let t = Instant::now();
+        let mut failure: Option<PipeError> = None;
+        let got = rx.receive(&mut |h: &TransitionBatchHeader, batch: &[Transition]| {
+            if h.schema_fingerprint != schema_fingerprint() || h.run_tag != spec.run_tag {
+                p.foreign_batches += 1;
+                return;
+            }
+            let w = workers.entry(h.worker_id).or_insert_with(|| WorkerSeen {
+                worker_id: h.worker_id,
+                generation: h.generation,
+                ..WorkerSeen::default()
+            });
+            if h.generation != w.generation {
+                // A restarted worker numbers its batches from 0 again.
+                w.generation = h.generation;
+                w.next_seq = 0;
+            }
+            if h.seq > w.next_seq {
+                p.lost_batches += h.seq - w.next_seq;
+            }
+            w.next_seq = h.seq + 1;
+            w.env_steps = h.env_steps;
+            w.batches += 1;
+            w.transitions += batch.len() as u64;
+            w.mask_requests = h.mask_requests;
+            w.mask_cache_hits = h.mask_cache_hits;
+            w.mask_fallbacks = h.mask_fallbacks;
+            w.policy_version = h.policy_version;
+            if let Err(e) = replay.push_slice(batch) {
+                failure = Some(e.into());
+                return;
+            }
+            p.batches += 1;
+            for tr in batch {
+                p.consumed += 1;
+                let e = episodes.entry(tr.env_id).or_insert((tr.episode_id, 0.0));
+                if e.0 != tr.episode_id {
+                    *e = (tr.episode_id, 0.0);
+                }
+                e.1 += tr.reward as f64;
+                if tr.done != 0 || tr.truncated != 0 {
+                    curves.push(CurvePoint {
+                        algo: ts.algo.clone(),
+                        seed: ts.seed,
+                        env_step: p.consumed,
+                        episode_reward: e.1,
+                    });
+                    p.last_episode_reward = e.1;
+                    p.episodes += 1;
+                    episodes.remove(&tr.env_id);
+                }
+            }
+        })?;
+        if let Some(e) = failure {
+            return Err(e);
+        }
+        if !got {
+            let idle = Instant::now();
+            if last_batch.elapsed() > spec.stall_timeout {
+                return Err(PipeError::Closed(format!(
+                    "the learner received no transitions for {:.0} s (workers stopped or stuck?)",
+                    spec.stall_timeout.as_secs_f64()
+                )));
+            }
+            rx.wait(Duration::from_millis(1));
+            pol.connect_new()?;
+            p.idle_s += idle.elapsed().as_secs_f64();
+            if last_report.elapsed() > Duration::from_millis(250) {
+                p.workers = workers.values().cloned().collect();
+                p.elapsed_s = started.elapsed().as_secs_f64();
+                progress(&p);
+                last_report = Instant::now();
+            }
+            continue;
+        }
+        p.replay_s += t.elapsed().as_secs_f64();
+        last_batch = Instant::now();
+
+        // Target network, then the updates these transitions owe.
+        if p.consumed / interval > syncs {
+            syncs = p.consumed / interval;
+            dqn.sync_target();
+        }
+        let t = Instant::now();
+        let owed = if p.consumed >= d.learning_starts {
+            (spec.replay_ratio * (p.consumed - d.learning_starts) as f64) as u64
+        } else {
+            0
+        };
+        while dqn.updates < owed && !replay.is_empty() {
+            replay.sample_uniform(&mut rng, d.batch_size as usize, &mut sample);
+            let u = dqn.update(&sample);
+            p.loss = u.loss;
+            p.mean_q = u.mean_q;
+        }
+        p.updates = dqn.updates;
+        p.update_s += t.elapsed().as_secs_f64();
+        p.epsilon = epsilon(
+            p.consumed,
+            ts.total_timesteps,
+            d.exploration_fraction,
+            d.exploration_final_eps,
+        );
+        let learned = p
+            .consumed
+            .saturating_sub(start_consumed.max(d.learning_starts));
+        p.replay_ratio = if learned > 0 {
+            (dqn.updates - start_updates) as f64 / learned as f64
+        } else {
+            0.0
+        };
+
+        if p.consumed >= next_checkpoint {
+            replay.flush()?;
+            save(
+                &dqn,
+                &meta_of(ts, &dqn, p.consumed, &hidden),
+                &curves,
+                &ts.dir,
+            )?;
+            next_checkpoint = (p.consumed / ts.checkpoint_every + 1) * ts.checkpoint_every;
+        }
+        let finished = p.consumed >= ts.total_timesteps;
+        if !finished && (spec.lockstep || last_snapshot.elapsed() >= spec.snapshot_interval) {
+            publish(pol, &dqn, spec.run_tag, &mut p, 0, &mut buf)?;
+            last_snapshot = Instant::now();
+        }
+        if last_report.elapsed() > Duration::from_millis(250) || finished {
+            p.workers = workers.values().cloned().collect();
+            p.workers.sort_by_key(|w| w.worker_id);
+            p.elapsed_s = started.elapsed().as_secs_f64();
+            progress(&p);
+            last_report = Instant::now();
+        }
+    }
+    // Tell the workers, then keep the state.
+    publish(
+        pol,
+        &dqn,
+        spec.run_tag,
+        &mut p,
+        PolicyHeader::FLAG_DONE,
+        &mut buf,
+    )?;
+    replay.flush()?;
+    save(
+        &dqn,
+        &meta_of(ts, &dqn, p.consumed, &hidden),
+        &curves,
+        &ts.dir,
+    )?;
+    p.workers = workers.into_values().collect();
+    p.workers.sort_by_key(|w| w.worker_id);
+    p.elapsed_s = started.elapsed().as_secs_f64();
+    progress(&p);
+    Ok(LearnerOutcome {
+        net: dqn.online,
+        curves,
+        progress: p,
+    })
+}
+
+/// Publish the online network as the next snapshot.
+fn publish(
+    pol: &mut dyn PolicyPublisher,
+    dqn: &Dqn,
+    run_tag: u64,
+    p: &mut LearnerProgress,
+    flags: u32,
+    buf: &mut Vec<u8>,
+) -> Result<(), PipeError> {
+    let t = Instant::now();
+    // Versions count snapshots (updates may not move between two of them).
+    let version = p.snapshots + p.snapshots_skipped + 1;
+    let mut h: PolicyHeader = snapshot::encode(&dqn.online, version, run_tag, buf);
+    h.transitions_consumed = p.consumed;
+    h.updates = dqn.updates;
+    h.flags = flags;
+    if pol.publish(&h, buf)? {
+        p.snapshots += 1;
+    } else {
+        p.snapshots_skipped += 1;
+    }
+    p.snapshot_s += t.elapsed().as_secs_f64();
+    Ok(())
+}

@@ -1,0 +1,459 @@
+//! A simulator worker: M environments stepped together (rayon), masks from the mask
+//! service, actions from the newest policy snapshot it holds (ε-greedy inside the mask),
+//! transitions published in batches. The same loop runs as a thread (one-process mode)
+//! or as the `hvacrl sim-worker` process.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use hvacrl_config::Config;
+use hvacrl_mask::client::{MaskClient, MaskQuery};
+use hvacrl_schema::layout::ObsWindow;
+use hvacrl_schema::{
+    schema_fingerprint, JointAction, Mask, Rng, Transition, TransitionBatchHeader,
+};
+use hvacrl_sim::env::VecEnv;
+use hvacrl_sim::episode::DayLibrary;
+use serde::{Deserialize, Serialize};
+
+use super::snapshot;
+use super::transport::{Delivery, PolicySubscriber, TransitionSender};
+use super::PipeError;
+use crate::dqn::{epsilon, Normalizer, QNetwork};
+use crate::nn::Workspace;
+
+/// What one worker does.
+#[derive(Clone, Debug)]
+pub struct WorkerSpec {
+    /// Run id (for messages) and its tag (stamped on batches).
+    pub run: String,
+    pub run_tag: u64,
+    /// Worker index, 0..N.
+    pub worker_id: u32,
+    /// Start count of this worker (0, then +1 per restart): new streams, new episode ids.
+    pub generation: u32,
+    /// Environments.
+    pub envs: usize,
+    /// The run's seed.
+    pub seed: u64,
+    /// Environment steps of the whole run (the exploration schedule's length).
+    pub total_timesteps: u64,
+    /// Steps of all environments per published batch.
+    pub batch_steps: usize,
+    /// Act on a batch only with a policy that has learned from all transitions sent.
+    pub lockstep: bool,
+    /// `[dqn] hidden`.
+    pub hidden: Vec<usize>,
+    /// Most mask requests in flight at once (`[mask_service] max_requests_per_client`).
+    pub max_requests: usize,
+    /// Give up when the learner takes nothing for this long.
+    pub stall_timeout: Duration,
+}
+
+impl WorkerSpec {
+    /// The id of environment `i` of this worker, unique in the run.
+    pub fn env_id(&self, i: usize) -> u32 {
+        self.worker_id * self.envs as u32 + i as u32
+    }
+}
+
+/// What a worker did, and where its time went.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct WorkerReport {
+    pub worker_id: u32,
+    pub generation: u32,
+    pub env_steps: u64,
+    pub batches: u64,
+    /// Sends refused because the learner's queue was full (each retried).
+    pub full_retries: u64,
+    /// Sends refused because no learner was connected (each retried).
+    pub no_learner_retries: u64,
+    pub policy_updates: u64,
+    pub newest_policy: u64,
+    /// Snapshots refused (torn, other architecture): the worker kept its policy.
+    pub bad_snapshots: u64,
+    /// Snapshots of another run (never expected).
+    pub foreign_snapshots: u64,
+    pub mask_requests: u64,
+    pub mask_cache_hits: u64,
+    pub mask_fallbacks: u64,
+    /// Seconds: the whole loop, the simulator, masks, acting, sending (the transport's
+    /// own cost), waiting on a full queue or for the lock step, taking snapshots.
+    pub total_s: f64,
+    pub sim_s: f64,
+    pub mask_s: f64,
+    pub act_s: f64,
+    pub send_s: f64,
+    pub wait_s: f64,
+    pub snapshot_s: f64,
+    /// Why it stopped.
+    pub stopped_by: String,
+}
+
+/// Masks of a batch of states.
+fn masks_for(
+    client: &mut Option<MaskClient>,
+    queries: &[MaskQuery<'_>],
+    max_requests: usize,
+) -> Result<Vec<Mask>, PipeError> {
+    let Some(c) = client else {
+        return Ok(vec![Mask::FULL; queries.len()]);
+    };
+    let mut out = Vec::with_capacity(queries.len());
+    for chunk in queries.chunks(max_requests.max(1)) {
+        let answers = c
+            .request_many(chunk)
+            .map_err(|e| PipeError::Mask(e.to_string()))?;
+        out.extend(answers.into_iter().map(|a| a.mask));
+    }
+    Ok(out)
+}
+
+/// The policy a worker acts with.
+struct Held {
+    net: QNetwork,
+    /// Version of the snapshot in `net` (None before the first).
+    version: Option<u64>,
+    consumed: u64,
+    done: bool,
+}
+
+impl Held {
+    fn new(hidden: &[usize]) -> Held {
+        let mut rng = Rng::seed_from_u64(0);
+        Held {
+            net: QNetwork::new(hidden, Normalizer::identity(), &mut rng),
+            version: None,
+            consumed: 0,
+            done: false,
+        }
+    }
+}
+
+/// Take the newest snapshot if there is one; true when the policy changed.
+fn refresh(
+    policy: &mut dyn PolicySubscriber,
+    held: &mut Held,
+    spec: &WorkerSpec,
+    report: &mut WorkerReport,
+) -> Result<bool, PipeError> {
+    let mut outcome: Result<bool, PipeError> = Ok(false);
+    let have = held.version;
+    policy.latest(have, &mut |h, bytes| {
+        if h.run_tag != spec.run_tag {
+            report.foreign_snapshots += 1;
+            return;
+        }
+        match snapshot::decode_into(h, bytes, &mut held.net) {
+            Ok(()) => {
+                report.policy_updates += 1;
+                report.newest_policy = h.version;
+                held.version = Some(h.version);
+                held.consumed = h.transitions_consumed;
+                held.done = h.done();
+                outcome = Ok(true);
+            }
+            Err(e) => {
+                report.bad_snapshots += 1;
+                if report.bad_snapshots == 1 {
+                    tracing::warn!("worker {}: {e}", spec.worker_id);
+                }
+                // A first snapshot that does not fit this worker's network cannot be
+                // acted on: stop with the reason.
+                if held.version.is_none() {
+                    outcome = Err(e);
+                }
+            }
+        }
+    })?;
+    outcome
+}
+
+/// Run one worker until the learner says the run is done or `stop` is set.
+#[allow(clippy::too_many_arguments)]
+pub fn run_worker(
+    cfg: &Config,
+    library: Arc<DayLibrary>,
+    spec: &WorkerSpec,
+    mut masks: Option<MaskClient>,
+    tx: &mut dyn TransitionSender,
+    policy: &mut dyn PolicySubscriber,
+    stop: &AtomicBool,
+) -> Result<WorkerReport, PipeError> {
+    let started = Instant::now();
+    let mut r = WorkerReport {
+        worker_id: spec.worker_id,
+        generation: spec.generation,
+        ..WorkerReport::default()
+    };
+    if spec.envs == 0 {
+        return Err(PipeError::Invalid(
+            "a worker needs at least one environment".into(),
+        ));
+    }
+    let stream = (spec.worker_id as u64) << 32 | spec.generation as u64;
+    let mut venv = VecEnv::new(
+        cfg,
+        library,
+        spec.envs,
+        Rng::derive(spec.seed, stream).next_u64(),
+    )?;
+    let mut rng = Rng::derive(spec.seed ^ 0x776f_726b, stream);
+    let mut obs: Vec<ObsWindow> = venv.reset_all()?;
+    let mut episode: Vec<u64> = vec![(spec.generation as u64) << 32; spec.envs];
+    let d = &cfg.dqn;
+
+    // The first snapshot: the learner's initial (or resumed) network.
+    let mut held = Held::new(&spec.hidden);
+    let waiting = Instant::now();
+    while held.version.is_none() {
+        if stop.load(Ordering::Relaxed) {
+            r.stopped_by = "stop requested before the first policy".into();
+            return Ok(r);
+        }
+        if !refresh(policy, &mut held, spec, &mut r)? {
+            if waiting.elapsed() > spec.stall_timeout {
+                return Err(PipeError::Closed(format!(
+                    "worker {}: no policy snapshot on {:?} within {:.0} s (is the learner running?)",
+                    spec.worker_id,
+                    super::ipc::policy_service(&spec.run),
+                    spec.stall_timeout.as_secs_f64()
+                )));
+            }
+            policy.wait(Duration::from_millis(5));
+        }
+    }
+    r.snapshot_s += waiting.elapsed().as_secs_f64();
+    let lock_base = held.consumed;
+
+    let query = |venv: &VecEnv, i: usize| -> (u32, u32, u32) {
+        let e = &venv.envs()[i];
+        (
+            spec.env_id(i),
+            e.day().map(|d| d.day_of_year).unwrap_or(0),
+            e.minute_of_day(),
+        )
+    };
+    let t = Instant::now();
+    let mut mask: Vec<Mask> = {
+        let meta: Vec<(u32, u32, u32)> = (0..obs.len()).map(|i| query(&venv, i)).collect();
+        let qs: Vec<MaskQuery> = meta
+            .iter()
+            .zip(&obs)
+            .map(|(&(env_id, day_of_year, minute_of_day), o)| MaskQuery {
+                env_id,
+                day_of_year,
+                minute_of_day,
+                obs: o,
+            })
+            .collect();
+        masks_for(&mut masks, &qs, spec.max_requests)?
+    };
+    r.mask_s += t.elapsed().as_secs_f64();
+
+    let cap = spec.envs * spec.batch_steps.max(1);
+    let mut batch: Vec<Transition> = Vec::with_capacity(cap);
+    let mut ws = Workspace::default();
+    let mut seq = 0u64;
+    let mut sent = 0u64;
+    let mut greedy_idx: Vec<usize> = Vec::with_capacity(spec.envs);
+    let mut greedy_obs: Vec<ObsWindow> = Vec::with_capacity(spec.envs);
+    let mut greedy_masks: Vec<Mask> = Vec::with_capacity(spec.envs);
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            r.stopped_by = "stop requested".into();
+            break;
+        }
+        let t = Instant::now();
+        refresh(policy, &mut held, spec, &mut r)?;
+        // Lock step: act on this batch only with a policy that has seen every transition
+        // sent so far.
+        if spec.lockstep && batch.is_empty() {
+            let since = Instant::now();
+            while held.consumed < lock_base + sent && !held.done {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                if since.elapsed() > spec.stall_timeout {
+                    return Err(PipeError::Closed(format!(
+                        "worker {}: the learner published no policy for {:.0} s",
+                        spec.worker_id,
+                        spec.stall_timeout.as_secs_f64()
+                    )));
+                }
+                policy.wait(Duration::from_millis(1));
+                refresh(policy, &mut held, spec, &mut r)?;
+            }
+        }
+        r.snapshot_s += t.elapsed().as_secs_f64();
+        let h = &held;
+        if h.done {
+            r.stopped_by = "the learner finished the run".into();
+            break;
+        }
+        // ε-greedy inside the mask; the schedule follows the learner's transition count.
+        let t = Instant::now();
+        let eps = epsilon(
+            h.consumed,
+            spec.total_timesteps,
+            d.exploration_fraction,
+            d.exploration_final_eps,
+        );
+        let mut actions = vec![JointAction::OFF; spec.envs];
+        greedy_idx.clear();
+        greedy_obs.clear();
+        greedy_masks.clear();
+        for i in 0..spec.envs {
+            if rng.uniform() < eps {
+                actions[i] = mask[i].sample(&mut rng);
+            } else {
+                greedy_idx.push(i);
+                greedy_obs.push(obs[i]);
+                greedy_masks.push(mask[i]);
+            }
+        }
+        if !greedy_idx.is_empty() {
+            let g = h.net.greedy(&greedy_obs, &greedy_masks, &mut ws);
+            for (&i, a) in greedy_idx.iter().zip(g) {
+                actions[i] = a;
+            }
+        }
+        let version = h.version.unwrap_or(0);
+        r.act_s += t.elapsed().as_secs_f64();
+
+        let t = Instant::now();
+        let outs = venv.step(&actions)?;
+        r.sim_s += t.elapsed().as_secs_f64();
+        r.env_steps += spec.envs as u64;
+
+        // Masks of the next states, and of the first state of every new episode.
+        let t = Instant::now();
+        let mut states: Vec<(usize, ObsWindow)> = outs.iter().map(|o| o.obs).enumerate().collect();
+        for (i, o) in outs.iter().enumerate() {
+            if o.done {
+                states.push((i, *venv.envs()[i].obs()));
+            }
+        }
+        let meta: Vec<(u32, u32, u32)> = states.iter().map(|(i, _)| query(&venv, *i)).collect();
+        let qs: Vec<MaskQuery> = meta
+            .iter()
+            .zip(&states)
+            .map(
+                |(&(env_id, day_of_year, minute_of_day), (_, o))| MaskQuery {
+                    env_id,
+                    day_of_year,
+                    minute_of_day,
+                    obs: o,
+                },
+            )
+            .collect();
+        let got = masks_for(&mut masks, &qs, spec.max_requests)?;
+        r.mask_s += t.elapsed().as_secs_f64();
+
+        let mut reset_k = spec.envs;
+        for (i, out) in outs.iter().enumerate() {
+            batch.push(Transition {
+                obs: obs[i],
+                next_obs: out.obs,
+                reward: out.reward as f32,
+                mask: mask[i].bits(),
+                next_mask: got[i].bits(),
+                env_id: spec.env_id(i),
+                step: out.info.minute,
+                action: actions[i].index(),
+                done: (out.done && !out.truncated) as u8,
+                truncated: out.truncated as u8,
+                episode_id: episode[i],
+                policy_version: version,
+            });
+            if out.done {
+                episode[i] += 1;
+                obs[i] = states[reset_k].1;
+                mask[i] = got[reset_k];
+                reset_k += 1;
+            } else {
+                obs[i] = out.obs;
+                mask[i] = got[i];
+            }
+        }
+
+        if batch.len() >= cap {
+            let stats = masks.as_ref().map(|c| c.stats());
+            let header = TransitionBatchHeader {
+                schema_fingerprint: schema_fingerprint(),
+                run_tag: spec.run_tag,
+                seq,
+                env_steps: r.env_steps,
+                mask_requests: stats.as_ref().map(|s| s.requests.get()).unwrap_or(0),
+                mask_cache_hits: stats.as_ref().map(|s| s.cache_hits.get()).unwrap_or(0),
+                mask_fallbacks: stats.as_ref().map(|s| s.fallbacks()).unwrap_or(0),
+                policy_version: version,
+                worker_id: spec.worker_id,
+                generation: spec.generation,
+                count: batch.len() as u32,
+                _pad: 0,
+            };
+            if !deliver(tx, &header, &batch, spec, stop, &mut r)? {
+                break;
+            }
+            seq += 1;
+            sent += batch.len() as u64;
+            r.batches += 1;
+            batch.clear();
+        }
+    }
+    if let Some(c) = masks.as_ref() {
+        let s = c.stats();
+        r.mask_requests = s.requests.get();
+        r.mask_cache_hits = s.cache_hits.get();
+        r.mask_fallbacks = s.fallbacks();
+    }
+    r.total_s = started.elapsed().as_secs_f64();
+    Ok(r)
+}
+
+/// Send one batch until it is delivered; false when the run stopped first.
+fn deliver(
+    tx: &mut dyn TransitionSender,
+    header: &TransitionBatchHeader,
+    batch: &[Transition],
+    spec: &WorkerSpec,
+    stop: &AtomicBool,
+    r: &mut WorkerReport,
+) -> Result<bool, PipeError> {
+    let mut nap = Duration::from_micros(20);
+    let mut no_learner_since: Option<Instant> = None;
+    loop {
+        let t = Instant::now();
+        let d = tx.send(header, batch)?;
+        r.send_s += t.elapsed().as_secs_f64();
+        match d {
+            Delivery::Delivered => return Ok(true),
+            Delivery::Full => {
+                r.full_retries += 1;
+                no_learner_since = None;
+            }
+            Delivery::NoReceiver => {
+                r.no_learner_retries += 1;
+                let since = *no_learner_since.get_or_insert_with(Instant::now);
+                if since.elapsed() > spec.stall_timeout {
+                    return Err(PipeError::Closed(format!(
+                        "worker {}: no learner on {:?} for {:.0} s",
+                        spec.worker_id,
+                        super::ipc::transitions_service(&spec.run),
+                        spec.stall_timeout.as_secs_f64()
+                    )));
+                }
+            }
+        }
+        if stop.load(Ordering::Relaxed) {
+            r.stopped_by = "stop requested".into();
+            return Ok(false);
+        }
+        let t = Instant::now();
+        std::thread::sleep(nap);
+        r.wait_s += t.elapsed().as_secs_f64();
+        nap = (nap * 2).min(Duration::from_millis(2));
+    }
+}
