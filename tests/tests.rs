@@ -15,3 +15,6 @@ mod llm_cli;
 mod replay_cli;
 // The mask service: many clients, refusal, timeouts and fallbacks, restarts, dead clients.
 mod mask_service;
+// The training pipeline: same curve in both modes, restarts, resume, mask-service loss,
+// seeds side by side.
+mod pipeline;

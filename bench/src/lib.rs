@@ -6,4 +6,5 @@
 pub mod learner;
 pub mod mask;
 pub mod mask_service;
+pub mod pipeline;
 pub mod sim;

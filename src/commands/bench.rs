@@ -67,10 +67,40 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// The training pipeline's transport: transitions/s from 1, 2, 4, … publishers (up to
+    /// the cores) to one subscriber through iceoryx2, the one-process crossbeam channel and
+    /// a Unix socket with bincode, with the CPU per transition on each side; then the whole
+    /// pipeline (simulator workers, learner taking into the replay, no updates) in
+    /// processes and in one process, with the transport's share of worker CPU.
+    Pipeline {
+        /// Timed seconds per transport point.
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f64,
+        /// Transitions per published batch.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// Environment steps per end-to-end point (0: skip the end-to-end part).
+        #[arg(long, default_value_t = 40_000)]
+        steps: u64,
+        /// Environments per worker in the end-to-end part.
+        #[arg(long, default_value_t = 4)]
+        envs: u32,
+        /// Print JSON (`transport[]` with `transport`, `publishers`, `transitions_per_s`;
+        /// `ratio[]` iceoryx2 / uds; `end_to_end[]`).
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
     match cmd {
+        BenchCmd::Pipeline {
+            seconds,
+            batch,
+            steps,
+            envs,
+            json,
+        } => bench_pipeline(ctx, seconds, batch, steps, envs, json)?,
         BenchCmd::MaskService {
             seconds,
             clients,
@@ -334,6 +364,212 @@ fn bench_mask_service(
                 100.0 * cache_stats["hit_rate"].as_f64().unwrap_or(0.0),
                 cache_stats["hit_latency"]["p50_us"].as_f64().unwrap_or(f64::NAN),
                 cache_stats["hit_latency"]["p99_us"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+    }
+    Ok(())
+}
+
+/// One end-to-end point of `bench pipeline`.
+#[derive(serde::Serialize)]
+struct EndToEnd {
+    /// `dqn` (every action allowed, no mask service) or `masked-dqn` (kNN masks from the
+    /// mask service).
+    algo: &'static str,
+    mode: &'static str,
+    workers: u32,
+    envs_per_worker: u32,
+    transitions: u64,
+    transitions_per_s: f64,
+    /// Σ worker time in the transport's send / Σ worker busy time (not waiting).
+    transport_share_of_worker_cpu: f64,
+    /// Worker time shares: simulator, masks, acting, sending, waiting on a full queue.
+    worker_sim_s: f64,
+    worker_act_s: f64,
+    worker_mask_s: f64,
+    worker_send_s: f64,
+    worker_wait_s: f64,
+    worker_busy_s: f64,
+    lost_batches: u64,
+}
+
+fn bench_pipeline(
+    ctx: &Context,
+    seconds: f64,
+    batch: usize,
+    steps: u64,
+    envs: u32,
+    json: bool,
+) -> Result<()> {
+    use hvacrl_bench::pipeline as bp;
+    let cfg = ctx.config()?;
+    let queue = (cfg.pipeline.queue_batches as usize).max(4);
+    let scratch = std::env::temp_dir();
+    let mut points = Vec::new();
+    for n in bp::publisher_counts() {
+        points.push(bp::iceoryx2(n, batch, queue, seconds).map_err(anyhow::Error::msg)?);
+        points.push(bp::crossbeam(n, batch, queue, seconds));
+        points.push(bp::uds(n, batch, seconds, &scratch).map_err(anyhow::Error::msg)?);
+        if !json {
+            for p in &points[points.len() - 3..] {
+                eprintln!(
+                    "{:>9} × {}: {:>10.0} transitions/s ({:>6.0} MB/s), publisher {:.3} µs/transition, subscriber {:.3} µs/transition, {} full",
+                    p.transport,
+                    p.publishers,
+                    p.transitions_per_s,
+                    p.mb_per_s,
+                    p.publisher_cpu_us_per_transition,
+                    p.subscriber_cpu_us_per_transition,
+                    p.full_retries
+                );
+            }
+        }
+    }
+    let ratio: Vec<serde_json::Value> = bp::publisher_counts()
+        .into_iter()
+        .map(|n| {
+            let get = |t: &str| {
+                points
+                    .iter()
+                    .find(|p| p.transport == t && p.publishers == n)
+                    .map(|p| p.transitions_per_s)
+                    .unwrap_or(f64::NAN)
+            };
+            serde_json::json!({
+                "publishers": n,
+                "iceoryx2_over_uds": get("iceoryx2") / get("uds"),
+                "iceoryx2_over_crossbeam": get("iceoryx2") / get("crossbeam"),
+            })
+        })
+        .collect();
+    let mut e2e = Vec::new();
+    if steps > 0 {
+        let record = ctx.record(&cfg)?;
+        let library = Arc::new(DayLibrary::build(&record, &cfg)?);
+        let mut run_cfg = cfg.clone();
+        // Take into the replay only: the learner's updates would set the pace.
+        run_cfg.dqn.learning_starts = steps + 1;
+        let knn: Arc<dyn hvacrl_mask::source::MaskSource> =
+            Arc::new(crate::commands::maskservice::knn_source(&cfg, &record)?);
+        let masked = crate::commands::pipeline::Masks {
+            source: knn.clone(),
+            name: "knn".into(),
+            cache: None,
+            knn,
+        };
+        for (algo, masks) in [("dqn", None), ("masked-dqn", Some(masked))] {
+            for processes in [true, false] {
+                for n in bp::publisher_counts() {
+                    let mode = if processes {
+                        "processes"
+                    } else {
+                        "one-process"
+                    };
+                    let run = format!("bench-pipeline-{}-{mode}-{n}", std::process::id());
+                    let dir = std::path::Path::new(&cfg.data.output_dir).join(&run);
+                    let job = crate::commands::pipeline::Job {
+                        ctx,
+                        cfg: &run_cfg,
+                        library: &library,
+                        masks: masks.clone(),
+                        norm: hvacrl_learner::dqn::Normalizer::identity(),
+                        algo: algo.into(),
+                        seed: 0,
+                        steps,
+                        dir: dir.clone(),
+                        run_id: run.clone(),
+                        layout: crate::commands::pipeline::Layout {
+                            workers: n as u32,
+                            envs,
+                            processes,
+                        },
+                        checkpoint_every: 0,
+                        resume: false,
+                        quiet: true,
+                    };
+                    let out = crate::commands::pipeline::run_job(&job)?;
+                    let _ = std::fs::remove_dir_all(&dir);
+                    let w = &out.workers;
+                    let sum = |f: &dyn Fn(&hvacrl_learner::pipeline::WorkerReport) -> f64| {
+                        w.iter().map(f).sum::<f64>()
+                    };
+                    let busy = sum(&|r| r.total_s - r.wait_s - r.snapshot_s);
+                    let p = EndToEnd {
+                        algo,
+                        mode,
+                        workers: n as u32,
+                        envs_per_worker: envs,
+                        transitions: out.progress.consumed,
+                        transitions_per_s: out.progress.consumed as f64 / out.progress.elapsed_s,
+                        transport_share_of_worker_cpu: sum(&|r| r.send_s) / busy.max(1e-9),
+                        worker_sim_s: sum(&|r| r.sim_s),
+                        worker_act_s: sum(&|r| r.act_s),
+                        worker_mask_s: sum(&|r| r.mask_s),
+                        worker_send_s: sum(&|r| r.send_s),
+                        worker_wait_s: sum(&|r| r.wait_s),
+                        worker_busy_s: busy,
+                        lost_batches: out.progress.lost_batches,
+                    };
+                    if !json {
+                        eprintln!(
+                        "end to end, {algo}, {mode}, {n} worker(s) × {envs}: {:.0} transitions/s; transport {:.2} % of worker CPU (send {:.3} s of {:.2} s busy; simulator {:.2} s, masks {:.2} s, acting {:.2} s, waiting {:.2} s)",
+                        p.transitions_per_s,
+                        100.0 * p.transport_share_of_worker_cpu,
+                        p.worker_send_s,
+                        p.worker_busy_s,
+                        p.worker_sim_s,
+                        p.worker_mask_s,
+                        p.worker_act_s,
+                        p.worker_wait_s
+                    );
+                    }
+                    e2e.push(p);
+                }
+            }
+        }
+    }
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let report = serde_json::json!({
+        "cores": cores,
+        "batch": batch,
+        "transport": points,
+        "ratio": ratio,
+        "end_to_end": e2e,
+    });
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "transport     publishers  transitions/s      MB/s  publisher µs/tr  subscriber µs/tr"
+        );
+        for p in &points {
+            println!(
+                "{:<12} {:>11} {:>14.0} {:>9.0} {:>16.3} {:>17.3}",
+                p.transport,
+                p.publishers,
+                p.transitions_per_s,
+                p.mb_per_s,
+                p.publisher_cpu_us_per_transition,
+                p.subscriber_cpu_us_per_transition
+            );
+        }
+        for r in &ratio {
+            println!(
+                "{} publisher(s): iceoryx2 / uds = {:.2}, iceoryx2 / crossbeam = {:.2}",
+                r["publishers"], r["iceoryx2_over_uds"], r["iceoryx2_over_crossbeam"]
+            );
+        }
+        for p in &e2e {
+            println!(
+                "end to end {:<10} {:<12} {} worker(s) × {}: {:>8.0} transitions/s, transport {:.2} % of worker CPU",
+                p.algo,
+                p.mode,
+                p.workers,
+                p.envs_per_worker,
+                p.transitions_per_s,
+                100.0 * p.transport_share_of_worker_cpu
             );
         }
     }

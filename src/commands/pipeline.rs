@@ -355,6 +355,8 @@ struct WorkerProc {
     child: Child,
     generation: u32,
     restarts: u32,
+    /// Exited by itself with success (the learner's done flag, or a SIGTERM).
+    finished: bool,
 }
 
 fn spawn_worker(job: &Job<'_>, w: u32, generation: u32, threads: usize) -> Result<Child> {
@@ -450,17 +452,26 @@ fn run_processes(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> R
                 child: spawn_worker(job, w, 0, threads)?,
                 generation: 0,
                 restarts: 0,
+                finished: false,
             });
         }
         let mut failure: Option<anyhow::Error> = None;
         while !learner.is_finished() {
             std::thread::sleep(Duration::from_millis(100));
             for (w, p) in procs.iter_mut().enumerate() {
+                if p.finished {
+                    continue;
+                }
                 let Ok(Some(status)) = p.child.try_wait() else {
                     continue;
                 };
                 if learner.is_finished() {
                     break;
+                }
+                if status.success() {
+                    // It was told the run is over (or to stop): not a failure.
+                    p.finished = true;
+                    continue;
                 }
                 if p.restarts >= max_restarts {
                     failure = Some(anyhow::anyhow!(
@@ -472,9 +483,11 @@ fn run_processes(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> R
                 }
                 p.restarts += 1;
                 p.generation += 1;
+                let last = last_line(&job.dir.join(format!("worker-{w}.log")));
                 monitor.log(&format!(
-                    "worker {w} (pid {}) exited ({status}); restarting it (start {})",
+                    "worker {w} (pid {}) exited ({status}){}; restarting it (start {})",
                     p.child.id(),
+                    last.map(|l| format!(": {l}")).unwrap_or_default(),
                     p.generation
                 ));
                 match spawn_worker(job, w as u32, p.generation, threads) {
@@ -560,6 +573,15 @@ fn run_processes(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> R
         workers,
         restarts,
     })
+}
+
+/// The last non-empty line of a log file.
+fn last_line(path: &std::path::Path) -> Option<String> {
+    let text = std::fs::read_to_string(path).ok()?;
+    text.lines()
+        .rev()
+        .find(|l| !l.trim().is_empty())
+        .map(str::to_string)
 }
 
 /// Wait up to `grace` for the workers to finish, then SIGTERM, then SIGKILL.

@@ -239,7 +239,12 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     let s = setup(ctx)?;
     let seeds = parse_seeds(&a.seeds)?;
     let dir = run_dir(&s.cfg, &a.run)?;
-    if dir.exists() && !a.resume {
+    let replaced = a.algos.iter().any(|al| {
+        seeds
+            .iter()
+            .any(|&sd| algo_dir(&dir, al.name(), sd).exists())
+    });
+    if replaced && !a.resume {
         eprintln!(
             "note: {} exists; its checkpoints and replay files for these algorithms are replaced (--resume continues them)",
             dir.display()

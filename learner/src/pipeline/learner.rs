@@ -3,10 +3,10 @@
 //! versioned policy snapshots. Checkpoints and `--resume` as in the one-environment loop
 //! (`crate::train`).
 //!
-//! The replay ratio holds whatever the number of workers: the learner takes the next batch
-//! only after the updates the transitions so far owe (`replay_ratio` per transition after
-//! `learning_starts`), so when workers produce faster than it learns, its queue fills and
-//! the workers wait ([`super::transport::Delivery::Full`]). Nothing is dropped: a batch
+//! The replay ratio holds whatever the number of workers: the learner takes what is queued
+//! and then does the updates the transitions so far owe (`replay_ratio` per transition
+//! after `learning_starts`) before it takes more, so when workers produce faster than it
+//! learns, the queues fill and the workers wait ([`super::transport::Delivery::Full`]). Nothing is dropped: a batch
 //! missing from a worker's sequence, or one from another run, is counted and reported.
 
 use std::collections::HashMap;
@@ -23,6 +23,9 @@ use super::PipeError;
 use crate::dqn::{epsilon, Dqn, Normalizer, QNetwork};
 use crate::results::CurvePoint;
 use crate::train::{meta_of, new_or_resumed, open_replay, save, Resumed, TrainSpec};
+
+/// Most batches taken in one round before the learner catches up on its updates.
+const MAX_DRAIN: usize = 4096;
 
 /// The learner's settings beyond the DQN's.
 #[derive(Clone, Debug)]
@@ -74,6 +77,8 @@ pub struct LearnerProgress {
     pub lost_batches: u64,
     /// Batches of another run or schema (never expected).
     pub foreign_batches: u64,
+    /// Transitions still queued when the run had all it needed (counted, not used).
+    pub unused_at_end: u64,
     /// Updates per transition taken since the start of learning.
     pub replay_ratio: f64,
     pub elapsed_s: f64,
@@ -148,10 +153,17 @@ pub fn run_learner(
         if stop.load(Ordering::Relaxed) {
             break;
         }
-        // Take one batch.
+        // Take every pending batch. iceoryx2 hands out the first publisher's samples first,
+        // so taking one batch per round would starve the other workers; emptying every
+        // queue each round serves them all.
         let t = Instant::now();
         let mut failure: Option<PipeError> = None;
-        let got = rx.receive(&mut |h: &TransitionBatchHeader, batch: &[Transition]| {
+        let mut got = false;
+        let enough = std::cell::Cell::new(false);
+        let mut take = |h: &TransitionBatchHeader, batch: &[Transition]| {
+            if failure.is_some() {
+                return;
+            }
             if h.schema_fingerprint != schema_fingerprint() || h.run_tag != spec.run_tag {
                 p.foreign_batches += 1;
                 return;
@@ -201,7 +213,14 @@ pub fn run_learner(
                     episodes.remove(&tr.env_id);
                 }
             }
-        })?;
+            enough.set(p.consumed >= ts.total_timesteps);
+        };
+        for _ in 0..MAX_DRAIN {
+            if enough.get() || !rx.receive(&mut take)? {
+                break;
+            }
+            got = true;
+        }
         if let Some(e) = failure {
             return Err(e);
         }
@@ -243,6 +262,12 @@ pub fn run_learner(
             let u = dqn.update(&sample);
             p.loss = u.loss;
             p.mean_q = u.mean_q;
+            if last_report.elapsed() > Duration::from_millis(250) {
+                p.updates = dqn.updates;
+                p.elapsed_s = started.elapsed().as_secs_f64();
+                progress(&p);
+                last_report = Instant::now();
+            }
         }
         p.updates = dqn.updates;
         p.update_s += t.elapsed().as_secs_f64();
@@ -293,6 +318,14 @@ pub fn run_learner(
         PolicyHeader::FLAG_DONE,
         &mut buf,
     )?;
+    // What the workers sent beyond the run's length is counted, not used.
+    for _ in 0..MAX_DRAIN {
+        let mut n = 0u64;
+        if !rx.receive(&mut |_, b| n = b.len() as u64)? {
+            break;
+        }
+        p.unused_at_end += n;
+    }
     replay.flush()?;
     save(
         &dqn,

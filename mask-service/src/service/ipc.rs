@@ -152,7 +152,8 @@ pub fn check_limits(s: &ServiceSettings) -> Result<(), ServiceError> {
 /// iceoryx2 logs to stderr at warning level by default (e.g. that no iceoryx2 config file
 /// exists, which is how this project runs); keep errors only unless `IOX2_LOG_LEVEL` says
 /// otherwise.
-fn quiet_iceoryx2_logs() {
+/// iceoryx2 logs at error level only, unless `IOX2_LOG_LEVEL` says otherwise.
+pub fn quiet_iceoryx2_logs() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| set_log_level_from_env_or(LogLevel::Error));
 }

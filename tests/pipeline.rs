@@ -1,0 +1,512 @@
+//! The training pipeline (issue #8) with real processes over real iceoryx2 shared memory:
+//! the same learning curve in one process and in processes, a killed worker restarted, a
+//! killed learner resumed (and its leftovers cleaned), the mask service dying and coming
+//! back, and two seeds side by side that never see each other's data.
+//!
+//! Every run has its own run name and scratch directory, so its own iceoryx2 services.
+
+use std::path::Path;
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use hvacrl_learner::train::load_qnetwork;
+use serde_json::Value;
+
+use crate::util::{stderr, Scratch};
+
+/// Small networks and an early start of learning: runs of a few thousand steps.
+const CONFIG: &str = r#"
+[dqn]
+hidden = [32, 32]
+learning_starts = 100
+[pipeline]
+envs_per_worker = 2
+stall_timeout_s = 60.0
+"#;
+
+fn unique(name: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    format!("{name}-{}-{nanos}", std::process::id())
+}
+
+fn command(dir: &Path, args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_hvacrl"));
+    c.args(args).current_dir(dir).env("RAYON_NUM_THREADS", "1");
+    c
+}
+
+/// A background `hvacrl train`, killed on drop (its children die with it).
+struct Running {
+    child: Option<Child>,
+    err: std::path::PathBuf,
+}
+
+impl Running {
+    fn start(dir: &Path, args: &[&str]) -> Running {
+        let err = dir.join(format!("train-{}.stderr", unique("log")));
+        let child = command(dir, args)
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&err).expect("stderr file"))
+            .spawn()
+            .expect("start hvacrl train");
+        Running {
+            child: Some(child),
+            err,
+        }
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.as_ref().map(|c| c.id()).unwrap_or(0)
+    }
+
+    fn stderr(&self) -> String {
+        std::fs::read_to_string(&self.err).unwrap_or_default()
+    }
+
+    /// Wait for the run to end; its exit status and stderr.
+    fn wait(mut self, timeout: Duration) -> (std::process::ExitStatus, String) {
+        let mut child = self.child.take().expect("running");
+        let t = Instant::now();
+        loop {
+            if let Ok(Some(s)) = child.try_wait() {
+                return (s, self.stderr());
+            }
+            if t.elapsed() > timeout {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("the run did not end in {timeout:?}: {}", self.stderr());
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn kill9(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        self.kill9();
+    }
+}
+
+/// The newest line of a run's `progress.jsonl` that satisfies `ok`, waiting up to `timeout`.
+fn progress_until(
+    dir: &Path,
+    run: &Running,
+    ok: impl Fn(&Value) -> bool,
+    timeout: Duration,
+) -> Value {
+    let t = Instant::now();
+    loop {
+        let text = std::fs::read_to_string(dir.join("progress.jsonl")).unwrap_or_default();
+        if let Some(v) = text
+            .lines()
+            .rev()
+            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+            .find(|v| v.get("transitions").is_some() && ok(v))
+        {
+            return v;
+        }
+        assert!(
+            t.elapsed() < timeout,
+            "no progress line as expected within {timeout:?}; stderr: {}",
+            run.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn pid_of(line: &Value, name: &str) -> u32 {
+    line["pids"]
+        .as_array()
+        .and_then(|a| a.iter().find(|p| p[0] == name))
+        .and_then(|p| p[1].as_u64())
+        .unwrap_or_else(|| panic!("no process {name:?} in {line}")) as u32
+}
+
+fn alive(pid: u32) -> bool {
+    // A zombie has exited: only a running (or sleeping) process counts.
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .map(|s| {
+            !s.rsplit(')')
+                .next()
+                .unwrap_or("")
+                .trim_start()
+                .starts_with('Z')
+        })
+        .unwrap_or(false)
+}
+
+fn kill9(pid: u32) {
+    // SAFETY: signalling a process this test started (a child of its own child).
+    unsafe {
+        libc::kill(pid as libc::pid_t, libc::SIGKILL);
+    }
+}
+
+fn json(path: &Path) -> Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn ok(o: &Output) {
+    assert!(o.status.success(), "{}", stderr(o));
+}
+
+/// The learner's figures a run must show whatever happened to it.
+fn assert_whole(summary: &Value, steps: u64) {
+    let l = &summary["learner"];
+    assert!(l["consumed"].as_u64().unwrap_or(0) >= steps, "{l}");
+    assert_eq!(l["lost_batches"], 0, "{l}");
+    assert_eq!(l["foreign_batches"], 0, "{l}");
+    let ratio = l["replay_ratio"].as_f64().unwrap_or(0.0);
+    assert!(
+        (ratio - 0.5).abs() < 0.02,
+        "replay ratio {ratio}, configured 0.5: {l}"
+    );
+}
+
+#[test]
+fn one_process_and_processes_learn_the_same_curve() {
+    let s = Scratch::new("pipe-same");
+    // A timeout would change a mask (the fallback), so no request may time out here.
+    let cfg = s.write(
+        "c.toml",
+        &format!("{CONFIG}lockstep = true\n[mask_service]\nrequest_timeout_ms = 60000\n"),
+    );
+    let cfg = cfg.to_str().expect("utf-8 path");
+    let common = [
+        "--config",
+        cfg,
+        "train",
+        "--algos",
+        "masked-dqn",
+        "--steps",
+        "720",
+        "--workers",
+        "1",
+        "--no-eval",
+        "--quiet",
+    ];
+    let (a, b) = (unique("one"), unique("procs"));
+    let run = |name: &str, mode: &str| {
+        let mut args = common.to_vec();
+        args.extend(["--run", name, mode]);
+        let o = command(&s.0, &args).output().expect("run");
+        ok(&o);
+        let dir = s.path(&format!("runs/{name}/masked-dqn-s0"));
+        let curve = json(&dir.join("train_curve.json"));
+        let (net, meta) = load_qnetwork(&dir.join("checkpoint.safetensors")).expect("checkpoint");
+        (curve, net, meta.updates, json(&dir.join("pipeline.json")))
+    };
+    let (curve_a, net_a, upd_a, sum_a) = run(&a, "--one-process");
+    let (curve_b, net_b, upd_b, sum_b) = run(&b, "--processes");
+    assert_eq!(sum_a["layout"]["processes"], false);
+    assert_eq!(sum_b["layout"]["processes"], true);
+    for sum in [&sum_a, &sum_b] {
+        assert_eq!(sum["workers"][0]["mask_fallbacks"], 0, "{sum}");
+    }
+    // 2 environments × 360 steps: 6 recorded days.
+    assert_eq!(curve_a.as_array().map(Vec::len), Some(6), "{curve_a}");
+    assert_eq!(curve_a, curve_b, "the learning curves differ");
+    assert_eq!(upd_a, upd_b);
+    // The same updates on the same batches; faer's GEMM may order a sum differently with
+    // the buffers' alignment, so the weights agree to rounding, not to the bit.
+    let mut worst = 0f32;
+    for (la, lb) in net_a.mlp.layers.iter().zip(&net_b.mlp.layers) {
+        for (x, y) in la.w.iter().chain(&la.b).zip(lb.w.iter().chain(&lb.b)) {
+            worst = worst.max((x - y).abs() / (1.0 + x.abs()));
+        }
+    }
+    assert!(
+        worst < 1e-4,
+        "the trained networks differ by up to {worst:e} (relative)"
+    );
+    eprintln!("largest relative weight difference: {worst:e}");
+    assert_whole(&sum_a, 720);
+    assert_whole(&sum_b, 720);
+}
+
+#[test]
+fn a_killed_worker_is_restarted_and_the_learner_carries_on() {
+    let s = Scratch::new("pipe-worker");
+    let cfg = s.write("c.toml", CONFIG);
+    let run = unique("w");
+    let r = Running::start(
+        &s.0,
+        &[
+            "--config",
+            cfg.to_str().expect("utf-8"),
+            "train",
+            "--algos",
+            "masked-dqn",
+            "--steps",
+            "4000",
+            "--workers",
+            "2",
+            "--processes",
+            "--no-eval",
+            "--run",
+            &run,
+        ],
+    );
+    let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
+    let line = progress_until(
+        &dir,
+        &r,
+        |v| v["transitions"].as_u64().unwrap_or(0) >= 400,
+        Duration::from_secs(120),
+    );
+    let victim = pid_of(&line, "w0");
+    kill9(victim);
+    let (status, err) = r.wait(Duration::from_secs(300));
+    assert!(status.success(), "{err}");
+    assert!(
+        err.contains(&format!("worker 0 (pid {victim}) exited")) && err.contains("restarting it"),
+        "{err}"
+    );
+    let summary = json(&dir.join("pipeline.json"));
+    assert!(summary["restarts"].as_u64().unwrap_or(0) >= 1, "{summary}");
+    assert_whole(&summary, 4000);
+    // The restarted worker (start 1) sent batches after its restart.
+    let w0 = summary["learner"]["workers"]
+        .as_array()
+        .and_then(|w| w.iter().find(|w| w["worker_id"] == 0).cloned())
+        .expect("worker 0 seen");
+    assert_eq!(w0["generation"], 1, "{w0}");
+    assert!(!alive(victim));
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
+    let s = Scratch::new("pipe-learner");
+    let cfg = s.write("c.toml", CONFIG);
+    let run = unique("l");
+    let args = [
+        "--config",
+        cfg.to_str().expect("utf-8"),
+        "train",
+        "--algos",
+        "masked-dqn",
+        "--steps",
+        "4000",
+        "--workers",
+        "1",
+        "--processes",
+        "--no-eval",
+        "--checkpoint-every",
+        "1000",
+        "--run",
+        &run,
+    ];
+    let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
+    let mut r = Running::start(&s.0, &args);
+    let line = progress_until(
+        &dir,
+        &r,
+        |v| v["transitions"].as_u64().unwrap_or(0) >= 1600,
+        Duration::from_secs(180),
+    );
+    let children = [pid_of(&line, "w0"), pid_of(&line, "mask")];
+    let learner = r.pid();
+    r.kill9();
+    // The children die with the learner.
+    let t = Instant::now();
+    while children.iter().any(|&p| alive(p)) {
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "children outlived the learner"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // Resume: the next start cleans the killed learner's dead iceoryx2 nodes.
+    let mut args2 = args.to_vec();
+    args2.push("--resume");
+    let o = command(&s.0, &args2).output().expect("resume");
+    ok(&o);
+    let summary = json(&dir.join("pipeline.json"));
+    assert_whole(&summary, 4000);
+    let curve = json(&dir.join("train_curve.json"));
+    let steps: Vec<u64> = curve
+        .as_array()
+        .expect("curve")
+        .iter()
+        .filter_map(|c| c["env_step"].as_u64())
+        .collect();
+    // The curve holds the episodes before the kill (kept from the checkpoint) and after.
+    assert!(steps.first().is_some_and(|&s| s < 1000), "{steps:?}");
+    assert!(steps.last().is_some_and(|&s| s >= 3800), "{steps:?}");
+    // It started from the checkpoint, not from 0: its first progress line after the
+    // resume is past the 1000-step checkpoint.
+    let text = std::fs::read_to_string(dir.join("progress.jsonl")).expect("progress");
+    let lines: Vec<Value> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    let resumed_first = lines
+        .iter()
+        .filter(|v| v.get("transitions").is_some())
+        .map(|v| v["transitions"].as_u64().unwrap_or(0))
+        .collect::<Vec<_>>();
+    let drop_at = resumed_first
+        .windows(2)
+        .position(|w| w[1] < w[0])
+        .map(|i| resumed_first[i + 1]);
+    assert!(
+        drop_at.is_some_and(|t| t >= 1000),
+        "the resumed run should start at a checkpoint ≥ 1000 transitions: {resumed_first:?}"
+    );
+    // Nothing of the killed learner (pid {learner}) is left in iceoryx2's shared memory.
+    let mut leftovers = Vec::new();
+    use iceoryx2::node::NodeView as _;
+    hvacrl_mask::service::ipc::quiet_iceoryx2_logs();
+    let _ = iceoryx2::prelude::Node::<iceoryx2::prelude::ipc::Service>::list(
+        iceoryx2::prelude::Config::global_config(),
+        |state| {
+            let name = match &state {
+                iceoryx2::prelude::NodeState::Alive(v) => {
+                    v.details().as_ref().map(|d| d.name().to_string())
+                }
+                iceoryx2::prelude::NodeState::Dead(v) => {
+                    v.details().as_ref().map(|d| d.name().to_string())
+                }
+                _ => None,
+            };
+            if let Some(n) = name.filter(|n| n.contains(&run)) {
+                leftovers.push(n);
+            }
+            iceoryx2::prelude::CallbackProgression::Continue
+        },
+    );
+    assert!(
+        leftovers.is_empty(),
+        "nodes of run {run} (learner pid {learner}) left behind: {leftovers:?}"
+    );
+}
+
+#[test]
+fn workers_fall_back_while_the_mask_service_is_down_and_recover() {
+    let s = Scratch::new("pipe-mask");
+    let cfg = s.write("c.toml", CONFIG);
+    let run = unique("m");
+    let r = Running::start(
+        &s.0,
+        &[
+            "--config",
+            cfg.to_str().expect("utf-8"),
+            "train",
+            "--algos",
+            "masked-dqn",
+            "--steps",
+            "4000",
+            "--workers",
+            "1",
+            "--processes",
+            "--no-eval",
+            "--run",
+            &run,
+        ],
+    );
+    let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
+    let line = progress_until(
+        &dir,
+        &r,
+        |v| v["transitions"].as_u64().unwrap_or(0) >= 400,
+        Duration::from_secs(120),
+    );
+    let mask = pid_of(&line, "mask");
+    let killed_at = std::time::SystemTime::now();
+    kill9(mask);
+    let (status, err) = r.wait(Duration::from_secs(300));
+    assert!(status.success(), "{err}");
+    assert!(err.contains("the mask service exited"), "{err}");
+    let summary = json(&dir.join("pipeline.json"));
+    assert_whole(&summary, 4000);
+    let w = &summary["workers"][0];
+    assert!(w["mask_fallbacks"].as_u64().unwrap_or(0) >= 1, "{w}");
+    // The restarted service answered the rest: its statistics, written at its stop, are
+    // newer than the kill and count answers.
+    let stats = dir.join("mask-service.json");
+    let modified = std::fs::metadata(&stats)
+        .and_then(|m| m.modified())
+        .expect("stats time");
+    assert!(modified > killed_at);
+    let answered = json(&stats)["answered"].as_u64().unwrap_or(0);
+    assert!(answered > 0, "the restarted service answered nothing");
+}
+
+#[test]
+fn seeds_side_by_side_never_see_each_others_data() {
+    let s = Scratch::new("pipe-seeds");
+    let cfg = s.write("c.toml", CONFIG);
+    let run = unique("s");
+    let o = command(
+        &s.0,
+        &[
+            "--config",
+            cfg.to_str().expect("utf-8"),
+            "train",
+            "--algos",
+            "masked-dqn",
+            "--steps",
+            "1200",
+            "--seeds",
+            "0..2",
+            "--workers",
+            "1",
+            "--processes",
+            "--no-eval",
+            "--run",
+            &run,
+        ],
+    )
+    .output()
+    .expect("run");
+    ok(&o);
+    let table = String::from_utf8_lossy(&o.stdout).into_owned();
+    let logs = |seed: u32| {
+        std::fs::read_to_string(s.path(&format!("runs/{run}/masked-dqn-s{seed}.log")))
+            .unwrap_or_default()
+    };
+    assert!(
+        table.contains("mean") && table.contains("sd over seeds"),
+        "{table}"
+    );
+    for seed in 0..2 {
+        let dir = s.path(&format!("runs/{run}/masked-dqn-s{seed}"));
+        let summary = json(&dir.join("pipeline.json"));
+        assert_whole(&summary, 1200);
+        assert_eq!(summary["restarts"], 0, "{}", logs(seed));
+        let l = &summary["learner"];
+        // Every batch the learner took came from its own worker…
+        let from_workers: u64 = l["workers"]
+            .as_array()
+            .expect("workers")
+            .iter()
+            .map(|w| w["transitions"].as_u64().unwrap_or(0))
+            .sum();
+        assert_eq!(from_workers, l["consumed"].as_u64().unwrap_or(0), "{l}");
+        // …which saw only its own learner's policies…
+        let w = &summary["workers"][0];
+        assert_eq!(w["foreign_snapshots"], 0, "{w}");
+        assert!(w["policy_updates"].as_u64().unwrap_or(0) >= 2, "{w}");
+        // …and its own mask service answered exactly its requests.
+        let answered = json(&dir.join("mask-service.json"))["answered"]
+            .as_u64()
+            .unwrap_or(0);
+        let requests = w["mask_requests"].as_u64().unwrap_or(0);
+        let asked = requests - w["mask_fallbacks"].as_u64().unwrap_or(0);
+        assert!(
+            (asked..=requests).contains(&answered),
+            "seed {seed}: the service answered {answered}, its worker asked {requests} ({asked} answered): {w}"
+        );
+    }
+}
