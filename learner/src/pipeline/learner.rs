@@ -144,11 +144,12 @@ pub fn run_learner(
     let mut syncs = p.consumed / interval;
     let mut last_batch = Instant::now();
     let mut last_report = Instant::now();
-    let mut next_checkpoint = if ts.checkpoint_every > 0 {
-        (p.consumed / ts.checkpoint_every + 1) * ts.checkpoint_every
-    } else {
-        u64::MAX
+    let next_after = |consumed: u64| {
+        consumed
+            .checked_div(ts.checkpoint_every)
+            .map_or(u64::MAX, |k| (k + 1) * ts.checkpoint_every)
     };
+    let mut next_checkpoint = next_after(p.consumed);
     while p.consumed < ts.total_timesteps {
         if stop.load(Ordering::Relaxed) {
             break;
@@ -294,7 +295,7 @@ pub fn run_learner(
                 &curves,
                 &ts.dir,
             )?;
-            next_checkpoint = (p.consumed / ts.checkpoint_every + 1) * ts.checkpoint_every;
+            next_checkpoint = next_after(p.consumed);
         }
         let finished = p.consumed >= ts.total_timesteps;
         if !finished && (spec.lockstep || last_snapshot.elapsed() >= spec.snapshot_interval) {

@@ -141,13 +141,13 @@ impl TransitionReceiver for ChannelReceiver {
     }
 }
 
+/// A published snapshot: header and weight bytes.
+type Snapshot = Arc<(PolicyHeader, Vec<u8>)>;
+
 /// The newest snapshot, shared by the learner thread and the worker threads.
 #[derive(Clone, Default)]
 pub struct PolicyCell {
-    inner: Arc<(
-        Mutex<Option<Arc<(PolicyHeader, Vec<u8>)>>>,
-        std::sync::Condvar,
-    )>,
+    inner: Arc<(Mutex<Option<Snapshot>>, std::sync::Condvar)>,
 }
 
 impl PolicyCell {
@@ -156,7 +156,7 @@ impl PolicyCell {
         PolicyCell::default()
     }
 
-    fn get(&self) -> Option<Arc<(PolicyHeader, Vec<u8>)>> {
+    fn get(&self) -> Option<Snapshot> {
         self.inner.0.lock().map(|g| g.clone()).unwrap_or(None)
     }
 }
