@@ -332,7 +332,7 @@ fn exe() -> Result<PathBuf> {
 
 /// A child `hvacrl` command with this process's `--config` and `--data`, which dies with
 /// this process.
-fn child_command(ctx: &Context) -> Result<Command> {
+pub(crate) fn child_command(ctx: &Context) -> Result<Command> {
     let mut c = Command::new(exe()?);
     if let Some(f) = ctx.config_file() {
         c.arg("--config").arg(f);
@@ -665,7 +665,8 @@ pub struct Monitor {
     tty: bool,
     quiet: bool,
     last_line: Instant,
-    last: Option<(Instant, u64, u64)>,
+    /// Recent (time, transitions, updates) samples.
+    window: std::collections::VecDeque<(Instant, u64, u64)>,
     cpu: Vec<(u32, f64, Instant)>,
     rates: (f64, f64),
 }
@@ -689,7 +690,7 @@ impl Monitor {
             tty: std::io::stderr().is_terminal(),
             quiet: job.quiet,
             last_line: Instant::now(),
-            last: None,
+            window: std::collections::VecDeque::new(),
             cpu: Vec::new(),
             rates: (0.0, 0.0),
         })
@@ -723,15 +724,25 @@ impl Monitor {
     }
 
     fn show(&mut self, p: &LearnerProgress, pids: &[(String, u32)], restarts: u32) {
+        // Rates over the last ~5 s: the learner takes transitions in rounds (all that is
+        // queued, then the updates they owe), so a shorter window would flicker to 0.
         let now = Instant::now();
-        if let Some((t0, c0, u0)) = self.last {
+        self.window.push_back((now, p.consumed, p.updates));
+        while self
+            .window
+            .front()
+            .is_some_and(|(t, _, _)| now.duration_since(*t) > Duration::from_secs(5))
+        {
+            self.window.pop_front();
+        }
+        if let Some(&(t0, c0, u0)) = self.window.front() {
             let dt = now.duration_since(t0).as_secs_f64();
-            if dt >= 0.5 {
-                self.rates = ((p.consumed - c0) as f64 / dt, (p.updates - u0) as f64 / dt);
-                self.last = Some((now, p.consumed, p.updates));
+            if dt > 0.2 {
+                self.rates = (
+                    p.consumed.saturating_sub(c0) as f64 / dt,
+                    p.updates.saturating_sub(u0) as f64 / dt,
+                );
             }
-        } else {
-            self.last = Some((now, p.consumed, p.updates));
         }
         let (req, hits, fb) = p.workers.iter().fold((0, 0, 0), |a, w| {
             (

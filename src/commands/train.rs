@@ -514,7 +514,6 @@ fn seeds_side_by_side(
     steps: u64,
     dir: &Path,
 ) -> Result<Vec<(u64, Learned, Vec<hvacrl_learner::results::CurvePoint>)>> {
-    let exe = std::env::current_exe().context("locating the hvacrl executable")?;
     let cores = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
@@ -525,13 +524,7 @@ fn seeds_side_by_side(
         let log_path = dir.join(format!("{}-s{seed}.log", algo.name()));
         let log = std::fs::File::create(&log_path)
             .with_context(|| format!("creating {}", log_path.display()))?;
-        let mut c = std::process::Command::new(&exe);
-        if let Some(f) = ctx.config_file() {
-            c.arg("--config").arg(f);
-        }
-        if let Some(d) = ctx.data_dir() {
-            c.arg("--data").arg(d);
-        }
+        let mut c = crate::commands::pipeline::child_command(ctx)?;
         c.args(["train", "--no-eval", "--quiet", "--run", &a.run])
             .arg("--algos")
             .arg(algo.name())

@@ -369,3 +369,73 @@ fn publish(
     p.snapshot_s += t.elapsed().as_secs_f64();
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::transport::{transition_channel, PolicyCell, TransitionSender};
+
+    fn header(run_tag: u64, seq: u64, count: usize) -> TransitionBatchHeader {
+        TransitionBatchHeader {
+            schema_fingerprint: schema_fingerprint(),
+            run_tag,
+            seq,
+            count: count as u32,
+            ..TransitionBatchHeader::default()
+        }
+    }
+
+    #[test]
+    fn gaps_and_foreign_batches_are_counted_and_the_ratio_holds() {
+        let mut cfg = Config::defaults();
+        cfg.dqn.hidden = vec![8];
+        cfg.dqn.learning_starts = 16;
+        cfg.dqn.batch_size = 8;
+        let dir = std::env::temp_dir().join(format!("hvacrl-learner-test-{}", std::process::id()));
+        let spec = LearnerSpec {
+            train: TrainSpec {
+                algo: "masked-dqn".into(),
+                seed: 0,
+                total_timesteps: 48,
+                dir: dir.clone(),
+                checkpoint_every: 0,
+                resume: false,
+            },
+            run_tag: 7,
+            replay_ratio: 0.5,
+            snapshot_interval: Duration::from_millis(1),
+            lockstep: false,
+            stall_timeout: Duration::from_secs(10),
+        };
+        let (mut tx, mut rx) = transition_channel(8);
+        let mut batch = vec![Transition::zeroed(); 16];
+        batch[15].truncated = 1;
+        // Batches 0 and 1, then 3 (2 never arrives), and one of another run between them.
+        for (tag, seq) in [(7, 0), (7, 1), (99, 2), (7, 3)] {
+            tx.send(&header(tag, seq, 16), &batch).unwrap();
+        }
+        let mut cell = PolicyCell::new();
+        let stop = AtomicBool::new(false);
+        let out = run_learner(
+            &cfg,
+            Normalizer::identity(),
+            &spec,
+            &mut rx,
+            &mut cell,
+            &stop,
+            &mut |_| {},
+        )
+        .unwrap();
+        let p = &out.progress;
+        assert_eq!(p.consumed, 48);
+        assert_eq!(p.lost_batches, 1);
+        assert_eq!(p.foreign_batches, 1);
+        // 0.5 updates per transition after the first 16.
+        assert_eq!(p.updates, 16);
+        assert!((p.replay_ratio - 0.5).abs() < 1e-9, "{}", p.replay_ratio);
+        // Each batch taken ends an episode (its last step is truncated).
+        assert_eq!(out.curves.len(), 3);
+        assert!(dir.join("checkpoint.safetensors").exists());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

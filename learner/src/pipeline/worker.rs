@@ -110,6 +110,45 @@ fn masks_for(
     Ok(out)
 }
 
+/// A state to ask the mask of: its environment, recorded day, minute and window.
+struct Ask {
+    env: usize,
+    day_of_year: u32,
+    minute_of_day: u32,
+    obs: ObsWindow,
+}
+
+impl Ask {
+    /// Environment `i`'s current state.
+    fn current(venv: &VecEnv, i: usize) -> Ask {
+        let e = &venv.envs()[i];
+        Ask {
+            env: i,
+            day_of_year: e.day().map(|d| d.day_of_year).unwrap_or(0),
+            minute_of_day: e.minute_of_day(),
+            obs: *e.obs(),
+        }
+    }
+}
+
+/// The masks of `states`, asked together (the service batches them).
+fn masks_of(
+    client: &mut Option<MaskClient>,
+    spec: &WorkerSpec,
+    states: &[Ask],
+) -> Result<Vec<Mask>, PipeError> {
+    let queries: Vec<MaskQuery> = states
+        .iter()
+        .map(|a| MaskQuery {
+            env_id: spec.env_id(a.env),
+            day_of_year: a.day_of_year,
+            minute_of_day: a.minute_of_day,
+            obs: &a.obs,
+        })
+        .collect();
+    masks_for(client, &queries, spec.max_requests)
+}
+
 /// The policy a worker acts with.
 struct Held {
     net: QNetwork,
@@ -227,29 +266,9 @@ pub fn run_worker(
     r.snapshot_s += waiting.elapsed().as_secs_f64();
     let lock_base = held.consumed;
 
-    let query = |venv: &VecEnv, i: usize| -> (u32, u32, u32) {
-        let e = &venv.envs()[i];
-        (
-            spec.env_id(i),
-            e.day().map(|d| d.day_of_year).unwrap_or(0),
-            e.minute_of_day(),
-        )
-    };
     let t = Instant::now();
-    let mut mask: Vec<Mask> = {
-        let meta: Vec<(u32, u32, u32)> = (0..obs.len()).map(|i| query(&venv, i)).collect();
-        let qs: Vec<MaskQuery> = meta
-            .iter()
-            .zip(&obs)
-            .map(|(&(env_id, day_of_year, minute_of_day), o)| MaskQuery {
-                env_id,
-                day_of_year,
-                minute_of_day,
-                obs: o,
-            })
-            .collect();
-        masks_for(&mut masks, &qs, spec.max_requests)?
-    };
+    let first: Vec<Ask> = (0..spec.envs).map(|i| Ask::current(&venv, i)).collect();
+    let mut mask: Vec<Mask> = masks_of(&mut masks, spec, &first)?;
     r.mask_s += t.elapsed().as_secs_f64();
 
     let cap = spec.envs * spec.batch_steps.max(1);
@@ -322,33 +341,35 @@ pub fn run_worker(
         let version = h.version.unwrap_or(0);
         r.act_s += t.elapsed().as_secs_f64();
 
+        let days: Vec<u32> = venv
+            .envs()
+            .iter()
+            .map(|e| e.day().map(|d| d.day_of_year).unwrap_or(0))
+            .collect();
         let t = Instant::now();
         let outs = venv.step(&actions)?;
         r.sim_s += t.elapsed().as_secs_f64();
         r.env_steps += spec.envs as u64;
 
-        // Masks of the next states, and of the first state of every new episode.
+        // Masks of the next states, and of the first state of every new episode (the
+        // finished environments are already reset).
         let t = Instant::now();
-        let mut states: Vec<(usize, ObsWindow)> = outs.iter().map(|o| o.obs).enumerate().collect();
+        let mut states: Vec<Ask> = outs
+            .iter()
+            .enumerate()
+            .map(|(i, o)| Ask {
+                env: i,
+                day_of_year: days[i],
+                minute_of_day: o.info.minute,
+                obs: o.obs,
+            })
+            .collect();
         for (i, o) in outs.iter().enumerate() {
             if o.done {
-                states.push((i, *venv.envs()[i].obs()));
+                states.push(Ask::current(&venv, i));
             }
         }
-        let meta: Vec<(u32, u32, u32)> = states.iter().map(|(i, _)| query(&venv, *i)).collect();
-        let qs: Vec<MaskQuery> = meta
-            .iter()
-            .zip(&states)
-            .map(
-                |(&(env_id, day_of_year, minute_of_day), (_, o))| MaskQuery {
-                    env_id,
-                    day_of_year,
-                    minute_of_day,
-                    obs: o,
-                },
-            )
-            .collect();
-        let got = masks_for(&mut masks, &qs, spec.max_requests)?;
+        let got = masks_of(&mut masks, spec, &states)?;
         r.mask_s += t.elapsed().as_secs_f64();
 
         let mut reset_k = spec.envs;
@@ -369,7 +390,7 @@ pub fn run_worker(
             });
             if out.done {
                 episode[i] += 1;
-                obs[i] = states[reset_k].1;
+                obs[i] = states[reset_k].obs;
                 mask[i] = got[reset_k];
                 reset_k += 1;
             } else {
