@@ -308,7 +308,16 @@ fn run_threads(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> Res
     if let Ok(Some(e)) = worker_error.into_inner() {
         bail!("{e}");
     }
-    let out = learned?;
+    finished(job, learned?, reports, 0)
+}
+
+/// The outcome of a run that took all its transitions (an error otherwise).
+fn finished(
+    job: &Job<'_>,
+    out: hvacrl_learner::pipeline::LearnerOutcome,
+    workers: Vec<WorkerReport>,
+    restarts: u32,
+) -> Result<JobOutcome> {
     if out.progress.consumed < job.steps {
         bail!(
             "the run stopped at {} of {} transitions",
@@ -320,8 +329,8 @@ fn run_threads(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> Res
         net: out.net,
         curves: out.curves,
         progress: out.progress,
-        workers: reports,
-        restarts: 0,
+        workers,
+        restarts,
     })
 }
 
@@ -555,24 +564,10 @@ fn run_processes(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> R
     let workers = (0..l.workers)
         .filter_map(|w| {
             let t = std::fs::read_to_string(job.dir.join(format!("worker-{w}.json"))).ok()?;
-            serde_json::from_str::<serde_json::Value>(&t).ok()
+            serde_json::from_str::<WorkerReport>(&t).ok()
         })
-        .filter_map(|v| serde_json::from_value(v).ok())
         .collect();
-    if out.progress.consumed < job.steps {
-        bail!(
-            "the run stopped at {} of {} transitions",
-            out.progress.consumed,
-            job.steps
-        );
-    }
-    Ok(JobOutcome {
-        net: out.net,
-        curves: out.curves,
-        progress: out.progress,
-        workers,
-        restarts,
-    })
+    finished(job, out, workers, restarts)
 }
 
 /// The last non-empty line of a log file.

@@ -288,13 +288,7 @@ pub fn run_learner(
         };
 
         if p.consumed >= next_checkpoint {
-            replay.flush()?;
-            save(
-                &dqn,
-                &meta_of(ts, &dqn, p.consumed, &hidden),
-                &curves,
-                &ts.dir,
-            )?;
+            keep(&replay, &dqn, ts, p.consumed, &hidden, &curves)?;
             next_checkpoint = next_after(p.consumed);
         }
         let finished = p.consumed >= ts.total_timesteps;
@@ -327,13 +321,7 @@ pub fn run_learner(
         }
         p.unused_at_end += n;
     }
-    replay.flush()?;
-    save(
-        &dqn,
-        &meta_of(ts, &dqn, p.consumed, &hidden),
-        &curves,
-        &ts.dir,
-    )?;
+    keep(&replay, &dqn, ts, p.consumed, &hidden, &curves)?;
     p.workers = workers.into_values().collect();
     p.workers.sort_by_key(|w| w.worker_id);
     p.elapsed_s = started.elapsed().as_secs_f64();
@@ -343,6 +331,21 @@ pub fn run_learner(
         curves,
         progress: p,
     })
+}
+
+/// Checkpoint: the replay's committed state, then the learner's (so a resumed run never
+/// holds a checkpoint newer than its replay).
+fn keep(
+    replay: &crate::replay::ReplayFile,
+    dqn: &Dqn,
+    ts: &TrainSpec,
+    consumed: u64,
+    hidden: &[usize],
+    curves: &[CurvePoint],
+) -> Result<(), PipeError> {
+    replay.flush()?;
+    save(dqn, &meta_of(ts, dqn, consumed, hidden), curves, &ts.dir)?;
+    Ok(())
 }
 
 /// Publish the online network as the next snapshot.
