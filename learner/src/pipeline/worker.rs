@@ -475,6 +475,6 @@ fn deliver(
         let t = Instant::now();
         std::thread::sleep(nap);
         r.wait_s += t.elapsed().as_secs_f64();
-        nap = (nap * 2).min(Duration::from_millis(2));
+        nap = (nap * 2).min(Duration::from_millis(5));
     }
 }

@@ -61,6 +61,10 @@ fn wake_service(
 /// waiters then sleep instead of taking turns on the cores it needs.
 const SPIN: Duration = Duration::from_micros(200);
 
+/// The shortest and the longest nap of an idle service.
+const MIN_NAP: Duration = Duration::from_micros(50);
+const MAX_NAP: Duration = Duration::from_millis(1);
+
 /// A client yields for less: many clients yielding on 2 cores would take turns with the
 /// one service thread that answers them (measured: 64 clients took the cache's throughput
 /// from 150,000 to 11,000 requests/s).
@@ -323,7 +327,7 @@ impl ServerPort for IpcServer {
 
     fn idle(&mut self, timeout: Duration) {
         // Yield for the first SPIN after the last request (a busy service answers within
-        // microseconds), then sleep in short naps (an idle one costs no CPU).
+        // microseconds), then sleep in naps.
         let since = *self
             .last_request
             .get_or_insert_with(std::time::Instant::now);
@@ -331,7 +335,10 @@ impl ServerPort for IpcServer {
             std::thread::yield_now();
             return;
         }
-        let nap = timeout.min(Duration::from_micros(50));
+        // Naps grow with the idle time, from 50 µs to 1 ms (a quarter of the time idle so
+        // far): a service idle between bursts wakes 1,000 times a second, not 20,000,
+        // and leaves the cores to the processes it shares them with.
+        let nap = timeout.min((since.elapsed() / 4).clamp(MIN_NAP, MAX_NAP));
         if self.node.wait(nap).is_err() {
             self.terminated = true;
         }
