@@ -19,17 +19,10 @@ use hvacrl_mask::source::{FixedSource, MaskSource, MaskSourceError};
 use hvacrl_schema::layout::{ObsWindow, OBS_DIM};
 use hvacrl_schema::{Mask, MaskSourceKind};
 
-use crate::util::Scratch;
+use crate::util::{unique, Scratch};
 
 fn run_id(name: &str) -> String {
-    format!(
-        "test-{name}-{}-{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.subsec_nanos())
-            .unwrap_or(0)
-    )
+    unique(&format!("test-{name}"))
 }
 
 fn settings(cfg_text: &str) -> ServiceSettings {

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use hvacrl_learner::train::load_qnetwork;
 use serde_json::Value;
 
-use crate::util::{stderr, Scratch};
+use crate::util::{stderr, unique, Scratch};
 
 /// Small networks and an early start of learning: runs of a few thousand steps.
 const CONFIG: &str = r#"
@@ -24,12 +24,31 @@ envs_per_worker = 2
 stall_timeout_s = 60.0
 "#;
 
-fn unique(name: &str) -> String {
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.subsec_nanos())
-        .unwrap_or(0);
-    format!("{name}-{}-{nanos}", std::process::id())
+/// `hvacrl --config CFG train --algos masked-dqn --steps STEPS --workers W --no-eval
+/// --run RUN` followed by `extra` (the mode flag and the rest).
+fn train_args<'a>(
+    cfg: &'a Path,
+    run: &'a str,
+    steps: &'a str,
+    workers: &'a str,
+    extra: &[&'a str],
+) -> Vec<&'a str> {
+    let mut args = vec![
+        "--config",
+        cfg.to_str().expect("utf-8 path"),
+        "train",
+        "--algos",
+        "masked-dqn",
+        "--steps",
+        steps,
+        "--workers",
+        workers,
+        "--no-eval",
+        "--run",
+        run,
+    ];
+    args.extend_from_slice(extra);
+    args
 }
 
 fn command(dir: &Path, args: &[&str]) -> Command {
@@ -182,24 +201,9 @@ fn one_process_and_processes_learn_the_same_curve() {
         "c.toml",
         &format!("{CONFIG}lockstep = true\n[mask_service]\nrequest_timeout_ms = 60000\n"),
     );
-    let cfg = cfg.to_str().expect("utf-8 path");
-    let common = [
-        "--config",
-        cfg,
-        "train",
-        "--algos",
-        "masked-dqn",
-        "--steps",
-        "720",
-        "--workers",
-        "1",
-        "--no-eval",
-        "--quiet",
-    ];
     let (a, b) = (unique("one"), unique("procs"));
     let run = |name: &str, mode: &str| {
-        let mut args = common.to_vec();
-        args.extend(["--run", name, mode]);
+        let args = train_args(&cfg, name, "720", "1", &["--quiet", mode]);
         let o = command(&s.0, &args).output().expect("run");
         ok(&o);
         let dir = s.path(&format!("runs/{name}/masked-dqn-s0"));
@@ -240,24 +244,7 @@ fn a_killed_worker_is_restarted_and_the_learner_carries_on() {
     let s = Scratch::new("pipe-worker");
     let cfg = s.write("c.toml", CONFIG);
     let run = unique("w");
-    let r = Running::start(
-        &s.0,
-        &[
-            "--config",
-            cfg.to_str().expect("utf-8"),
-            "train",
-            "--algos",
-            "masked-dqn",
-            "--steps",
-            "4000",
-            "--workers",
-            "2",
-            "--processes",
-            "--no-eval",
-            "--run",
-            &run,
-        ],
-    );
+    let r = Running::start(&s.0, &train_args(&cfg, &run, "4000", "2", &["--processes"]));
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
     let line = progress_until(
         &dir,
@@ -290,23 +277,13 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
     let s = Scratch::new("pipe-learner");
     let cfg = s.write("c.toml", CONFIG);
     let run = unique("l");
-    let args = [
-        "--config",
-        cfg.to_str().expect("utf-8"),
-        "train",
-        "--algos",
-        "masked-dqn",
-        "--steps",
-        "4000",
-        "--workers",
-        "1",
-        "--processes",
-        "--no-eval",
-        "--checkpoint-every",
-        "1000",
-        "--run",
+    let args = train_args(
+        &cfg,
         &run,
-    ];
+        "4000",
+        "1",
+        &["--processes", "--checkpoint-every", "1000"],
+    );
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
     let mut r = Running::start(&s.0, &args);
     let line = progress_until(
@@ -328,7 +305,7 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
         std::thread::sleep(Duration::from_millis(50));
     }
     // Resume: the next start cleans the killed learner's dead iceoryx2 nodes.
-    let mut args2 = args.to_vec();
+    let mut args2 = args.clone();
     args2.push("--resume");
     let o = command(&s.0, &args2).output().expect("resume");
     ok(&o);
@@ -397,24 +374,7 @@ fn workers_fall_back_while_the_mask_service_is_down_and_recover() {
     let s = Scratch::new("pipe-mask");
     let cfg = s.write("c.toml", CONFIG);
     let run = unique("m");
-    let r = Running::start(
-        &s.0,
-        &[
-            "--config",
-            cfg.to_str().expect("utf-8"),
-            "train",
-            "--algos",
-            "masked-dqn",
-            "--steps",
-            "4000",
-            "--workers",
-            "1",
-            "--processes",
-            "--no-eval",
-            "--run",
-            &run,
-        ],
-    );
+    let r = Running::start(&s.0, &train_args(&cfg, &run, "4000", "1", &["--processes"]));
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
     let line = progress_until(
         &dir,
@@ -450,23 +410,7 @@ fn seeds_side_by_side_never_see_each_others_data() {
     let run = unique("s");
     let o = command(
         &s.0,
-        &[
-            "--config",
-            cfg.to_str().expect("utf-8"),
-            "train",
-            "--algos",
-            "masked-dqn",
-            "--steps",
-            "1200",
-            "--seeds",
-            "0..2",
-            "--workers",
-            "1",
-            "--processes",
-            "--no-eval",
-            "--run",
-            &run,
-        ],
+        &train_args(&cfg, &run, "1200", "1", &["--seeds", "0..2", "--processes"]),
     )
     .output()
     .expect("run");

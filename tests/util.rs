@@ -36,6 +36,16 @@ impl Drop for Scratch {
     }
 }
 
+/// A name no other test, process or earlier run uses: `<name>-<pid>-<nanoseconds>` (run
+/// ids, so every test gets its own iceoryx2 services).
+pub fn unique(name: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.subsec_nanos())
+        .unwrap_or(0);
+    format!("{name}-{}-{nanos}", std::process::id())
+}
+
 /// Run `hvacrl args…` with `dir` as working directory.
 pub fn hvacrl(dir: &Path, args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_hvacrl"))

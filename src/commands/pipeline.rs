@@ -170,9 +170,7 @@ fn limits(cfg: &Config, l: &Layout, snapshot_bytes: usize) -> IpcLimits {
 
 fn snapshot_bytes(cfg: &Config) -> usize {
     let hidden: Vec<usize> = cfg.dqn.hidden.iter().map(|&h| h as usize).collect();
-    let mut rng = hvacrl_schema::Rng::seed_from_u64(0);
-    let net = QNetwork::new(&hidden, Normalizer::identity(), &mut rng);
-    hvacrl_learner::pipeline::snapshot::snapshot_len(&net)
+    hvacrl_learner::pipeline::snapshot::snapshot_len_for(&hidden)
 }
 
 fn worker_spec(

@@ -6,7 +6,8 @@
 //! header's byte length and tensor count are enough to refuse a mismatch, and its checksum
 //! catches a torn or foreign payload.
 
-use hvacrl_schema::{checksum_words, schema_fingerprint, PolicyHeader};
+use hvacrl_schema::layout::OBS_DIM;
+use hvacrl_schema::{checksum_words, schema_fingerprint, PolicyHeader, N_ACTIONS};
 
 use super::PipeError;
 use crate::dqn::QNetwork;
@@ -21,6 +22,16 @@ pub fn snapshot_len(net: &QNetwork) -> usize {
             .iter()
             .map(|l| l.w.len() + l.b.len())
             .sum::<usize>())
+}
+
+/// Bytes of a snapshot of a Q-network with these hidden layers (`[dqn] hidden`), without
+/// building one.
+pub fn snapshot_len_for(hidden: &[usize]) -> usize {
+    let mut sizes = vec![OBS_DIM];
+    sizes.extend_from_slice(hidden);
+    sizes.push(N_ACTIONS);
+    let params: usize = sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum();
+    4 * (2 * OBS_DIM + params)
 }
 
 fn tensors(net: &QNetwork) -> Vec<&[f32]> {
@@ -110,6 +121,7 @@ mod tests {
         let mut buf = Vec::new();
         let h = encode(&net, 7, 0, &mut buf);
         assert_eq!(buf.len(), snapshot_len(&net));
+        assert_eq!(snapshot_len_for(&[8]), snapshot_len(&net));
         decode_into(&h, &buf, &mut other).unwrap();
         assert_eq!(net, other);
         let mut torn = buf.clone();
