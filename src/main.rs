@@ -58,6 +58,12 @@ enum Command {
     /// One simulator worker process of a pipeline run (started by `hvacrl train --workers N
     /// --processes`).
     SimWorker(commands::pipeline::SimWorkerArgs),
+    /// Carry a pipeline run's services to and from other hosts (iceoryx2's link tunnel over
+    /// Zenoh): its policy snapshots, remote workers' transitions and their receipts.
+    Tunnel(commands::tunnel::TunnelArgs),
+    /// Simulator workers on this host for a learner on another (`hvacrl train
+    /// --remote-workers`): a tunnel, a mask service and the workers, supervised.
+    Workers(commands::pipeline::WorkersArgs),
     /// The memory-mapped replay file: check its integrity.
     #[command(subcommand)]
     Replay(commands::replay::ReplayCmd),
@@ -106,6 +112,8 @@ fn main() -> ExitCode {
         Command::Mask(c) => commands::mask::run(&ctx, c),
         Command::MaskService(a) => commands::maskservice::run(&ctx, a),
         Command::SimWorker(a) => commands::pipeline::sim_worker(&ctx, a),
+        Command::Tunnel(a) => commands::tunnel::run(&ctx, a),
+        Command::Workers(a) => commands::pipeline::remote_workers(&ctx, a),
         Command::Replay(c) => commands::replay::run(&ctx, c),
         Command::Bench(c) => commands::bench::run(&ctx, c),
     };

@@ -18,3 +18,5 @@ mod mask_service;
 // The training pipeline: same curve in both modes, restarts, resume, mask-service loss,
 // seeds side by side.
 mod pipeline;
+// Workers on another host: two network namespaces joined by the tunnel.
+mod tunnel;

@@ -8,3 +8,4 @@ pub mod mask;
 pub mod mask_service;
 pub mod pipeline;
 pub mod sim;
+pub mod tunnel;

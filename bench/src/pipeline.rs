@@ -56,7 +56,7 @@ pub fn thread_cpu_s() -> f64 {
     ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
-fn batch_of(n: usize, worker: u32) -> Vec<Transition> {
+pub(crate) fn batch_of(n: usize, worker: u32) -> Vec<Transition> {
     (0..n)
         .map(|i| {
             let mut t = Transition::zeroed();
@@ -93,15 +93,20 @@ impl Ring {
     }
 }
 
-struct Shared {
-    stop: AtomicBool,
+pub(crate) struct Shared {
+    pub(crate) stop: AtomicBool,
     measuring: AtomicBool,
     sent: AtomicU64,
     retries: AtomicU64,
     pub_cpu_ns: AtomicU64,
 }
 
-fn publisher_loop(tx: &mut dyn TransitionSender, shared: &Shared, worker: u32, batch: usize) {
+pub(crate) fn publisher_loop(
+    tx: &mut dyn TransitionSender,
+    shared: &Shared,
+    worker: u32,
+    batch: usize,
+) {
     let b = batch_of(batch, worker);
     let mut h = TransitionBatchHeader {
         schema_fingerprint: hvacrl_schema::schema_fingerprint(),
@@ -142,7 +147,7 @@ fn publisher_loop(tx: &mut dyn TransitionSender, shared: &Shared, worker: u32, b
 }
 
 /// Run the subscriber for `warmup + seconds`, counting only the timed part.
-fn subscriber_loop(
+pub(crate) fn subscriber_loop(
     rx: &mut dyn TransitionReceiver,
     shared: &Shared,
     warmup: Duration,
@@ -177,7 +182,7 @@ fn subscriber_loop(
     (got, wall, cpu)
 }
 
-fn point(
+pub(crate) fn point(
     transport: &str,
     publishers: usize,
     batch: usize,
@@ -199,7 +204,7 @@ fn point(
     }
 }
 
-fn shared() -> Shared {
+pub(crate) fn shared() -> Shared {
     Shared {
         stop: AtomicBool::new(false),
         measuring: AtomicBool::new(false),
@@ -209,7 +214,7 @@ fn shared() -> Shared {
     }
 }
 
-const WARMUP: Duration = Duration::from_millis(300);
+pub(crate) const WARMUP: Duration = Duration::from_millis(300);
 
 /// The pipeline's iceoryx2 transport, `publishers` nodes publishing to one subscriber.
 pub fn iceoryx2(
@@ -231,6 +236,7 @@ pub fn iceoryx2(
         queue_batches: queue,
         max_batch: batch,
         snapshot_bytes: 1,
+        window_batches: 16,
     };
     let s = shared();
     let mut rx = IpcTransitionReceiver::connect(&run, &lim).map_err(|e| e.to_string())?;

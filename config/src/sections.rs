@@ -28,6 +28,7 @@ pub struct Config {
     pub mask_service: MaskServiceConfig,
     pub dqn: DqnConfig,
     pub pipeline: PipelineConfig,
+    pub tunnel: TunnelConfig,
 }
 
 /// Where the record comes from and where outputs go.
@@ -359,6 +360,20 @@ pub struct PipelineConfig {
     pub lockstep: bool,
     pub max_restarts: u32,
     pub stall_timeout_s: f64,
+}
+
+/// Workers on other hosts: `hvacrl tunnel`, `hvacrl train --remote-workers`, `hvacrl workers`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TunnelConfig {
+    /// Zenoh endpoints the tunnel listens on.
+    pub listen: Vec<String>,
+    /// Zenoh endpoints of the peers it connects to.
+    pub connect: Vec<String>,
+    /// A Zenoh configuration file (JSON5) to start from; empty = none.
+    pub zenoh_config: String,
+    /// Batches a remote worker keeps in flight beyond the learner's newest receipt.
+    pub window_batches: u32,
 }
 
 /// How the pipeline's components run.

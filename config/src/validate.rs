@@ -560,6 +560,12 @@ impl Config {
             3_600_000,
         )?;
         positive("pipeline.stall_timeout_s", pp.stall_timeout_s)?;
+        int_within(
+            "tunnel.window_batches",
+            self.tunnel.window_batches as u64,
+            1,
+            4096,
+        )?;
         Ok(())
     }
 }

@@ -72,6 +72,25 @@ pub enum BenchCmd {
     /// a Unix socket with bincode, with the CPU per transition on each side; then the whole
     /// pipeline (simulator workers, learner taking into the replay, no updates) in
     /// processes and in one process, with the transport's share of worker CPU.
+    /// What the tunnel to other hosts adds over local shared memory: transitions/s from
+    /// publishers in one iceoryx2 domain to the learner's receiver in another, through two
+    /// tunnels and Zenoh over loopback TCP, and mask-sized round trips through it and
+    /// within one domain.
+    Tunnel {
+        /// Timed seconds per point.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// Transitions per batch, one point each.
+        #[arg(long, value_delimiter = ',', default_value = "16,64,256")]
+        batches: Vec<usize>,
+        /// Batches a publisher keeps in flight beyond the receipts [default: `[tunnel]
+        /// window_batches`].
+        #[arg(long)]
+        window: Option<u64>,
+        /// Print JSON (`throughput[]`, `round_trip[]`).
+        #[arg(long)]
+        json: bool,
+    },
     Pipeline {
         /// Timed seconds per transport point.
         #[arg(long, default_value_t = 2.0)]
@@ -94,6 +113,12 @@ pub enum BenchCmd {
 
 pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
     match cmd {
+        BenchCmd::Tunnel {
+            seconds,
+            batches,
+            window,
+            json,
+        } => bench_tunnel(ctx, seconds, &batches, window, json)?,
         BenchCmd::Pipeline {
             seconds,
             batch,
@@ -393,6 +418,63 @@ struct EndToEnd {
     lost_batches: u64,
 }
 
+fn bench_tunnel(
+    ctx: &Context,
+    seconds: f64,
+    batches: &[usize],
+    window: Option<u64>,
+    json: bool,
+) -> Result<()> {
+    use hvacrl_bench::{pipeline as bp, tunnel as bt};
+    let cfg = ctx.config()?;
+    let window = window.unwrap_or(cfg.tunnel.window_batches as u64).max(1);
+    let queue = (cfg.pipeline.queue_batches as usize).max(4);
+    let mut throughput = Vec::new();
+    for &b in batches {
+        let local = bp::iceoryx2(1, b, queue, seconds).map_err(anyhow::Error::msg)?;
+        let tunnel = bt::throughput(1, b, window, seconds).map_err(anyhow::Error::msg)?;
+        for p in [&local, &tunnel] {
+            if !json {
+                eprintln!(
+                    "{:>20}, batches of {:>3}: {:>10.0} transitions/s ({:>6.0} MB/s), publisher {:.3} µs/transition, subscriber {:.3} µs/transition, {} held back",
+                    p.transport,
+                    p.batch,
+                    p.transitions_per_s,
+                    p.mb_per_s,
+                    p.publisher_cpu_us_per_transition,
+                    p.subscriber_cpu_us_per_transition,
+                    p.full_retries
+                );
+            }
+        }
+        throughput.push(local);
+        throughput.push(tunnel);
+    }
+    let mut rtt = Vec::new();
+    for requests in [1usize, 8, 64] {
+        for tunnel in [false, true] {
+            let r = bt::round_trip(requests, seconds, tunnel).map_err(anyhow::Error::msg)?;
+            if !json {
+                eprintln!(
+                    "{:>13}, {:>2} mask request(s) ({:>6} bytes) per round trip: p50 {:>7.1} µs, p90 {:>7.1} µs, p99 {:>7.1} µs, mean {:>7.1} µs over {} round trips",
+                    r.path, r.requests, r.bytes, r.p50_us, r.p90_us, r.p99_us, r.mean_us, r.round_trips
+                );
+            }
+            rtt.push(r);
+        }
+    }
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "throughput": throughput,
+                "round_trip": rtt,
+            }))?
+        );
+    }
+    Ok(())
+}
+
 fn bench_pipeline(
     ctx: &Context,
     seconds: f64,
@@ -480,12 +562,14 @@ fn bench_pipeline(
                         run_id: run.clone(),
                         layout: crate::commands::pipeline::Layout {
                             workers: n as u32,
+                            remote: 0,
                             envs,
                             processes,
                         },
                         checkpoint_every: 0,
                         resume: false,
                         quiet: true,
+                        tunnel: Default::default(),
                     };
                     let out = crate::commands::pipeline::run_job(&job)?;
                     let _ = std::fs::remove_dir_all(&dir);

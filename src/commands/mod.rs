@@ -12,3 +12,4 @@ pub mod pipeline;
 pub mod replay;
 pub mod sim;
 pub mod train;
+pub mod tunnel;

@@ -14,7 +14,7 @@
 
 use std::io::{IsTerminal, Write as _};
 use std::os::unix::process::CommandExt as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -49,8 +49,9 @@ use crate::context::Context;
 #[derive(Args, Debug, Clone, Default)]
 pub struct PipelineArgs {
     /// Train through the pipeline with N simulator workers (masked DQN and DQN)
-    /// [default: `[pipeline] workers` when --one-process or --processes is given].
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    /// [default: `[pipeline] workers` when --one-process or --processes is given; 0 only
+    /// with --remote-workers].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(0..=1024))]
     pub workers: Option<u32>,
     /// Environments per worker [default: `[pipeline] envs_per_worker`].
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
@@ -61,6 +62,13 @@ pub struct PipelineArgs {
     /// Workers and mask service as processes (iceoryx2 shared memory).
     #[arg(long)]
     pub processes: bool,
+    /// Also take transitions from K workers on other hosts (`hvacrl workers --first N`),
+    /// through a tunnel this run starts (--listen / --connect, or `[tunnel]`); implies
+    /// --processes. Their indices follow the local workers'.
+    #[arg(long, value_name = "K", value_parser = clap::value_parser!(u32).range(1..=1024))]
+    pub remote_workers: Option<u32>,
+    #[command(flatten)]
+    pub tunnel: crate::commands::tunnel::TunnelFlags,
 }
 
 impl PipelineArgs {
@@ -70,13 +78,17 @@ impl PipelineArgs {
             || self.envs_per_worker.is_some()
             || self.one_process
             || self.processes
+            || self.remote_workers.is_some()
     }
 }
 
 /// How one pipeline run is laid out.
 #[derive(Clone, Debug)]
 pub struct Layout {
+    /// Workers started on this host.
     pub workers: u32,
+    /// Workers on other hosts (indices `workers..workers + remote`).
+    pub remote: u32,
     pub envs: u32,
     pub processes: bool,
 }
@@ -87,7 +99,7 @@ impl Layout {
         let cores = std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1);
-        let processes = if a.processes {
+        let processes = if a.processes || a.remote_workers.is_some() {
             true
         } else if a.one_process {
             false
@@ -100,6 +112,7 @@ impl Layout {
         };
         Layout {
             workers: a.workers.unwrap_or(cfg.pipeline.workers),
+            remote: a.remote_workers.unwrap_or(0),
             envs: a.envs_per_worker.unwrap_or(cfg.pipeline.envs_per_worker),
             processes,
         }
@@ -142,6 +155,8 @@ pub struct Job<'a> {
     pub checkpoint_every: u64,
     pub resume: bool,
     pub quiet: bool,
+    /// Where the tunnel for remote workers meets them (`layout.remote > 0`).
+    pub tunnel: hvacrl_tunnel::TunnelSpec,
 }
 
 /// What a pipeline run gives back.
@@ -159,12 +174,15 @@ pub fn run_id(run: &str, algo: &str, seed: u64) -> String {
     format!("{run}-{algo}-s{seed}")
 }
 
-fn limits(cfg: &Config, l: &Layout, snapshot_bytes: usize) -> IpcLimits {
+/// The limits every process of a run on this host opens its services with.
+pub(crate) fn limits_for(cfg: &Config, l: &Layout) -> IpcLimits {
+    let all = (l.workers + l.remote).max(1) as usize;
     IpcLimits {
-        max_workers: l.workers as usize + 2,
-        queue_batches: cfg.pipeline.queue_batches as usize * l.workers.max(1) as usize,
+        max_workers: all + 2,
+        queue_batches: cfg.pipeline.queue_batches as usize * all,
         max_batch: (l.envs * cfg.pipeline.batch_steps) as usize,
-        snapshot_bytes,
+        snapshot_bytes: snapshot_bytes(cfg),
+        window_batches: cfg.tunnel.window_batches as usize,
     }
 }
 
@@ -366,52 +384,214 @@ struct WorkerProc {
     finished: bool,
 }
 
-fn spawn_worker(job: &Job<'_>, w: u32, generation: u32, threads: usize) -> Result<Child> {
-    let log_path = job.dir.join(format!("worker-{w}.log"));
-    let log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&log_path)
-        .with_context(|| format!("opening {}", log_path.display()))?;
-    let mut c = child_command(job.ctx)?;
-    c.args(["sim-worker", "--run", &job.run_id])
-        .arg("--worker")
-        .arg(w.to_string())
-        .arg("--workers")
-        .arg(job.layout.workers.to_string())
-        .arg("--generation")
-        .arg(generation.to_string())
-        .arg("--seed")
-        .arg(job.seed.to_string())
-        .arg("--envs")
-        .arg(job.layout.envs.to_string())
-        .arg("--total")
-        .arg(job.steps.to_string())
-        .arg("--report")
-        .arg(job.dir.join(format!("worker-{w}.json")))
-        .env("RAYON_NUM_THREADS", threads.to_string())
-        .stdout(Stdio::null())
-        .stderr(log);
-    if job.masks.is_none() {
-        c.arg("--full-masks");
-    }
-    c.spawn().context("starting a sim-worker process")
+/// What sim-worker children of a run on this host are started with.
+struct Launch<'a> {
+    ctx: &'a Context,
+    run_id: &'a str,
+    dir: &'a Path,
+    /// Workers of the whole run (sizes the services).
+    workers: u32,
+    envs: u32,
+    seed: u64,
+    steps: u64,
+    full_masks: bool,
+    /// Workers whose learner is on another host: their window.
+    remote_window: Option<u64>,
+    /// Cores per worker.
+    threads: usize,
+    /// Generation of the first start (restarts count on from it).
+    first_generation: u32,
 }
 
-fn spawn_mask_service(job: &Job<'_>) -> Result<hvacrl_bench::mask_service::ServiceProcess> {
-    let mut c = child_command(job.ctx)?;
-    let stats = job.dir.join("mask-service.json");
-    c.args(["mask-service", "--run", &job.run_id])
+impl Job<'_> {
+    fn launch(&self) -> Launch<'_> {
+        let cores = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1);
+        Launch {
+            ctx: self.ctx,
+            run_id: &self.run_id,
+            dir: &self.dir,
+            workers: self.layout.workers + self.layout.remote,
+            envs: self.layout.envs,
+            seed: self.seed,
+            steps: self.steps,
+            full_masks: self.masks.is_none(),
+            remote_window: None,
+            threads: (cores / (self.layout.workers as usize + 1)).max(1),
+            first_generation: 0,
+        }
+    }
+}
+
+impl Launch<'_> {
+    fn log(&self, w: u32) -> PathBuf {
+        self.dir.join(format!("worker-{w}.log"))
+    }
+
+    fn spawn(&self, w: u32, generation: u32) -> Result<Child> {
+        let log_path = self.log(w);
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .with_context(|| format!("opening {}", log_path.display()))?;
+        let mut c = child_command(self.ctx)?;
+        c.args(["sim-worker", "--run", self.run_id])
+            .arg("--worker")
+            .arg(w.to_string())
+            .arg("--workers")
+            .arg(self.workers.to_string())
+            .arg("--generation")
+            .arg(generation.to_string())
+            .arg("--seed")
+            .arg(self.seed.to_string())
+            .arg("--envs")
+            .arg(self.envs.to_string())
+            .arg("--total")
+            .arg(self.steps.to_string())
+            .arg("--report")
+            .arg(self.dir.join(format!("worker-{w}.json")))
+            .env("RAYON_NUM_THREADS", self.threads.to_string())
+            .stdout(Stdio::null())
+            .stderr(log);
+        if self.full_masks {
+            c.arg("--full-masks");
+        }
+        if let Some(n) = self.remote_window {
+            c.arg("--remote-window").arg(n.to_string());
+        }
+        c.spawn().context("starting a sim-worker process")
+    }
+
+    fn start(&self, w: u32) -> Result<WorkerProc> {
+        Ok(WorkerProc {
+            child: self.spawn(w, self.first_generation)?,
+            generation: self.first_generation,
+            restarts: 0,
+            finished: false,
+        })
+    }
+
+    /// Look after worker `w`: an exit with success means it was told the run is over (or
+    /// to stop); a failure is logged and the worker restarted with a new generation, up
+    /// to `max_restarts` times.
+    fn tend(
+        &self,
+        p: &mut WorkerProc,
+        w: u32,
+        max_restarts: u32,
+        log: &mut dyn FnMut(&str),
+    ) -> Result<()> {
+        if p.finished {
+            return Ok(());
+        }
+        let Ok(Some(status)) = p.child.try_wait() else {
+            return Ok(());
+        };
+        if status.success() {
+            p.finished = true;
+            return Ok(());
+        }
+        if p.restarts >= max_restarts {
+            bail!(
+                "worker {w} exited ({status}) after {} restarts ([pipeline] max_restarts = {max_restarts}); see {}",
+                p.restarts,
+                self.log(w).display()
+            );
+        }
+        p.restarts += 1;
+        p.generation += 1;
+        let last = last_line(&self.log(w));
+        log(&format!(
+            "worker {w} (pid {}) exited ({status}){}; restarting it (start {})",
+            p.child.id(),
+            last.map(|l| format!(": {l}")).unwrap_or_default(),
+            p.generation
+        ));
+        p.child = self.spawn(w, p.generation)?;
+        Ok(())
+    }
+}
+
+fn spawn_mask_service(
+    ctx: &Context,
+    run_id: &str,
+    dir: &Path,
+) -> Result<hvacrl_bench::mask_service::ServiceProcess> {
+    let mut c = child_command(ctx)?;
+    let stats = dir.join("mask-service.json");
+    c.args(["mask-service", "--run", run_id])
         .arg("--stats")
         .arg(&stats);
     hvacrl_bench::mask_service::ServiceProcess::spawn(
         c,
-        &job.run_id,
-        &job.dir.join("mask-service.log"),
+        run_id,
+        &dir.join("mask-service.log"),
         Some(stats),
         Duration::from_secs(300),
     )
     .map_err(|e| anyhow::anyhow!("starting the mask service: {e}"))
+}
+
+/// A child process that is restarted when it dies (the mask service, a tunnel).
+trait Restartable {
+    fn exited(&mut self) -> Option<std::process::ExitStatus>;
+}
+
+impl Restartable for hvacrl_bench::mask_service::ServiceProcess {
+    fn exited(&mut self) -> Option<std::process::ExitStatus> {
+        hvacrl_bench::mask_service::ServiceProcess::exited(self)
+    }
+}
+
+impl Restartable for Child {
+    fn exited(&mut self) -> Option<std::process::ExitStatus> {
+        self.try_wait().ok().flatten()
+    }
+}
+
+/// A service child of the supervisor, restarted when it dies.
+struct Tended<C> {
+    child: C,
+    restarts: u32,
+    /// Names it in the log, says what its absence means, and where it logs.
+    what: &'static str,
+    meanwhile: String,
+    log_file: PathBuf,
+}
+
+impl<C: Restartable> Tended<C> {
+    /// Restart it with `start` when it has exited, up to `max_restarts` times in all.
+    fn tend(
+        &mut self,
+        max_restarts: u32,
+        log: &mut dyn FnMut(&str),
+        start: impl FnOnce() -> Result<C>,
+    ) -> Result<()> {
+        let Some(status) = self.child.exited() else {
+            return Ok(());
+        };
+        self.restarts += 1;
+        log(&format!(
+            "{} exited ({status}){}; {}; restarting it",
+            self.what,
+            last_line(&self.log_file)
+                .map(|l| format!(": {l}"))
+                .unwrap_or_default(),
+            self.meanwhile
+        ));
+        if self.restarts > max_restarts {
+            bail!(
+                "{} exited {} times; see {}",
+                self.what,
+                self.restarts,
+                self.log_file.display()
+            );
+        }
+        self.child = start()?;
+        Ok(())
+    }
 }
 
 fn run_processes(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> Result<JobOutcome> {
@@ -421,23 +601,43 @@ fn run_processes(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> R
     if cleaned > 0 {
         eprintln!("cleaned {cleaned} dead iceoryx2 node(s) left in shared memory by a crashed run");
     }
-    let lim = limits(cfg, l, snapshot_bytes(cfg));
+    let lim = limits_for(cfg, l);
+    let tunnel_spec = job.tunnel.clone();
+    if l.remote > 0 && tunnel_spec.is_empty() {
+        bail!(
+            "--remote-workers needs a tunnel: --listen ADDR (e.g. tcp/0.0.0.0:7447) or --connect ADDR, or [tunnel] listen / connect in the config"
+        );
+    }
+    let max_restarts = cfg.pipeline.max_restarts;
     let mut service = match job.masks {
-        Some(_) => Some(spawn_mask_service(job)?),
+        Some(_) => Some(Tended {
+            child: spawn_mask_service(job.ctx, &job.run_id, &job.dir)?,
+            restarts: 0,
+            what: "the mask service",
+            meanwhile: format!(
+                "workers fall back to `{:?}` masks until it is back",
+                cfg.mask_service.fallback
+            ),
+            log_file: job.dir.join("mask-service.log"),
+        }),
         None => None,
     };
-    let cores = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
-    let threads = (cores / (l.workers as usize + 1)).max(1);
+    let launch = job.launch();
     let stop = AtomicBool::new(false);
+    // Set by the learner thread once its services exist (a tunnel started before them
+    // would mirror them with iceoryx2's defaults).
+    let connected = AtomicBool::new(false);
     let latest: Mutex<Option<LearnerProgress>> = Mutex::new(None);
-    let mut service_restarts = 0u32;
-    let max_restarts = cfg.pipeline.max_restarts;
+    let mut tunnel: Option<Tended<Child>> = None;
+    let mut remote_watch = RemoteWatch::new(l.workers, l.remote);
     let result = std::thread::scope(|scope| -> Result<_> {
         let learner = scope.spawn(|| -> Result<_> {
             let mut rx = IpcTransitionReceiver::connect(&job.run_id, &lim)?;
+            if l.remote > 0 {
+                rx = rx.with_remote(&job.run_id, &lim)?;
+            }
             let mut pol = IpcPolicyPublisher::connect(&job.run_id, &lim)?;
+            connected.store(true, Ordering::Release);
             let r = run_learner(
                 cfg,
                 job.norm.clone(),
@@ -455,90 +655,71 @@ fn run_processes(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> R
         });
         let mut procs: Vec<WorkerProc> = Vec::new();
         for w in 0..l.workers {
-            procs.push(WorkerProc {
-                child: spawn_worker(job, w, 0, threads)?,
-                generation: 0,
-                restarts: 0,
-                finished: false,
-            });
+            procs.push(launch.start(w)?);
         }
+        let tunnel_log = job.dir.join("tunnel.log");
+        let start_tunnel =
+            || crate::commands::tunnel::spawn(job.ctx, &job.run_id, l, &tunnel_spec, &tunnel_log);
         let mut failure: Option<anyhow::Error> = None;
         while !learner.is_finished() {
             std::thread::sleep(Duration::from_millis(100));
-            for (w, p) in procs.iter_mut().enumerate() {
-                if p.finished {
-                    continue;
-                }
-                let Ok(Some(status)) = p.child.try_wait() else {
-                    continue;
-                };
-                if learner.is_finished() {
-                    break;
-                }
-                if status.success() {
-                    // It was told the run is over (or to stop): not a failure.
-                    p.finished = true;
-                    continue;
-                }
-                if p.restarts >= max_restarts {
-                    failure = Some(anyhow::anyhow!(
-                        "worker {w} exited ({status}) after {} restarts ([pipeline] max_restarts = {max_restarts}); see {}",
-                        p.restarts,
-                        job.dir.join(format!("worker-{w}.log")).display()
+            let mut log = |m: &str| monitor.log(m);
+            let mut tend = || -> Result<()> {
+                if l.remote > 0 && tunnel.is_none() && connected.load(Ordering::Acquire) {
+                    let child = start_tunnel()?;
+                    log(&format!(
+                        "tunnel (pid {}) for {} remote worker(s): listening on {:?}, connecting to {:?}; log {}",
+                        child.id(),
+                        l.remote,
+                        tunnel_spec.listen,
+                        tunnel_spec.connect,
+                        tunnel_log.display()
                     ));
-                    break;
+                    tunnel = Some(Tended {
+                        child,
+                        restarts: 0,
+                        what: "the tunnel",
+                        meanwhile: "remote workers wait until it is back".into(),
+                        log_file: tunnel_log.clone(),
+                    });
                 }
-                p.restarts += 1;
-                p.generation += 1;
-                let last = last_line(&job.dir.join(format!("worker-{w}.log")));
-                monitor.log(&format!(
-                    "worker {w} (pid {}) exited ({status}){}; restarting it (start {})",
-                    p.child.id(),
-                    last.map(|l| format!(": {l}")).unwrap_or_default(),
-                    p.generation
-                ));
-                match spawn_worker(job, w as u32, p.generation, threads) {
-                    Ok(c) => p.child = c,
-                    Err(e) => {
-                        failure = Some(e);
-                        break;
+                for (w, p) in procs.iter_mut().enumerate() {
+                    if learner.is_finished() {
+                        return Ok(());
                     }
+                    launch.tend(p, w as u32, max_restarts, &mut log)?;
                 }
-            }
-            if let Some(s) = service.as_mut() {
-                if let Some(status) = s.exited() {
-                    service_restarts += 1;
-                    monitor.log(&format!(
-                        "the mask service exited ({status}); workers fall back to `{:?}` masks until it is back; restarting it",
-                        cfg.mask_service.fallback
-                    ));
-                    if service_restarts > max_restarts {
-                        failure = Some(anyhow::anyhow!(
-                            "the mask service exited {service_restarts} times; see {}",
-                            job.dir.join("mask-service.log").display()
-                        ));
-                    } else {
-                        match spawn_mask_service(job) {
-                            Ok(n) => *s = n,
-                            Err(e) => failure = Some(e),
-                        }
-                    }
+                if let Some(s) = service.as_mut() {
+                    s.tend(max_restarts, &mut log, || {
+                        spawn_mask_service(job.ctx, &job.run_id, &job.dir)
+                    })?;
                 }
-            }
-            if failure.is_some() {
+                if let Some(t) = tunnel.as_mut() {
+                    t.tend(max_restarts, &mut log, start_tunnel)?;
+                }
+                Ok(())
+            };
+            if let Err(e) = tend() {
+                failure = Some(e);
                 stop.store(true, Ordering::Relaxed);
                 break;
             }
             let mut pids: Vec<(String, u32)> = vec![("learner".into(), std::process::id())];
-            if let Some(pid) = service.as_ref().and_then(|s| s.pid()) {
+            if let Some(pid) = service.as_ref().and_then(|s| s.child.pid()) {
                 pids.push(("mask".into(), pid));
+            }
+            if let Some(t) = tunnel.as_ref() {
+                pids.push(("tunnel".into(), t.child.id()));
             }
             for (w, p) in procs.iter().enumerate() {
                 pids.push((format!("w{w}"), p.child.id()));
             }
             let snapshot = latest.lock().ok().and_then(|g| g.clone());
             if let Some(p) = snapshot {
-                let restarts = procs.iter().map(|p| p.restarts).sum::<u32>() + service_restarts;
+                for m in remote_watch.check(&p.workers) {
+                    monitor.log(&m);
+                }
+                let restarts = restarts_of(&procs, &service, &tunnel);
                 monitor.show(&p, &pids, restarts);
             }
         }
@@ -546,16 +727,19 @@ fn run_processes(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> R
             .join()
             .map_err(|_| anyhow::anyhow!("the learner thread panicked"))?;
         // The learner published its last snapshot with the done flag; give the workers a
-        // moment to see it, then stop the rest.
+        // moment to see it (the remote ones through the tunnel), then stop the rest.
         stop_children(&mut procs, Duration::from_secs(5));
+        if let Some(t) = tunnel.as_mut() {
+            std::thread::sleep(Duration::from_secs(2));
+            crate::commands::tunnel::stop(&mut t.child, Duration::from_secs(3));
+        }
         if let Some(e) = failure {
             return Err(e);
         }
-        let restarts = procs.iter().map(|p| p.restarts).sum::<u32>() + service_restarts;
-        Ok((learned?, restarts))
+        Ok((learned?, restarts_of(&procs, &service, &tunnel)))
     });
     if let Some(s) = service.take() {
-        let _ = s.stop();
+        let _ = s.child.stop();
     }
     monitor.finish();
     let (out, restarts) = result?;
@@ -566,6 +750,70 @@ fn run_processes(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> R
         })
         .collect();
     finished(job, out, workers, restarts)
+}
+
+fn restarts_of<A, B>(procs: &[WorkerProc], a: &Option<Tended<A>>, b: &Option<Tended<B>>) -> u32 {
+    procs.iter().map(|p| p.restarts).sum::<u32>()
+        + a.as_ref().map_or(0, |t| t.restarts)
+        + b.as_ref().map_or(0, |t| t.restarts)
+}
+
+/// Notices remote workers that fall silent (their host or the link went away) and come
+/// back; the learner carries on with the others meanwhile.
+struct RemoteWatch {
+    ids: std::ops::Range<u32>,
+    started: Instant,
+    silent: std::collections::BTreeSet<u32>,
+    unheard_reported: bool,
+}
+
+/// Seconds without a batch after which a remote worker is reported.
+const REMOTE_SILENCE_S: f64 = 10.0;
+
+impl RemoteWatch {
+    fn new(local: u32, remote: u32) -> RemoteWatch {
+        RemoteWatch {
+            ids: local..local + remote,
+            started: Instant::now(),
+            silent: Default::default(),
+            unheard_reported: false,
+        }
+    }
+
+    /// Messages about what changed since the last call.
+    fn check(&mut self, seen: &[hvacrl_learner::pipeline::WorkerSeen]) -> Vec<String> {
+        let mut out = Vec::new();
+        for w in seen.iter().filter(|w| self.ids.contains(&w.worker_id)) {
+            let id = w.worker_id;
+            if w.silent_s > REMOTE_SILENCE_S && self.silent.insert(id) {
+                out.push(format!(
+                    "remote worker {id} sent nothing for {:.0} s (its host, its tunnel or the link is down?); the learner carries on with the others",
+                    w.silent_s
+                ));
+            } else if w.silent_s < 1.0 && self.silent.remove(&id) {
+                out.push(format!("remote worker {id} is back"));
+            }
+        }
+        if !self.ids.is_empty()
+            && !self.unheard_reported
+            && self.started.elapsed().as_secs_f64() > 3.0 * REMOTE_SILENCE_S
+        {
+            let unheard: Vec<u32> = self
+                .ids
+                .clone()
+                .filter(|id| !seen.iter().any(|w| w.worker_id == *id))
+                .collect();
+            if !unheard.is_empty() {
+                out.push(format!(
+                    "remote worker(s) {unheard:?} not heard from after {:.0} s (started with `hvacrl workers --first {}`?)",
+                    self.started.elapsed().as_secs_f64(),
+                    self.ids.start
+                ));
+                self.unheard_reported = true;
+            }
+        }
+        out
+    }
 }
 
 /// The last non-empty line of a log file.
@@ -843,6 +1091,10 @@ pub struct SimWorkerArgs {
     /// Write the worker's report (JSON) here at exit.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// The learner is on another host (`hvacrl workers`): publish on `<run>/remote/transitions`
+    /// through the tunnel, with at most this many batches beyond the learner's receipt.
+    #[arg(long, value_name = "BATCHES", value_parser = clap::value_parser!(u64).range(1..=4096))]
+    remote_window: Option<u64>,
 }
 
 static TERMINATE: AtomicBool = AtomicBool::new(false);
@@ -851,7 +1103,8 @@ extern "C" fn on_terminate(_: libc::c_int) {
     TERMINATE.store(true, Ordering::Relaxed);
 }
 
-pub fn sim_worker(ctx: &Context, a: SimWorkerArgs) -> Result<()> {
+/// SIGTERM and SIGINT set the returned flag instead of ending the process.
+pub(crate) fn catch_termination() -> &'static AtomicBool {
     // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
     unsafe {
         libc::signal(
@@ -863,19 +1116,28 @@ pub fn sim_worker(ctx: &Context, a: SimWorkerArgs) -> Result<()> {
             on_terminate as *const () as libc::sighandler_t,
         );
     }
+    &TERMINATE
+}
+
+pub fn sim_worker(ctx: &Context, a: SimWorkerArgs) -> Result<()> {
+    let stop = catch_termination();
     let cfg = ctx.config()?;
     let record = ctx.record(&cfg)?;
     let library = Arc::new(DayLibrary::build(&record, &cfg)?);
     let layout = Layout {
         workers: a.workers.max(a.worker + 1),
+        remote: 0,
         envs: a.envs.unwrap_or(cfg.pipeline.envs_per_worker),
         processes: true,
     };
     let steps = a.total.unwrap_or(cfg.dqn.total_timesteps);
     let spec = worker_spec(&cfg, &a.run, a.seed, steps, &layout, a.worker, a.generation);
-    let lim = limits(&cfg, &layout, snapshot_bytes(&cfg));
+    let lim = limits_for(&cfg, &layout);
     let role = format!("worker-{}", a.worker);
-    let mut tx = IpcTransitionSender::connect(&a.run, &role, &lim)?;
+    let mut tx = match a.remote_window {
+        Some(w) => IpcTransitionSender::connect_remote(&a.run, &role, &lim, w)?,
+        None => IpcTransitionSender::connect(&a.run, &role, &lim)?,
+    };
     let mut sub = IpcPolicySubscriber::connect(&a.run, &role, &lim)?;
     let masks = if a.full_masks {
         None
@@ -891,7 +1153,7 @@ pub fn sim_worker(ctx: &Context, a: SimWorkerArgs) -> Result<()> {
         let t = IpcClient::connect(&a.run, &settings)?;
         Some(MaskClient::new(Box::new(t), &settings, fb))
     };
-    let r = run_worker(&cfg, library, &spec, masks, &mut tx, &mut sub, &TERMINATE);
+    let r = run_worker(&cfg, library, &spec, masks, &mut tx, &mut sub, stop);
     let report = match r {
         Ok(r) => r,
         Err(e) => bail!("worker {} of {:?}: {e}", a.worker, a.run),
@@ -916,5 +1178,180 @@ pub fn sim_worker(ctx: &Context, a: SimWorkerArgs) -> Result<()> {
         report.wait_s,
         report.stopped_by
     );
+    Ok(())
+}
+
+/// `hvacrl workers`: simulator workers on this host for a learner on another.
+#[derive(Args, Debug)]
+pub struct WorkersArgs {
+    /// The training run's name (`hvacrl train --run` on the learner's host).
+    #[arg(long)]
+    run: String,
+    /// The run's algorithm: masked-dqn or dqn.
+    #[arg(long, value_enum, default_value = "masked-dqn")]
+    algo: crate::commands::train::Algo,
+    /// The run's seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Index of this host's first worker: the learner's host runs workers 0..N-1
+    /// (`--workers N`), the first remote host N.., the next N+K.., and so on.
+    #[arg(long)]
+    first: u32,
+    /// Workers on this host [default: `[pipeline] workers`].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+    count: Option<u32>,
+    /// Environments per worker [default: `[pipeline] envs_per_worker`].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
+    envs_per_worker: Option<u32>,
+    /// The run's environment steps, as given to the learner (its exploration schedule)
+    /// [default: 30,000, `hvacrl train`'s quick preset].
+    #[arg(long, default_value_t = 30_000)]
+    steps: u64,
+    #[command(flatten)]
+    tunnel: crate::commands::tunnel::TunnelFlags,
+}
+
+/// A generation no earlier start of these workers had: tenths of a second since 2026,
+/// spaced by 1,024 so restarts (+1 each) never reach the next start's.
+fn fresh_generation() -> u32 {
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() / 100)
+        .unwrap_or(0);
+    ((t.saturating_sub(17_672_256_000) as u64 % (1 << 21)) as u32) << 10
+}
+
+/// Run `hvacrl workers`: the tunnel, a mask service (masked runs) and the workers,
+/// supervised like the learner's own, until the learner says the run is done.
+pub fn remote_workers(ctx: &Context, a: WorkersArgs) -> Result<()> {
+    use crate::commands::train::Algo;
+    let terminate = catch_termination();
+    let cfg = ctx.config()?;
+    if !matches!(a.algo, Algo::MaskedDqn | Algo::Dqn) {
+        bail!(
+            "--algo {}: the pipeline trains masked-dqn and dqn",
+            a.algo.name()
+        );
+    }
+    let spec = a.tunnel.spec(&cfg);
+    hvacrl_tunnel::zenoh_config(&spec)?;
+    let count = a.count.unwrap_or(cfg.pipeline.workers);
+    let run_id = run_id(&a.run, a.algo.name(), a.seed);
+    let dir = crate::commands::train::run_dir(&cfg, &a.run)?.join(format!(
+        "remote-{}-s{}-w{}",
+        a.algo.name(),
+        a.seed,
+        a.first
+    ));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let layout = Layout {
+        workers: count,
+        remote: a.first,
+        envs: a.envs_per_worker.unwrap_or(cfg.pipeline.envs_per_worker),
+        processes: true,
+    };
+    let cleaned = cleanup_dead_nodes();
+    if cleaned > 0 {
+        eprintln!("cleaned {cleaned} dead iceoryx2 node(s) left in shared memory by a crashed run");
+    }
+    // The Zenoh carrier's inbox holds 64 samples per service: the windows of all of this
+    // host's workers stay below it.
+    let window = (cfg.tunnel.window_batches as u64).min((48 / count as u64).max(1));
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let launch = Launch {
+        ctx,
+        run_id: &run_id,
+        dir: &dir,
+        workers: a.first + count,
+        envs: layout.envs,
+        seed: a.seed,
+        steps: a.steps,
+        full_masks: !a.algo.masked(),
+        remote_window: Some(window),
+        threads: (cores / count as usize).max(1),
+        // The learner may have seen these worker ids before (this host restarted): a new
+        // generation tells it the batch numbers start again.
+        first_generation: fresh_generation(),
+    };
+    let max_restarts = cfg.pipeline.max_restarts;
+    let mut log = |m: &str| eprintln!("{m}");
+    let tunnel_log = dir.join("tunnel.log");
+    let start_tunnel = || crate::commands::tunnel::spawn(ctx, &run_id, &layout, &spec, &tunnel_log);
+    let mut tunnel = Tended {
+        child: start_tunnel()?,
+        restarts: 0,
+        what: "the tunnel",
+        meanwhile: "the workers wait until it is back".into(),
+        log_file: tunnel_log.clone(),
+    };
+    let mut service = match a.algo.masked() {
+        true => Some(Tended {
+            child: spawn_mask_service(ctx, &run_id, &dir)?,
+            restarts: 0,
+            what: "the mask service",
+            meanwhile: format!(
+                "workers fall back to `{:?}` masks until it is back",
+                cfg.mask_service.fallback
+            ),
+            log_file: dir.join("mask-service.log"),
+        }),
+        false => None,
+    };
+    let mut procs = Vec::new();
+    for w in a.first..a.first + count {
+        procs.push(launch.start(w)?);
+    }
+    eprintln!(
+        "workers {}..{} of run {run_id:?} on this host (tunnel pid {}, {} environments each, window {window} batches); logs in {}",
+        a.first,
+        a.first + count - 1,
+        tunnel.child.id(),
+        layout.envs,
+        dir.display()
+    );
+    let mut outcome = Ok(());
+    while !procs.iter().all(|p| p.finished) {
+        if terminate.load(Ordering::Relaxed) {
+            outcome = Err(anyhow::anyhow!("stopped by a signal"));
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        let mut tend = || -> Result<()> {
+            for (i, p) in procs.iter_mut().enumerate() {
+                launch.tend(p, a.first + i as u32, max_restarts, &mut log)?;
+            }
+            if let Some(s) = service.as_mut() {
+                s.tend(max_restarts, &mut log, || {
+                    spawn_mask_service(ctx, &run_id, &dir)
+                })?;
+            }
+            tunnel.tend(max_restarts, &mut log, start_tunnel)
+        };
+        if let Err(e) = tend() {
+            outcome = Err(e);
+            break;
+        }
+    }
+    stop_children(&mut procs, Duration::from_secs(2));
+    crate::commands::tunnel::stop(&mut tunnel.child, Duration::from_secs(3));
+    if let Some(s) = service.take() {
+        let _ = s.child.stop();
+    }
+    outcome?;
+    let mut steps = 0;
+    for w in a.first..a.first + count {
+        if let Ok(t) = std::fs::read_to_string(dir.join(format!("worker-{w}.json"))) {
+            if let Ok(r) = serde_json::from_str::<WorkerReport>(&t) {
+                steps += r.env_steps;
+                eprintln!(
+                    "worker {w}: {} steps in {} batches, {} policy updates (newest {}), {} sends held back; stopped: {}",
+                    r.env_steps, r.batches, r.policy_updates, r.newest_policy, r.full_retries, r.stopped_by
+                );
+            }
+        }
+    }
+    eprintln!("the learner finished run {run_id:?}; this host's workers stepped {steps} environment steps");
     Ok(())
 }

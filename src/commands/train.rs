@@ -60,7 +60,7 @@ pub enum Algo {
 }
 
 impl Algo {
-    fn name(self) -> &'static str {
+    pub fn name(self) -> &'static str {
         match self {
             Algo::MaskedDqn => "masked-dqn",
             Algo::Dqn => "dqn",
@@ -70,7 +70,7 @@ impl Algo {
             Algo::MaskedA2c => "masked-a2c",
         }
     }
-    fn masked(self) -> bool {
+    pub fn masked(self) -> bool {
         matches!(self, Algo::MaskedDqn | Algo::MaskedPpo | Algo::MaskedA2c)
     }
     /// The policy-gradient parameters, for PPO and A2C.
@@ -458,6 +458,7 @@ fn train_in_pipeline(
         checkpoint_every: a.checkpoint_every,
         resume: a.resume,
         quiet: a.quiet,
+        tunnel: a.pipeline.tunnel.spec(&s.cfg),
     };
     let out = run_job(&job)?;
     let p = &out.progress;

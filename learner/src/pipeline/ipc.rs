@@ -12,6 +12,19 @@
 //!
 //! Every process of a run opens the services with the same limits from the config, so any
 //! of them may come first.
+//!
+//! Workers on other hosts reach the learner through `hvacrl tunnel` (iceoryx2's link
+//! tunnel over Zenoh), which carries three services of a run and nothing else:
+//!
+//! - `<run>/policy`, as above;
+//! - `<run>/remote/transitions`: the remote workers' batches, a service of their own so
+//!   that the local workers' batches never cross the network and keep their one-subscriber
+//!   semantics (here the tunnel's bridge subscribes too);
+//! - `<run>/remote/acks`: the learner's receipts, `[run tag, (generation, next batch
+//!   number) per worker]`. A remote worker keeps at most `window` batches beyond its
+//!   receipt in flight ([`IpcTransitionSender::connect_remote`]). Shared memory holds a
+//!   worker back by itself; across a tunnel nothing would (the Zenoh carrier's inbox drops
+//!   what arrives while it is full), so the receipts are the flow control.
 
 use std::time::Duration;
 
@@ -32,6 +45,7 @@ use super::PipeError;
 
 type TrFactory = PortFactory<ipc::Service, [Transition], TransitionBatchHeader>;
 type PolFactory = PortFactory<ipc::Service, [u8], PolicyHeader>;
+type AckFactory = PortFactory<ipc::Service, [u64], ()>;
 
 /// Limits every process of a run opens the services with.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -45,6 +59,9 @@ pub struct IpcLimits {
     pub max_batch: usize,
     /// Bytes of one policy snapshot.
     pub snapshot_bytes: usize,
+    /// Batches a remote worker keeps in flight beyond its receipt (`[tunnel]
+    /// window_batches`).
+    pub window_batches: usize,
 }
 
 fn err(what: impl Into<String>, detail: impl std::fmt::Debug) -> PipeError {
@@ -61,6 +78,25 @@ pub fn policy_service(run: &str) -> String {
     format!("{run}/policy")
 }
 
+/// The transitions of a run's workers on other hosts.
+pub fn remote_transitions_service(run: &str) -> String {
+    format!("{run}/remote/transitions")
+}
+
+/// The learner's receipts to the remote workers.
+pub fn acks_service(run: &str) -> String {
+    format!("{run}/remote/acks")
+}
+
+/// The services of pipeline run `run` that a tunnel carries to other hosts.
+pub fn tunnelled_services(run: &str) -> [String; 3] {
+    [
+        policy_service(run),
+        remote_transitions_service(run),
+        acks_service(run),
+    ]
+}
+
 fn service_name(raw: &str) -> Result<ServiceName, PipeError> {
     raw.try_into()
         .map_err(|e| err(format!("service name {raw:?}"), e))
@@ -73,22 +109,60 @@ pub fn node(role: &str, run: &str) -> Result<Node<ipc::Service>, PipeError> {
 
 const HINT: &str = " (it exists with other limits or another build's payload types: every process of a run must come from one hvacrl build and the same [pipeline] settings; a crashed run's leftovers are cleaned at the next start)";
 
+/// `remote`: the remote workers' service, where the tunnel's bridge is a second
+/// subscriber and one more publisher.
 fn open_transitions(
     node: &Node<ipc::Service>,
     run: &str,
     l: &IpcLimits,
+    remote: bool,
 ) -> Result<TrFactory, PipeError> {
-    let raw = transitions_service(run);
+    let raw = if remote {
+        remote_transitions_service(run)
+    } else {
+        transitions_service(run)
+    };
+    let bridge = remote as usize;
+    // The remote queue overflows (a tunnel's bridge publishes into it and reads its own
+    // samples back; without overflow it would wait on itself), and is deep enough for
+    // every remote worker's window, which is what holds them back: nothing in flight is
+    // overwritten. A gap would be counted by the learner as lost batches.
+    let depth = if remote {
+        l.queue_batches
+            .max(l.window_batches.max(1) * l.max_workers.max(1) + 8)
+    } else {
+        l.queue_batches.max(1)
+    };
     node.service_builder(&service_name(&raw)?)
         .publish_subscribe::<[Transition]>()
         .user_header::<TransitionBatchHeader>()
-        .enable_safe_overflow(false)
-        .subscriber_max_buffer_size(l.queue_batches.max(1))
+        .enable_safe_overflow(remote)
+        .subscriber_max_buffer_size(depth)
         .subscriber_max_borrowed_samples(2)
         .history_size(0)
-        .max_subscribers(1)
-        .max_publishers(l.max_workers.max(1) + 2)
-        .max_nodes(l.max_workers.max(1) + 4)
+        .max_subscribers(1 + bridge)
+        .max_publishers(l.max_workers.max(1) + 2 + bridge)
+        .max_nodes(l.max_workers.max(1) + 4 + bridge)
+        .open_or_create()
+        .map_err(|e| err(format!("cannot open {raw:?}{HINT}"), e))
+}
+
+/// Entries of the receipts: the run tag, then (generation, next batch number) per worker.
+fn acks_len(l: &IpcLimits) -> usize {
+    1 + 2 * l.max_workers.max(1)
+}
+
+fn open_acks(node: &Node<ipc::Service>, run: &str, l: &IpcLimits) -> Result<AckFactory, PipeError> {
+    let raw = acks_service(run);
+    node.service_builder(&service_name(&raw)?)
+        .publish_subscribe::<[u64]>()
+        .enable_safe_overflow(true)
+        .subscriber_max_buffer_size(1)
+        .subscriber_max_borrowed_samples(1)
+        .history_size(1)
+        .max_subscribers(l.max_workers.max(1) + 4)
+        .max_publishers(2)
+        .max_nodes(l.max_workers.max(1) + 6)
         .open_or_create()
         .map_err(|e| err(format!("cannot open {raw:?}{HINT}"), e))
 }
@@ -113,19 +187,115 @@ fn open_policy(
         .map_err(|e| err(format!("cannot open {raw:?}{HINT}"), e))
 }
 
+/// A remote worker's view of the learner's receipts.
+struct Receipts {
+    _service: AckFactory,
+    subscriber: Subscriber<ipc::Service, [u64], ()>,
+    run_tag: u64,
+    /// (generation, next batch number) of this worker, from the newest receipt.
+    acked: Option<(u64, u64)>,
+    window: u64,
+    /// When the receipt last moved (or a batch was let through without one).
+    moved: std::time::Instant,
+}
+
+/// A closed window lets one batch through when no receipt moved for this long: batches
+/// lost on the way (counted by the learner) would otherwise keep it closed.
+const RECEIPT_PATIENCE: Duration = Duration::from_secs(1);
+
+impl Receipts {
+    /// Take the newest receipt.
+    fn refresh(&mut self, worker: u32) -> Result<(), PipeError> {
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(s)) => {
+                    let t = s.payload();
+                    let i = 1 + 2 * worker as usize;
+                    if t.first() == Some(&self.run_tag) && i + 1 < t.len() {
+                        let acked = Some((t[i], t[i + 1]));
+                        if acked != self.acked {
+                            self.acked = acked;
+                            self.moved = std::time::Instant::now();
+                        }
+                    }
+                }
+                Ok(None) => return Ok(()),
+                Err(e) => return Err(err("cannot receive the learner's receipts", e)),
+            }
+        }
+    }
+
+    /// Whether batch `seq` of `generation` must wait for receipts.
+    fn closed(&mut self, generation: u32, seq: u64) -> bool {
+        let acked = match self.acked {
+            Some((g, next)) if g == generation as u64 => next,
+            _ => 0,
+        };
+        if seq < acked + self.window {
+            return false;
+        }
+        if self.moved.elapsed() > RECEIPT_PATIENCE {
+            self.moved = std::time::Instant::now();
+            return false;
+        }
+        true
+    }
+}
+
 /// A worker's publisher of transitions.
 pub struct IpcTransitionSender {
     _node: Node<ipc::Service>,
     _service: TrFactory,
     publisher: Publisher<ipc::Service, [Transition], TransitionBatchHeader>,
     max_batch: usize,
+    /// A remote worker's flow control.
+    receipts: Option<Receipts>,
 }
 
 impl IpcTransitionSender {
     /// Connect a worker (`role` names its node) to `run`'s transitions.
     pub fn connect(run: &str, role: &str, l: &IpcLimits) -> Result<Self, PipeError> {
+        Self::open(run, role, l, None)
+    }
+
+    /// Connect a worker on another host than the learner's to `run`'s remote transitions:
+    /// at most `window` batches beyond the learner's newest receipt are sent; past that a
+    /// send is refused as [`Delivery::Full`] until the receipts catch up.
+    pub fn connect_remote(
+        run: &str,
+        role: &str,
+        l: &IpcLimits,
+        window: u64,
+    ) -> Result<Self, PipeError> {
+        if window == 0 {
+            return Err(PipeError::Invalid(
+                "a remote worker's window is at least one batch".into(),
+            ));
+        }
+        Self::open(run, role, l, Some(window))
+    }
+
+    fn open(run: &str, role: &str, l: &IpcLimits, window: Option<u64>) -> Result<Self, PipeError> {
         let node = node(role, run)?;
-        let service = open_transitions(&node, run, l)?;
+        let service = open_transitions(&node, run, l, window.is_some())?;
+        let receipts = match window {
+            Some(window) => {
+                let acks = open_acks(&node, run, l)?;
+                let subscriber = acks
+                    .subscriber_builder()
+                    .create()
+                    .map_err(|e| err(format!("cannot subscribe to {:?}", acks_service(run)), e))?;
+                Some(Receipts {
+                    _service: acks,
+                    subscriber,
+                    run_tag: hvacrl_schema::run_tag(run),
+                    acked: None,
+                    window,
+                    moved: std::time::Instant::now(),
+                })
+            }
+            None => None,
+        };
         let publisher = service
             .publisher_builder()
             .initial_max_slice_len(l.max_batch.max(1))
@@ -146,6 +316,7 @@ impl IpcTransitionSender {
             _service: service,
             publisher,
             max_batch: l.max_batch.max(1),
+            receipts,
         })
     }
 }
@@ -163,6 +334,12 @@ impl TransitionSender for IpcTransitionSender {
                 self.max_batch
             )));
         }
+        if let Some(r) = self.receipts.as_mut() {
+            r.refresh(header.worker_id)?;
+            if r.closed(header.generation, header.seq) {
+                return Ok(Delivery::Full);
+            }
+        }
         let mut sample = self
             .publisher
             .loan_slice_uninit(batch.len())
@@ -178,32 +355,123 @@ impl TransitionSender for IpcTransitionSender {
     }
 }
 
+type TrSubscriber = Subscriber<ipc::Service, [Transition], TransitionBatchHeader>;
+
+/// The learner's end of the remote workers' transitions, and its receipts to them.
+struct RemoteInbox {
+    _service: TrFactory,
+    subscriber: TrSubscriber,
+    _acks_service: AckFactory,
+    acks: Publisher<ipc::Service, [u64], ()>,
+    /// What the next receipt says.
+    table: Vec<u64>,
+    /// Batches taken since the last receipt.
+    unacked: bool,
+    last_receipt: std::time::Instant,
+}
+
+/// Record batch `h` in the next receipt.
+fn note(table: &mut [u64], unacked: &mut bool, h: &TransitionBatchHeader) {
+    let i = 1 + 2 * h.worker_id as usize;
+    if h.run_tag == table[0] && i + 1 < table.len() {
+        table[i] = h.generation as u64;
+        table[i + 1] = h.seq + 1;
+        *unacked = true;
+    }
+}
+
+impl RemoteInbox {
+    fn acknowledge(&mut self) -> Result<(), PipeError> {
+        if !self.unacked {
+            return Ok(());
+        }
+        let sample = self
+            .acks
+            .loan_slice_uninit(self.table.len())
+            .map_err(|e| err("cannot loan a receipt", e))?;
+        sample
+            .write_from_slice(&self.table)
+            .send()
+            .map_err(|e| err("cannot send a receipt", e))?;
+        self.unacked = false;
+        self.last_receipt = std::time::Instant::now();
+        Ok(())
+    }
+}
+
+fn subscribe(service: &TrFactory, raw: &str) -> Result<TrSubscriber, PipeError> {
+    service.subscriber_builder().create().map_err(|e| {
+        err(
+            format!("cannot subscribe to {raw:?} (is another learner running this run?)"),
+            e,
+        )
+    })
+}
+
 /// The learner's subscriber of transitions.
 pub struct IpcTransitionReceiver {
     _node: Node<ipc::Service>,
     _service: TrFactory,
-    subscriber: Subscriber<ipc::Service, [Transition], TransitionBatchHeader>,
+    subscriber: TrSubscriber,
+    remote: Option<RemoteInbox>,
+    /// Which queue to try first (the two take turns).
+    remote_first: bool,
 }
 
 impl IpcTransitionReceiver {
     /// The learner's end of `run`'s transitions.
     pub fn connect(run: &str, l: &IpcLimits) -> Result<Self, PipeError> {
         let node = node("learner", run)?;
-        let service = open_transitions(&node, run, l)?;
-        let subscriber = service.subscriber_builder().create().map_err(|e| {
-            err(
-                format!(
-                    "cannot subscribe to {:?} (is another learner running this run?)",
-                    transitions_service(run)
-                ),
-                e,
-            )
-        })?;
+        let service = open_transitions(&node, run, l, false)?;
+        let subscriber = subscribe(&service, &transitions_service(run))?;
         Ok(IpcTransitionReceiver {
             _node: node,
             _service: service,
             subscriber,
+            remote: None,
+            remote_first: false,
         })
+    }
+
+    /// Also take the batches of workers on other hosts (`<run>/remote/transitions`), and
+    /// send them receipts.
+    pub fn with_remote(mut self, run: &str, l: &IpcLimits) -> Result<Self, PipeError> {
+        let service = open_transitions(&self._node, run, l, true)?;
+        let subscriber = subscribe(&service, &remote_transitions_service(run))?;
+        let acks_factory = open_acks(&self._node, run, l)?;
+        let acks = acks_factory
+            .publisher_builder()
+            .initial_max_slice_len(acks_len(l))
+            .create()
+            .map_err(|e| err(format!("cannot publish on {:?}", acks_service(run)), e))?;
+        let mut table = vec![0u64; acks_len(l)];
+        table[0] = hvacrl_schema::run_tag(run);
+        self.remote = Some(RemoteInbox {
+            _service: service,
+            subscriber,
+            _acks_service: acks_factory,
+            acks,
+            table,
+            unacked: false,
+            last_receipt: std::time::Instant::now(),
+        });
+        Ok(self)
+    }
+}
+
+fn take(
+    subscriber: &TrSubscriber,
+    f: &mut dyn FnMut(&TransitionBatchHeader, &[Transition]),
+    mut seen: impl FnMut(&TransitionBatchHeader),
+) -> Result<bool, PipeError> {
+    match subscriber.receive() {
+        Ok(Some(sample)) => {
+            seen(sample.user_header());
+            f(sample.user_header(), sample.payload());
+            Ok(true)
+        }
+        Ok(None) => Ok(false),
+        Err(e) => Err(err("cannot receive transitions", e)),
     }
 }
 
@@ -212,14 +480,33 @@ impl TransitionReceiver for IpcTransitionReceiver {
         &mut self,
         f: &mut dyn FnMut(&TransitionBatchHeader, &[Transition]),
     ) -> Result<bool, PipeError> {
-        match self.subscriber.receive() {
-            Ok(Some(sample)) => {
-                f(sample.user_header(), sample.payload());
-                Ok(true)
+        let Some(remote) = self.remote.as_mut() else {
+            return take(&self.subscriber, f, |_| {});
+        };
+        self.remote_first = !self.remote_first;
+        for from_remote in [self.remote_first, !self.remote_first] {
+            let got = if from_remote {
+                let RemoteInbox {
+                    subscriber,
+                    table,
+                    unacked,
+                    ..
+                } = &mut *remote;
+                take(subscriber, f, |h| note(table, unacked, h))?
+            } else {
+                take(&self.subscriber, f, |_| {})?
+            };
+            if got {
+                // A learner that never runs dry still sends receipts, every 2 ms.
+                if remote.last_receipt.elapsed() > Duration::from_millis(2) {
+                    remote.acknowledge()?;
+                }
+                return Ok(true);
             }
-            Ok(None) => Ok(false),
-            Err(e) => Err(err("cannot receive transitions", e)),
         }
+        // Both queues are empty: the learner has taken all that arrived; say so.
+        remote.acknowledge()?;
+        Ok(false)
     }
 
     fn wait(&mut self, timeout: Duration) {
@@ -338,5 +625,32 @@ impl PolicySubscriber for IpcPolicySubscriber {
 
     fn wait(&mut self, timeout: Duration) {
         std::thread::sleep(timeout.min(Duration::from_micros(200)));
+    }
+}
+
+/// The services a tunnel carries for a run, opened (or created) with the run's limits by a
+/// node of their own, and held while the tunnel runs.
+///
+/// A tunnel that finds a service only on the far side creates its local mirror with
+/// iceoryx2's default settings, which the run's processes then cannot open (they ask for
+/// their queue depth, history and overflow). Held here first, with the same limits as the
+/// processes, the services exist on both sides before the link looks, and both sides export
+/// their own.
+pub struct TunnelledServices {
+    _node: Node<ipc::Service>,
+    _transitions: TrFactory,
+    _policy: PolFactory,
+    _acks: AckFactory,
+}
+
+impl TunnelledServices {
+    pub fn open(run: &str, l: &IpcLimits) -> Result<Self, PipeError> {
+        let node = node("tunnel-services", run)?;
+        Ok(TunnelledServices {
+            _transitions: open_transitions(&node, run, l, true)?,
+            _policy: open_policy(&node, run, l)?,
+            _acks: open_acks(&node, run, l)?,
+            _node: node,
+        })
     }
 }

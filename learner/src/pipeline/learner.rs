@@ -24,6 +24,9 @@ use crate::dqn::{epsilon, Dqn, Normalizer, QNetwork};
 use crate::results::CurvePoint;
 use crate::train::{meta_of, new_or_resumed, open_replay, save, Resumed, TrainSpec};
 
+/// While no batch arrives, the snapshot is published again this often.
+const IDLE_REPUBLISH: Duration = Duration::from_secs(1);
+
 /// Most batches taken in one round before the learner catches up on its updates.
 const MAX_DRAIN: usize = 4096;
 
@@ -53,9 +56,26 @@ pub struct WorkerSeen {
     pub mask_cache_hits: u64,
     pub mask_fallbacks: u64,
     pub policy_version: u64,
+    /// Seconds since its last batch (a worker on another host that disappeared shows here).
+    pub silent_s: f64,
     /// Next expected batch number of the current generation.
     #[serde(skip)]
     next_seq: u64,
+    #[serde(skip)]
+    last_batch: Option<Instant>,
+}
+
+/// The workers seen so far, by id, with how long each has been silent.
+fn seen(workers: &HashMap<u32, WorkerSeen>) -> Vec<WorkerSeen> {
+    let mut v: Vec<WorkerSeen> = workers
+        .values()
+        .map(|w| WorkerSeen {
+            silent_s: w.last_batch.map_or(0.0, |t| t.elapsed().as_secs_f64()),
+            ..w.clone()
+        })
+        .collect();
+    v.sort_by_key(|w| w.worker_id);
+    v
 }
 
 /// The learner's live counters.
@@ -183,6 +203,7 @@ pub fn run_learner(
                 p.lost_batches += h.seq - w.next_seq;
             }
             w.next_seq = h.seq + 1;
+            w.last_batch = Some(Instant::now());
             w.env_steps = h.env_steps;
             w.batches += 1;
             w.transitions += batch.len() as u64;
@@ -235,9 +256,15 @@ pub fn run_learner(
             }
             rx.wait(Duration::from_millis(1));
             pol.connect_new()?;
+            // A worker across a tunnel that came after the last snapshot never gets it
+            // (the history stays on this host): while nothing arrives, publish again.
+            if last_snapshot.elapsed() >= IDLE_REPUBLISH {
+                publish(pol, &dqn, spec.run_tag, &mut p, 0, &mut buf)?;
+                last_snapshot = Instant::now();
+            }
             p.idle_s += idle.elapsed().as_secs_f64();
             if last_report.elapsed() > Duration::from_millis(250) {
-                p.workers = workers.values().cloned().collect();
+                p.workers = seen(&workers);
                 p.elapsed_s = started.elapsed().as_secs_f64();
                 progress(&p);
                 last_report = Instant::now();
@@ -297,8 +324,7 @@ pub fn run_learner(
             last_snapshot = Instant::now();
         }
         if last_report.elapsed() > Duration::from_millis(250) || finished {
-            p.workers = workers.values().cloned().collect();
-            p.workers.sort_by_key(|w| w.worker_id);
+            p.workers = seen(&workers);
             p.elapsed_s = started.elapsed().as_secs_f64();
             progress(&p);
             last_report = Instant::now();
@@ -322,8 +348,7 @@ pub fn run_learner(
         p.unused_at_end += n;
     }
     keep(&replay, &dqn, ts, p.consumed, &hidden, &curves)?;
-    p.workers = workers.into_values().collect();
-    p.workers.sort_by_key(|w| w.worker_id);
+    p.workers = seen(&workers);
     p.elapsed_s = started.elapsed().as_secs_f64();
     progress(&p);
     Ok(LearnerOutcome {

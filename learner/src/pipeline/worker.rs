@@ -445,6 +445,7 @@ fn deliver(
 ) -> Result<bool, PipeError> {
     let mut nap = Duration::from_micros(20);
     let mut no_learner_since: Option<Instant> = None;
+    let mut full_since: Option<Instant> = None;
     loop {
         let t = Instant::now();
         let d = tx.send(header, batch)?;
@@ -454,9 +455,20 @@ fn deliver(
             Delivery::Full => {
                 r.full_retries += 1;
                 no_learner_since = None;
+                // A learner that takes nothing for this long is gone (across a tunnel, a
+                // vanished learner looks like a full queue that never drains).
+                let since = *full_since.get_or_insert_with(Instant::now);
+                if since.elapsed() > spec.stall_timeout {
+                    return Err(PipeError::Closed(format!(
+                        "worker {}: the learner took no batch for {:.0} s",
+                        spec.worker_id,
+                        spec.stall_timeout.as_secs_f64()
+                    )));
+                }
             }
             Delivery::NoReceiver => {
                 r.no_learner_retries += 1;
+                full_since = None;
                 let since = *no_learner_since.get_or_insert_with(Instant::now);
                 if since.elapsed() > spec.stall_timeout {
                     return Err(PipeError::Closed(format!(

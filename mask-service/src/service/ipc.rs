@@ -162,6 +162,62 @@ pub fn quiet_iceoryx2_logs() {
     ONCE.call_once(|| set_log_level_from_env_or(LogLevel::Error));
 }
 
+/// The environment variable that names this process's iceoryx2 domain (see [`iceoryx2_config`]).
+pub const DOMAIN_ENV: &str = "HVACRL_IPC_DOMAIN";
+
+thread_local! {
+    /// A domain set for this thread by [`in_domain`], over [`DOMAIN_ENV`].
+    static DOMAIN: std::cell::RefCell<Option<String>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Run `f` with this thread's nodes created in `domain` (benchmarks and tests that play two
+/// hosts in one process); the nodes keep their domain afterwards.
+pub fn in_domain<R>(domain: &str, f: impl FnOnce() -> R) -> R {
+    let before = DOMAIN.with(|d| d.replace(Some(domain.to_string())));
+    let out = f();
+    DOMAIN.with(|d| *d.borrow_mut() = before);
+    out
+}
+
+/// The iceoryx2 configuration of the current domain. Without one (neither [`in_domain`] nor
+/// `HVACRL_IPC_DOMAIN`), iceoryx2's own (its config file or defaults). A domain `D` is a
+/// separate iceoryx2 system on the same machine: its files live under
+/// `/tmp/iceoryx2/domains/D/` and its shared memory is named `iox2_D_…`, so processes of two
+/// domains never meet; each host of a tunnelled run can be played by a domain.
+pub fn iceoryx2_config() -> Result<Config, ServiceError> {
+    let domain = DOMAIN
+        .with(|d| d.borrow().clone())
+        .or_else(|| std::env::var(DOMAIN_ENV).ok().filter(|d| !d.is_empty()));
+    let mut cfg = Config::global_config().clone();
+    let Some(d) = domain else {
+        return Ok(cfg);
+    };
+    if d.len() > 48
+        || !d
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+    {
+        return Err(ipc_err(
+            format!("{DOMAIN_ENV}={d:?}"),
+            "not an iceoryx2 domain",
+            " (a domain is 1 to 48 letters, digits, '-' or '_')",
+        ));
+    }
+    let bad = |what: &str, e: SemanticStringError| {
+        ipc_err(
+            format!("{DOMAIN_ENV}={d:?}"),
+            e,
+            &format!(" (as an iceoryx2 {what})"),
+        )
+    };
+    let root = format!("{}domains/{d}/", cfg.global.root_path());
+    cfg.global
+        .set_root_path(&Path::new(root.as_bytes()).map_err(|e| bad("root path", e))?);
+    cfg.global.prefix =
+        FileName::new(format!("iox2_{d}_").as_bytes()).map_err(|e| bad("file prefix", e))?;
+    Ok(cfg)
+}
+
 /// An iceoryx2 node named `hvacrl-<role>-<run>` (so `iox2 node list` shows who is who).
 /// With `signals`, SIGINT/SIGTERM are caught by iceoryx2 (the process polls for them);
 /// otherwise they keep their default action.
@@ -170,6 +226,7 @@ pub fn node(role: &str, run: &str, signals: bool) -> Result<Node<ipc::Service>, 
     let raw = format!("hvacrl-{role}-{run}");
     let name = NodeName::new(&raw).map_err(|e| ipc_err(format!("node name {raw:?}"), e, ""))?;
     NodeBuilder::new()
+        .config(&iceoryx2_config()?)
         .name(&name)
         .signal_handling_mode(if signals {
             SignalHandlingMode::HandleTerminationRequests
@@ -214,7 +271,10 @@ fn open(
 pub fn cleanup_dead_nodes() -> u64 {
     quiet_iceoryx2_logs();
     let mut n = 0;
-    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+    let Ok(cfg) = iceoryx2_config() else {
+        return 0;
+    };
+    let _ = Node::<ipc::Service>::list(&cfg, |state| {
         if let NodeState::<ipc::Service>::Dead(view) = state {
             if view.try_remove_stale_resources().is_ok() {
                 n += 1;
