@@ -101,15 +101,19 @@ pub(crate) struct Shared {
     pub_cpu_ns: AtomicU64,
 }
 
+/// `run`: the run the batches are stamped with (the remote transport's receipts count
+/// only its own run's batches).
 pub(crate) fn publisher_loop(
     tx: &mut dyn TransitionSender,
     shared: &Shared,
+    run: &str,
     worker: u32,
     batch: usize,
 ) {
     let b = batch_of(batch, worker);
     let mut h = TransitionBatchHeader {
         schema_fingerprint: hvacrl_schema::schema_fingerprint(),
+        run_tag: hvacrl_schema::run_tag(run),
         worker_id: worker,
         count: batch as u32,
         ..TransitionBatchHeader::default()
@@ -245,7 +249,7 @@ pub fn iceoryx2(
             let (s, run) = (&s, &run);
             scope.spawn(move || {
                 match IpcTransitionSender::connect(run, &format!("bench-{w}"), &lim) {
-                    Ok(mut tx) => publisher_loop(&mut tx, s, w as u32, batch),
+                    Ok(mut tx) => publisher_loop(&mut tx, s, run, w as u32, batch),
                     Err(e) => eprintln!("publisher {w}: {e}"),
                 }
             });
@@ -263,7 +267,7 @@ pub fn crossbeam(publishers: usize, batch: usize, queue: usize, seconds: f64) ->
         for w in 0..publishers {
             let mut tx = tx.clone();
             let s = &s;
-            scope.spawn(move || publisher_loop(&mut tx, s, w as u32, batch));
+            scope.spawn(move || publisher_loop(&mut tx, s, "crossbeam", w as u32, batch));
         }
         drop(tx);
         subscriber_loop(&mut rx, &s, WARMUP, seconds)
@@ -373,7 +377,7 @@ pub fn uds(
                         out: BufWriter::with_capacity(1 << 20, stream),
                         scratch: Vec::new(),
                     };
-                    publisher_loop(&mut tx, s, w as u32, batch);
+                    publisher_loop(&mut tx, s, "uds", w as u32, batch);
                 }
                 Err(e) => eprintln!("publisher {w}: {e}"),
             });

@@ -149,7 +149,7 @@ pub fn throughput(
                     IpcTransitionSender::connect_remote(run, &format!("bench-{w}"), lim, window)
                 });
                 match tx {
-                    Ok(mut tx) => publisher_loop(&mut tx, s, w as u32, batch),
+                    Ok(mut tx) => publisher_loop(&mut tx, s, run, w as u32, batch),
                     Err(e) => eprintln!("publisher {w}: {e}"),
                 }
             });
@@ -228,6 +228,16 @@ pub fn round_trip(requests: usize, seconds: f64, tunnel: bool) -> Result<RoundTr
         snapshot_bytes: 1,
         window_batches: 16,
     };
+    // Both hosts' services first, with their settings (a tunnel that finds a service only
+    // on the far side mirrors it with iceoryx2's defaults).
+    let mut held = Vec::new();
+    for d in [&a, &b] {
+        in_domain(d, || -> Result<(), String> {
+            let n = node("hold", &run, false).map_err(|e| e.to_string())?;
+            held.push((open(&n, &run, PING)?, open(&n, &run, PONG)?, n));
+            Ok(())
+        })?;
+    }
     let ready = AtomicBool::new(false);
     let mut times = std::thread::scope(|scope| -> Result<Vec<f64>, String> {
         if tunnel {
@@ -321,6 +331,7 @@ pub fn round_trip(requests: usize, seconds: f64, tunnel: bool) -> Result<RoundTr
         stop.store(true, Ordering::Relaxed);
         r
     })?;
+    drop(held);
     if times.len() < 10 {
         return Err(format!("only {} round trips were answered", times.len()));
     }

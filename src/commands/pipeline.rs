@@ -234,13 +234,20 @@ pub fn run_job(job: &Job<'_>) -> Result<JobOutcome> {
         lockstep: cfg.pipeline.lockstep,
         stall_timeout: Duration::from_secs_f64(cfg.pipeline.stall_timeout_s),
     };
+    if job.layout.workers + job.layout.remote == 0 {
+        bail!("--workers 0: a run needs workers here or on other hosts (--remote-workers K)");
+    }
     std::fs::create_dir_all(&job.dir).with_context(|| format!("creating {}", job.dir.display()))?;
     eprintln!(
-        "{} seed {}: pipeline {} with {} worker(s) × {} environments, replay ratio {}, run id {:?}",
+        "{} seed {}: pipeline {} with {} worker(s){} × {} environments, replay ratio {}, run id {:?}",
         job.algo,
         job.seed,
         job.layout.name(),
         job.layout.workers,
+        match job.layout.remote {
+            0 => String::new(),
+            k => format!(" here and {k} on other hosts"),
+        },
         job.layout.envs,
         cfg.pipeline.replay_ratio,
         job.run_id

@@ -274,6 +274,12 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     ));
     let full = FullSource;
     let mut nets: Vec<(Algo, u64, Learned)> = Vec::new();
+    if a.pipeline.remote_workers.is_some() && (seeds.len() > 1 || a.algos.len() > 1) {
+        bail!(
+            "--remote-workers trains one algorithm and one seed per run (each needs its own tunnel and port); got algorithms {:?} and seeds {seeds:?}",
+            a.algos.iter().map(|al| al.name()).collect::<Vec<_>>()
+        );
+    }
     for &algo in &a.algos {
         if a.pipeline.wanted() && seeds.len() > 1 && algo.pg().is_none() {
             // Seeds side by side, one `hvacrl train` child each.

@@ -654,3 +654,79 @@ impl TunnelledServices {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits() -> IpcLimits {
+        IpcLimits {
+            max_workers: 3,
+            queue_batches: 4,
+            max_batch: 2,
+            snapshot_bytes: 1,
+            window_batches: 3,
+        }
+    }
+
+    fn header(run: &str, seq: u64) -> TransitionBatchHeader {
+        TransitionBatchHeader {
+            schema_fingerprint: hvacrl_schema::schema_fingerprint(),
+            run_tag: hvacrl_schema::run_tag(run),
+            worker_id: 1,
+            generation: 7,
+            seq,
+            count: 2,
+            ..TransitionBatchHeader::default()
+        }
+    }
+
+    /// The receipts hold a remote worker to its window, and open it as the learner takes
+    /// batches (the same service on one host: the tunnel only moves the samples).
+    #[test]
+    fn a_remote_worker_keeps_its_window_and_the_receipts_open_it() {
+        let run = format!(
+            "ipc-window-{}-{}",
+            std::process::id(),
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.subsec_nanos())
+                .unwrap_or(0)
+        );
+        let l = limits();
+        let mut rx = IpcTransitionReceiver::connect(&run, &l)
+            .and_then(|r| r.with_remote(&run, &l))
+            .unwrap();
+        let mut tx = IpcTransitionSender::connect_remote(&run, "w1", &l, 3).unwrap();
+        let batch = [Transition::zeroed(), Transition::zeroed()];
+        for seq in 0..3 {
+            assert_eq!(
+                tx.send(&header(&run, seq), &batch).unwrap(),
+                Delivery::Delivered
+            );
+        }
+        // Three in flight, no receipt yet: the fourth waits.
+        assert_eq!(tx.send(&header(&run, 3), &batch).unwrap(), Delivery::Full);
+        let mut taken = Vec::new();
+        while rx
+            .receive(&mut |h, b| taken.push((h.seq, b.len())))
+            .unwrap()
+        {}
+        assert_eq!(taken, vec![(0, 2), (1, 2), (2, 2)]);
+        // The learner ran dry and said so: three more fit.
+        for seq in 3..6 {
+            assert_eq!(
+                tx.send(&header(&run, seq), &batch).unwrap(),
+                Delivery::Delivered
+            );
+        }
+        assert_eq!(tx.send(&header(&run, 6), &batch).unwrap(), Delivery::Full);
+        // A restarted worker (a new generation) numbers from 0 with a window of its own;
+        // the receipts of the earlier start count nothing for it.
+        let mut restarted = header(&run, 0);
+        restarted.generation = 8;
+        assert_eq!(tx.send(&restarted, &batch).unwrap(), Delivery::Delivered);
+        restarted.seq = 3;
+        assert_eq!(tx.send(&restarted, &batch).unwrap(), Delivery::Full);
+    }
+}

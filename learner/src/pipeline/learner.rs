@@ -65,6 +65,21 @@ pub struct WorkerSeen {
     last_batch: Option<Instant>,
 }
 
+/// Progress is reported at most this often.
+const REPORT: Duration = Duration::from_millis(250);
+
+/// Report the progress with the workers as they are now.
+fn report(
+    p: &mut LearnerProgress,
+    workers: &HashMap<u32, WorkerSeen>,
+    started: Instant,
+    progress: &mut dyn FnMut(&LearnerProgress),
+) {
+    p.workers = seen(workers);
+    p.elapsed_s = started.elapsed().as_secs_f64();
+    progress(p);
+}
+
 /// The workers seen so far, by id, with how long each has been silent.
 fn seen(workers: &HashMap<u32, WorkerSeen>) -> Vec<WorkerSeen> {
     let mut v: Vec<WorkerSeen> = workers
@@ -263,10 +278,8 @@ pub fn run_learner(
                 last_snapshot = Instant::now();
             }
             p.idle_s += idle.elapsed().as_secs_f64();
-            if last_report.elapsed() > Duration::from_millis(250) {
-                p.workers = seen(&workers);
-                p.elapsed_s = started.elapsed().as_secs_f64();
-                progress(&p);
+            if last_report.elapsed() > REPORT {
+                report(&mut p, &workers, started, progress);
                 last_report = Instant::now();
             }
             continue;
@@ -290,10 +303,9 @@ pub fn run_learner(
             let u = dqn.update(&sample);
             p.loss = u.loss;
             p.mean_q = u.mean_q;
-            if last_report.elapsed() > Duration::from_millis(250) {
+            if last_report.elapsed() > REPORT {
                 p.updates = dqn.updates;
-                p.elapsed_s = started.elapsed().as_secs_f64();
-                progress(&p);
+                report(&mut p, &workers, started, progress);
                 last_report = Instant::now();
             }
         }
@@ -323,10 +335,8 @@ pub fn run_learner(
             publish(pol, &dqn, spec.run_tag, &mut p, 0, &mut buf)?;
             last_snapshot = Instant::now();
         }
-        if last_report.elapsed() > Duration::from_millis(250) || finished {
-            p.workers = seen(&workers);
-            p.elapsed_s = started.elapsed().as_secs_f64();
-            progress(&p);
+        if last_report.elapsed() > REPORT || finished {
+            report(&mut p, &workers, started, progress);
             last_report = Instant::now();
         }
     }
@@ -348,9 +358,7 @@ pub fn run_learner(
         p.unused_at_end += n;
     }
     keep(&replay, &dqn, ts, p.consumed, &hidden, &curves)?;
-    p.workers = seen(&workers);
-    p.elapsed_s = started.elapsed().as_secs_f64();
-    progress(&p);
+    report(&mut p, &workers, started, progress);
     Ok(LearnerOutcome {
         net: dqn.online,
         curves,
