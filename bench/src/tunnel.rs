@@ -8,7 +8,7 @@
 //!
 //! - Throughput: the pipeline's own remote sender (with its window of receipts) and the
 //!   learner's remote receiver, as in `hvacrl bench pipeline`'s transport part.
-//! - Round trip: a mask-sized request (`MaskRequest`, 1 KB) or a batch of them, answered
+//! - Round trip: a mask-sized request (`MaskRequest`, 552 bytes) or a batch of them, answered
 //!   by an echo on the other host, one at a time; the latency a worker would see per mask
 //!   if its requests crossed the network (iceoryx2 0.10's link does not carry the mask
 //!   service's request/response, so the benchmark uses two publish/subscribe services).
