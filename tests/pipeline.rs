@@ -6,13 +6,13 @@
 //! Every run has its own run name and scratch directory, so its own iceoryx2 services.
 
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 use hvacrl_learner::train::load_qnetwork;
 use serde_json::Value;
 
-use crate::util::{stderr, unique, Scratch};
+use crate::util::{stderr, unique, Background, Scratch};
 
 /// Small networks and an early start of learning: runs of a few thousand steps.
 const CONFIG: &str = r#"
@@ -57,69 +57,15 @@ fn command(dir: &Path, args: &[&str]) -> Command {
     c
 }
 
-/// A background `hvacrl train`, killed on drop (its children die with it).
-struct Running {
-    child: Option<Child>,
-    err: std::path::PathBuf,
-}
-
-impl Running {
-    fn start(dir: &Path, args: &[&str]) -> Running {
-        let err = dir.join(format!("train-{}.stderr", unique("log")));
-        let child = command(dir, args)
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(&err).expect("stderr file"))
-            .spawn()
-            .expect("start hvacrl train");
-        Running {
-            child: Some(child),
-            err,
-        }
-    }
-
-    fn pid(&self) -> u32 {
-        self.child.as_ref().map(|c| c.id()).unwrap_or(0)
-    }
-
-    fn stderr(&self) -> String {
-        std::fs::read_to_string(&self.err).unwrap_or_default()
-    }
-
-    /// Wait for the run to end; its exit status and stderr.
-    fn wait(mut self, timeout: Duration) -> (std::process::ExitStatus, String) {
-        let mut child = self.child.take().expect("running");
-        let t = Instant::now();
-        loop {
-            if let Ok(Some(s)) = child.try_wait() {
-                return (s, self.stderr());
-            }
-            if t.elapsed() > timeout {
-                let _ = child.kill();
-                let _ = child.wait();
-                panic!("the run did not end in {timeout:?}: {}", self.stderr());
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-
-    fn kill9(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        self.kill9();
-    }
+/// A background `hvacrl train` (its children die with it).
+fn start(dir: &Path, args: &[&str]) -> Background {
+    Background::start(command(dir, args), dir)
 }
 
 /// The newest line of a run's `progress.jsonl` that satisfies `ok`, waiting up to `timeout`.
 fn progress_until(
     dir: &Path,
-    run: &Running,
+    run: &Background,
     ok: impl Fn(&Value) -> bool,
     timeout: Duration,
 ) -> Value {
@@ -244,7 +190,7 @@ fn a_killed_worker_is_restarted_and_the_learner_carries_on() {
     let s = Scratch::new("pipe-worker");
     let cfg = s.write("c.toml", CONFIG);
     let run = unique("w");
-    let r = Running::start(&s.0, &train_args(&cfg, &run, "4000", "2", &["--processes"]));
+    let mut r = start(&s.0, &train_args(&cfg, &run, "4000", "2", &["--processes"]));
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
     let line = progress_until(
         &dir,
@@ -285,7 +231,7 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
         &["--processes", "--checkpoint-every", "1000"],
     );
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
-    let mut r = Running::start(&s.0, &args);
+    let mut r = start(&s.0, &args);
     let line = progress_until(
         &dir,
         &r,
@@ -374,7 +320,7 @@ fn workers_fall_back_while_the_mask_service_is_down_and_recover() {
     let s = Scratch::new("pipe-mask");
     let cfg = s.write("c.toml", CONFIG);
     let run = unique("m");
-    let r = Running::start(&s.0, &train_args(&cfg, &run, "4000", "1", &["--processes"]));
+    let mut r = start(&s.0, &train_args(&cfg, &run, "4000", "1", &["--processes"]));
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
     let line = progress_until(
         &dir,

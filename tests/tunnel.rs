@@ -6,13 +6,13 @@
 //!
 //! Needs root (network namespaces) and `ip`; without them the test prints why and skips.
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-use crate::util::{unique, Scratch};
+use crate::util::{unique, Background, Scratch};
 
 const CONFIG: &str = r#"
 [dqn]
@@ -129,69 +129,20 @@ impl Drop for Hosts {
             let _ = ip(&["netns", "del", ns]);
         }
         std::thread::sleep(Duration::from_millis(200));
-        remove_domain(&self.domain_a);
-        remove_domain(&self.domain_b);
+        hvacrl_mask::service::ipc::remove_domain(&self.domain_a);
+        hvacrl_mask::service::ipc::remove_domain(&self.domain_b);
     }
 }
 
-/// `hvacrl args…` inside namespace `ns`, in iceoryx2 domain `domain`, from `dir`; killed on
-/// drop.
-struct Proc {
-    child: Option<Child>,
-    err: PathBuf,
-}
-
-impl Proc {
-    fn start(ns: &str, domain: &str, dir: &Path, args: &[&str]) -> Proc {
-        let err = dir.join(format!("{}.stderr", unique("proc")));
-        let child = Command::new("ip")
-            .args(["netns", "exec", ns, env!("CARGO_BIN_EXE_hvacrl")])
-            .args(args)
-            .current_dir(dir)
-            .env("RAYON_NUM_THREADS", "1")
-            .env("HVACRL_IPC_DOMAIN", domain)
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(&err).expect("stderr file"))
-            .spawn()
-            .expect("start hvacrl in a namespace");
-        Proc {
-            child: Some(child),
-            err,
-        }
-    }
-
-    fn stderr(&self) -> String {
-        std::fs::read_to_string(&self.err).unwrap_or_default()
-    }
-
-    fn wait(&mut self, timeout: Duration, what: &str) -> std::process::ExitStatus {
-        let child = self.child.as_mut().expect("running");
-        let t = Instant::now();
-        loop {
-            if let Ok(Some(s)) = child.try_wait() {
-                return s;
-            }
-            assert!(
-                t.elapsed() < timeout,
-                "{what} did not end in {timeout:?}: {}",
-                self.stderr()
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-
-    fn kill9(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        self.kill9();
-    }
+/// `hvacrl args…` inside namespace `ns`, in iceoryx2 domain `domain`, from `dir`.
+fn start(ns: &str, domain: &str, dir: &Path, args: &[&str]) -> Background {
+    let mut c = Command::new("ip");
+    c.args(["netns", "exec", ns, env!("CARGO_BIN_EXE_hvacrl")])
+        .args(args)
+        .current_dir(dir)
+        .env("RAYON_NUM_THREADS", "1")
+        .env("HVACRL_IPC_DOMAIN", domain);
+    Background::start(c, dir)
 }
 
 /// Lines of a run's `progress.jsonl`.
@@ -218,7 +169,7 @@ fn events(dir: &Path) -> Vec<String> {
         .collect()
 }
 
-fn until(what: &str, timeout: Duration, learner: &Proc, mut ok: impl FnMut() -> bool) {
+fn until(what: &str, timeout: Duration, learner: &Background, mut ok: impl FnMut() -> bool) {
     let t = Instant::now();
     while !ok() {
         assert!(
@@ -227,20 +178,6 @@ fn until(what: &str, timeout: Duration, learner: &Proc, mut ok: impl FnMut() -> 
             learner.stderr()
         );
         std::thread::sleep(Duration::from_millis(200));
-    }
-}
-
-/// Remove what the processes of iceoryx2 domain `domain` left (they exit cleanly, so
-/// normally nothing): its directory and its shared-memory files, all named after it.
-fn remove_domain(domain: &str) {
-    let _ = std::fs::remove_dir_all(format!("/tmp/iceoryx2/domains/{domain}"));
-    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
-        let prefix = format!("iox2_{domain}_");
-        for e in entries.flatten() {
-            if e.file_name().to_string_lossy().starts_with(&prefix) {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
     }
 }
 
@@ -262,7 +199,7 @@ fn a_worker_on_another_host_trains_through_the_tunnel() {
     let run = unique("tun");
     let steps = "6000";
     let listen = format!("tcp/{ADDR_A}:7447");
-    let mut learner = Proc::start(
+    let mut learner = start(
         &hosts.a,
         &dom_a,
         &sa.0,
@@ -300,7 +237,7 @@ fn a_worker_on_another_host_trains_through_the_tunnel() {
         "--connect",
         &listen,
     ];
-    let mut remote = Proc::start(&hosts.b, &dom_b, &sb.0, &workers_args);
+    let mut remote = start(&hosts.b, &dom_b, &sb.0, &workers_args);
     let dir_a = sa.0.join("runs").join(&run).join("masked-dqn-s0");
 
     // Transitions from B reach A's replay.
@@ -336,12 +273,10 @@ fn a_worker_on_another_host_trains_through_the_tunnel() {
                 .any(|e| e.contains("remote worker 0 sent nothing"))
         },
     );
-    let mut remote = Proc::start(&hosts.b, &dom_b, &sb.0, &workers_args);
-    let status = learner.wait(Duration::from_secs(240), "the learner");
-    let err_a = learner.stderr();
+    let mut remote = start(&hosts.b, &dom_b, &sb.0, &workers_args);
+    let (status, err_a) = learner.wait(Duration::from_secs(240));
     assert!(status.success(), "learner: {err_a}");
-    let status = remote.wait(Duration::from_secs(30), "the remote workers");
-    let err_b = remote.stderr();
+    let (status, err_b) = remote.wait(Duration::from_secs(30));
     assert!(status.success(), "remote workers: {err_b}");
 
     let ev = events(&dir_a);

@@ -1,7 +1,7 @@
 //! Helpers: run the binary in a scratch directory of its own.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 
 static NEXT: AtomicU32 = AtomicU32::new(0);
@@ -62,4 +62,64 @@ pub fn stdout(o: &Output) -> String {
 
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// A process started in the background, its stderr in a file of `dir`; killed on drop.
+pub struct Background {
+    child: Option<Child>,
+    err: PathBuf,
+}
+
+impl Background {
+    pub fn start(mut c: Command, dir: &Path) -> Background {
+        let err = dir.join(format!("{}.stderr", unique("proc")));
+        let child = c
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&err).expect("stderr file"))
+            .spawn()
+            .expect("start a background process");
+        Background {
+            child: Some(child),
+            err,
+        }
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().map(|c| c.id()).unwrap_or(0)
+    }
+
+    pub fn stderr(&self) -> String {
+        std::fs::read_to_string(&self.err).unwrap_or_default()
+    }
+
+    /// Wait for it to end: its exit status and stderr. Killed, and the test failed, when
+    /// it runs past `timeout`.
+    pub fn wait(&mut self, timeout: std::time::Duration) -> (ExitStatus, String) {
+        let mut child = self.child.take().expect("running");
+        let t = std::time::Instant::now();
+        loop {
+            if let Ok(Some(s)) = child.try_wait() {
+                return (s, self.stderr());
+            }
+            if t.elapsed() > timeout {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("did not end in {timeout:?}: {}", self.stderr());
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+    }
+
+    pub fn kill9(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Drop for Background {
+    fn drop(&mut self) {
+        self.kill9();
+    }
 }

@@ -23,7 +23,7 @@ use hvacrl_learner::pipeline::ipc::{
     tunnelled_services, IpcLimits, IpcTransitionReceiver, IpcTransitionSender, TunnelledServices,
 };
 use hvacrl_learner::pipeline::transport::TransitionReceiver;
-use hvacrl_mask::service::ipc::{in_domain, node};
+use hvacrl_mask::service::ipc::{in_domain, node, remove_domain};
 use hvacrl_schema::MaskRequest;
 use hvacrl_tunnel::TunnelSpec;
 use iceoryx2::prelude::*;
@@ -177,6 +177,9 @@ pub fn throughput(
         stop.store(true, Ordering::Relaxed);
         Ok(r)
     })?;
+    drop(rx);
+    remove_domain(&a);
+    remove_domain(&b);
     Ok(point(
         &format!("tunnel (window {window})"),
         publishers,
@@ -332,6 +335,8 @@ pub fn round_trip(requests: usize, seconds: f64, tunnel: bool) -> Result<RoundTr
         r
     })?;
     drop(held);
+    remove_domain(&a);
+    remove_domain(&b);
     if times.len() < 10 {
         return Err(format!("only {} round trips were answered", times.len()));
     }

@@ -218,6 +218,24 @@ pub fn iceoryx2_config() -> Result<Config, ServiceError> {
     Ok(cfg)
 }
 
+/// Remove what iceoryx2 keeps of domain `domain` once none of its processes runs: its
+/// directory and its shared-memory files (iceoryx2 keeps a management file per domain).
+/// Only for domains made for one run (benchmarks, tests), never a shared one.
+pub fn remove_domain(domain: &str) {
+    let Ok(cfg) = in_domain(domain, iceoryx2_config) else {
+        return;
+    };
+    let _ = std::fs::remove_dir_all(cfg.global.root_path().to_string());
+    let prefix = format!("iox2_{domain}_");
+    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
 /// An iceoryx2 node named `hvacrl-<role>-<run>` (so `iox2 node list` shows who is who).
 /// With `signals`, SIGINT/SIGTERM are caught by iceoryx2 (the process polls for them);
 /// otherwise they keep their default action.
