@@ -274,6 +274,12 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     ));
     let full = FullSource;
     let mut nets: Vec<(Algo, u64, Learned)> = Vec::new();
+    let t = &a.pipeline.tunnel;
+    if a.pipeline.remote_workers.is_none()
+        && (!t.listen.is_empty() || !t.connect.is_empty() || t.zenoh_config.is_some())
+    {
+        bail!("--listen / --connect / --zenoh-config set up a tunnel for --remote-workers K; without remote workers nothing would use it");
+    }
     if a.pipeline.remote_workers.is_some() && (seeds.len() > 1 || a.algos.len() > 1) {
         bail!(
             "--remote-workers trains one algorithm and one seed per run (each needs its own tunnel and port); got algorithms {:?} and seeds {seeds:?}",
