@@ -26,7 +26,7 @@ stall_timeout_s = 60.0
 
 /// `hvacrl --config CFG train --algos masked-dqn --steps STEPS --workers W --no-eval
 /// --run RUN` followed by `extra` (the mode flag and the rest).
-fn train_args<'a>(
+pub(crate) fn train_args<'a>(
     cfg: &'a Path,
     run: &'a str,
     steps: &'a str,

@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+use crate::pipeline::train_args;
 use crate::util::{unique, Background, Scratch};
 
 const CONFIG: &str = r#"
@@ -203,24 +204,13 @@ fn a_worker_on_another_host_trains_through_the_tunnel() {
         &hosts.a,
         &dom_a,
         &sa.0,
-        &[
-            "--config",
-            cfg_a.to_str().expect("utf-8"),
-            "train",
-            "--algos",
-            "masked-dqn",
-            "--steps",
-            steps,
-            "--workers",
-            "0",
-            "--remote-workers",
-            "1",
-            "--listen",
-            &listen,
-            "--no-eval",
-            "--run",
+        &train_args(
+            &cfg_a,
             &run,
-        ],
+            steps,
+            "0",
+            &["--remote-workers", "1", "--listen", &listen],
+        ),
     );
     let workers_args = [
         "--config",

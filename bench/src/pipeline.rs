@@ -56,6 +56,18 @@ pub fn thread_cpu_s() -> f64 {
     ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
+/// A run id (or domain name) no other benchmark run uses: `bench-<what>-<pid>-<ns>`.
+pub(crate) fn unique(what: &str) -> String {
+    format!(
+        "bench-{what}-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.subsec_nanos())
+            .unwrap_or(0)
+    )
+}
+
 pub(crate) fn batch_of(n: usize, worker: u32) -> Vec<Transition> {
     (0..n)
         .map(|i| {
@@ -227,14 +239,7 @@ pub fn iceoryx2(
     queue: usize,
     seconds: f64,
 ) -> Result<TransportPoint, String> {
-    let run = format!(
-        "bench-pipe-{}-{publishers}-{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.subsec_nanos())
-            .unwrap_or(0)
-    );
+    let run = unique(&format!("pipe-{publishers}"));
     let lim = IpcLimits {
         max_workers: publishers + 2,
         queue_batches: queue,

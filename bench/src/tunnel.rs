@@ -29,7 +29,7 @@ use hvacrl_tunnel::TunnelSpec;
 use iceoryx2::prelude::*;
 use serde::Serialize;
 
-use crate::pipeline::{point, publisher_loop, shared, subscriber_loop, TransportPoint};
+use crate::pipeline::{point, publisher_loop, shared, subscriber_loop, unique, TransportPoint};
 
 /// Round trips of one size.
 #[derive(Clone, Debug, Serialize)]
@@ -44,17 +44,6 @@ pub struct RoundTrip {
     pub p90_us: f64,
     pub p99_us: f64,
     pub mean_us: f64,
-}
-
-fn unique(what: &str) -> String {
-    format!(
-        "bench-{what}-{}-{}",
-        std::process::id(),
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.subsec_nanos())
-            .unwrap_or(0)
-    )
 }
 
 /// A free TCP port on the loopback.
