@@ -80,8 +80,19 @@ fn sim_is_deterministic_and_policies_differ() {
         &s.0,
         &["sim", "--day", "2021-08-10", "--policy", "high", "--json"],
     ));
-    assert_eq!(off["energy_kwh"]["total"].as_f64().unwrap(), 0.0);
-    assert!(high["energy_kwh"]["total"].as_f64().unwrap() > 10.0);
+    // With every FCU off the fans draw nothing, but the plant runs on the day's recorded
+    // schedule (`plant.schedule = "record"`): the pump and the heat pump's loads outside
+    // the seven zones remain, and cooling the zones costs more on top.
+    assert_eq!(off["energy_kwh"]["fans"].as_f64().unwrap(), 0.0);
+    assert!(off["energy_kwh"]["pump"].as_f64().unwrap() > 1.0);
+    assert!(off["energy_kwh"]["plant"].as_f64().unwrap() > 1.0);
+    let (off_kwh, high_kwh) = (
+        off["energy_kwh"]["total"].as_f64().unwrap(),
+        high["energy_kwh"]["total"].as_f64().unwrap(),
+    );
+    assert!(high_kwh > off_kwh + 5.0, "high {high_kwh} vs off {off_kwh}");
+    // The metered heat pump of that day is reported beside the simulated one.
+    assert!(off["metered_heat_pump_kwh"].as_f64().unwrap() > 10.0);
     assert!(
         high["mean_ppd"].as_f64().unwrap() < off["mean_ppd"].as_f64().unwrap(),
         "cooling a hot August day helps comfort"

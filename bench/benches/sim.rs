@@ -80,7 +80,14 @@ fn bench(c: &mut Criterion) {
         occupancy: [1.0; 7],
     };
     c.bench_function("building_physics_minute", |b| {
-        b.iter(|| bld.step(std::hint::black_box(&inputs), 7.0, 60.0))
+        b.iter(|| {
+            bld.step(
+                std::hint::black_box(&inputs),
+                7.0,
+                hvacrl_sim::building::Scheduled::NONE,
+                60.0,
+            )
+        })
     });
 }
 

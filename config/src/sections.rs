@@ -163,17 +163,36 @@ pub enum SupplyWaterSource {
     Record,
 }
 
+/// When the plant (heat pump and circulating pump) runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlantSchedule {
+    /// The day's recorded schedule (`pump_onoff_feedback`): the operators ran the plant
+    /// 07:51-18:10 on working days whatever the FCUs did; a minute without a record
+    /// falls back to `any_fan`.
+    Record,
+    /// Only while at least one FCU runs.
+    AnyFan,
+}
+
 /// The chilled-water plant.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlantConfig {
     pub supply_water_c: f64,
     pub supply_water_source: SupplyWaterSource,
+    pub schedule: PlantSchedule,
     pub carnot_efficiency: f64,
     pub evaporator_approach_k: f64,
     pub condenser_approach_k: f64,
     pub cop_min: f64,
     pub cop_max: f64,
+    pub latent_load_factor: f64,
+    pub base_load_kw: f64,
+    pub distribution_ua_kw_per_k: f64,
+    pub standby_kw: f64,
+    pub compressor_kw_at_32c: f64,
+    pub compressor_kw_per_k: f64,
 }
 
 /// Fixed PMV inputs (the paper's values).
@@ -233,6 +252,15 @@ pub struct CalibrationConfig {
     pub envelope_factor_max: f64,
     pub surroundings_ua_max_w_per_k: f64,
     pub eta_max_w_per_k: f64,
+    pub fit_energy: bool,
+    pub energy_max_iterations: u32,
+    pub fit_carnot_efficiency: bool,
+    pub carnot_efficiency_min: f64,
+    pub carnot_efficiency_max: f64,
+    pub latent_load_factor_max: f64,
+    pub base_load_max_kw: f64,
+    pub distribution_ua_max_kw_per_k: f64,
+    pub standby_max_kw: f64,
     pub fitted_file: String,
 }
 

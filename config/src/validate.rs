@@ -263,6 +263,27 @@ impl Config {
         if pl.cop_max < pl.cop_min {
             return fail("plant.cop_max", pl.cop_max, "a COP >= plant.cop_min");
         }
+        within("plant.latent_load_factor", pl.latent_load_factor, 0.0, 5.0)?;
+        within("plant.base_load_kw", pl.base_load_kw, 0.0, 1000.0)?;
+        within(
+            "plant.distribution_ua_kw_per_k",
+            pl.distribution_ua_kw_per_k,
+            0.0,
+            100.0,
+        )?;
+        within("plant.standby_kw", pl.standby_kw, 0.0, 100.0)?;
+        within(
+            "plant.compressor_kw_at_32c",
+            pl.compressor_kw_at_32c,
+            0.1,
+            1000.0,
+        )?;
+        within(
+            "plant.compressor_kw_per_k",
+            pl.compressor_kw_per_k,
+            -10.0,
+            10.0,
+        )?;
 
         let cf = &self.comfort;
         within("comfort.air_speed_m_s", cf.air_speed_m_s, 0.0, 1.0)?;
@@ -387,6 +408,43 @@ impl Config {
             c.surroundings_ua_max_w_per_k,
         )?;
         non_negative("calibration.eta_max_w_per_k", c.eta_max_w_per_k)?;
+        int_within(
+            "calibration.energy_max_iterations",
+            c.energy_max_iterations as u64,
+            0,
+            10_000,
+        )?;
+        within(
+            "calibration.carnot_efficiency_min",
+            c.carnot_efficiency_min,
+            0.01,
+            1.0,
+        )?;
+        within(
+            "calibration.carnot_efficiency_max",
+            c.carnot_efficiency_max,
+            c.carnot_efficiency_min,
+            1.0,
+        )?;
+        within(
+            "calibration.latent_load_factor_max",
+            c.latent_load_factor_max,
+            0.0,
+            5.0,
+        )?;
+        within(
+            "calibration.base_load_max_kw",
+            c.base_load_max_kw,
+            0.0,
+            1000.0,
+        )?;
+        within(
+            "calibration.distribution_ua_max_kw_per_k",
+            c.distribution_ua_max_kw_per_k,
+            0.0,
+            100.0,
+        )?;
+        within("calibration.standby_max_kw", c.standby_max_kw, 0.0, 100.0)?;
         if c.fitted_file.is_empty() {
             return fail("calibration.fitted_file", "\"\"", "a file name");
         }

@@ -12,7 +12,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
-use hvacrl_config::Config;
+use hvacrl_config::{Config, PlantSchedule};
 
 use crate::fcu::{CoilConductance, FcuModel, WATER_RHO_CP_J_PER_M3K};
 use crate::hydraulics::{HydraulicParams, NetworkState, PipeNetwork, PumpCurve, Topology};
@@ -36,12 +36,41 @@ pub struct StepPower {
     pub water_heat_w: f64,
     /// Return water temperature at the plant, °C.
     pub return_water_c: f64,
+    /// Whether the plant (heat pump and pump) ran.
+    pub plant_on: bool,
+    /// Share of the step the heat pump's compressor ran.
+    pub compressor_duty: f64,
 }
 
 impl StepPower {
     /// Total HVAC electrical power, W.
     pub fn total_w(&self) -> f64 {
         self.fan_w + self.pump_w + self.plant_w
+    }
+}
+
+/// The plant's recorded schedule at one minute (`plant.schedule = "record"`); `None` where
+/// the record does not say, and then the any-fan rule applies.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Scheduled {
+    /// The circulating pump runs.
+    pub pump: Option<bool>,
+    /// The heat pump may cool (the pump runs and its working mode is cooling).
+    pub heat_pump: Option<bool>,
+}
+
+impl Scheduled {
+    /// No schedule known.
+    pub const NONE: Scheduled = Scheduled {
+        pump: None,
+        heat_pump: None,
+    };
+    /// Pump and heat pump on, or both off.
+    pub fn both(on: bool) -> Scheduled {
+        Scheduled {
+            pump: Some(on),
+            heat_pump: Some(on),
+        }
     }
 }
 
@@ -115,8 +144,11 @@ pub struct Building {
     /// Solved hydraulic states: FCU flows and the water loop's flow order.
     solved: HashMap<StateKey, ([f64; N_ZONES], Arc<FlowPlan>)>,
     pump_w: f64,
+    /// Pump power while it runs at its configured frequency, W.
+    pump_run_w: f64,
     fan_w: f64,
     pump_on: bool,
+    schedule: PlantSchedule,
 }
 
 impl Building {
@@ -149,9 +181,12 @@ impl Building {
             water: WaterLoop::default(),
             solved: HashMap::new(),
             pump_w: 0.0,
+            pump_run_w: 0.0,
             fan_w: 0.0,
             pump_on: false,
+            schedule: cfg.plant.schedule,
         };
+        b.pump_run_w = b.network.pump().power_kw(b.pump_freq_hz) * 1000.0;
         b.set_levels([0; N_ZONES])?;
         Ok(b)
     }
@@ -277,8 +312,27 @@ impl Building {
         &self.coils
     }
 
-    /// Advance one physics step of `dt_s` seconds with supply water at `supply_water_c`.
-    pub fn step(&mut self, inputs: &ZoneInputs, supply_water_c: f64, dt_s: f64) -> StepPower {
+    /// Whether the pump and the heat pump run this step: under `plant.schedule = "record"`
+    /// the recorded schedule (where known), otherwise while any FCU runs.
+    pub fn plant_on(&self, scheduled: Scheduled) -> (bool, bool) {
+        let rule = |s: Option<bool>| match (self.schedule, s) {
+            (PlantSchedule::Record, Some(on)) => on,
+            _ => self.pump_on,
+        };
+        let pump = rule(scheduled.pump);
+        (pump, pump && rule(scheduled.heat_pump))
+    }
+
+    /// Advance one physics step of `dt_s` seconds with supply water at `supply_water_c`;
+    /// `scheduled` is the recorded plant schedule at this minute (see
+    /// [`Building::plant_on`]).
+    pub fn step(
+        &mut self,
+        inputs: &ZoneInputs,
+        supply_water_c: f64,
+        scheduled: Scheduled,
+        dt_s: f64,
+    ) -> StepPower {
         let old = self.temps;
         let old_mass = self.mass;
         let (flow_in, conductance) = self.zones.couplings_at(&old);
@@ -327,16 +381,28 @@ impl Building {
         }
         let water_heat_w =
             WATER_RHO_CP_J_PER_M3K * self.water.pump_flow_m3_per_s() * (return_c - supply_water_c);
+        let (pump_on, plant_on) = self.plant_on(scheduled);
+        let draw = self
+            .plant
+            .draw(water_heat_w, inputs.outdoor_c, supply_water_c, plant_on);
+        // The pump at its frequency whenever it runs (also with every valve closed: the
+        // network's eighth coil stays open); as the valves set it under the any-fan rule.
+        let pump_w = if !pump_on {
+            0.0
+        } else if self.pump_on {
+            self.pump_w
+        } else {
+            self.pump_run_w
+        };
         StepPower {
             fan_w: self.fan_w,
-            pump_w: self.pump_w,
-            plant_w: self
-                .plant
-                .power_kw(water_heat_w, inputs.outdoor_c, supply_water_c)
-                * 1000.0,
+            pump_w,
+            plant_w: draw.kw * 1000.0,
             coil_heat_w: coil_heat,
             water_heat_w,
             return_water_c: return_c,
+            plant_on,
+            compressor_duty: draw.duty,
         }
     }
 }
@@ -361,7 +427,7 @@ mod tests {
         for levels in [[3u8; 7], [1, 0, 2, 3, 0, 1, 3], [0, 0, 0, 0, 0, 0, 1]] {
             b.set_levels(levels).unwrap();
             for _ in 0..30 {
-                let p = b.step(&hot_inputs(), 7.0, 60.0);
+                let p = b.step(&hot_inputs(), 7.0, Scheduled::NONE, 60.0);
                 let coils: f64 = p.coil_heat_w.iter().sum();
                 assert!(coils > 0.0, "coils must cool at {levels:?}");
                 let rel = (p.water_heat_w - coils).abs() / coils;
@@ -380,10 +446,56 @@ mod tests {
         let cfg = Config::defaults();
         let mut b = Building::new(&cfg).unwrap();
         b.set_temps([26.0; N_ZONES]);
-        let p = b.step(&hot_inputs(), 7.0, 60.0);
+        let p = b.step(&hot_inputs(), 7.0, Scheduled::NONE, 60.0);
         assert_eq!(p.total_w(), 0.0);
         assert_eq!(b.pump_freq_hz(), 0.0);
         assert!(b.temps().iter().all(|&t| t > 26.0), "{:?}", b.temps());
+    }
+
+    #[test]
+    fn the_recorded_schedule_runs_the_plant_whatever_the_fans_do() {
+        let mut cfg = Config::defaults();
+        cfg.plant.schedule = PlantSchedule::Record;
+        cfg.plant.base_load_kw = 3.0;
+        cfg.plant.standby_kw = 0.3;
+        let mut b = Building::new(&cfg).unwrap();
+        b.set_temps([26.0; N_ZONES]);
+        // Every FCU off, plant scheduled on: the pump and the heat pump's base load draw.
+        let p = b.step(&hot_inputs(), 7.0, Scheduled::both(true), 60.0);
+        assert!(p.plant_on);
+        assert_eq!(p.fan_w, 0.0);
+        let pump = b.network().pump().power_kw(cfg.pump.freq_hz) * 1000.0;
+        assert!((p.pump_w - pump).abs() < 1e-9, "{} vs {pump}", p.pump_w);
+        let plant = Plant::new(&cfg.plant);
+        let expect = plant.draw(0.0, 33.0, 7.0, true);
+        assert!(expect.duty > 0.0 && expect.duty < 1.0);
+        assert!((p.plant_w - expect.kw * 1000.0).abs() < 1e-9);
+        // Scheduled off: no pump, no heat pump, even with fans running.
+        b.set_levels([3; 7]).unwrap();
+        let p = b.step(&hot_inputs(), 7.0, Scheduled::both(false), 60.0);
+        assert!(!p.plant_on);
+        assert_eq!(p.pump_w + p.plant_w, 0.0);
+        assert!(p.fan_w > 0.0);
+        // Pump on, heat pump idle (after 17:45 in the record): pump only.
+        let p = b.step(
+            &hot_inputs(),
+            7.0,
+            Scheduled {
+                pump: Some(true),
+                heat_pump: Some(false),
+            },
+            60.0,
+        );
+        assert!(!p.plant_on && p.pump_w > 0.0 && p.plant_w == 0.0);
+        // No schedule known: the any-fan rule.
+        let p = b.step(&hot_inputs(), 7.0, Scheduled::NONE, 60.0);
+        assert!(p.plant_on && p.pump_w > 0.0 && p.plant_w > 0.0);
+        // `any_fan` ignores the schedule.
+        cfg.plant.schedule = PlantSchedule::AnyFan;
+        let mut b = Building::new(&cfg).unwrap();
+        let p = b.step(&hot_inputs(), 7.0, Scheduled::both(true), 60.0);
+        assert!(!p.plant_on);
+        assert_eq!(p.total_w(), 0.0);
     }
 
     #[test]
@@ -394,7 +506,7 @@ mod tests {
         b.set_levels([2; 7]).unwrap();
         b.set_levels([2; 7]).unwrap();
         for _ in 0..10 {
-            b.step(&hot_inputs(), 7.0, 60.0);
+            b.step(&hot_inputs(), 7.0, Scheduled::NONE, 60.0);
         }
         assert_eq!(b.network().solves(), before + 1);
         // Another fan speed with the same valves open: no new solve, but a new coil law.
@@ -422,8 +534,8 @@ mod tests {
             b.set_levels([1, 2, 0, 3, 0, 1, 2]).unwrap();
         }
         for _ in 0..20 {
-            let a = fresh.step(&hot_inputs(), 7.0, 60.0);
-            let b = warm.step(&hot_inputs(), 7.0, 60.0);
+            let a = fresh.step(&hot_inputs(), 7.0, Scheduled::NONE, 60.0);
+            let b = warm.step(&hot_inputs(), 7.0, Scheduled::NONE, 60.0);
             assert_eq!(a, b);
         }
         assert_eq!(fresh.temps(), warm.temps());
@@ -439,8 +551,8 @@ mod tests {
         on.set_levels([3; 7]).unwrap();
         let mut energy = 0.0;
         for _ in 0..60 {
-            off.step(&hot_inputs(), 7.0, 60.0);
-            energy += on.step(&hot_inputs(), 7.0, 60.0).total_w();
+            off.step(&hot_inputs(), 7.0, Scheduled::NONE, 60.0);
+            energy += on.step(&hot_inputs(), 7.0, Scheduled::NONE, 60.0).total_w();
         }
         for z in 0..N_ZONES {
             assert!(

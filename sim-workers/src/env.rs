@@ -243,9 +243,12 @@ impl Env {
         let substeps = self.control_min / self.physics_min;
         for k in 0..substeps {
             let m = (m0 + k * self.physics_min).min(day.minutes() - 1);
-            let p = self
-                .building
-                .step(&Self::zone_inputs(&day, m), day.supply_water_c[m], dt);
+            let p = self.building.step(
+                &Self::zone_inputs(&day, m),
+                day.supply_water_c[m],
+                day.scheduled(m),
+                dt,
+            );
             acc.fan_w += p.fan_w;
             acc.pump_w += p.pump_w;
             acc.plant_w += p.plant_w;

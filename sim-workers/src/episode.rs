@@ -70,6 +70,13 @@ pub struct DayDrivers {
     pub record_levels: Vec<[Option<u8>; N_ZONES]>,
     /// Recorded zone air temperatures.
     pub record_temps_c: Vec<[Option<f64>; N_ZONES]>,
+    /// The recorded pump schedule (`pump_onoff_feedback`; None where missing).
+    pub record_pump_on: Vec<Option<bool>>,
+    /// The recorded heat-pump schedule: pump on and working mode cooling
+    /// ([`Record::heat_pump_on`]; None where missing).
+    pub record_heat_pump_on: Vec<Option<bool>>,
+    /// The heat pump's meter (`pump_1` `Active_power`, kW; None where missing).
+    pub record_meter_kw: Vec<Option<f64>>,
     /// Zone temperatures at the episode start, °C.
     pub initial_temps_c: [f64; N_ZONES],
 }
@@ -99,6 +106,9 @@ impl DayDrivers {
             record_supply_water_c: Vec::with_capacity(n),
             record_levels: Vec::with_capacity(n),
             record_temps_c: Vec::with_capacity(n),
+            record_pump_on: Vec::with_capacity(n),
+            record_heat_pump_on: Vec::with_capacity(n),
+            record_meter_kw: Vec::with_capacity(n),
             initial_temps_c: initial_temps(record, record_day, start),
         };
         let fixed = cfg.plant.supply_water_c;
@@ -128,6 +138,10 @@ impl DayDrivers {
             d.record_temps_c.push(std::array::from_fn(|z| {
                 record.room_air_temp_c(record_day, z, m)
             }));
+            d.record_pump_on.push(record.pump_on(record_day, m));
+            d.record_heat_pump_on
+                .push(record.heat_pump_on(record_day, m));
+            d.record_meter_kw.push(record.pump_power_kw(record_day, m));
         }
         d
     }
@@ -135,6 +149,14 @@ impl DayDrivers {
     /// Minutes in the episode.
     pub fn minutes(&self) -> usize {
         self.outdoor_c.len()
+    }
+
+    /// The recorded plant schedule at minute `m` of the episode.
+    pub fn scheduled(&self, m: usize) -> crate::building::Scheduled {
+        crate::building::Scheduled {
+            pump: self.record_pump_on[m],
+            heat_pump: self.record_heat_pump_on[m],
+        }
     }
 }
 

@@ -132,3 +132,93 @@ pub fn plot_zone_temperatures(
     root.present().map_err(|e| out_err(path, e))?;
     Ok(())
 }
+
+/// Simulated against metered heat-pump power over one day: the meter minute by minute
+/// (light), the meter's and the simulation's means over each `block` minutes (bold).
+pub fn plot_power(
+    path: &Path,
+    title: &str,
+    minutes: &[f64],
+    sim_kw: &[f64],
+    meter_kw: &[Option<f64>],
+    block: usize,
+) -> Result<(), SimError> {
+    ensure_font();
+    let root = BitMapBackend::new(path, (1600, 600)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| out_err(path, e))?;
+    let x0 = minutes.first().copied().unwrap_or(540.0);
+    let x1 = minutes.last().copied().unwrap_or(1140.0) + 1.0;
+    let hi = meter_kw
+        .iter()
+        .flatten()
+        .chain(sim_kw)
+        .fold(1.0f64, |a, &b| a.max(b))
+        * 1.08;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 24))
+        .margin(12)
+        .x_label_area_size(35)
+        .y_label_area_size(55)
+        .build_cartesian_2d(x0..x1, 0.0..hi)
+        .map_err(|e| out_err(path, e))?;
+    chart
+        .configure_mesh()
+        .x_labels(11)
+        .light_line_style(RGBColor(245, 245, 245))
+        .x_label_formatter(&|m| format!("{:02}:{:02}", (*m as i64) / 60, (*m as i64) % 60))
+        .y_desc("heat pump power, kW")
+        .draw()
+        .map_err(|e| out_err(path, e))?;
+    let light = RGBColor(190, 190, 190);
+    let raw: Vec<(f64, f64)> = minutes
+        .iter()
+        .zip(meter_kw)
+        .filter_map(|(&m, r)| r.map(|r| (m, r)))
+        .collect();
+    chart
+        .draw_series(LineSeries::new(raw, light.stroke_width(1)))
+        .map_err(|e| out_err(path, e))?
+        .label("metered, each minute")
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], light));
+    let block = block.max(1);
+    let mean = |vals: &mut dyn Iterator<Item = Option<f64>>| {
+        let (s, n) = vals.fold((0.0, 0usize), |(s, n), v| match v {
+            Some(v) => (s + v, n + 1),
+            None => (s, n),
+        });
+        (n > 0).then(|| s / n as f64)
+    };
+    let mut rec_mean = Vec::new();
+    let mut sim_mean = Vec::new();
+    for i in (0..minutes.len()).step_by(block) {
+        let j = (i + block).min(minutes.len());
+        let mid = (minutes[i] + minutes[j - 1]) / 2.0;
+        if let Some(v) = mean(&mut meter_kw[i..j].iter().copied()) {
+            rec_mean.push((mid, v));
+        }
+        if let Some(v) = mean(&mut sim_kw[i..j].iter().map(|&v| Some(v))) {
+            sim_mean.push((mid, v));
+        }
+    }
+    let dark = RGBColor(70, 70, 70);
+    chart
+        .draw_series(LineSeries::new(rec_mean, dark.stroke_width(2)))
+        .map_err(|e| out_err(path, e))?
+        .label(format!("metered, {block}-minute mean"))
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], dark));
+    chart
+        .draw_series(LineSeries::new(sim_mean, BLUE.stroke_width(2)))
+        .map_err(|e| out_err(path, e))?
+        .label(format!("simulated, {block}-minute mean"))
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 15))
+        .draw()
+        .map_err(|e| out_err(path, e))?;
+    root.present().map_err(|e| out_err(path, e))?;
+    Ok(())
+}

@@ -45,6 +45,9 @@ struct SimJson<'a> {
     mean_ppd: f64,
     mean_abs_pmv: f64,
     energy_kwh: Energy,
+    /// The record's heat-pump meter over the same minutes (compare with `energy_kwh.plant`:
+    /// the meter covers the heat pump only, README "Energy").
+    metered_heat_pump_kwh: f64,
     total_reward: f64,
     lambda_p: f64,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -71,6 +74,14 @@ pub fn run(ctx: &Context, a: SimArgs) -> Result<()> {
     let mut env = Env::new(&cfg, library.clone())?;
     let run = run_day(&mut env, day, a.policy, a.seed)?;
     let s = &run.summary;
+    let metered_kwh = {
+        let d = library.day(day);
+        let n = cfg
+            .episodes
+            .end_minute
+            .saturating_sub(cfg.episodes.start_minute) as usize;
+        d.record_meter_kw.iter().take(n).flatten().sum::<f64>() / 60.0
+    };
     if let Some(path) = &a.out {
         write_csv(path, &run).with_context(|| format!("writing {}", path.display()))?;
     }
@@ -113,6 +124,7 @@ pub fn run(ctx: &Context, a: SimArgs) -> Result<()> {
                 plant: s.plant_kwh,
                 total: s.total_kwh,
             },
+            metered_heat_pump_kwh: metered_kwh,
             total_reward: s.total_reward,
             lambda_p: cfg.reward.lambda_p,
             csv: a.out.as_deref().and_then(|p| p.to_str()),
@@ -125,6 +137,9 @@ pub fn run(ctx: &Context, a: SimArgs) -> Result<()> {
         println!(
             "  energy        {:8.2} kWh  (fans {:.2}, pump {:.2}, plant {:.2})",
             s.total_kwh, s.fan_kwh, s.pump_kwh, s.plant_kwh
+        );
+        println!(
+            "  metered       {metered_kwh:8.2} kWh  (the record's heat-pump meter, same hours: compare with plant)"
         );
         println!(
             "  total reward  {:8.1}     (lambda_P = {})",

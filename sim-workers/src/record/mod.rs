@@ -978,6 +978,21 @@ impl Record {
     pub fn pump_on(&self, day: usize, minute: usize) -> Option<bool> {
         opt(self.pump_on[self.pi(day, minute)]).map(|v| v == 1.0)
     }
+    /// The heat pump's `heatpump_workingmode_feedback` (optional column; this record: 1 =
+    /// cooling 08:25-17:45 on every day, 8 otherwise). `None` where missing or absent.
+    pub fn heat_pump_mode(&self, day: usize, minute: usize) -> Option<f64> {
+        let col = self
+            .heatpump
+            .column_index("heatpump_workingmode_feedback")?;
+        let td = self.heatpump.day_index(self.days[day])?;
+        self.heatpump.value(col, td, minute)
+    }
+    /// Whether the heat pump could cool: the pump runs (`pump_on`) and, where the record
+    /// has a working mode, the mode is cooling (1). `None` where the pump state is missing.
+    pub fn heat_pump_on(&self, day: usize, minute: usize) -> Option<bool> {
+        let pump = self.pump_on(day, minute)?;
+        Some(pump && self.heat_pump_mode(day, minute).is_none_or(|m| m == 1.0))
+    }
     /// Heat pump supply water temperature `heatpump_supplytemp_feedback` (°C, 1 °C steps,
     /// 3..40 °C accepted). While the plant is off it drifts to ambient (19..29 °C).
     #[inline]

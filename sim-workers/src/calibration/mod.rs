@@ -24,6 +24,14 @@
 //! physics there, and are reported separately. Their replay error stays large because
 //! their fans are replayed as off.
 
+mod energy;
+
+pub use energy::{
+    calibrate_energy, energy_report, fit_compressor, meter_evidence, CompressorFit, DayEnergy,
+    EnergyCalibration, EnergyReport, EnergyTrace, FittedPlant, MeterEvidence, COMPRESSOR_ON_KW,
+    METER_COVERS,
+};
+
 use faer::linalg::solvers::SolveLstsq;
 use faer::Mat;
 use hvacrl_config::Config;
@@ -49,6 +57,12 @@ pub struct ReplayTrace {
     dt_s: f64,
     /// Share of the day's minutes with a logged fan level, per zone.
     pub level_coverage: [f64; N_ZONES],
+    /// Whether any logged FCU runs during each step.
+    any_fan: Vec<bool>,
+    /// The recorded heat-pump schedule at each step (None where missing).
+    plant_on: Vec<Option<bool>>,
+    /// The heat pump's meter at each step, kW (None where missing).
+    meter_kw: Vec<Option<f64>>,
 }
 
 /// The logged fan levels of a day, minute by minute: a missing minute holds the last known
@@ -118,7 +132,29 @@ impl ReplayTrace {
             initial: day.initial_temps_c,
             dt_s: step as f64 * 60.0,
             level_coverage: coverage,
+            any_fan: starts
+                .iter()
+                .map(|&m| levels[m].iter().any(|&l| l > 0))
+                .collect(),
+            plant_on: starts.iter().map(|&m| day.record_heat_pump_on[m]).collect(),
+            meter_kw: starts.iter().map(|&m| day.record_meter_kw[m]).collect(),
         })
+    }
+
+    /// Sensible heat the seven coils take from the zones in each physics step, W, under
+    /// `zones` (the heat-pump model's coil load, as `Building::step` computes it).
+    pub fn coil_loads_w(&self, zones: &ZoneParams) -> Vec<f64> {
+        let mut t = self.initial;
+        let mut mass = self.initial;
+        let mut out = Vec::with_capacity(self.inputs.len());
+        for m in 0..self.inputs.len() {
+            let w = [self.water_in_c[m]; N_ZONES];
+            let k: [f64; N_ZONES] =
+                std::array::from_fn(|z| self.coils[m][z].law(zones.coil_factor[z]).k_w_per_k);
+            zones.step(&mut t, &mut mass, &self.inputs[m], &k, &w, self.dt_s);
+            out.push((0..N_ZONES).map(|z| k[z] * (t[z] - w[z])).sum::<f64>());
+        }
+        out
     }
 
     /// Simulated zone temperatures at the end of each physics step.
@@ -236,6 +272,34 @@ pub struct CalibrationReport {
     pub initial_cost: f64,
     pub final_cost: f64,
     pub fitted: FittedZones,
+    /// The plant's energy fit against the meter (None with `calibration.fit_energy = false`).
+    pub energy: Option<EnergyCalibration>,
+    /// What the record says its meter covers (filled by callers that have the record,
+    /// see [`meter_evidence`]).
+    pub meter_evidence: Option<MeterEvidence>,
+}
+
+impl CalibrationReport {
+    /// The fit as a config overlay: `[zones]`, and `[plant]` when the energy was fitted.
+    pub fn overlay_toml(&self) -> String {
+        #[derive(Serialize)]
+        struct Overlay<'a> {
+            zones: &'a FittedZones,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            plant: Option<&'a FittedPlant>,
+        }
+        let overlay = Overlay {
+            zones: &self.fitted,
+            plant: self.energy.as_ref().map(|e| &e.fitted),
+        };
+        // toml writes floats in their shortest round-trip form: the fit reloads bit for bit.
+        let body =
+            toml::to_string(&overlay).unwrap_or_else(|e| format!("# cannot render the fit: {e}\n"));
+        format!(
+            "# Zone and plant parameters fitted by `hvacrl calibrate` (least squares on the \
+             record: zone temperatures, then the heat pump's meter).\n{body}"
+        )
+    }
 }
 
 /// A zone needs logged fan levels on at least this share of minutes to be fitted.
@@ -350,6 +414,108 @@ fn cost(r: &[f64]) -> f64 {
     r.iter().map(|x| x * x).sum()
 }
 
+/// The outcome of [`levenberg_marquardt`].
+struct LmOutcome {
+    theta: Vec<f64>,
+    iterations: u32,
+    initial_cost: f64,
+    final_cost: f64,
+}
+
+/// Box-bounded (projected) Levenberg–Marquardt on `residuals(theta, out)`, over the
+/// parameters `free`: each step solves the damped Gauss–Newton system as a least-squares
+/// problem with faer's QR, on a forward-difference Jacobian, with Marquardt's column
+/// scaling; a step is taken only when it lowers the cost. The one fitting machinery of
+/// the zone and the energy calibration.
+fn levenberg_marquardt(
+    residuals: impl Fn(&[f64], &mut Vec<f64>),
+    mut theta: Vec<f64>,
+    bounds: &[(f64, f64)],
+    free: &[usize],
+    max_iterations: u32,
+    progress: &mut impl FnMut(u32, f64),
+) -> LmOutcome {
+    let mut r = Vec::new();
+    residuals(&theta, &mut r);
+    let initial_cost = cost(&r);
+    let mut current = initial_cost;
+    let mut lambda: f64 = 1e-2;
+    let mut iterations = 0;
+    let mut r_try = Vec::new();
+    for it in 0..max_iterations {
+        iterations = it + 1;
+        let m = r.len();
+        let nf = free.len();
+        let mut jac = Mat::<f64>::zeros(m, nf);
+        for (c, &p) in free.iter().enumerate() {
+            let (_, hi) = bounds[p];
+            let mut h = 1e-4 * theta[p].abs().max(1.0);
+            if theta[p] + h > hi {
+                h = -h;
+            }
+            let mut t2 = theta.clone();
+            t2[p] += h;
+            residuals(&t2, &mut r_try);
+            for i in 0..m {
+                jac[(i, c)] = (r_try[i] - r[i]) / h;
+            }
+        }
+        // Column scaling (Marquardt): damping proportional to diag(J^T J).
+        let col_norm: Vec<f64> = (0..nf)
+            .map(|c| {
+                (0..m)
+                    .map(|i| jac[(i, c)].powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+                    .max(1e-12)
+            })
+            .collect();
+        let mut improved = false;
+        for _ in 0..12 {
+            // Solve min || [J; sqrt(lambda) D] delta + [r; 0] ||.
+            let mut a = Mat::<f64>::zeros(m + nf, nf);
+            let mut rhs = Mat::<f64>::zeros(m + nf, 1);
+            for i in 0..m {
+                for c in 0..nf {
+                    a[(i, c)] = jac[(i, c)];
+                }
+                rhs[(i, 0)] = -r[i];
+            }
+            for c in 0..nf {
+                a[(m + c, c)] = lambda.sqrt() * col_norm[c];
+            }
+            a.qr().solve_lstsq_in_place(rhs.as_mut());
+            let mut t_new = theta.clone();
+            for (c, &p) in free.iter().enumerate() {
+                let (lo, hi) = bounds[p];
+                t_new[p] = (theta[p] + rhs[(c, 0)]).clamp(lo, hi);
+            }
+            residuals(&t_new, &mut r_try);
+            let c_new = cost(&r_try);
+            if c_new.is_finite() && c_new < current {
+                let rel = (current - c_new) / current.max(1e-300);
+                theta = t_new;
+                std::mem::swap(&mut r, &mut r_try);
+                current = c_new;
+                lambda = (lambda / 3.0).max(1e-9);
+                improved = rel > 1e-7;
+                break;
+            }
+            lambda *= 4.0;
+        }
+        progress(iterations, current);
+        if !improved {
+            break;
+        }
+    }
+    LmOutcome {
+        theta,
+        iterations,
+        initial_cost,
+        final_cost: current,
+    }
+}
+
 /// Per-zone RMSE of `zones` over `traces`.
 pub fn rmse(
     traces: &[ReplayTrace],
@@ -390,13 +556,23 @@ pub fn rmse(
     }
 }
 
-/// Fit the zone parameters of `cfg` on the library's training days; report RMSE before
-/// and after on training and held-out days. `progress(iteration, cost)` is called after
-/// each LM iteration.
+/// What a calibration is fitting (for progress displays).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Phase {
+    /// The zone parameters, on the zone temperatures.
+    Zones,
+    /// The plant's energy parameters, on the heat pump's meter.
+    Energy,
+}
+
+/// Fit the zone parameters of `cfg` on the library's training days, then (with
+/// `calibration.fit_energy`) the plant's energy parameters on the meter; report the errors
+/// before and after on training and held-out days. `progress(phase, iteration, cost)` is
+/// called after each LM iteration.
 pub fn calibrate(
     cfg: &Config,
     library: &DayLibrary,
-    mut progress: impl FnMut(u32, f64),
+    mut progress: impl FnMut(Phase, u32, f64),
 ) -> Result<CalibrationReport, SimError> {
     let trace = |idx: &[usize]| -> Result<Vec<ReplayTrace>, SimError> {
         idx.iter()
@@ -430,7 +606,7 @@ pub fn calibrate(
         fit_zone: identifiable,
     };
     let bounds = bounds(cfg);
-    let mut theta: Vec<f64> = to_vec(&FittedZones::from_config(cfg))
+    let theta: Vec<f64> = to_vec(&FittedZones::from_config(cfg))
         .iter()
         .zip(&bounds)
         .map(|(&x, &(lo, hi))| x.clamp(lo, hi))
@@ -455,80 +631,16 @@ pub fn calibrate(
     let train_before = rmse(&train, &before, &identifiable);
     let heldout_before = rmse(&heldout, &before, &identifiable);
 
-    let mut r = Vec::new();
-    problem.residuals(&theta, &mut r);
-    let initial_cost = cost(&r);
-    let mut current = initial_cost;
-    let mut lambda: f64 = 1e-2;
-    let mut iterations = 0;
-    let mut r_try = Vec::new();
-    for it in 0..cfg.calibration.max_iterations {
-        iterations = it + 1;
-        // Forward-difference Jacobian over the free parameters.
-        let m = r.len();
-        let nf = free.len();
-        let mut jac = Mat::<f64>::zeros(m, nf);
-        for (c, &p) in free.iter().enumerate() {
-            let (_, hi) = bounds[p];
-            let mut h = 1e-4 * theta[p].abs().max(1.0);
-            if theta[p] + h > hi {
-                h = -h;
-            }
-            let mut t2 = theta.clone();
-            t2[p] += h;
-            problem.residuals(&t2, &mut r_try);
-            for i in 0..m {
-                jac[(i, c)] = (r_try[i] - r[i]) / h;
-            }
-        }
-        // Column scaling (Marquardt): damping proportional to diag(J^T J).
-        let col_norm: Vec<f64> = (0..nf)
-            .map(|c| {
-                (0..m)
-                    .map(|i| jac[(i, c)].powi(2))
-                    .sum::<f64>()
-                    .sqrt()
-                    .max(1e-12)
-            })
-            .collect();
-        let mut improved = false;
-        for _ in 0..12 {
-            // Solve min || [J; sqrt(lambda) D] delta + [r; 0] ||.
-            let mut a = Mat::<f64>::zeros(m + nf, nf);
-            let mut rhs = Mat::<f64>::zeros(m + nf, 1);
-            for i in 0..m {
-                for c in 0..nf {
-                    a[(i, c)] = jac[(i, c)];
-                }
-                rhs[(i, 0)] = -r[i];
-            }
-            for c in 0..nf {
-                a[(m + c, c)] = lambda.sqrt() * col_norm[c];
-            }
-            a.qr().solve_lstsq_in_place(rhs.as_mut());
-            let mut t_new = theta.clone();
-            for (c, &p) in free.iter().enumerate() {
-                let (lo, hi) = bounds[p];
-                t_new[p] = (theta[p] + rhs[(c, 0)]).clamp(lo, hi);
-            }
-            problem.residuals(&t_new, &mut r_try);
-            let c_new = cost(&r_try);
-            if c_new.is_finite() && c_new < current {
-                let rel = (current - c_new) / current.max(1e-300);
-                theta = t_new;
-                std::mem::swap(&mut r, &mut r_try);
-                current = c_new;
-                lambda = (lambda / 3.0).max(1e-9);
-                improved = rel > 1e-7;
-                break;
-            }
-            lambda *= 4.0;
-        }
-        progress(iterations, current);
-        if !improved {
-            break;
-        }
-    }
+    let lm = levenberg_marquardt(
+        |t, out| problem.residuals(t, out),
+        theta,
+        &bounds,
+        &free,
+        cfg.calibration.max_iterations,
+        &mut |it, c| progress(Phase::Zones, it, c),
+    );
+    let mut theta = lm.theta;
+    let (iterations, initial_cost, current) = (lm.iterations, lm.initial_cost, lm.final_cost);
 
     // Unidentifiable zones borrow the per-zone parameters of a fitted proxy.
     let mut proxies = Vec::new();
@@ -553,6 +665,23 @@ pub fn calibrate(
     }
     let fitted = from_vec(&theta);
     let after = problem.zone_params(&theta);
+    let energy = if cfg.calibration.fit_energy {
+        let start = cfg.episodes.start_minute;
+        let etrace = |traces: &[ReplayTrace]| -> Vec<EnergyTrace> {
+            traces
+                .iter()
+                .map(|t| EnergyTrace::build(cfg, t, &after, start))
+                .collect()
+        };
+        Some(calibrate_energy(
+            cfg,
+            &etrace(&train),
+            &etrace(&heldout),
+            |it, c| progress(Phase::Energy, it, c),
+        )?)
+    } else {
+        None
+    };
     Ok(CalibrationReport {
         identifiable_zones: (0..N_ZONES)
             .filter(|&z| identifiable[z])
@@ -567,6 +696,8 @@ pub fn calibrate(
         initial_cost,
         final_cost: current,
         fitted,
+        energy,
+        meter_evidence: None,
     })
 }
 
@@ -598,7 +729,12 @@ mod tests {
         let lib = DayLibrary::build(&record, &cfg).unwrap();
         assert_eq!(lib.train().len(), 3);
         let mut costs = Vec::new();
-        let r = calibrate(&cfg, &lib, |_, c| costs.push(c)).unwrap();
+        let r = calibrate(&cfg, &lib, |phase, _, c| {
+            if phase == Phase::Zones {
+                costs.push(c)
+            }
+        })
+        .unwrap();
         assert!(r.final_cost < r.initial_cost);
         assert!(
             costs.windows(2).all(|w| w[1] <= w[0]),
@@ -616,13 +752,52 @@ mod tests {
             .beta
             .iter()
             .all(|b| (c.beta_min..=c.beta_max).contains(b)));
-        // The overlay is a valid config layer.
+        // The energy was fitted after the zones, within its bounds.
+        let e = r.energy.as_ref().expect("fit_energy is on by default");
+        assert!(e.final_cost < e.initial_cost);
+        assert!(e.train.step_rmse_kw < e.train_before.step_rmse_kw);
+        assert!((0.0..=cfg.calibration.base_load_max_kw).contains(&e.fitted.base_load_kw));
+        // Both overlays are valid config layers; the full one carries the plant.
+        let full = Config::from_toml_str(&r.overlay_toml()).unwrap();
+        assert_eq!(full.plant.base_load_kw, e.fitted.base_load_kw);
+        assert_eq!(full.plant.latent_load_factor, e.fitted.latent_load_factor);
+        assert_eq!(full.zones.beta, r.fitted.beta);
         let layered = Config::from_toml_str(&r.fitted.to_toml()).unwrap();
         assert_eq!(layered.zones.beta, r.fitted.beta);
         assert_eq!(
             layered.zones.thermal_mass_factor,
             r.fitted.thermal_mass_factor
         );
+    }
+
+    #[test]
+    fn the_shipped_plant_follows_the_meter_far_better_than_the_nameplate() {
+        // Re-measure the shipped energy fit (README "Energy"); a regression guard, not the
+        // issue's target (which the held-out 2021-08-20 misses, see the README).
+        let cfg = Config::defaults();
+        let record = Record::load(&DataSource::Embedded).unwrap();
+        let lib = DayLibrary::build(&record, &cfg).unwrap();
+        let zones = ZoneParams::new(&cfg);
+        let traces = |idx: &[usize]| -> Vec<EnergyTrace> {
+            idx.iter()
+                .map(|&i| {
+                    let rt = ReplayTrace::build(&cfg, lib.day(i)).unwrap();
+                    EnergyTrace::build(&cfg, &rt, &zones, cfg.episodes.start_minute)
+                })
+                .collect()
+        };
+        let (train, heldout) = (traces(lib.train()), traces(lib.heldout()));
+        let shipped = crate::plant::Plant::new(&cfg.plant);
+        let nameplate = crate::plant::Plant::new(&Config::nameplate().plant);
+        let (t, t0) = (
+            energy_report(&train, &shipped),
+            energy_report(&train, &nameplate),
+        );
+        let h = energy_report(&heldout, &shipped);
+        let mean = |r: &EnergyReport| r.daily_kwh_error_pct_mean_abs.unwrap();
+        assert!(mean(&t) < mean(&t0) / 3.0, "{} vs {}", mean(&t), mean(&t0));
+        assert!(h.total_kwh_error_pct.unwrap().abs() < 15.0, "{h:?}");
+        assert!(h.hourly_rmse_kw < 2.0, "{h:?}");
     }
 
     #[test]
