@@ -143,7 +143,6 @@ pub struct Building {
     water: WaterLoop,
     /// Solved hydraulic states: FCU flows and the water loop's flow order.
     solved: HashMap<StateKey, ([f64; N_ZONES], Arc<FlowPlan>)>,
-    pump_w: f64,
     /// Pump power while it runs at its configured frequency, W.
     pump_run_w: f64,
     fan_w: f64,
@@ -180,7 +179,6 @@ impl Building {
             branch_zone,
             water: WaterLoop::default(),
             solved: HashMap::new(),
-            pump_w: 0.0,
             pump_run_w: 0.0,
             fan_w: 0.0,
             pump_on: false,
@@ -297,11 +295,6 @@ impl Building {
         self.fcu_flow = fcu_flow;
         self.levels = levels;
         self.update_coils();
-        self.pump_w = if pump_on {
-            self.network.pump().power_kw(freq) * 1000.0
-        } else {
-            0.0
-        };
         self.fan_w = levels.iter().map(|&l| self.fcu.fan_power_w(l)).sum();
         self.pump_on = pump_on;
         Ok(())
@@ -385,15 +378,9 @@ impl Building {
         let draw = self
             .plant
             .draw(water_heat_w, inputs.outdoor_c, supply_water_c, plant_on);
-        // The pump at its frequency whenever it runs (also with every valve closed: the
-        // network's eighth coil stays open); as the valves set it under the any-fan rule.
-        let pump_w = if !pump_on {
-            0.0
-        } else if self.pump_on {
-            self.pump_w
-        } else {
-            self.pump_run_w
-        };
+        // The pump at its frequency whenever it runs, also with every valve closed (the
+        // network's eighth coil stays open).
+        let pump_w = if pump_on { self.pump_run_w } else { 0.0 };
         StepPower {
             fan_w: self.fan_w,
             pump_w,

@@ -37,19 +37,16 @@ fn energy_table(name: &str, r: &EnergyReport) {
     let days: Vec<String> = r
         .days
         .iter()
-        .map(|d| match d.error_pct {
-            Some(e) => format!(
-                "{} {:.1}/{:.1} kWh ({e:+.1} %)",
+        .map(|d| {
+            let error = d
+                .error_pct
+                .map_or("plant off".to_string(), |e| format!("{e:+.1} %"));
+            format!(
+                "{} {:.1}/{:.1} kWh ({error})",
                 &d.date[5..],
                 d.sim_kwh,
                 d.meter_kwh
-            ),
-            None => format!(
-                "{} {:.1}/{:.1} kWh (plant off)",
-                &d.date[5..],
-                d.sim_kwh,
-                d.meter_kwh
-            ),
+            )
         })
         .collect();
     let pct = |x: Option<f64>| x.map_or("—".to_string(), |v| format!("{v:.1} %"));

@@ -20,7 +20,7 @@
 //! cooling load, scaling the COP and every load by the same factor leaves the meter
 //! unchanged, so the meter cannot tell them apart.
 
-use hvacrl_config::Config;
+use hvacrl_config::{Config, PlantConfig};
 use serde::Serialize;
 
 use super::{levenberg_marquardt, ReplayTrace};
@@ -103,17 +103,8 @@ impl EnergyTrace {
     /// Mean (simulated − metered) power of each control step with a reading, kW.
     fn step_residuals(&self, plant: &Plant, out: &mut Vec<f64>) {
         let sim = self.simulate_kw(plant);
-        for block in (0..sim.len()).collect::<Vec<_>>().chunks(self.per_step) {
-            let (mut d, mut n) = (0.0, 0usize);
-            for &m in block {
-                if let Some(r) = self.meter_kw[m] {
-                    d += sim[m] - r;
-                    n += 1;
-                }
-            }
-            // A block without a reading keeps its slot (fixed layout for the Jacobian).
-            out.push(if n > 0 { d / n as f64 } else { 0.0 });
-        }
+        // A block without a reading keeps its slot (fixed layout for the Jacobian).
+        out.extend(block_errors(&sim, &self.meter_kw, self.per_step).map(|e| e.unwrap_or(0.0)));
     }
 }
 
@@ -147,20 +138,29 @@ pub struct EnergyReport {
     pub hourly_rmse_kw: f64,
 }
 
-fn rmse_of_blocks(sim: &[f64], meter: &[Option<f64>], len: usize, sq: &mut f64, n: &mut usize) {
-    for (s, r) in sim.chunks(len).zip(meter.chunks(len)) {
-        let (mut ds, mut dr, mut k) = (0.0, 0.0, 0usize);
+/// Mean (simulated − metered) power of each block of `len` steps, over its steps with a
+/// reading; `None` for a block without one.
+fn block_errors<'a>(
+    sim: &'a [f64],
+    meter: &'a [Option<f64>],
+    len: usize,
+) -> impl Iterator<Item = Option<f64>> + 'a {
+    sim.chunks(len).zip(meter.chunks(len)).map(|(s, r)| {
+        let (mut d, mut k) = (0.0, 0usize);
         for (a, b) in s.iter().zip(r) {
             if let Some(b) = b {
-                ds += a;
-                dr += b;
+                d += a - b;
                 k += 1;
             }
         }
-        if k > 0 {
-            *sq += ((ds - dr) / k as f64).powi(2);
-            *n += 1;
-        }
+        (k > 0).then(|| d / k as f64)
+    })
+}
+
+fn rmse_of_blocks(sim: &[f64], meter: &[Option<f64>], len: usize, sq: &mut f64, n: &mut usize) {
+    for e in block_errors(sim, meter, len).flatten() {
+        *sq += e * e;
+        *n += 1;
     }
 }
 
@@ -287,7 +287,10 @@ impl FittedPlant {
 
     /// Write into a config.
     pub fn apply(&self, cfg: &mut Config) {
-        let p = &mut cfg.plant;
+        self.apply_to(&mut cfg.plant);
+    }
+
+    fn apply_to(&self, p: &mut PlantConfig) {
         p.carnot_efficiency = self.carnot_efficiency;
         p.latent_load_factor = self.latent_load_factor;
         p.base_load_kw = self.base_load_kw;
@@ -318,10 +321,12 @@ impl FittedPlant {
         }
     }
 
+    /// The plant of `cfg` with these parameters (only the plant section is copied: this
+    /// runs once per residual evaluation of the fit).
     fn plant(&self, cfg: &Config) -> Plant {
-        let mut c = cfg.clone();
-        self.apply(&mut c);
-        Plant::new(&c.plant)
+        let mut p = cfg.plant.clone();
+        self.apply_to(&mut p);
+        Plant::new(&p)
     }
 }
 

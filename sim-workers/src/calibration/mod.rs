@@ -141,35 +141,40 @@ impl ReplayTrace {
         })
     }
 
-    /// Sensible heat the seven coils take from the zones in each physics step, W, under
-    /// `zones` (the heat-pump model's coil load, as `Building::step` computes it).
-    pub fn coil_loads_w(&self, zones: &ZoneParams) -> Vec<f64> {
+    /// Replay the day under `zones`, calling `each(temps, coil_k, water_in)` after every
+    /// physics step: the one loop behind [`ReplayTrace::simulate`] and
+    /// [`ReplayTrace::coil_loads_w`].
+    fn replay(
+        &self,
+        zones: &ZoneParams,
+        mut each: impl FnMut(&[f64; N_ZONES], &[f64; N_ZONES], &[f64; N_ZONES]),
+    ) {
         let mut t = self.initial;
+        // The mass starts at the air temperature, as in `Building::set_temps`.
         let mut mass = self.initial;
-        let mut out = Vec::with_capacity(self.inputs.len());
         for m in 0..self.inputs.len() {
             let w = [self.water_in_c[m]; N_ZONES];
             let k: [f64; N_ZONES] =
                 std::array::from_fn(|z| self.coils[m][z].law(zones.coil_factor[z]).k_w_per_k);
             zones.step(&mut t, &mut mass, &self.inputs[m], &k, &w, self.dt_s);
-            out.push((0..N_ZONES).map(|z| k[z] * (t[z] - w[z])).sum::<f64>());
+            each(&t, &k, &w);
         }
+    }
+
+    /// Sensible heat the seven coils take from the zones in each physics step, W, under
+    /// `zones` (the heat-pump model's coil load, as `Building::step` computes it).
+    pub fn coil_loads_w(&self, zones: &ZoneParams) -> Vec<f64> {
+        let mut out = Vec::with_capacity(self.inputs.len());
+        self.replay(zones, |t, k, w| {
+            out.push((0..N_ZONES).map(|z| k[z] * (t[z] - w[z])).sum::<f64>())
+        });
         out
     }
 
     /// Simulated zone temperatures at the end of each physics step.
     pub fn simulate(&self, zones: &ZoneParams) -> Vec<[f64; N_ZONES]> {
-        let mut t = self.initial;
-        // The mass starts at the air temperature, as in `Building::set_temps`.
-        let mut mass = self.initial;
         let mut out = Vec::with_capacity(self.inputs.len());
-        for m in 0..self.inputs.len() {
-            let w = [self.water_in_c[m]; N_ZONES];
-            let k: [f64; N_ZONES] =
-                std::array::from_fn(|z| self.coils[m][z].law(zones.coil_factor[z]).k_w_per_k);
-            zones.step(&mut t, &mut mass, &self.inputs[m], &k, &w, self.dt_s);
-            out.push(t);
-        }
+        self.replay(zones, |t, _, _| out.push(*t));
         out
     }
 
@@ -248,11 +253,9 @@ impl FittedZones {
         struct Overlay<'a> {
             zones: &'a FittedZones,
         }
-        // toml writes floats in their shortest round-trip form: the fit reloads bit for bit.
-        let body = toml::to_string(&Overlay { zones: self })
-            .unwrap_or_else(|e| format!("# cannot render the fit: {e}\n"));
-        format!(
-            "# Zone parameters fitted by `hvacrl calibrate` (least squares on the record).\n{body}"
+        render_overlay(
+            "Zone parameters fitted by `hvacrl calibrate` (least squares on the record).",
+            &Overlay { zones: self },
         )
     }
 }
@@ -292,14 +295,20 @@ impl CalibrationReport {
             zones: &self.fitted,
             plant: self.energy.as_ref().map(|e| &e.fitted),
         };
-        // toml writes floats in their shortest round-trip form: the fit reloads bit for bit.
-        let body =
-            toml::to_string(&overlay).unwrap_or_else(|e| format!("# cannot render the fit: {e}\n"));
-        format!(
-            "# Zone and plant parameters fitted by `hvacrl calibrate` (least squares on the \
-             record: zone temperatures, then the heat pump's meter).\n{body}"
+        render_overlay(
+            "Zone and plant parameters fitted by `hvacrl calibrate` (least squares on the \
+             record: zone temperatures, then the heat pump's meter).",
+            &overlay,
         )
     }
+}
+
+/// A fit as a config overlay: `# header` and the TOML of `overlay`.
+fn render_overlay(header: &str, overlay: &impl Serialize) -> String {
+    // toml writes floats in their shortest round-trip form: the fit reloads bit for bit.
+    let body =
+        toml::to_string(overlay).unwrap_or_else(|e| format!("# cannot render the fit: {e}\n"));
+    format!("# {header}\n{body}")
 }
 
 /// A zone needs logged fan levels on at least this share of minutes to be fitted.
