@@ -10,14 +10,25 @@ use hvacrl_sim::record::{BadRowPolicy, DataSource, Record};
 pub struct Context {
     config_file: Option<PathBuf>,
     data_dir: Option<PathBuf>,
+    task: Option<String>,
 }
 
 impl Context {
-    pub fn new(config_file: Option<PathBuf>, data_dir: Option<PathBuf>) -> Context {
+    pub fn new(
+        config_file: Option<PathBuf>,
+        data_dir: Option<PathBuf>,
+        task: Option<String>,
+    ) -> Context {
         Context {
             config_file,
             data_dir,
+            task,
         }
+    }
+
+    /// The `--task` preset, if one was given.
+    pub fn task(&self) -> Option<&str> {
+        self.task.as_deref()
     }
 
     /// The user's config file, if one was given.
@@ -30,19 +41,27 @@ impl Context {
         self.data_dir.as_deref()
     }
 
-    /// The user's config file layer, if any.
-    fn user_layer(&self) -> Result<Option<Layer>> {
-        self.config_file
+    /// The user's layers: the config file, then `--task` (the command line wins).
+    fn user_layers(&self) -> Result<Vec<Layer>> {
+        let mut out: Vec<Layer> = self
+            .config_file
             .as_deref()
             .map(Layer::from_file)
-            .transpose()
-            .map_err(Into::into)
+            .transpose()?
+            .into_iter()
+            .collect();
+        if let Some(t) = &self.task {
+            // A JSON string is a valid TOML basic string.
+            let value = serde_json::to_string(t)?;
+            out.push(Layer::new("--task", format!("[task]\npreset = {value}\n")));
+        }
+        Ok(out)
     }
 
     /// The effective configuration: defaults, the shipped calibration, a fit saved by
     /// `hvacrl calibrate` under the output directory (when present), the user's file.
     pub fn config(&self) -> Result<Config> {
-        let user: Vec<Layer> = self.user_layer()?.into_iter().collect();
+        let user = self.user_layers()?;
         // Where would a saved fit be? Resolve with the user's settings first.
         let probe = Config::from_layers(true, &user)?;
         let fitted = self.fitted_path(&probe);
@@ -57,7 +76,7 @@ impl Context {
 
     /// The configuration without any fitted parameters (user overrides kept).
     pub fn nameplate_config(&self) -> Result<Config> {
-        let user: Vec<Layer> = self.user_layer()?.into_iter().collect();
+        let user = self.user_layers()?;
         Ok(Config::from_layers(false, &user)?)
     }
 

@@ -19,6 +19,10 @@ struct Cli {
     /// embedded in the binary, or `data.record_dir` of the config.
     #[arg(long, global = true, value_name = "DIR")]
     data: Option<PathBuf>,
+    /// Task preset: "hvac" (the whole HVAC power, the default), "paper" (the paper code's
+    /// fan-power reward) or "none"; overrides `[task] preset` of the config file.
+    #[arg(long, global = true, value_name = "NAME")]
+    task: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -44,6 +48,9 @@ enum Command {
     Sim(commands::sim::SimArgs),
     /// Fit the zone parameters to the record and report the temperature error.
     Calibrate(commands::calibrate::CalibrateArgs),
+    /// The tuned rule baseline: search the thermostat grid on the training days under the
+    /// task's reward, and sweep the energy weight.
+    TuneRule(commands::tune::TuneArgs),
     /// Feasible-action labels (kNN) and the fine-tuning dataset.
     #[command(subcommand)]
     Labels(commands::labels::LabelsCmd),
@@ -97,7 +104,7 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
-    let ctx = context::Context::new(cli.config, cli.data);
+    let ctx = context::Context::new(cli.config, cli.data, cli.task);
     let result = match cli.command {
         Command::Train(a) => commands::train::train(&ctx, a),
         Command::Eval(a) => commands::train::eval(&ctx, a),
@@ -107,6 +114,7 @@ fn main() -> ExitCode {
         Command::Comfort(a) => commands::comfort::run(&ctx, a),
         Command::Sim(a) => commands::sim::run(&ctx, a),
         Command::Calibrate(a) => commands::calibrate::run(&ctx, a),
+        Command::TuneRule(a) => commands::tune::run(&ctx, a),
         Command::Labels(c) => commands::labels::run(&ctx, c),
         Command::Llm(c) => commands::llm::run(&ctx, c),
         Command::Mask(c) => commands::mask::run(&ctx, c),

@@ -28,6 +28,23 @@ pub const DEFAULTS_TOML: &str = include_str!("../defaults.toml");
 /// [`DEFAULTS_TOML`] to form the default configuration.
 pub const CALIBRATED_TOML: &str = include_str!("../calibrated.toml");
 
+/// The task presets (`[task] preset`, `--task`): name, TOML overrides.
+pub const TASK_PRESETS: [(&str, &str); 2] = [
+    ("hvac", include_str!("../tasks/hvac.toml")),
+    ("paper", include_str!("../tasks/paper.toml")),
+];
+
+/// The overrides of task preset `name` ("none": no overrides); `None` for an unknown name.
+pub fn task_preset(name: &str) -> Option<&'static str> {
+    if name == "none" {
+        return Some("");
+    }
+    TASK_PRESETS
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, t)| *t)
+}
+
 /// One layer of configuration text and where it came from (for error messages).
 #[derive(Clone, Debug)]
 pub struct Layer {
@@ -121,10 +138,17 @@ impl Config {
     /// The defaults (with the shipped calibration when `calibrated`), then each layer in
     /// order, later layers overriding earlier ones. Errors name the last layer that sets
     /// the offending key.
+    ///
+    /// The task preset that the merged layers name (`[task] preset`) goes in right after
+    /// the defaults and the calibration: a user's file and later layers override it.
     pub fn from_layers(calibrated: bool, layers: &[Layer]) -> Result<Config, ConfigError> {
-        let mut all = Vec::with_capacity(layers.len() + 1);
+        let mut all = Vec::with_capacity(layers.len() + 2);
         if calibrated {
             all.push(Layer::new("embedded calibrated.toml", CALIBRATED_TOML));
+        }
+        let preset = Self::preset_named(&all, layers)?;
+        if let Some((name, text)) = preset {
+            all.push(Layer::new(format!("task preset {name:?}"), text));
         }
         all.extend_from_slice(layers);
         let mut base = parse_table(DEFAULTS_TOML, "embedded defaults.toml")?;
@@ -145,6 +169,48 @@ impl Config {
                 })
         };
         Self::finish(base, origin_of)
+    }
+
+    /// The preset the layers name, with its overrides.
+    fn preset_named(
+        first: &[Layer],
+        layers: &[Layer],
+    ) -> Result<Option<(String, &'static str)>, ConfigError> {
+        let mut base = parse_table(DEFAULTS_TOML, "embedded defaults.toml")?;
+        let mut origin = "embedded defaults.toml".to_string();
+        for layer in first.iter().chain(layers) {
+            let t = parse_table(&layer.text, &layer.origin)?;
+            if has_key(&t, "task.preset") {
+                origin = layer.origin.clone();
+            }
+            merge(&mut base, t);
+        }
+        let Some(value) = base.get("task").and_then(|t| t.get("preset")) else {
+            return Ok(None);
+        };
+        let Some(name) = value.as_str() else {
+            return Err(ConfigError::Invalid {
+                origin,
+                key: "task.preset".into(),
+                message: format!("expected a string, got {value}"),
+            });
+        };
+        match task_preset(name) {
+            Some(text) => Ok(Some((name.to_string(), text))),
+            None => Err(ConfigError::OutOfRange {
+                origin,
+                key: "task.preset".into(),
+                value: format!("{name:?}"),
+                allowed: format!(
+                    "one of {}, \"none\"",
+                    TASK_PRESETS
+                        .iter()
+                        .map(|(n, _)| format!("{n:?}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            }),
+        }
     }
 
     fn finish(
@@ -288,6 +354,44 @@ mod tests {
         let layers = [Layer::new("mine.toml", "[dqn]\ngamma = 2.0\n")];
         let err = Config::from_layers(true, &layers).unwrap_err().to_string();
         assert!(err.starts_with("mine.toml"), "{err}");
+    }
+
+    #[test]
+    fn task_presets_sit_between_the_defaults_and_the_user() {
+        let d = Config::defaults();
+        assert_eq!(d.task.preset, "hvac");
+        assert_eq!(d.reward.energy, EnergyTerm::Hvac);
+        let p = Config::from_toml_str("[task]\npreset = \"paper\"\n").unwrap();
+        assert_eq!(p.reward.energy, EnergyTerm::Fans);
+        assert_eq!(p.reward.lambda_p, 50.0);
+        assert!(p.episodes.terminal_at_end);
+        // A later layer names the preset, an earlier one sets a key: the key still wins,
+        // the preset only replaces the defaults.
+        let layers = [
+            Layer::new("mine.toml", "[reward]\nlambda_p = 7.0\n"),
+            Layer::new("--task", "[task]\npreset = \"paper\"\n"),
+        ];
+        let c = Config::from_layers(true, &layers).unwrap();
+        assert_eq!(
+            (c.reward.energy, c.reward.lambda_p),
+            (EnergyTerm::Fans, 7.0)
+        );
+        let none = Config::from_toml_str("[task]\npreset = \"none\"\n").unwrap();
+        // defaults.toml says what the default preset sets: the two agree.
+        assert_eq!(none.reward, d.reward);
+        assert_eq!(none.episodes, d.episodes);
+        let err = Config::from_toml_str("[task]\npreset = \"fans\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("task.preset") && err.contains("fans") && err.contains("paper"),
+            "{err}"
+        );
+        for (name, text) in TASK_PRESETS {
+            let c = Config::from_toml_str(&format!("[task]\npreset = {name:?}\n")).unwrap();
+            assert_eq!(c.task.preset, name);
+            assert!(!text.is_empty());
+        }
     }
 
     #[test]

@@ -20,10 +20,12 @@ pub struct Config {
     pub hydraulics: HydraulicsConfig,
     pub plant: PlantConfig,
     pub comfort: ComfortConfig,
+    pub task: TaskConfig,
     pub reward: RewardConfig,
     pub episodes: EpisodesConfig,
     pub calibration: CalibrationConfig,
     pub labels: LabelsConfig,
+    pub tuned_rule: TunedRuleConfig,
     pub llm: LlmConfig,
     pub mask_service: MaskServiceConfig,
     pub dqn: DqnConfig,
@@ -210,7 +212,26 @@ pub struct ComfortConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RewardConfig {
+    pub energy: EnergyTerm,
     pub lambda_p: f64,
+}
+
+/// Which electrical power the reward's energy term charges.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnergyTerm {
+    /// The whole HVAC draw: fans, circulating pump and heat pump (the calibrated plant).
+    Hvac,
+    /// The fans only (the paper's code).
+    Fans,
+}
+
+/// The task preset: a named set of reward and episode keys applied over the defaults and
+/// under the user's file (`config/tasks/*.toml`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskConfig {
+    pub preset: String,
 }
 
 /// Episode timing and the day split.
@@ -222,6 +243,7 @@ pub struct EpisodesConfig {
     pub control_step_min: u32,
     pub physics_step_min: u32,
     pub initial_temp_noise_c: f64,
+    pub terminal_at_end: bool,
     pub heldout_days: Vec<String>,
     pub excluded_days: Vec<String>,
 }
@@ -275,7 +297,19 @@ pub struct LabelsConfig {
     pub weight_outdoor_temp: f64,
     pub weight_prev_levels: f64,
     pub weight_time: f64,
+    pub stay_put: bool,
     pub train_share: f64,
+}
+
+/// The tuned rule baseline: a thermostat family searched on the training days.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TunedRuleConfig {
+    pub setpoints_c: Vec<f64>,
+    pub dead_bands_k: Vec<f64>,
+    pub level_steps_k: Vec<f64>,
+    pub off_when_empty: Vec<bool>,
+    pub seeds: u32,
 }
 
 /// Language-model fine-tuning.

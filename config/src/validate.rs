@@ -298,6 +298,13 @@ impl Config {
         within("comfort.external_work_met", cf.external_work_met, 0.0, 2.0)?;
 
         non_negative("reward.lambda_p", self.reward.lambda_p)?;
+        if crate::task_preset(&self.task.preset).is_none() {
+            return fail(
+                "task.preset",
+                format!("{:?}", self.task.preset),
+                "\"hvac\", \"paper\" or \"none\"",
+            );
+        }
 
         let ep = &self.episodes;
         int_within("episodes.start_minute", ep.start_minute as u64, 0, 1439)?;
@@ -462,6 +469,39 @@ impl Config {
             non_negative(k, v)?;
         }
         within("labels.train_share", l.train_share, 0.0, 1.0)?;
+        if l.weight_zone_temp + l.weight_occupancy + l.weight_outdoor_temp == 0.0
+            && l.weight_prev_levels + l.weight_time == 0.0
+        {
+            return fail(
+                "labels.weight_zone_temp",
+                0.0,
+                "at least one labels.weight_* above 0 (the distance needs a feature)",
+            );
+        }
+
+        let r = &self.tuned_rule;
+        for (k, v) in [
+            ("tuned_rule.setpoints_c", &r.setpoints_c),
+            ("tuned_rule.dead_bands_k", &r.dead_bands_k),
+            ("tuned_rule.level_steps_k", &r.level_steps_k),
+        ] {
+            if v.is_empty() {
+                return fail(k, "[]", "at least one value");
+            }
+        }
+        for &v in &r.setpoints_c {
+            within("tuned_rule.setpoints_c", v, 10.0, 40.0)?;
+        }
+        for &v in &r.dead_bands_k {
+            within("tuned_rule.dead_bands_k", v, 0.0, 10.0)?;
+        }
+        for &v in &r.level_steps_k {
+            within("tuned_rule.level_steps_k", v, 0.01, 10.0)?;
+        }
+        if r.off_when_empty.is_empty() {
+            return fail("tuned_rule.off_when_empty", "[]", "true, false or both");
+        }
+        int_within("tuned_rule.seeds", r.seeds as u64, 1, 1000)?;
 
         let m = &self.llm;
         int_within("llm.lora_rank", m.lora_rank as u64, 1, 4096)?;

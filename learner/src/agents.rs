@@ -28,6 +28,12 @@ pub trait Controller: Send {
     /// The action for the env's current step; `mask` is the state's mask (full for
     /// unmasked controllers).
     fn act(&mut self, env: &Env, obs: &ObsWindow, mask: Mask) -> JointAction;
+
+    /// The controller's own estimate of the return of `action` in `obs`, in reward units
+    /// (value-based learners; `None` for the rest).
+    fn q_value(&mut self, _obs: &ObsWindow, _action: JointAction) -> Option<f64> {
+        None
+    }
 }
 
 /// Uniform over all 16,384 actions (the paper's Full-Random cold start).
@@ -168,6 +174,8 @@ pub struct QPolicy {
     net: Arc<QNetwork>,
     masked: bool,
     ws: Workspace,
+    /// Q-values are in reward units times this (`[dqn] reward_scale`).
+    reward_scale: f64,
 }
 
 impl QPolicy {
@@ -177,7 +185,14 @@ impl QPolicy {
             net,
             masked,
             ws: Workspace::default(),
+            reward_scale: 1.0,
         }
+    }
+
+    /// The network learned `reward_scale` times the rewards (`[dqn] reward_scale`).
+    pub fn with_reward_scale(mut self, reward_scale: f64) -> QPolicy {
+        self.reward_scale = reward_scale;
+        self
     }
 }
 
@@ -193,6 +208,11 @@ impl Controller for QPolicy {
         let m = if self.masked { mask } else { Mask::FULL };
         self.net
             .greedy(std::slice::from_ref(obs), &[m], &mut self.ws)[0]
+    }
+    fn q_value(&mut self, obs: &ObsWindow, action: JointAction) -> Option<f64> {
+        let q = self.net.q_values(obs, &mut self.ws);
+        q.get(action.index() as usize)
+            .map(|&v| v as f64 / self.reward_scale)
     }
 }
 

@@ -8,7 +8,9 @@ use hvacrl_sim::env::{Env, EpisodeSummary};
 use hvacrl_sim::episode::DayLibrary;
 use rayon::prelude::*;
 
-use crate::agents::{mask_for, Controller};
+use hvacrl_schema::Mask;
+
+use crate::agents::Controller;
 use crate::error::LearnError;
 use crate::results::{EvalEpisode, StepTrace};
 
@@ -22,13 +24,16 @@ pub struct EvalOutput {
     pub traces: Vec<StepTrace>,
 }
 
-/// Run one episode of `ctl` on library day `day` with `seed`.
+/// Run one episode of `ctl` on library day `day` with `seed`; `gamma` discounts the
+/// episode's return for the Q calibration. The source's mask is computed at every step
+/// (for unmasked controllers too, for the share along their trajectories).
 pub fn run_episode(
     env: &mut Env,
     source: &dyn MaskSource,
     ctl: &mut dyn Controller,
     day: usize,
     seed: u64,
+    gamma: f64,
     want_trace: bool,
 ) -> Result<(EvalEpisode, Vec<StepTrace>), LearnError> {
     let mut obs = env.reset(day, seed)?;
@@ -39,12 +44,20 @@ pub fn run_episode(
     let mut share_sum = 0.0;
     let mut traces = Vec::new();
     let masked = ctl.masked();
+    let (mut source_share_sum, mut q0, mut discounted, mut discount) = (0.0, None, 0.0, 1.0);
     for k in 0..env.steps_per_episode() {
-        let mask = mask_for(source, masked, &obs)?;
+        let source_mask = source.mask(&obs)?;
+        let mask = if masked { source_mask } else { Mask::FULL };
         let action = ctl.act(env, &obs, mask);
+        if k == 0 {
+            q0 = ctl.q_value(&obs, action);
+        }
         let out = env.step(action)?;
         summary.add(&out, hours);
+        discounted += discount * out.reward;
+        discount *= gamma;
         share_sum += mask.remaining_share();
+        source_share_sum += source_mask.remaining_share();
         if want_trace {
             let i = &out.info;
             traces.push(StepTrace {
@@ -79,6 +92,11 @@ pub fn run_episode(
         plant_kwh: summary.plant_kwh,
         reward: summary.total_reward,
         mean_mask_share: share_sum / summary.steps.max(1) as f64,
+        fold: 0,
+        eval_seed: seed,
+        source_mask_share: source_share_sum / summary.steps.max(1) as f64,
+        q0,
+        discounted_return: discounted,
     };
     Ok((ep, traces))
 }
@@ -104,7 +122,15 @@ pub fn evaluate(
             let mut env = Env::new(cfg, library.clone())?;
             let mut ctl = make();
             let want = traces && Some(&day) == days.first();
-            run_episode(&mut env, source, ctl.as_mut(), day, seed, want)
+            run_episode(
+                &mut env,
+                source,
+                ctl.as_mut(),
+                day,
+                seed,
+                cfg.dqn.gamma,
+                want,
+            )
         })
         .collect();
     let mut out = EvalOutput::default();

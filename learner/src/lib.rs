@@ -3,6 +3,7 @@
 //! tables and figures, and the training pipeline's workers, learner and transports.
 
 pub mod agents;
+pub mod baselines;
 pub mod checkpoint;
 pub mod dqn;
 pub mod error;

@@ -58,6 +58,28 @@ pub struct EvalEpisode {
     pub reward: f64,
     /// Mean over the steps of the allowed share of the 16,384 joint actions (1.0 unmasked).
     pub mean_mask_share: f64,
+    /// The cross-validation fold (`hvacrl train --folds K`; 0 for the configured split).
+    /// A (fold, seed) pair is one unit of the report's mean ± std.
+    #[serde(default)]
+    pub fold: u32,
+    /// The evaluation seed: the start (initial-temperature noise) of the day, the same for
+    /// every controller, so rows with equal (day, eval_seed) are paired.
+    #[serde(default)]
+    pub eval_seed: u64,
+    /// Mean over the steps of the share the mask source leaves in the states this
+    /// controller visits (also for controllers that act unmasked).
+    #[serde(default = "one")]
+    pub source_mask_share: f64,
+    /// The value-based policy's Q(s₀, a₀) in reward units (`None` for other controllers).
+    #[serde(default)]
+    pub q0: Option<f64>,
+    /// The discounted return from the first state, Σ γᵏ rₖ with the DQN's γ.
+    #[serde(default)]
+    pub discounted_return: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 /// One training-episode return, for learning curves.
@@ -299,6 +321,11 @@ mod tests {
                 plant_kwh: 65.25,
                 reward: -41.125,
                 mean_mask_share: 1.0,
+                fold: 1,
+                eval_seed: 2,
+                source_mask_share: 0.125,
+                q0: Some(-40.5),
+                discounted_return: -39.0,
             }],
             curves: vec![CurvePoint {
                 algo: "dqn".into(),

@@ -1,6 +1,8 @@
 //! kNN feasible-action sets (the paper's SFT labels): for a state, the k nearest recorded
 //! states by weighted Euclidean distance over standardised features; per FCU, the levels
-//! the operators applied in at least a share τ of those neighbours.
+//! the operators applied in at least one of those neighbours and in at least a share τ of
+//! them (τ = 0: every level seen at least once, the authors' labelling code), plus the
+//! state's previous level when `[labels] stay_put` asks for it.
 //!
 //! Features (24): zone temperatures (7), occupancy (7), outdoor temperature (1), previous
 //! levels (7), time of day (sine, cosine). Each is standardised by the dataset's mean and
@@ -76,6 +78,7 @@ pub struct KnnIndex {
     weight_total: f32,
     k: usize,
     tau: f64,
+    stay_put: bool,
 }
 
 /// Feasible sets of one state.
@@ -140,6 +143,7 @@ impl KnnIndex {
             weight_total: weight.iter().sum(),
             k: cfg.k as usize,
             tau: cfg.tau,
+            stay_put: cfg.stay_put,
         }
     }
 
@@ -256,7 +260,7 @@ impl KnnIndex {
             for l in 0..N_LEVELS {
                 let f = counts[z][l] as f64 / n as f64;
                 shares[z][l] = f as f32;
-                if f >= self.tau {
+                if counts[z][l] > 0 && f >= self.tau {
                     sets[z] |= 1 << l;
                 }
                 if counts[z][l] > counts[z][best] {
@@ -266,6 +270,12 @@ impl KnnIndex {
             if sets[z] == 0 {
                 // tau above every share: keep the most frequent level.
                 sets[z] = 1 << best;
+            }
+            if self.stay_put {
+                let prev = features[layout::PREV_LEVELS.offset + z];
+                if prev.is_finite() && (0.0..N_LEVELS as f32).contains(&prev) {
+                    sets[z] |= 1 << (prev.round() as usize);
+                }
             }
         }
         // Every zone set is non-empty by construction.
@@ -422,7 +432,7 @@ mod tests {
                     if n > 0 {
                         assert_eq!(
                             label.mask.allows(z, l as u8),
-                            share as f64 >= index.tau,
+                            counts[z][l] > 0 && share as f64 >= index.tau,
                             "sample {q} zone {z} level {l}"
                         );
                     }
@@ -457,6 +467,53 @@ mod tests {
                 && b.mean_remaining_share <= b.max_remaining_share
         );
         assert!((0.0..=1.0).contains(&b.logged_action_in_set));
+    }
+
+    #[test]
+    fn tau_zero_keeps_the_levels_seen_and_stay_put_adds_the_previous_one() {
+        let (cfg, data, _) = setup();
+        let mut seen = cfg.labels.clone();
+        seen.tau = 0.0;
+        seen.stay_put = false;
+        let index = KnnIndex::build(&data, &seen);
+        let mut stay = seen.clone();
+        stay.stay_put = true;
+        let stay_index = KnnIndex::build(&data, &stay);
+        let mut differ = 0;
+        for q in (0..data.samples.len()).step_by(37) {
+            let f = data.samples[q].step_features();
+            let label = index.label(&f, Some(q));
+            let counts = naive_counts(&index, &data, q);
+            for z in 0..N_ZONES {
+                if counts[z].iter().sum::<u32>() == 0 {
+                    continue; // no neighbour knows this FCU: every level (tested above)
+                }
+                for l in 0..N_LEVELS {
+                    assert_eq!(
+                        label.mask.allows(z, l as u8),
+                        counts[z][l] > 0,
+                        "sample {q} zone {z} level {l}: tau = 0 keeps exactly the levels seen"
+                    );
+                }
+            }
+            let with_stay = stay_index.label(&f, Some(q));
+            for z in 0..N_ZONES {
+                let prev = f[layout::PREV_LEVELS.offset + z];
+                if prev.is_finite() {
+                    assert!(with_stay.mask.allows(z, prev as u8), "sample {q} zone {z}");
+                }
+                assert_eq!(
+                    with_stay.mask.zone_set(z) & label.mask.zone_set(z),
+                    label.mask.zone_set(z),
+                    "stay-put only adds"
+                );
+            }
+            differ += (with_stay.mask != label.mask) as usize;
+        }
+        assert!(
+            differ > 0,
+            "stay-put changed no mask: the test sees nothing"
+        );
     }
 
     #[test]

@@ -1,14 +1,16 @@
 //! The control environment: one recorded day per episode, 5-minute control steps of
 //! 1-minute physics steps, the paper's reward, and a vectorised version over rayon.
 //!
-//! Reward (DESIGN.md): `-PPD_mean - lambda_P * P_total`, with PPD in % (the
-//! occupancy-weighted mean over zones, 0 when nobody is in) and P_total the mean HVAC
-//! electrical power over the step in kW (fans + pump + plant). Comfort is evaluated at the
-//! end of each control step with that minute's occupancy.
+//! Reward (DESIGN.md): `-PPD_mean - lambda_P * P`, with PPD in % (the occupancy-weighted
+//! mean over zones, 0 when nobody is in) and P the mean electrical power over the step in
+//! kW that `[reward] energy` charges: the whole HVAC draw (fans + pump + plant, "hvac") or
+//! the fans alone ("fans", the paper's code). Comfort is evaluated at the end of each
+//! control step with that minute's occupancy. The day's last step is terminal
+//! (`[episodes] terminal_at_end`, the paper) or a time limit.
 
 use std::sync::Arc;
 
-use hvacrl_config::Config;
+use hvacrl_config::{Config, EnergyTerm};
 use hvacrl_schema::layout::{self, ObsWindow, StepFeatures};
 use hvacrl_schema::{JointAction, Rng};
 use rayon::prelude::*;
@@ -60,7 +62,8 @@ pub struct StepOut {
     pub reward: f64,
     /// The episode is over (end of the working day).
     pub done: bool,
-    /// The end was a time limit rather than a terminal state (always so at day end).
+    /// The end was a time limit rather than a terminal state (at day end when
+    /// `[episodes] terminal_at_end` is false).
     pub truncated: bool,
     /// Metrics of the step.
     pub info: StepInfo,
@@ -104,6 +107,8 @@ pub struct Env {
     comfort: ComfortModel,
     library: Arc<DayLibrary>,
     lambda_p: f64,
+    energy: EnergyTerm,
+    terminal_at_end: bool,
     control_min: usize,
     physics_min: usize,
     steps_per_episode: u32,
@@ -124,6 +129,8 @@ impl Env {
             comfort: ComfortModel::new(&cfg.comfort),
             library,
             lambda_p: cfg.reward.lambda_p,
+            energy: cfg.reward.energy,
+            terminal_at_end: cfg.episodes.terminal_at_end,
             control_min: cfg.episodes.control_step_min as usize,
             physics_min: cfg.episodes.physics_step_min as usize,
             steps_per_episode: cfg.episodes.steps_per_episode(),
@@ -278,7 +285,11 @@ impl Env {
         let pump_kw = acc.pump_w * inv / 1000.0;
         let plant_kw = acc.plant_w * inv / 1000.0;
         let total_kw = fan_kw + pump_kw + plant_kw;
-        let reward = -ppd_mean - self.lambda_p * total_kw;
+        let charged_kw = match self.energy {
+            EnergyTerm::Hvac => total_kw,
+            EnergyTerm::Fans => fan_kw,
+        };
+        let reward = -ppd_mean - self.lambda_p * charged_kw;
         let done = self.step_index >= self.steps_per_episode;
         let features = self.features(m_end);
         layout::push_step(&mut self.obs, &features);
@@ -286,7 +297,7 @@ impl Env {
             obs: self.obs,
             reward,
             done,
-            truncated: done,
+            truncated: done && !self.terminal_at_end,
             info: StepInfo {
                 minute: day.start_minute + (m0 + self.control_min) as u32,
                 ppd_mean,
@@ -456,6 +467,26 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_fans_reward_charges_fan_power_only_and_the_day_end_is_terminal() {
+        let mut cfg = Config::defaults();
+        cfg.reward.energy = EnergyTerm::Fans;
+        cfg.reward.lambda_p = 50.0;
+        let lib = library(&cfg);
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        let steps = run(&mut env, lib.train()[2], 1);
+        for o in &steps {
+            let i = o.info;
+            assert!((o.reward - (-i.ppd_mean - 50.0 * i.fan_kw)).abs() < 1e-9);
+        }
+        let last = steps.last().unwrap();
+        assert!(last.done && !last.truncated, "terminal at 19:00 by default");
+        cfg.episodes.terminal_at_end = false;
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        let last = run(&mut env, lib.train()[2], 1).pop().unwrap();
+        assert!(last.done && last.truncated, "a time limit when asked");
     }
 
     #[test]

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Subcommand;
 use hvacrl_mask::export::write_dataset;
+use hvacrl_mask::knn::{label_stats, KnnIndex, LabelStats};
 
 use crate::context::Context;
 
@@ -21,10 +22,30 @@ pub enum LabelsCmd {
         #[arg(long)]
         json: bool,
     },
+    /// The remaining-share statistics of the kNN masks for a grid of label rules (feature
+    /// set × tau × k × stay-put) against the paper's 18.44 / 42.19 / 5.27 %: the training
+    /// days' states labelled leave-one-out, and the held-out days' states against the
+    /// training days (as the controllers are evaluated).
+    Grid {
+        /// Print the grid as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(serde::Serialize)]
+struct GridRow {
+    features: &'static str,
+    tau: f64,
+    k: u32,
+    stay_put: bool,
+    train: LabelStats,
+    heldout: LabelStats,
 }
 
 pub fn run(ctx: &Context, cmd: LabelsCmd) -> Result<()> {
     match cmd {
+        LabelsCmd::Grid { json } => grid(ctx, json)?,
         LabelsCmd::Build { out, json } => {
             let cfg = ctx.config()?;
             let record = ctx.record(&cfg)?;
@@ -68,6 +89,93 @@ pub fn run(ctx: &Context, cmd: LabelsCmd) -> Result<()> {
             );
             println!("written to {}", out.display());
         }
+    }
+    Ok(())
+}
+
+fn grid(ctx: &Context, json: bool) -> Result<()> {
+    let cfg = ctx.config()?;
+    let record = ctx.record(&cfg)?;
+    let (train, test) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
+    let mut rows = Vec::new();
+    // (name, previous levels weight, time weight)
+    let feature_sets: [(&'static str, f64, f64); 2] = [
+        ("15: outdoor + 7 temps + 7 occupancies", 0.0, 0.0),
+        ("24: + previous levels + time", 1.0, 1.0),
+    ];
+    for (features, w_prev, w_time) in feature_sets {
+        for tau in [0.0, 0.05] {
+            for k in [50, 100] {
+                for stay_put in [false, true] {
+                    let mut l = cfg.labels.clone();
+                    l.weight_prev_levels = w_prev;
+                    l.weight_time = w_time;
+                    l.tau = tau;
+                    l.k = k;
+                    l.stay_put = stay_put;
+                    let index = KnnIndex::build(&train, &l);
+                    let own = label_stats(&train, &index.label_all(&train));
+                    let held: Vec<_> = test
+                        .samples
+                        .iter()
+                        .map(|s| index.label(&s.step_features(), None))
+                        .collect();
+                    rows.push(GridRow {
+                        features,
+                        tau,
+                        k,
+                        stay_put,
+                        train: own,
+                        heldout: label_stats(&test, &held),
+                    });
+                }
+            }
+        }
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    println!(
+        "remaining joint-action share, mean / max / min % (paper: 18.44 / 42.19 / 5.27), and the logged action inside its own mask; {} training states (leave-one-out), {} held-out states",
+        train.samples.len(),
+        test.samples.len()
+    );
+    println!(
+        "{:<40} {:>10} {:>5} {:>9} {:>24} {:>8} {:>24} {:>8}",
+        "features", "tau", "k", "stay-put", "train share %", "logged", "held-out share %", "logged"
+    );
+    let cur = &cfg.labels;
+    for r in &rows {
+        let pct = |s: &LabelStats| {
+            format!(
+                "{:.2} / {:.2} / {:.2}",
+                100.0 * s.mean_remaining_share,
+                100.0 * s.max_remaining_share,
+                100.0 * s.min_remaining_share
+            )
+        };
+        let is_current = r.tau == cur.tau
+            && r.k == cur.k
+            && r.stay_put == cur.stay_put
+            && (r.features.starts_with("15")
+                == (cur.weight_prev_levels == 0.0 && cur.weight_time == 0.0));
+        println!(
+            "{:<40} {:>10} {:>5} {:>9} {:>24} {:>7.1}% {:>24} {:>7.1}%{}",
+            r.features,
+            if r.tau == 0.0 {
+                "seen once".to_string()
+            } else {
+                format!("{}", r.tau)
+            },
+            r.k,
+            if r.stay_put { "yes" } else { "no" },
+            pct(&r.train),
+            100.0 * r.train.logged_action_in_set,
+            pct(&r.heldout),
+            100.0 * r.heldout.logged_action_in_set,
+            if is_current { "  <- config" } else { "" }
+        );
     }
     Ok(())
 }

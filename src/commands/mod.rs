@@ -12,4 +12,5 @@ pub mod pipeline;
 pub mod replay;
 pub mod sim;
 pub mod train;
+pub mod tune;
 pub mod tunnel;

@@ -372,6 +372,9 @@ pub(crate) fn child_command(ctx: &Context) -> Result<Command> {
     if let Some(d) = ctx.data_dir() {
         c.arg("--data").arg(d);
     }
+    if let Some(t) = ctx.task() {
+        c.arg("--task").arg(t);
+    }
     // SAFETY: prctl only sets this child's parent-death signal; it allocates nothing and
     // is async-signal-safe, as pre_exec requires.
     unsafe {

@@ -16,6 +16,7 @@ use hvacrl_config::Config;
 use hvacrl_learner::agents::{
     Controller, FullRandom, LlmDirect, MaskedRandom, QPolicy, RecordPolicy, RuleController,
 };
+use hvacrl_learner::baselines::{FixedAction, Thermostat};
 use hvacrl_learner::dqn::{Normalizer, QNetwork};
 use hvacrl_learner::eval::evaluate;
 use hvacrl_learner::pg::{load_pg_policy, train_pg, PgParams, PgPolicy, PgPolicyNet};
@@ -91,9 +92,16 @@ enum Learned {
 }
 
 impl Learned {
-    fn controller(&self, name: &'static str, masked: bool) -> Box<dyn Controller> {
+    fn controller(
+        &self,
+        name: &'static str,
+        masked: bool,
+        reward_scale: f64,
+    ) -> Box<dyn Controller> {
         match self {
-            Learned::Q(net) => Box::new(QPolicy::new(name, net.clone(), masked)),
+            Learned::Q(net) => {
+                Box::new(QPolicy::new(name, net.clone(), masked).with_reward_scale(reward_scale))
+            }
             Learned::Pg(net) => Box::new(PgPolicy::new(name, net.clone())),
         }
     }
@@ -125,6 +133,12 @@ pub struct TrainArgs {
     /// Checkpoint every this many environment steps.
     #[arg(long, default_value_t = 10_000)]
     checkpoint_every: u64,
+    /// Leave-days-out cross-validation: split the record's days (date order, every K-th day
+    /// into one fold) into K folds and train, tune and evaluate once per fold with that
+    /// fold held out (kNN index, normaliser and tuned rule fitted on the other days only).
+    /// 1: the configured split (`[episodes] heldout_days`).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=15))]
+    folds: u32,
     /// No progress bars.
     #[arg(long)]
     quiet: bool,
@@ -182,10 +196,15 @@ struct Setup {
 fn setup(ctx: &Context) -> Result<Setup> {
     let cfg = ctx.config()?;
     let record: Record = ctx.record(&cfg)?;
-    let library = Arc::new(DayLibrary::build(&record, &cfg)?);
+    setup_with(cfg, &record)
+}
+
+/// [`setup`] for a given configuration (a fold's split).
+fn setup_with(cfg: Config, record: &Record) -> Result<Setup> {
+    let library = Arc::new(DayLibrary::build(record, &cfg)?);
     // The kNN index and the normaliser see the training days only: the held-out days'
     // operator actions must not leak into the masks the controllers are evaluated with.
-    let (train, test) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
+    let (train, test) = crate::commands::maskservice::split_dataset(&cfg, record)?;
     let knn = crate::commands::maskservice::knn_over(&cfg, &train);
     let opts = crate::commands::llm::decode_options(&cfg);
     // `cache+llm` runs the cache in this process, in front of the embedded model.
@@ -234,11 +253,98 @@ fn algo_dir(run: &Path, algo: &str, seed: u64) -> PathBuf {
     run.join(format!("{algo}-s{seed}"))
 }
 
+/// The days of each of `k` folds: the record's days outside `[episodes] excluded_days`,
+/// in date order, day i in fold i mod k.
+fn fold_days(cfg: &Config, record: &Record, k: u32) -> Result<Vec<Vec<String>>> {
+    let excluded =
+        hvacrl_sim::episode::config_days(record, "excluded_days", &cfg.episodes.excluded_days)?;
+    let days: Vec<String> = record
+        .days()
+        .iter()
+        .filter(|d| !excluded.contains(d))
+        .map(|d| d.to_string())
+        .collect();
+    if (k as usize) > days.len() {
+        bail!(
+            "--folds {k}: the record has only {} days to split",
+            days.len()
+        );
+    }
+    Ok((0..k as usize)
+        .map(|f| days.iter().skip(f).step_by(k as usize).cloned().collect())
+        .collect())
+}
+
 pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     let started = Instant::now();
-    let s = setup(ctx)?;
     let seeds = parse_seeds(&a.seeds)?;
+    if a.folds > 1 {
+        if a.pipeline.wanted() {
+            bail!("--folds trains in the one-environment loop: the pipeline's worker processes read the configured split, not the fold's (drop --workers/--one-process/--processes)");
+        }
+        let cfg = ctx.config()?;
+        let record = ctx.record(&cfg)?;
+        let dir = run_dir(&cfg, &a.run)?;
+        let folds = fold_days(&cfg, &record, a.folds)?;
+        let mut all = ReportInputs::default();
+        all.notes.push(format!(
+            "{}-fold leave-days-out cross-validation: {}; each fold's kNN index, normaliser and tuned rule see its training days only; a (fold, seed) pair is one unit of the mean ± std",
+            folds.len(),
+            folds
+                .iter()
+                .enumerate()
+                .map(|(f, d)| format!("fold {f} holds out {}", d.join(", ")))
+                .collect::<Vec<_>>()
+                .join("; ")
+        ));
+        for (f, days) in folds.iter().enumerate() {
+            let mut cfg_f = cfg.clone();
+            cfg_f.episodes.heldout_days = days.clone();
+            eprintln!(
+                "fold {}/{}: holding out {}",
+                f + 1,
+                folds.len(),
+                days.join(", ")
+            );
+            let s = setup_with(cfg_f, &record)?;
+            let fold_dir = dir.join(format!("fold-{f}"));
+            if let Some(mut inputs) = train_split(ctx, &s, &a, &seeds, &fold_dir, started)? {
+                for e in &mut inputs.episodes {
+                    e.fold = f as u32;
+                }
+                for sh in &mut inputs.shares {
+                    sh.source = format!("fold {f}: {}", sh.source);
+                }
+                for n in &mut inputs.notes {
+                    *n = format!("fold {f}: {n}");
+                }
+                all.merge(inputs);
+            }
+        }
+        if a.no_eval {
+            return Ok(());
+        }
+        return finish(&dir, all, started);
+    }
+    let s = setup(ctx)?;
     let dir = run_dir(&s.cfg, &a.run)?;
+    match train_split(ctx, &s, &a, &seeds, &dir, started)? {
+        Some(inputs) => finish(&dir, inputs, started),
+        None => Ok(()),
+    }
+}
+
+/// Train every algorithm and seed on `s`'s split into `dir`, then evaluate them with the
+/// baselines on its held-out days (`None` with `--no-eval`).
+fn train_split(
+    ctx: &Context,
+    s: &Setup,
+    a: &TrainArgs,
+    seeds: &[u64],
+    dir: &Path,
+    started: Instant,
+) -> Result<Option<ReportInputs>> {
+    let dir = dir.to_path_buf();
     let replaced = a.algos.iter().any(|al| {
         seeds
             .iter()
@@ -256,16 +362,42 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     });
     let mut inputs = ReportInputs::default();
     let source_note = match s.mask_name.as_str() {
-        "knn" => format!(
-            "kNN over the record's training days (k = {}, tau = {})",
-            s.cfg.labels.k, s.cfg.labels.tau
-        ),
+        "knn" => {
+            let l = &s.cfg.labels;
+            format!(
+                "kNN over the record's training days (k = {}, {}, distance weights zone temperatures {} / occupancy {} / outdoor {} / previous levels {} / time {}{})",
+                l.k,
+                if l.tau == 0.0 {
+                    "every level seen among the neighbours".to_string()
+                } else {
+                    format!("levels seen in >= {} of the neighbours", l.tau)
+                },
+                l.weight_zone_temp,
+                l.weight_occupancy,
+                l.weight_outdoor_temp,
+                l.weight_prev_levels,
+                l.weight_time,
+                if l.stay_put { ", previous level always allowed" } else { "" }
+            )
+        }
         "llm" => "the embedded language model (LoRA mask adapter, kNN-labelled training days)"
             .to_string(),
         "cache+llm" => "the embedded language model behind the mask cache (LoRA mask adapter, kNN-labelled training days)"
             .to_string(),
         other => other.to_string(),
     };
+    let c = &s.cfg;
+    inputs.notes.push(format!(
+        "task {:?}: reward = -PPD - {} x {} power (kW); the day's last step {}; start-temperature noise {} °C (evaluation starts fixed per day and evaluation seed)",
+        c.task.preset,
+        c.reward.lambda_p,
+        match c.reward.energy {
+            hvacrl_config::EnergyTerm::Hvac => "HVAC (fans + pump + heat pump)",
+            hvacrl_config::EnergyTerm::Fans => "fan",
+        },
+        if c.episodes.terminal_at_end { "is terminal" } else { "bootstraps (time limit)" },
+        c.episodes.initial_temp_noise_c
+    ));
     inputs.notes.push(format!(
         "mask source: {source_note}; schedule: {steps} control steps per algorithm and seed, seeds {:?}; evaluation on held-out days {} with {} seeds each",
         seeds,
@@ -289,15 +421,14 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     for &algo in &a.algos {
         if a.pipeline.wanted() && seeds.len() > 1 && algo.pg().is_none() {
             // Seeds side by side, one `hvacrl train` child each.
-            for (seed, learned, curves) in
-                seeds_side_by_side(ctx, &s, &a, algo, &seeds, steps, &dir)?
+            for (seed, learned, curves) in seeds_side_by_side(ctx, s, a, algo, seeds, steps, &dir)?
             {
                 inputs.curves.extend(curves);
                 nets.push((algo, seed, learned));
             }
             continue;
         }
-        for &seed in &seeds {
+        for &seed in seeds {
             let source: &dyn MaskSource = if algo.masked() {
                 s.masks.as_ref()
             } else {
@@ -349,7 +480,7 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
             if a.pipeline.wanted() {
                 bar.finish_and_clear();
                 let (learned, curves) =
-                    train_in_pipeline(ctx, &s, &a, algo, seed, steps, &dir).with_context(what)?;
+                    train_in_pipeline(ctx, s, a, algo, seed, steps, &dir).with_context(what)?;
                 inputs.curves.extend(curves);
                 nets.push((algo, seed, learned));
                 continue;
@@ -414,9 +545,9 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
             started.elapsed().as_secs_f64(),
             a.run
         );
-        return Ok(());
+        return Ok(None);
     }
-    let eval = evaluate_all(&s, &nets, a.eval_seeds, a.quiet)?;
+    let eval = evaluate_all(s, &nets, a.eval_seeds, a.quiet)?;
     inputs.merge(eval);
     if let Some(c) = &s.mask_cache {
         let r = c.report();
@@ -429,7 +560,7 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
             r.hit_latency.summary.p50_us
         );
     }
-    finish(&dir, inputs, started)
+    Ok(Some(inputs))
 }
 
 /// Train one DQN-family algorithm and seed through the pipeline (`--workers N`).
@@ -662,6 +793,17 @@ fn seeds_side_by_side(
     Ok(out)
 }
 
+/// Search the tuned rule on the training days (a progress bar over the grid).
+fn tune_rule(s: &Setup, quiet: bool) -> Result<hvacrl_learner::baselines::RuleSearch> {
+    let n = hvacrl_learner::baselines::grid(&s.cfg).len();
+    let bar = bar(quiet, n as u64, "tuning the rule");
+    let out = hvacrl_learner::baselines::search(&s.cfg, &s.library, s.library.train(), &|_, _| {
+        bar.inc(1)
+    })?;
+    bar.finish_and_clear();
+    Ok(out)
+}
+
 /// Evaluate learned networks and the baselines on the held-out days.
 fn evaluate_all(
     s: &Setup,
@@ -678,14 +820,43 @@ fn evaluate_all(
     type Make = Box<dyn Fn() -> Box<dyn Controller> + Sync>;
     // (name, controller factory, training seed of a learned policy).
     let mut jobs: Vec<(String, Make, Option<u64>)> = Vec::new();
+    let scale = s.cfg.dqn.reward_scale;
     for (algo, seed, net) in nets {
         let (net, masked, name) = (net.clone(), algo.masked(), algo.name());
         jobs.push((
             name.to_string(),
-            Box::new(move || net.controller(name, masked)),
+            Box::new(move || net.controller(name, masked, scale)),
             Some(*seed),
         ));
     }
+    // The tuned rule: the thermostat grid searched on the training days, this task's reward.
+    let tuned = tune_rule(s, quiet)?;
+    inputs.notes.push(format!(
+        "tuned rule (thermostat grid searched on the {} training days x {} starts under this task's reward): {}; training-day return {:.1}/day vs off {:.1}, high {:.1}, record {:.1}",
+        tuned.days.len(),
+        tuned.seeds.len(),
+        tuned.best().params,
+        tuned.best().totals.reward,
+        tuned.off.reward,
+        tuned.high.reward,
+        tuned.record.reward
+    ));
+    let params = tuned.best().params;
+    jobs.push((
+        "tuned-rule".into(),
+        Box::new(move || Box::new(Thermostat::new("tuned-rule", params)) as Box<dyn Controller>),
+        None,
+    ));
+    jobs.push((
+        "off".into(),
+        Box::new(|| Box::new(FixedAction::off()) as Box<dyn Controller>),
+        None,
+    ));
+    jobs.push((
+        "high".into(),
+        Box::new(|| Box::new(FixedAction::high()) as Box<dyn Controller>),
+        None,
+    ));
     jobs.push((
         "full-random".into(),
         Box::new(|| Box::new(FullRandom::new()) as Box<dyn Controller>),
@@ -793,19 +964,19 @@ fn finish(dir: &Path, inputs: ReportInputs, started: Instant) -> Result<()> {
 
 fn print_table(inputs: &ReportInputs) {
     use std::collections::BTreeMap;
-    // algo → per-seed means
-    let mut by: BTreeMap<String, BTreeMap<u64, Vec<&hvacrl_learner::results::EvalEpisode>>> =
-        BTreeMap::new();
+    // algo → (fold, seed) → episodes
+    type Units<'a> = BTreeMap<(u32, u64), Vec<&'a hvacrl_learner::results::EvalEpisode>>;
+    let mut by: BTreeMap<String, Units<'_>> = BTreeMap::new();
     for e in &inputs.episodes {
         by.entry(e.algo.clone())
             .or_default()
-            .entry(e.seed)
+            .entry((e.fold, e.seed))
             .or_default()
             .push(e);
     }
     println!(
-        "{:<14} {:>6} {:>10} {:>8} {:>12} {:>12} {:>8}",
-        "algorithm", "seeds", "PPD %", "|PMV|", "energy kWh", "reward", "share %"
+        "{:<14} {:>6} {:>10} {:>8} {:>12} {:>12} {:>8} {:>10}",
+        "algorithm", "seeds", "PPD %", "|PMV|", "energy kWh", "reward", "share %", "mask % on"
     );
     let order = [
         "masked-dqn",
@@ -819,6 +990,9 @@ fn print_table(inputs: &ReportInputs) {
         "full-random",
         "record",
         "rule",
+        "tuned-rule",
+        "off",
+        "high",
     ];
     let mut names: Vec<&String> = by.keys().collect();
     names.sort_by_key(|n| order.iter().position(|o| o == n).unwrap_or(order.len()));
@@ -832,14 +1006,15 @@ fn print_table(inputs: &ReportInputs) {
             per.iter().sum::<f64>() / per.len() as f64
         };
         println!(
-            "{:<14} {:>6} {:>10.2} {:>8.3} {:>12.2} {:>12.1} {:>8.2}",
+            "{:<14} {:>6} {:>10.2} {:>8.3} {:>12.2} {:>12.1} {:>8.2} {:>10.2}",
             name,
             seeds.len(),
             m(&|e| e.mean_ppd),
             m(&|e| e.mean_abs_pmv),
             m(&|e| e.energy_kwh),
             m(&|e| e.reward),
-            100.0 * m(&|e| e.mean_mask_share)
+            100.0 * m(&|e| e.mean_mask_share),
+            100.0 * m(&|e| e.source_mask_share)
         );
     }
 }

@@ -42,8 +42,8 @@ fn perr(path: &Path, e: impl std::fmt::Display) -> ReportError {
     }
 }
 
-/// Tableau-10 colours plus two, one per known algorithm.
-const PALETTE: [RGBColor; 12] = [
+/// Tableau-10 colours plus four, one per known algorithm.
+const PALETTE: [RGBColor; 14] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
@@ -56,6 +56,8 @@ const PALETTE: [RGBColor; 12] = [
     RGBColor(23, 190, 207),
     RGBColor(0, 0, 0),
     RGBColor(100, 100, 220),
+    RGBColor(90, 170, 120),
+    RGBColor(200, 160, 60),
 ];
 
 /// A fixed colour per algorithm: known names by position, others by a hash of the name.
@@ -655,6 +657,100 @@ pub fn loss_curves(
             .map_err(|e| perr(path, e))?;
     }
     legend(&mut chart, path, SeriesLabelPosition::UpperRight)?;
+    root.present().map_err(|e| perr(path, e))?;
+    Ok(Drawn::Written)
+}
+
+/// `tune_rule.png`: every thermostat of the tuned-rule grid (grey) as mean PPD against
+/// kWh/day on the tuning days, the front of the best thermostat at each swept λ (joined,
+/// labelled with λ), and the fixed policies.
+pub fn rule_sweep(
+    path: &Path,
+    search: &crate::baselines::RuleSearch,
+    rows: &[crate::baselines::SweepRow],
+    title: &str,
+) -> Result<Drawn, ReportError> {
+    if search.candidates.is_empty() {
+        return Ok(Drawn::Skipped("no candidates".into()));
+    }
+    hvacrl_sim::plot::ensure_font();
+    let pt = |t: &crate::baselines::Totals| (t.energy_kwh, t.mean_ppd);
+    let refs = [
+        ("off", pt(&search.off)),
+        ("high", pt(&search.high)),
+        ("record", pt(&search.record)),
+        ("rule", pt(&search.rule)),
+    ];
+    let all: Vec<(f64, f64)> = search
+        .candidates
+        .iter()
+        .map(|c| pt(&c.totals))
+        .chain(refs.iter().map(|r| r.1))
+        .filter(|p| p.0.is_finite() && p.1.is_finite())
+        .collect();
+    let (x0, x1) = padded_range(all.iter().map(|p| p.0), 0.06, 0.5, (0.0, 1.0));
+    let (y0, y1) = padded_range(all.iter().map(|p| p.1), 0.06, 0.5, (0.0, 1.0));
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 24))
+        .margin(16)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(|e| perr(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc("HVAC energy (kWh/day, fans + pump + heat pump)")
+        .y_desc("mean PPD (%)")
+        .label_style(("sans-serif", 16))
+        .draw()
+        .map_err(|e| perr(path, e))?;
+    chart
+        .draw_series(
+            search
+                .candidates
+                .iter()
+                .map(|c| Circle::new(pt(&c.totals), 3, RGBColor(150, 150, 150).mix(0.5).filled())),
+        )
+        .map_err(|e| perr(path, e))?;
+    let front: Vec<(f64, f64)> = rows.iter().map(|r| pt(&r.tuned.totals)).collect();
+    let blue = RGBColor(31, 119, 180);
+    chart
+        .draw_series(LineSeries::new(front.iter().copied(), blue.stroke_width(2)))
+        .map_err(|e| perr(path, e))?;
+    let mut labelled: Vec<(f64, f64)> = Vec::new();
+    for r in rows {
+        let p = pt(&r.tuned.totals);
+        let fresh = !labelled.contains(&p);
+        labelled.push(p);
+        let color = if r.admissible {
+            blue
+        } else {
+            RGBColor(214, 39, 40)
+        };
+        let label = if fresh {
+            format!("λ {}", r.lambda_p)
+        } else {
+            String::new()
+        };
+        chart
+            .draw_series(std::iter::once(
+                EmptyElement::at(p)
+                    + Circle::new((0, 0), 6, color.filled())
+                    + Text::new(label, (8, 4), ("sans-serif", 14).into_font()),
+            ))
+            .map_err(|e| perr(path, e))?;
+    }
+    for (name, p) in refs {
+        chart
+            .draw_series(std::iter::once(
+                EmptyElement::at(p)
+                    + Rectangle::new([(-6, -6), (6, 6)], BLACK.filled())
+                    + Text::new(name.to_string(), (10, -16), ("sans-serif", 17).into_font()),
+            ))
+            .map_err(|e| perr(path, e))?;
+    }
     root.present().map_err(|e| perr(path, e))?;
     Ok(Drawn::Written)
 }

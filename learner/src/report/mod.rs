@@ -22,6 +22,8 @@
 //! | `action_share.csv` | **Action-space reduction**: per mask source, max/min/mean remaining share of the 16,384 joint actions (%) over its states |
 //! | `cold_start.csv` | **Cold start**: reward, PPD and energy of full-random and masked-random, with masked relative to full (%) |
 //! | `cache.csv` | **Cache efficiency** of the mask service (only when measured) |
+//! | `paired.csv` | **Learners against the best baseline**: per learner, the mean paired difference of episode reward (and PPD, energy) to the non-learning controller with the best mean reward, over the (day, evaluation seed) starts both ran, with a Student-t 95 % interval |
+//! | `q_calibration.csv` | **Q calibration**: per value-based learner, mean \|Q(s₀, a₀) − G₀\| / \|G₀\| over its evaluated episodes (G₀ the discounted return with the DQN's γ) |
 //! | `auc.csv` | **Training-curve AUC**: per algorithm, the area under the mean learning curve divided by its span of environment steps (the mean episode reward over training), ± std over seeds |
 //! | `training_curves.png` | mean episode reward against environment steps, ±1 std band over seeds, AUC in the legend |
 //! | `action_share_day.png` | remaining action share (%, log scale) over the day for every masked algorithm |
@@ -81,6 +83,10 @@ pub struct ReportSummary {
     pub cold_start: Vec<ColdStartRow>,
     /// The training-curve AUC rows.
     pub auc: Vec<AucRow>,
+    /// Each learner against the best baseline, paired on the evaluation starts.
+    pub paired: Vec<stats::PairedRow>,
+    /// Q(s₀, a₀) against the discounted return, value-based learners.
+    pub q_calibration: Vec<stats::QCalibrationRow>,
 }
 
 /// The figures, in the order the report shows them: file name, caption.
@@ -126,6 +132,11 @@ pub fn write_report(inputs: &ReportInputs, out_dir: &Path) -> Result<ReportSumma
         csv("cache.csv", tables::cache_csv(&inputs.cache))?;
     }
     csv("auc.csv", tables::auc_csv(&auc))?;
+    csv("paired.csv", tables::paired_csv(&t.paired))?;
+    csv(
+        "q_calibration.csv",
+        tables::q_calibration_csv(&t.q_calibration),
+    )?;
 
     let mut drawn = Vec::new();
     for (name, caption) in FIGURES {
@@ -162,6 +173,8 @@ pub fn write_report(inputs: &ReportInputs, out_dir: &Path) -> Result<ReportSumma
         claim_numbers: t.claim_numbers,
         cold_start: t.cold_start,
         auc,
+        paired: t.paired,
+        q_calibration: t.q_calibration,
     })
 }
 
@@ -185,11 +198,21 @@ fn markdown(
         "Values are the mean ± sample standard deviation over seeds; a seed's value is its \
          mean over its held-out days. Relative changes are (x − baseline) / |baseline|.\n"
     );
-    let sections: [(&str, String, Option<&str>); 6] = [
+    let sections: [(&str, String, Option<&str>); 8] = [
         (
             "Overall performance",
             tables::overall_md(&t.overall),
             Some("overall.csv"),
+        ),
+        (
+            "Learners against the best baseline (paired on the evaluation starts)",
+            tables::paired_md(&t.paired),
+            Some("paired.csv"),
+        ),
+        (
+            "Q calibration",
+            tables::q_calibration_md(&t.q_calibration),
+            Some("q_calibration.csv"),
         ),
         (
             "Paper claims re-measured",

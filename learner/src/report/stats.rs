@@ -15,7 +15,7 @@ use crate::results::{CurvePoint, EvalEpisode, ReportInputs, ShareStats};
 
 /// The producer's algorithm names, in the order the tables list them; other names follow
 /// in alphabetical order.
-pub const KNOWN_ALGOS: [&str; 11] = [
+pub const KNOWN_ALGOS: [&str; 14] = [
     "masked-dqn",
     "dqn",
     "ppo",
@@ -27,6 +27,21 @@ pub const KNOWN_ALGOS: [&str; 11] = [
     "full-random",
     "rule",
     "record",
+    "tuned-rule",
+    "off",
+    "high",
+];
+
+/// The controllers that do not learn: the bars a learner is measured against.
+pub const BASELINES: [&str; 8] = [
+    "tuned-rule",
+    "rule",
+    "record",
+    "off",
+    "high",
+    "full-random",
+    "masked-random",
+    "llm",
 ];
 
 /// The vanilla (unmasked) RL algorithms that claim (b) compares the masked DQN against.
@@ -85,6 +100,8 @@ pub fn relative_change_pct(x: f64, base: f64) -> Option<f64> {
 /// One seed's means over its evaluated days.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SeedMeans {
+    /// The cross-validation fold (0 without folds).
+    pub fold: u32,
     /// The seed.
     pub seed: u64,
     /// Number of evaluated episodes (days).
@@ -99,20 +116,24 @@ pub struct SeedMeans {
     pub reward: f64,
     /// Allowed action share (fraction).
     pub mask_share: f64,
+    /// The mask source's share along the trajectories (fraction).
+    pub source_mask_share: f64,
 }
 
-/// Per-seed means of one algorithm's episodes, by ascending seed.
+/// Per-seed means of one algorithm's episodes, by ascending (fold, seed): with folds, each
+/// (fold, seed) pair is its own unit.
 pub fn seed_means(episodes: &[EvalEpisode], algo: &str) -> Vec<SeedMeans> {
-    let mut by_seed: BTreeMap<u64, Vec<&EvalEpisode>> = BTreeMap::new();
+    let mut by_seed: BTreeMap<(u32, u64), Vec<&EvalEpisode>> = BTreeMap::new();
     for e in episodes.iter().filter(|e| e.algo == algo) {
-        by_seed.entry(e.seed).or_default().push(e);
+        by_seed.entry((e.fold, e.seed)).or_default().push(e);
     }
     by_seed
         .into_iter()
-        .map(|(seed, eps)| {
+        .map(|((fold, seed), eps)| {
             let n = eps.len() as f64;
             let avg = |f: fn(&EvalEpisode) -> f64| eps.iter().map(|e| f(e)).sum::<f64>() / n;
             SeedMeans {
+                fold,
                 seed,
                 episodes: eps.len(),
                 mean_ppd: avg(|e| e.mean_ppd),
@@ -120,6 +141,7 @@ pub fn seed_means(episodes: &[EvalEpisode], algo: &str) -> Vec<SeedMeans> {
                 energy_kwh: avg(|e| e.energy_kwh),
                 reward: avg(|e| e.reward),
                 mask_share: avg(|e| e.mean_mask_share),
+                source_mask_share: avg(|e| e.source_mask_share),
             }
         })
         .collect()
@@ -146,6 +168,8 @@ pub struct OverallRow {
     pub reward: MeanStd,
     /// Allowed share of the joint actions (fraction; 1 unmasked).
     pub mask_share: MeanStd,
+    /// The mask source's share in the states this controller visits (fraction).
+    pub source_mask_share: MeanStd,
 }
 
 /// The "Overall performance" rows, one per algorithm with episodes.
@@ -172,7 +196,138 @@ pub fn overall_rows(episodes: &[EvalEpisode]) -> Vec<OverallRow> {
                 energy_kwh: col(|s| s.energy_kwh)?,
                 reward: col(|s| s.reward)?,
                 mask_share: col(|s| s.mask_share)?,
+                source_mask_share: col(|s| s.source_mask_share)?,
                 algo,
+            })
+        })
+        .collect()
+}
+
+/// A learner against the best baseline, paired on the evaluation starts.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PairedRow {
+    /// The learner.
+    pub algo: String,
+    /// The baseline with the highest mean episode reward.
+    pub baseline: String,
+    /// Pairs: the learner's episodes (every training seed) whose (day, evaluation seed)
+    /// the baseline also ran.
+    pub pairs: usize,
+    /// Mean of (learner − baseline) episode reward.
+    pub reward_diff: f64,
+    /// Its 95 % interval (Student t over the pairs).
+    pub reward_diff_ci95: [f64; 2],
+    /// Mean of (learner − baseline) mean PPD, % points.
+    pub ppd_diff: f64,
+    /// Mean of (learner − baseline) energy, kWh/day.
+    pub energy_diff_kwh: f64,
+}
+
+/// The two-sided 97.5 % quantile of Student's t with `df` degrees of freedom.
+pub fn t975(df: usize) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => f64::NAN,
+        1..=30 => T[df - 1],
+        31..=60 => 2.042 - (df - 30) as f64 * (2.042 - 2.000) / 30.0,
+        61..=120 => 2.000 - (df - 60) as f64 * (2.000 - 1.980) / 60.0,
+        _ => 1.960,
+    }
+}
+
+/// For each learner (an algorithm not in [`BASELINES`]), the paired difference to the
+/// baseline present with the highest mean reward in `overall`.
+pub fn paired_vs_best_baseline(episodes: &[EvalEpisode], overall: &[OverallRow]) -> Vec<PairedRow> {
+    let Some(best) = overall
+        .iter()
+        .filter(|r| BASELINES.contains(&r.algo.as_str()))
+        .max_by(|a, b| a.reward.mean.total_cmp(&b.reward.mean))
+    else {
+        return Vec::new();
+    };
+    let base: BTreeMap<(&str, u64), &EvalEpisode> = episodes
+        .iter()
+        .filter(|e| e.algo == best.algo)
+        .map(|e| ((e.day.as_str(), e.eval_seed), e))
+        .collect();
+    overall
+        .iter()
+        .filter(|r| !BASELINES.contains(&r.algo.as_str()))
+        .filter_map(|r| {
+            let pairs: Vec<(&EvalEpisode, &EvalEpisode)> = episodes
+                .iter()
+                .filter(|e| e.algo == r.algo)
+                .filter_map(|e| base.get(&(e.day.as_str(), e.eval_seed)).map(|b| (e, *b)))
+                .collect();
+            let d: Vec<f64> = pairs.iter().map(|(e, b)| e.reward - b.reward).collect();
+            let ms = mean_std(&d)?;
+            let half = if ms.n > 1 {
+                t975(ms.n - 1) * ms.std / (ms.n as f64).sqrt()
+            } else {
+                f64::NAN
+            };
+            let n = pairs.len() as f64;
+            Some(PairedRow {
+                algo: r.algo.clone(),
+                baseline: best.algo.clone(),
+                pairs: pairs.len(),
+                reward_diff: ms.mean,
+                reward_diff_ci95: [ms.mean - half, ms.mean + half],
+                ppd_diff: pairs
+                    .iter()
+                    .map(|(e, b)| e.mean_ppd - b.mean_ppd)
+                    .sum::<f64>()
+                    / n,
+                energy_diff_kwh: pairs
+                    .iter()
+                    .map(|(e, b)| e.energy_kwh - b.energy_kwh)
+                    .sum::<f64>()
+                    / n,
+            })
+        })
+        .collect()
+}
+
+/// How well a value-based learner's Q predicts its own return.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct QCalibrationRow {
+    pub algo: String,
+    pub episodes: usize,
+    /// Mean over episodes of |Q(s₀, a₀) − G₀| / |G₀|, G₀ the discounted return.
+    pub mean_rel_error: f64,
+    /// Mean Q(s₀, a₀) and mean G₀, reward units.
+    pub mean_q0: f64,
+    pub mean_return: f64,
+}
+
+/// The Q calibration of every algorithm whose episodes carry Q(s₀, a₀).
+pub fn q_calibration(episodes: &[EvalEpisode]) -> Vec<QCalibrationRow> {
+    algo_order(episodes.iter().map(|e| e.algo.as_str()))
+        .into_iter()
+        .filter_map(|algo| {
+            let eps: Vec<(f64, f64)> = episodes
+                .iter()
+                .filter(|e| e.algo == algo)
+                .filter_map(|e| e.q0.map(|q| (q, e.discounted_return)))
+                .collect();
+            if eps.is_empty() {
+                return None;
+            }
+            let n = eps.len() as f64;
+            Some(QCalibrationRow {
+                algo,
+                episodes: eps.len(),
+                mean_rel_error: eps
+                    .iter()
+                    .map(|(q, g)| (q - g).abs() / g.abs().max(1e-9))
+                    .sum::<f64>()
+                    / n,
+                mean_q0: eps.iter().map(|p| p.0).sum::<f64>() / n,
+                mean_return: eps.iter().map(|p| p.1).sum::<f64>() / n,
             })
         })
         .collect()
@@ -581,6 +736,10 @@ pub struct Tables {
     pub cold_start: Vec<ColdStartRow>,
     /// Mean learning curves (for the AUC table and the training-curve figure).
     pub curves: Vec<MeanCurve>,
+    /// Each learner against the best baseline, paired on the starts.
+    pub paired: Vec<PairedRow>,
+    /// Q(s₀, a₀) against the discounted return.
+    pub q_calibration: Vec<QCalibrationRow>,
 }
 
 impl Tables {
@@ -594,6 +753,8 @@ impl Tables {
             claim_numbers,
             cold_start,
             curves: mean_curves(&inputs.curves),
+            paired: paired_vs_best_baseline(&inputs.episodes, &overall),
+            q_calibration: q_calibration(&inputs.episodes),
             overall,
         }
     }

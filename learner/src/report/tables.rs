@@ -5,7 +5,9 @@
 
 use std::fmt::Write as _;
 
-use super::stats::{AucRow, ClaimRow, ColdStartRow, MeanStd, OverallRow};
+use super::stats::{
+    AucRow, ClaimRow, ColdStartRow, MeanStd, OverallRow, PairedRow, QCalibrationRow,
+};
 use crate::results::{CacheRow, ShareStats};
 
 /// Number of joint actions of the seven 4-level FCUs, 4^7.
@@ -92,6 +94,7 @@ pub fn overall_md(rows: &[OverallRow]) -> String {
                 pm(&r.energy_kwh, 2),
                 pm(&r.reward, 2),
                 format!("{:.2}", r.mask_share.mean * 100.0),
+                format!("{:.2}", r.source_mask_share.mean * 100.0),
                 r.seeds.to_string(),
                 r.days.to_string(),
             ]
@@ -105,6 +108,7 @@ pub fn overall_md(rows: &[OverallRow]) -> String {
             "energy (kWh/day)",
             "episode reward",
             "action share (%)",
+            "mask share along its days (%)",
             "seeds",
             "days",
         ],
@@ -129,6 +133,8 @@ pub fn overall_csv(rows: &[OverallRow]) -> String {
         "episode_reward_std",
         "mask_share",
         "mask_share_std",
+        "source_mask_share",
+        "source_mask_share_std",
     ]);
     for r in rows {
         let mut f = vec![
@@ -143,6 +149,7 @@ pub fn overall_csv(rows: &[OverallRow]) -> String {
             &r.energy_kwh,
             &r.reward,
             &r.mask_share,
+            &r.source_mask_share,
         ] {
             f.push(ms.mean.to_string());
             f.push(ms.std.to_string());
@@ -440,4 +447,118 @@ mod tests {
         let t = md_table(&["h"], &[vec!["a|b".into()]]);
         assert!(t.contains("a\\|b"), "{t}");
     }
+}
+
+/// "Learners against the best baseline" as Markdown.
+pub fn paired_md(rows: &[PairedRow]) -> String {
+    if rows.is_empty() {
+        return "Not measured (no learner, or no baseline evaluated on the same starts).\n"
+            .to_string();
+    }
+    let body: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| {
+            vec![
+                r.algo.clone(),
+                r.baseline.clone(),
+                r.pairs.to_string(),
+                format!("{:+.1}", r.reward_diff),
+                format!(
+                    "[{:+.1}, {:+.1}]",
+                    r.reward_diff_ci95[0], r.reward_diff_ci95[1]
+                ),
+                format!("{:+.2}", r.ppd_diff),
+                format!("{:+.2}", r.energy_diff_kwh),
+            ]
+        })
+        .collect();
+    md_table(
+        &[
+            "learner",
+            "best baseline",
+            "pairs",
+            "reward difference",
+            "95 % interval",
+            "PPD difference (points)",
+            "energy difference (kWh/day)",
+        ],
+        &body,
+    )
+}
+
+/// "Learners against the best baseline" as CSV.
+pub fn paired_csv(rows: &[PairedRow]) -> String {
+    let mut c = Csv::new(&[
+        "algo",
+        "baseline",
+        "pairs",
+        "reward_diff",
+        "reward_diff_ci95_lo",
+        "reward_diff_ci95_hi",
+        "ppd_diff",
+        "energy_diff_kwh",
+    ]);
+    for r in rows {
+        c.row([
+            r.algo.clone(),
+            r.baseline.clone(),
+            r.pairs.to_string(),
+            r.reward_diff.to_string(),
+            r.reward_diff_ci95[0].to_string(),
+            r.reward_diff_ci95[1].to_string(),
+            r.ppd_diff.to_string(),
+            r.energy_diff_kwh.to_string(),
+        ]);
+    }
+    c.into_string()
+}
+
+/// "Q calibration" as Markdown.
+pub fn q_calibration_md(rows: &[QCalibrationRow]) -> String {
+    if rows.is_empty() {
+        return "Not measured (no value-based learner evaluated).\n".to_string();
+    }
+    let body: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| {
+            vec![
+                r.algo.clone(),
+                r.episodes.to_string(),
+                format!("{:.3}", r.mean_rel_error),
+                format!("{:.1}", r.mean_q0),
+                format!("{:.1}", r.mean_return),
+            ]
+        })
+        .collect();
+    md_table(
+        &[
+            "algorithm",
+            "episodes",
+            "mean \\|Q(s0, a0) − G0\\| / \\|G0\\|",
+            "mean Q(s0, a0)",
+            "mean G0 (discounted return)",
+        ],
+        &body,
+    )
+}
+
+/// "Q calibration" as CSV.
+pub fn q_calibration_csv(rows: &[QCalibrationRow]) -> String {
+    let mut c = Csv::new(&[
+        "algo",
+        "episodes",
+        "mean_rel_error",
+        "mean_q0",
+        "mean_return",
+    ]);
+    for r in rows {
+        c.row([
+            r.algo.clone(),
+            r.episodes.to_string(),
+            r.mean_rel_error.to_string(),
+            r.mean_q0.to_string(),
+            r.mean_return.to_string(),
+        ]);
+    }
+    c.into_string()
 }

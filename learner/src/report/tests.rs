@@ -38,6 +38,11 @@ fn episode(algo: &str, seed: u64, d: usize) -> EvalEpisode {
         plant_kwh: e + s + d - 3.0,
         reward: r + 2.0 * (s - 0.5) + (d - 0.5),
         mean_mask_share: if algo.starts_with("masked") { 0.2 } else { 1.0 },
+        fold: 0,
+        eval_seed: 0,
+        source_mask_share: 0.2,
+        q0: None,
+        discounted_return: r,
     }
 }
 
