@@ -26,7 +26,7 @@ impl Context {
         }
     }
 
-    /// The `--task` preset, if one was given.
+    /// The `--task-preset`, if one was given.
     pub fn task(&self) -> Option<&str> {
         self.task.as_deref()
     }
@@ -41,7 +41,7 @@ impl Context {
         self.data_dir.as_deref()
     }
 
-    /// The user's layers: the config file, then `--task` (the command line wins).
+    /// The user's layers: the config file, then `--task-preset` (the command line wins).
     fn user_layers(&self) -> Result<Vec<Layer>> {
         let mut out: Vec<Layer> = self
             .config_file
@@ -53,7 +53,10 @@ impl Context {
         if let Some(t) = &self.task {
             // A JSON string is a valid TOML basic string.
             let value = serde_json::to_string(t)?;
-            out.push(Layer::new("--task", format!("[task]\npreset = {value}\n")));
+            out.push(Layer::new(
+                "--task-preset",
+                format!("[task]\npreset = {value}\n"),
+            ));
         }
         Ok(out)
     }

@@ -22,7 +22,7 @@ struct Cli {
     /// Task preset: "hvac" (the whole HVAC power, the default), "paper" (the paper code's
     /// fan-power reward) or "none"; overrides `[task] preset` of the config file.
     #[arg(long, global = true, value_name = "NAME")]
-    task: Option<String>,
+    task_preset: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -104,7 +104,7 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
-    let ctx = context::Context::new(cli.config, cli.data, cli.task);
+    let ctx = context::Context::new(cli.config, cli.data, cli.task_preset);
     let result = match cli.command {
         Command::Train(a) => commands::train::train(&ctx, a),
         Command::Eval(a) => commands::train::eval(&ctx, a),
@@ -131,5 +131,17 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// clap's own consistency check of every subcommand: duplicate flags, a global flag
+    /// that collides with a subcommand's (the `--task` of `llm` once did), bad defaults.
+    #[test]
+    fn the_command_line_is_consistent() {
+        super::Cli::command().debug_assert();
     }
 }

@@ -80,3 +80,28 @@ fn a_partial_file_overrides_only_its_keys() {
     assert!(text.contains("lambda_p = 2.5"), "{text}");
     assert!(text.contains("gamma = 0.99"), "{text}");
 }
+
+#[test]
+fn task_presets_are_chosen_by_flag_or_key_and_checked() {
+    let s = Scratch::new("task");
+    let out = hvacrl(&s.0, &["--task-preset", "paper", "config", "show"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(
+        text.contains("energy = \"fans\"") && text.contains("lambda_p = 50.0"),
+        "{text}"
+    );
+    let out = hvacrl(&s.0, &["config", "show"]);
+    let text = stdout(&out);
+    assert!(
+        text.contains("energy = \"hvac\"") && text.contains("preset = \"hvac\""),
+        "{text}"
+    );
+    let out = hvacrl(&s.0, &["--task-preset", "cheap", "config", "show"]);
+    assert!(!out.status.success());
+    let err = stderr(&out);
+    assert!(
+        err.contains("task.preset") && err.contains("cheap") && err.contains("paper"),
+        "{err}"
+    );
+}

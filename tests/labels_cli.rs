@@ -71,3 +71,30 @@ fn mask_parse_prints_sets_or_names_the_error() {
     let out = parse(&s, &good[..good.len() - 3]);
     assert!(!out.status.success());
 }
+
+#[test]
+fn labels_grid_measures_every_rule() {
+    let s = Scratch::new("grid");
+    let out = hvacrl(&s.0, &["labels", "grid", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
+    let rows = v.as_array().expect("rows");
+    assert_eq!(rows.len(), 16);
+    let share = |r: &serde_json::Value| r["train"]["mean_remaining_share"].as_f64().expect("share");
+    // "Seen once" keeps at least what a 5 % threshold keeps, k = 100 at least what k = 50 does.
+    for r in rows {
+        assert!((0.0..=1.0).contains(&share(r)), "{r}");
+        if r["tau"] == 0.0 {
+            let strict = rows
+                .iter()
+                .find(|o| {
+                    o["features"] == r["features"]
+                        && o["k"] == r["k"]
+                        && o["stay_put"] == r["stay_put"]
+                        && o["tau"] == 0.05
+                })
+                .expect("pair");
+            assert!(share(r) >= share(strict), "{r} vs {strict}");
+        }
+    }
+}

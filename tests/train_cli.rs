@@ -3,7 +3,8 @@
 use crate::util::{hvacrl, stderr, stdout, Scratch};
 
 /// A schedule small enough for a test: 16-16 hidden layers, updates every 40 steps.
-const TINY: &str = "[dqn]\nhidden = [16, 16]\nlearning_starts = 120\ntrain_freq = 40\ngradient_steps = 4\nbuffer_size = 2000\nbatch_size = 16\n";
+/// The tuned rule searches a grid of two thermostats on one start per day.
+const TINY: &str = "[dqn]\nhidden = [16, 16]\nlearning_starts = 120\ntrain_freq = 40\ngradient_steps = 4\nbuffer_size = 2000\nbatch_size = 16\n[tuned_rule]\nsetpoints_c = [24.0, 26.0]\ndead_bands_k = [1.0]\nlevel_steps_k = [1.0]\noff_when_empty = [true]\nseeds = 1\n";
 
 #[test]
 fn train_evaluates_reports_and_resumes() {
@@ -35,6 +36,9 @@ fn train_evaluates_reports_and_resumes() {
         "masked-random",
         "record",
         "rule",
+        "tuned-rule",
+        "off",
+        "high",
     ] {
         assert!(text.contains(algo), "table lacks {algo}:\n{text}");
     }
@@ -48,6 +52,8 @@ fn train_evaluates_reports_and_resumes() {
         "t/report/overall.csv",
         "t/report/training_curves.png",
         "t/report/pareto.png",
+        "t/report/paired.csv",
+        "t/report/q_calibration.csv",
     ] {
         assert!(s.path("runs").join(f).exists(), "{f} was not written");
     }
@@ -72,6 +78,21 @@ fn train_evaluates_reports_and_resumes() {
         .and_then(|e| e["mean_mask_share"].as_f64())
         .expect("share");
     assert!(share < 1.0, "share {share}");
+    // Every controller saw the same starts: (day, eval_seed) pairs match across them, and
+    // the starts differ between evaluation seeds (noise on by default) — checked in the
+    // simulator's tests; here the pairing keys exist and the value-based learners carry Q.
+    for e in eps.as_array().expect("array") {
+        assert!(e["eval_seed"].is_u64(), "{e}");
+        assert!(
+            e["source_mask_share"]
+                .as_f64()
+                .is_some_and(|x| x > 0.0 && x <= 1.0),
+            "{e}"
+        );
+        let q = &e["q0"];
+        let value_based = e["algo"] == "dqn" || e["algo"] == "masked-dqn";
+        assert_eq!(q.is_f64(), value_based, "{e}");
+    }
 
     // The replay file the run left is sound.
     let out = hvacrl(
@@ -136,6 +157,33 @@ fn train_evaluates_reports_and_resumes() {
     assert!(out.status.success(), "{}", stderr(&out));
     let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
     assert!(v["claims"].as_array().is_some_and(|c| !c.is_empty()));
+    let algos: Vec<&str> = v["overall"]
+        .as_array()
+        .expect("overall")
+        .iter()
+        .filter_map(|r| r["algo"].as_str())
+        .collect();
+    for a in ["off", "high", "tuned-rule", "dqn", "masked-dqn"] {
+        assert!(algos.contains(&a), "overall lacks {a}: {algos:?}");
+    }
+    let row = &v["overall"][0];
+    for k in ["reward", "mean_ppd", "energy_kwh"] {
+        for f in ["mean", "std", "n"] {
+            assert!(row[k][f].is_number(), "overall[0].{k}.{f}: {row}");
+        }
+    }
+    // Each learner against the best baseline, paired on the 3 days x 1 start.
+    let paired = v["paired"].as_array().expect("paired");
+    assert!(
+        paired.iter().any(|p| p["algo"] == "dqn" && p["pairs"] == 3),
+        "{paired:?}"
+    );
+    let q = v["q_calibration"].as_array().expect("q calibration");
+    assert!(
+        q.iter()
+            .any(|r| r["algo"] == "dqn" && r["mean_rel_error"].is_number()),
+        "{q:?}"
+    );
 
     // Runs combine into one report.
     let out = hvacrl(&s.0, &["report", "--run", "both", "--from", "t", "--json"]);
@@ -175,4 +223,92 @@ fn train_evaluates_reports_and_resumes() {
     );
     assert!(!out.status.success());
     assert!(stderr(&out).contains("cannot resume"), "{}", stderr(&out));
+}
+
+#[test]
+fn folds_hold_out_every_day_once() {
+    let s = Scratch::new("folds");
+    s.write("tiny.toml", TINY);
+    let out = hvacrl(
+        &s.0,
+        &[
+            "--config",
+            "tiny.toml",
+            "train",
+            "--folds",
+            "3",
+            "--steps",
+            "240",
+            "--algos",
+            "dqn",
+            "--eval-seeds",
+            "1",
+            "--run",
+            "f",
+            "--quiet",
+        ],
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    let eps: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(s.path("runs/f/results/episodes.json")).expect("episodes"),
+    )
+    .expect("json");
+    let dqn: Vec<&serde_json::Value> = eps
+        .as_array()
+        .expect("array")
+        .iter()
+        .filter(|e| e["algo"] == "dqn")
+        .collect();
+    // 15 days, each held out by exactly one fold.
+    let mut days: Vec<&str> = dqn.iter().filter_map(|e| e["day"].as_str()).collect();
+    assert_eq!(days.len(), 15, "{dqn:?}");
+    days.sort();
+    days.dedup();
+    assert_eq!(days.len(), 15);
+    let mut folds: Vec<u64> = dqn.iter().filter_map(|e| e["fold"].as_u64()).collect();
+    folds.dedup();
+    assert_eq!(folds, [0, 1, 2]);
+    for f in 0..3 {
+        assert!(s
+            .path(&format!("runs/f/fold-{f}/dqn-s0/checkpoint.safetensors"))
+            .exists());
+    }
+    let out = hvacrl(
+        &s.0,
+        &["train", "--folds", "3", "--workers", "2", "--run", "x"],
+    );
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("--folds"), "{}", stderr(&out));
+}
+
+#[test]
+fn tune_rule_searches_the_grid_and_sweeps_lambda() {
+    let s = Scratch::new("tune");
+    s.write("tiny.toml", TINY);
+    let out = hvacrl(
+        &s.0,
+        &[
+            "--config",
+            "tiny.toml",
+            "tune-rule",
+            "--lambdas",
+            "0,4,1000",
+            "--plot",
+            "sweep.png",
+            "--json",
+        ],
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
+    assert_eq!(v["candidates"], 2);
+    assert_eq!(v["preset"], "hvac");
+    let sweep = v["sweep"].as_array().expect("sweep");
+    assert_eq!(sweep.len(), 3);
+    // With energy a thousand times dearer than comfort, all-off is the best fixed policy.
+    assert_eq!(sweep[2]["admissible"], false, "{}", sweep[2]);
+    assert!(sweep[2]["off"].as_f64() > sweep[2]["high"].as_f64());
+    assert!(s.path("sweep.png").exists());
+    let out = hvacrl(&s.0, &["tune-rule", "--lambdas", "-1"]);
+    assert!(!out.status.success());
+    assert!(stderr(&out).contains("-1"), "{}", stderr(&out));
 }

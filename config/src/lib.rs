@@ -28,7 +28,7 @@ pub const DEFAULTS_TOML: &str = include_str!("../defaults.toml");
 /// [`DEFAULTS_TOML`] to form the default configuration.
 pub const CALIBRATED_TOML: &str = include_str!("../calibrated.toml");
 
-/// The task presets (`[task] preset`, `--task`): name, TOML overrides.
+/// The task presets (`[task] preset`, `--task-preset`): name, TOML overrides.
 pub const TASK_PRESETS: [(&str, &str); 2] = [
     ("hvac", include_str!("../tasks/hvac.toml")),
     ("paper", include_str!("../tasks/paper.toml")),
@@ -369,7 +369,7 @@ mod tests {
         // the preset only replaces the defaults.
         let layers = [
             Layer::new("mine.toml", "[reward]\nlambda_p = 7.0\n"),
-            Layer::new("--task", "[task]\npreset = \"paper\"\n"),
+            Layer::new("--task-preset", "[task]\npreset = \"paper\"\n"),
         ];
         let c = Config::from_layers(true, &layers).unwrap();
         assert_eq!(

@@ -11,6 +11,7 @@
 //! | `shares.json` | [`ShareStats`]: remaining action share of each mask source |
 //! | `cache.json` | [`CacheRow`]s: the mask service's cache-efficiency measurement |
 //! | `notes.json` | free text lines shown at the top of the report |
+//! | `front.json` | [`FrontPoint`]s: the tuned rule's front over λ on the held-out days |
 //!
 //! Shares are fractions in `[0, 1]` of the 4^7 = 16,384 joint fan-level actions; the
 //! report shows them in percent.
@@ -178,6 +179,26 @@ pub struct ReportInputs {
     pub cache: Vec<CacheRow>,
     /// Free text lines shown at the top of the report (mask source, schedule, ...).
     pub notes: Vec<String>,
+    /// The tuned rule's front: the best thermostat at each swept λ, evaluated on the
+    /// held-out days (for the Pareto figure).
+    #[serde(default)]
+    pub front: Vec<FrontPoint>,
+}
+
+/// One point of the tuned rule's front: the thermostat that is best at `lambda_p` on the
+/// training days, evaluated on the held-out days with the evaluation starts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrontPoint {
+    /// The energy weight it is best at (the task's λ times a factor).
+    pub lambda_p: f64,
+    /// Its parameters, as text.
+    pub thermostat: String,
+    /// Fold (0 without `--folds`).
+    pub fold: u32,
+    /// Mean PPD over the held-out episodes, %.
+    pub mean_ppd: f64,
+    /// Mean HVAC energy per held-out day, kWh.
+    pub energy_kwh: f64,
 }
 
 /// File names of the record kinds inside a run directory.
@@ -194,6 +215,8 @@ pub mod files {
     pub const CACHE: &str = "cache.json";
     /// Note lines.
     pub const NOTES: &str = "notes.json";
+    /// [`super::FrontPoint`]s.
+    pub const FRONT: &str = "front.json";
 }
 
 impl ReportInputs {
@@ -209,10 +232,11 @@ impl ReportInputs {
             shares: read_vec(&dir.join(files::SHARES))?,
             cache: read_vec(&dir.join(files::CACHE))?,
             notes: read_vec(&dir.join(files::NOTES))?,
+            front: read_vec(&dir.join(files::FRONT))?,
         })
     }
 
-    /// Writes all six JSON files into `dir` (created if needed), empty vectors included,
+    /// Writes all seven JSON files into `dir` (created if needed), empty vectors included,
     /// so that a later [`load`](Self::load) gives back exactly these inputs.
     ///
     /// The large files (curves, traces) are compact; the others are pretty-printed.
@@ -227,6 +251,7 @@ impl ReportInputs {
         write_json(&dir.join(files::SHARES), &self.shares, true)?;
         write_json(&dir.join(files::CACHE), &self.cache, true)?;
         write_json(&dir.join(files::NOTES), &self.notes, true)?;
+        write_json(&dir.join(files::FRONT), &self.front, true)?;
         Ok(())
     }
 
@@ -240,6 +265,7 @@ impl ReportInputs {
         self.traces.extend(other.traces);
         self.shares.extend(other.shares);
         self.cache.extend(other.cache);
+        self.front.extend(other.front);
         for note in other.notes {
             if !self.notes.contains(&note) {
                 self.notes.push(note);
@@ -254,6 +280,7 @@ impl ReportInputs {
             && self.traces.is_empty()
             && self.shares.is_empty()
             && self.cache.is_empty()
+            && self.front.is_empty()
     }
 }
 
@@ -364,6 +391,13 @@ mod tests {
                 episode_reward: -40.0,
             }],
             notes: vec!["mask source: knn".into()],
+            front: vec![FrontPoint {
+                lambda_p: 4.0,
+                thermostat: "setpoint 26.5 °C".into(),
+                fold: 0,
+                mean_ppd: 9.5,
+                energy_kwh: 50.25,
+            }],
         }
     }
 

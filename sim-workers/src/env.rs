@@ -491,7 +491,9 @@ mod tests {
 
     #[test]
     fn observation_follows_the_layout() {
-        let cfg = Config::defaults();
+        let mut cfg = Config::defaults();
+        // The recorded 09:00 temperatures exactly (the default adds 0.5 °C of noise).
+        cfg.episodes.initial_temp_noise_c = 0.0;
         let lib = library(&cfg);
         let mut env = Env::new(&cfg, lib.clone()).unwrap();
         let day = lib.train()[0];

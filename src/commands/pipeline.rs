@@ -373,7 +373,7 @@ pub(crate) fn child_command(ctx: &Context) -> Result<Command> {
         c.arg("--data").arg(d);
     }
     if let Some(t) = ctx.task() {
-        c.arg("--task").arg(t);
+        c.arg("--task-preset").arg(t);
     }
     // SAFETY: prctl only sets this child's parent-death signal; it allocates nothing and
     // is async-signal-safe, as pre_exec requires.

@@ -142,8 +142,14 @@ pub fn run(ctx: &Context, a: SimArgs) -> Result<()> {
             "  metered       {metered_kwh:8.2} kWh  (the record's heat-pump meter, same hours: compare with plant)"
         );
         println!(
-            "  total reward  {:8.1}     (lambda_P = {})",
-            s.total_reward, cfg.reward.lambda_p
+            "  total reward  {:8.1}     (task {:?}: lambda_P = {} per kW of {} power)",
+            s.total_reward,
+            cfg.task.preset,
+            cfg.reward.lambda_p,
+            match cfg.reward.energy {
+                hvacrl_config::EnergyTerm::Hvac => "HVAC",
+                hvacrl_config::EnergyTerm::Fans => "fan",
+            }
         );
         if let Some(p) = &a.out {
             println!("  steps written to {}", p.display());

@@ -312,6 +312,9 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
                 for e in &mut inputs.episodes {
                     e.fold = f as u32;
                 }
+                for p in &mut inputs.front {
+                    p.fold = f as u32;
+                }
                 for sh in &mut inputs.shares {
                     sh.source = format!("fold {f}: {}", sh.source);
                 }
@@ -841,6 +844,26 @@ fn evaluate_all(
         tuned.high.reward,
         tuned.record.reward
     ));
+    // The front over λ on the held-out days: the best thermostat at each weight.
+    let mut swept: Vec<hvacrl_learner::baselines::ThermostatParams> = Vec::new();
+    for factor in [0.0, 0.25, 0.5, 1.0, 1.5, 2.0, 4.0] {
+        let lambda = factor * s.cfg.reward.lambda_p;
+        let p = tuned.best_at(lambda).params;
+        if swept.contains(&p) {
+            continue;
+        }
+        swept.push(p);
+        let t = hvacrl_learner::baselines::totals(&s.cfg, &s.library, &days, &seeds, &|| {
+            Box::new(Thermostat::new("front", p))
+        })?;
+        inputs.front.push(hvacrl_learner::results::FrontPoint {
+            lambda_p: lambda,
+            thermostat: p.to_string(),
+            fold: 0,
+            mean_ppd: t.mean_ppd,
+            energy_kwh: t.energy_kwh,
+        });
+    }
     let params = tuned.best().params;
     jobs.push((
         "tuned-rule".into(),
@@ -1084,6 +1107,7 @@ pub fn eval(ctx: &Context, a: EvalArgs) -> Result<()> {
     inputs.episodes.clear();
     inputs.traces.clear();
     inputs.shares.clear();
+    inputs.front.clear();
     inputs.merge(evaluate_all(&s, &nets, a.seeds, false)?);
     finish(&dir, inputs, started)
 }
@@ -1143,6 +1167,9 @@ fn combine_runs(cfg: &Config, runs: &[String]) -> Result<ReportInputs> {
             }
         }
         out.cache.extend(r.cache);
+        if out.front.is_empty() {
+            out.front = r.front;
+        }
         for n in r.notes {
             out.notes.push(format!("{run}: {n}"));
         }

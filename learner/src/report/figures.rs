@@ -423,7 +423,11 @@ pub fn cold_start(path: &Path, traces: &[StepTrace]) -> Result<Drawn, ReportErro
 
 /// `pareto.png`: energy (kWh/day) against mean PPD (%), one small point per algorithm and
 /// seed (its mean over days), a large labelled marker per algorithm (mean over seeds).
-pub fn pareto(path: &Path, episodes: &[EvalEpisode]) -> Result<Drawn, ReportError> {
+pub fn pareto(
+    path: &Path,
+    episodes: &[EvalEpisode],
+    front: &[crate::results::FrontPoint],
+) -> Result<Drawn, ReportError> {
     if episodes.is_empty() {
         return Ok(Drawn::Skipped("no evaluated episodes".into()));
     }
@@ -440,14 +444,33 @@ pub fn pareto(path: &Path, episodes: &[EvalEpisode]) -> Result<Drawn, ReportErro
             (a.clone(), pts)
         })
         .collect();
-    let all = || seeds.iter().flat_map(|(_, p)| p.iter().copied());
+    // The tuned rule's front over λ, per fold (one line each), by rising energy.
+    let mut fronts: BTreeMap<u32, Vec<(f64, f64, f64)>> = BTreeMap::new();
+    for f in front {
+        if f.energy_kwh.is_finite() && f.mean_ppd.is_finite() {
+            fronts
+                .entry(f.fold)
+                .or_default()
+                .push((f.energy_kwh, f.mean_ppd, f.lambda_p));
+        }
+    }
+    for pts in fronts.values_mut() {
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+    }
+    let front_pts = || fronts.values().flat_map(|v| v.iter().map(|p| (p.0, p.1)));
+    let all = || {
+        seeds
+            .iter()
+            .flat_map(|(_, p)| p.iter().copied())
+            .chain(front_pts())
+    };
     let (x0, x1) = padded_range(all().map(|p| p.0), 0.08, 0.5, (0.0, 1.0));
     let (y0, y1) = padded_range(all().map(|p| p.1), 0.08, 0.5, (0.0, 1.0));
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(|e| perr(path, e))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(
-            "Energy against comfort (small: seeds, large: algorithm mean)",
+            "Energy against comfort (small: seeds, large: mean; grey: tuned-rule front over λ)",
             ("sans-serif", 26),
         )
         .margin(16)
@@ -462,6 +485,27 @@ pub fn pareto(path: &Path, episodes: &[EvalEpisode]) -> Result<Drawn, ReportErro
         .label_style(("sans-serif", 16))
         .draw()
         .map_err(|e| perr(path, e))?;
+    let grey = RGBColor(110, 110, 110);
+    for (k, pts) in fronts.values().enumerate() {
+        chart
+            .draw_series(LineSeries::new(
+                pts.iter().map(|p| (p.0, p.1)),
+                grey.stroke_width(2),
+            ))
+            .map_err(|e| perr(path, e))?;
+        chart
+            .draw_series(pts.iter().map(|p| {
+                let label = if k == 0 {
+                    format!("λ {}", p.2)
+                } else {
+                    String::new()
+                };
+                EmptyElement::at((p.0, p.1))
+                    + Circle::new((0, 0), 4, grey.filled())
+                    + Text::new(label, (6, 6), ("sans-serif", 13).into_font())
+            }))
+            .map_err(|e| perr(path, e))?;
+    }
     for (algo, pts) in &seeds {
         if pts.is_empty() {
             continue;

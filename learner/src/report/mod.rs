@@ -28,7 +28,7 @@
 //! | `training_curves.png` | mean episode reward against environment steps, ±1 std band over seeds, AUC in the legend |
 //! | `action_share_day.png` | remaining action share (%, log scale) over the day for every masked algorithm |
 //! | `cold_start.png` | per-step reward over one day for full-random and masked-random, mean ± std over seeds |
-//! | `pareto.png` | energy against mean PPD: a point per algorithm and seed, a large labelled marker per algorithm |
+//! | `pareto.png` | energy against mean PPD: a point per algorithm and seed, a large labelled marker per algorithm, and the tuned rule's front over λ on the same days (grey) |
 //! | `room6_day.png` | Room 6's occupancy, fan level and air temperature over one day of masked-dqn (or the first traced algorithm) |
 //!
 //! How each number is computed is in [`stats`]; how each figure is drawn in [`figures`].
@@ -145,7 +145,7 @@ pub fn write_report(inputs: &ReportInputs, out_dir: &Path) -> Result<ReportSumma
             "training_curves.png" => figures::training_curves(&path, &t.curves)?,
             "action_share_day.png" => figures::action_share_day(&path, &inputs.traces)?,
             "cold_start.png" => figures::cold_start(&path, &inputs.traces)?,
-            "pareto.png" => figures::pareto(&path, &inputs.episodes)?,
+            "pareto.png" => figures::pareto(&path, &inputs.episodes, &inputs.front)?,
             _ => figures::room6_day(&path, &inputs.traces)?,
         };
         match outcome {
@@ -195,8 +195,10 @@ fn markdown(
     }
     let _ = writeln!(
         s,
-        "Values are the mean ± sample standard deviation over seeds; a seed's value is its \
-         mean over its held-out days. Relative changes are (x − baseline) / |baseline|.\n"
+        "Values are the mean ± sample standard deviation over seeds (over (fold, seed) \
+         pairs with `--folds`); a seed's value is its mean over its held-out days; the \
+         reward's standard error is that standard deviation over √seeds. Relative changes \
+         are (x − baseline) / |baseline|.\n"
     );
     let sections: [(&str, String, Option<&str>); 8] = [
         (

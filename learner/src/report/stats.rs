@@ -784,6 +784,61 @@ mod tests {
         assert_eq!(relative_change_pct(1.0, 0.0), None);
     }
 
+    fn ep(algo: &str, seed: u64, day: &str, eval_seed: u64, reward: f64) -> EvalEpisode {
+        EvalEpisode {
+            algo: algo.into(),
+            seed,
+            day: day.into(),
+            mean_ppd: 10.0,
+            mean_abs_pmv: 0.3,
+            energy_kwh: 50.0,
+            fan_kwh: 1.0,
+            pump_kwh: 9.0,
+            plant_kwh: 40.0,
+            reward,
+            mean_mask_share: 1.0,
+            fold: 0,
+            eval_seed,
+            source_mask_share: 0.2,
+            q0: (algo == "dqn").then_some(reward * 0.5),
+            discounted_return: reward,
+        }
+    }
+
+    #[test]
+    fn learners_are_paired_with_the_best_baseline_on_the_same_starts() {
+        let mut eps = Vec::new();
+        for (d, day) in ["2021-08-12", "2021-08-17"].iter().enumerate() {
+            for s in 0..2u64 {
+                let base = -100.0 * (d as f64 + 1.0) - 10.0 * s as f64;
+                eps.push(ep("tuned-rule", s, day, s, base));
+                eps.push(ep("off", s, day, s, base - 500.0));
+                // The learner (training seed 7) is worse by 1, 2, 3, 4 on the four starts.
+                let k = (2 * d as u64 + s + 1) as f64;
+                eps.push(ep("dqn", 7, day, s, base - k));
+            }
+        }
+        let overall = overall_rows(&eps);
+        let p = paired_vs_best_baseline(&eps, &overall);
+        assert_eq!(p.len(), 1);
+        assert_eq!(
+            (p[0].algo.as_str(), p[0].baseline.as_str()),
+            ("dqn", "tuned-rule")
+        );
+        assert_eq!(p[0].pairs, 4);
+        assert!(close(p[0].reward_diff, -2.5));
+        // sd of {1,2,3,4} = √(5/3); t(3) = 3.182.
+        let half = 3.182 * (5.0f64 / 3.0).sqrt() / 2.0;
+        assert!(close(p[0].reward_diff_ci95[0], -2.5 - half));
+        assert!(close(p[0].reward_diff_ci95[1], -2.5 + half));
+        assert_eq!(t975(14), 2.145);
+        assert_eq!(t975(1000), 1.96);
+        let q = q_calibration(&eps);
+        assert_eq!(q.len(), 1);
+        assert_eq!(q[0].episodes, 4);
+        assert!(close(q[0].mean_rel_error, 0.5));
+    }
+
     #[test]
     fn order_puts_known_names_first() {
         let o = algo_order(["zeta", "dqn", "alpha", "masked-dqn", "dqn"]);

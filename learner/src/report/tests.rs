@@ -230,7 +230,8 @@ fn full_report_writes_tables_and_figures() {
     let dir = scratch("full");
     let summary = write_report(&inputs(&ALL), &dir).expect("report");
     assert!(summary.skipped.is_empty(), "{:?}", summary.skipped);
-    assert_eq!(summary.written.len(), 6 + 5 + 1);
+    // 8 CSV tables (paired and Q calibration included), 5 figures, report.md.
+    assert_eq!(summary.written.len(), 8 + 5 + 1);
 
     let rows = csv_rows(&dir.join("overall.csv"));
     assert_eq!(rows.len(), 4);
@@ -255,6 +256,8 @@ fn full_report_writes_tables_and_figures() {
     for needle in [
         "mask source: knn",
         "## Overall performance",
+        "## Learners against the best baseline",
+        "## Q calibration",
         "## Paper claims re-measured",
         "−39 %",
         "+24.0 %",
