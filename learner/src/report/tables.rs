@@ -429,28 +429,6 @@ pub fn auc_csv(rows: &[AucRow]) -> String {
     c.into_string()
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn csv_quotes_only_when_needed() {
-        let mut c = Csv::new(&["a", "b"]);
-        c.row(["x,y".to_string(), "say \"hi\"".to_string()]);
-        c.row(["plain".to_string(), "1.5".to_string()]);
-        assert_eq!(
-            c.into_string(),
-            "a,b\n\"x,y\",\"say \"\"hi\"\"\"\nplain,1.5\n"
-        );
-    }
-
-    #[test]
-    fn markdown_escapes_pipes() {
-        let t = md_table(&["h"], &[vec!["a|b".into()]]);
-        assert!(t.contains("a\\|b"), "{t}");
-    }
-}
-
 /// "Learners against the best baseline" as Markdown.
 pub fn paired_md(rows: &[PairedRow]) -> String {
     if rows.is_empty() {
@@ -563,4 +541,26 @@ pub fn q_calibration_csv(rows: &[QCalibrationRow]) -> String {
         ]);
     }
     c.into_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn csv_quotes_only_when_needed() {
+        let mut c = Csv::new(&["a", "b"]);
+        c.row(["x,y".to_string(), "say \"hi\"".to_string()]);
+        c.row(["plain".to_string(), "1.5".to_string()]);
+        assert_eq!(
+            c.into_string(),
+            "a,b\n\"x,y\",\"say \"\"hi\"\"\"\nplain,1.5\n"
+        );
+    }
+
+    #[test]
+    fn markdown_escapes_pipes() {
+        let t = md_table(&["h"], &[vec!["a|b".into()]]);
+        assert!(t.contains("a\\|b"), "{t}");
+    }
 }
