@@ -273,6 +273,19 @@ fn folds_hold_out_every_day_once() {
             .path(&format!("runs/f/fold-{f}/dqn-s0/checkpoint.safetensors"))
             .exists());
     }
+    // Each fold's training curve stays its own (one curve per fold and seed).
+    let curves: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(s.path("runs/f/results/curves.json")).expect("curves"),
+    )
+    .expect("json");
+    let mut curve_folds: Vec<u64> = curves
+        .as_array()
+        .expect("array")
+        .iter()
+        .filter_map(|c| c["fold"].as_u64())
+        .collect();
+    curve_folds.dedup();
+    assert_eq!(curve_folds, [0, 1, 2]);
     let out = hvacrl(
         &s.0,
         &["train", "--folds", "3", "--workers", "2", "--run", "x"],

@@ -1423,6 +1423,7 @@ pub fn train_pg(
                     seed: spec.seed,
                     env_step: env_steps,
                     episode_reward: ep_reward,
+                    fold: 0,
                 });
                 last_ep_reward = ep_reward;
                 ep_reward = 0.0;

@@ -94,6 +94,9 @@ pub struct CurvePoint {
     pub env_step: u64,
     /// Total reward of the training episode.
     pub episode_reward: f64,
+    /// The cross-validation fold (`hvacrl train --folds K`; 0 for the configured split).
+    #[serde(default)]
+    pub fold: u32,
 }
 
 /// One control step of an evaluated day (for the time-series figures).
@@ -359,6 +362,7 @@ mod tests {
                 seed: 3,
                 env_step: 120,
                 episode_reward: -50.0,
+                fold: 0,
             }],
             traces: vec![StepTrace {
                 algo: "dqn".into(),

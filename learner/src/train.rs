@@ -355,6 +355,7 @@ pub fn train_dqn(
                 seed: spec.seed,
                 env_step: env_steps,
                 episode_reward: ep_reward,
+                fold: 0,
             });
             last_ep_reward = ep_reward;
             ep_reward = 0.0;

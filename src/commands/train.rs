@@ -315,6 +315,9 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
                 for p in &mut inputs.front {
                     p.fold = f as u32;
                 }
+                for c in &mut inputs.curves {
+                    c.fold = f as u32;
+                }
                 for sh in &mut inputs.shares {
                     sh.source = format!("fold {f}: {}", sh.source);
                 }

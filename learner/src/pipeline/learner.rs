@@ -244,6 +244,7 @@ pub fn run_learner(
                         seed: ts.seed,
                         env_step: p.consumed,
                         episode_reward: e.1,
+                        fold: 0,
                     });
                     p.last_episode_reward = e.1;
                     p.episodes += 1;

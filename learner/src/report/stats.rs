@@ -671,9 +671,10 @@ pub fn mean_curves(curves: &[CurvePoint]) -> Vec<MeanCurve> {
     algo_order(curves.iter().map(|c| c.algo.as_str()))
         .into_iter()
         .filter_map(|algo| {
-            let mut by_seed: BTreeMap<u64, Vec<&CurvePoint>> = BTreeMap::new();
+            // One curve per (fold, seed): the folds' runs are separate trainings.
+            let mut by_seed: BTreeMap<(u32, u64), Vec<&CurvePoint>> = BTreeMap::new();
             for p in curves.iter().filter(|p| p.algo == algo) {
-                by_seed.entry(p.seed).or_default().push(p);
+                by_seed.entry((p.fold, p.seed)).or_default().push(p);
             }
             let seeds: Vec<Vec<(f64, f64)>> = by_seed.values().map(|v| seed_curve(v)).collect();
             let lo = seeds
@@ -851,6 +852,7 @@ mod tests {
             seed,
             env_step,
             episode_reward: r,
+            fold: 0,
         }
     }
 

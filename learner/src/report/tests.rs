@@ -77,6 +77,7 @@ fn curve(algo: &str, seed: u64) -> Vec<CurvePoint> {
                 seed,
                 env_step,
                 episode_reward: base + seed as f64 + 0.001 * env_step as f64,
+                fold: 0,
             }
         })
         .collect()
