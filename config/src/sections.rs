@@ -226,6 +226,24 @@ pub enum EnergyTerm {
     Fans,
 }
 
+impl EnergyTerm {
+    /// The charged part of a power or energy, given the whole HVAC figure and the fans'.
+    pub fn charged(self, hvac: f64, fans: f64) -> f64 {
+        match self {
+            EnergyTerm::Hvac => hvac,
+            EnergyTerm::Fans => fans,
+        }
+    }
+
+    /// What it charges, for messages ("HVAC (fans + pump + heat pump)", "fan").
+    pub fn describe(self) -> &'static str {
+        match self {
+            EnergyTerm::Hvac => "HVAC (fans + pump + heat pump)",
+            EnergyTerm::Fans => "fan",
+        }
+    }
+}
+
 /// The task preset: a named set of reward and episode keys applied over the defaults and
 /// under the user's file (`config/tasks/*.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -4,7 +4,6 @@
 use std::sync::Arc;
 
 use hvacrl_mask::llm::decode::LlmModel;
-use hvacrl_mask::source::MaskSource;
 use hvacrl_schema::layout::ObsWindow;
 use hvacrl_schema::{JointAction, Mask, Rng};
 use hvacrl_sim::env::Env;
@@ -213,20 +212,6 @@ impl Controller for QPolicy {
         let q = self.net.q_values(obs, &mut self.ws);
         q.get(action.index() as usize)
             .map(|&v| v as f64 / self.reward_scale)
-    }
-}
-
-/// The mask a controller acts under: the source's mask for masked controllers, the full
-/// mask otherwise.
-pub fn mask_for(
-    source: &dyn MaskSource,
-    masked: bool,
-    obs: &ObsWindow,
-) -> Result<Mask, hvacrl_mask::source::MaskSourceError> {
-    if masked {
-        source.mask(obs)
-    } else {
-        Ok(Mask::FULL)
     }
 }
 

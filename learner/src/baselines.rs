@@ -9,7 +9,7 @@
 
 use std::sync::Arc;
 
-use hvacrl_config::{Config, EnergyTerm};
+use hvacrl_config::Config;
 use hvacrl_mask::source::FullSource;
 use hvacrl_schema::layout::{self, ObsWindow};
 use hvacrl_schema::{JointAction, Mask};
@@ -221,11 +221,7 @@ pub fn totals(
         t.energy_kwh += e.energy_kwh / n;
         t.fan_kwh += e.fan_kwh / n;
         t.ppd_sum += e.mean_ppd * steps / n;
-        let charged = match cfg.reward.energy {
-            EnergyTerm::Hvac => e.energy_kwh,
-            EnergyTerm::Fans => e.fan_kwh,
-        };
-        t.charged_kw_sum += charged * per_hour / n;
+        t.charged_kw_sum += cfg.reward.energy.charged(e.energy_kwh, e.fan_kwh) * per_hour / n;
         t.reward += e.reward / n;
     }
     Ok(t)

@@ -285,11 +285,7 @@ impl Env {
         let pump_kw = acc.pump_w * inv / 1000.0;
         let plant_kw = acc.plant_w * inv / 1000.0;
         let total_kw = fan_kw + pump_kw + plant_kw;
-        let charged_kw = match self.energy {
-            EnergyTerm::Hvac => total_kw,
-            EnergyTerm::Fans => fan_kw,
-        };
-        let reward = -ppd_mean - self.lambda_p * charged_kw;
+        let reward = -ppd_mean - self.lambda_p * self.energy.charged(total_kw, fan_kw);
         let done = self.step_index >= self.steps_per_episode;
         let features = self.features(m_end);
         layout::push_step(&mut self.obs, &features);

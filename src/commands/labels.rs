@@ -98,6 +98,8 @@ fn grid(ctx: &Context, json: bool) -> Result<()> {
     let record = ctx.record(&cfg)?;
     let (train, test) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
     let mut rows = Vec::new();
+    // Which row is the configured rule (every `[labels]` key equal).
+    let mut configured = Vec::new();
     // (name, previous levels weight, time weight)
     let feature_sets: [(&'static str, f64, f64); 2] = [
         ("15: outdoor + 7 temps + 7 occupancies", 0.0, 0.0),
@@ -120,6 +122,7 @@ fn grid(ctx: &Context, json: bool) -> Result<()> {
                         .iter()
                         .map(|s| index.label(&s.step_features(), None))
                         .collect();
+                    configured.push(l == cfg.labels);
                     rows.push(GridRow {
                         features,
                         tau,
@@ -145,21 +148,15 @@ fn grid(ctx: &Context, json: bool) -> Result<()> {
         "{:<40} {:>10} {:>5} {:>9} {:>24} {:>8} {:>24} {:>8}",
         "features", "tau", "k", "stay-put", "train share %", "logged", "held-out share %", "logged"
     );
-    let cur = &cfg.labels;
-    for r in &rows {
-        let pct = |s: &LabelStats| {
-            format!(
-                "{:.2} / {:.2} / {:.2}",
-                100.0 * s.mean_remaining_share,
-                100.0 * s.max_remaining_share,
-                100.0 * s.min_remaining_share
-            )
-        };
-        let is_current = r.tau == cur.tau
-            && r.k == cur.k
-            && r.stay_put == cur.stay_put
-            && (r.features.starts_with("15")
-                == (cur.weight_prev_levels == 0.0 && cur.weight_time == 0.0));
+    let pct = |s: &LabelStats| {
+        format!(
+            "{:.2} / {:.2} / {:.2}",
+            100.0 * s.mean_remaining_share,
+            100.0 * s.max_remaining_share,
+            100.0 * s.min_remaining_share
+        )
+    };
+    for (r, &is_current) in rows.iter().zip(&configured) {
         println!(
             "{:<40} {:>10} {:>5} {:>9} {:>24} {:>7.1}% {:>24} {:>7.1}%{}",
             r.features,

@@ -146,10 +146,7 @@ pub fn run(ctx: &Context, a: SimArgs) -> Result<()> {
             s.total_reward,
             cfg.task.preset,
             cfg.reward.lambda_p,
-            match cfg.reward.energy {
-                hvacrl_config::EnergyTerm::Hvac => "HVAC",
-                hvacrl_config::EnergyTerm::Fans => "fan",
-            }
+            cfg.reward.energy.describe()
         );
         if let Some(p) = &a.out {
             println!("  steps written to {}", p.display());

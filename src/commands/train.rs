@@ -397,10 +397,7 @@ fn train_split(
         "task {:?}: reward = -PPD - {} x {} power (kW); the day's last step {}; start-temperature noise {} °C (evaluation starts fixed per day and evaluation seed)",
         c.task.preset,
         c.reward.lambda_p,
-        match c.reward.energy {
-            hvacrl_config::EnergyTerm::Hvac => "HVAC (fans + pump + heat pump)",
-            hvacrl_config::EnergyTerm::Fans => "fan",
-        },
+        c.reward.energy.describe(),
         if c.episodes.terminal_at_end { "is terminal" } else { "bootstraps (time limit)" },
         c.episodes.initial_temp_noise_c
     ));
