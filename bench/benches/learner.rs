@@ -2,7 +2,7 @@
 //! masks as in plain DQN, narrow masks as in masked DQN).
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use hvacrl_bench::learner::{batch, learner, narrow_mask};
+use hvacrl_bench::learner::{batch, learner, narrow_mask, Head};
 use hvacrl_schema::{Mask, Rng};
 
 fn updates(c: &mut Criterion) {
@@ -14,7 +14,7 @@ fn updates(c: &mut Criterion) {
         (256, Mask::FULL, "batch_256_full"),
         (256, narrow_mask(), "batch_256_narrow"),
     ] {
-        let mut dqn = learner(&[256, 256]);
+        let mut dqn = learner(&[256, 256], Head::Joint);
         let data = batch(&mut Rng::seed_from_u64(3), b, m);
         g.bench_function(name, |bch| bch.iter(|| dqn.update(&data)));
     }

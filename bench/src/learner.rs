@@ -1,10 +1,11 @@
-//! Learner speed: DQN gradient updates per second over the 16,384-way head, at a given
-//! batch size, with full masks (plain DQN: the target max needs the whole head) and with
-//! narrow masks (masked DQN: the target max is taken inside the mask).
+//! Learner speed: DQN gradient updates per second over the 16,384-way head or the factored
+//! one, at a given batch size, with full masks (plain DQN: the joint target max needs the
+//! whole head) and with narrow masks (masked DQN: the target max is taken inside the mask).
 
 use std::time::Instant;
 
 use hvacrl_learner::dqn::{Dqn, DqnParams, Normalizer, QNetwork};
+pub use hvacrl_learner::qhead::Head;
 use hvacrl_schema::{Mask, Rng, Transition};
 use serde::Serialize;
 
@@ -14,6 +15,8 @@ pub struct LearnerBench {
     pub batch: usize,
     /// "full" (plain DQN) or "narrow" (masked DQN with a 12-action next-state mask).
     pub masks: String,
+    /// "joint" or "factored".
+    pub head: String,
     pub updates: u32,
     pub updates_per_s: f64,
     pub ms_per_update: f64,
@@ -44,16 +47,19 @@ pub fn batch(rng: &mut Rng, n: usize, mask: Mask) -> Vec<Transition> {
         .collect()
 }
 
-/// A learner with the paper's network (130 → 256 → 256 → 16,384).
-pub fn learner(hidden: &[usize]) -> Dqn {
+/// A learner with the paper's network (130 → 256 → 256 → 16,384, `Head::Joint`) or the
+/// factored head (130 → 256 → 256 → 30).
+pub fn learner(hidden: &[usize], head: Head) -> Dqn {
     let mut rng = Rng::seed_from_u64(1);
     Dqn::new(
-        QNetwork::new(hidden, Normalizer::identity(), &mut rng),
+        QNetwork::new(hidden, head, Normalizer::identity(), &mut rng),
         DqnParams {
             gamma: 0.99,
             learning_rate: 2.3e-3,
             max_grad_norm: 10.0,
             reward_scale: 1.0,
+            double: false,
+            decomposed: false,
         },
     )
 }
@@ -61,8 +67,14 @@ pub fn learner(hidden: &[usize]) -> Dqn {
 /// Time `updates` updates at `batch_size` after `warmup` untimed ones (a long warm-up
 /// reaches the steady state of a training run, where most head rows' Adam moments have
 /// decayed for hundreds of steps).
-pub fn learner_updates(batch_size: usize, mask: Mask, updates: u32, warmup: u32) -> LearnerBench {
-    let mut dqn = learner(&[256, 256]);
+pub fn learner_updates(
+    batch_size: usize,
+    mask: Mask,
+    head: Head,
+    updates: u32,
+    warmup: u32,
+) -> LearnerBench {
+    let mut dqn = learner(&[256, 256], head);
     let mut rng = Rng::seed_from_u64(2);
     let batches: Vec<Vec<Transition>> = (0..8).map(|_| batch(&mut rng, batch_size, mask)).collect();
     for k in 0..warmup.max(1) {
@@ -76,6 +88,7 @@ pub fn learner_updates(batch_size: usize, mask: Mask, updates: u32, warmup: u32)
     LearnerBench {
         batch: batch_size,
         masks: if mask == Mask::FULL { "full" } else { "narrow" }.to_string(),
+        head: head.name().to_string(),
         updates,
         updates_per_s: updates as f64 / s,
         ms_per_update: 1e3 * s / updates as f64,

@@ -299,6 +299,8 @@ impl bincode::Encode for Wire {
         t.action.encode(e)?;
         t.done.encode(e)?;
         t.truncated.encode(e)?;
+        t.horizon.encode(e)?;
+        t.zone_rewards.encode(e)?;
         t.episode_id.encode(e)?;
         t.policy_version.encode(e)
     }
@@ -319,6 +321,10 @@ impl<C> bincode::Decode<C> for Wire {
             action: bincode::Decode::decode(d)?,
             done: bincode::Decode::decode(d)?,
             truncated: bincode::Decode::decode(d)?,
+            horizon: bincode::Decode::decode(d)?,
+            _pad: 0,
+            zone_rewards: bincode::Decode::decode(d)?,
+            _pad2: 0,
             episode_id: bincode::Decode::decode(d)?,
             policy_version: bincode::Decode::decode(d)?,
         }))

@@ -424,6 +424,31 @@ pub struct DqnConfig {
     pub mask_penalty: f64,
     pub reward_scale: f64,
     pub max_grad_norm: f64,
+    pub head: QHead,
+    pub double: bool,
+    pub n_step: u32,
+    pub decomposed: bool,
+}
+
+/// The Q-network's output head (`[dqn] head`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum QHead {
+    /// One output per joint action, 16,384 (the paper's network).
+    #[default]
+    Joint,
+    /// A state value, one advantage branch per FCU and a shared "any fan on" term.
+    Factored,
+}
+
+impl QHead {
+    /// The config spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            QHead::Joint => "joint",
+            QHead::Factored => "factored",
+        }
+    }
 }
 
 /// Process layout of a training run.

@@ -639,6 +639,14 @@ impl Config {
         positive("dqn.mask_penalty", d.mask_penalty)?;
         within("dqn.reward_scale", d.reward_scale, 1e-9, 1e9)?;
         within("dqn.max_grad_norm", d.max_grad_norm, 0.0, 1e12)?;
+        int_within("dqn.n_step", d.n_step as u64, 1, 120)?;
+        if d.decomposed && d.head != crate::QHead::Factored {
+            return fail(
+                "dqn.decomposed",
+                true,
+                "false unless dqn.head = \"factored\" (the zones' parts need a branch each)",
+            );
+        }
 
         let pp = &self.pipeline;
         int_within("pipeline.workers", pp.workers as u64, 1, 1024)?;

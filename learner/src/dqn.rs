@@ -1,26 +1,35 @@
 //! Masked DQN (the paper's Algorithm 1) and plain DQN, which is the same learner fed full
-//! masks.
+//! masks, with the options of `[dqn]` that make it learn on this task.
 //!
-//! - Q-network: an MLP over the normalised 130-feature window to the 16,384 joint actions.
+//! - Q-network: an MLP over the normalised 130-feature window to a [`Head`]: the 16,384
+//!   joint actions (`head = "joint"`, the paper's) or one branch per FCU (`"factored"`,
+//!   see [`crate::qhead`]).
 //! - Action selection: ε-greedy; exploration draws uniformly from the allowed set and the
 //!   greedy action is the argmax over allowed actions only (Q-value masking with −C is
 //!   the same as taking the max inside the mask, which is how it is computed).
-//! - Bellman target: `r + γ (1 − done) max_{a' ∈ M(s')} Q_target(s', a')` with the next
-//!   state's mask carried in the transition. Time-limit ends (`truncated`) bootstrap, as
-//!   Stable-Baselines3 does with `handle_timeout_termination`.
+//! - Bellman target: `r + γ^h (1 − done) max_{a' ∈ M(s')} Q_target(s', a')` with the next
+//!   state's mask carried in the transition and `h` its [`Transition::horizon`] (n-step
+//!   returns, `[dqn] n_step`, summed by [`crate::nstep`]). With `double = true` the max is
+//!   Double DQN's: `Q_target(s', argmax_{a' ∈ M(s')} Q_online(s', a'))`. Time-limit ends
+//!   (`truncated`) bootstrap, as Stable-Baselines3 does with `handle_timeout_termination`.
 //! - Loss: Huber (smooth L1) on Q(s, a) − target, Adam, global gradient-norm clip 10
-//!   (SB3's DQN defaults); the target network is copied every `target_update_interval`
-//!   environment steps.
+//!   (SB3's DQN defaults); rewards are multiplied by `reward_scale` in the target; the
+//!   target network is copied every `target_update_interval` environment steps.
 //!
-//! Speed (DESIGN.md, "Where the time goes"): the online Q(s, a) uses only the taken
-//! action's head row; the target max is taken inside the masks: the head rows of the
-//! union of the batch's allowed next actions are gathered once and multiplied in one GEMM
-//! (the full 0.5 GFLOP head is used only when that union covers half the actions or more).
+//! Speed (DESIGN.md, "Where the time goes"): with the joint head the online Q(s, a) uses
+//! only the taken action's head row; the target max is taken inside the masks: the head
+//! rows of the union of the batch's allowed next actions are gathered once and multiplied
+//! in one GEMM (the full 0.5 GFLOP head is used only when that union covers half the
+//! actions or more). The factored head's 30 outputs make both a small dense pass.
 
 use hvacrl_schema::layout::{ObsWindow, OBS_DIM};
 use hvacrl_schema::{JointAction, Mask, Rng, Transition, N_ACTIONS};
 
 use crate::nn::{clip_scale, Adam, Grads, Mlp, Workspace};
+use crate::qhead::{
+    factored_expand, factored_grad, factored_max, factored_parts, factored_parts_grad, factored_q,
+    head_of_width, head_width, Head, FACTORED_OUT, N_PARTS,
+};
 
 /// Greedy actions inside masks of at most this many actions come from dot products with
 /// the allowed head rows; larger masks use the whole head.
@@ -94,6 +103,13 @@ pub struct DqnParams {
     pub max_grad_norm: f64,
     /// Multiplies rewards in the target.
     pub reward_scale: f64,
+    /// Double DQN: the online network picks the next action inside the mask, the target
+    /// network values it.
+    pub double: bool,
+    /// Decomposed targets (factored head only): each zone's utility learns its own part
+    /// of the reward and the state value the shared rest, each with its own Huber loss;
+    /// the next action is the joint greedy one.
+    pub decomposed: bool,
 }
 
 /// A Q-network with its normaliser: what acts, and what a checkpoint holds.
@@ -104,15 +120,39 @@ pub struct QNetwork {
 }
 
 impl QNetwork {
-    /// A fresh network `OBS_DIM → hidden… → N_ACTIONS`.
-    pub fn new(hidden: &[usize], norm: Normalizer, rng: &mut Rng) -> QNetwork {
+    /// A fresh network `OBS_DIM → hidden… → head`.
+    pub fn new(hidden: &[usize], head: Head, norm: Normalizer, rng: &mut Rng) -> QNetwork {
         let mut sizes = vec![OBS_DIM];
         sizes.extend_from_slice(hidden);
-        sizes.push(N_ACTIONS);
+        sizes.push(head_width(head));
         QNetwork {
             mlp: Mlp::new(&sizes, rng),
             norm,
         }
+    }
+
+    /// A network from loaded parts, after checking that its input is the observation
+    /// window and its output one of the heads.
+    pub fn from_parts(mlp: Mlp, norm: Normalizer) -> Result<QNetwork, String> {
+        if mlp.n_in() != OBS_DIM || norm.mean.len() != OBS_DIM || norm.inv_std.len() != OBS_DIM {
+            return Err(format!(
+                "a Q-network takes the {OBS_DIM}-feature window; this one takes {} (normaliser {})",
+                mlp.n_in(),
+                norm.mean.len()
+            ));
+        }
+        if head_of_width(mlp.n_out()).is_none() {
+            return Err(format!(
+                "a Q-network has {N_ACTIONS} outputs (joint head) or {FACTORED_OUT} (factored head); this one has {}",
+                mlp.n_out()
+            ));
+        }
+        Ok(QNetwork { mlp, norm })
+    }
+
+    /// The head, read from the output width.
+    pub fn head(&self) -> Head {
+        head_of_width(self.mlp.n_out()).unwrap_or(Head::Joint)
     }
 
     /// Load the batch's observations into the workspace input.
@@ -146,6 +186,15 @@ impl QNetwork {
         ws: &mut Workspace,
     ) -> Vec<JointAction> {
         self.load(ws, obs.iter());
+        if self.head() == Head::Factored {
+            self.mlp.forward(ws);
+            return ws
+                .output()
+                .chunks_exact(FACTORED_OUT)
+                .zip(masks)
+                .map(|(out, &m)| factored_max(out, m).1)
+                .collect();
+        }
         self.mlp.forward_hidden(ws);
         let n_h = self.mlp.head().n_in;
         let mut scratch = Vec::new();
@@ -166,11 +215,46 @@ impl QNetwork {
             .collect()
     }
 
-    /// All Q-values of one observation (diagnostics, tests).
+    /// Q(s, a) for a batch of (observation, action) pairs, into `out`.
+    pub fn q_at(
+        &self,
+        obs: &[ObsWindow],
+        actions: &[JointAction],
+        ws: &mut Workspace,
+        out: &mut Vec<f32>,
+    ) {
+        self.load(ws, obs.iter());
+        out.clear();
+        match self.head() {
+            Head::Factored => {
+                self.mlp.forward(ws);
+                out.extend(
+                    ws.output()
+                        .chunks_exact(FACTORED_OUT)
+                        .zip(actions)
+                        .map(|(o, &a)| factored_q(o, a)),
+                );
+            }
+            Head::Joint => {
+                self.mlp.forward_hidden(ws);
+                let head = self.mlp.head();
+                let n_h = head.n_in;
+                out.extend(actions.iter().enumerate().map(|(i, a)| {
+                    let k = a.index() as usize;
+                    crate::nn::dot(head.row(k), &ws.hidden()[i * n_h..(i + 1) * n_h]) + head.b[k]
+                }));
+            }
+        }
+    }
+
+    /// All 16,384 Q-values of one observation (diagnostics, tests).
     pub fn q_values(&self, obs: &ObsWindow, ws: &mut Workspace) -> Vec<f32> {
         self.load(ws, std::iter::once(obs));
         self.mlp.forward(ws);
-        ws.output().to_vec()
+        match self.head() {
+            Head::Joint => ws.output().to_vec(),
+            Head::Factored => factored_expand(ws.output()),
+        }
     }
 }
 
@@ -221,6 +305,10 @@ pub struct Dqn {
     targets: Vec<f32>,
     rows: Vec<usize>,
     d: Vec<f32>,
+    next_obs: Vec<ObsWindow>,
+    next_actions: Vec<JointAction>,
+    /// Decomposed targets, one per part (shared, zones).
+    part_targets: Vec<[f32; N_PARTS]>,
 }
 
 impl Dqn {
@@ -244,6 +332,9 @@ impl Dqn {
             targets: Vec::new(),
             rows: Vec::new(),
             d: Vec::new(),
+            next_obs: Vec::new(),
+            next_actions: Vec::new(),
+            part_targets: Vec::new(),
         }
     }
 
@@ -266,10 +357,104 @@ impl Dqn {
         }
     }
 
-    /// The masked Bellman targets of a batch (target network).
+    /// The masked Bellman targets of a batch (target network; Double DQN's with
+    /// `params.double`).
     fn compute_targets(&mut self, batch: &[Transition]) {
-        let gamma = self.params.gamma as f32;
+        let masks: Vec<Mask> = batch
+            .iter()
+            .map(|t| Mask::new(t.next_mask).unwrap_or(Mask::FULL))
+            .collect();
+        if self.params.decomposed && self.target.head() == Head::Factored {
+            self.decomposed_targets(batch, &masks);
+            return;
+        }
+        if self.params.double {
+            self.next_obs.clear();
+            self.next_obs.extend(batch.iter().map(|t| t.next_obs));
+            self.next_actions = self
+                .online
+                .greedy(&self.next_obs, &masks, &mut self.ws_online);
+            self.target.q_at(
+                &self.next_obs,
+                &self.next_actions,
+                &mut self.ws_target,
+                &mut self.targets,
+            );
+        } else if self.target.head() == Head::Factored {
+            let tgt = &self.target;
+            tgt.load(&mut self.ws_target, batch.iter().map(|t| &t.next_obs));
+            tgt.mlp.forward(&mut self.ws_target);
+            self.targets.clear();
+            self.targets.extend(
+                self.ws_target
+                    .output()
+                    .chunks_exact(FACTORED_OUT)
+                    .zip(&masks)
+                    .map(|(o, &m)| factored_max(o, m).0),
+            );
+        } else {
+            self.joint_masked_max(batch, &masks);
+        }
+        let gamma = self.params.gamma;
         let scale = self.params.reward_scale as f32;
+        for (y, t) in self.targets.iter_mut().zip(batch) {
+            let cont = if t.done != 0 { 0.0 } else { 1.0 };
+            let discount = gamma.powi(t.horizon.max(1) as i32) as f32;
+            *y = scale * t.reward + discount * cont * *y;
+        }
+    }
+
+    /// Decomposed targets: the next action is the joint greedy one inside the mask (the
+    /// online network's with `double`, else the target network's); each part bootstraps
+    /// from the target network's same part at that action:
+    /// `y_k = scale · r_k + γ^h (1 − done) part_k(s', a*)`, with `r_0` the shared rest
+    /// `reward − Σ zone_rewards`.
+    fn decomposed_targets(&mut self, batch: &[Transition], masks: &[Mask]) {
+        self.next_obs.clear();
+        self.next_obs.extend(batch.iter().map(|t| t.next_obs));
+        let tgt = &self.target;
+        tgt.load(&mut self.ws_target, batch.iter().map(|t| &t.next_obs));
+        tgt.mlp.forward(&mut self.ws_target);
+        if self.params.double {
+            self.next_actions = self
+                .online
+                .greedy(&self.next_obs, masks, &mut self.ws_online);
+        } else {
+            self.next_actions.clear();
+            self.next_actions.extend(
+                self.ws_target
+                    .output()
+                    .chunks_exact(FACTORED_OUT)
+                    .zip(masks)
+                    .map(|(o, &m)| factored_max(o, m).1),
+            );
+        }
+        let gamma = self.params.gamma;
+        let scale = self.params.reward_scale as f32;
+        self.part_targets.clear();
+        self.targets.clear();
+        for (i, t) in batch.iter().enumerate() {
+            let o = &self.ws_target.output()[i * FACTORED_OUT..(i + 1) * FACTORED_OUT];
+            let next = factored_parts(o, self.next_actions[i]);
+            let cont = if t.done != 0 { 0.0 } else { 1.0 };
+            let discount = gamma.powi(t.horizon.max(1) as i32) as f32 * cont;
+            let zones: f32 = t.zone_rewards.iter().sum();
+            let y: [f32; N_PARTS] = std::array::from_fn(|k| {
+                let r = if k == 0 {
+                    t.reward - zones
+                } else {
+                    t.zone_rewards[k - 1]
+                };
+                scale * r + discount * next[k]
+            });
+            self.targets.push(y.iter().sum());
+            self.part_targets.push(y);
+        }
+    }
+
+    /// `max_{a' ∈ M(s')} Q_target(s', a')` of a batch with the joint head, into
+    /// `self.targets`.
+    fn joint_masked_max(&mut self, batch: &[Transition], masks: &[Mask]) {
         let tgt = &self.target;
         tgt.load(&mut self.ws_target, batch.iter().map(|t| &t.next_obs));
         tgt.mlp.forward_hidden(&mut self.ws_target);
@@ -278,14 +463,10 @@ impl Dqn {
         // The union of the batch's allowed next actions: one GEMM over those head rows
         // (gathered once) serves every sample, instead of a row gather per sample and
         // allowed action. When the union covers most of the head, the head itself is used.
-        let masks: Vec<Mask> = batch
-            .iter()
-            .map(|t| Mask::new(t.next_mask).unwrap_or(Mask::FULL))
-            .collect();
         self.col_of.clear();
         self.col_of.resize(N_ACTIONS, u32::MAX);
         let mut n_union = 0u32;
-        for m in &masks {
+        for m in masks {
             if *m == Mask::FULL {
                 n_union = N_ACTIONS as u32;
                 break;
@@ -338,10 +519,6 @@ impl Dqn {
                 self.targets.push(best);
             }
         }
-        for (y, t) in self.targets.iter_mut().zip(batch) {
-            let cont = if t.done != 0 { 0.0 } else { 1.0 };
-            *y = scale * t.reward + gamma * cont * *y;
-        }
     }
 
     /// One gradient step on a batch of transitions.
@@ -349,30 +526,60 @@ impl Dqn {
         self.compute_targets(batch);
         let net = &self.online;
         net.load(&mut self.ws_online, batch.iter().map(|t| &t.obs));
-        net.mlp.forward_hidden(&mut self.ws_online);
-        let n_h = net.mlp.head().n_in;
-        let head = net.mlp.head();
         let b = batch.len() as f32;
-        self.rows.clear();
-        self.d.clear();
         let (mut loss, mut mean_q) = (0f64, 0f64);
-        for (i, t) in batch.iter().enumerate() {
-            let a = (t.action as usize).min(N_ACTIONS - 1);
-            let h = &self.ws_online.hidden()[i * n_h..(i + 1) * n_h];
-            let q = crate::nn::dot(head.row(a), h) + head.b[a];
-            let e = q - self.targets[i];
+        let mut huber = |e: f32| {
             // Huber with δ = 1: gradient clipped to ±1.
             loss += if e.abs() <= 1.0 {
                 0.5 * (e * e) as f64
             } else {
                 (e.abs() - 0.5) as f64
             };
-            mean_q += q as f64;
-            self.rows.push(a);
-            self.d.push(e.clamp(-1.0, 1.0) / b);
+            e.clamp(-1.0, 1.0) / b
+        };
+        match net.head() {
+            Head::Factored => {
+                net.mlp.forward(&mut self.ws_online);
+                self.d.clear();
+                self.d.resize(batch.len() * FACTORED_OUT, 0.0);
+                let out = self.ws_online.output();
+                let decomposed = self.params.decomposed;
+                for (i, t) in batch.iter().enumerate() {
+                    let a = t.joint_action().unwrap_or(JointAction::OFF);
+                    let o = &out[i * FACTORED_OUT..(i + 1) * FACTORED_OUT];
+                    let d = &mut self.d[i * FACTORED_OUT..(i + 1) * FACTORED_OUT];
+                    mean_q += factored_q(o, a) as f64;
+                    if decomposed {
+                        let parts = factored_parts(o, a);
+                        let y = &self.part_targets[i];
+                        let g: [f32; N_PARTS] = std::array::from_fn(|k| huber(parts[k] - y[k]));
+                        factored_parts_grad(a, &g, d);
+                    } else {
+                        let g = huber(factored_q(o, a) - self.targets[i]);
+                        factored_grad(a, g, d);
+                    }
+                }
+                net.mlp
+                    .backward_dense(&mut self.ws_online, &self.d, &mut self.grads);
+            }
+            Head::Joint => {
+                net.mlp.forward_hidden(&mut self.ws_online);
+                let n_h = net.mlp.head().n_in;
+                let head = net.mlp.head();
+                self.rows.clear();
+                self.d.clear();
+                for (i, t) in batch.iter().enumerate() {
+                    let a = (t.action as usize).min(N_ACTIONS - 1);
+                    let h = &self.ws_online.hidden()[i * n_h..(i + 1) * n_h];
+                    let q = crate::nn::dot(head.row(a), h) + head.b[a];
+                    mean_q += q as f64;
+                    self.rows.push(a);
+                    self.d.push(huber(q - self.targets[i]));
+                }
+                net.mlp
+                    .backward_rows(&mut self.ws_online, &self.rows, &self.d, &mut self.grads);
+            }
         }
-        net.mlp
-            .backward_rows(&mut self.ws_online, &self.rows, &self.d, &mut self.grads);
         let norm = self.grads.norm_sq().sqrt();
         let scale = clip_scale(&self.grads, self.params.max_grad_norm);
         self.opt.step(&mut self.online.mlp, &self.grads, scale);
@@ -415,7 +622,7 @@ mod tests {
 
     fn dqn(seed: u64) -> Dqn {
         let mut rng = Rng::seed_from_u64(seed);
-        let net = QNetwork::new(&[32, 32], Normalizer::identity(), &mut rng);
+        let net = QNetwork::new(&[32, 32], Head::Joint, Normalizer::identity(), &mut rng);
         Dqn::new(
             net,
             DqnParams {
@@ -423,6 +630,8 @@ mod tests {
                 learning_rate: 1e-3,
                 max_grad_norm: 10.0,
                 reward_scale: 1.0,
+                double: false,
+                decomposed: false,
             },
         )
     }
@@ -474,6 +683,170 @@ mod tests {
             let expect = t.reward + 0.99 * best;
             assert!((y - expect).abs() < 1e-3, "{y} vs {expect}");
         }
+    }
+
+    fn dqn_with(seed: u64, head: Head, double: bool) -> Dqn {
+        let mut d = dqn(seed);
+        let mut rng = Rng::seed_from_u64(seed + 100);
+        d.online = QNetwork::new(&[32, 32], head, Normalizer::identity(), &mut rng);
+        d.target = QNetwork::new(&[32, 32], head, Normalizer::identity(), &mut rng);
+        d.opt = Adam::new(&d.online.mlp, 1e-3);
+        d.grads = d.online.mlp.zero_grads();
+        d.params.double = double;
+        d
+    }
+
+    /// A batch whose next masks cover the cases: full, a single action, Cartesian sets,
+    /// off-or-low only; with done, truncated and multi-step transitions.
+    fn mixed_batch(rng: &mut Rng) -> Vec<Transition> {
+        let masks = [
+            small_mask(),
+            Mask::FULL,
+            Mask::singleton(JointAction::ALL_HIGH),
+            Mask::from_zone_sets([0b0011; 7]).expect("valid"),
+            Mask::from_zone_sets([0b1111, 0b1111, 0b0001, 0b1111, 0b0011, 0b0001, 0b0110])
+                .expect("valid"),
+        ];
+        (0..10)
+            .map(|k| {
+                let mut t = transition(rng, Mask::FULL, masks[k % masks.len()]);
+                t.horizon = 1 + (k % 3) as u32;
+                t.done = (k % 4 == 3) as u8;
+                t.truncated = (k % 5 == 4) as u8;
+                t
+            })
+            .collect()
+    }
+
+    /// Brute-force target of one transition: over all 16,384 actions, −C outside the
+    /// mask; Double DQN picks with the online network and values with the target.
+    fn brute_target(d: &Dqn, t: &Transition) -> f32 {
+        let mut ws = Workspace::default();
+        let m = Mask::new(t.next_mask).expect("valid");
+        let penalised = |q: &[f32]| -> Vec<f32> {
+            (0..N_ACTIONS)
+                .map(|a| {
+                    let act = JointAction::from_index(a as u32).expect("in range");
+                    q[a] + if m.contains(act) { 0.0 } else { -1e9 }
+                })
+                .collect()
+        };
+        let qt = d.target.q_values(&t.next_obs, &mut ws);
+        let next = if d.params.double {
+            let qo = penalised(&d.online.q_values(&t.next_obs, &mut ws));
+            let a = (0..N_ACTIONS)
+                .max_by(|&x, &y| qo[x].total_cmp(&qo[y]))
+                .expect("non-empty");
+            qt[a]
+        } else {
+            penalised(&qt).into_iter().fold(f32::NEG_INFINITY, f32::max)
+        };
+        let cont = if t.done != 0 { 0.0 } else { 1.0 };
+        t.reward + 0.99f32.powi(t.horizon as i32) * cont * next
+    }
+
+    /// Every combination of head and Double DQN computes the brute-force target,
+    /// including episode ends (no bootstrap after `done`, a bootstrap after `truncated`)
+    /// and the γ^h of n-step transitions.
+    #[test]
+    fn targets_of_both_heads_with_and_without_double_equal_brute_force() {
+        let mut rng = Rng::seed_from_u64(21);
+        for head in [Head::Joint, Head::Factored] {
+            for double in [false, true] {
+                let mut d = dqn_with(22, head, double);
+                let batch = mixed_batch(&mut rng);
+                d.compute_targets(&batch);
+                for (k, (t, &y)) in batch.iter().zip(&d.targets).enumerate() {
+                    let want = brute_target(&d, t);
+                    assert!(
+                        (y - want).abs() < 1e-3 * want.abs().max(1.0),
+                        "{head:?} double={double} sample {k}: {y} vs brute force {want}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// Decomposed targets: the parts sum to the brute-force target of the whole reward
+    /// (the next action is the joint argmax inside the mask, of the target network or,
+    /// with Double DQN, of the online one), and each zone's part bootstraps from that
+    /// zone's utility alone.
+    #[test]
+    fn decomposed_targets_sum_to_the_brute_force_target() {
+        let mut rng = Rng::seed_from_u64(25);
+        for double in [false, true] {
+            let mut d = dqn_with(26, Head::Factored, double);
+            d.params.decomposed = true;
+            let mut batch = mixed_batch(&mut rng);
+            for t in &mut batch {
+                // Zone parts summing to less than the reward: a shared rest remains.
+                t.zone_rewards = std::array::from_fn(|z| t.reward * 0.1 * (z as f32 + 1.0) / 7.0);
+            }
+            d.compute_targets(&batch);
+            let mut ws = Workspace::default();
+            for (k, t) in batch.iter().enumerate() {
+                let want = brute_target(&d, t);
+                let y = d.part_targets[k];
+                let sum: f32 = y.iter().sum();
+                assert!(
+                    (sum - want).abs() < 1e-3 * want.abs().max(1.0),
+                    "double={double} sample {k}: parts sum {sum} vs {want}"
+                );
+                let a = d.next_actions[k];
+                d.target.load(&mut ws, std::iter::once(&t.next_obs));
+                d.target.mlp.forward(&mut ws);
+                let u = factored_parts(ws.output(), a);
+                let cont = if t.done != 0 { 0.0 } else { 1.0 };
+                let disc = 0.99f32.powi(t.horizon as i32) * cont;
+                for z in 0..7 {
+                    let w = t.zone_rewards[z] + disc * u[1 + z];
+                    assert!((y[1 + z] - w).abs() < 1e-4, "zone {z}: {} vs {w}", y[1 + z]);
+                }
+            }
+            // And it learns: the loss falls on a fixed batch.
+            d.params.gamma = 0.0;
+            let first = d.update(&batch).loss;
+            let mut last = first;
+            for _ in 0..300 {
+                last = d.update(&batch).loss;
+            }
+            assert!(last < first * 0.1, "loss {first} -> {last}");
+        }
+    }
+
+    /// The factored head regresses a fixed reward too, and its greedy action is the best
+    /// allowed one of its expanded Q-values.
+    #[test]
+    fn factored_head_learns_and_acts_inside_the_mask() {
+        let mut d = dqn_with(23, Head::Factored, false);
+        d.params.gamma = 0.0;
+        let mut rng = Rng::seed_from_u64(24);
+        let batch: Vec<Transition> = (0..16)
+            .map(|_| {
+                let mut t = transition(&mut rng, small_mask(), Mask::FULL);
+                t.reward = 3.0;
+                t
+            })
+            .collect();
+        let first = d.update(&batch).loss;
+        let mut last = first;
+        for _ in 0..300 {
+            last = d.update(&batch).loss;
+        }
+        assert!(last < 0.01 && last < first, "loss {first} -> {last}");
+        let m = small_mask();
+        let a = d.greedy(&[batch[0].obs], &[m])[0];
+        assert!(m.contains(a));
+        let mut ws = Workspace::default();
+        let q = d.online.q_values(&batch[0].obs, &mut ws);
+        let best = m
+            .iter()
+            .map(|a| q[a.index() as usize])
+            .fold(f32::NEG_INFINITY, f32::max);
+        assert!((q[a.index() as usize] - best).abs() < 1e-4);
+        let mut one = Vec::new();
+        d.online.q_at(&[batch[0].obs], &[a], &mut ws, &mut one);
+        assert!((one[0] - best).abs() < 1e-4);
     }
 
     #[test]
@@ -559,7 +932,7 @@ mod bootstrap_tests {
     #[test]
     fn bootstrapping_reaches_the_fixed_point() {
         let mut rng = Rng::seed_from_u64(11);
-        let net = QNetwork::new(&[32, 32], Normalizer::identity(), &mut rng);
+        let net = QNetwork::new(&[32, 32], Head::Joint, Normalizer::identity(), &mut rng);
         let mut d = Dqn::new(
             net,
             DqnParams {
@@ -567,6 +940,8 @@ mod bootstrap_tests {
                 learning_rate: 1e-3,
                 max_grad_norm: 10.0,
                 reward_scale: 1.0,
+                double: false,
+                decomposed: false,
             },
         );
         let mut t = Transition::zeroed();

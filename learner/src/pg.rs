@@ -1424,6 +1424,8 @@ pub fn train_pg(
                     env_step: env_steps,
                     episode_reward: ep_reward,
                     fold: 0,
+                    vs_reference: None,
+                    greedy_eval: false,
                 });
                 last_ep_reward = ep_reward;
                 ep_reward = 0.0;
@@ -1993,6 +1995,7 @@ mod tests {
             dir: dir.clone(),
             checkpoint_every: 0,
             resume: false,
+            monitor: Default::default(),
         };
         let mut calls = 0;
         let out = train_pg(

@@ -97,6 +97,15 @@ pub struct CurvePoint {
     /// The cross-validation fold (`hvacrl train --folds K`; 0 for the configured split).
     #[serde(default)]
     pub fold: u32,
+    /// `episode_reward` minus the reference controller's (the tuned rule's) reward on the
+    /// same start: what the curves are read against, since the raw reward is dominated by
+    /// which day was drawn. None where no reference ran (pipeline workers, PPO/A2C).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vs_reference: Option<f64>,
+    /// A periodic greedy evaluation on the held-out days (`episode_reward` is its mean
+    /// daily reward) instead of a training episode.
+    #[serde(default)]
+    pub greedy_eval: bool,
 }
 
 /// One control step of an evaluated day (for the time-series figures).
@@ -363,6 +372,8 @@ mod tests {
                 env_step: 120,
                 episode_reward: -50.0,
                 fold: 0,
+                vs_reference: None,
+                greedy_eval: false,
             }],
             traces: vec![StepTrace {
                 algo: "dqn".into(),

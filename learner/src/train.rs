@@ -18,9 +18,12 @@ use hvacrl_sim::env::Env;
 use hvacrl_sim::episode::DayLibrary;
 use serde::{Deserialize, Serialize};
 
+use crate::agents::QPolicy;
+use crate::baselines::{Thermostat, ThermostatParams};
 use crate::checkpoint::{Loaded, TensorSet};
 use crate::dqn::{epsilon, Dqn, DqnParams, Normalizer, QNetwork};
 use crate::error::LearnError;
+use crate::nstep::NStep;
 use crate::replay::ReplayFile;
 use crate::results::CurvePoint;
 
@@ -38,6 +41,68 @@ pub struct TrainSpec {
     pub checkpoint_every: u64,
     /// Continue from `dir`'s checkpoint and replay.
     pub resume: bool,
+    /// Periodic greedy evaluation and the reference controller of the curves.
+    pub monitor: Monitor,
+}
+
+/// What the one-process DQN loop measures while it trains, for curves that show learning
+/// (SB3's `EvalCallback`): every training episode's reward relative to the reference
+/// controller on the same start, and a periodic greedy evaluation on the held-out days.
+#[derive(Clone, Debug, Default)]
+pub struct Monitor {
+    /// Evaluate the greedy policy every this many environment steps (0: never).
+    pub eval_every: u64,
+    /// Starts per held-out day of each evaluation (evaluation seeds `0..eval_seeds`, the
+    /// final evaluation's first starts).
+    pub eval_seeds: u32,
+    /// The reference (the tuned rule): each training episode and each evaluation is also
+    /// scored as the difference to this thermostat's reward on the same start.
+    pub reference: Option<ThermostatParams>,
+}
+
+impl Monitor {
+    /// Reward of the reference on `(day, seed)`'s start, if there is a reference.
+    fn reference_reward(
+        &self,
+        env: &mut Env,
+        source: &dyn MaskSource,
+        day: usize,
+        seed: u64,
+    ) -> Result<Option<f64>, LearnError> {
+        let Some(p) = self.reference else {
+            return Ok(None);
+        };
+        let mut ctl = Thermostat::new("reference", p);
+        let (ep, _) = crate::eval::run_episode(env, source, &mut ctl, day, seed, 1.0, false)?;
+        Ok(Some(ep.reward))
+    }
+
+    /// The greedy policy's mean held-out reward, and its mean difference to the
+    /// reference's on the same starts.
+    fn evaluate(
+        &self,
+        env: &mut Env,
+        source: &dyn MaskSource,
+        net: &QNetwork,
+        masked: bool,
+        days: &[usize],
+    ) -> Result<(f64, Option<f64>), LearnError> {
+        let mut ctl = QPolicy::new("greedy", Arc::new(net.clone()), masked);
+        let (mut sum, mut diff, mut n) = (0.0, 0.0, 0usize);
+        for seed in 0..self.eval_seeds.max(1) as u64 {
+            for &day in days {
+                let (ep, _) =
+                    crate::eval::run_episode(env, source, &mut ctl, day, seed, 1.0, false)?;
+                sum += ep.reward;
+                if let Some(r) = self.reference_reward(env, source, day, seed)? {
+                    diff += ep.reward - r;
+                }
+                n += 1;
+            }
+        }
+        let n = n.max(1) as f64;
+        Ok((sum / n, self.reference.map(|_| diff / n)))
+    }
 }
 
 /// Progress, for bars and logs.
@@ -63,6 +128,9 @@ pub struct Timings {
     pub act_s: f64,
     pub update_s: f64,
     pub replay_s: f64,
+    /// The reference's episodes and the periodic greedy evaluations.
+    #[serde(default)]
+    pub monitor_s: f64,
 }
 
 /// The result of a run.
@@ -85,6 +153,9 @@ pub struct CheckpointMeta {
     pub adam_t: u64,
     pub total_timesteps: u64,
     pub hidden: Vec<usize>,
+    /// The Q-network's head (checkpoints before it existed hold the joint head).
+    #[serde(default)]
+    pub head: hvacrl_config::QHead,
     pub schema_fingerprint: u64,
 }
 
@@ -142,8 +213,20 @@ pub(crate) fn start_episode(
     seed: u64,
     episode: u64,
 ) -> Result<hvacrl_schema::layout::ObsWindow, hvacrl_sim::SimError> {
+    start_episode_at(env, rng, train_days, seed, episode).map(|(obs, _, _)| obs)
+}
+
+/// [`start_episode`], also returning the day and the start seed.
+pub(crate) fn start_episode_at(
+    env: &mut Env,
+    rng: &mut Rng,
+    train_days: &[usize],
+    seed: u64,
+    episode: u64,
+) -> Result<(hvacrl_schema::layout::ObsWindow, usize, u64), hvacrl_sim::SimError> {
     let day = train_days[rng.below(train_days.len() as u64) as usize];
-    env.reset(day, seed.wrapping_mul(1_000_003).wrapping_add(episode))
+    let start = seed.wrapping_mul(1_000_003).wrapping_add(episode);
+    Ok((env.reset(day, start)?, day, start))
 }
 
 /// Write a run's training curve (`train_curve.json`) atomically.
@@ -167,13 +250,9 @@ pub fn load_qnetwork(path: &Path) -> Result<(QNetwork, CheckpointMeta), LearnErr
     let l = Loaded::open(path)?;
     let meta: CheckpointMeta = l.meta()?;
     check_checkpoint_fingerprint(path, meta.schema_fingerprint)?;
-    Ok((
-        QNetwork {
-            mlp: l.mlp("online")?,
-            norm: l.norm("online")?,
-        },
-        meta,
-    ))
+    let net = QNetwork::from_parts(l.mlp("online")?, l.norm("online")?)
+        .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", path.display())))?;
+    Ok((net, meta))
 }
 
 /// A learner's starting state: fresh, or resumed from the run directory's checkpoint.
@@ -199,29 +278,34 @@ pub(crate) fn new_or_resumed(
         learning_rate: d.learning_rate,
         max_grad_norm: d.max_grad_norm,
         reward_scale: d.reward_scale,
+        double: d.double,
+        decomposed: d.decomposed,
     };
     let mut rng = Rng::derive(spec.seed, 0x7472_6169);
-    let mut dqn = Dqn::new(QNetwork::new(&hidden, norm, &mut rng), params.clone());
+    let mut dqn = Dqn::new(
+        QNetwork::new(&hidden, d.head, norm, &mut rng),
+        params.clone(),
+    );
     let mut env_steps = 0u64;
     let mut curves = Vec::new();
     let ckpt = checkpoint_path(&spec.dir);
     if spec.resume && ckpt.exists() {
         let l = Loaded::open(&ckpt)?;
         let meta: CheckpointMeta = l.meta()?;
-        if meta.algo != spec.algo || meta.hidden != hidden {
+        if meta.algo != spec.algo || meta.hidden != hidden || meta.head != d.head {
             return Err(LearnError::Invalid(format!(
-                "cannot resume {}: it holds {} with hidden layers {:?}, this run is {} with {:?}",
+                "cannot resume {}: it holds {} with hidden layers {:?} and the {} head, this run is {} with {:?} and the {} head",
                 ckpt.display(),
                 meta.algo,
                 meta.hidden,
+                meta.head.name(),
                 spec.algo,
-                hidden
+                hidden,
+                d.head.name()
             )));
         }
-        dqn.online = QNetwork {
-            mlp: l.mlp("online")?,
-            norm: l.norm("online")?,
-        };
+        dqn.online = QNetwork::from_parts(l.mlp("online")?, l.norm("online")?)
+            .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", ckpt.display())))?;
         dqn.target.mlp = l.mlp("target")?;
         dqn.target.norm = dqn.online.norm.clone();
         let (m, v) = dqn.opt.moments_mut();
@@ -295,6 +379,7 @@ pub fn train_dqn(
         hidden,
     } = new_or_resumed(cfg, norm, spec)?;
     let mut replay = open_replay(cfg, spec)?;
+    let mut nstep = NStep::new(d.n_step as usize, d.gamma);
 
     let mut env = Env::new(cfg, library.clone())?;
     let total = spec.total_timesteps;
@@ -307,9 +392,19 @@ pub fn train_dqn(
     let mut last_loss = f64::NAN;
     let mut last_q = f64::NAN;
     let new_episode = |env: &mut Env, rng: &mut Rng, episode: u64| {
-        start_episode(env, rng, &train_days, spec.seed, episode)
+        start_episode_at(env, rng, &train_days, spec.seed, episode)
     };
-    let mut obs = new_episode(&mut env, &mut rng, episode)?;
+    let (mut obs, mut day, mut start) = new_episode(&mut env, &mut rng, episode)?;
+    let mon = &spec.monitor;
+    let mut side_env = Env::new(cfg, library.clone())?;
+    let heldout = library.heldout().to_vec();
+    // Plain DQN's source gives full masks: greedy inside them is greedy over all actions.
+    let masked = true;
+    let mut next_eval = if mon.eval_every > 0 {
+        (env_steps / mon.eval_every + 1) * mon.eval_every
+    } else {
+        u64::MAX
+    };
     let timer = Instant::now();
     let mut mask = source.mask(&obs)?;
     t.mask_s += timer.elapsed().as_secs_f64();
@@ -341,26 +436,41 @@ pub fn train_dqn(
             action: action.index(),
             done: (out.done && !out.truncated) as u8,
             truncated: out.truncated as u8,
+            horizon: 1,
+            _pad: 0,
+            zone_rewards: out.zone_rewards.map(|r| r as f32),
+            _pad2: 0,
             episode_id: episode,
             policy_version: dqn.updates,
         };
         let timer = Instant::now();
-        replay.push(&tr)?;
+        let mut pushed = Ok(());
+        nstep.push(&tr, &mut |x| {
+            if pushed.is_ok() {
+                pushed = replay.push(&x);
+            }
+        });
+        pushed?;
         t.replay_s += timer.elapsed().as_secs_f64();
         env_steps += 1;
         ep_reward += out.reward;
         if out.done {
+            let timer = Instant::now();
+            let vs = mon.reference_reward(&mut side_env, source, day, start)?;
+            t.monitor_s += timer.elapsed().as_secs_f64();
             curves.push(CurvePoint {
                 algo: spec.algo.clone(),
                 seed: spec.seed,
                 env_step: env_steps,
                 episode_reward: ep_reward,
                 fold: 0,
+                vs_reference: vs.map(|r| ep_reward - r),
+                greedy_eval: false,
             });
             last_ep_reward = ep_reward;
             ep_reward = 0.0;
             episode += 1;
-            obs = new_episode(&mut env, &mut rng, episode)?;
+            (obs, day, start) = new_episode(&mut env, &mut rng, episode)?;
             let timer = Instant::now();
             mask = source.mask(&obs)?;
             t.mask_s += timer.elapsed().as_secs_f64();
@@ -380,6 +490,21 @@ pub fn train_dqn(
                 last_q = u.mean_q;
             }
             t.update_s += timer.elapsed().as_secs_f64();
+        }
+        if env_steps >= next_eval && !heldout.is_empty() {
+            next_eval += mon.eval_every;
+            let timer = Instant::now();
+            let (mean, vs) = mon.evaluate(&mut side_env, source, &dqn.online, masked, &heldout)?;
+            t.monitor_s += timer.elapsed().as_secs_f64();
+            curves.push(CurvePoint {
+                algo: spec.algo.clone(),
+                seed: spec.seed,
+                env_step: env_steps,
+                episode_reward: mean,
+                fold: 0,
+                vs_reference: vs,
+                greedy_eval: true,
+            });
         }
         if spec.checkpoint_every > 0 && env_steps.is_multiple_of(spec.checkpoint_every) {
             save(
@@ -402,6 +527,13 @@ pub fn train_dqn(
             });
         }
     }
+    let mut pushed = Ok(());
+    nstep.flush_all(&mut |x| {
+        if pushed.is_ok() {
+            pushed = replay.push(&x);
+        }
+    });
+    pushed?;
     replay.flush()?;
     save(
         &dqn,
@@ -433,6 +565,7 @@ pub(crate) fn meta_of(
         adam_t: dqn.opt.t,
         total_timesteps: spec.total_timesteps,
         hidden: hidden.to_vec(),
+        head: dqn.online.head(),
         schema_fingerprint: hvacrl_schema::schema_fingerprint(),
     }
 }

@@ -53,6 +53,8 @@ const fn compute() -> u64 {
     h = mix(h, offset_of!(Transition, action));
     h = mix(h, offset_of!(Transition, done));
     h = mix(h, offset_of!(Transition, truncated));
+    h = mix(h, offset_of!(Transition, horizon));
+    h = mix(h, offset_of!(Transition, zone_rewards));
     h = mix(h, offset_of!(Transition, episode_id));
     h = mix(h, offset_of!(Transition, policy_version));
     // MaskRequest.

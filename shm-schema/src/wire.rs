@@ -9,7 +9,7 @@ use iceoryx2_bb_derive_macros::ZeroCopySend;
 pub use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
 
 use crate::layout::{ObsWindow, OBS_DIM};
-use crate::{JointAction, Mask, SchemaError};
+use crate::{JointAction, Mask, SchemaError, N_ZONES};
 
 /// One environment transition, with the masks of both states so that the masked Bellman
 /// target needs no second mask query.
@@ -37,6 +37,18 @@ pub struct Transition {
     pub done: u8,
     /// 1 when the episode was cut off (end of the working day) rather than terminated.
     pub truncated: u8,
+    /// Environment steps the transition spans: `reward` is their discounted sum
+    /// `r_0 + γ r_1 + … + γ^(h−1) r_(h−1)` and the target bootstraps from `next_obs` with
+    /// `γ^h` (n-step returns, `[dqn] n_step`); 1 for a single step. 0 reads as 1.
+    pub horizon: u32,
+    /// Explicit padding, always zero.
+    pub _pad: u32,
+    /// The part of `reward` charged to each zone's FCU (its occupants' PPD share, its
+    /// fan's and coil's energy), summed like `reward` over the horizon; `reward` minus
+    /// their sum is shared. Used by decomposed targets (`[dqn] decomposed`).
+    pub zone_rewards: [f32; N_ZONES],
+    /// Explicit padding, always zero.
+    pub _pad2: u32,
     /// Episode id, unique per env.
     pub episode_id: u64,
     /// Version of the policy snapshot that chose the action.
@@ -57,6 +69,10 @@ impl Transition {
             action: 0,
             done: 0,
             truncated: 0,
+            horizon: 1,
+            _pad: 0,
+            zone_rewards: [0.0; N_ZONES],
+            _pad2: 0,
             episode_id: 0,
             policy_version: 0,
         }
@@ -281,7 +297,10 @@ pub fn run_tag(run: &str) -> u64 {
 // Compile-time layout checks: sizes and alignments are part of the protocol.
 const _: () = {
     use core::mem::{align_of, size_of};
-    assert!(size_of::<Transition>() == 2 * OBS_DIM * 4 + 4 * 5 + 2 + 1 + 1 + 8 + 8);
+    assert!(
+        size_of::<Transition>()
+            == 2 * OBS_DIM * 4 + 4 * 5 + 2 + 1 + 1 + 4 + 4 + 4 * N_ZONES + 4 + 8 + 8
+    );
     assert!(align_of::<Transition>() == 8);
     assert!(size_of::<MaskRequest>() == 8 + 8 + 4 * 4 + OBS_DIM * 4);
     assert!(align_of::<MaskRequest>() == 8);

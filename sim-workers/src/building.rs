@@ -34,6 +34,12 @@ pub struct StepPower {
     pub coil_heat_w: [f64; N_ZONES],
     /// Heat taken up by the water between supply and return, W.
     pub water_heat_w: f64,
+    /// Each zone's fan, W (they sum to `fan_w`).
+    pub zone_fan_w: [f64; N_ZONES],
+    /// The plant power attributed to each zone's coil, W: the plant's draw less its draw
+    /// without the seven coils' heat, shared in proportion to each coil's heat. The rest
+    /// of `plant_w` (standby, the loads outside the seven zones) belongs to no zone.
+    pub zone_plant_w: [f64; N_ZONES],
     /// Return water temperature at the plant, °C.
     pub return_water_c: f64,
     /// Whether the plant (heat pump and pump) ran.
@@ -381,8 +387,24 @@ impl Building {
         // The pump at its frequency whenever it runs, also with every valve closed (the
         // network's eighth coil stays open).
         let pump_w = if pump_on { self.pump_run_w } else { 0.0 };
+        let coils_w: f64 = coil_heat.iter().map(|q| q.max(0.0)).sum();
+        let mut zone_plant_w = [0.0; N_ZONES];
+        if coils_w > 0.0 && plant_on {
+            let without = self.plant.draw(
+                (water_heat_w - coils_w).max(0.0),
+                inputs.outdoor_c,
+                supply_water_c,
+                plant_on,
+            );
+            let marginal_w = ((draw.kw - without.kw) * 1000.0).max(0.0);
+            for z in 0..N_ZONES {
+                zone_plant_w[z] = marginal_w * coil_heat[z].max(0.0) / coils_w;
+            }
+        }
         StepPower {
             fan_w: self.fan_w,
+            zone_fan_w: std::array::from_fn(|z| self.fcu.fan_power_w(self.levels[z])),
+            zone_plant_w,
             pump_w,
             plant_w: draw.kw * 1000.0,
             coil_heat_w: coil_heat,

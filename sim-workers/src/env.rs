@@ -60,6 +60,11 @@ pub struct StepOut {
     pub obs: ObsWindow,
     /// The step's reward.
     pub reward: f64,
+    /// The part of `reward` each zone's FCU is charged with (its occupants' share of the
+    /// PPD term, its fan's and its coil's share of the plant's energy); `reward` minus
+    /// their sum is shared (pump, standby, loads outside the zones). For decomposed
+    /// learning targets (`[dqn] decomposed`).
+    pub zone_rewards: [f64; N_ZONES],
     /// The episode is over (end of the working day).
     pub done: bool,
     /// The end was a time limit rather than a terminal state (at day end when
@@ -260,6 +265,10 @@ impl Env {
             acc.pump_w += p.pump_w;
             acc.plant_w += p.plant_w;
             acc.water_heat_w += p.water_heat_w;
+            for z in 0..N_ZONES {
+                acc.zone_fan_w[z] += p.zone_fan_w[z];
+                acc.zone_plant_w[z] += p.zone_plant_w[z];
+            }
         }
         let inv = 1.0 / substeps as f64;
         self.step_index += 1;
@@ -267,10 +276,12 @@ impl Env {
         let occupancy = day.occupancy[m_end];
         let temps = *self.building.temps();
         let mut zone_pmv = [0.0; N_ZONES];
+        let mut zone_ppd = [0.0; N_ZONES];
         let (mut people, mut ppd_sum, mut pmv_sum) = (0.0, 0.0, 0.0);
         for z in 0..N_ZONES {
             let c = self.comfort.at(temps[z]);
             zone_pmv[z] = c.pmv;
+            zone_ppd[z] = c.ppd;
             let n = occupancy[z].max(0.0);
             people += n;
             ppd_sum += n * c.ppd;
@@ -286,12 +297,26 @@ impl Env {
         let plant_kw = acc.plant_w * inv / 1000.0;
         let total_kw = fan_kw + pump_kw + plant_kw;
         let reward = -ppd_mean - self.lambda_p * self.energy.charged(total_kw, fan_kw);
+        // Each zone's part of the reward: its occupants' share of the PPD term and its
+        // fan's (and coil's share of the plant's) energy; the rest (pump, standby, the
+        // loads outside the seven zones) is shared.
+        let zone_rewards: [f64; N_ZONES] = std::array::from_fn(|z| {
+            let ppd = if people > 0.0 {
+                occupancy[z].max(0.0) * zone_ppd[z] / people
+            } else {
+                0.0
+            };
+            let fan = acc.zone_fan_w[z] * inv / 1000.0;
+            let plant = acc.zone_plant_w[z] * inv / 1000.0;
+            -ppd - self.lambda_p * self.energy.charged(fan + plant, fan)
+        });
         let done = self.step_index >= self.steps_per_episode;
         let features = self.features(m_end);
         layout::push_step(&mut self.obs, &features);
         Ok(StepOut {
             obs: self.obs,
             reward,
+            zone_rewards,
             done,
             truncated: done && !self.terminal_at_end,
             info: StepInfo {
@@ -461,6 +486,56 @@ mod tests {
                     i.ppd_mean >= 5.0 - 1e-9,
                     "PPD is at least 5 % when occupied"
                 );
+            }
+        }
+    }
+
+    /// The zone parts of the reward: with the fans' reward they sum to the whole reward
+    /// (fans are all it charges, and the PPD term is all zones'); with the HVAC reward
+    /// the remainder is the shared draw (pump, standby, outside loads), at most the
+    /// charge of pump + plant; a zone whose fan is off and which is empty is charged 0.
+    #[test]
+    fn zone_rewards_split_the_reward() {
+        use hvacrl_schema::Mask;
+        for energy in [EnergyTerm::Fans, EnergyTerm::Hvac] {
+            let mut cfg = Config::defaults();
+            cfg.reward.energy = energy;
+            let lib = library(&cfg);
+            let mut env = Env::new(&cfg, lib.clone()).unwrap();
+            env.reset(lib.train()[2], 3).unwrap();
+            let mut rng = Rng::seed_from_u64(4);
+            let mut some_plant = false;
+            for _ in 0..120 {
+                let a = Mask::FULL.sample(&mut rng);
+                let o = env.step(a).unwrap();
+                let parts: f64 = o.zone_rewards.iter().sum();
+                let shared = o.reward - parts;
+                let i = o.info;
+                match energy {
+                    EnergyTerm::Fans => assert!(shared.abs() < 1e-9, "{shared}"),
+                    EnergyTerm::Hvac => {
+                        let lam = cfg.reward.lambda_p;
+                        assert!(shared <= 1e-9, "shared part {shared} is a cost");
+                        assert!(
+                            shared >= -lam * (i.pump_kw + i.plant_kw) - 1e-9,
+                            "shared {shared} vs pump + plant {}",
+                            lam * (i.pump_kw + i.plant_kw)
+                        );
+                        some_plant |= shared > -lam * (i.pump_kw + i.plant_kw) + 1e-6;
+                    }
+                }
+                for z in 0..N_ZONES {
+                    if a.level(z) == 0 && i.occupancy[z] == 0.0 {
+                        assert_eq!(o.zone_rewards[z], 0.0);
+                    }
+                    assert!(o.zone_rewards[z] <= 0.0);
+                }
+                if o.done {
+                    break;
+                }
+            }
+            if energy == EnergyTerm::Hvac {
+                assert!(some_plant, "the coils are charged a part of the plant");
             }
         }
     }

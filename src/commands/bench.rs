@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use anyhow::Result;
+use anyhow::{Context as _, Result};
 use clap::Subcommand;
 use hvacrl_bench::sim::{sim_throughput, Workload};
 use hvacrl_sim::episode::DayLibrary;
@@ -207,34 +207,40 @@ pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
             warmup,
             json,
         } => {
-            use hvacrl_bench::learner::{learner_updates, narrow_mask};
+            use hvacrl_bench::learner::{learner_updates, narrow_mask, Head};
             use hvacrl_schema::Mask;
             let mut out = serde_json::Map::new();
             let mut rows = Vec::new();
-            for b in [64usize, 256] {
-                let full = learner_updates(b, Mask::FULL, updates, warmup);
-                let narrow = learner_updates(b, narrow_mask(), updates, warmup);
-                out.insert(
-                    format!("batch_{b}"),
-                    serde_json::json!({
-                        "updates_per_s": full.updates_per_s,
-                        "ms_per_update": full.ms_per_update,
-                        "masked_updates_per_s": narrow.updates_per_s,
-                        "masked_ms_per_update": narrow.ms_per_update,
-                        "threads": full.threads,
-                    }),
-                );
-                rows.push(full);
-                rows.push(narrow);
+            for head in [Head::Joint, Head::Factored] {
+                for b in [64usize, 256] {
+                    let full = learner_updates(b, Mask::FULL, head, updates, warmup);
+                    let narrow = learner_updates(b, narrow_mask(), head, updates, warmup);
+                    let key = match head {
+                        Head::Joint => format!("batch_{b}"),
+                        Head::Factored => format!("factored_batch_{b}"),
+                    };
+                    out.insert(
+                        key,
+                        serde_json::json!({
+                            "updates_per_s": full.updates_per_s,
+                            "ms_per_update": full.ms_per_update,
+                            "masked_updates_per_s": narrow.updates_per_s,
+                            "masked_ms_per_update": narrow.ms_per_update,
+                            "threads": full.threads,
+                        }),
+                    );
+                    rows.push(full);
+                    rows.push(narrow);
+                }
             }
             if json {
                 println!("{}", serde_json::to_string_pretty(&out)?);
             } else {
-                println!("batch  masks   updates/s  ms/update  threads");
+                println!("head      batch  masks   updates/s  ms/update  threads");
                 for r in &rows {
                     println!(
-                        "{:5}  {:6}  {:9.1}  {:9.2}  {}",
-                        r.batch, r.masks, r.updates_per_s, r.ms_per_update, r.threads
+                        "{:8}  {:5}  {:6}  {:9.1}  {:9.2}  {}",
+                        r.head, r.batch, r.masks, r.updates_per_s, r.ms_per_update, r.threads
                     );
                 }
             }
@@ -401,6 +407,8 @@ struct EndToEnd {
     /// `dqn` (every action allowed, no mask service) or `masked-dqn` (kNN masks from the
     /// mask service).
     algo: &'static str,
+    /// The Q-network's head: `joint` (16,384 outputs) or `factored` (30).
+    head: &'static str,
     mode: &'static str,
     workers: u32,
     envs_per_worker: u32,
@@ -531,6 +539,11 @@ fn bench_pipeline(
         let mut run_cfg = cfg.clone();
         // Take into the replay only: the learner's updates would set the pace.
         run_cfg.dqn.learning_starts = steps + 1;
+        // Every mode and head acts greedily on every step after the first (ε = 0), so the
+        // rows compare the same work: with the default schedule ε depends on the
+        // transitions the learner has taken when a worker acts, which differs by mode.
+        run_cfg.dqn.exploration_fraction = 0.0;
+        run_cfg.dqn.exploration_final_eps = 0.0;
         let knn: Arc<dyn hvacrl_mask::source::MaskSource> =
             Arc::new(crate::commands::maskservice::knn_source(&cfg, &record)?);
         let masked = crate::commands::pipeline::Masks {
@@ -539,7 +552,19 @@ fn bench_pipeline(
             cache: None,
             knn,
         };
-        for (algo, masks) in [("dqn", None), ("masked-dqn", Some(masked))] {
+        let variants = [
+            ("dqn", hvacrl_config::QHead::Joint, None),
+            (
+                "masked-dqn",
+                hvacrl_config::QHead::Joint,
+                Some(masked.clone()),
+            ),
+            ("dqn", hvacrl_config::QHead::Factored, None),
+            ("masked-dqn", hvacrl_config::QHead::Factored, Some(masked)),
+        ];
+        for (algo, head, masks) in variants {
+            let mut run_cfg = run_cfg.clone();
+            run_cfg.dqn.head = head;
             for processes in [true, false] {
                 for n in bp::publisher_counts() {
                     let mode = if processes {
@@ -547,10 +572,26 @@ fn bench_pipeline(
                     } else {
                         "one-process"
                     };
-                    let run = format!("bench-pipeline-{}-{mode}-{n}", std::process::id());
+                    let run = format!(
+                        "bench-pipeline-{}-{algo}-{}-{mode}-{n}",
+                        std::process::id(),
+                        head.name()
+                    );
                     let dir = std::path::Path::new(&cfg.data.output_dir).join(&run);
+                    // Worker processes read their configuration from files: hand them
+                    // this benchmark's (head, ε, no learning) as a whole file.
+                    std::fs::create_dir_all(&cfg.data.output_dir)?;
+                    let cfg_file =
+                        std::path::Path::new(&cfg.data.output_dir).join(format!("{run}.toml"));
+                    std::fs::write(&cfg_file, run_cfg.to_toml_string())
+                        .with_context(|| format!("writing {}", cfg_file.display()))?;
+                    let child_ctx = Context::new(
+                        Some(cfg_file.clone()),
+                        ctx.data_dir().map(|p| p.to_path_buf()),
+                        ctx.task().map(str::to_string),
+                    );
                     let job = crate::commands::pipeline::Job {
-                        ctx,
+                        ctx: &child_ctx,
                         cfg: &run_cfg,
                         library: &library,
                         masks: masks.clone(),
@@ -571,7 +612,9 @@ fn bench_pipeline(
                         quiet: true,
                         tunnel: Default::default(),
                     };
-                    let out = crate::commands::pipeline::run_job(&job)?;
+                    let out = crate::commands::pipeline::run_job(&job);
+                    let _ = std::fs::remove_file(&cfg_file);
+                    let out = out?;
                     let _ = std::fs::remove_dir_all(&dir);
                     let w = &out.workers;
                     let sum = |f: &dyn Fn(&hvacrl_learner::pipeline::WorkerReport) -> f64| {
@@ -580,6 +623,7 @@ fn bench_pipeline(
                     let busy = sum(&|r| r.total_s - r.wait_s - r.snapshot_s);
                     let p = EndToEnd {
                         algo,
+                        head: head.name(),
                         mode,
                         workers: n as u32,
                         envs_per_worker: envs,
@@ -596,7 +640,8 @@ fn bench_pipeline(
                     };
                     if !json {
                         eprintln!(
-                        "end to end, {algo}, {mode}, {n} worker(s) × {envs}: {:.0} transitions/s; transport {:.2} % of worker CPU (send {:.3} s of {:.2} s busy; simulator {:.2} s, masks {:.2} s, acting {:.2} s, waiting {:.2} s)",
+                        "end to end, {algo}, {} head, {mode}, {n} worker(s) × {envs}: {:.0} transitions/s; transport {:.2} % of worker CPU (send {:.3} s of {:.2} s busy; simulator {:.2} s, masks {:.2} s, acting {:.2} s, waiting {:.2} s)",
+                        p.head,
                         p.transitions_per_s,
                         100.0 * p.transport_share_of_worker_cpu,
                         p.worker_send_s,

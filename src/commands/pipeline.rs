@@ -188,7 +188,7 @@ pub(crate) fn limits_for(cfg: &Config, l: &Layout) -> IpcLimits {
 
 fn snapshot_bytes(cfg: &Config) -> usize {
     let hidden: Vec<usize> = cfg.dqn.hidden.iter().map(|&h| h as usize).collect();
-    hvacrl_learner::pipeline::snapshot::snapshot_len_for(&hidden)
+    hvacrl_learner::pipeline::snapshot::snapshot_len_for(&hidden, cfg.dqn.head)
 }
 
 fn worker_spec(
@@ -211,6 +211,7 @@ fn worker_spec(
         batch_steps: cfg.pipeline.batch_steps as usize,
         lockstep: cfg.pipeline.lockstep,
         hidden: cfg.dqn.hidden.iter().map(|&h| h as usize).collect(),
+        head: cfg.dqn.head,
         max_requests: cfg.mask_service.max_requests_per_client.max(1) as usize,
         stall_timeout: Duration::from_secs_f64(cfg.pipeline.stall_timeout_s),
     }
@@ -227,6 +228,7 @@ pub fn run_job(job: &Job<'_>) -> Result<JobOutcome> {
             dir: job.dir.clone(),
             checkpoint_every: job.checkpoint_every,
             resume: job.resume,
+            monitor: Default::default(),
         },
         run_tag: hvacrl_schema::run_tag(&job.run_id),
         replay_ratio: cfg.pipeline.replay_ratio,

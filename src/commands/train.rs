@@ -22,7 +22,9 @@ use hvacrl_learner::eval::evaluate;
 use hvacrl_learner::pg::{load_pg_policy, train_pg, PgParams, PgPolicy, PgPolicyNet};
 use hvacrl_learner::report::write_report;
 use hvacrl_learner::results::{ReportInputs, ShareStats};
-use hvacrl_learner::train::{checkpoint_path, load_qnetwork, train_dqn, Progress, TrainSpec};
+use hvacrl_learner::train::{
+    checkpoint_path, load_qnetwork, train_dqn, Monitor, Progress, TrainSpec,
+};
 use hvacrl_mask::llm::corpus::Task;
 use hvacrl_mask::llm::decode::LlmModel;
 use hvacrl_mask::llm::embedded;
@@ -409,6 +411,14 @@ fn train_split(
     ));
     let full = FullSource;
     let mut nets: Vec<(Algo, u64, Learned)> = Vec::new();
+    // The tuned rule first: the one-process DQN runs score every training episode and a
+    // periodic greedy evaluation against it on the same starts.
+    let tuned = tune_rule(s, a.quiet)?;
+    let monitor = Monitor {
+        eval_every: (steps / 20).max(1),
+        eval_seeds: 1,
+        reference: Some(tuned.best().params),
+    };
     let t = &a.pipeline.tunnel;
     if a.pipeline.remote_workers.is_none()
         && (!t.listen.is_empty() || !t.connect.is_empty() || t.zenoh_config.is_some())
@@ -444,6 +454,7 @@ fn train_split(
                 dir: algo_dir(&dir, algo.name(), seed),
                 checkpoint_every: a.checkpoint_every,
                 resume: a.resume,
+                monitor: monitor.clone(),
             };
             let bar = bar(a.quiet, steps, &format!("{} seed {seed}", algo.name()));
             let tty = !a.quiet && std::io::stderr().is_terminal();
@@ -550,7 +561,7 @@ fn train_split(
         );
         return Ok(None);
     }
-    let eval = evaluate_all(s, &nets, a.eval_seeds, a.quiet)?;
+    let eval = evaluate_all(s, &nets, a.eval_seeds, Some(tuned), a.quiet)?;
     inputs.merge(eval);
     if let Some(c) = &s.mask_cache {
         let r = c.report();
@@ -812,6 +823,7 @@ fn evaluate_all(
     s: &Setup,
     nets: &[(Algo, u64, Learned)],
     eval_seeds: u32,
+    tuned: Option<hvacrl_learner::baselines::RuleSearch>,
     quiet: bool,
 ) -> Result<ReportInputs> {
     let days = s.library.heldout().to_vec();
@@ -833,7 +845,10 @@ fn evaluate_all(
         ));
     }
     // The tuned rule: the thermostat grid searched on the training days, this task's reward.
-    let tuned = tune_rule(s, quiet)?;
+    let tuned = match tuned {
+        Some(t) => t,
+        None => tune_rule(s, quiet)?,
+    };
     inputs.notes.push(format!(
         "tuned rule (thermostat grid searched on the {} training days x {} starts under this task's reward): {}; training-day return {:.1}/day vs off {:.1}, high {:.1}, record {:.1}",
         tuned.days.len(),
@@ -1108,7 +1123,7 @@ pub fn eval(ctx: &Context, a: EvalArgs) -> Result<()> {
     inputs.traces.clear();
     inputs.shares.clear();
     inputs.front.clear();
-    inputs.merge(evaluate_all(&s, &nets, a.seeds, false)?);
+    inputs.merge(evaluate_all(&s, &nets, a.seeds, None, false)?);
     finish(&dir, inputs, started)
 }
 

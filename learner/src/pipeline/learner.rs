@@ -21,6 +21,7 @@ use super::snapshot;
 use super::transport::{PolicyPublisher, TransitionReceiver};
 use super::PipeError;
 use crate::dqn::{epsilon, Dqn, Normalizer, QNetwork};
+use crate::nstep::NStep;
 use crate::results::CurvePoint;
 use crate::train::{meta_of, new_or_resumed, open_replay, save, Resumed, TrainSpec};
 
@@ -156,6 +157,8 @@ pub fn run_learner(
         hidden,
     } = new_or_resumed(cfg, norm, ts)?;
     let mut replay = open_replay(cfg, ts)?;
+    let mut nstep = NStep::new(d.n_step as usize, d.gamma);
+    let mut aggregated: Vec<Transition> = Vec::new();
     let started = Instant::now();
     let mut p = LearnerProgress {
         consumed: env_steps,
@@ -226,7 +229,16 @@ pub fn run_learner(
             w.mask_cache_hits = h.mask_cache_hits;
             w.mask_fallbacks = h.mask_fallbacks;
             w.policy_version = h.policy_version;
-            if let Err(e) = replay.push_slice(batch) {
+            let pushed = if nstep.n() == 1 {
+                replay.push_slice(batch)
+            } else {
+                aggregated.clear();
+                for tr in batch {
+                    nstep.push(tr, &mut |x| aggregated.push(x));
+                }
+                replay.push_slice(&aggregated)
+            };
+            if let Err(e) = pushed {
                 failure = Some(e.into());
                 return;
             }
@@ -245,6 +257,8 @@ pub fn run_learner(
                         env_step: p.consumed,
                         episode_reward: e.1,
                         fold: 0,
+                        vs_reference: None,
+                        greedy_eval: false,
                     });
                     p.last_episode_reward = e.1;
                     p.episodes += 1;
@@ -437,6 +451,7 @@ mod tests {
                 dir: dir.clone(),
                 checkpoint_every: 0,
                 resume: false,
+                monitor: Default::default(),
             },
             run_tag: 7,
             replay_ratio: 0.5,

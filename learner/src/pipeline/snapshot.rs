@@ -7,10 +7,11 @@
 //! catches a torn or foreign payload.
 
 use hvacrl_schema::layout::OBS_DIM;
-use hvacrl_schema::{checksum_words, schema_fingerprint, PolicyHeader, N_ACTIONS};
+use hvacrl_schema::{checksum_words, schema_fingerprint, PolicyHeader};
 
 use super::PipeError;
 use crate::dqn::QNetwork;
+use crate::qhead::{head_width, Head};
 
 /// Bytes of a snapshot of `net`.
 pub fn snapshot_len(net: &QNetwork) -> usize {
@@ -24,12 +25,12 @@ pub fn snapshot_len(net: &QNetwork) -> usize {
             .sum::<usize>())
 }
 
-/// Bytes of a snapshot of a Q-network with these hidden layers (`[dqn] hidden`), without
-/// building one.
-pub fn snapshot_len_for(hidden: &[usize]) -> usize {
+/// Bytes of a snapshot of a Q-network with these hidden layers and head (`[dqn] hidden`,
+/// `[dqn] head`), without building one.
+pub fn snapshot_len_for(hidden: &[usize], head: Head) -> usize {
     let mut sizes = vec![OBS_DIM];
     sizes.extend_from_slice(hidden);
-    sizes.push(N_ACTIONS);
+    sizes.push(head_width(head));
     let params: usize = sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum();
     4 * (2 * OBS_DIM + params)
 }
@@ -78,7 +79,7 @@ pub fn decode_into(h: &PolicyHeader, bytes: &[u8], net: &mut QNetwork) -> Result
     {
         return Err(bad(format!(
             "{} bytes in {} tensors (header: {} bytes), this worker's network needs {want} bytes in {want_tensors}: \
-             learner and workers must use the same [dqn] hidden",
+             learner and workers must use the same [dqn] hidden and head",
             bytes.len(),
             h.tensor_count,
             h.byte_len
@@ -115,21 +116,40 @@ mod tests {
     #[test]
     fn round_trip_and_refusals() {
         let mut rng = Rng::seed_from_u64(1);
-        let net = QNetwork::new(&[8], Normalizer::identity(), &mut rng);
-        let mut other = QNetwork::new(&[8], Normalizer::identity(), &mut rng);
+        let net = QNetwork::new(&[8], Head::Joint, Normalizer::identity(), &mut rng);
+        let mut other = QNetwork::new(&[8], Head::Joint, Normalizer::identity(), &mut rng);
         assert_ne!(net, other);
         let mut buf = Vec::new();
         let h = encode(&net, 7, 0, &mut buf);
         assert_eq!(buf.len(), snapshot_len(&net));
-        assert_eq!(snapshot_len_for(&[8]), snapshot_len(&net));
+        assert_eq!(snapshot_len_for(&[8], Head::Joint), snapshot_len(&net));
         decode_into(&h, &buf, &mut other).unwrap();
         assert_eq!(net, other);
         let mut torn = buf.clone();
         torn[100] ^= 1;
         let e = decode_into(&h, &torn, &mut other).unwrap_err().to_string();
         assert!(e.contains("checksum"), "{e}");
-        let mut wide = QNetwork::new(&[16], Normalizer::identity(), &mut rng);
+        let mut wide = QNetwork::new(&[16], Head::Joint, Normalizer::identity(), &mut rng);
         let e = decode_into(&h, &buf, &mut wide).unwrap_err().to_string();
         assert!(e.contains("[dqn] hidden"), "{e}");
+        // A factored network round-trips, and a joint snapshot does not load into one.
+        let fnet = QNetwork::new(&[8], Head::Factored, Normalizer::identity(), &mut rng);
+        let mut fother = QNetwork::new(&[8], Head::Factored, Normalizer::identity(), &mut rng);
+        let fh = encode(&fnet, 8, 0, &mut buf);
+        assert_eq!(snapshot_len_for(&[8], Head::Factored), snapshot_len(&fnet));
+        decode_into(&fh, &buf, &mut fother).unwrap();
+        assert_eq!(fnet, fother);
+        let e = decode_into(
+            &h,
+            &{
+                let mut b = Vec::new();
+                encode(&net, 7, 0, &mut b);
+                b
+            },
+            &mut fother,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("head"), "{e}");
     }
 }

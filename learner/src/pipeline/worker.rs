@@ -45,6 +45,8 @@ pub struct WorkerSpec {
     pub lockstep: bool,
     /// `[dqn] hidden`.
     pub hidden: Vec<usize>,
+    /// `[dqn] head`.
+    pub head: crate::qhead::Head,
     /// Most mask requests in flight at once (`[mask_service] max_requests_per_client`).
     pub max_requests: usize,
     /// Give up when the learner takes nothing for this long.
@@ -159,10 +161,10 @@ struct Held {
 }
 
 impl Held {
-    fn new(hidden: &[usize]) -> Held {
+    fn new(hidden: &[usize], head: crate::qhead::Head) -> Held {
         let mut rng = Rng::seed_from_u64(0);
         Held {
-            net: QNetwork::new(hidden, Normalizer::identity(), &mut rng),
+            net: QNetwork::new(hidden, head, Normalizer::identity(), &mut rng),
             version: None,
             consumed: 0,
             done: false,
@@ -244,7 +246,7 @@ pub fn run_worker(
     let d = &cfg.dqn;
 
     // The first snapshot: the learner's initial (or resumed) network.
-    let mut held = Held::new(&spec.hidden);
+    let mut held = Held::new(&spec.hidden, spec.head);
     let waiting = Instant::now();
     while held.version.is_none() {
         if stop.load(Ordering::Relaxed) {
@@ -385,6 +387,10 @@ pub fn run_worker(
                 action: actions[i].index(),
                 done: (out.done && !out.truncated) as u8,
                 truncated: out.truncated as u8,
+                horizon: 1,
+                _pad: 0,
+                zone_rewards: out.zone_rewards.map(|r| r as f32),
+                _pad2: 0,
                 episode_id: episode[i],
                 policy_version: version,
             });

@@ -24,7 +24,7 @@
 //! | bytes | content |
 //! | --- | --- |
 //! | `0..8` | magic `b"HVACRLRB"` |
-//! | `8..12`, `12..16` | format version (1), `size_of::<Transition>()` (1,080) |
+//! | `8..12`, `12..16` | format version (1), `size_of::<Transition>()` (1,120) |
 //! | `16..24` | schema fingerprint ([`hvacrl_schema::schema_fingerprint`]) |
 //! | `24..32`, `32..40` | capacity `C`, block length `B` (transitions; default 256) |
 //! | `40..48`, `48..56` | physical blocks `N = ceil(C / B) + 3`, byte offset of the slot array |
@@ -32,7 +32,7 @@
 //! | `64..112`, `128..176` | commit records A and B: `seq`, `written`, `start`, `cursor`, head-block checksum, record checksum |
 //! | `176..4096` | zero |
 //! | `4096..` | block table, `N` entries of 32 bytes (`base`, `len`, checksum, entry checksum), padded to a 4096 multiple |
-//! | slot array | `N * B` slots of 1,080 bytes (page-aligned, so 8-byte aligned) |
+//! | slot array | `N * B` slots of 1,120 bytes (page-aligned, so 8-byte aligned) |
 //!
 //! Transitions get consecutive *sequence numbers*; number `s` lives in physical slot
 //! `s % (N * B)`. A commit record promises that numbers `start..written` are fully written

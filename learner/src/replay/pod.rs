@@ -8,7 +8,7 @@
 //!   reading it as `[u8]` reads no uninitialised memory.
 //! - **Every bit pattern is valid.** Its fields are `[f32; N]`, `f32`, `u32`, `u16`,
 //!   `u8` and `u64` only: no `bool`, no enum, no reference, no `NonZero`, and its flags
-//!   and tags are plain `u8`/`u16`/`u32` validated on use. Any 1,080 bytes therefore form
+//!   and tags are plain `u8`/`u16`/`u32` validated on use. Any 1,120 bytes therefore form
 //!   a valid value (NaN floats included), so reading a slot never creates an invalid value
 //!   even if the file were corrupt; checksums, not the type system, decide whether the
 //!   bytes are the ones that were written.
@@ -19,7 +19,7 @@ use hvacrl_schema::layout::ObsWindow;
 use hvacrl_schema::Transition;
 
 // No padding: the size is exactly the sum of the field sizes (2 windows, reward, 4 u32s,
-// u16 action, 2 u8 flags, 2 u64s). If a field is added, this fails until it is re-checked
+// u16 action, 2 u8 flags, the u32 horizon and u32 padding, 7 f32 zone rewards and u32 padding, 2 u64s). If a field is added, this fails until it is re-checked
 // that the new field keeps every bit pattern valid.
 const _: () = {
     assert!(
@@ -28,6 +28,9 @@ const _: () = {
                 + size_of::<f32>()
                 + 4 * size_of::<u32>()
                 + size_of::<u16>()
+                + 2 * size_of::<u32>()
+                + hvacrl_schema::N_ZONES * size_of::<f32>()
+                + size_of::<u32>()
                 + 2 * size_of::<u8>()
                 + 2 * size_of::<u64>()
     );

@@ -75,6 +75,9 @@ fn pattern(seq: u64) -> Transition {
     t.action = (seq % 16_384) as u16;
     t.done = (seq % 2) as u8;
     t.truncated = ((seq / 2) % 2) as u8;
+    t.horizon = 1 + (seq % 5) as u32;
+    t.zone_rewards =
+        std::array::from_fn(|z| -(f32::from_bits(mix(seq, 3000 + z as u64) & 0x3fff_ffff)));
     t.episode_id = seq;
     t.policy_version = !seq;
     t
@@ -149,7 +152,7 @@ fn fnv_continues_the_schema_checksum() {
         fnv1a(fnv1a(FNV_OFFSET, b"hva"), b"crl"),
         checksum64(b"hvacrl")
     );
-    assert_eq!(layout::SLOT_BYTES, 1080);
+    assert_eq!(layout::SLOT_BYTES, 1120);
 }
 
 #[test]
@@ -354,7 +357,7 @@ fn other_schema_version_or_transition_size_is_refused() {
     );
 
     let mut h = original.clone();
-    h[12..16].copy_from_slice(&1088u32.to_le_bytes());
+    h[12..16].copy_from_slice(&1128u32.to_le_bytes());
     seal_static(&mut h);
     write_at(&p, 0, &h);
     let err = ReplayFile::open(&p).unwrap_err();
@@ -362,8 +365,8 @@ fn other_schema_version_or_transition_size_is_refused() {
         matches!(
             err,
             ReplayError::TransitionSizeMismatch {
-                ours: 1080,
-                theirs: 1088,
+                ours: 1120,
+                theirs: 1128,
                 ..
             }
         ),

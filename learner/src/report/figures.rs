@@ -182,37 +182,55 @@ fn legend<'a, 'b: 'a>(
         .map_err(|e| perr(path, e))
 }
 
-/// `training_curves.png`: mean episode reward against environment steps per algorithm,
-/// ±1 std band over seeds, AUC in the legend.
-pub fn training_curves(path: &Path, curves: &[MeanCurve]) -> Result<Drawn, ReportError> {
-    if curves.iter().all(|c| c.steps.is_empty()) {
+/// `training_curves.png`. Where the training episodes carry the reference's reward on
+/// the same start (`relative` non-empty): every training episode's reward minus the tuned
+/// rule's, smoothed, mean ± std over seeds, with the periodic greedy evaluations on the
+/// held-out days (also relative) as markers and 0 (the tuned rule) as a line. Otherwise:
+/// mean episode reward against environment steps, ±1 std band over seeds, AUC in the
+/// legend, with any greedy evaluations as markers.
+pub fn training_curves(
+    path: &Path,
+    raw: &[MeanCurve],
+    relative: &[MeanCurve],
+    evals: &[MeanCurve],
+) -> Result<Drawn, ReportError> {
+    let against_reference = !relative.is_empty();
+    let lines = if against_reference { relative } else { raw };
+    if lines.iter().all(|c| c.steps.is_empty()) {
         return Ok(Drawn::Skipped("no training curves".into()));
     }
     hvacrl_sim::plot::ensure_font();
     let (x0, x1) = padded_range(
-        curves.iter().flat_map(|c| c.steps.iter().copied()),
+        lines.iter().flat_map(|c| c.steps.iter().copied()),
         0.02,
         1.0,
         (0.0, 1.0),
     );
-    let bands: Vec<(&MeanCurve, Band)> = curves
+    let bands: Vec<(&MeanCurve, Band)> = lines
         .iter()
         .filter(|c| !c.steps.is_empty())
         .map(|c| (c, Band::thin(&c.steps, &c.mean, &c.std)))
         .collect();
+    let zero = against_reference.then_some(0.0);
     let (y0, y1) = padded_range(
-        bands.iter().flat_map(|(_, b)| b.bounds()),
+        bands
+            .iter()
+            .flat_map(|(_, b)| b.bounds())
+            .chain(evals.iter().flat_map(|c| c.mean.iter().copied()))
+            .chain(zero),
         0.05,
         0.5,
         (0.0, 1.0),
     );
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let caption = if against_reference {
+        "Training against the tuned rule on the same starts"
+    } else {
+        "Training curves (mean ± std over seeds)"
+    };
     let mut chart = ChartBuilder::on(&root)
-        .caption(
-            "Training curves (mean ± std over seeds)",
-            ("sans-serif", 26),
-        )
+        .caption(caption, ("sans-serif", 26))
         .margin(16)
         .x_label_area_size(50)
         .y_label_area_size(70)
@@ -221,17 +239,61 @@ pub fn training_curves(path: &Path, curves: &[MeanCurve]) -> Result<Drawn, Repor
     chart
         .configure_mesh()
         .x_desc("environment steps")
-        .y_desc("episode reward")
+        .y_desc(if against_reference {
+            "daily reward minus the tuned rule's"
+        } else {
+            "episode reward"
+        })
         .x_label_formatter(&|v| format!("{v:.0}"))
         .label_style(("sans-serif", 16))
         .draw()
         .map_err(|e| perr(path, e))?;
+    if against_reference {
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(x0.max(0.0), 0.0), (x1, 0.0)],
+                BLACK.stroke_width(1),
+            )))
+            .map_err(|e| perr(path, e))?
+            .label("tuned rule")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], BLACK.stroke_width(1)));
+    }
     for (c, band) in &bands {
-        let label = format!(
-            "{} (AUC {:.1} ± {:.1}, {} seeds)",
-            c.algo, c.auc.mean, c.auc.std, c.seeds
-        );
+        let label = if against_reference {
+            format!(
+                "{} training episodes ({}-episode mean, {} seeds)",
+                c.algo,
+                super::stats::RELATIVE_SMOOTHING,
+                c.seeds
+            )
+        } else {
+            format!(
+                "{} (AUC {:.1} ± {:.1}, {} seeds)",
+                c.algo, c.auc.mean, c.auc.std, c.seeds
+            )
+        };
         band_line(&mut chart, path, band, algo_color(&c.algo), label)?;
+    }
+    for c in evals.iter().filter(|c| !c.steps.is_empty()) {
+        let color = algo_color(&c.algo);
+        let pts: Vec<(f64, f64)> = c
+            .steps
+            .iter()
+            .zip(&c.mean)
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .map(|(&x, &y)| (x, y))
+            .collect();
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                pts.clone(),
+                color.mix(0.6).stroke_width(1),
+            )))
+            .map_err(|e| perr(path, e))?;
+        chart
+            .draw_series(pts.iter().map(|&p| Circle::new(p, 4, color.filled())))
+            .map_err(|e| perr(path, e))?
+            .label(format!("{} greedy on the held-out days", c.algo))
+            .legend(move |(x, y)| Circle::new((x + 12, y), 4, color.filled()));
     }
     legend(&mut chart, path, SeriesLabelPosition::LowerRight)?;
     root.present().map_err(|e| perr(path, e))?;

@@ -25,7 +25,8 @@
 //! | `paired.csv` | **Learners against the best baseline**: per learner, the mean paired difference of episode reward (and PPD, energy) to the non-learning controller with the best mean reward, over the (day, evaluation seed) starts both ran, with a Student-t 95 % interval |
 //! | `q_calibration.csv` | **Q calibration**: per value-based learner, mean \|Q(s₀, a₀) − G₀\| / \|G₀\| over its evaluated episodes (G₀ the discounted return with the DQN's γ) |
 //! | `auc.csv` | **Training-curve AUC**: per algorithm, the area under the mean learning curve divided by its span of environment steps (the mean episode reward over training), ± std over seeds |
-//! | `training_curves.png` | mean episode reward against environment steps, ±1 std band over seeds, AUC in the legend |
+//! | `curve.csv` | every training episode's reward (and, where the tuned rule ran on the same start, the difference to it) and every periodic greedy evaluation on the held-out days |
+//! | `training_curves.png` | each training episode's reward minus the tuned rule's on the same start, smoothed over 20 episodes, mean ± std over seeds, with the periodic greedy evaluations on the held-out days as markers; without the reference, the mean episode reward with the AUC in the legend |
 //! | `action_share_day.png` | remaining action share (%, log scale) over the day for every masked algorithm |
 //! | `cold_start.png` | per-step reward over one day for full-random and masked-random, mean ± std over seeds |
 //! | `pareto.png` | energy against mean PPD: a point per algorithm and seed, a large labelled marker per algorithm, and the tuned rule's front over λ on the same days (grey) |
@@ -132,6 +133,7 @@ pub fn write_report(inputs: &ReportInputs, out_dir: &Path) -> Result<ReportSumma
         csv("cache.csv", tables::cache_csv(&inputs.cache))?;
     }
     csv("auc.csv", tables::auc_csv(&auc))?;
+    csv("curve.csv", tables::curve_csv(&inputs.curves))?;
     csv("paired.csv", tables::paired_csv(&t.paired))?;
     csv(
         "q_calibration.csv",
@@ -142,7 +144,9 @@ pub fn write_report(inputs: &ReportInputs, out_dir: &Path) -> Result<ReportSumma
     for (name, caption) in FIGURES {
         let path = out_dir.join(name);
         let outcome = match name {
-            "training_curves.png" => figures::training_curves(&path, &t.curves)?,
+            "training_curves.png" => {
+                figures::training_curves(&path, &t.curves, &t.relative, &t.greedy_evals)?
+            }
             "action_share_day.png" => figures::action_share_day(&path, &inputs.traces)?,
             "cold_start.png" => figures::cold_start(&path, &inputs.traces)?,
             "pareto.png" => figures::pareto(&path, &inputs.episodes, &inputs.front)?,

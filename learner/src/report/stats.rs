@@ -615,17 +615,29 @@ impl From<&MeanCurve> for AucRow {
     }
 }
 
-/// One seed's curve: points by ascending step, episodes ending on the same step averaged.
-fn seed_curve(points: &[&CurvePoint]) -> Vec<(f64, f64)> {
+/// One seed's curve: `(step, value)` points by ascending step, episodes ending on the
+/// same step averaged, then a trailing moving average over `smooth` points (1: none).
+fn seed_curve(points: &[(u64, f64)], smooth: usize) -> Vec<(f64, f64)> {
     let mut by_step: BTreeMap<u64, (f64, usize)> = BTreeMap::new();
-    for p in points {
-        let e = by_step.entry(p.env_step).or_insert((0.0, 0));
-        e.0 += p.episode_reward;
+    for &(step, v) in points {
+        let e = by_step.entry(step).or_insert((0.0, 0));
+        e.0 += v;
         e.1 += 1;
     }
-    by_step
+    let raw: Vec<(f64, f64)> = by_step
         .into_iter()
         .map(|(s, (sum, n))| (s as f64, sum / n as f64))
+        .collect();
+    let w = smooth.max(1);
+    (0..raw.len())
+        .map(|i| {
+            let lo = (i + 1).saturating_sub(w);
+            let win = &raw[lo..=i];
+            (
+                raw[i].0,
+                win.iter().map(|p| p.1).sum::<f64>() / win.len() as f64,
+            )
+        })
         .collect()
 }
 
@@ -668,15 +680,62 @@ fn normalised_area(xs: &[f64], ys: &[f64]) -> f64 {
 /// the seeds' spans do not overlap, the grid is the union of all steps and a seed is held
 /// at its end values outside its own span.
 pub fn mean_curves(curves: &[CurvePoint]) -> Vec<MeanCurve> {
+    mean_curves_of(curves, |p| (!p.greedy_eval).then_some(p.episode_reward), 1)
+}
+
+/// Training episodes: this many per seed in the moving average of the curves read
+/// against the reference.
+pub const RELATIVE_SMOOTHING: usize = 20;
+
+/// Mean curves of the training episodes' reward relative to the reference controller on
+/// the same start ([`CurvePoint::vs_reference`]), each seed smoothed over
+/// [`RELATIVE_SMOOTHING`] episodes. Empty where no point has a reference.
+pub fn relative_curves(curves: &[CurvePoint]) -> Vec<MeanCurve> {
+    mean_curves_of(
+        curves,
+        |p| if p.greedy_eval { None } else { p.vs_reference },
+        RELATIVE_SMOOTHING,
+    )
+}
+
+/// Mean curves of the periodic greedy evaluations on the held-out days: relative to the
+/// reference where they have one, else their mean daily reward.
+pub fn greedy_eval_curves(curves: &[CurvePoint]) -> Vec<MeanCurve> {
+    mean_curves_of(
+        curves,
+        |p| {
+            p.greedy_eval
+                .then(|| p.vs_reference.unwrap_or(p.episode_reward))
+        },
+        1,
+    )
+}
+
+/// Mean curves over seeds of the value `value` picks from each point (None: not part of
+/// this curve), per algorithm.
+pub fn mean_curves_of(
+    curves: &[CurvePoint],
+    value: impl Fn(&CurvePoint) -> Option<f64>,
+    smooth: usize,
+) -> Vec<MeanCurve> {
     algo_order(curves.iter().map(|c| c.algo.as_str()))
         .into_iter()
         .filter_map(|algo| {
             // One curve per (fold, seed): the folds' runs are separate trainings.
-            let mut by_seed: BTreeMap<(u32, u64), Vec<&CurvePoint>> = BTreeMap::new();
+            let mut by_seed: BTreeMap<(u32, u64), Vec<(u64, f64)>> = BTreeMap::new();
             for p in curves.iter().filter(|p| p.algo == algo) {
-                by_seed.entry((p.fold, p.seed)).or_default().push(p);
+                if let Some(v) = value(p) {
+                    by_seed
+                        .entry((p.fold, p.seed))
+                        .or_default()
+                        .push((p.env_step, v));
+                }
             }
-            let seeds: Vec<Vec<(f64, f64)>> = by_seed.values().map(|v| seed_curve(v)).collect();
+            if by_seed.is_empty() {
+                return None;
+            }
+            let seeds: Vec<Vec<(f64, f64)>> =
+                by_seed.values().map(|v| seed_curve(v, smooth)).collect();
             let lo = seeds
                 .iter()
                 .map(|c| c[0].0)
@@ -737,6 +796,10 @@ pub struct Tables {
     pub cold_start: Vec<ColdStartRow>,
     /// Mean learning curves (for the AUC table and the training-curve figure).
     pub curves: Vec<MeanCurve>,
+    /// Training episodes relative to the reference on the same start, smoothed.
+    pub relative: Vec<MeanCurve>,
+    /// The periodic greedy evaluations on the held-out days.
+    pub greedy_evals: Vec<MeanCurve>,
     /// Each learner against the best baseline, paired on the starts.
     pub paired: Vec<PairedRow>,
     /// Q(s₀, a₀) against the discounted return.
@@ -754,6 +817,8 @@ impl Tables {
             claim_numbers,
             cold_start,
             curves: mean_curves(&inputs.curves),
+            relative: relative_curves(&inputs.curves),
+            greedy_evals: greedy_eval_curves(&inputs.curves),
             paired: paired_vs_best_baseline(&inputs.episodes, &overall),
             q_calibration: q_calibration(&inputs.episodes),
             overall,
@@ -853,6 +918,8 @@ mod tests {
             env_step,
             episode_reward: r,
             fold: 0,
+            vs_reference: None,
+            greedy_eval: false,
         }
     }
 

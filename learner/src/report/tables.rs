@@ -8,7 +8,7 @@ use std::fmt::Write as _;
 use super::stats::{
     AucRow, ClaimRow, ColdStartRow, MeanStd, OverallRow, PairedRow, QCalibrationRow,
 };
-use crate::results::{CacheRow, ShareStats};
+use crate::results::{CacheRow, CurvePoint, ShareStats};
 
 /// Number of joint actions of the seven 4-level FCUs, 4^7.
 pub const JOINT_ACTIONS: f64 = 16_384.0;
@@ -424,6 +424,38 @@ pub fn auc_csv(rows: &[AucRow]) -> String {
             r.last_step.to_string(),
             r.auc.to_string(),
             r.std.to_string(),
+        ]);
+    }
+    c.into_string()
+}
+
+/// Every curve point as CSV: training episodes (`kind` "train") and periodic greedy
+/// evaluations on the held-out days ("greedy-eval"), with the reward relative to the
+/// reference (the tuned rule on the same starts) where it ran.
+pub fn curve_csv(points: &[CurvePoint]) -> String {
+    let mut c = Csv::new(&[
+        "algo",
+        "fold",
+        "seed",
+        "env_step",
+        "kind",
+        "episode_reward",
+        "vs_tuned_rule",
+    ]);
+    for p in points {
+        c.row([
+            p.algo.clone(),
+            p.fold.to_string(),
+            p.seed.to_string(),
+            p.env_step.to_string(),
+            if p.greedy_eval {
+                "greedy-eval"
+            } else {
+                "train"
+            }
+            .to_string(),
+            p.episode_reward.to_string(),
+            p.vs_reference.map_or(String::new(), |v| v.to_string()),
         ]);
     }
     c.into_string()

@@ -78,6 +78,8 @@ fn curve(algo: &str, seed: u64) -> Vec<CurvePoint> {
                 env_step,
                 episode_reward: base + seed as f64 + 0.001 * env_step as f64,
                 fold: 0,
+                vs_reference: None,
+                greedy_eval: false,
             }
         })
         .collect()
