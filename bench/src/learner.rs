@@ -60,6 +60,7 @@ pub fn learner(hidden: &[usize], head: Head) -> Dqn {
             reward_scale: 1.0,
             double: false,
             decomposed: false,
+            policy_average: 0.0,
         },
     )
 }

@@ -356,6 +356,25 @@ mod tests {
         assert!(err.starts_with("mine.toml"), "{err}");
     }
 
+    /// `config/learners/paper.toml` is the paper code's DQN: it parses, validates and
+    /// sets every learner option back to the paper's; `dqn.decomposed` needs the factored
+    /// head.
+    #[test]
+    fn the_paper_learner_file_restores_the_papers_dqn() {
+        let c = Config::from_toml_str(include_str!("../learners/paper.toml")).unwrap();
+        assert_eq!(c.dqn.head, QHead::Joint);
+        assert!(!c.dqn.double && !c.dqn.decomposed && !c.episodes.mix_training_days);
+        assert_eq!(
+            (c.dqn.n_step, c.dqn.gamma, c.dqn.learning_rate),
+            (1, 0.99, 2.3e-3)
+        );
+        assert_eq!((c.dqn.reward_scale, c.dqn.lr_final_fraction), (1.0, 1.0));
+        let err = Config::from_toml_str("[dqn]\nhead = \"joint\"\ndecomposed = true\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("dqn.decomposed"), "{err}");
+    }
+
     #[test]
     fn task_presets_sit_between_the_defaults_and_the_user() {
         let d = Config::defaults();

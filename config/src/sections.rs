@@ -261,6 +261,7 @@ pub struct EpisodesConfig {
     pub control_step_min: u32,
     pub physics_step_min: u32,
     pub initial_temp_noise_c: f64,
+    pub mix_training_days: bool,
     pub terminal_at_end: bool,
     pub heldout_days: Vec<String>,
     pub excluded_days: Vec<String>,
@@ -428,6 +429,8 @@ pub struct DqnConfig {
     pub double: bool,
     pub n_step: u32,
     pub decomposed: bool,
+    pub lr_final_fraction: f64,
+    pub policy_average: f64,
 }
 
 /// The Q-network's output head (`[dqn] head`).

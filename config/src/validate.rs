@@ -640,6 +640,8 @@ impl Config {
         within("dqn.reward_scale", d.reward_scale, 1e-9, 1e9)?;
         within("dqn.max_grad_norm", d.max_grad_norm, 0.0, 1e12)?;
         int_within("dqn.n_step", d.n_step as u64, 1, 120)?;
+        within("dqn.lr_final_fraction", d.lr_final_fraction, 0.0, 1.0)?;
+        within("dqn.policy_average", d.policy_average, 0.0, 1.0)?;
         if d.decomposed && d.head != crate::QHead::Factored {
             return fail(
                 "dqn.decomposed",

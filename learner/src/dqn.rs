@@ -110,6 +110,10 @@ pub struct DqnParams {
     /// of the reward and the state value the shared rest, each with its own Huber loss;
     /// the next action is the joint greedy one.
     pub decomposed: bool,
+    /// Rate of the running average of the online network's weights that is the trained
+    /// policy (`[dqn] policy_average`): after each update `avg += rate · (online − avg)`.
+    /// 0: the policy is the last online network.
+    pub policy_average: f64,
 }
 
 /// A Q-network with its normaliser: what acts, and what a checkpoint holds.
@@ -295,6 +299,8 @@ pub struct Dqn {
     pub params: DqnParams,
     /// Gradient updates done.
     pub updates: u64,
+    /// The running average of the online weights (with `params.policy_average > 0`).
+    pub average: Option<Mlp>,
     grads: Grads,
     ws_online: Workspace,
     ws_target: Workspace,
@@ -322,6 +328,7 @@ impl Dqn {
             opt,
             params,
             updates: 0,
+            average: None,
             grads,
             ws_online: Workspace::default(),
             ws_target: Workspace::default(),
@@ -335,6 +342,18 @@ impl Dqn {
             next_obs: Vec::new(),
             next_actions: Vec::new(),
             part_targets: Vec::new(),
+        }
+    }
+
+    /// The trained policy: the running average of the online weights when there is one
+    /// (`params.policy_average`), else the online network.
+    pub fn policy(&self) -> QNetwork {
+        match &self.average {
+            Some(avg) => QNetwork {
+                mlp: avg.clone(),
+                norm: self.online.norm.clone(),
+            },
+            None => self.online.clone(),
         }
     }
 
@@ -584,12 +603,32 @@ impl Dqn {
         let scale = clip_scale(&self.grads, self.params.max_grad_norm);
         self.opt.step(&mut self.online.mlp, &self.grads, scale);
         self.updates += 1;
+        let rate = self.params.policy_average as f32;
+        if rate > 0.0 {
+            let online = &self.online.mlp;
+            let avg = self.average.get_or_insert_with(|| online.clone());
+            for (a, o) in avg.layers.iter_mut().zip(&online.layers) {
+                for (x, y) in a.w.iter_mut().zip(&o.w) {
+                    *x += rate * (y - *x);
+                }
+                for (x, y) in a.b.iter_mut().zip(&o.b) {
+                    *x += rate * (y - *x);
+                }
+            }
+        }
         UpdateStats {
             loss: loss / batch.len() as f64,
             mean_q: mean_q / batch.len() as f64,
             grad_norm: norm,
         }
     }
+}
+
+/// Linearly decaying learning rate (`[dqn] lr_final_fraction`): `lr` at step 0 to
+/// `lr · final_fraction` at `total`.
+pub fn learning_rate_at(lr: f64, step: u64, total: u64, final_fraction: f64) -> f64 {
+    let p = (step as f64 / total.max(1) as f64).min(1.0);
+    lr * (1.0 + p * (final_fraction - 1.0))
 }
 
 /// Linear ε schedule: from 1 to `final_eps` over the first `fraction` of `total` steps.
@@ -632,6 +671,7 @@ mod tests {
                 reward_scale: 1.0,
                 double: false,
                 decomposed: false,
+                policy_average: 0.0,
             },
         )
     }
@@ -814,6 +854,30 @@ mod tests {
         }
     }
 
+    /// The averaged policy follows the online weights at its rate: rate 1 is the online
+    /// network itself, and without a rate the policy is the online network.
+    #[test]
+    fn policy_average_tracks_the_online_weights() {
+        let mut rng = Rng::seed_from_u64(27);
+        let batch: Vec<Transition> = (0..8)
+            .map(|_| transition(&mut rng, small_mask(), small_mask()))
+            .collect();
+        let mut d = dqn_with(28, Head::Factored, false);
+        d.update(&batch);
+        assert!(d.average.is_none());
+        assert_eq!(d.policy(), d.online);
+        d.params.policy_average = 1.0;
+        d.update(&batch);
+        assert_eq!(d.policy(), d.online);
+        d.params.policy_average = 0.5;
+        let before = d.policy();
+        d.update(&batch);
+        let (avg, on) = (&d.policy().mlp.layers[0].w, &d.online.mlp.layers[0].w);
+        for ((a, o), b) in avg.iter().zip(on).zip(&before.mlp.layers[0].w) {
+            assert!((a - (b + 0.5 * (o - b))).abs() < 1e-6);
+        }
+    }
+
     /// The factored head regresses a fixed reward too, and its greedy action is the best
     /// allowed one of its expanded Q-values.
     #[test]
@@ -942,6 +1006,7 @@ mod bootstrap_tests {
                 reward_scale: 1.0,
                 double: false,
                 decomposed: false,
+                policy_average: 0.0,
             },
         );
         let mut t = Transition::zeroed();

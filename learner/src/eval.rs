@@ -36,7 +36,22 @@ pub fn run_episode(
     gamma: f64,
     want_trace: bool,
 ) -> Result<(EvalEpisode, Vec<StepTrace>), LearnError> {
-    let mut obs = env.reset(day, seed)?;
+    run_episode_on(env, source, ctl, (day, day), seed, gamma, want_trace)
+}
+
+/// [`run_episode`] on a synthetic day: `days.0`'s drivers with `days.1`'s occupancy
+/// ([`Env::reset_mixed`]; the same day twice is the record's day).
+pub fn run_episode_on(
+    env: &mut Env,
+    source: &dyn MaskSource,
+    ctl: &mut dyn Controller,
+    days: (usize, usize),
+    seed: u64,
+    gamma: f64,
+    want_trace: bool,
+) -> Result<(EvalEpisode, Vec<StepTrace>), LearnError> {
+    let day = days.0;
+    let mut obs = env.reset_mixed(days.0, days.1, seed)?;
     ctl.reset(seed);
     let date = env.library().day(day).date.to_string();
     let hours = env.step_hours();

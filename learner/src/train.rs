@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::agents::QPolicy;
 use crate::baselines::{Thermostat, ThermostatParams};
 use crate::checkpoint::{Loaded, TensorSet};
-use crate::dqn::{epsilon, Dqn, DqnParams, Normalizer, QNetwork};
+use crate::dqn::{epsilon, learning_rate_at, Dqn, DqnParams, Normalizer, QNetwork};
 use crate::error::LearnError;
 use crate::nstep::NStep;
 use crate::replay::ReplayFile;
@@ -66,14 +66,14 @@ impl Monitor {
         &self,
         env: &mut Env,
         source: &dyn MaskSource,
-        day: usize,
+        days: (usize, usize),
         seed: u64,
     ) -> Result<Option<f64>, LearnError> {
         let Some(p) = self.reference else {
             return Ok(None);
         };
         let mut ctl = Thermostat::new("reference", p);
-        let (ep, _) = crate::eval::run_episode(env, source, &mut ctl, day, seed, 1.0, false)?;
+        let (ep, _) = crate::eval::run_episode_on(env, source, &mut ctl, days, seed, 1.0, false)?;
         Ok(Some(ep.reward))
     }
 
@@ -94,7 +94,7 @@ impl Monitor {
                 let (ep, _) =
                     crate::eval::run_episode(env, source, &mut ctl, day, seed, 1.0, false)?;
                 sum += ep.reward;
-                if let Some(r) = self.reference_reward(env, source, day, seed)? {
+                if let Some(r) = self.reference_reward(env, source, (day, day), seed)? {
                     diff += ep.reward - r;
                 }
                 n += 1;
@@ -179,6 +179,10 @@ pub(crate) fn save(
     set.add_mlp("online", &dqn.online.mlp);
     set.add_norm("online", &dqn.online.norm);
     set.add_mlp("target", &dqn.target.mlp);
+    if let Some(avg) = &dqn.average {
+        // The trained policy (`[dqn] policy_average`): what `hvacrl eval` loads.
+        set.add_mlp("policy", avg);
+    }
     let (m, v) = dqn.opt.moments();
     set.add_grads("adam.m", &dqn.online.mlp, m);
     set.add_grads("adam.v", &dqn.online.mlp, v);
@@ -216,17 +220,27 @@ pub(crate) fn start_episode(
     start_episode_at(env, rng, train_days, seed, episode).map(|(obs, _, _)| obs)
 }
 
-/// [`start_episode`], also returning the day and the start seed.
+/// [`start_episode`], also returning the days (the day, the day of its occupancy:
+/// `[episodes] mix_training_days`) and the start seed.
 pub(crate) fn start_episode_at(
     env: &mut Env,
     rng: &mut Rng,
     train_days: &[usize],
     seed: u64,
     episode: u64,
-) -> Result<(hvacrl_schema::layout::ObsWindow, usize, u64), hvacrl_sim::SimError> {
+) -> Result<(hvacrl_schema::layout::ObsWindow, (usize, usize), u64), hvacrl_sim::SimError> {
     let day = train_days[rng.below(train_days.len() as u64) as usize];
+    let occupancy_day = if env.mixes_training_days() {
+        train_days[rng.below(train_days.len() as u64) as usize]
+    } else {
+        day
+    };
     let start = seed.wrapping_mul(1_000_003).wrapping_add(episode);
-    Ok((env.reset(day, start)?, day, start))
+    Ok((
+        env.reset_mixed(day, occupancy_day, start)?,
+        (day, occupancy_day),
+        start,
+    ))
 }
 
 /// Write a run's training curve (`train_curve.json`) atomically.
@@ -250,7 +264,13 @@ pub fn load_qnetwork(path: &Path) -> Result<(QNetwork, CheckpointMeta), LearnErr
     let l = Loaded::open(path)?;
     let meta: CheckpointMeta = l.meta()?;
     check_checkpoint_fingerprint(path, meta.schema_fingerprint)?;
-    let net = QNetwork::from_parts(l.mlp("online")?, l.norm("online")?)
+    // The averaged policy where the run kept one, else the online network.
+    let prefix = if l.has("policy.0.weight") {
+        "policy"
+    } else {
+        "online"
+    };
+    let net = QNetwork::from_parts(l.mlp(prefix)?, l.norm("online")?)
         .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", path.display())))?;
     Ok((net, meta))
 }
@@ -280,6 +300,7 @@ pub(crate) fn new_or_resumed(
         reward_scale: d.reward_scale,
         double: d.double,
         decomposed: d.decomposed,
+        policy_average: d.policy_average,
     };
     let mut rng = Rng::derive(spec.seed, 0x7472_6169);
     let mut dqn = Dqn::new(
@@ -307,6 +328,9 @@ pub(crate) fn new_or_resumed(
         dqn.online = QNetwork::from_parts(l.mlp("online")?, l.norm("online")?)
             .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", ckpt.display())))?;
         dqn.target.mlp = l.mlp("target")?;
+        if l.has("policy.0.weight") {
+            dqn.average = Some(l.mlp("policy")?);
+        }
         dqn.target.norm = dqn.online.norm.clone();
         let (m, v) = dqn.opt.moments_mut();
         l.grads_into("adam.m", m)?;
@@ -483,6 +507,7 @@ pub fn train_dqn(
         }
         if env_steps >= d.learning_starts && env_steps.is_multiple_of(d.train_freq.max(1) as u64) {
             let timer = Instant::now();
+            dqn.opt.lr = learning_rate_at(d.learning_rate, env_steps, total, d.lr_final_fraction);
             for _ in 0..d.gradient_steps {
                 replay.sample_uniform(&mut rng, d.batch_size as usize, &mut batch);
                 let u = dqn.update(&batch);
@@ -494,7 +519,8 @@ pub fn train_dqn(
         if env_steps >= next_eval && !heldout.is_empty() {
             next_eval += mon.eval_every;
             let timer = Instant::now();
-            let (mean, vs) = mon.evaluate(&mut side_env, source, &dqn.online, masked, &heldout)?;
+            let (mean, vs) =
+                mon.evaluate(&mut side_env, source, &dqn.policy(), masked, &heldout)?;
             t.monitor_s += timer.elapsed().as_secs_f64();
             curves.push(CurvePoint {
                 algo: spec.algo.clone(),
@@ -543,7 +569,7 @@ pub fn train_dqn(
     )?;
     t.total_s = started.elapsed().as_secs_f64();
     Ok(TrainOutcome {
-        net: dqn.online,
+        net: dqn.policy(),
         curves,
         env_steps,
         updates: dqn.updates,

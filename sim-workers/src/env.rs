@@ -118,6 +118,7 @@ pub struct Env {
     physics_min: usize,
     steps_per_episode: u32,
     initial_temp_noise_c: f64,
+    mix_training_days: bool,
     day: Option<Arc<DayDrivers>>,
     /// Control steps taken in the current episode.
     step_index: u32,
@@ -140,6 +141,7 @@ impl Env {
             physics_min: cfg.episodes.physics_step_min as usize,
             steps_per_episode: cfg.episodes.steps_per_episode(),
             initial_temp_noise_c: cfg.episodes.initial_temp_noise_c,
+            mix_training_days: cfg.episodes.mix_training_days,
             day: None,
             step_index: 0,
             obs: [0.0; layout::OBS_DIM],
@@ -188,14 +190,48 @@ impl Env {
         self.day.as_ref().map_or(0, |d| d.start_minute) + self.step_index * self.control_min as u32
     }
 
+    /// Whether training episodes mix days (`[episodes] mix_training_days`).
+    pub fn mixes_training_days(&self) -> bool {
+        self.mix_training_days
+    }
+
     /// Start an episode on record day `day` (index into the library). Deterministic for
     /// `seed`: the seed drives the optional initial-temperature noise and nothing else.
     pub fn reset(&mut self, day: usize, seed: u64) -> Result<ObsWindow, SimError> {
-        let Some(drivers) = self.library.days().get(day).cloned() else {
+        self.reset_mixed(day, day, seed)
+    }
+
+    /// Start an episode on a synthetic day: everything of record day `day` (weather, sun,
+    /// plant schedule and water, start temperatures) but the occupancy of record day
+    /// `occupancy_day` (training augmentation, `[episodes] mix_training_days`).
+    pub fn reset_mixed(
+        &mut self,
+        day: usize,
+        occupancy_day: usize,
+        seed: u64,
+    ) -> Result<ObsWindow, SimError> {
+        let days = self.library.days();
+        let (Some(base), Some(occ)) = (days.get(day), days.get(occupancy_day)) else {
             return Err(SimError::InvalidInput(format!(
-                "day index {day} is out of range: the library has {} days",
-                self.library.days().len()
+                "day index {day} or {occupancy_day} is out of range: the library has {} days",
+                days.len()
             )));
+        };
+        let drivers = if day == occupancy_day {
+            base.clone()
+        } else {
+            if occ.occupancy.len() != base.occupancy.len() {
+                return Err(SimError::InvalidInput(format!(
+                    "cannot mix {} with the occupancy of {}: {} and {} minutes",
+                    base.date,
+                    occ.date,
+                    base.occupancy.len(),
+                    occ.occupancy.len()
+                )));
+            }
+            let mut d = (**base).clone();
+            d.occupancy = occ.occupancy.clone();
+            Arc::new(d)
         };
         self.rng = Rng::seed_from_u64(seed);
         let mut temps = drivers.initial_temps_c;
@@ -420,10 +456,22 @@ impl VecEnv {
 }
 
 fn reset_random(env: &mut Env, rng: &mut Rng) -> Result<ObsWindow, SimError> {
+    let (day, occupancy_day) = draw_training_day(env, rng);
+    let seed = rng.next_u64();
+    env.reset_mixed(day, occupancy_day, seed)
+}
+
+/// A training day drawn uniformly by `rng`, and the day whose occupancy it takes: the same
+/// day, or with `[episodes] mix_training_days` another uniform draw.
+pub fn draw_training_day(env: &Env, rng: &mut Rng) -> (usize, usize) {
     let train = env.library().train();
     let day = train[rng.below(train.len() as u64) as usize];
-    let seed = rng.next_u64();
-    env.reset(day, seed)
+    let occupancy_day = if env.mixes_training_days() {
+        train[rng.below(train.len() as u64) as usize]
+    } else {
+        day
+    };
+    (day, occupancy_day)
 }
 
 #[cfg(test)]
@@ -488,6 +536,39 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// A mixed day takes the occupancy of the second day and everything else of the
+    /// first; the same day twice is `reset`; `draw_training_day` draws a second day only
+    /// when mixing is on.
+    #[test]
+    fn mixed_days_take_the_occupancy_of_the_other_day() {
+        let mut cfg = Config::defaults();
+        cfg.episodes.initial_temp_noise_c = 0.0;
+        let lib = library(&cfg);
+        let (a, b) = (lib.train()[0], lib.train()[1]);
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        let plain = env.reset(a, 1).unwrap();
+        assert_eq!(env.reset_mixed(a, a, 1).unwrap(), plain);
+        env.reset_mixed(a, b, 1).unwrap();
+        let d = env.day().unwrap().clone();
+        assert_eq!(d.occupancy, lib.days()[b].occupancy);
+        assert_ne!(d.occupancy, lib.days()[a].occupancy);
+        assert_eq!(d.outdoor_c, lib.days()[a].outdoor_c);
+        assert_eq!(d.initial_temps_c, lib.days()[a].initial_temps_c);
+        assert!(env.reset_mixed(a, 999, 1).is_err());
+        let mut rng = Rng::seed_from_u64(5);
+        assert!(!env.mixes_training_days());
+        assert!((0..50).all(|_| {
+            let (x, y) = draw_training_day(&env, &mut rng);
+            x == y
+        }));
+        cfg.episodes.mix_training_days = true;
+        let env = Env::new(&cfg, lib.clone()).unwrap();
+        assert!((0..50).any(|_| {
+            let (x, y) = draw_training_day(&env, &mut rng);
+            x != y && lib.train().contains(&y)
+        }));
     }
 
     /// The zone parts of the reward: with the fans' reward they sum to the whole reward

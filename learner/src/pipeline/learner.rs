@@ -20,7 +20,7 @@ use serde::Serialize;
 use super::snapshot;
 use super::transport::{PolicyPublisher, TransitionReceiver};
 use super::PipeError;
-use crate::dqn::{epsilon, Dqn, Normalizer, QNetwork};
+use crate::dqn::{epsilon, learning_rate_at, Dqn, Normalizer, QNetwork};
 use crate::nstep::NStep;
 use crate::results::CurvePoint;
 use crate::train::{meta_of, new_or_resumed, open_replay, save, Resumed, TrainSpec};
@@ -313,6 +313,12 @@ pub fn run_learner(
         } else {
             0
         };
+        dqn.opt.lr = learning_rate_at(
+            d.learning_rate,
+            p.consumed,
+            ts.total_timesteps,
+            d.lr_final_fraction,
+        );
         while dqn.updates < owed && !replay.is_empty() {
             replay.sample_uniform(&mut rng, d.batch_size as usize, &mut sample);
             let u = dqn.update(&sample);
@@ -375,7 +381,7 @@ pub fn run_learner(
     keep(&replay, &dqn, ts, p.consumed, &hidden, &curves)?;
     report(&mut p, &workers, started, progress);
     Ok(LearnerOutcome {
-        net: dqn.online,
+        net: dqn.policy(),
         curves,
         progress: p,
     })
