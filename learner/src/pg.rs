@@ -137,6 +137,20 @@ pub struct PgParams {
     /// Global gradient-norm clip over both networks (0: none).
     pub max_grad_norm: f64,
     pub optimizer: PgOptimizer,
+    /// Environments per rollout (SB3's `n_envs`): a rollout is `n_steps` steps of each.
+    #[serde(default = "one_env")]
+    pub n_envs: usize,
+    /// The learning rate decays linearly to 0 over the run (SB3's `linear_schedule`).
+    #[serde(default)]
+    pub lr_linear_decay: bool,
+    /// The paper code's tuned configuration ([`PgParams::ppo_tuned`],
+    /// [`PgParams::a2c_tuned`]): named "ppo-tuned" / "a2c-tuned" in tables.
+    #[serde(default)]
+    pub tuned: bool,
+}
+
+fn one_env() -> usize {
+    1
 }
 
 impl PgParams {
@@ -157,6 +171,26 @@ impl PgParams {
             vf_coef: 0.5,
             max_grad_norm: 0.5,
             optimizer: PgOptimizer::Adam { eps: 1e-5 },
+            n_envs: 1,
+            lr_linear_decay: false,
+            tuned: false,
+        }
+    }
+
+    /// The paper code's tuned PPO for its vanilla baselines: 8 environments of 32 steps,
+    /// batch 256, 20 epochs, γ 0.98, GAE λ 0.8, Adam at 1e-3 decaying linearly to 0.
+    pub fn ppo_tuned() -> PgParams {
+        PgParams {
+            n_steps: 32,
+            batch_size: 256,
+            n_epochs: 20,
+            learning_rate: 1e-3,
+            gamma: 0.98,
+            gae_lambda: 0.8,
+            n_envs: 8,
+            lr_linear_decay: true,
+            tuned: true,
+            ..PgParams::ppo()
         }
     }
 
@@ -180,15 +214,34 @@ impl PgParams {
                 alpha: 0.99,
                 eps: 1e-5,
             },
+            n_envs: 1,
+            lr_linear_decay: false,
+            tuned: false,
+        }
+    }
+
+    /// The paper code's A2C for its vanilla baselines: SB3's defaults over 8 environments
+    /// (a 40-step update).
+    pub fn a2c_tuned() -> PgParams {
+        PgParams {
+            n_envs: 8,
+            batch_size: 40,
+            tuned: true,
+            ..PgParams::a2c()
         }
     }
 
     /// The name in tables: "ppo" / "a2c", or "masked-ppo" / "masked-a2c".
     pub fn algo_name(&self, masked: bool) -> String {
-        if masked {
-            format!("masked-{}", self.algo.name())
+        let base = if self.tuned {
+            format!("{}-tuned", self.algo.name())
         } else {
             self.algo.name().to_string()
+        };
+        if masked {
+            format!("masked-{base}")
+        } else {
+            base
         }
     }
 
@@ -205,6 +258,9 @@ impl PgParams {
         }
         if self.n_steps == 0 {
             return bad("n_steps", "0".into());
+        }
+        if self.n_envs == 0 || self.n_envs > 256 {
+            return bad("n_envs", self.n_envs.to_string());
         }
         if self.batch_size == 0 {
             return bad("batch_size", "0".into());
@@ -657,6 +713,14 @@ pub struct RolloutStep {
     pub end: StepEnd,
 }
 
+/// One environment of a rollout and its running episode.
+struct Slot {
+    env: Env,
+    obs: hvacrl_schema::layout::ObsWindow,
+    mask: Mask,
+    ep_reward: f64,
+}
+
 /// The steps of one rollout with their (normalised) network inputs.
 #[derive(Clone, Debug)]
 pub struct Rollout {
@@ -821,6 +885,13 @@ impl Optimizer {
             Optimizer::RmsProp(r) => r.step(mlp, g, scale),
         }
     }
+
+    fn set_lr(&mut self, lr: f64) {
+        match self {
+            Optimizer::Adam(a) => a.lr = lr,
+            Optimizer::RmsProp(r) => r.lr = lr,
+        }
+    }
 }
 
 // ---------------------------------------------------------------------------------------
@@ -890,6 +961,12 @@ pub struct PgAgent {
 }
 
 impl PgAgent {
+    /// Set both optimizers' learning rate (`lr_linear_decay`).
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.opt_pi.set_lr(lr);
+        self.opt_vf.set_lr(lr);
+    }
+
     /// A learner over given networks (`policy`: `n_in → … → n_actions`, `value`:
     /// `n_in → … → 1`).
     pub fn new(policy: Mlp, value: Mlp, params: PgParams) -> Result<PgAgent, LearnError> {
@@ -1348,14 +1425,15 @@ pub fn train_pg(
     let mut init_rng = Rng::derive(spec.seed, 0x7067_696e);
     let mut agent = PgAgent::init(OBS_DIM, N_ACTIONS, params.clone(), &mut init_rng)?;
     let mut rng = Rng::derive(spec.seed, 0x7067_7472);
-    let mut env = Env::new(cfg, library.clone())?;
+    let mut env = Some(Env::new(cfg, library.clone())?);
     let total = spec.total_timesteps;
     let mut t = Timings::default();
     let started = Instant::now();
     let mut curves = Vec::new();
     let mut env_steps = 0u64;
+    // Episodes finished, and the number of the next episode to start (its start seed).
     let mut episode = 0u64;
-    let mut ep_reward = 0.0;
+    let mut next_episode = 0u64;
     let mut last_ep_reward = f64::NAN;
     let mut last_loss = f64::NAN;
     let mut next_checkpoint = spec.checkpoint_every;
@@ -1373,30 +1451,59 @@ pub fn train_pg(
         crate::train::start_episode(env, rng, &train_days, spec.seed, episode)
     };
 
-    let mut obs = new_episode(&mut env, &mut rng, episode)?;
-    let timer = Instant::now();
-    let mut mask = source.mask(&obs)?;
-    t.mask_s += timer.elapsed().as_secs_f64();
+    // One slot per environment (`n_envs`); a rollout takes `n_steps` of each in turn
+    // (the policy does not change while it collects, so this is SB3's vectorised rollout
+    // in another order).
+    let n_envs = params.n_envs.max(1);
+    let mut slots = Vec::with_capacity(n_envs);
+    for k in 0..n_envs {
+        let mut env = if k == 0 {
+            env.take()
+                .ok_or_else(|| LearnError::Invalid("no environment".into()))?
+        } else {
+            Env::new(cfg, library.clone())?
+        };
+        let obs = new_episode(&mut env, &mut rng, next_episode)?;
+        next_episode += 1;
+        let timer = Instant::now();
+        let mask = source.mask(&obs)?;
+        t.mask_s += timer.elapsed().as_secs_f64();
+        slots.push(Slot {
+            env,
+            obs,
+            mask,
+            ep_reward: 0.0,
+        });
+    }
     let mut x = vec![0f32; OBS_DIM];
     let mut rollout = Rollout::new(OBS_DIM);
     let every = (total / 200).max(1);
     while env_steps < total {
+        if params.lr_linear_decay {
+            let left = 1.0 - (env_steps as f64 / total.max(1) as f64).min(1.0);
+            agent.set_learning_rate(params.learning_rate * left);
+        }
         rollout.clear();
-        while rollout.len() < params.n_steps {
-            norm.apply(&obs, &mut x);
+        while rollout.len() < params.n_steps * n_envs {
+            let k = rollout.len() / params.n_steps;
+            let last_of_segment = n_envs > 1 && (rollout.len() + 1) % params.n_steps == 0;
+            let slot = &mut slots[k];
+            norm.apply(&slot.obs, &mut x);
             let timer = Instant::now();
-            let s = agent.act(&x, mask, &mut rng);
+            let s = agent.act(&x, slot.mask, &mut rng);
             t.act_s += timer.elapsed().as_secs_f64();
             let action = JointAction::from_index(s.action)
                 .map_err(|e| LearnError::Invalid(format!("sampled action {}: {e}", s.action)))?;
             let timer = Instant::now();
-            let out = env.step(action)?;
+            let out = slot.env.step(action)?;
             t.env_s += timer.elapsed().as_secs_f64();
             env_steps += 1;
-            ep_reward += out.reward;
-            let end = if !out.done {
+            slot.ep_reward += out.reward;
+            let end = if !out.done && !last_of_segment {
                 StepEnd::Continue
-            } else if out.truncated {
+            } else if out.truncated || !out.done {
+                // A time limit, or the end of this environment's segment of the rollout:
+                // bootstrap from the next state's value.
                 let mut xt = vec![0f32; OBS_DIM];
                 norm.apply(&out.obs, &mut xt);
                 let timer = Instant::now();
@@ -1410,32 +1517,33 @@ pub fn train_pg(
                 &x,
                 RolloutStep {
                     action: s.action,
-                    mask,
+                    mask: slot.mask,
                     log_prob: s.log_prob,
                     value: s.value,
                     reward: out.reward as f32,
                     end,
                 },
             );
-            obs = if out.done {
+            slot.obs = if out.done {
                 curves.push(CurvePoint {
                     algo: algo.clone(),
                     seed: spec.seed,
                     env_step: env_steps,
-                    episode_reward: ep_reward,
+                    episode_reward: slot.ep_reward,
                     fold: 0,
                     vs_reference: None,
                     greedy_eval: false,
                 });
-                last_ep_reward = ep_reward;
-                ep_reward = 0.0;
+                last_ep_reward = slot.ep_reward;
+                slot.ep_reward = 0.0;
                 episode += 1;
-                new_episode(&mut env, &mut rng, episode)?
+                next_episode += 1;
+                new_episode(&mut slot.env, &mut rng, next_episode - 1)?
             } else {
                 out.obs
             };
             let timer = Instant::now();
-            mask = source.mask(&obs)?;
+            slot.mask = source.mask(&slot.obs)?;
             t.mask_s += timer.elapsed().as_secs_f64();
             if env_steps.is_multiple_of(every) {
                 progress(&Progress {
@@ -1455,7 +1563,7 @@ pub fn train_pg(
             rollout.steps().last().map(|s| s.end),
             Some(StepEnd::Continue)
         ) {
-            norm.apply(&obs, &mut x);
+            norm.apply(&slots[n_envs - 1].obs, &mut x);
             rollout.last_value = agent.value_of(&x);
         }
         let stats = agent.update(&rollout, &mut rng);
@@ -2056,6 +2164,52 @@ mod tests {
         )
         .expect_err("resume");
         assert!(e.to_string().contains("only supported for DQN"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Several environments per rollout (the tuned configurations): a rollout is
+    /// `n_steps` of each, every environment runs its own episodes (each finished episode
+    /// is one curve point, all at 120 steps of their environment), and the names say
+    /// "tuned".
+    #[test]
+    fn rollouts_over_several_environments() {
+        use hvacrl_mask::source::FixedSource;
+        let cfg = Config::defaults();
+        let record = hvacrl_sim::record::Record::load(&hvacrl_sim::record::DataSource::Embedded)
+            .expect("embedded record");
+        let lib = Arc::new(DayLibrary::build(&record, &cfg).expect("days"));
+        let dir = std::env::temp_dir().join(format!("hvacrl-pg-envs-{}", std::process::id()));
+        let mut params = PgParams::a2c_tuned();
+        params.hidden = vec![8];
+        assert_eq!(params.algo_name(true), "masked-a2c-tuned");
+        assert_eq!(PgParams::ppo_tuned().algo_name(false), "ppo-tuned");
+        params.n_envs = 3;
+        params.n_steps = 40;
+        params.batch_size = 120;
+        let spec = TrainSpec {
+            algo: String::new(),
+            seed: 5,
+            total_timesteps: 360,
+            dir: dir.clone(),
+            checkpoint_every: 0,
+            resume: false,
+            monitor: Default::default(),
+        };
+        let out = train_pg(
+            &cfg,
+            &lib,
+            &FixedSource(small_mask()),
+            Normalizer::identity(),
+            &params,
+            &spec,
+            &mut |_| {},
+        )
+        .expect("train");
+        // 3 rollouts of 3 × 40 steps: each environment did 120 steps, one whole day.
+        assert_eq!(out.env_steps, 360);
+        assert_eq!(out.updates, 3);
+        assert_eq!(out.curves.len(), 3, "one finished day per environment");
+        assert!(out.curves.iter().all(|c| c.episode_reward.is_finite()));
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

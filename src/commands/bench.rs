@@ -565,6 +565,9 @@ fn bench_pipeline(
         for (algo, head, masks) in variants {
             let mut run_cfg = run_cfg.clone();
             run_cfg.dqn.head = head;
+            // Decomposed targets need the factored head (the config refuses them with the
+            // joint one, in the workers too).
+            run_cfg.dqn.decomposed &= head == hvacrl_config::QHead::Factored;
             for processes in [true, false] {
                 for n in bp::publisher_counts() {
                     let mode = if processes {
@@ -692,8 +695,9 @@ fn bench_pipeline(
         }
         for p in &e2e {
             println!(
-                "end to end {:<10} {:<12} {} worker(s) × {}: {:>8.0} transitions/s, transport {:.2} % of worker CPU",
+                "end to end {:<10} {:<8} {:<12} {} worker(s) × {}: {:>8.0} transitions/s, transport {:.2} % of worker CPU",
                 p.algo,
+                p.head,
                 p.mode,
                 p.workers,
                 p.envs_per_worker,

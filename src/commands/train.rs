@@ -38,8 +38,9 @@ use crate::context::Context;
 /// Training schedules.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Preset {
-    /// 30,000 control steps per algorithm (≈ 250 simulated days, 15,000 updates): the
-    /// whole job fits in about ten minutes on 2 cores.
+    /// 100,000 control steps per algorithm (≈ 830 simulated days, 50,000 updates): the
+    /// whole job fits in about five minutes on 2 cores with the factored head (the paper's
+    /// joint head takes about 13 minutes).
     Quick,
     /// The paper code's schedule: `[dqn] total_timesteps` (5e5 steps, ≈ 250,000 updates).
     Paper,
@@ -60,6 +61,15 @@ pub enum Algo {
     A2c,
     /// A2C sampling inside the kNN masks.
     MaskedA2c,
+    /// PPO with the paper code's tuned configuration (8 environments × 32 steps, batch
+    /// 256, 20 epochs, γ 0.98, GAE λ 0.8, lr 1e-3 decaying linearly).
+    PpoTuned,
+    /// The same inside the kNN masks.
+    MaskedPpoTuned,
+    /// A2C with SB3's defaults over 8 environments (the paper code's vanilla A2C).
+    A2cTuned,
+    /// The same inside the kNN masks.
+    MaskedA2cTuned,
 }
 
 impl Algo {
@@ -71,16 +81,29 @@ impl Algo {
             Algo::MaskedPpo => "masked-ppo",
             Algo::A2c => "a2c",
             Algo::MaskedA2c => "masked-a2c",
+            Algo::PpoTuned => "ppo-tuned",
+            Algo::MaskedPpoTuned => "masked-ppo-tuned",
+            Algo::A2cTuned => "a2c-tuned",
+            Algo::MaskedA2cTuned => "masked-a2c-tuned",
         }
     }
     pub fn masked(self) -> bool {
-        matches!(self, Algo::MaskedDqn | Algo::MaskedPpo | Algo::MaskedA2c)
+        matches!(
+            self,
+            Algo::MaskedDqn
+                | Algo::MaskedPpo
+                | Algo::MaskedA2c
+                | Algo::MaskedPpoTuned
+                | Algo::MaskedA2cTuned
+        )
     }
     /// The policy-gradient parameters, for PPO and A2C.
     fn pg(self) -> Option<PgParams> {
         match self {
             Algo::Ppo | Algo::MaskedPpo => Some(PgParams::ppo()),
             Algo::A2c | Algo::MaskedA2c => Some(PgParams::a2c()),
+            Algo::PpoTuned | Algo::MaskedPpoTuned => Some(PgParams::ppo_tuned()),
+            Algo::A2cTuned | Algo::MaskedA2cTuned => Some(PgParams::a2c_tuned()),
             Algo::MaskedDqn | Algo::Dqn => None,
         }
     }
@@ -365,7 +388,7 @@ fn train_split(
         );
     }
     let steps = a.steps.unwrap_or(match a.preset {
-        Preset::Quick => 30_000,
+        Preset::Quick => 100_000,
         Preset::Paper => s.cfg.dqn.total_timesteps,
     });
     let mut inputs = ReportInputs::default();
@@ -408,6 +431,29 @@ fn train_split(
         seeds,
         s.cfg.episodes.heldout_days.join(", "),
         a.eval_seeds
+    ));
+    let d = &s.cfg.dqn;
+    inputs.notes.push(format!(
+        "DQN learners: {} head{}, {} target, {}-step returns, gamma {}, Adam {} decaying to {} x, rewards x {}, hidden {:?}, policy {}; training days {}",
+        d.head.name(),
+        if d.decomposed { " with decomposed per-zone targets" } else { "" },
+        if d.double { "Double DQN" } else { "max" },
+        d.n_step,
+        d.gamma,
+        d.learning_rate,
+        d.lr_final_fraction,
+        d.reward_scale,
+        d.hidden,
+        if d.policy_average > 0.0 {
+            format!("the running average of the online weights (rate {})", d.policy_average)
+        } else {
+            "the last online network".to_string()
+        },
+        if s.cfg.episodes.mix_training_days {
+            "mixed (weather of one, occupancy of another)"
+        } else {
+            "as recorded"
+        }
     ));
     let full = FullSource;
     let mut nets: Vec<(Algo, u64, Learned)> = Vec::new();

@@ -261,10 +261,11 @@ pub fn training_curves(
     for (c, band) in &bands {
         let label = if against_reference {
             format!(
-                "{} training episodes ({}-episode mean, {} seeds)",
+                "{} training episodes ({}-episode mean, {} seed{})",
                 c.algo,
                 super::stats::RELATIVE_SMOOTHING,
-                c.seeds
+                c.seeds,
+                if c.seeds == 1 { "" } else { "s" }
             )
         } else {
             format!(
