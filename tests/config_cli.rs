@@ -7,7 +7,7 @@ fn show_prints_a_config_that_checks_clean() {
     assert!(out.status.success(), "{}", stderr(&out));
     let text = stdout(&out);
     assert!(
-        text.contains("[dqn]") && text.contains("gamma = 0.99"),
+        text.contains("[dqn]") && text.contains("gamma = 0.95"),
         "{text}"
     );
     let file = s.write("shown.toml", &text);
@@ -78,7 +78,7 @@ fn a_partial_file_overrides_only_its_keys() {
     assert!(out.status.success(), "{}", stderr(&out));
     let text = stdout(&out);
     assert!(text.contains("lambda_p = 2.5"), "{text}");
-    assert!(text.contains("gamma = 0.99"), "{text}");
+    assert!(text.contains("gamma = 0.95"), "{text}");
 }
 
 #[test]

@@ -24,6 +24,21 @@ envs_per_worker = 2
 stall_timeout_s = 60.0
 "#;
 
+/// The fault tests kill a process while the run is going: they need a run of several
+/// seconds. The paper's joint head (16,384 outputs) acts slowly enough; the default
+/// factored head finishes these runs in about a second (the learner-speed tests above use
+/// it).
+/// (The caller adds `[pipeline] stall_timeout_s`.)
+pub(crate) const SLOW_CONFIG: &str = r#"
+[dqn]
+hidden = [32, 32]
+learning_starts = 100
+head = "joint"
+decomposed = false
+[pipeline]
+envs_per_worker = 2
+"#;
+
 /// `hvacrl --config CFG train --algos masked-dqn --steps STEPS --workers W --no-eval
 /// --run RUN` followed by `extra` (the mode flag and the rest).
 pub(crate) fn train_args<'a>(
@@ -188,7 +203,7 @@ fn one_process_and_processes_learn_the_same_curve() {
 #[test]
 fn a_killed_worker_is_restarted_and_the_learner_carries_on() {
     let s = Scratch::new("pipe-worker");
-    let cfg = s.write("c.toml", CONFIG);
+    let cfg = s.write("c.toml", &format!("{SLOW_CONFIG}stall_timeout_s = 60.0\n"));
     let run = unique("w");
     let mut r = start(&s.0, &train_args(&cfg, &run, "4000", "2", &["--processes"]));
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
@@ -221,7 +236,7 @@ fn a_killed_worker_is_restarted_and_the_learner_carries_on() {
 #[test]
 fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
     let s = Scratch::new("pipe-learner");
-    let cfg = s.write("c.toml", CONFIG);
+    let cfg = s.write("c.toml", &format!("{SLOW_CONFIG}stall_timeout_s = 60.0\n"));
     let run = unique("l");
     let args = train_args(
         &cfg,
@@ -318,6 +333,8 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
 #[test]
 fn workers_fall_back_while_the_mask_service_is_down_and_recover() {
     let s = Scratch::new("pipe-mask");
+    // The factored head: its learner keeps up, so the worker keeps asking for masks while
+    // the service is down (with the joint head it mostly waits on the learner's queue).
     let cfg = s.write("c.toml", CONFIG);
     let run = unique("m");
     let mut r = start(&s.0, &train_args(&cfg, &run, "4000", "1", &["--processes"]));

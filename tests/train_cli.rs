@@ -133,10 +133,23 @@ fn train_evaluates_reports_and_resumes() {
         &std::fs::read_to_string(s.path("runs/t/dqn-s0/train_curve.json")).expect("curve"),
     )
     .expect("json");
-    assert_eq!(
-        curve.as_array().map(|a| a.len()),
-        Some(4),
-        "4 days of 120 steps"
+    let days = curve
+        .as_array()
+        .expect("array")
+        .iter()
+        .filter(|p| p["greedy_eval"] == false)
+        .collect::<Vec<_>>();
+    assert_eq!(days.len(), 4, "4 days of 120 steps");
+    // Each training day carries its difference to the tuned rule on the same start, and
+    // the periodic greedy evaluations are there too.
+    assert!(days.iter().all(|p| p["vs_reference"].is_f64()), "{curve}");
+    assert!(
+        curve
+            .as_array()
+            .expect("array")
+            .iter()
+            .any(|p| p["greedy_eval"] == true),
+        "{curve}"
     );
 
     // eval re-evaluates the checkpoints; report rebuilds from the saved results.

@@ -12,17 +12,14 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-use crate::pipeline::train_args;
+use crate::pipeline::{train_args, SLOW_CONFIG};
 use crate::util::{unique, Background, Scratch};
 
-const CONFIG: &str = r#"
-[dqn]
-hidden = [32, 32]
-learning_starts = 100
-[pipeline]
-envs_per_worker = 2
-stall_timeout_s = 90.0
-"#;
+/// The run must last while the test drops the link and kills the remote worker: the
+/// paper's joint head acts slowly enough (the default factored head finishes in seconds).
+fn config() -> String {
+    format!("{SLOW_CONFIG}stall_timeout_s = 90.0\n")
+}
 
 const ADDR_A: &str = "10.213.0.1";
 const ADDR_B: &str = "10.213.0.2";
@@ -196,7 +193,7 @@ fn a_worker_on_another_host_trains_through_the_tunnel() {
     };
     let (dom_a, dom_b) = (hosts.domain_a.clone(), hosts.domain_b.clone());
     let (sa, sb) = (Scratch::new("tunnel-a"), Scratch::new("tunnel-b"));
-    let (cfg_a, cfg_b) = (sa.write("c.toml", CONFIG), sb.write("c.toml", CONFIG));
+    let (cfg_a, cfg_b) = (sa.write("c.toml", &config()), sb.write("c.toml", &config()));
     let run = unique("tun");
     let steps = "6000";
     let listen = format!("tcp/{ADDR_A}:7447");

@@ -1486,7 +1486,7 @@ pub fn train_pg(
         rollout.clear();
         while rollout.len() < params.n_steps * n_envs {
             let k = rollout.len() / params.n_steps;
-            let last_of_segment = n_envs > 1 && (rollout.len() + 1) % params.n_steps == 0;
+            let last_of_segment = n_envs > 1 && (rollout.len() + 1).is_multiple_of(params.n_steps);
             let slot = &mut slots[k];
             norm.apply(&slot.obs, &mut x);
             let timer = Instant::now();

@@ -424,11 +424,9 @@ pub fn train_dqn(
     let heldout = library.heldout().to_vec();
     // Plain DQN's source gives full masks: greedy inside them is greedy over all actions.
     let masked = true;
-    let mut next_eval = if mon.eval_every > 0 {
-        (env_steps / mon.eval_every + 1) * mon.eval_every
-    } else {
-        u64::MAX
-    };
+    let mut next_eval = env_steps
+        .checked_div(mon.eval_every)
+        .map_or(u64::MAX, |k| (k + 1) * mon.eval_every);
     let timer = Instant::now();
     let mut mask = source.mask(&obs)?;
     t.mask_s += timer.elapsed().as_secs_f64();

@@ -1216,8 +1216,8 @@ pub struct WorkersArgs {
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=4096))]
     envs_per_worker: Option<u32>,
     /// The run's environment steps, as given to the learner (its exploration schedule)
-    /// [default: 30,000, `hvacrl train`'s quick preset].
-    #[arg(long, default_value_t = 30_000)]
+    /// [default: 100,000, `hvacrl train`'s quick preset].
+    #[arg(long, default_value_t = 100_000)]
     steps: u64,
     #[command(flatten)]
     tunnel: crate::commands::tunnel::TunnelFlags,
