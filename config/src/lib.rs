@@ -286,7 +286,7 @@ mod tests {
     #[test]
     fn defaults_parse_and_validate() {
         let cfg = Config::defaults();
-        assert_eq!(cfg.dqn.gamma, 0.99);
+        assert_eq!(cfg.dqn.gamma, 0.95);
         assert_eq!(cfg.labels.k, 50);
         assert_eq!(cfg.comfort.clothing_clo, 0.63);
         assert_eq!(cfg.fcu.airflow_m3_per_h, [0.0, 510.0, 765.0, 1020.0]);

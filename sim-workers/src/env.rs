@@ -545,6 +545,7 @@ mod tests {
     fn mixed_days_take_the_occupancy_of_the_other_day() {
         let mut cfg = Config::defaults();
         cfg.episodes.initial_temp_noise_c = 0.0;
+        cfg.episodes.mix_training_days = false;
         let lib = library(&cfg);
         let (a, b) = (lib.train()[0], lib.train()[1]);
         let mut env = Env::new(&cfg, lib.clone()).unwrap();

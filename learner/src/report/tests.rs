@@ -233,8 +233,15 @@ fn full_report_writes_tables_and_figures() {
     let dir = scratch("full");
     let summary = write_report(&inputs(&ALL), &dir).expect("report");
     assert!(summary.skipped.is_empty(), "{:?}", summary.skipped);
-    // 8 CSV tables (paired and Q calibration included), 5 figures, report.md.
-    assert_eq!(summary.written.len(), 8 + 5 + 1);
+    // 9 CSV tables (paired, Q calibration and the curve points included), 5 figures,
+    // report.md.
+    assert_eq!(summary.written.len(), 9 + 5 + 1);
+    let curve = csv_rows(&dir.join("curve.csv"));
+    assert_eq!(
+        curve.len(),
+        inputs(&ALL).curves.len(),
+        "a row per curve point"
+    );
 
     let rows = csv_rows(&dir.join("overall.csv"));
     assert_eq!(rows.len(), 4);
