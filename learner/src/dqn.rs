@@ -126,13 +126,18 @@ pub struct QNetwork {
 impl QNetwork {
     /// A fresh network `OBS_DIM → hidden… → head`.
     pub fn new(hidden: &[usize], head: Head, norm: Normalizer, rng: &mut Rng) -> QNetwork {
+        QNetwork {
+            mlp: Mlp::new(&Self::layer_sizes(hidden, head), rng),
+            norm,
+        }
+    }
+
+    /// The layer widths `[OBS_DIM, hidden…, head outputs]` of such a network.
+    pub fn layer_sizes(hidden: &[usize], head: Head) -> Vec<usize> {
         let mut sizes = vec![OBS_DIM];
         sizes.extend_from_slice(hidden);
         sizes.push(head_width(head));
-        QNetwork {
-            mlp: Mlp::new(&sizes, rng),
-            norm,
-        }
+        sizes
     }
 
     /// A network from loaded parts, after checking that its input is the observation
@@ -567,14 +572,15 @@ impl Dqn {
                     let a = t.joint_action().unwrap_or(JointAction::OFF);
                     let o = &out[i * FACTORED_OUT..(i + 1) * FACTORED_OUT];
                     let d = &mut self.d[i * FACTORED_OUT..(i + 1) * FACTORED_OUT];
-                    mean_q += factored_q(o, a) as f64;
+                    let q = factored_q(o, a);
+                    mean_q += q as f64;
                     if decomposed {
                         let parts = factored_parts(o, a);
                         let y = &self.part_targets[i];
                         let g: [f32; N_PARTS] = std::array::from_fn(|k| huber(parts[k] - y[k]));
                         factored_parts_grad(a, &g, d);
                     } else {
-                        let g = huber(factored_q(o, a) - self.targets[i]);
+                        let g = huber(q - self.targets[i]);
                         factored_grad(a, g, d);
                     }
                 }
@@ -883,21 +889,7 @@ mod tests {
     #[test]
     fn factored_head_learns_and_acts_inside_the_mask() {
         let mut d = dqn_with(23, Head::Factored, false);
-        d.params.gamma = 0.0;
-        let mut rng = Rng::seed_from_u64(24);
-        let batch: Vec<Transition> = (0..16)
-            .map(|_| {
-                let mut t = transition(&mut rng, small_mask(), Mask::FULL);
-                t.reward = 3.0;
-                t
-            })
-            .collect();
-        let first = d.update(&batch).loss;
-        let mut last = first;
-        for _ in 0..300 {
-            last = d.update(&batch).loss;
-        }
-        assert!(last < 0.01 && last < first, "loss {first} -> {last}");
+        let batch = fit_a_fixed_reward(&mut d, 24);
         let m = small_mask();
         let a = d.greedy(&[batch[0].obs], &[m])[0];
         assert!(m.contains(a));
@@ -940,8 +932,15 @@ mod tests {
     #[test]
     fn updates_regress_the_reward() {
         let mut d = dqn(5);
+        fit_a_fixed_reward(&mut d, 6);
+        assert_eq!(d.updates, 301);
+    }
+
+    /// With γ = 0, 301 updates on 16 transitions of reward 3 bring the loss below 0.01;
+    /// returns the batch.
+    fn fit_a_fixed_reward(d: &mut Dqn, seed: u64) -> Vec<Transition> {
         d.params.gamma = 0.0;
-        let mut rng = Rng::seed_from_u64(6);
+        let mut rng = Rng::seed_from_u64(seed);
         let batch: Vec<Transition> = (0..16)
             .map(|_| {
                 let mut t = transition(&mut rng, small_mask(), Mask::FULL);
@@ -955,7 +954,7 @@ mod tests {
             last = d.update(&batch).loss;
         }
         assert!(last < 0.01 && last < first, "loss {first} -> {last}");
-        assert_eq!(d.updates, 301);
+        batch
     }
 
     #[test]

@@ -1420,7 +1420,7 @@ pub fn train_pg(
             source.kind().name()
         )));
     }
-    let train_days = crate::train::prepare_run(library, spec)?;
+    crate::train::prepare_run(library, spec)?;
 
     let mut init_rng = Rng::derive(spec.seed, 0x7067_696e);
     let mut agent = PgAgent::init(OBS_DIM, N_ACTIONS, params.clone(), &mut init_rng)?;
@@ -1448,7 +1448,7 @@ pub fn train_pg(
         schema_fingerprint: hvacrl_schema::schema_fingerprint(),
     };
     let new_episode = |env: &mut Env, rng: &mut Rng, episode: u64| {
-        crate::train::start_episode(env, rng, &train_days, spec.seed, episode)
+        crate::train::start_episode(env, rng, spec.seed, episode)
     };
 
     // One slot per environment (`n_envs`); a rollout takes `n_steps` of each in turn
@@ -1476,6 +1476,7 @@ pub fn train_pg(
         });
     }
     let mut x = vec![0f32; OBS_DIM];
+    let mut xt = vec![0f32; OBS_DIM];
     let mut rollout = Rollout::new(OBS_DIM);
     let every = (total / 200).max(1);
     while env_steps < total {
@@ -1504,7 +1505,6 @@ pub fn train_pg(
             } else if out.truncated || !out.done {
                 // A time limit, or the end of this environment's segment of the rollout:
                 // bootstrap from the next state's value.
-                let mut xt = vec![0f32; OBS_DIM];
                 norm.apply(&out.obs, &mut xt);
                 let timer = Instant::now();
                 let v = agent.value_of(&xt);

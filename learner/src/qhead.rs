@@ -238,6 +238,22 @@ mod tests {
         }
     }
 
+    /// `grad` is `f`'s gradient at `out` to central finite differences (step 1e-2).
+    fn assert_gradient(f: impl Fn(&[f32]) -> f32, out: &[f32], grad: &[f32]) {
+        for k in 0..out.len() {
+            let mut p = out.to_vec();
+            p[k] += 1e-2;
+            let mut m = out.to_vec();
+            m[k] -= 1e-2;
+            let fd = (f(&p) - f(&m)) / 2e-2;
+            assert!(
+                (fd - grad[k]).abs() < 1e-3,
+                "output {k}: {fd} vs {}",
+                grad[k]
+            );
+        }
+    }
+
     /// The analytic gradient matches finite differences of `factored_q`.
     #[test]
     fn factored_gradient_matches_finite_differences() {
@@ -248,14 +264,7 @@ mod tests {
             let a = JointAction::from_index(rng.below(N_ACTIONS as u64) as u32).expect("valid");
             let mut d = vec![0f32; FACTORED_OUT];
             factored_grad(a, 1.0, &mut d);
-            for k in 0..FACTORED_OUT {
-                let mut p = out.clone();
-                p[k] += 1e-2;
-                let mut m = out.clone();
-                m[k] -= 1e-2;
-                let fd = (factored_q(&p, a) - factored_q(&m, a)) / 2e-2;
-                assert!((fd - d[k]).abs() < 1e-3, "output {k}: {fd} vs {}", d[k]);
-            }
+            assert_gradient(|o| factored_q(o, a), &out, &d);
         }
         let mut d = vec![0f32; FACTORED_OUT];
         factored_grad(JointAction::OFF, 2.0, &mut d);
@@ -282,14 +291,7 @@ mod tests {
                     .map(|(p, s)| p * s)
                     .sum()
             };
-            for k in 0..FACTORED_OUT {
-                let mut p = out.clone();
-                p[k] += 1e-2;
-                let mut m = out.clone();
-                m[k] -= 1e-2;
-                let fd = (f(&p) - f(&m)) / 2e-2;
-                assert!((fd - d[k]).abs() < 1e-3, "output {k}: {fd} vs {}", d[k]);
-            }
+            assert_gradient(f, &out, &d);
         }
     }
 

@@ -78,29 +78,34 @@ impl Monitor {
     }
 
     /// The greedy policy's mean held-out reward, and its mean difference to the
-    /// reference's on the same starts.
+    /// reference's on the same starts. The policy acts inside `source`'s masks (plain
+    /// DQN's source gives full ones). `reference` holds the reference's rewards on these
+    /// starts: filled by the first call, reused by the later ones.
     fn evaluate(
         &self,
         env: &mut Env,
         source: &dyn MaskSource,
         net: &QNetwork,
-        masked: bool,
         days: &[usize],
+        reference: &mut Vec<Option<f64>>,
     ) -> Result<(f64, Option<f64>), LearnError> {
-        let mut ctl = QPolicy::new("greedy", Arc::new(net.clone()), masked);
-        let (mut sum, mut diff, mut n) = (0.0, 0.0, 0usize);
-        for seed in 0..self.eval_seeds.max(1) as u64 {
-            for &day in days {
-                let (ep, _) =
-                    crate::eval::run_episode(env, source, &mut ctl, day, seed, 1.0, false)?;
-                sum += ep.reward;
-                if let Some(r) = self.reference_reward(env, source, (day, day), seed)? {
-                    diff += ep.reward - r;
-                }
-                n += 1;
+        let mut ctl = QPolicy::new("greedy", Arc::new(net.clone()), true);
+        let starts: Vec<(usize, u64)> = (0..self.eval_seeds.max(1) as u64)
+            .flat_map(|seed| days.iter().map(move |&day| (day, seed)))
+            .collect();
+        if reference.len() != starts.len() {
+            reference.clear();
+            for &(day, seed) in &starts {
+                reference.push(self.reference_reward(env, source, (day, day), seed)?);
             }
         }
-        let n = n.max(1) as f64;
+        let (mut sum, mut diff) = (0.0, 0.0);
+        for (&(day, seed), r) in starts.iter().zip(reference.iter()) {
+            let (ep, _) = crate::eval::run_episode(env, source, &mut ctl, day, seed, 1.0, false)?;
+            sum += ep.reward;
+            diff += r.map_or(0.0, |r| ep.reward - r);
+        }
+        let n = starts.len().max(1) as f64;
         Ok((sum / n, self.reference.map(|_| diff / n)))
     }
 }
@@ -191,33 +196,28 @@ pub(crate) fn save(
     Ok(())
 }
 
-/// The training days of a run (an error when there are none), after creating the run's
-/// directory.
-pub(crate) fn prepare_run(
-    library: &DayLibrary,
-    spec: &TrainSpec,
-) -> Result<Vec<usize>, LearnError> {
-    let train_days = library.train().to_vec();
-    if train_days.is_empty() {
+/// Check that the run has training days and create its directory.
+pub(crate) fn prepare_run(library: &DayLibrary, spec: &TrainSpec) -> Result<(), LearnError> {
+    if library.train().is_empty() {
         return Err(LearnError::Invalid(
             "no training days: every day is held out or excluded ([episodes] heldout_days / excluded_days)".into(),
         ));
     }
     std::fs::create_dir_all(&spec.dir)
         .map_err(|e| LearnError::Invalid(format!("creating {}: {e}", spec.dir.display())))?;
-    Ok(train_days)
+    Ok(())
 }
 
-/// Reset `env` to a training day drawn uniformly by `rng`, with a start-temperature seed
-/// fixed by the run's seed and the episode number.
+/// Reset `env` to a training day drawn uniformly by `rng`
+/// ([`hvacrl_sim::env::draw_training_day`]), with a start-temperature seed fixed by the
+/// run's seed and the episode number.
 pub(crate) fn start_episode(
     env: &mut Env,
     rng: &mut Rng,
-    train_days: &[usize],
     seed: u64,
     episode: u64,
 ) -> Result<hvacrl_schema::layout::ObsWindow, hvacrl_sim::SimError> {
-    start_episode_at(env, rng, train_days, seed, episode).map(|(obs, _, _)| obs)
+    start_episode_at(env, rng, seed, episode).map(|(obs, _, _)| obs)
 }
 
 /// [`start_episode`], also returning the days (the day, the day of its occupancy:
@@ -225,16 +225,10 @@ pub(crate) fn start_episode(
 pub(crate) fn start_episode_at(
     env: &mut Env,
     rng: &mut Rng,
-    train_days: &[usize],
     seed: u64,
     episode: u64,
 ) -> Result<(hvacrl_schema::layout::ObsWindow, (usize, usize), u64), hvacrl_sim::SimError> {
-    let day = train_days[rng.below(train_days.len() as u64) as usize];
-    let occupancy_day = if env.mixes_training_days() {
-        train_days[rng.below(train_days.len() as u64) as usize]
-    } else {
-        day
-    };
+    let (day, occupancy_day) = hvacrl_sim::env::draw_training_day(env, rng);
     let start = seed.wrapping_mul(1_000_003).wrapping_add(episode);
     Ok((
         env.reset_mixed(day, occupancy_day, start)?,
@@ -394,7 +388,7 @@ pub fn train_dqn(
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<TrainOutcome, LearnError> {
     let d = &cfg.dqn;
-    let train_days = prepare_run(library, spec)?;
+    prepare_run(library, spec)?;
     let Resumed {
         mut dqn,
         mut env_steps,
@@ -415,15 +409,14 @@ pub fn train_dqn(
     let mut last_ep_reward = f64::NAN;
     let mut last_loss = f64::NAN;
     let mut last_q = f64::NAN;
-    let new_episode = |env: &mut Env, rng: &mut Rng, episode: u64| {
-        start_episode_at(env, rng, &train_days, spec.seed, episode)
-    };
+    let new_episode =
+        |env: &mut Env, rng: &mut Rng, episode: u64| start_episode_at(env, rng, spec.seed, episode);
     let (mut obs, mut day, mut start) = new_episode(&mut env, &mut rng, episode)?;
     let mon = &spec.monitor;
     let mut side_env = Env::new(cfg, library.clone())?;
     let heldout = library.heldout().to_vec();
-    // Plain DQN's source gives full masks: greedy inside them is greedy over all actions.
-    let masked = true;
+    // The reference's rewards on the evaluation starts, filled at the first evaluation.
+    let mut heldout_reference = Vec::new();
     let mut next_eval = env_steps
         .checked_div(mon.eval_every)
         .map_or(u64::MAX, |k| (k + 1) * mon.eval_every);
@@ -517,8 +510,13 @@ pub fn train_dqn(
         if env_steps >= next_eval && !heldout.is_empty() {
             next_eval += mon.eval_every;
             let timer = Instant::now();
-            let (mean, vs) =
-                mon.evaluate(&mut side_env, source, &dqn.policy(), masked, &heldout)?;
+            let (mean, vs) = mon.evaluate(
+                &mut side_env,
+                source,
+                &dqn.policy(),
+                &heldout,
+                &mut heldout_reference,
+            )?;
             t.monitor_s += timer.elapsed().as_secs_f64();
             curves.push(CurvePoint {
                 algo: spec.algo.clone(),

@@ -11,7 +11,7 @@ use hvacrl_schema::{checksum_words, schema_fingerprint, PolicyHeader};
 
 use super::PipeError;
 use crate::dqn::QNetwork;
-use crate::qhead::{head_width, Head};
+use crate::qhead::Head;
 
 /// Bytes of a snapshot of `net`.
 pub fn snapshot_len(net: &QNetwork) -> usize {
@@ -28,9 +28,7 @@ pub fn snapshot_len(net: &QNetwork) -> usize {
 /// Bytes of a snapshot of a Q-network with these hidden layers and head (`[dqn] hidden`,
 /// `[dqn] head`), without building one.
 pub fn snapshot_len_for(hidden: &[usize], head: Head) -> usize {
-    let mut sizes = vec![OBS_DIM];
-    sizes.extend_from_slice(hidden);
-    sizes.push(head_width(head));
+    let sizes = QNetwork::layer_sizes(hidden, head);
     let params: usize = sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum();
     4 * (2 * OBS_DIM + params)
 }
