@@ -3,8 +3,9 @@
 use crate::util::{hvacrl, stderr, stdout, Scratch};
 
 /// A schedule small enough for a test: 16-16 hidden layers, updates every 40 steps.
-/// The tuned rule searches a grid of two thermostats on one start per day.
-const TINY: &str = "[dqn]\nhidden = [16, 16]\nlearning_starts = 120\ntrain_freq = 40\ngradient_steps = 4\nbuffer_size = 2000\nbatch_size = 16\n[tuned_rule]\nsetpoints_c = [24.0, 26.0]\ndead_bands_k = [1.0]\nlevel_steps_k = [1.0]\noff_when_empty = [true]\nseeds = 1\n";
+/// The tuned rule searches a grid of two thermostats on one start per day; the MPC plans
+/// 4 steps ahead in one sweep.
+const TINY: &str = "[dqn]\nhidden = [16, 16]\nlearning_starts = 120\ntrain_freq = 40\ngradient_steps = 4\nbuffer_size = 2000\nbatch_size = 16\n[tuned_rule]\nsetpoints_c = [24.0, 26.0]\ndead_bands_k = [1.0]\nlevel_steps_k = [1.0]\noff_when_empty = [true]\nseeds = 1\n[mpc]\nhorizon_steps = 4\nblock_steps = 2\nsweeps = 1\n";
 
 #[test]
 fn train_evaluates_reports_and_resumes() {
@@ -37,11 +38,32 @@ fn train_evaluates_reports_and_resumes() {
         "record",
         "rule",
         "tuned-rule",
+        "mpc-oracle",
+        "masked-mpc-oracle",
+        "mpc-forecast",
         "off",
         "high",
     ] {
         assert!(text.contains(algo), "table lacks {algo}:\n{text}");
     }
+    // The normalised score: 0 for the tuned rule, 1 for the oracle, in the CSV.
+    let overall = std::fs::read_to_string(s.path("runs/t/report/overall.csv")).expect("csv");
+    let header: Vec<&str> = overall.lines().next().expect("header").split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let score_of = |algo: &str| -> f64 {
+        let row = overall
+            .lines()
+            .find(|l| l.starts_with(&format!("{algo},")))
+            .unwrap_or_else(|| panic!("no {algo} row:\n{overall}"));
+        row.split(',')
+            .nth(col("score"))
+            .expect("cell")
+            .parse()
+            .expect("number")
+    };
+    assert_eq!(score_of("tuned-rule"), 0.0);
+    assert_eq!(score_of("mpc-oracle"), 1.0);
+    assert!(score_of("masked-mpc-oracle").is_finite());
     assert!(text.contains("paper −39 %"), "claims missing:\n{text}");
     for f in [
         "t/masked-dqn-s0/checkpoint.safetensors",

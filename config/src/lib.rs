@@ -375,6 +375,39 @@ mod tests {
         assert!(err.contains("dqn.decomposed"), "{err}");
     }
 
+    /// `[mpc]`: the shipped controllers, and bad names, repeats and block sizes refused by
+    /// key.
+    #[test]
+    fn mpc_settings_are_checked_by_key() {
+        let d = Config::defaults();
+        assert_eq!(
+            d.mpc.controllers,
+            ["mpc-oracle", "masked-mpc-oracle", "mpc-forecast"]
+        );
+        assert_eq!((d.mpc.horizon_steps, d.mpc.block_steps), (12, 4));
+        assert_eq!(d.mpc.occupancy_forecast, OccupancyForecast::Persistence);
+        for (text, key) in [
+            ("controllers = [\"mpc\"]", "mpc.controllers[0]"),
+            (
+                "controllers = [\"mpc-oracle\", \"mpc-oracle\"]",
+                "mpc.controllers[1]",
+            ),
+            ("block_steps = 13", "mpc.block_steps"),
+            ("horizon_steps = 0", "mpc.horizon_steps"),
+            ("outdoor_error_c = -1.0", "mpc.outdoor_error_c"),
+        ] {
+            let err = Config::from_toml_str(&format!("[mpc]\n{text}\n"))
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(key), "{text}: {err}");
+        }
+        let c =
+            Config::from_toml_str("[mpc]\ncontrollers = []\noccupancy_forecast = \"profile\"\n")
+                .unwrap();
+        assert!(c.mpc.controllers.is_empty());
+        assert_eq!(c.mpc.occupancy_forecast, OccupancyForecast::Profile);
+    }
+
     #[test]
     fn task_presets_sit_between_the_defaults_and_the_user() {
         let d = Config::defaults();

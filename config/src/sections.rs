@@ -29,6 +29,7 @@ pub struct Config {
     pub llm: LlmConfig,
     pub mask_service: MaskServiceConfig,
     pub dqn: DqnConfig,
+    pub mpc: MpcConfig,
     pub pipeline: PipelineConfig,
     pub tunnel: TunnelConfig,
 }
@@ -450,6 +451,57 @@ impl QHead {
         match self {
             QHead::Joint => "joint",
             QHead::Factored => "factored",
+        }
+    }
+}
+
+/// The model-predictive controllers (`mpc-oracle`, `mpc-forecast` and their masked forms):
+/// receding-horizon planning on the calibrated simulator.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MpcConfig {
+    /// The controllers every evaluation runs beside the baselines (empty: none).
+    pub controllers: Vec<String>,
+    /// Planning horizon, control steps.
+    pub horizon_steps: u32,
+    /// Steps per move block: the plan changes a fan level for a whole block at a time.
+    pub block_steps: u32,
+    /// Coordinate-descent sweeps per decision at most.
+    pub sweeps: u32,
+    /// How `mpc-forecast` predicts occupancy.
+    pub occupancy_forecast: OccupancyForecast,
+    /// `mpc-forecast`'s outdoor-temperature forecast error at 1 h lead, °C (standard
+    /// deviation; it grows with the square root of the lead).
+    pub outdoor_error_c: f64,
+    /// `mpc-forecast`'s relative irradiance forecast error at 1 h lead.
+    pub irradiance_error: f64,
+}
+
+/// The controller names `[mpc] controllers` takes.
+pub const MPC_CONTROLLERS: [&str; 4] = [
+    "mpc-oracle",
+    "masked-mpc-oracle",
+    "mpc-forecast",
+    "masked-mpc-forecast",
+];
+
+/// How a forecasting MPC predicts occupancy over its horizon.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OccupancyForecast {
+    /// The occupancy now, held over the horizon.
+    #[default]
+    Persistence,
+    /// The training days' mean occupancy at each minute.
+    Profile,
+}
+
+impl OccupancyForecast {
+    /// The config spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            OccupancyForecast::Persistence => "persistence",
+            OccupancyForecast::Profile => "profile",
         }
     }
 }

@@ -650,6 +650,27 @@ impl Config {
             );
         }
 
+        let mp = &self.mpc;
+        for (i, name) in mp.controllers.iter().enumerate() {
+            let key = format!("mpc.controllers[{i}]");
+            if !crate::MPC_CONTROLLERS.contains(&name.as_str()) {
+                return fail(key, name, format!("one of {:?}", crate::MPC_CONTROLLERS));
+            }
+            if mp.controllers[..i].contains(name) {
+                return fail(key, name, "each controller once");
+            }
+        }
+        int_within("mpc.horizon_steps", mp.horizon_steps as u64, 1, 120)?;
+        int_within(
+            "mpc.block_steps",
+            mp.block_steps as u64,
+            1,
+            mp.horizon_steps as u64,
+        )?;
+        int_within("mpc.sweeps", mp.sweeps as u64, 1, 50)?;
+        within("mpc.outdoor_error_c", mp.outdoor_error_c, 0.0, 20.0)?;
+        within("mpc.irradiance_error", mp.irradiance_error, 0.0, 5.0)?;
+
         let pp = &self.pipeline;
         int_within("pipeline.workers", pp.workers as u64, 1, 1024)?;
         int_within(

@@ -33,6 +33,13 @@ pub trait Controller: Send {
     fn q_value(&mut self, _obs: &ObsWindow, _action: JointAction) -> Option<f64> {
         None
     }
+
+    /// Why the last [`Controller::act`] could not choose as designed (a planner whose
+    /// model failed), taken once; the evaluation stops with it instead of scoring the
+    /// fallback action.
+    fn take_error(&mut self) -> Option<crate::error::LearnError> {
+        None
+    }
 }
 
 /// Uniform over all 16,384 actions (the paper's Full-Random cold start).

@@ -60,10 +60,16 @@ pub fn run_episode_on(
     let mut traces = Vec::new();
     let masked = ctl.masked();
     let (mut source_share_sum, mut q0, mut discounted, mut discount) = (0.0, None, 0.0, 1.0);
+    let mut decision_s = 0.0;
     for k in 0..env.steps_per_episode() {
         let source_mask = source.mask(&obs)?;
         let mask = if masked { source_mask } else { Mask::FULL };
+        let started = std::time::Instant::now();
         let action = ctl.act(env, &obs, mask);
+        decision_s += started.elapsed().as_secs_f64();
+        if let Some(e) = ctl.take_error() {
+            return Err(e);
+        }
         if k == 0 {
             q0 = ctl.q_value(&obs, action);
         }
@@ -112,6 +118,7 @@ pub fn run_episode_on(
         source_mask_share: source_share_sum / summary.steps.max(1) as f64,
         q0,
         discounted_return: discounted,
+        decision_ms: 1000.0 * decision_s / summary.steps.max(1) as f64,
     };
     Ok((ep, traces))
 }

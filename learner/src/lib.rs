@@ -8,6 +8,7 @@ pub mod checkpoint;
 pub mod dqn;
 pub mod error;
 pub mod eval;
+pub mod mpc;
 pub mod nn;
 pub mod nstep;
 pub mod pg;

@@ -77,6 +77,10 @@ pub struct EvalEpisode {
     /// The discounted return from the first state, Σ γᵏ rₖ with the DQN's γ.
     #[serde(default)]
     pub discounted_return: f64,
+    /// Mean wall time the controller took to choose an action, ms (one evaluation thread
+    /// per core).
+    #[serde(default)]
+    pub decision_ms: f64,
 }
 
 fn one() -> f64 {
@@ -365,6 +369,7 @@ mod tests {
                 source_mask_share: 0.125,
                 q0: Some(-40.5),
                 discounted_return: -39.0,
+                decision_ms: 0.25,
             }],
             curves: vec![CurvePoint {
                 algo: "dqn".into(),

@@ -127,6 +127,23 @@ fn state_key(s: &NetworkState) -> StateKey {
     })
 }
 
+/// Everything of a [`Building`] that evolves while it runs: zone air and mass temperatures,
+/// fan levels and what follows from them (coil laws, coil flows, the water loop's flow
+/// plan, fan power, pump state). The models and the hydraulic cache are not part of it: a
+/// state restores into any building built from the same configuration
+/// ([`Building::restore_state`]).
+#[derive(Clone, Debug)]
+pub struct BuildingState {
+    temps: [f64; N_ZONES],
+    mass: [f64; N_ZONES],
+    levels: [u8; N_ZONES],
+    coils: [CoilConductance; N_ZONES],
+    fcu_flow: [f64; N_ZONES],
+    water: WaterLoop,
+    fan_w: f64,
+    pump_on: bool,
+}
+
 /// The building's physical state and models.
 #[derive(Debug)]
 pub struct Building {
@@ -193,6 +210,47 @@ impl Building {
         b.pump_run_w = b.network.pump().power_kw(b.pump_freq_hz) * 1000.0;
         b.set_levels([0; N_ZONES])?;
         Ok(b)
+    }
+
+    /// The evolving state (see [`BuildingState`]).
+    pub fn state(&self) -> BuildingState {
+        BuildingState {
+            temps: self.temps,
+            mass: self.mass,
+            levels: self.levels,
+            coils: self.coils,
+            fcu_flow: self.fcu_flow,
+            water: self.water.clone(),
+            fan_w: self.fan_w,
+            pump_on: self.pump_on,
+        }
+    }
+
+    /// Write the evolving state into `out`, reusing its buffers.
+    pub fn save_state(&self, out: &mut BuildingState) {
+        out.temps = self.temps;
+        out.mass = self.mass;
+        out.levels = self.levels;
+        out.coils = self.coils;
+        out.fcu_flow = self.fcu_flow;
+        out.water.copy_from(&self.water);
+        out.fan_w = self.fan_w;
+        out.pump_on = self.pump_on;
+    }
+
+    /// Continue from `state`, taken from a building of the same configuration: the next
+    /// steps are bit-identical to those of the building it was taken from (the hydraulic
+    /// cache only decides whether a valve state is solved or looked up, and a solve is
+    /// cold, so it does not depend on history).
+    pub fn restore_state(&mut self, state: &BuildingState) {
+        self.temps = state.temps;
+        self.mass = state.mass;
+        self.levels = state.levels;
+        self.coils = state.coils;
+        self.fcu_flow = state.fcu_flow;
+        self.water.copy_from(&state.water);
+        self.fan_w = state.fan_w;
+        self.pump_on = state.pump_on;
     }
 
     /// Zone parameters in use.

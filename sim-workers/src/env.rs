@@ -16,7 +16,7 @@ use hvacrl_schema::{JointAction, Rng};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::building::{Building, StepPower};
+use crate::building::{Building, BuildingState, StepPower};
 use crate::comfort::ComfortModel;
 use crate::episode::{DayDrivers, DayLibrary};
 use crate::thermal::ZoneInputs;
@@ -105,9 +105,65 @@ impl EpisodeSummary {
     }
 }
 
+/// A saved [`Env`] state: the building's evolving state, the day, the step, the
+/// observation window and the noise stream. [`Env::restore`] continues from it
+/// bit-identically, in the env it was taken from or in any env built from the same
+/// configuration (what a model-predictive controller plans with); restoring into an env of
+/// another configuration is refused.
+#[derive(Clone, Debug)]
+pub struct EnvSnapshot {
+    model: u64,
+    building: BuildingState,
+    day: Option<Arc<DayDrivers>>,
+    step_index: u32,
+    obs: ObsWindow,
+    rng: Rng,
+    episode_id: u64,
+}
+
+impl EnvSnapshot {
+    /// The day the snapshot's episode runs on.
+    pub fn day(&self) -> Option<&Arc<DayDrivers>> {
+        self.day.as_ref()
+    }
+
+    /// Control steps taken in the snapshot's episode.
+    pub fn step_index(&self) -> u32 {
+        self.step_index
+    }
+
+    /// Replace the exogenous inputs the episode continues with (a forecast of the rest of
+    /// the day instead of the recorded day): `day` must cover the same minutes.
+    pub fn set_day(&mut self, day: Arc<DayDrivers>) -> Result<(), SimError> {
+        if let Some(old) = &self.day {
+            if old.start_minute != day.start_minute || old.minutes() != day.minutes() {
+                return Err(SimError::InvalidInput(format!(
+                    "the replacement day covers minutes {}..{} but the episode runs on {}..{}",
+                    day.start_minute,
+                    day.start_minute as usize + day.minutes(),
+                    old.start_minute,
+                    old.start_minute as usize + old.minutes()
+                )));
+            }
+        }
+        self.day = Some(day);
+        Ok(())
+    }
+}
+
+/// A cheap identity of the configuration an env was built from (snapshots restore only
+/// into an env of the same configuration).
+fn model_id(cfg: &Config) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    format!("{cfg:?}").hash(&mut h);
+    h.finish()
+}
+
 /// One environment.
 #[derive(Debug)]
 pub struct Env {
+    model: u64,
     building: Building,
     comfort: ComfortModel,
     library: Arc<DayLibrary>,
@@ -131,6 +187,7 @@ impl Env {
     /// An environment over the days of `library`.
     pub fn new(cfg: &Config, library: Arc<DayLibrary>) -> Result<Env, SimError> {
         Ok(Env {
+            model: model_id(cfg),
             building: Building::new(cfg)?,
             comfort: ComfortModel::new(&cfg.comfort),
             library,
@@ -148,6 +205,47 @@ impl Env {
             rng: Rng::seed_from_u64(0),
             episode_id: 0,
         })
+    }
+
+    /// Save the state (see [`EnvSnapshot`]).
+    pub fn snapshot(&self) -> EnvSnapshot {
+        EnvSnapshot {
+            model: self.model,
+            building: self.building.state(),
+            day: self.day.clone(),
+            step_index: self.step_index,
+            obs: self.obs,
+            rng: self.rng.clone(),
+            episode_id: self.episode_id,
+        }
+    }
+
+    /// Save the state into `out`, reusing its buffers (no allocation in a planning loop).
+    pub fn save(&self, out: &mut EnvSnapshot) {
+        out.model = self.model;
+        self.building.save_state(&mut out.building);
+        out.day.clone_from(&self.day);
+        out.step_index = self.step_index;
+        out.obs = self.obs;
+        out.rng.clone_from(&self.rng);
+        out.episode_id = self.episode_id;
+    }
+
+    /// Continue from `snap`; refused when it was taken from an env of another
+    /// configuration.
+    pub fn restore(&mut self, snap: &EnvSnapshot) -> Result<(), SimError> {
+        if snap.model != self.model {
+            return Err(SimError::InvalidInput(
+                "the snapshot was taken from an environment of another configuration".into(),
+            ));
+        }
+        self.building.restore_state(&snap.building);
+        self.day.clone_from(&snap.day);
+        self.step_index = snap.step_index;
+        self.obs = snap.obs;
+        self.rng.clone_from(&snap.rng);
+        self.episode_id = snap.episode_id;
+        Ok(())
     }
 
     /// The day library.
@@ -515,6 +613,65 @@ mod tests {
         assert_eq!(ra.len(), 120);
         let rc = run(&mut b, day, 8);
         assert_ne!(ra, rc, "another seed changes the initial-temperature noise");
+    }
+
+    /// A restored env continues bit-identically: in itself after other steps, and in
+    /// another env of the same configuration whose hydraulic cache saw other states; an
+    /// env of another configuration refuses the snapshot; a forecast day must cover the
+    /// episode's minutes.
+    #[test]
+    fn a_restored_env_continues_bit_identically() {
+        let cfg = Config::defaults();
+        let lib = library(&cfg);
+        let day = lib.train()[3];
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        env.reset(day, 11).unwrap();
+        let mut rng = Rng::seed_from_u64(2);
+        for _ in 0..37 {
+            env.step(Mask::FULL.sample(&mut rng)).unwrap();
+        }
+        let snap = env.snapshot();
+        let actions: Vec<JointAction> = (0..83).map(|_| Mask::FULL.sample(&mut rng)).collect();
+        let reference: Vec<StepOut> = actions.iter().map(|&a| env.step(a).unwrap()).collect();
+        assert!(reference.last().unwrap().done);
+        // The same env, after a detour through other actions.
+        env.restore(&snap).unwrap();
+        for _ in 0..20 {
+            env.step(JointAction::ALL_HIGH).unwrap();
+        }
+        env.restore(&snap).unwrap();
+        assert_eq!(env.obs(), &snap.obs);
+        let again: Vec<StepOut> = actions.iter().map(|&a| env.step(a).unwrap()).collect();
+        assert_eq!(again, reference);
+        // Another env of the same configuration, with another history and a saved copy
+        // that reuses a snapshot's buffers.
+        let mut other = Env::new(&cfg, lib.clone()).unwrap();
+        run(&mut other, lib.train()[0], 5);
+        let mut copy = other.snapshot();
+        env.restore(&snap).unwrap();
+        env.save(&mut copy);
+        other.restore(&copy).unwrap();
+        assert_eq!(other.step_index(), 37);
+        let there: Vec<StepOut> = actions.iter().map(|&a| other.step(a).unwrap()).collect();
+        assert_eq!(there, reference);
+        // Another configuration refuses it.
+        let mut hot = cfg.clone();
+        hot.reward.lambda_p += 1.0;
+        let mut foreign = Env::new(&hot, lib.clone()).unwrap();
+        let err = foreign.restore(&snap).unwrap_err();
+        assert!(err.to_string().contains("another configuration"), "{err}");
+        // A replacement day must cover the same minutes.
+        let mut forecast = snap.clone();
+        let mut short = (**snap.day().unwrap()).clone();
+        short.outdoor_c.pop();
+        short.occupancy.pop();
+        assert!(forecast.set_day(Arc::new(short)).is_err());
+        let mut warmer = (**snap.day().unwrap()).clone();
+        warmer.outdoor_c.iter_mut().for_each(|t| *t += 3.0);
+        forecast.set_day(Arc::new(warmer)).unwrap();
+        env.restore(&forecast).unwrap();
+        let o = env.step(actions[0]).unwrap();
+        assert_ne!(o, reference[0], "the replaced day drives the step");
     }
 
     #[test]

@@ -144,6 +144,14 @@ impl WaterLoop {
         self.plan = plan;
     }
 
+    /// Become a copy of `other`, reusing this loop's buffers (no allocation once their
+    /// sizes match: environment snapshots restore through this).
+    pub fn copy_from(&mut self, other: &WaterLoop) {
+        self.plan = other.plan.clone();
+        self.node_c.clone_from(&other.node_c);
+        self.edge_out_c.clone_from(&other.edge_out_c);
+    }
+
     /// Pump flow, m³/s (0 when stopped).
     pub fn pump_flow_m3_per_s(&self) -> f64 {
         self.plan.pump_flow_m3_per_s

@@ -931,6 +931,19 @@ fn evaluate_all(
         Box::new(move || Box::new(Thermostat::new("tuned-rule", params)) as Box<dyn Controller>),
         None,
     ));
+    // The ceiling: model-predictive control on the simulator ([mpc] controllers).
+    for name in &s.cfg.mpc.controllers {
+        let spec = hvacrl_learner::mpc::MpcSpec::named(name, &s.cfg, &s.library)?;
+        let (cfg, library) = (s.cfg.clone(), s.library.clone());
+        jobs.push((
+            name.clone(),
+            Box::new(move || {
+                Box::new(hvacrl_learner::mpc::Mpc::new(&cfg, &library, spec.clone()))
+                    as Box<dyn Controller>
+            }),
+            None,
+        ));
+    }
     jobs.push((
         "off".into(),
         Box::new(|| Box::new(FixedAction::off()) as Box<dyn Controller>),
@@ -1058,9 +1071,19 @@ fn print_table(inputs: &ReportInputs) {
             .or_default()
             .push(e);
     }
+    let scores = hvacrl_learner::report::stats::normalised_scores(&inputs.episodes);
     println!(
-        "{:<14} {:>6} {:>10} {:>8} {:>12} {:>12} {:>8} {:>10}",
-        "algorithm", "seeds", "PPD %", "|PMV|", "energy kWh", "reward", "share %", "mask % on"
+        "{:<19} {:>5} {:>7} {:>6} {:>10} {:>9} {:>7} {:>9} {:>7} {:>8}",
+        "algorithm",
+        "seeds",
+        "PPD %",
+        "|PMV|",
+        "energy kWh",
+        "reward",
+        "share %",
+        "mask % on",
+        "score",
+        "ms/dec"
     );
     let order = [
         "masked-dqn",
@@ -1075,6 +1098,10 @@ fn print_table(inputs: &ReportInputs) {
         "record",
         "rule",
         "tuned-rule",
+        "mpc-forecast",
+        "masked-mpc-forecast",
+        "mpc-oracle",
+        "masked-mpc-oracle",
         "off",
         "high",
     ];
@@ -1089,8 +1116,11 @@ fn print_table(inputs: &ReportInputs) {
                 .collect();
             per.iter().sum::<f64>() / per.len() as f64
         };
+        let score = scores
+            .get(name.as_str())
+            .map_or("–".to_string(), |s| format!("{:.2}", s.mean));
         println!(
-            "{:<14} {:>6} {:>10.2} {:>8.3} {:>12.2} {:>12.1} {:>8.2} {:>10.2}",
+            "{:<19} {:>5} {:>7.2} {:>6.3} {:>10.2} {:>9.1} {:>7.2} {:>9.2} {:>7} {:>8.3}",
             name,
             seeds.len(),
             m(&|e| e.mean_ppd),
@@ -1098,7 +1128,9 @@ fn print_table(inputs: &ReportInputs) {
             m(&|e| e.energy_kwh),
             m(&|e| e.reward),
             100.0 * m(&|e| e.mean_mask_share),
-            100.0 * m(&|e| e.source_mask_share)
+            100.0 * m(&|e| e.source_mask_share),
+            score,
+            m(&|e| e.decision_ms)
         );
     }
 }

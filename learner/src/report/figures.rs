@@ -485,7 +485,8 @@ pub fn cold_start(path: &Path, traces: &[StepTrace]) -> Result<Drawn, ReportErro
 }
 
 /// `pareto.png`: energy (kWh/day) against mean PPD (%), one small point per algorithm and
-/// seed (its mean over days), a large labelled marker per algorithm (mean over seeds).
+/// seed (its mean over days), a large labelled marker per algorithm (mean over seeds),
+/// labelled with its normalised score where the tuned rule and the MPC oracle ran.
 pub fn pareto(
     path: &Path,
     episodes: &[EvalEpisode],
@@ -496,6 +497,7 @@ pub fn pareto(
     }
     hvacrl_sim::plot::ensure_font();
     let algos = algo_order(episodes.iter().map(|e| e.algo.as_str()));
+    let scores = super::stats::normalised_scores(episodes);
     let seeds: Vec<(String, Vec<(f64, f64)>)> = algos
         .iter()
         .map(|a| {
@@ -533,7 +535,11 @@ pub fn pareto(
     root.fill(&WHITE).map_err(|e| perr(path, e))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(
-            "Energy against comfort (small: seeds, large: mean; grey: tuned-rule front over λ)",
+            if scores.is_empty() {
+                "Energy against comfort (small: seeds, large: mean; grey: tuned-rule front over λ)"
+            } else {
+                "Energy vs comfort (large: mean, (score) 0 = tuned rule, 1 = MPC oracle; grey: tuned-rule front)"
+            },
             ("sans-serif", 26),
         )
         .margin(16)
@@ -590,7 +596,14 @@ pub fn pareto(
                 EmptyElement::at(centre)
                     + Circle::new((0, 0), 10, color.filled())
                     + Circle::new((0, 0), 10, BLACK.stroke_width(1))
-                    + Text::new(algo.clone(), (13, -18), ("sans-serif", 17).into_font()),
+                    + Text::new(
+                        match scores.get(algo) {
+                            Some(s) => format!("{algo} ({:.2})", s.mean),
+                            None => algo.clone(),
+                        },
+                        (13, -18),
+                        ("sans-serif", 17).into_font(),
+                    ),
             ))
             .map_err(|e| perr(path, e))?;
     }

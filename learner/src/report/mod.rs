@@ -17,7 +17,7 @@
 //! | output | what it is |
 //! | --- | --- |
 //! | `report.md` | the notes, every table below and links to the figures |
-//! | `overall.csv` | **Overall performance**: per algorithm, mean ± std over seeds (a seed's value is its mean over its held-out days) of mean PPD (%), mean \|PMV\|, energy (kWh/day), episode reward and allowed action share, with the numbers of seeds and days |
+//! | `overall.csv` | **Overall performance**: per algorithm, mean ± std over seeds (a seed's value is its mean over its held-out days) of mean PPD (%), mean \|PMV\|, energy (kWh/day), episode reward and allowed action share, the normalised score (0 tuned rule, 1 MPC oracle) with its interval, the decision time, with the numbers of seeds and days |
 //! | `claims.csv` | **Paper claims re-measured**: (a) masked-dqn mean PPD vs dqn (paper −39 %); (b) masked-dqn energy vs each of dqn, ppo, a2c present (paper: lower); (c) masked-random vs full-random episode reward, `(R_masked − R_full)/\|R_full\|` (paper +24 %); (d) mean remaining action share per mask source (paper 18.44 %, max 42.19 %, min 5.27 %). A row whose inputs are missing says "not measured (… missing)"; no number is ever invented |
 //! | `action_share.csv` | **Action-space reduction**: per mask source, max/min/mean remaining share of the 16,384 joint actions (%) over its states |
 //! | `cold_start.csv` | **Cold start**: reward, PPD and energy of full-random and masked-random, with masked relative to full (%) |
@@ -202,7 +202,12 @@ fn markdown(
         "Values are the mean ± sample standard deviation over seeds (over (fold, seed) \
          pairs with `--folds`); a seed's value is its mean over its held-out days; the \
          reward's standard error is that standard deviation over √seeds. Relative changes \
-         are (x − baseline) / |baseline|.\n"
+         are (x − baseline) / |baseline|. The score is (reward − tuned rule) / \
+         (mpc-oracle − tuned rule) per start (fold, day, evaluation seed), averaged per \
+         (fold, seed), with a Student-t 95 % interval over those units (over the starts \
+         when there is one); 0 is the tuned rule, 1 planning with the day's true inputs; \
+         starts where the oracle does not beat the tuned rule by 1 are left out. The \
+         decision time is the mean wall time per action on one evaluation thread.\n"
     );
     let sections: [(&str, String, Option<&str>); 8] = [
         (

@@ -15,7 +15,7 @@ use crate::results::{CurvePoint, EvalEpisode, ReportInputs, ShareStats};
 
 /// The producer's algorithm names, in the order the tables list them; other names follow
 /// in alphabetical order.
-pub const KNOWN_ALGOS: [&str; 14] = [
+pub const KNOWN_ALGOS: [&str; 18] = [
     "masked-dqn",
     "dqn",
     "ppo",
@@ -28,9 +28,21 @@ pub const KNOWN_ALGOS: [&str; 14] = [
     "rule",
     "record",
     "tuned-rule",
+    "mpc-forecast",
+    "masked-mpc-forecast",
+    "mpc-oracle",
+    "masked-mpc-oracle",
     "off",
     "high",
 ];
+
+/// The normalised score's zero: the tuned rule.
+pub const SCORE_FLOOR: &str = "tuned-rule";
+/// The normalised score's one: planning with perfect knowledge.
+pub const SCORE_CEILING: &str = "mpc-oracle";
+/// A day whose oracle beats the tuned rule by less than this much reward (per day) has no
+/// meaningful scale; its episodes are left out of the score and counted.
+pub const MIN_SCORE_GAP: f64 = 1.0;
 
 /// The controllers that do not learn: the bars a learner is measured against.
 pub const BASELINES: [&str; 8] = [
@@ -170,10 +182,102 @@ pub struct OverallRow {
     pub mask_share: MeanStd,
     /// The mask source's share in the states this controller visits (fraction).
     pub source_mask_share: MeanStd,
+    /// Mean time to choose an action, ms.
+    pub decision_ms: f64,
+    /// The normalised score ([`normalised_scores`]); `None` without the tuned rule's and
+    /// the oracle's episodes on the same starts.
+    pub score: Option<Score>,
+}
+
+/// A controller's normalised score: `(reward − tuned rule) / (mpc-oracle − tuned rule)`
+/// per evaluated day, paired on the start (fold, day, evaluation seed); 0 is the tuned
+/// rule, 1 is planning with perfect knowledge.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Score {
+    /// Mean over the units ((fold, seed) pairs) of their mean per-day score.
+    pub mean: f64,
+    /// Its 95 % interval: Student t over the units, or over the starts (the unit's
+    /// episodes) when there is one unit.
+    pub ci95: [f64; 2],
+    /// Units.
+    pub units: usize,
+    /// What the interval is over: "units" or "starts".
+    pub interval_over: &'static str,
+    /// Episodes scored.
+    pub episodes: usize,
+    /// Episodes left out because the oracle beat the tuned rule by less than
+    /// [`MIN_SCORE_GAP`] on that start.
+    pub skipped: usize,
+}
+
+/// Every controller's [`Score`], by name.
+pub fn normalised_scores(episodes: &[EvalEpisode]) -> BTreeMap<String, Score> {
+    let by_start = |algo: &str| -> BTreeMap<(u32, &str, u64), f64> {
+        episodes
+            .iter()
+            .filter(|e| e.algo == algo)
+            .map(|e| ((e.fold, e.day.as_str(), e.eval_seed), e.reward))
+            .collect()
+    };
+    let (floor, ceiling) = (by_start(SCORE_FLOOR), by_start(SCORE_CEILING));
+    let mut out = BTreeMap::new();
+    if floor.is_empty() || ceiling.is_empty() {
+        return out;
+    }
+    for algo in algo_order(episodes.iter().map(|e| e.algo.as_str())) {
+        let mut units: BTreeMap<(u32, u64), Vec<f64>> = BTreeMap::new();
+        let mut skipped = 0;
+        for e in episodes.iter().filter(|e| e.algo == algo) {
+            let key = (e.fold, e.day.as_str(), e.eval_seed);
+            let (Some(&lo), Some(&hi)) = (floor.get(&key), ceiling.get(&key)) else {
+                continue;
+            };
+            if hi - lo < MIN_SCORE_GAP {
+                skipped += 1;
+                continue;
+            }
+            units
+                .entry((e.fold, e.seed))
+                .or_default()
+                .push((e.reward - lo) / (hi - lo));
+        }
+        let means: Vec<f64> = units
+            .values()
+            .map(|v| v.iter().sum::<f64>() / v.len() as f64)
+            .collect();
+        let Some(ms) = mean_std(&means) else {
+            continue;
+        };
+        // Over the units; with one unit (one training seed, no folds), over its starts.
+        let (spread, interval_over) = if ms.n > 1 {
+            (ms, "units")
+        } else {
+            let starts: Vec<f64> = units.values().flatten().copied().collect();
+            (mean_std(&starts).unwrap_or(ms), "starts")
+        };
+        let half = if spread.n > 1 {
+            t975(spread.n - 1) * spread.std / (spread.n as f64).sqrt()
+        } else {
+            0.0
+        };
+        out.insert(
+            algo,
+            Score {
+                mean: ms.mean,
+                ci95: [ms.mean - half, ms.mean + half],
+                units: ms.n,
+                interval_over,
+                episodes: units.values().map(Vec::len).sum(),
+                skipped,
+            },
+        );
+    }
+    out
 }
 
 /// The "Overall performance" rows, one per algorithm with episodes.
 pub fn overall_rows(episodes: &[EvalEpisode]) -> Vec<OverallRow> {
+    let mut scores = normalised_scores(episodes);
     algo_order(episodes.iter().map(|e| e.algo.as_str()))
         .into_iter()
         .filter_map(|algo| {
@@ -182,11 +286,10 @@ pub fn overall_rows(episodes: &[EvalEpisode]) -> Vec<OverallRow> {
                 let xs: Vec<f64> = seeds.iter().map(f).collect();
                 mean_std(&xs)
             };
-            let days: BTreeSet<&str> = episodes
-                .iter()
-                .filter(|e| e.algo == algo)
-                .map(|e| e.day.as_str())
-                .collect();
+            let own: Vec<&EvalEpisode> = episodes.iter().filter(|e| e.algo == algo).collect();
+            let days: BTreeSet<&str> = own.iter().map(|e| e.day.as_str()).collect();
+            let decision_ms =
+                own.iter().map(|e| e.decision_ms).sum::<f64>() / own.len().max(1) as f64;
             Some(OverallRow {
                 seeds: seeds.len(),
                 days: days.len(),
@@ -197,6 +300,8 @@ pub fn overall_rows(episodes: &[EvalEpisode]) -> Vec<OverallRow> {
                 reward: col(|s| s.reward)?,
                 mask_share: col(|s| s.mask_share)?,
                 source_mask_share: col(|s| s.source_mask_share)?,
+                decision_ms,
+                score: scores.remove(&algo),
                 algo,
             })
         })
@@ -868,6 +973,7 @@ mod tests {
             source_mask_share: 0.2,
             q0: (algo == "dqn").then_some(reward * 0.5),
             discounted_return: reward,
+            decision_ms: 0.0,
         }
     }
 
@@ -903,6 +1009,68 @@ mod tests {
         assert_eq!(q.len(), 1);
         assert_eq!(q[0].episodes, 4);
         assert!(close(q[0].mean_rel_error, 0.5));
+    }
+
+    /// The normalised score on hand-made starts: per day (r − tuned) / (oracle − tuned),
+    /// the mean over a unit's days, a t interval over units; the floor scores 0 and the
+    /// ceiling 1; a start without a gap is skipped and counted; no oracle, no scores.
+    #[test]
+    fn the_normalised_score_is_paired_per_start() {
+        let mut eps = Vec::new();
+        for (d, day) in ["2021-08-12", "2021-08-17", "2021-08-20"]
+            .iter()
+            .enumerate()
+        {
+            for s in 0..2u64 {
+                let base = -1000.0 - 10.0 * d as f64 - s as f64;
+                // Oracle gaps of 100 and 200; the third day has none (skipped).
+                let gap = [100.0, 200.0, 0.5][d];
+                eps.push(ep("tuned-rule", s, day, s, base));
+                eps.push(ep("mpc-oracle", s, day, s, base + gap));
+                // Learner seed 7 gets half of the gap, seed 8 a quarter.
+                eps.push(ep("dqn", 7, day, s, base + gap / 2.0));
+                eps.push(ep("dqn", 8, day, s, base + gap / 4.0));
+                eps.push(ep("off", s, day, s, base - gap));
+            }
+        }
+        let sc = normalised_scores(&eps);
+        assert!(close(sc["tuned-rule"].mean, 0.0) && close(sc["mpc-oracle"].mean, 1.0));
+        assert!(close(sc["off"].mean, -1.0));
+        let dqn = &sc["dqn"];
+        assert_eq!((dqn.units, dqn.episodes, dqn.skipped), (2, 8, 4));
+        assert!(close(dqn.mean, 0.375));
+        // Units 0.5 and 0.25: sd = 0.25/√2, t(1) = 12.706, half = 12.706 · sd / √2.
+        let half = 12.706 * (0.25 / 2f64.sqrt()) / 2f64.sqrt();
+        assert!(close(dqn.ci95[0], 0.375 - half) && close(dqn.ci95[1], 0.375 + half));
+        let row = overall_rows(&eps)
+            .into_iter()
+            .find(|r| r.algo == "dqn")
+            .unwrap();
+        assert_eq!(row.score.as_ref(), Some(dqn));
+        let no_oracle: Vec<EvalEpisode> = eps
+            .iter()
+            .filter(|e| e.algo != "mpc-oracle")
+            .cloned()
+            .collect();
+        assert!(normalised_scores(&no_oracle).is_empty());
+        // One training seed: the interval is over its starts (4 scored, all 0.5 → [0.5, 0.5]
+        // for seed 7; add spread by moving one start).
+        let mut one: Vec<EvalEpisode> = eps
+            .iter()
+            .filter(|e| !(e.algo == "dqn" && e.seed == 8))
+            .cloned()
+            .collect();
+        for e in one.iter_mut() {
+            if e.algo == "dqn" && e.day == "2021-08-12" && e.eval_seed == 0 {
+                e.reward += 50.0; // score 1.0 on this start instead of 0.5
+            }
+        }
+        let d = &normalised_scores(&one)["dqn"];
+        assert_eq!((d.units, d.interval_over), (1, "starts"));
+        // Starts {1, 0.5, 0.5, 0.5}: mean 0.625, sd 0.25, t(3) = 3.182.
+        assert!(close(d.mean, 0.625));
+        assert!(close(d.ci95[1] - d.mean, 3.182 * 0.25 / 2.0));
+        assert_eq!(dqn.interval_over, "units");
     }
 
     #[test]

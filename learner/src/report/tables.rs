@@ -6,7 +6,7 @@
 use std::fmt::Write as _;
 
 use super::stats::{
-    AucRow, ClaimRow, ColdStartRow, MeanStd, OverallRow, PairedRow, QCalibrationRow,
+    AucRow, ClaimRow, ColdStartRow, MeanStd, OverallRow, PairedRow, QCalibrationRow, Score,
 };
 use crate::results::{CacheRow, CurvePoint, ShareStats};
 
@@ -96,6 +96,8 @@ pub fn overall_md(rows: &[OverallRow]) -> String {
                 format!("{:.2}", r.reward.std / (r.reward.n as f64).sqrt()),
                 format!("{:.2}", r.mask_share.mean * 100.0),
                 format!("{:.2}", r.source_mask_share.mean * 100.0),
+                score_cell(r.score.as_ref()),
+                format!("{:.3}", r.decision_ms),
                 r.seeds.to_string(),
                 r.days.to_string(),
             ]
@@ -111,11 +113,24 @@ pub fn overall_md(rows: &[OverallRow]) -> String {
             "reward s.e.",
             "action share (%)",
             "mask share along its days (%)",
+            "score (0 tuned rule, 1 oracle) [95 % CI]",
+            "ms / decision",
             "seeds",
             "days",
         ],
         &body,
     )
+}
+
+/// The normalised score with its interval, or a dash.
+fn score_cell(s: Option<&Score>) -> String {
+    match s {
+        Some(s) if s.ci95[0] != s.ci95[1] => {
+            format!("{:.3} [{:.3}, {:.3}]", s.mean, s.ci95[0], s.ci95[1])
+        }
+        Some(s) => format!("{:.3}", s.mean),
+        None => "–".into(),
+    }
 }
 
 /// "Overall performance" as CSV.
@@ -137,6 +152,13 @@ pub fn overall_csv(rows: &[OverallRow]) -> String {
         "mask_share_std",
         "source_mask_share",
         "source_mask_share_std",
+        "score",
+        "score_ci95_lo",
+        "score_ci95_hi",
+        "score_units",
+        "score_interval_over",
+        "score_skipped",
+        "decision_ms",
     ]);
     for r in rows {
         let mut f = vec![
@@ -156,6 +178,18 @@ pub fn overall_csv(rows: &[OverallRow]) -> String {
             f.push(ms.mean.to_string());
             f.push(ms.std.to_string());
         }
+        match &r.score {
+            Some(sc) => f.extend([
+                sc.mean.to_string(),
+                sc.ci95[0].to_string(),
+                sc.ci95[1].to_string(),
+                sc.units.to_string(),
+                sc.interval_over.to_string(),
+                sc.skipped.to_string(),
+            ]),
+            None => f.extend(std::iter::repeat_n(String::new(), 6)),
+        }
+        f.push(r.decision_ms.to_string());
         c.row(f);
     }
     c.into_string()

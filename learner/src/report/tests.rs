@@ -43,6 +43,7 @@ fn episode(algo: &str, seed: u64, d: usize) -> EvalEpisode {
         source_mask_share: 0.2,
         q0: None,
         discounted_return: r,
+        decision_ms: 0.0,
     }
 }
 

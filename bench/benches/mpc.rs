@@ -1,0 +1,57 @@
+//! criterion: one decision of the model-predictive controllers (`[mpc]` defaults: a 12-step
+//! horizon, blocks of 4, 2 sweeps), taken along a held-out day: each iteration plans from
+//! the env's state, warm-started by the previous decision's plan as in an evaluation, and
+//! applies the action (one control step, a few µs of the total).
+
+use std::sync::Arc;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use hvacrl_config::Config;
+use hvacrl_learner::agents::Controller;
+use hvacrl_learner::mpc::{Mpc, MpcSpec};
+use hvacrl_schema::Mask;
+use hvacrl_sim::env::Env;
+use hvacrl_sim::episode::DayLibrary;
+use hvacrl_sim::record::{DataSource, Record};
+
+fn decisions(c: &mut Criterion) {
+    let cfg = Config::defaults();
+    let record = Record::load(&DataSource::Embedded).expect("embedded record");
+    let lib = Arc::new(DayLibrary::build(&record, &cfg).expect("days"));
+    let day = lib.heldout()[0];
+    let mut g = c.benchmark_group("mpc_decision");
+    g.sample_size(30);
+    // The masked oracle plans inside a mask of two levels per FCU (off or low for the
+    // first four, medium or high for the rest), about the kNN masks' width.
+    let narrow = Mask::from_zone_sets([0b0011, 0b0011, 0b0011, 0b0011, 0b1100, 0b1100, 0b1100])
+        .expect("mask");
+    for (name, mask) in [
+        ("mpc-oracle", Mask::FULL),
+        ("masked-mpc-oracle", narrow),
+        ("mpc-forecast", Mask::FULL),
+    ] {
+        let spec = MpcSpec::named(name, &cfg, &lib).expect("spec");
+        let mut mpc = Mpc::new(&cfg, &lib, spec);
+        let mut env = Env::new(&cfg, lib.clone()).expect("env");
+        let mut seed = 0;
+        env.reset(day, seed).expect("reset");
+        mpc.reset(seed);
+        g.bench_function(format!("{name}_h12"), |b| {
+            b.iter(|| {
+                if env.step_index() >= env.steps_per_episode() {
+                    seed += 1;
+                    env.reset(day, seed).expect("reset");
+                    mpc.reset(seed);
+                }
+                let obs = *env.obs();
+                let a = mpc.act(&env, &obs, mask);
+                assert!(mpc.take_error().is_none());
+                env.step(a).expect("step")
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, decisions);
+criterion_main!(benches);

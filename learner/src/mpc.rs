@@ -1,0 +1,576 @@
+//! Model-predictive control on the calibrated simulator: the ceiling every learner is
+//! scored against (README "The ceiling").
+//!
+//! At each control step the controller restores a copy of the simulator to the real
+//! environment's state ([`Env::snapshot`]), searches a plan of fan levels for the next
+//! `horizon` steps that maximises the task's reward summed over the horizon, and executes
+//! the plan's first action; the rest of the plan warm-starts the next decision.
+//!
+//! **Search.** The plan holds one level per FCU and step. It is improved by coordinate
+//! descent over (block, FCU, level): a move sets one FCU's level for a whole block of
+//! `block` steps; each (block, FCU) tries every other allowed level and keeps the best,
+//! and a pass over all blocks and FCUs is a sweep (at most `sweeps`, fewer when a sweep
+//! changes nothing). The incumbent's state at each block start is cached, so a move in
+//! block b simulates only from b on. The start is the best of three plans: the previous
+//! plan shifted by one step, "hold the current levels" and "all off". With H = 12 and
+//! blocks of 4 a sweep simulates about 21 × (12 + 8 + 4) ≈ 500 control steps instead of
+//! enumerating 16,384 actions per step.
+//!
+//! **Knowledge.** [`Knowledge::Oracle`] plans with the day's recorded inputs, the same the
+//! real environment is driven by: with no other randomness in a step, its predictions are
+//! exact. [`Knowledge::Forecast`] plans with what a controller could know at decision time
+//! ([`Forecaster`]).
+//!
+//! **Masks.** A masked controller keeps every step of its plan inside the current state's
+//! per-FCU level sets (the masks of later states are not known when planning).
+
+use std::sync::Arc;
+
+use hvacrl_config::{Config, MpcConfig, OccupancyForecast};
+use hvacrl_schema::layout::ObsWindow;
+use hvacrl_schema::{JointAction, Mask, Rng};
+use hvacrl_sim::env::{Env, EnvSnapshot};
+use hvacrl_sim::episode::{DayDrivers, DayLibrary};
+use hvacrl_sim::{SimError, N_ZONES};
+
+use crate::agents::Controller;
+use crate::error::LearnError;
+
+/// Fan levels of the seven FCUs for one control step.
+type Levels = [u8; N_ZONES];
+
+/// What the planner knows of the rest of the day.
+#[derive(Clone, Debug)]
+pub enum Knowledge {
+    /// The recorded occupancy, weather and supply water: perfect knowledge.
+    Oracle,
+    /// Forecasts available at decision time.
+    Forecast(Forecaster),
+}
+
+/// The forecasts of `mpc-forecast`, made at each decision for the minutes of its horizon:
+///
+/// - occupancy: the occupancy now held over the horizon (persistence), or the training
+///   days' mean occupancy at each minute (`[mpc] occupancy_forecast = "profile"`);
+/// - supply water: the temperature now, held (persistence);
+/// - outdoor temperature: the recorded value plus an error `σ_T · √(lead / 1 h) · z`;
+/// - irradiance on each wall: the recorded value times `max(0, 1 + σ_I · √(lead / 1 h) · z')`;
+///
+/// with `z`, `z'` standard normal, drawn once per decision (a forecast is off by a level
+/// that grows with its lead, like a random walk), σ_T = `[mpc] outdoor_error_c` and
+/// σ_I = `[mpc] irradiance_error`. The recorded plant schedule is a schedule, known ahead.
+#[derive(Clone, Debug)]
+pub struct Forecaster {
+    occupancy: OccupancyForecast,
+    /// The training days' mean occupancy per episode minute.
+    profile: Arc<Vec<Levels64>>,
+    outdoor_error_c: f64,
+    irradiance_error: f64,
+}
+
+type Levels64 = [f64; N_ZONES];
+
+impl Forecaster {
+    /// The forecaster of `cfg`, with the occupancy profile of `library`'s training days.
+    pub fn new(cfg: &MpcConfig, library: &DayLibrary) -> Result<Forecaster, LearnError> {
+        let train = library.train();
+        if cfg.occupancy_forecast == OccupancyForecast::Profile && train.is_empty() {
+            return Err(LearnError::Invalid(
+                "[mpc] occupancy_forecast = \"profile\" needs training days for its mean profile, and the split has none".into(),
+            ));
+        }
+        let minutes = train
+            .iter()
+            .map(|&d| library.day(d).occupancy.len())
+            .min()
+            .unwrap_or(0);
+        let profile: Vec<Levels64> = (0..minutes)
+            .map(|m| {
+                std::array::from_fn(|z| {
+                    train
+                        .iter()
+                        .map(|&d| library.day(d).occupancy[m][z])
+                        .sum::<f64>()
+                        / train.len() as f64
+                })
+            })
+            .collect();
+        Ok(Forecaster {
+            occupancy: cfg.occupancy_forecast,
+            profile: Arc::new(profile),
+            outdoor_error_c: cfg.outdoor_error_c,
+            irradiance_error: cfg.irradiance_error,
+        })
+    }
+
+    /// `day` with minutes `m0 + 1 ..= m0 + lead` replaced by their forecast made at episode
+    /// minute `m0`; the errors are drawn from `rng`.
+    pub fn forecast(&self, day: &DayDrivers, m0: usize, lead: usize, rng: &mut Rng) -> DayDrivers {
+        let mut f = day.clone();
+        let n = day.minutes();
+        if m0 >= n {
+            return f;
+        }
+        let (z_t, z_i) = (rng.normal(), rng.normal());
+        let occupancy_now = day.occupancy[m0];
+        let supply_now = day.supply_water_c[m0];
+        for m in (m0 + 1)..(m0 + lead + 1).min(n) {
+            let spread = ((m - m0) as f64 / 60.0).sqrt();
+            f.occupancy[m] = match self.occupancy {
+                OccupancyForecast::Persistence => occupancy_now,
+                OccupancyForecast::Profile => self.profile.get(m).copied().unwrap_or(occupancy_now),
+            };
+            f.supply_water_c[m] = supply_now;
+            f.outdoor_c[m] = day.outdoor_c[m] + self.outdoor_error_c * spread * z_t;
+            let gain = (1.0 + self.irradiance_error * spread * z_i).max(0.0);
+            for w in &mut f.wall_irradiance_w_m2[m] {
+                *w *= gain;
+            }
+        }
+        f
+    }
+}
+
+/// The planner's settings (`[mpc]`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PlanSettings {
+    /// Control steps planned ahead.
+    pub horizon: usize,
+    /// Steps per move block.
+    pub block: usize,
+    /// Coordinate-descent sweeps per decision at most.
+    pub sweeps: usize,
+}
+
+impl PlanSettings {
+    /// The settings of `[mpc]`.
+    pub fn of(cfg: &MpcConfig) -> PlanSettings {
+        PlanSettings {
+            horizon: cfg.horizon_steps.max(1) as usize,
+            block: cfg.block_steps.max(1) as usize,
+            sweeps: cfg.sweeps.max(1) as usize,
+        }
+    }
+}
+
+/// One of the named MPC controllers of `[mpc] controllers`.
+#[derive(Clone, Debug)]
+pub struct MpcSpec {
+    /// Its name in tables ("mpc-oracle", "masked-mpc-forecast", ...).
+    pub name: String,
+    /// Plans inside the mask.
+    pub masked: bool,
+    pub knowledge: Knowledge,
+    pub settings: PlanSettings,
+}
+
+impl MpcSpec {
+    /// The controller called `name` (one of [`hvacrl_config::MPC_CONTROLLERS`]) under
+    /// `cfg`, its forecasts fitted on `library`'s training days.
+    pub fn named(name: &str, cfg: &Config, library: &DayLibrary) -> Result<MpcSpec, LearnError> {
+        let (masked, base) = match name.strip_prefix("masked-") {
+            Some(rest) => (true, rest),
+            None => (false, name),
+        };
+        let knowledge = match base {
+            "mpc-oracle" => Knowledge::Oracle,
+            "mpc-forecast" => Knowledge::Forecast(Forecaster::new(&cfg.mpc, library)?),
+            _ => {
+                return Err(LearnError::Invalid(format!(
+                    "unknown MPC controller {name:?}: expected one of {:?}",
+                    hvacrl_config::MPC_CONTROLLERS
+                )))
+            }
+        };
+        Ok(MpcSpec {
+            name: name.to_string(),
+            masked,
+            knowledge,
+            settings: PlanSettings::of(&cfg.mpc),
+        })
+    }
+}
+
+/// A receding-horizon controller planning on its own copy of the simulator.
+pub struct Mpc {
+    spec: MpcSpec,
+    /// The planning model: an env of the evaluated env's configuration.
+    model: Result<Env, String>,
+    /// The incumbent plan, one entry per step of the horizon.
+    plan: Vec<Levels>,
+    /// A trial plan (scratch).
+    trial: Vec<Levels>,
+    /// The incumbent's state at each block start, and its reward before each block.
+    starts: Vec<EnvSnapshot>,
+    prefix: Vec<f64>,
+    /// The incumbent's reward over the horizon.
+    total: f64,
+    rng: Rng,
+    error: Option<String>,
+    rollout_steps: u64,
+}
+
+impl Mpc {
+    /// A controller for envs built from `cfg` and `library` (its model is one of them).
+    pub fn new(cfg: &Config, library: &Arc<DayLibrary>, spec: MpcSpec) -> Mpc {
+        Mpc {
+            spec,
+            model: Env::new(cfg, library.clone()).map_err(|e| e.to_string()),
+            plan: Vec::new(),
+            trial: Vec::new(),
+            starts: Vec::new(),
+            prefix: Vec::new(),
+            total: 0.0,
+            rng: Rng::seed_from_u64(0),
+            error: None,
+            rollout_steps: 0,
+        }
+    }
+
+    /// Control steps simulated while planning so far.
+    pub fn rollout_steps(&self) -> u64 {
+        self.rollout_steps
+    }
+
+    /// The plan of the last decision (its first entry was executed).
+    pub fn plan(&self) -> &[Levels] {
+        &self.plan
+    }
+
+    /// Plan from the env's current state inside `mask`; the first action of the plan.
+    fn decide(&mut self, env: &Env, mask: Mask) -> Result<JointAction, SimError> {
+        let steps_left = env.steps_per_episode().saturating_sub(env.step_index()) as usize;
+        let h = self.spec.settings.horizon.min(steps_left);
+        if h == 0 {
+            return Err(SimError::NotReset);
+        }
+        let block = self.spec.settings.block.min(h);
+        let n_blocks = h.div_ceil(block);
+        let mask = if self.spec.masked { mask } else { Mask::FULL };
+        let allowed: [Vec<u8>; N_ZONES] = std::array::from_fn(|z| mask.zone_levels(z).collect());
+        let mut root = env.snapshot();
+        if let Knowledge::Forecast(f) = &self.spec.knowledge {
+            if let Some(day) = root.day() {
+                let m0 = env.step_index() as usize * env.control_step_min();
+                let lead = h * env.control_step_min();
+                let forecast = f.forecast(day, m0, lead, &mut self.rng);
+                root.set_day(Arc::new(forecast))?;
+            }
+        }
+        let Ok(model) = self.model.as_mut() else {
+            return Err(SimError::InvalidInput(
+                self.model.as_ref().err().cloned().unwrap_or_default(),
+            ));
+        };
+        let project =
+            |levels: Levels| -> Levels { std::array::from_fn(|z| nearest(&allowed[z], levels[z])) };
+        // Starting plans: the last plan shifted by a step, holding the levels, all off.
+        let now = env.building().levels();
+        let mut shifted: Vec<Levels> = self.plan.iter().skip(1).copied().collect();
+        let last = shifted.last().copied().unwrap_or(now);
+        shifted.resize(h, last);
+        shifted.truncate(h);
+        let mut best: Option<(f64, Vec<Levels>)> = None;
+        for start in [shifted, vec![now; h], vec![[0; N_ZONES]; h]] {
+            let start: Vec<Levels> = start.into_iter().map(project).collect();
+            let v = simulate(model, &root, &start, &mut self.rollout_steps)?;
+            if best.as_ref().is_none_or(|(b, _)| v > *b) {
+                best = Some((v, start));
+            }
+        }
+        let Some((_, plan)) = best else {
+            return Err(SimError::NotReset);
+        };
+        self.plan = plan;
+        self.trial.clone_from(&self.plan);
+        self.starts.resize_with(n_blocks, || root.clone());
+        self.starts.truncate(n_blocks);
+        self.starts[0] = root;
+        self.prefix.resize(n_blocks, 0.0);
+        self.prefix.truncate(n_blocks);
+        self.refresh(0, block)?;
+        for _ in 0..self.spec.settings.sweeps {
+            let mut improved = false;
+            for b in 0..n_blocks {
+                let range = b * block..((b + 1) * block).min(h);
+                for z in 0..N_ZONES {
+                    let mut choice: Option<(f64, u8)> = None;
+                    for &l in &allowed[z] {
+                        if self.plan[range.clone()].iter().all(|s| s[z] == l) {
+                            continue;
+                        }
+                        self.trial[b * block..].copy_from_slice(&self.plan[b * block..]);
+                        for s in &mut self.trial[range.clone()] {
+                            s[z] = l;
+                        }
+                        let Ok(model) = self.model.as_mut() else {
+                            return Err(SimError::NotReset);
+                        };
+                        let v = self.prefix[b]
+                            + simulate(
+                                model,
+                                &self.starts[b],
+                                &self.trial[b * block..],
+                                &mut self.rollout_steps,
+                            )?;
+                        let bar = choice.map_or(self.total, |(c, _)| c);
+                        if v > bar + 1e-9 {
+                            choice = Some((v, l));
+                        }
+                    }
+                    if let Some((_, l)) = choice {
+                        for s in &mut self.plan[range.clone()] {
+                            s[z] = l;
+                        }
+                        self.refresh(b, block)?;
+                        improved = true;
+                    }
+                }
+            }
+            if !improved {
+                break;
+            }
+        }
+        JointAction::from_levels(self.plan[0])
+            .map_err(|e| SimError::InvalidInput(format!("the plan's first action: {e}")))
+    }
+
+    /// Re-simulate the incumbent from block `from`: the block starts after it, the
+    /// prefix rewards and the total.
+    fn refresh(&mut self, from: usize, block: usize) -> Result<(), SimError> {
+        let Ok(model) = self.model.as_mut() else {
+            return Err(SimError::NotReset);
+        };
+        model.restore(&self.starts[from])?;
+        let mut total = self.prefix[from];
+        for t in from * block..self.plan.len() {
+            if t % block == 0 && t / block > from {
+                model.save(&mut self.starts[t / block]);
+                self.prefix[t / block] = total;
+            }
+            total += model
+                .step(JointAction::from_levels(self.plan[t]).map_err(bad_plan)?)?
+                .reward;
+            self.rollout_steps += 1;
+        }
+        self.total = total;
+        Ok(())
+    }
+}
+
+fn bad_plan(e: hvacrl_schema::SchemaError) -> SimError {
+    SimError::InvalidInput(format!("a plan step: {e}"))
+}
+
+/// The reward of `plan` from `from`, simulated on `model`.
+fn simulate(
+    model: &mut Env,
+    from: &EnvSnapshot,
+    plan: &[Levels],
+    steps: &mut u64,
+) -> Result<f64, SimError> {
+    model.restore(from)?;
+    let mut total = 0.0;
+    for levels in plan {
+        total += model
+            .step(JointAction::from_levels(*levels).map_err(bad_plan)?)?
+            .reward;
+    }
+    *steps += plan.len() as u64;
+    Ok(total)
+}
+
+/// The allowed level closest to `level` (the lower one on a tie); `level` itself when the
+/// set is empty (masks always allow a level per FCU).
+fn nearest(allowed: &[u8], level: u8) -> u8 {
+    allowed
+        .iter()
+        .copied()
+        .min_by_key(|&l| ((l as i16 - level as i16).abs(), l))
+        .unwrap_or(level)
+}
+
+impl Controller for Mpc {
+    fn name(&self) -> &str {
+        &self.spec.name
+    }
+
+    fn masked(&self) -> bool {
+        self.spec.masked
+    }
+
+    fn reset(&mut self, seed: u64) {
+        self.plan.clear();
+        self.rng = Rng::derive(seed, 0x6d70_6366);
+    }
+
+    fn act(&mut self, env: &Env, _: &ObsWindow, mask: Mask) -> JointAction {
+        match self.decide(env, mask) {
+            Ok(a) => a,
+            Err(e) => {
+                self.error = Some(format!("{}: planning failed: {e}", self.spec.name));
+                JointAction::OFF
+            }
+        }
+    }
+
+    fn take_error(&mut self) -> Option<LearnError> {
+        self.error.take().map(LearnError::Invalid)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::baselines::{Thermostat, ThermostatParams};
+    use crate::eval::run_episode;
+    use hvacrl_mask::source::{FixedSource, FullSource, MaskSource};
+    use hvacrl_sim::record::{DataSource, Record};
+
+    fn setup() -> (Config, Arc<DayLibrary>) {
+        let mut cfg = Config::defaults();
+        cfg.mpc.horizon_steps = 6;
+        cfg.mpc.block_steps = 3;
+        cfg.mpc.sweeps = 1;
+        let record = Record::load(&DataSource::Embedded).unwrap();
+        let lib = Arc::new(DayLibrary::build(&record, &cfg).unwrap());
+        (cfg, lib)
+    }
+
+    #[test]
+    fn nearest_prefers_the_closest_then_the_lower_level() {
+        assert_eq!(nearest(&[0, 1, 2, 3], 2), 2);
+        assert_eq!(nearest(&[1, 3], 2), 1);
+        assert_eq!(nearest(&[3], 0), 3);
+        assert_eq!(nearest(&[0, 3], 1), 0);
+        assert_eq!(nearest(&[], 2), 2);
+    }
+
+    /// The oracle's plan is what it predicts: its predicted reward of the first step is the
+    /// reward the real env then gives (same inputs, no other randomness), and the reward
+    /// it reports for its plan matches a fresh simulation of it.
+    #[test]
+    fn the_oracle_predicts_its_own_steps_exactly() {
+        let (cfg, lib) = setup();
+        let spec = MpcSpec::named("mpc-oracle", &cfg, &lib).unwrap();
+        let mut mpc = Mpc::new(&cfg, &lib, spec);
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        let day = lib.heldout()[0];
+        env.reset(day, 3).unwrap();
+        mpc.reset(3);
+        for _ in 0..30 {
+            env.step(JointAction::OFF).unwrap();
+        }
+        let a = mpc.act(&env, &env.obs().clone(), Mask::FULL);
+        assert!(mpc.take_error().is_none());
+        let predicted = mpc.total;
+        let mut check = Env::new(&cfg, lib.clone()).unwrap();
+        check.restore(&env.snapshot()).unwrap();
+        let mut sim = 0.0;
+        for levels in mpc.plan().to_vec() {
+            sim += check
+                .step(JointAction::from_levels(levels).unwrap())
+                .unwrap()
+                .reward;
+        }
+        assert!((sim - predicted).abs() < 1e-9, "{sim} vs {predicted}");
+        assert_eq!(JointAction::from_levels(mpc.plan()[0]).unwrap(), a);
+        assert!(mpc.rollout_steps() > 0);
+    }
+
+    /// A whole held-out day: the oracle beats a reasonable thermostat and all off, the
+    /// masked oracle stays inside its (off-or-low) mask and still beats all off, and the
+    /// decision time is recorded.
+    #[test]
+    fn the_oracle_beats_a_thermostat_and_keeps_inside_its_mask() {
+        let (cfg, lib) = setup();
+        let day = lib.heldout()[0];
+        let full = FullSource;
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        let run = |env: &mut Env, ctl: &mut dyn Controller, source: &dyn MaskSource| {
+            run_episode(env, source, ctl, day, 1, 0.95, true).unwrap()
+        };
+        let mut oracle = Mpc::new(
+            &cfg,
+            &lib,
+            MpcSpec::named("mpc-oracle", &cfg, &lib).unwrap(),
+        );
+        let (o, _) = run(&mut env, &mut oracle, &full);
+        let mut rule = Thermostat::new(
+            "thermostat",
+            ThermostatParams {
+                setpoint_c: 25.0,
+                dead_band_k: 1.0,
+                level_step_k: 1.0,
+                off_when_empty: true,
+            },
+        );
+        let (t, _) = run(&mut env, &mut rule, &full);
+        let mut off = crate::baselines::FixedAction::off();
+        let (z, _) = run(&mut env, &mut off, &full);
+        assert!(
+            o.reward > t.reward,
+            "oracle {} vs thermostat {}",
+            o.reward,
+            t.reward
+        );
+        assert!(
+            o.reward > z.reward,
+            "oracle {} vs off {}",
+            o.reward,
+            z.reward
+        );
+        // A mask allowing off or low only: the masked oracle's levels stay in it.
+        let low = FixedSource(Mask::from_zone_sets([0b0011; N_ZONES]).unwrap());
+        let mut masked = Mpc::new(
+            &cfg,
+            &lib,
+            MpcSpec::named("masked-mpc-oracle", &cfg, &lib).unwrap(),
+        );
+        let (m, traces) = run(&mut env, &mut masked, &low);
+        assert!(traces.iter().all(|t| t.levels.iter().all(|&l| l <= 1)));
+        assert!(
+            m.reward > z.reward,
+            "masked oracle {} vs off {}",
+            m.reward,
+            z.reward
+        );
+        assert!(o.decision_ms > 0.0);
+    }
+
+    /// The forecast replaces only the horizon's minutes; persistence holds occupancy and
+    /// supply water; zero error keeps the recorded weather; the draws are per seed.
+    #[test]
+    fn forecasts_change_only_the_horizon() {
+        let (mut cfg, lib) = setup();
+        cfg.mpc.outdoor_error_c = 0.0;
+        cfg.mpc.irradiance_error = 0.0;
+        let f = Forecaster::new(&cfg.mpc, &lib).unwrap();
+        let day = lib.day(lib.heldout()[0]);
+        let mut rng = Rng::seed_from_u64(1);
+        let g = f.forecast(day, 100, 60, &mut rng);
+        assert_eq!(g.outdoor_c, day.outdoor_c);
+        assert_eq!(g.wall_irradiance_w_m2, day.wall_irradiance_w_m2);
+        assert_eq!(g.occupancy[..=100], day.occupancy[..=100]);
+        assert_eq!(g.occupancy[161..], day.occupancy[161..]);
+        assert!(g.occupancy[101..=160]
+            .iter()
+            .all(|o| *o == day.occupancy[100]));
+        assert!(g.supply_water_c[101..=160]
+            .iter()
+            .all(|&t| t == day.supply_water_c[100]));
+        cfg.mpc.outdoor_error_c = 1.0;
+        cfg.mpc.occupancy_forecast = OccupancyForecast::Profile;
+        let f = Forecaster::new(&cfg.mpc, &lib).unwrap();
+        let g = f.forecast(day, 100, 60, &mut Rng::seed_from_u64(1));
+        let h = f.forecast(day, 100, 60, &mut Rng::seed_from_u64(1));
+        assert_eq!(g.outdoor_c, h.outdoor_c, "deterministic per stream");
+        let err_at = |m: usize| g.outdoor_c[m] - day.outdoor_c[m];
+        assert!(
+            (err_at(160) / err_at(115) - 2.0).abs() < 1e-9,
+            "error grows with √lead"
+        );
+        assert_eq!(g.occupancy[130], f.profile[130]);
+        assert!(MpcSpec::named("mpc-psychic", &cfg, &lib).is_err());
+    }
+}
