@@ -257,11 +257,7 @@ impl Mpc {
                 root.set_day(Arc::new(forecast))?;
             }
         }
-        let Ok(model) = self.model.as_mut() else {
-            return Err(SimError::InvalidInput(
-                self.model.as_ref().err().cloned().unwrap_or_default(),
-            ));
-        };
+        let model = model_of(&mut self.model)?;
         let project =
             |levels: Levels| -> Levels { std::array::from_fn(|z| nearest(&allowed[z], levels[z])) };
         // Starting plans: the last plan shifted by a step, holding the levels, all off.
@@ -303,12 +299,9 @@ impl Mpc {
                         for s in &mut self.trial[range.clone()] {
                             s[z] = l;
                         }
-                        let Ok(model) = self.model.as_mut() else {
-                            return Err(SimError::NotReset);
-                        };
                         let v = self.prefix[b]
                             + simulate(
-                                model,
+                                model_of(&mut self.model)?,
                                 &self.starts[b],
                                 &self.trial[b * block..],
                                 &mut self.rollout_steps,
@@ -338,9 +331,7 @@ impl Mpc {
     /// Re-simulate the incumbent from block `from`: the block starts after it, the
     /// prefix rewards and the total.
     fn refresh(&mut self, from: usize, block: usize) -> Result<(), SimError> {
-        let Ok(model) = self.model.as_mut() else {
-            return Err(SimError::NotReset);
-        };
+        let model = model_of(&mut self.model)?;
         model.restore(&self.starts[from])?;
         let mut total = self.prefix[from];
         for t in from * block..self.plan.len() {
@@ -356,6 +347,13 @@ impl Mpc {
         self.total = total;
         Ok(())
     }
+}
+
+/// The planning model, or why it could not be built.
+fn model_of(model: &mut Result<Env, String>) -> Result<&mut Env, SimError> {
+    model
+        .as_mut()
+        .map_err(|e| SimError::InvalidInput(format!("the planning model: {e}")))
 }
 
 fn bad_plan(e: hvacrl_schema::SchemaError) -> SimError {

@@ -42,8 +42,8 @@ fn perr(path: &Path, e: impl std::fmt::Display) -> ReportError {
     }
 }
 
-/// Tableau-10 colours plus four, one per known algorithm.
-const PALETTE: [RGBColor; 14] = [
+/// Tableau-10 colours plus eight, one per known algorithm.
+const PALETTE: [RGBColor; 18] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
@@ -56,6 +56,10 @@ const PALETTE: [RGBColor; 14] = [
     RGBColor(23, 190, 207),
     RGBColor(0, 0, 0),
     RGBColor(100, 100, 220),
+    RGBColor(0, 128, 128),
+    RGBColor(128, 128, 0),
+    RGBColor(20, 20, 90),
+    RGBColor(170, 60, 120),
     RGBColor(90, 170, 120),
     RGBColor(200, 160, 60),
 ];
@@ -575,6 +579,8 @@ pub fn pareto(
             }))
             .map_err(|e| perr(path, e))?;
     }
+    // Label boxes placed so far (pixels), so that labels of nearby markers do not overlap.
+    let mut placed: Vec<LabelBox> = Vec::new();
     for (algo, pts) in &seeds {
         if pts.is_empty() {
             continue;
@@ -591,24 +597,69 @@ pub fn pareto(
             pts.iter().map(|p| p.0).sum::<f64>() / n,
             pts.iter().map(|p| p.1).sum::<f64>() / n,
         );
+        let label = match scores.get(algo) {
+            Some(s) => format!("{algo} ({:.2})", s.mean),
+            None => algo.clone(),
+        };
+        let offset = label_offset(chart.backend_coord(&centre), &label, &mut placed);
+        // A leader from the marker to a label moved away from its usual place.
+        let leader = if offset == LABEL_OFFSETS[0] {
+            vec![(0, 0), (0, 0)]
+        } else {
+            let w = label_width(&label);
+            let x = if offset.0 > 0 { offset.0 } else { offset.0 + w };
+            vec![(0, 0), (x, offset.1 + 9)]
+        };
         chart
             .draw_series(std::iter::once(
                 EmptyElement::at(centre)
+                    + PathElement::new(leader, color.stroke_width(1))
                     + Circle::new((0, 0), 10, color.filled())
                     + Circle::new((0, 0), 10, BLACK.stroke_width(1))
-                    + Text::new(
-                        match scores.get(algo) {
-                            Some(s) => format!("{algo} ({:.2})", s.mean),
-                            None => algo.clone(),
-                        },
-                        (13, -18),
-                        ("sans-serif", 17).into_font(),
-                    ),
+                    + Text::new(label, offset, ("sans-serif", 17).into_font()),
             ))
             .map_err(|e| perr(path, e))?;
     }
     root.present().map_err(|e| perr(path, e))?;
     Ok(Drawn::Written)
+}
+
+/// A label's box in pixels: left, top, right, bottom.
+type LabelBox = (i32, i32, i32, i32);
+
+/// A marker label's positions to try, relative to the marker, in order; a negative x
+/// stands for "left of the marker" (the label's width is subtracted).
+const LABEL_OFFSETS: [(i32, i32); 8] = [
+    (13, -18),
+    (13, 4),
+    (13, -38),
+    (13, 24),
+    (-1, -18),
+    (-1, 4),
+    (13, -58),
+    (13, 44),
+];
+
+/// A label's width in pixels: about 9 a character at 17 px sans-serif.
+fn label_width(label: &str) -> i32 {
+    9 * label.chars().count() as i32
+}
+
+/// Where to put `label` beside a marker at pixel `at`: the first of a few positions
+/// (right of the marker above it, below it, further up or down, then left) whose box
+/// meets no box in `placed`, else the first; the chosen box joins `placed`.
+fn label_offset(at: (i32, i32), label: &str, placed: &mut Vec<LabelBox>) -> (i32, i32) {
+    let (w, h) = (label_width(label), 18);
+    let candidates = LABEL_OFFSETS.map(|(dx, dy)| if dx < 0 { (-13 - w, dy) } else { (dx, dy) });
+    let boxed = |(dx, dy): (i32, i32)| (at.0 + dx, at.1 + dy, at.0 + dx + w, at.1 + dy + h);
+    let meets = |a: &LabelBox, b: &LabelBox| a.0 < b.2 && b.0 < a.2 && a.1 < b.3 && b.1 < a.3;
+    let chosen = candidates
+        .iter()
+        .copied()
+        .find(|&c| placed.iter().all(|p| !meets(&boxed(c), p)))
+        .unwrap_or(candidates[0]);
+    placed.push(boxed(chosen));
+    chosen
 }
 
 /// `room6_day.png`: three stacked panels against the minute of the day for Room 6 (zone
@@ -873,4 +924,30 @@ pub fn rule_sweep(
     }
     root.present().map_err(|e| perr(path, e))?;
     Ok(Drawn::Written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Labels of markers at the same spot and of nearby markers get boxes that do not
+    /// overlap; a lone label takes the first position.
+    #[test]
+    fn labels_of_nearby_markers_do_not_overlap() {
+        let mut placed = Vec::new();
+        assert_eq!(
+            label_offset((500, 300), "dqn (-0.31)", &mut placed),
+            (13, -18)
+        );
+        let spots = [(500, 300), (502, 305), (498, 296), (510, 300), (500, 310)];
+        for (i, at) in spots.iter().enumerate() {
+            label_offset(*at, &format!("controller-{i} (0.00)"), &mut placed);
+        }
+        for (i, a) in placed.iter().enumerate() {
+            for b in &placed[i + 1..] {
+                let meets = a.0 < b.2 && b.0 < a.2 && a.1 < b.3 && b.1 < a.3;
+                assert!(!meets, "{a:?} and {b:?} overlap");
+            }
+        }
+    }
 }
