@@ -118,7 +118,7 @@ pub fn run_episode_on(
         source_mask_share: source_share_sum / summary.steps.max(1) as f64,
         q0,
         discounted_return: discounted,
-        decision_ms: 1000.0 * decision_s / summary.steps.max(1) as f64,
+        decision_ms: Some(1000.0 * decision_s / summary.steps.max(1) as f64),
     };
     Ok((ep, traces))
 }

@@ -56,9 +56,10 @@ pub enum Knowledge {
 /// - outdoor temperature: the recorded value plus an error `σ_T · √(lead / 1 h) · z`;
 /// - irradiance on each wall: the recorded value times `max(0, 1 + σ_I · √(lead / 1 h) · z')`;
 ///
-/// with `z`, `z'` standard normal, drawn once per decision (a forecast is off by a level
-/// that grows with its lead, like a random walk), σ_T = `[mpc] outdoor_error_c` and
-/// σ_I = `[mpc] irradiance_error`. The recorded plant schedule is a schedule, known ahead.
+/// with `z`, `z'` standard normal, drawn once per decision and redrawn independently at
+/// the next: within one forecast the error is fully correlated over the horizon (the whole
+/// forecast is off by a level), its spread grows with the square root of the lead;
+/// σ_T = `[mpc] outdoor_error_c` and σ_I = `[mpc] irradiance_error`. The recorded plant schedule is a schedule, known ahead.
 #[derive(Clone, Debug)]
 pub struct Forecaster {
     occupancy: OccupancyForecast,
@@ -533,7 +534,7 @@ mod tests {
             m.reward,
             z.reward
         );
-        assert!(o.decision_ms > 0.0);
+        assert!(o.decision_ms.is_some_and(|ms| ms > 0.0));
     }
 
     /// The forecast replaces only the horizon's minutes; persistence holds occupancy and

@@ -78,9 +78,9 @@ pub struct EvalEpisode {
     #[serde(default)]
     pub discounted_return: f64,
     /// Mean wall time the controller took to choose an action, ms (one evaluation thread
-    /// per core).
+    /// per core; `None` in results written before it was measured).
     #[serde(default)]
-    pub decision_ms: f64,
+    pub decision_ms: Option<f64>,
 }
 
 fn one() -> f64 {
@@ -369,7 +369,7 @@ mod tests {
                 source_mask_share: 0.125,
                 q0: Some(-40.5),
                 discounted_return: -39.0,
-                decision_ms: 0.25,
+                decision_ms: Some(0.25),
             }],
             curves: vec![CurvePoint {
                 algo: "dqn".into(),

@@ -135,6 +135,19 @@ impl EnvSnapshot {
     /// Replace the exogenous inputs the episode continues with (a forecast of the rest of
     /// the day instead of the recorded day): `day` must cover the same minutes.
     pub fn set_day(&mut self, day: Arc<DayDrivers>) -> Result<(), SimError> {
+        let n = day.minutes();
+        let lengths = [
+            day.wall_irradiance_w_m2.len(),
+            day.occupancy.len(),
+            day.supply_water_c.len(),
+            day.record_pump_on.len(),
+            day.record_heat_pump_on.len(),
+        ];
+        if lengths.iter().any(|&l| l != n) {
+            return Err(SimError::InvalidInput(format!(
+                "the replacement day's inputs cover different numbers of minutes: outdoor {n}, irradiance, occupancy, supply water and plant schedule {lengths:?}"
+            )));
+        }
         if let Some(old) = &self.day {
             if old.start_minute != day.start_minute || old.minutes() != day.minutes() {
                 return Err(SimError::InvalidInput(format!(
@@ -666,6 +679,13 @@ mod tests {
         short.outdoor_c.pop();
         short.occupancy.pop();
         assert!(forecast.set_day(Arc::new(short)).is_err());
+        let mut ragged = (**snap.day().unwrap()).clone();
+        ragged.supply_water_c.pop();
+        let err = forecast.set_day(Arc::new(ragged)).unwrap_err();
+        assert!(
+            err.to_string().contains("different numbers of minutes"),
+            "{err}"
+        );
         let mut warmer = (**snap.day().unwrap()).clone();
         warmer.outdoor_c.iter_mut().for_each(|t| *t += 3.0);
         forecast.set_day(Arc::new(warmer)).unwrap();

@@ -1130,7 +1130,7 @@ fn print_table(inputs: &ReportInputs) {
             100.0 * m(&|e| e.mean_mask_share),
             100.0 * m(&|e| e.source_mask_share),
             score,
-            m(&|e| e.decision_ms)
+            m(&|e| e.decision_ms.unwrap_or(f64::NAN))
         );
     }
 }

@@ -22,7 +22,7 @@
 //! | `action_share.csv` | **Action-space reduction**: per mask source, max/min/mean remaining share of the 16,384 joint actions (%) over its states |
 //! | `cold_start.csv` | **Cold start**: reward, PPD and energy of full-random and masked-random, with masked relative to full (%) |
 //! | `cache.csv` | **Cache efficiency** of the mask service (only when measured) |
-//! | `paired.csv` | **Learners against the best baseline**: per learner, the mean paired difference of episode reward (and PPD, energy) to the non-learning controller with the best mean reward, over the (day, evaluation seed) starts both ran, with a Student-t 95 % interval |
+//! | `paired.csv` | **Learners and the MPC against the best baseline**: per learner and MPC controller, the mean paired difference of episode reward (and PPD, energy) to the non-learning controller with the best mean reward, over the (day, evaluation seed) starts both ran, with a Student-t 95 % interval |
 //! | `q_calibration.csv` | **Q calibration**: per value-based learner, mean \|Q(s₀, a₀) − G₀\| / \|G₀\| over its evaluated episodes (G₀ the discounted return with the DQN's γ) |
 //! | `auc.csv` | **Training-curve AUC**: per algorithm, the area under the mean learning curve divided by its span of environment steps (the mean episode reward over training), ± std over seeds |
 //! | `curve.csv` | every training episode's reward (and, where the tuned rule ran on the same start, the difference to it) and every periodic greedy evaluation on the held-out days |
@@ -204,10 +204,11 @@ fn markdown(
          reward's standard error is that standard deviation over √seeds. Relative changes \
          are (x − baseline) / |baseline|. The score is (reward − tuned rule) / \
          (mpc-oracle − tuned rule) per start (fold, day, evaluation seed), averaged per \
-         (fold, seed), with a Student-t 95 % interval over those units (over the starts \
-         when there is one); 0 is the tuned rule, 1 planning with the day's true inputs; \
-         starts where the oracle does not beat the tuned rule by 1 are left out. The \
-         decision time is the mean wall time per action on one evaluation thread.\n"
+         (fold, seed), with a Student-t 95 % interval over those units for a learner with \
+         several, over the starts otherwise; 0 is the tuned rule, 1 planning with the \
+         day's true inputs; starts where the oracle beats the tuned rule by less than a \
+         tenth of the median gap are left out and counted. The decision time is the mean \
+         wall time per action on one evaluation thread.\n"
     );
     let sections: [(&str, String, Option<&str>); 8] = [
         (
@@ -216,7 +217,7 @@ fn markdown(
             Some("overall.csv"),
         ),
         (
-            "Learners against the best baseline (paired on the evaluation starts)",
+            "Learners and the MPC against the best baseline (paired on the evaluation starts)",
             tables::paired_md(&t.paired),
             Some("paired.csv"),
         ),

@@ -40,9 +40,14 @@ pub const KNOWN_ALGOS: [&str; 18] = [
 pub const SCORE_FLOOR: &str = "tuned-rule";
 /// The normalised score's one: planning with perfect knowledge.
 pub const SCORE_CEILING: &str = "mpc-oracle";
-/// A day whose oracle beats the tuned rule by less than this much reward (per day) has no
-/// meaningful scale; its episodes are left out of the score and counted.
-pub const MIN_SCORE_GAP: f64 = 1.0;
+/// A start on which the oracle beats the tuned rule by less than this share of the median
+/// gap over the starts (and by less than 1 reward unit) has no meaningful scale: a small
+/// denominator would let one start dominate the mean. It is left out of the score and
+/// counted.
+pub const MIN_SCORE_GAP_SHARE: f64 = 0.1;
+
+/// The model-predictive controllers: neither learners nor baselines, the ceiling.
+pub const MPC: [&str; 4] = hvacrl_config::MPC_CONTROLLERS;
 
 /// The controllers that do not learn: the bars a learner is measured against.
 pub const BASELINES: [&str; 8] = [
@@ -182,37 +187,45 @@ pub struct OverallRow {
     pub mask_share: MeanStd,
     /// The mask source's share in the states this controller visits (fraction).
     pub source_mask_share: MeanStd,
-    /// Mean time to choose an action, ms.
-    pub decision_ms: f64,
+    /// Mean time to choose an action, ms (`None` for results written before it was
+    /// measured).
+    pub decision_ms: Option<f64>,
     /// The normalised score ([`normalised_scores`]); `None` without the tuned rule's and
     /// the oracle's episodes on the same starts.
     pub score: Option<Score>,
 }
 
 /// A controller's normalised score: `(reward − tuned rule) / (mpc-oracle − tuned rule)`
-/// per evaluated day, paired on the start (fold, day, evaluation seed); 0 is the tuned
-/// rule, 1 is planning with perfect knowledge.
+/// on each start (fold, day, evaluation seed), the rows paired on the start; 0 is the
+/// tuned rule, 1 is planning with perfect knowledge.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Score {
-    /// Mean over the units ((fold, seed) pairs) of their mean per-day score.
+    /// The mean over the units of their mean score over their starts.
     pub mean: f64,
-    /// Its 95 % interval: Student t over the units, or over the starts (the unit's
-    /// episodes) when there is one unit.
-    pub ci95: [f64; 2],
-    /// Units.
+    /// Its 95 % Student-t interval over the units; `None` with a single value. The units
+    /// are (fold, training seed) pairs for a learned policy with more than one; the starts
+    /// otherwise (controllers that do not learn, one training seed). Starts of one day
+    /// share its weather and occupancy, so an interval over starts is narrower than one
+    /// over days would be.
+    pub ci95: Option<[f64; 2]>,
+    /// Number of units.
     pub units: usize,
-    /// What the interval is over: "units" or "starts".
+    /// What the units are: "fold × seed" or "starts".
     pub interval_over: &'static str,
     /// Episodes scored.
     pub episodes: usize,
-    /// Episodes left out because the oracle beat the tuned rule by less than
-    /// [`MIN_SCORE_GAP`] on that start.
-    pub skipped: usize,
+    /// Starts left out because the oracle's gap over the tuned rule there is below
+    /// [`MIN_SCORE_GAP_SHARE`] of the median gap.
+    pub skipped_starts: usize,
+    /// Episodes without the tuned rule's or the oracle's episode on their start.
+    pub unpaired: usize,
 }
 
-/// Every controller's [`Score`], by name.
+/// Every controller's [`Score`], by name; empty without the tuned rule's and the
+/// oracle's episodes.
 pub fn normalised_scores(episodes: &[EvalEpisode]) -> BTreeMap<String, Score> {
-    let by_start = |algo: &str| -> BTreeMap<(u32, &str, u64), f64> {
+    type Start<'a> = (u32, &'a str, u64);
+    let by_start = |algo: &str| -> BTreeMap<Start<'_>, f64> {
         episodes
             .iter()
             .filter(|e| e.algo == algo)
@@ -221,54 +234,63 @@ pub fn normalised_scores(episodes: &[EvalEpisode]) -> BTreeMap<String, Score> {
     };
     let (floor, ceiling) = (by_start(SCORE_FLOOR), by_start(SCORE_CEILING));
     let mut out = BTreeMap::new();
-    if floor.is_empty() || ceiling.is_empty() {
+    let mut gaps: Vec<f64> = floor
+        .iter()
+        .filter_map(|(k, lo)| ceiling.get(k).map(|hi| hi - lo))
+        .collect();
+    if gaps.is_empty() {
         return out;
     }
+    gaps.sort_by(f64::total_cmp);
+    let min_gap = (MIN_SCORE_GAP_SHARE * gaps[gaps.len() / 2]).max(1.0);
     for algo in algo_order(episodes.iter().map(|e| e.algo.as_str())) {
-        let mut units: BTreeMap<(u32, u64), Vec<f64>> = BTreeMap::new();
-        let mut skipped = 0;
+        let learned = !BASELINES.contains(&algo.as_str()) && !MPC.contains(&algo.as_str());
+        let mut scored: Vec<((u32, u64), f64)> = Vec::new();
+        let mut skipped: BTreeSet<Start<'_>> = BTreeSet::new();
+        let mut unpaired = 0;
         for e in episodes.iter().filter(|e| e.algo == algo) {
             let key = (e.fold, e.day.as_str(), e.eval_seed);
             let (Some(&lo), Some(&hi)) = (floor.get(&key), ceiling.get(&key)) else {
+                unpaired += 1;
                 continue;
             };
-            if hi - lo < MIN_SCORE_GAP {
-                skipped += 1;
+            if hi - lo < min_gap {
+                skipped.insert(key);
                 continue;
             }
-            units
-                .entry((e.fold, e.seed))
-                .or_default()
-                .push((e.reward - lo) / (hi - lo));
+            scored.push(((e.fold, e.seed), (e.reward - lo) / (hi - lo)));
         }
-        let means: Vec<f64> = units
+        let mut units: BTreeMap<(u32, u64), Vec<f64>> = BTreeMap::new();
+        for &(unit, v) in &scored {
+            units.entry(unit).or_default().push(v);
+        }
+        let per_unit: Vec<f64> = units
             .values()
             .map(|v| v.iter().sum::<f64>() / v.len() as f64)
             .collect();
-        let Some(ms) = mean_std(&means) else {
+        let Some(ms) = mean_std(&per_unit) else {
             continue;
         };
-        // Over the units; with one unit (one training seed, no folds), over its starts.
-        let (spread, interval_over) = if ms.n > 1 {
-            (ms, "units")
+        let (spread, interval_over) = if learned && ms.n > 1 {
+            (ms, "fold × seed")
         } else {
-            let starts: Vec<f64> = units.values().flatten().copied().collect();
+            let starts: Vec<f64> = scored.iter().map(|&(_, v)| v).collect();
             (mean_std(&starts).unwrap_or(ms), "starts")
         };
-        let half = if spread.n > 1 {
-            t975(spread.n - 1) * spread.std / (spread.n as f64).sqrt()
-        } else {
-            0.0
-        };
+        let ci95 = (spread.n > 1).then(|| {
+            let half = t975(spread.n - 1) * spread.std / (spread.n as f64).sqrt();
+            [ms.mean - half, ms.mean + half]
+        });
         out.insert(
             algo,
             Score {
                 mean: ms.mean,
-                ci95: [ms.mean - half, ms.mean + half],
-                units: ms.n,
+                ci95,
+                units: spread.n,
                 interval_over,
-                episodes: units.values().map(Vec::len).sum(),
-                skipped,
+                episodes: scored.len(),
+                skipped_starts: skipped.len(),
+                unpaired,
             },
         );
     }
@@ -288,8 +310,9 @@ pub fn overall_rows(episodes: &[EvalEpisode]) -> Vec<OverallRow> {
             };
             let own: Vec<&EvalEpisode> = episodes.iter().filter(|e| e.algo == algo).collect();
             let days: BTreeSet<&str> = own.iter().map(|e| e.day.as_str()).collect();
+            let timed: Vec<f64> = own.iter().filter_map(|e| e.decision_ms).collect();
             let decision_ms =
-                own.iter().map(|e| e.decision_ms).sum::<f64>() / own.len().max(1) as f64;
+                (!timed.is_empty()).then(|| timed.iter().sum::<f64>() / timed.len() as f64);
             Some(OverallRow {
                 seeds: seeds.len(),
                 days: days.len(),
@@ -973,7 +996,7 @@ mod tests {
             source_mask_share: 0.2,
             q0: (algo == "dqn").then_some(reward * 0.5),
             discounted_return: reward,
-            decision_ms: 0.0,
+            decision_ms: None,
         }
     }
 
@@ -1033,15 +1056,29 @@ mod tests {
                 eps.push(ep("off", s, day, s, base - gap));
             }
         }
+        // An episode on a start the oracle did not run is unpaired.
+        eps.push(ep("dqn", 7, "2021-08-23", 0, -900.0));
         let sc = normalised_scores(&eps);
         assert!(close(sc["tuned-rule"].mean, 0.0) && close(sc["mpc-oracle"].mean, 1.0));
         assert!(close(sc["off"].mean, -1.0));
+        // A baseline's units are its starts: 4 scored, 2 skipped (the gap of 0.5 is below
+        // a tenth of the median gap, 100 → 10).
+        let off = &sc["off"];
+        assert_eq!(
+            (off.interval_over, off.units, off.skipped_starts),
+            ("starts", 4, 2)
+        );
         let dqn = &sc["dqn"];
-        assert_eq!((dqn.units, dqn.episodes, dqn.skipped), (2, 8, 4));
+        assert_eq!(
+            (dqn.units, dqn.episodes, dqn.skipped_starts, dqn.unpaired),
+            (2, 8, 2, 1)
+        );
+        assert_eq!(dqn.interval_over, "fold × seed");
         assert!(close(dqn.mean, 0.375));
         // Units 0.5 and 0.25: sd = 0.25/√2, t(1) = 12.706, half = 12.706 · sd / √2.
         let half = 12.706 * (0.25 / 2f64.sqrt()) / 2f64.sqrt();
-        assert!(close(dqn.ci95[0], 0.375 - half) && close(dqn.ci95[1], 0.375 + half));
+        let ci = dqn.ci95.unwrap();
+        assert!(close(ci[0], 0.375 - half) && close(ci[1], 0.375 + half));
         let row = overall_rows(&eps)
             .into_iter()
             .find(|r| r.algo == "dqn")
@@ -1066,11 +1103,17 @@ mod tests {
             }
         }
         let d = &normalised_scores(&one)["dqn"];
-        assert_eq!((d.units, d.interval_over), (1, "starts"));
+        assert_eq!((d.units, d.interval_over), (4, "starts"));
         // Starts {1, 0.5, 0.5, 0.5}: mean 0.625, sd 0.25, t(3) = 3.182.
         assert!(close(d.mean, 0.625));
-        assert!(close(d.ci95[1] - d.mean, 3.182 * 0.25 / 2.0));
-        assert_eq!(dqn.interval_over, "units");
+        assert!(close(d.ci95.unwrap()[1] - d.mean, 3.182 * 0.25 / 2.0));
+        // A single value has no interval.
+        let single: Vec<EvalEpisode> = one
+            .iter()
+            .filter(|e| e.algo != "dqn" || (e.day == "2021-08-12" && e.eval_seed == 0))
+            .cloned()
+            .collect();
+        assert_eq!(normalised_scores(&single)["dqn"].ci95, None);
     }
 
     #[test]

@@ -97,7 +97,7 @@ pub fn overall_md(rows: &[OverallRow]) -> String {
                 format!("{:.2}", r.mask_share.mean * 100.0),
                 format!("{:.2}", r.source_mask_share.mean * 100.0),
                 score_cell(r.score.as_ref()),
-                format!("{:.3}", r.decision_ms),
+                r.decision_ms.map_or("–".into(), |ms| format!("{ms:.3}")),
                 r.seeds.to_string(),
                 r.days.to_string(),
             ]
@@ -125,9 +125,11 @@ pub fn overall_md(rows: &[OverallRow]) -> String {
 /// The normalised score with its interval, or a dash.
 fn score_cell(s: Option<&Score>) -> String {
     match s {
-        Some(s) if s.ci95[0] != s.ci95[1] => {
-            format!("{:.3} [{:.3}, {:.3}]", s.mean, s.ci95[0], s.ci95[1])
-        }
+        Some(Score {
+            mean,
+            ci95: Some([lo, hi]),
+            ..
+        }) => format!("{mean:.3} [{lo:.3}, {hi:.3}]"),
         Some(s) => format!("{:.3}", s.mean),
         None => "–".into(),
     }
@@ -157,7 +159,8 @@ pub fn overall_csv(rows: &[OverallRow]) -> String {
         "score_ci95_hi",
         "score_units",
         "score_interval_over",
-        "score_skipped",
+        "score_skipped_starts",
+        "score_unpaired",
         "decision_ms",
     ]);
     for r in rows {
@@ -181,15 +184,16 @@ pub fn overall_csv(rows: &[OverallRow]) -> String {
         match &r.score {
             Some(sc) => f.extend([
                 sc.mean.to_string(),
-                sc.ci95[0].to_string(),
-                sc.ci95[1].to_string(),
+                num(sc.ci95.map(|c| c[0])),
+                num(sc.ci95.map(|c| c[1])),
                 sc.units.to_string(),
                 sc.interval_over.to_string(),
-                sc.skipped.to_string(),
+                sc.skipped_starts.to_string(),
+                sc.unpaired.to_string(),
             ]),
-            None => f.extend(std::iter::repeat_n(String::new(), 6)),
+            None => f.extend(std::iter::repeat_n(String::new(), 7)),
         }
-        f.push(r.decision_ms.to_string());
+        f.push(num(r.decision_ms));
         c.row(f);
     }
     c.into_string()
@@ -520,7 +524,7 @@ pub fn paired_md(rows: &[PairedRow]) -> String {
         .collect();
     md_table(
         &[
-            "learner",
+            "controller",
             "best baseline",
             "pairs",
             "reward difference",

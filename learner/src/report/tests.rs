@@ -43,7 +43,7 @@ fn episode(algo: &str, seed: u64, d: usize) -> EvalEpisode {
         source_mask_share: 0.2,
         q0: None,
         discounted_return: r,
-        decision_ms: 0.0,
+        decision_ms: None,
     }
 }
 
@@ -267,7 +267,7 @@ fn full_report_writes_tables_and_figures() {
     for needle in [
         "mask source: knn",
         "## Overall performance",
-        "## Learners against the best baseline",
+        "## Learners and the MPC against the best baseline",
         "## Q calibration",
         "## Paper claims re-measured",
         "−39 %",
