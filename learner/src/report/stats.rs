@@ -41,7 +41,7 @@ pub const SCORE_FLOOR: &str = "tuned-rule";
 /// The normalised score's one: planning with perfect knowledge.
 pub const SCORE_CEILING: &str = "mpc-oracle";
 /// A start on which the oracle beats the tuned rule by less than this share of the median
-/// gap over the starts (and by less than 1 reward unit) has no meaningful scale: a small
+/// gap over the starts (or by less than 1 reward unit) has no meaningful scale: a small
 /// denominator would let one start dominate the mean. It is left out of the score and
 /// counted.
 pub const MIN_SCORE_GAP_SHARE: f64 = 0.1;
