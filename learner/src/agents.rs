@@ -285,9 +285,7 @@ mod tests {
         };
         let obs = window_of(&encode_step(&v));
         let cfg = hvacrl_config::Config::defaults();
-        let record = hvacrl_sim::record::Record::load(&hvacrl_sim::record::DataSource::Embedded)
-            .expect("embedded record");
-        let lib = Arc::new(hvacrl_sim::episode::DayLibrary::build(&record, &cfg).expect("days"));
+        let lib = crate::testing::embedded_library(&cfg);
         let env = Env::new(&cfg, lib).expect("env");
         let a = RuleController::default().act(&env, &obs, Mask::FULL);
         assert_eq!(a.levels(), [1, 1, 2, 3, 3, 0, 1]);

@@ -440,9 +440,7 @@ mod tests {
     #[test]
     fn totals_reproduce_the_return_at_the_configured_lambda() {
         let cfg = Config::defaults();
-        let record = hvacrl_sim::record::Record::load(&hvacrl_sim::record::DataSource::Embedded)
-            .expect("embedded record");
-        let lib = Arc::new(DayLibrary::build(&record, &cfg).expect("days"));
+        let lib = crate::testing::embedded_library(&cfg);
         let days = &lib.train()[..2];
         for make in [
             &(|| Box::new(FixedAction::high()) as Box<dyn Controller>)

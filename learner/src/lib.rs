@@ -18,3 +18,20 @@ pub mod replay;
 pub mod report;
 pub mod results;
 pub mod train;
+
+#[cfg(test)]
+pub(crate) mod testing {
+    //! Test support shared by the modules' tests.
+
+    use std::sync::Arc;
+
+    use hvacrl_config::Config;
+    use hvacrl_sim::episode::DayLibrary;
+    use hvacrl_sim::record::{DataSource, Record};
+
+    /// The days of the embedded record under `cfg`.
+    pub(crate) fn embedded_library(cfg: &Config) -> Arc<DayLibrary> {
+        let record = Record::load(&DataSource::Embedded).expect("embedded record");
+        Arc::new(DayLibrary::build(&record, cfg).expect("days"))
+    }
+}

@@ -281,10 +281,8 @@ impl Mpc {
         self.plan = plan;
         self.trial.clone_from(&self.plan);
         self.starts.resize_with(n_blocks, || root.clone());
-        self.starts.truncate(n_blocks);
         self.starts[0] = root;
         self.prefix.resize(n_blocks, 0.0);
-        self.prefix.truncate(n_blocks);
         self.refresh(0, block)?;
         for _ in 0..self.spec.settings.sweeps {
             let mut improved = false;
@@ -424,15 +422,13 @@ mod tests {
     use crate::baselines::{Thermostat, ThermostatParams};
     use crate::eval::run_episode;
     use hvacrl_mask::source::{FixedSource, FullSource, MaskSource};
-    use hvacrl_sim::record::{DataSource, Record};
 
     fn setup() -> (Config, Arc<DayLibrary>) {
         let mut cfg = Config::defaults();
         cfg.mpc.horizon_steps = 6;
         cfg.mpc.block_steps = 3;
         cfg.mpc.sweeps = 1;
-        let record = Record::load(&DataSource::Embedded).unwrap();
-        let lib = Arc::new(DayLibrary::build(&record, &cfg).unwrap());
+        let lib = crate::testing::embedded_library(&cfg);
         (cfg, lib)
     }
 

@@ -1425,7 +1425,6 @@ pub fn train_pg(
     let mut init_rng = Rng::derive(spec.seed, 0x7067_696e);
     let mut agent = PgAgent::init(OBS_DIM, N_ACTIONS, params.clone(), &mut init_rng)?;
     let mut rng = Rng::derive(spec.seed, 0x7067_7472);
-    let mut env = Some(Env::new(cfg, library.clone())?);
     let total = spec.total_timesteps;
     let mut t = Timings::default();
     let started = Instant::now();
@@ -1456,13 +1455,8 @@ pub fn train_pg(
     // in another order).
     let n_envs = params.n_envs.max(1);
     let mut slots = Vec::with_capacity(n_envs);
-    for k in 0..n_envs {
-        let mut env = if k == 0 {
-            env.take()
-                .ok_or_else(|| LearnError::Invalid("no environment".into()))?
-        } else {
-            Env::new(cfg, library.clone())?
-        };
+    for _ in 0..n_envs {
+        let mut env = Env::new(cfg, library.clone())?;
         let obs = new_episode(&mut env, &mut rng, next_episode)?;
         next_episode += 1;
         let timer = Instant::now();
@@ -2086,9 +2080,7 @@ mod tests {
     fn train_pg_smoke() {
         use hvacrl_mask::source::FixedSource;
         let cfg = Config::defaults();
-        let record = hvacrl_sim::record::Record::load(&hvacrl_sim::record::DataSource::Embedded)
-            .expect("embedded record");
-        let lib = Arc::new(DayLibrary::build(&record, &cfg).expect("days"));
+        let lib = crate::testing::embedded_library(&cfg);
         let dir = std::env::temp_dir().join(format!("hvacrl-pg-{}", std::process::id()));
         let m = small_mask();
         let source = FixedSource(m);
@@ -2175,9 +2167,7 @@ mod tests {
     fn rollouts_over_several_environments() {
         use hvacrl_mask::source::FixedSource;
         let cfg = Config::defaults();
-        let record = hvacrl_sim::record::Record::load(&hvacrl_sim::record::DataSource::Embedded)
-            .expect("embedded record");
-        let lib = Arc::new(DayLibrary::build(&record, &cfg).expect("days"));
+        let lib = crate::testing::embedded_library(&cfg);
         let dir = std::env::temp_dir().join(format!("hvacrl-pg-envs-{}", std::process::id()));
         let mut params = PgParams::a2c_tuned();
         params.hidden = vec![8];

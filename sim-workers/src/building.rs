@@ -132,7 +132,7 @@ fn state_key(s: &NetworkState) -> StateKey {
 /// plan, fan power, pump state). The models and the hydraulic cache are not part of it: a
 /// state restores into any building built from the same configuration
 /// ([`Building::restore_state`]).
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct BuildingState {
     temps: [f64; N_ZONES],
     mass: [f64; N_ZONES],
@@ -214,16 +214,9 @@ impl Building {
 
     /// The evolving state (see [`BuildingState`]).
     pub fn state(&self) -> BuildingState {
-        BuildingState {
-            temps: self.temps,
-            mass: self.mass,
-            levels: self.levels,
-            coils: self.coils,
-            fcu_flow: self.fcu_flow,
-            water: self.water.clone(),
-            fan_w: self.fan_w,
-            pump_on: self.pump_on,
-        }
+        let mut state = BuildingState::default();
+        self.save_state(&mut state);
+        state
     }
 
     /// Write the evolving state into `out`, reusing its buffers.

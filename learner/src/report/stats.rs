@@ -91,6 +91,13 @@ pub struct MeanStd {
     pub n: usize,
 }
 
+impl MeanStd {
+    /// Half the width of the mean's Student-t 95 % interval; `None` for a single value.
+    pub fn ci95_half_width(&self) -> Option<f64> {
+        (self.n > 1).then(|| t975(self.n - 1) * self.std / (self.n as f64).sqrt())
+    }
+}
+
 /// Mean and sample standard deviation of `xs`; `None` when empty.
 pub fn mean_std(xs: &[f64]) -> Option<MeanStd> {
     if xs.is_empty() {
@@ -277,10 +284,9 @@ pub fn normalised_scores(episodes: &[EvalEpisode]) -> BTreeMap<String, Score> {
             let starts: Vec<f64> = scored.iter().map(|&(_, v)| v).collect();
             (mean_std(&starts).unwrap_or(ms), "starts")
         };
-        let ci95 = (spread.n > 1).then(|| {
-            let half = t975(spread.n - 1) * spread.std / (spread.n as f64).sqrt();
-            [ms.mean - half, ms.mean + half]
-        });
+        let ci95 = spread
+            .ci95_half_width()
+            .map(|half| [ms.mean - half, ms.mean + half]);
         out.insert(
             algo,
             Score {
@@ -393,11 +399,7 @@ pub fn paired_vs_best_baseline(episodes: &[EvalEpisode], overall: &[OverallRow])
                 .collect();
             let d: Vec<f64> = pairs.iter().map(|(e, b)| e.reward - b.reward).collect();
             let ms = mean_std(&d)?;
-            let half = if ms.n > 1 {
-                t975(ms.n - 1) * ms.std / (ms.n as f64).sqrt()
-            } else {
-                f64::NAN
-            };
+            let half = ms.ci95_half_width().unwrap_or(f64::NAN);
             let n = pairs.len() as f64;
             Some(PairedRow {
                 algo: r.algo.clone(),
