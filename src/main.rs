@@ -2,6 +2,9 @@
 
 mod commands;
 mod context;
+mod disk;
+mod interrupt;
+mod runlock;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -127,10 +130,16 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::FAILURE
-        }
+        Err(e) => match e.downcast_ref::<interrupt::Interrupted>() {
+            Some(i) => {
+                eprintln!("{i}");
+                ExitCode::from(130)
+            }
+            None => {
+                eprintln!("error: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
     }
 }
 

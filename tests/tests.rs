@@ -18,5 +18,7 @@ mod mask_service;
 // The training pipeline: same curve in both modes, restarts, resume, mask-service loss,
 // seeds side by side.
 mod pipeline;
+// Run locks, Ctrl-C, a full disk.
+mod runs;
 // Workers on another host: two network namespaces joined by the tunnel.
 mod tunnel;

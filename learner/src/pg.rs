@@ -1386,6 +1386,8 @@ pub struct PgOutcome {
     pub updates: u64,
     /// `replay_s` is 0 (no replay); `update_s` includes GAE.
     pub timings: Timings,
+    /// Stopped by `spec.stop` at a rollout's end before the budget (checkpoint written).
+    pub interrupted: bool,
 }
 
 /// Train PPO or A2C (by `params`) with masks from `source`; a full-mask source makes the
@@ -1473,7 +1475,12 @@ pub fn train_pg(
     let mut xt = vec![0f32; OBS_DIM];
     let mut rollout = Rollout::new(OBS_DIM);
     let every = (total / 200).max(1);
+    let mut interrupted = false;
     while env_steps < total {
+        if spec.stop_requested() {
+            interrupted = true;
+            break;
+        }
         if params.lr_linear_decay {
             let left = 1.0 - (env_steps as f64 / total.max(1) as f64).min(1.0);
             agent.set_learning_rate(params.learning_rate * left);
@@ -1605,6 +1612,7 @@ pub fn train_pg(
         env_steps,
         updates: agent.updates,
         timings: t,
+        interrupted,
     })
 }
 
@@ -2095,6 +2103,7 @@ mod tests {
             dir: dir.clone(),
             checkpoint_every: 0,
             resume: false,
+            stop: None,
             monitor: Default::default(),
         };
         let mut calls = 0;
@@ -2183,6 +2192,7 @@ mod tests {
             dir: dir.clone(),
             checkpoint_every: 0,
             resume: false,
+            stop: None,
             monitor: Default::default(),
         };
         let out = train_pg(

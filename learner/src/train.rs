@@ -8,6 +8,7 @@
 //! `target_update_interval` steps.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -43,6 +44,17 @@ pub struct TrainSpec {
     pub resume: bool,
     /// Periodic greedy evaluation and the reference controller of the curves.
     pub monitor: Monitor,
+    /// Set (by a signal handler) to stop early: the loop finishes the current step and
+    /// update, commits the replay, writes the checkpoint and returns with
+    /// `interrupted` set; `--resume` continues from there.
+    pub stop: Option<&'static AtomicBool>,
+}
+
+impl TrainSpec {
+    /// Whether [`TrainSpec::stop`] asks the loop to stop.
+    pub fn stop_requested(&self) -> bool {
+        self.stop.is_some_and(|s| s.load(Ordering::Relaxed))
+    }
 }
 
 /// What the one-process DQN loop measures while it trains, for curves that show learning
@@ -146,6 +158,9 @@ pub struct TrainOutcome {
     pub env_steps: u64,
     pub updates: u64,
     pub timings: Timings,
+    /// Stopped by [`TrainSpec::stop`] before `total_timesteps` (the checkpoint holds
+    /// `env_steps`).
+    pub interrupted: bool,
 }
 
 /// Checkpoint metadata.
@@ -194,6 +209,35 @@ pub(crate) fn save(
     write_curves(dir, curves)?;
     set.save(&checkpoint_path(dir), meta)?;
     Ok(())
+}
+
+/// What one DQN run of `cfg` writes to disk at most: its replay file (allocated in full
+/// when created) and its checkpoint (the new one is written beside the old before the
+/// rename, so two exist for a moment).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DiskNeeds {
+    /// The replay file's length.
+    pub replay: u64,
+    /// One checkpoint: online, target and averaged networks and Adam's two moments.
+    pub checkpoint: u64,
+}
+
+impl DiskNeeds {
+    /// For a DQN-family run of `cfg` (PPO and A2C write a checkpoint of the same order and
+    /// no replay: [`DiskNeeds::checkpoint`] bounds theirs too).
+    pub fn of(cfg: &Config) -> Result<DiskNeeds, LearnError> {
+        let d = &cfg.dqn;
+        let mut sizes = vec![hvacrl_schema::layout::OBS_DIM];
+        sizes.extend(d.hidden.iter().map(|&h| h as usize));
+        // The joint head's width bounds every other head (and PPO's policy layer).
+        sizes.push(crate::qhead::head_width(d.head).max(hvacrl_schema::N_ACTIONS));
+        let params: u64 = sizes.windows(2).map(|w| (w[0] * w[1] + w[1]) as u64).sum();
+        let copies = 5;
+        Ok(DiskNeeds {
+            replay: crate::replay::file_bytes(d.buffer_size)?,
+            checkpoint: copies * params * 4 + 64 * 1024,
+        })
+    }
 }
 
 /// Check that the run has training days and create its directory.
@@ -424,7 +468,12 @@ pub fn train_dqn(
     let mut mask = source.mask(&obs)?;
     t.mask_s += timer.elapsed().as_secs_f64();
     let every = (total / 200).max(1);
+    let mut interrupted = false;
     while env_steps < total {
+        if spec.stop_requested() {
+            interrupted = true;
+            break;
+        }
         let eps = epsilon(
             env_steps,
             total,
@@ -570,6 +619,7 @@ pub fn train_dqn(
         env_steps,
         updates: dqn.updates,
         timings: t,
+        interrupted,
     })
 }
 

@@ -169,6 +169,8 @@ pub fn apply_overrides(cfg: &mut Config, a: &MaskServiceArgs) -> Result<()> {
 }
 
 pub fn run(ctx: &Context, a: MaskServiceArgs) -> Result<()> {
+    // One service per name: a second one would answer the first one's clients.
+    let _lock = crate::runlock::named("mask-service", &a.run)?;
     let mut cfg = ctx.config()?;
     apply_overrides(&mut cfg, &a)?;
     let run_dir = crate::commands::train::run_dir(&cfg, &a.run)?;

@@ -228,6 +228,8 @@ pub fn run_job(job: &Job<'_>) -> Result<JobOutcome> {
             dir: job.dir.clone(),
             checkpoint_every: job.checkpoint_every,
             resume: job.resume,
+            // The pipeline learner has its own stop flag (`run_learner`'s `stop`).
+            stop: None,
             monitor: Default::default(),
         },
         run_tag: hvacrl_schema::run_tag(&job.run_id),
@@ -309,6 +311,15 @@ fn run_threads(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> Res
             }));
         }
         drop(tx);
+        // A signal (`crate::interrupt`) stops the learner and the workers like an error.
+        scope.spawn(|| {
+            while !stop.load(Ordering::Relaxed) {
+                if crate::interrupt::requested() {
+                    stop.store(true, Ordering::Relaxed);
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        });
         let pids = vec![("process".to_string(), std::process::id())];
         let out = run_learner(
             cfg,
@@ -344,6 +355,15 @@ fn finished(
     restarts: u32,
 ) -> Result<JobOutcome> {
     if out.progress.consumed < job.steps {
+        if crate::interrupt::requested() {
+            return Err(crate::interrupt::Interrupted {
+                what: format!("{} seed {}", job.algo, job.seed),
+                env_steps: Some(out.progress.consumed),
+                total: job.steps,
+                next: crate::interrupt::Next::Resume,
+            }
+            .into());
+        }
         bail!(
             "the run stopped at {} of {} transitions",
             out.progress.consumed,
@@ -675,6 +695,12 @@ fn run_processes(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> R
         let mut failure: Option<anyhow::Error> = None;
         while !learner.is_finished() {
             std::thread::sleep(Duration::from_millis(100));
+            if crate::interrupt::requested() {
+                // The children got the terminal's signal too: they are stopping, not
+                // failing; the learner commits its replay and writes the checkpoint.
+                stop.store(true, Ordering::Relaxed);
+                continue;
+            }
             let mut log = |m: &str| monitor.log(m);
             let mut tend = || -> Result<()> {
                 if l.remote > 0 && tunnel.is_none() && connected.load(Ordering::Acquire) {
@@ -1109,30 +1135,8 @@ pub struct SimWorkerArgs {
     remote_window: Option<u64>,
 }
 
-static TERMINATE: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_terminate(_: libc::c_int) {
-    TERMINATE.store(true, Ordering::Relaxed);
-}
-
-/// SIGTERM and SIGINT set the returned flag instead of ending the process.
-pub(crate) fn catch_termination() -> &'static AtomicBool {
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(
-            libc::SIGTERM,
-            on_terminate as *const () as libc::sighandler_t,
-        );
-        libc::signal(
-            libc::SIGINT,
-            on_terminate as *const () as libc::sighandler_t,
-        );
-    }
-    &TERMINATE
-}
-
 pub fn sim_worker(ctx: &Context, a: SimWorkerArgs) -> Result<()> {
-    let stop = catch_termination();
+    let stop = crate::interrupt::catch();
     let cfg = ctx.config()?;
     let record = ctx.record(&cfg)?;
     let library = Arc::new(DayLibrary::build(&record, &cfg)?);
@@ -1237,7 +1241,11 @@ fn fresh_generation() -> u32 {
 /// supervised like the learner's own, until the learner says the run is done.
 pub fn remote_workers(ctx: &Context, a: WorkersArgs) -> Result<()> {
     use crate::commands::train::Algo;
-    let terminate = catch_termination();
+    let _lock = crate::runlock::named(
+        "workers",
+        &format!("{}-from-{}", run_id(&a.run, a.algo.name(), a.seed), a.first),
+    )?;
+    let terminate = crate::interrupt::catch();
     let cfg = ctx.config()?;
     if !matches!(a.algo, Algo::MaskedDqn | Algo::Dqn) {
         bail!(

@@ -34,6 +34,8 @@ use hvacrl_sim::record::Record;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::context::Context;
+use crate::interrupt::{Interrupted, Next};
+use crate::runlock::{self, RunLock};
 
 /// Training schedules.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -300,6 +302,101 @@ fn fold_days(cfg: &Config, record: &Record, k: u32) -> Result<Vec<Vec<String>>> 
         .collect())
 }
 
+/// The locks of everything `a` trains, taken before anything is written, started or
+/// replaced: every (directory, algorithm, seed) and, in the pipeline, every run id (its
+/// iceoryx2 services are machine-wide). A second run of the same name is refused here
+/// with the first one's pid and command.
+fn lock_training(a: &TrainArgs, seeds: &[u64], dirs: &[PathBuf]) -> Result<Vec<RunLock>> {
+    let mut locks = Vec::new();
+    for d in dirs {
+        for algo in &a.algos {
+            for &seed in seeds {
+                locks.push(runlock::algo_seed(d, algo.name(), seed)?);
+            }
+        }
+    }
+    if a.pipeline.wanted() {
+        for algo in &a.algos {
+            for &seed in seeds {
+                let id = crate::commands::pipeline::run_id(&a.run, algo.name(), seed);
+                locks.push(runlock::named("pipeline", &id)?);
+            }
+        }
+    }
+    Ok(locks)
+}
+
+/// What `--resume` continues: the checkpoint's steps and updates and the replay's
+/// transitions, or that there is nothing to continue.
+fn resume_note(algo: Algo, seed: u64, dir: &Path, total: u64) -> String {
+    let ckpt = checkpoint_path(dir);
+    let who = format!("{} seed {seed}", algo.name());
+    if !ckpt.exists() {
+        return format!(
+            "--resume: {who} has no checkpoint in {}; it starts from step 0",
+            dir.display()
+        );
+    }
+    let meta =
+        hvacrl_learner::checkpoint::Loaded::open(&ckpt).and_then(|l| l.meta::<serde_json::Value>());
+    let field = |m: &serde_json::Value, k: &str| m.get(k).and_then(|v| v.as_u64());
+    let (steps, updates) = match &meta {
+        Ok(m) => (field(m, "env_steps"), field(m, "updates")),
+        Err(_) => (None, None),
+    };
+    let replay = dir.join("replay.bin");
+    let replay_note = match hvacrl_learner::replay::check(&replay) {
+        Ok(r) => format!("replay {} of {} transitions", r.kept, r.capacity),
+        Err(_) if !replay.exists() => "no replay file (it starts empty)".to_string(),
+        Err(e) => format!("replay unreadable ({e})"),
+    };
+    match (steps, updates) {
+        (Some(st), Some(up)) => format!(
+            "resuming {who} from {}: step {st} of {total}, {up} updates, {replay_note}",
+            ckpt.display()
+        ),
+        _ => format!(
+            "resuming {who} from {} (its metadata has no step count), {replay_note}",
+            ckpt.display()
+        ),
+    }
+}
+
+/// Refuse a run the disk cannot hold (replay files allocated in full, checkpoints, logs),
+/// before anything is written.
+fn check_disk(
+    cfg: &Config,
+    a: &TrainArgs,
+    seeds: &[u64],
+    dirs: &[PathBuf],
+    top: &Path,
+) -> Result<()> {
+    let needs = hvacrl_learner::train::DiskNeeds::of(cfg)?;
+    let mut plan = crate::disk::Plan::default();
+    for d in dirs {
+        for algo in &a.algos {
+            for &seed in seeds {
+                let adir = algo_dir(d, algo.name(), seed);
+                let replay = adir.join("replay.bin");
+                if algo.pg().is_none() && !(a.resume && replay.exists()) {
+                    plan.need(format!("replay {} seed {seed}", algo.name()), needs.replay);
+                    plan.frees(crate::disk::allocated_bytes(&replay));
+                }
+                // The new checkpoint is written beside the old one, then renamed over it.
+                let ckpt = checkpoint_path(&adir);
+                let copies = if ckpt.exists() { 1 } else { 2 };
+                plan.need(
+                    format!("checkpoints {} seed {seed}", algo.name()),
+                    copies * needs.checkpoint,
+                );
+            }
+        }
+    }
+    // Curves, logs, results, tables and figures: a few MB per run at most.
+    plan.need("logs and results", 16 << 20);
+    plan.check(top)
+}
+
 pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     let started = Instant::now();
     let seeds = parse_seeds(&a.seeds)?;
@@ -308,8 +405,13 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
             bail!("--folds trains in the one-environment loop: the pipeline's worker processes read the configured split, not the fold's (drop --workers/--one-process/--processes)");
         }
         let cfg = ctx.config()?;
-        let record = ctx.record(&cfg)?;
         let dir = run_dir(&cfg, &a.run)?;
+        let fold_dirs: Vec<PathBuf> = (0..a.folds)
+            .map(|f| dir.join(format!("fold-{f}")))
+            .collect();
+        let _locks = lock_training(&a, &seeds, &fold_dirs)?;
+        check_disk(&cfg, &a, &seeds, &fold_dirs, &dir)?;
+        let record = ctx.record(&cfg)?;
         let folds = fold_days(&cfg, &record, a.folds)?;
         let mut all = ReportInputs::default();
         all.notes.push(format!(
@@ -357,8 +459,11 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
         }
         return finish(&dir, all, started);
     }
+    let cfg = ctx.config()?;
+    let dir = run_dir(&cfg, &a.run)?;
+    let _locks = lock_training(&a, &seeds, std::slice::from_ref(&dir))?;
+    check_disk(&cfg, &a, &seeds, std::slice::from_ref(&dir), &dir)?;
     let s = setup(ctx)?;
-    let dir = run_dir(&s.cfg, &a.run)?;
     match train_split(ctx, &s, &a, &seeds, &dir, started)? {
         Some(inputs) => finish(&dir, inputs, started),
         None => Ok(()),
@@ -457,6 +562,8 @@ fn train_split(
     ));
     let full = FullSource;
     let mut nets: Vec<(Algo, u64, Learned)> = Vec::new();
+    // Ctrl-C / SIGTERM from here to the end of training: a checkpoint, then a clean exit.
+    let interrupt = crate::interrupt::catch();
     // The tuned rule first: the one-process DQN runs score every training episode and a
     // periodic greedy evaluation against it on the same starts.
     let tuned = tune_rule(s, a.quiet)?;
@@ -500,8 +607,12 @@ fn train_split(
                 dir: algo_dir(&dir, algo.name(), seed),
                 checkpoint_every: a.checkpoint_every,
                 resume: a.resume,
+                stop: Some(interrupt),
                 monitor: monitor.clone(),
             };
+            if a.resume {
+                eprintln!("{}", resume_note(algo, seed, &spec.dir, steps));
+            }
             let bar = bar(a.quiet, steps, &format!("{} seed {seed}", algo.name()));
             let tty = !a.quiet && std::io::stderr().is_terminal();
             let mut next_line = 0u64;
@@ -556,6 +667,16 @@ fn train_split(
                         &mut on_progress,
                     )
                     .with_context(what)?;
+                    if out.interrupted {
+                        bar.finish_and_clear();
+                        return Err(Interrupted {
+                            what: format!("{} seed {seed}", algo.name()),
+                            env_steps: Some(out.env_steps),
+                            total: steps,
+                            next: Next::Resume,
+                        }
+                        .into());
+                    }
                     (
                         Learned::Q(Arc::new(out.net)),
                         out.curves,
@@ -575,6 +696,16 @@ fn train_split(
                         &mut on_progress,
                     )
                     .with_context(what)?;
+                    if out.interrupted {
+                        bar.finish_and_clear();
+                        return Err(Interrupted {
+                            what: format!("{} seed {seed}", algo.name()),
+                            env_steps: Some(out.env_steps),
+                            total: steps,
+                            next: Next::StartsOver,
+                        }
+                        .into());
+                    }
                     (
                         Learned::Pg(Arc::new(out.policy)),
                         out.curves,
@@ -597,6 +728,18 @@ fn train_split(
             inputs.curves.extend(curves);
             nets.push((algo, seed, learned));
         }
+    }
+    // Training is over: a signal from here on ends the process at once (every checkpoint
+    // is written); one that came in between still stops before the evaluation.
+    crate::interrupt::release();
+    if crate::interrupt::requested() {
+        return Err(Interrupted {
+            what: "training finished; stopped before the evaluation".into(),
+            env_steps: Some(steps),
+            total: steps,
+            next: Next::Evaluate(a.run.clone()),
+        }
+        .into());
     }
     if a.no_eval {
         eprintln!(
@@ -790,6 +933,15 @@ fn seeds_side_by_side(
         }
     }
     bar.finish_and_clear();
+    if !failed.is_empty() && crate::interrupt::requested() {
+        return Err(Interrupted {
+            what: format!("{} seeds {seeds:?}, each wrote its checkpoint", algo.name()),
+            env_steps: None,
+            total: steps,
+            next: Next::Resume,
+        }
+        .into());
+    }
     if !failed.is_empty() {
         bail!(
             "{} of {} seeds failed: {}",
@@ -1155,6 +1307,8 @@ pub fn eval(ctx: &Context, a: EvalArgs) -> Result<()> {
     let started = Instant::now();
     let s = setup(ctx)?;
     let dir = run_dir(&s.cfg, &a.run)?;
+    // A run still training is refused (its checkpoints are the ones being written).
+    let mut _locks = Vec::new();
     let mut nets = Vec::new();
     let entries = std::fs::read_dir(&dir).with_context(|| {
         format!(
@@ -1182,13 +1336,15 @@ pub fn eval(ctx: &Context, a: EvalArgs) -> Result<()> {
             );
             continue;
         };
-        if algo.pg().is_some() {
+        let (seed, learned) = if algo.pg().is_some() {
             let (net, meta) = load_pg_policy(&ckpt)?;
-            nets.push((algo, meta.seed, Learned::Pg(Arc::new(net))));
+            (meta.seed, Learned::Pg(Arc::new(net)))
         } else {
             let (net, meta) = load_qnetwork(&ckpt)?;
-            nets.push((algo, meta.seed, Learned::Q(Arc::new(net))));
-        }
+            (meta.seed, Learned::Q(Arc::new(net)))
+        };
+        _locks.push(runlock::algo_seed(&dir, algo.name(), seed)?);
+        nets.push((algo, seed, learned));
     }
     if nets.is_empty() {
         bail!(

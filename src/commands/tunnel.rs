@@ -12,7 +12,7 @@ use hvacrl_config::Config;
 use hvacrl_learner::pipeline::ipc::{tunnelled_services, TunnelledServices};
 use hvacrl_tunnel::TunnelSpec;
 
-use crate::commands::pipeline::{catch_termination, child_command, limits_for, Layout};
+use crate::commands::pipeline::{child_command, limits_for, Layout};
 use crate::context::Context;
 
 /// Where a tunnel meets its peers (over `[tunnel]` of the config).
@@ -94,7 +94,8 @@ pub fn admits(run: &str, name: &str) -> bool {
 }
 
 pub fn run(ctx: &Context, a: TunnelArgs) -> Result<()> {
-    let stop = catch_termination();
+    let _lock = crate::runlock::named("tunnel", &a.run)?;
+    let stop = crate::interrupt::catch();
     let cfg = ctx.config()?;
     let spec = a.flags.spec(&cfg);
     // Refuse a tunnel that could meet no one before anything is created.

@@ -457,6 +457,7 @@ mod tests {
                 dir: dir.clone(),
                 checkpoint_every: 0,
                 resume: false,
+                stop: None,
                 monitor: Default::default(),
             },
             run_tag: 7,

@@ -121,6 +121,25 @@ pub enum ReplayError {
         path: PathBuf,
     },
 
+    /// The disk could not hold the file: its blocks are allocated when it is created
+    /// (`posix_fallocate`), so a full disk is this error at the start, never a bus error
+    /// from a write into a sparse mapping later.
+    #[error(
+        "replay file {}: the disk has no room for its {} (capacity {capacity} transitions): {source}; free space or lower [dqn] buffer_size",
+        path.display(),
+        crate::replay::human_bytes(*bytes)
+    )]
+    NoSpace {
+        /// The file (removed again).
+        path: PathBuf,
+        /// Its length.
+        bytes: u64,
+        /// Its capacity in transitions.
+        capacity: u64,
+        /// The allocation's error.
+        source: std::io::Error,
+    },
+
     /// Another process (or another handle in this one) holds the file open.
     #[error(
         "replay file {} is in use by another writer (it holds the file lock)",

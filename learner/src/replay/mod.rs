@@ -378,6 +378,43 @@ fn recover(bytes: &[u8], geo: &Geometry, path: &Path) -> Result<Recovery, Replay
     })
 }
 
+/// Reserve `len` bytes of disk for `file` (`posix_fallocate`; glibc writes zeros where the
+/// file system has no fallocate).
+fn allocate(file: &File, len: u64) -> std::io::Result<()> {
+    use std::os::fd::AsRawFd;
+    let len = libc::off_t::try_from(len)
+        .map_err(|_| std::io::Error::new(std::io::ErrorKind::InvalidInput, "file too large"))?;
+    // SAFETY: the descriptor is open for writing and owned by `file` for the whole call.
+    let rc = unsafe { libc::posix_fallocate(file.as_raw_fd(), 0, len) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::from_raw_os_error(rc))
+    }
+}
+
+/// The length of a replay file for `capacity` transitions (default block length): what
+/// creating it allocates on disk.
+pub fn file_bytes(capacity: u64) -> Result<u64, ReplayError> {
+    Ok(Geometry::new(capacity, DEFAULT_BLOCK_LEN.min(capacity.max(1)))?.file_len)
+}
+
+/// `1.5 GiB`, `109.2 MiB`, `512 B`.
+pub fn human_bytes(b: u64) -> String {
+    const UNITS: [&str; 5] = ["B", "KiB", "MiB", "GiB", "TiB"];
+    let mut v = b as f64;
+    let mut u = 0;
+    while v >= 1024.0 && u + 1 < UNITS.len() {
+        v /= 1024.0;
+        u += 1;
+    }
+    if u == 0 {
+        format!("{b} B")
+    } else {
+        format!("{v:.1} {}", UNITS[u])
+    }
+}
+
 /// Verify a replay file without changing it: what [`ReplayFile::open`] would keep.
 ///
 /// Takes a shared lock, so it is refused ([`ReplayError::Locked`]) while a writer has the
@@ -445,6 +482,17 @@ impl ReplayFile {
             })?;
         lock(&file, path, true)?;
         file.set_len(geo.file_len).map_err(io_err(path, "resize"))?;
+        // Allocate every block now: a sparse file's first write into a hole on a full disk
+        // is a SIGBUS through the mapping, with no error to report.
+        if let Err(source) = allocate(&file, geo.file_len) {
+            let _ = std::fs::remove_file(path);
+            return Err(ReplayError::NoSpace {
+                path: path.to_path_buf(),
+                bytes: geo.file_len,
+                capacity,
+                source,
+            });
+        }
         // SAFETY: we just created the file with `create_new` and hold its exclusive lock,
         // so no cooperating process maps it; its length is the geometry's, which every
         // offset used below stays within; outside truncation is out of contract.
