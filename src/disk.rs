@@ -84,7 +84,7 @@ impl Plan {
             .collect::<Vec<_>>()
             .join(", ");
         bail!(
-            "{}: not enough disk space for this run: it writes {} ({parts}){}, and the file system has {} free; free some space, lower [dqn] buffer_size, or point [data] output_dir elsewhere. Nothing was written.",
+            "{}: not enough disk space for this run: it writes {} ({parts}){}, and the file system has {} free; free some space, lower [dqn] buffer_size, or point [data] output_dir elsewhere. Nothing but the run's lock files was written.",
             dir.display(),
             human_bytes(need),
             if self.freed > 0 {

@@ -306,3 +306,44 @@ fn a_second_mask_service_of_the_same_run_is_refused() {
         }
     }
 }
+
+#[test]
+fn a_one_minute_chaos_soak_survives_its_kills_and_leaves_nothing_behind() {
+    let s = Scratch::new("runs-soak");
+    s.write(
+        "c.toml",
+        "[dqn]\nhidden = [32, 32]\nlearning_starts = 100\n[pipeline]\nstall_timeout_s = 60.0\n",
+    );
+    let o = command(
+        &s.0,
+        &[
+            "--config",
+            "c.toml",
+            "bench",
+            "soak",
+            "--minutes",
+            "1",
+            "--kill-every-s",
+            "4",
+            "--json",
+        ],
+    )
+    .output()
+    .expect("soak");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: Value = serde_json::from_slice(&o.stdout).expect("the soak's JSON summary");
+    assert_eq!(v["kills_learner"], 1, "{v}");
+    let kills =
+        v["kills_worker"].as_u64().unwrap_or(0) + v["kills_mask_service"].as_u64().unwrap_or(0);
+    assert!(kills >= 3, "{kills} kills in a minute at one per 4 s: {v}");
+    assert_eq!(v["replay_clean"], true, "{v}");
+    assert!(v["replay_kept"].as_u64().unwrap_or(0) > 0, "{v}");
+    assert!(
+        v["lost_batches"].as_u64().unwrap_or(u64::MAX) <= v["kills_worker"].as_u64().unwrap_or(0),
+        "{v}"
+    );
+    assert_eq!(v["foreign_batches"], 0, "{v}");
+    assert_eq!(v["left_shm"], serde_json::json!([]), "{v}");
+    assert_eq!(v["left_iceoryx2"], serde_json::json!([]), "{v}");
+    assert_eq!(v["failures"], serde_json::json!([]), "{v}");
+}

@@ -213,7 +213,7 @@ pub(crate) fn save(
 
 /// What one DQN run of `cfg` writes to disk at most: its replay file (allocated in full
 /// when created) and its checkpoint (the new one is written beside the old before the
-/// rename, so two exist for a moment).
+/// rename, so two exist for a moment). PPO/A2C: [`mlp_checkpoint_bytes`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct DiskNeeds {
     /// The replay file's length.
@@ -223,21 +223,26 @@ pub struct DiskNeeds {
 }
 
 impl DiskNeeds {
-    /// For a DQN-family run of `cfg` (PPO and A2C write a checkpoint of the same order and
-    /// no replay: [`DiskNeeds::checkpoint`] bounds theirs too).
+    /// For a DQN-family run of `cfg`.
     pub fn of(cfg: &Config) -> Result<DiskNeeds, LearnError> {
         let d = &cfg.dqn;
-        let mut sizes = vec![hvacrl_schema::layout::OBS_DIM];
-        sizes.extend(d.hidden.iter().map(|&h| h as usize));
-        // The joint head's width bounds every other head (and PPO's policy layer).
-        sizes.push(crate::qhead::head_width(d.head).max(hvacrl_schema::N_ACTIONS));
-        let params: u64 = sizes.windows(2).map(|w| (w[0] * w[1] + w[1]) as u64).sum();
-        let copies = 5;
+        let mut widths = vec![hvacrl_schema::layout::OBS_DIM];
+        widths.extend(d.hidden.iter().map(|&h| h as usize));
+        widths.push(crate::qhead::head_width(d.head));
         Ok(DiskNeeds {
             replay: crate::replay::file_bytes(d.buffer_size)?,
-            checkpoint: copies * params * 4 + 64 * 1024,
+            // Online, target, averaged policy, Adam's m and v.
+            checkpoint: mlp_checkpoint_bytes(&widths, 5),
         })
     }
+}
+
+/// A checkpoint of `copies` f32 tensor sets of an MLP with layer widths `widths` (input
+/// first), with room for the metadata: PPO/A2C's is `OBS_DIM → hidden → N_ACTIONS` for
+/// the policy, Adam's moments and the (smaller) value network.
+pub fn mlp_checkpoint_bytes(widths: &[usize], copies: u64) -> u64 {
+    let params: u64 = widths.windows(2).map(|w| (w[0] * w[1] + w[1]) as u64).sum();
+    copies * params * 4 + 64 * 1024
 }
 
 /// Check that the run has training days and create its directory.

@@ -109,10 +109,17 @@ pub enum BenchCmd {
         #[arg(long)]
         json: bool,
     },
+    /// A chaos soak: the pipeline in processes mode (2 workers, the mask service) under
+    /// random SIGKILLs of its children and once of the learner (then `--resume`), with
+    /// memory, descriptors and shared memory sampled; fails unless the replay verifies,
+    /// batches were lost only where workers died, the replay ratio held, nothing grew and
+    /// nothing was left in iceoryx2's folders or /dev/shm.
+    Soak(crate::commands::soak::SoakArgs),
 }
 
 pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
     match cmd {
+        BenchCmd::Soak(a) => crate::commands::soak::soak(ctx, a)?,
         BenchCmd::Tunnel {
             seconds,
             batches,

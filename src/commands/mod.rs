@@ -11,6 +11,7 @@ pub mod maskservice;
 pub mod pipeline;
 pub mod replay;
 pub mod sim;
+pub mod soak;
 pub mod train;
 pub mod tune;
 pub mod tunnel;

@@ -779,6 +779,9 @@ fn run_processes(job: &Job<'_>, lspec: &LearnerSpec, monitor: &mut Monitor) -> R
     if let Some(s) = service.take() {
         let _ = s.child.stop();
     }
+    // Children killed during the run (and restarted) leave dead nodes that only a live
+    // process can clean; the last ones may have died after the mask service's last round.
+    cleanup_dead_nodes();
     monitor.finish();
     let (out, restarts) = result?;
     let workers = (0..l.workers)
@@ -1359,6 +1362,7 @@ pub fn remote_workers(ctx: &Context, a: WorkersArgs) -> Result<()> {
     if let Some(s) = service.take() {
         let _ = s.child.stop();
     }
+    cleanup_dead_nodes();
     outcome?;
     let mut steps = 0;
     for w in a.first..a.first + count {

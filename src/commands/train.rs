@@ -383,11 +383,24 @@ fn check_disk(
                     plan.frees(crate::disk::allocated_bytes(&replay));
                 }
                 // The new checkpoint is written beside the old one, then renamed over it.
-                let ckpt = checkpoint_path(&adir);
-                let copies = if ckpt.exists() { 1 } else { 2 };
+                let one = match algo.pg() {
+                    None => needs.checkpoint,
+                    Some(p) => {
+                        let mut widths = vec![hvacrl_schema::layout::OBS_DIM];
+                        widths.extend(&p.hidden);
+                        widths.push(hvacrl_schema::N_ACTIONS);
+                        // Policy, its two Adam moments, and room for the value network's.
+                        hvacrl_learner::train::mlp_checkpoint_bytes(&widths, 4)
+                    }
+                };
+                let copies = if checkpoint_path(&adir).exists() {
+                    1
+                } else {
+                    2
+                };
                 plan.need(
                     format!("checkpoints {} seed {seed}", algo.name()),
-                    copies * needs.checkpoint,
+                    copies * one,
                 );
             }
         }
@@ -896,6 +909,9 @@ fn seeds_side_by_side(
         if a.resume {
             c.arg("--resume");
         }
+        // Its own process group: the terminal's Ctrl-C reaches this process alone, which
+        // passes one SIGINT on to each seed (a second one would stop a seed at once).
+        std::os::unix::process::CommandExt::process_group(&mut c, 0);
         c.env("RAYON_NUM_THREADS", share.to_string())
             .stdout(std::process::Stdio::null())
             .stderr(log);
@@ -915,9 +931,34 @@ fn seeds_side_by_side(
         &format!("{} seeds", algo.name()),
     );
     let mut failed = Vec::new();
-    for (seed, mut child, log) in children {
-        let status = child.wait().context("waiting for a per-seed run")?;
-        bar.inc(1);
+    // Wait for all; a signal to this process is passed on once, so each seed checkpoints
+    // and stops.
+    let mut statuses: Vec<Option<std::process::ExitStatus>> = vec![None; children.len()];
+    let mut forwarded = false;
+    while statuses.iter().any(|s| s.is_none()) {
+        for (i, (_, child, _)) in children.iter_mut().enumerate() {
+            if statuses[i].is_none() {
+                if let Some(st) = child.try_wait().context("waiting for a per-seed run")? {
+                    statuses[i] = Some(st);
+                    bar.inc(1);
+                }
+            }
+        }
+        if !forwarded && crate::interrupt::requested() {
+            forwarded = true;
+            for (i, (_, child, _)) in children.iter().enumerate() {
+                if statuses[i].is_none() {
+                    // SAFETY: signalling a child this process started and has not reaped.
+                    unsafe {
+                        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
+                    }
+                }
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    for ((seed, _child, log), status) in children.into_iter().zip(statuses) {
+        let Some(status) = status else { continue };
         if !status.success() {
             let tail: String = std::fs::read_to_string(&log)
                 .unwrap_or_default()

@@ -926,6 +926,70 @@ pub fn rule_sweep(
     Ok(Drawn::Written)
 }
 
+/// A line figure of several named series over one x axis (time, steps), with optional
+/// vertical markers (an event at x, labelled): `soak.png` of `hvacrl bench soak`.
+pub fn time_series(
+    path: &Path,
+    title: &str,
+    axes: (&str, &str),
+    series: &[(&str, Vec<(f64, f64)>)],
+    marks: &[(f64, &str)],
+) -> Result<Drawn, ReportError> {
+    if series.iter().all(|(_, pts)| pts.is_empty()) {
+        return Ok(Drawn::Skipped("no samples".into()));
+    }
+    hvacrl_sim::plot::ensure_font();
+    let all = || series.iter().flat_map(|(_, p)| p.iter());
+    let (x0, x1) = padded_range(all().map(|p| p.0), 0.02, 1.0, (0.0, 1.0));
+    let (_, y1) = padded_range(all().map(|p| p.1), 0.08, 1.0, (0.0, 1.0));
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| perr(path, e))?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 26))
+        .margin(16)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0.max(0.0)..x1, 0.0..y1)
+        .map_err(|e| perr(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc(axes.0)
+        .y_desc(axes.1)
+        .label_style(("sans-serif", 16))
+        .draw()
+        .map_err(|e| perr(path, e))?;
+    for (i, (name, pts)) in series.iter().enumerate() {
+        let c = PALETTE[i % PALETTE.len()];
+        chart
+            .draw_series(LineSeries::new(
+                pts.iter().copied().filter(|p| p.1.is_finite()),
+                c.stroke_width(2),
+            ))
+            .map_err(|e| perr(path, e))?
+            .label(*name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    for &(x, label) in marks {
+        let grey = RGBColor(120, 120, 120);
+        chart
+            .draw_series(LineSeries::new(
+                vec![(x, 0.0), (x, y1)],
+                grey.stroke_width(1),
+            ))
+            .map_err(|e| perr(path, e))?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                label.to_string(),
+                (x, y1 * 0.97),
+                ("sans-serif", 14).into_font().color(&grey),
+            )))
+            .map_err(|e| perr(path, e))?;
+    }
+    legend(&mut chart, path, SeriesLabelPosition::LowerRight)?;
+    root.present().map_err(|e| perr(path, e))?;
+    Ok(Drawn::Written)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
