@@ -335,9 +335,15 @@ fn workers_fall_back_while_the_mask_service_is_down_and_recover() {
     let s = Scratch::new("pipe-mask");
     // The factored head: its learner keeps up, so the worker keeps asking for masks while
     // the service is down (with the joint head it mostly waits on the learner's queue).
+    // 30,000 steps: on an idle machine this learner takes ~6,000 transitions/s, and the
+    // kill must land while the run goes on (4,000 steps were over in 0.7 s, before the
+    // first progress line of >= 400 transitions was read, and the test failed there).
     let cfg = s.write("c.toml", CONFIG);
     let run = unique("m");
-    let mut r = start(&s.0, &train_args(&cfg, &run, "4000", "1", &["--processes"]));
+    let mut r = start(
+        &s.0,
+        &train_args(&cfg, &run, "30000", "1", &["--processes"]),
+    );
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
     let line = progress_until(
         &dir,
@@ -352,7 +358,7 @@ fn workers_fall_back_while_the_mask_service_is_down_and_recover() {
     assert!(status.success(), "{err}");
     assert!(err.contains("the mask service exited"), "{err}");
     let summary = json(&dir.join("pipeline.json"));
-    assert_whole(&summary, 4000);
+    assert_whole(&summary, 30000);
     let w = &summary["workers"][0];
     assert!(w["mask_fallbacks"].as_u64().unwrap_or(0) >= 1, "{w}");
     // The restarted service answered the rest: its statistics, written at its stop, are

@@ -661,6 +661,15 @@ fn train_split(
                 ));
             };
             let what = || format!("training {} (seed {seed})", algo.name());
+            let stopped = |env_steps: u64, next: Next| -> anyhow::Error {
+                Interrupted {
+                    what: format!("{} seed {seed}", algo.name()),
+                    env_steps: Some(env_steps),
+                    total: steps,
+                    next,
+                }
+                .into()
+            };
             if a.pipeline.wanted() {
                 bar.finish_and_clear();
                 let (learned, curves) =
@@ -682,13 +691,7 @@ fn train_split(
                     .with_context(what)?;
                     if out.interrupted {
                         bar.finish_and_clear();
-                        return Err(Interrupted {
-                            what: format!("{} seed {seed}", algo.name()),
-                            env_steps: Some(out.env_steps),
-                            total: steps,
-                            next: Next::Resume,
-                        }
-                        .into());
+                        return Err(stopped(out.env_steps, Next::Resume));
                     }
                     (
                         Learned::Q(Arc::new(out.net)),
@@ -711,13 +714,7 @@ fn train_split(
                     .with_context(what)?;
                     if out.interrupted {
                         bar.finish_and_clear();
-                        return Err(Interrupted {
-                            what: format!("{} seed {seed}", algo.name()),
-                            env_steps: Some(out.env_steps),
-                            total: steps,
-                            next: Next::StartsOver,
-                        }
-                        .into());
+                        return Err(stopped(out.env_steps, Next::StartsOver));
                     }
                     (
                         Learned::Pg(Arc::new(out.policy)),
