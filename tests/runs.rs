@@ -347,3 +347,85 @@ fn a_one_minute_chaos_soak_survives_its_kills_and_leaves_nothing_behind() {
     assert_eq!(v["left_iceoryx2"], serde_json::json!([]), "{v}");
     assert_eq!(v["failures"], serde_json::json!([]), "{v}");
 }
+
+/// A process killed while it opens a service leaves a service tag not yet finished; a
+/// later cleanup removes the node's details and port tags, skips the unfinished tag and
+/// fails on the directory it keeps non-empty, and every cleanup after that fails too: the
+/// node full test runs left behind. Made here by hand in the default domain (where they were
+/// found; iceoryx2 looks for a details-less node there whatever the domain): a mask service
+/// killed with SIGKILL, its node's details and port tag and its service's static config
+/// removed, its service tag made writable again.
+#[test]
+fn a_half_removed_dead_node_is_cleaned() {
+    use hvacrl_mask::service::ipc::{cleanup_dead_nodes, iceoryx2_config};
+    let s = Scratch::new("runs-node");
+    let run = unique("halfnode");
+    let mut c = command(&s.0, &["mask-service", "--run", &run, "--source", "full"]);
+    c.env_remove(hvacrl_mask::service::ipc::DOMAIN_ENV);
+    let mut service = Background::start(c, &s.0);
+    let root = std::path::PathBuf::from(
+        iceoryx2_config()
+            .expect("config")
+            .global
+            .root_path()
+            .to_string(),
+    );
+    // This service's node: the directory whose details name the run.
+    let ours = || -> Option<std::path::PathBuf> {
+        std::fs::read_dir(root.join("nodes"))
+            .ok()?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.is_dir())
+            .find(|d| {
+                std::fs::read_dir(d)
+                    .into_iter()
+                    .flatten()
+                    .flatten()
+                    .any(|f| {
+                        f.file_name().to_string_lossy().ends_with(".details")
+                            && String::from_utf8_lossy(&std::fs::read(f.path()).unwrap_or_default())
+                                .contains(&run)
+                    })
+            })
+    };
+    let has = |d: &Path, suffix: &str| {
+        std::fs::read_dir(d)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .any(|f| f.file_name().to_string_lossy().ends_with(suffix))
+    };
+    wait_for(
+        &service,
+        "the service's node and tag",
+        Duration::from_secs(60),
+        || ours().is_some_and(|d| has(&d, ".service_tag")),
+    );
+    let node = ours().expect("the node");
+    service.kill9();
+    // The state found after full test runs: the monitor files and one unfinished service
+    // tag, of a service gone since; no details (a cleanup removed them, then failed on the
+    // tag it does not list) and no port tags.
+    for f in std::fs::read_dir(&node).expect("node dir").flatten() {
+        let name = f.file_name().to_string_lossy().into_owned();
+        if let Some(service) = name.strip_suffix(".service_tag") {
+            let cfg = root.join("services").join(format!("{service}.service"));
+            std::fs::remove_file(&cfg).expect("the service's static config");
+            // Writable: a tag still being written when its process died (iceoryx2 makes a
+            // finished one read-only and lists only those; the leftovers were rw-------).
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(f.path(), std::fs::Permissions::from_mode(0o600))
+                .expect("chmod");
+        } else {
+            std::fs::remove_file(f.path()).expect("details or port tag");
+        }
+    }
+    assert!(has(&node, ".service_tag") && !has(&node, ".details"));
+    let cleaned = cleanup_dead_nodes();
+    assert!(
+        !node.exists(),
+        "{} is still there ({cleaned} dead nodes cleaned)",
+        node.display()
+    );
+}

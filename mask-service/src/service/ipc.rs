@@ -15,6 +15,7 @@ use std::time::Duration;
 
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::node::Node;
+use iceoryx2::node::NodeView as _;
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::Listener;
@@ -292,15 +293,81 @@ pub fn cleanup_dead_nodes() -> u64 {
     let Ok(cfg) = iceoryx2_config() else {
         return 0;
     };
+    // Dead nodes iceoryx2 could not clean and whose details file is already gone
+    // (`drop_orphan_service_tags`).
+    let mut half_removed = Vec::new();
     let _ = Node::<ipc::Service>::list(&cfg, |state| {
         if let NodeState::<ipc::Service>::Dead(view) = state {
+            let (id, no_details) = (view.id().value(), view.details().is_none());
             if view.try_remove_stale_resources().is_ok() {
                 n += 1;
+            } else if no_details {
+                half_removed.push(id);
             }
         }
         CallbackProgression::Continue
     });
+    let mut dropped = false;
+    for &id in &half_removed {
+        dropped |= drop_orphan_service_tags(&cfg, id);
+    }
+    if dropped {
+        // One node a listing: a cleanup changes the directory the listing walks.
+        for _ in 0..half_removed.len() {
+            let mut cleaned = false;
+            let _ = Node::<ipc::Service>::list(&cfg, |state| {
+                if let NodeState::<ipc::Service>::Dead(view) = state {
+                    if half_removed.contains(&view.id().value())
+                        && view.try_remove_stale_resources().is_ok()
+                    {
+                        cleaned = true;
+                        return CallbackProgression::Stop;
+                    }
+                }
+                CallbackProgression::Continue
+            });
+            if !cleaned {
+                break;
+            }
+            n += 1;
+        }
+    }
     n
+}
+
+/// A process killed while it opens a service leaves that service's tag in its node's
+/// directory unfinished (still writable; iceoryx2 lists only finished, read-only ones). The
+/// next cleanup of the dead node removes its details and port tags, does not see the tag,
+/// and fails to remove the directory the tag keeps non-empty; every later cleanup fails the
+/// same way, so the node stays in `<root>/nodes/` for good (the node full test runs left
+/// behind). Remove the tags, finished or not, of services that no longer exist (a live
+/// service's tag is kept: that service still counts the node), so that the next cleanup
+/// can finish. Returns whether any tag was removed. (iceoryx2 looks for a details-less node
+/// under the default root whatever the domain, so this helps in the default domain only.)
+fn drop_orphan_service_tags(cfg: &Config, node_id: u128) -> bool {
+    let root = cfg.global.root_path().to_string();
+    let root = std::path::Path::new(&root);
+    let nodes = root.join(cfg.global.node.directory.to_string());
+    let services = root.join(cfg.global.service.directory.to_string());
+    let tag_suffix = cfg.global.node.service_tag_suffix.to_string();
+    let static_suffix = cfg.global.service.static_config_storage_suffix.to_string();
+    let mut removed = false;
+    for e in std::fs::read_dir(nodes.join(node_id.to_string()))
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(service) = name.strip_suffix(&tag_suffix) else {
+            continue;
+        };
+        if !services.join(format!("{service}{static_suffix}")).exists()
+            && std::fs::remove_file(e.path()).is_ok()
+        {
+            removed = true;
+        }
+    }
+    removed
 }
 
 /// The server side of `<run>/mask`.
