@@ -55,6 +55,11 @@ struct Sample {
     iceoryx2_entries: u64,
     kills: u64,
     restarts: u64,
+    /// The current learner has reported progress (its pipeline runs): samples taken while
+    /// a learner starts up (loading, the tuned rule, before its services and children
+    /// exist) hold fewer descriptors and are no reference for growth.
+    #[serde(skip)]
+    running: bool,
 }
 
 #[derive(Debug, Default, Serialize)]
@@ -376,7 +381,12 @@ pub fn soak(ctx: &Context, a: SoakArgs) -> Result<()> {
                 .map(|p| p.1)
                 .collect();
             let shm = shm_files(&domain);
+            let running = line.as_ref().is_some_and(|l| {
+                l["pids"][0][1].as_u64() == Some(learner_pid as u64)
+                    && l["transitions"].as_u64().unwrap_or(0) > 0
+            });
             let s = Sample {
+                running,
                 t_s: started.elapsed().as_secs_f64(),
                 transitions: line
                     .as_ref()
@@ -483,17 +493,21 @@ pub fn soak(ctx: &Context, a: SoakArgs) -> Result<()> {
             summary.replay_ratio, summary.replay_ratio_configured
         ));
     }
-    // Growth: the learner's memory and descriptors late in the run against early on (a
-    // quarter in, after the replay and caches have filled), and shared memory's maximum.
+    // Growth: the learner's memory and descriptors late in the run against early on (the
+    // first sample a quarter in with the learner's pipeline running), and shared memory's
+    // maximum.
     let at = |frac: f64| -> Option<&Sample> {
         let t = frac * a.minutes * 60.0;
         samples
             .iter()
-            .find(|s| s.t_s >= t && s.learner_rss_mib > 0.0)
+            .find(|s| s.t_s >= t && s.running && s.learner_rss_mib > 0.0)
     };
     if let (Some(early), Some(late)) = (
         at(0.25),
-        samples.iter().rev().find(|s| s.learner_rss_mib > 0.0),
+        samples
+            .iter()
+            .rev()
+            .find(|s| s.running && s.learner_rss_mib > 0.0),
     ) {
         summary.learner_rss_mib_early = early.learner_rss_mib;
         summary.learner_rss_mib_late = late.learner_rss_mib;
