@@ -12,6 +12,8 @@ use std::time::{Duration, Instant};
 use hvacrl_learner::train::load_qnetwork;
 use serde_json::Value;
 
+use hvacrl_bench::process::alive;
+
 use crate::util::{stderr, unique, Background, Scratch};
 
 /// Small networks and an early start of learning: runs of a few thousand steps.
@@ -110,19 +112,6 @@ fn pid_of(line: &Value, name: &str) -> u32 {
         .and_then(|a| a.iter().find(|p| p[0] == name))
         .and_then(|p| p[1].as_u64())
         .unwrap_or_else(|| panic!("no process {name:?} in {line}")) as u32
-}
-
-fn alive(pid: u32) -> bool {
-    // A zombie has exited: only a running (or sleeping) process counts.
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .map(|s| {
-            !s.rsplit(')')
-                .next()
-                .unwrap_or("")
-                .trim_start()
-                .starts_with('Z')
-        })
-        .unwrap_or(false)
 }
 
 fn kill9(pid: u32) {

@@ -7,5 +7,6 @@ pub mod learner;
 pub mod mask;
 pub mod mask_service;
 pub mod pipeline;
+pub mod process;
 pub mod sim;
 pub mod tunnel;

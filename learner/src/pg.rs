@@ -245,6 +245,16 @@ impl PgParams {
         }
     }
 
+    /// The bytes of one checkpoint of a run with these parameters, at most: the policy
+    /// (`OBS_DIM → hidden → N_ACTIONS`), its two Adam moments, and room for the (smaller)
+    /// value network's (what a run's free-space check counts).
+    pub fn checkpoint_bytes(&self) -> u64 {
+        let mut widths = vec![OBS_DIM];
+        widths.extend(&self.hidden);
+        widths.push(N_ACTIONS);
+        crate::train::mlp_checkpoint_bytes(&widths, 4)
+    }
+
     /// Check ranges (the parameters do not go through the config validator).
     pub fn validate(&self) -> Result<(), LearnError> {
         let bad = |what: &str, v: String| {

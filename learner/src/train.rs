@@ -213,7 +213,7 @@ pub(crate) fn save(
 
 /// What one DQN run of `cfg` writes to disk at most: its replay file (allocated in full
 /// when created) and its checkpoint (the new one is written beside the old before the
-/// rename, so two exist for a moment). PPO/A2C: [`mlp_checkpoint_bytes`].
+/// rename, so two exist for a moment). PPO/A2C: [`crate::pg::PgParams::checkpoint_bytes`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct DiskNeeds {
     /// The replay file's length.
@@ -238,9 +238,8 @@ impl DiskNeeds {
 }
 
 /// A checkpoint of `copies` f32 tensor sets of an MLP with layer widths `widths` (input
-/// first), with room for the metadata: PPO/A2C's is `OBS_DIM → hidden → N_ACTIONS` for
-/// the policy, Adam's moments and the (smaller) value network.
-pub fn mlp_checkpoint_bytes(widths: &[usize], copies: u64) -> u64 {
+/// first), with room for the metadata.
+pub(crate) fn mlp_checkpoint_bytes(widths: &[usize], copies: u64) -> u64 {
     let params: u64 = widths.windows(2).map(|w| (w[0] * w[1] + w[1]) as u64).sum();
     copies * params * 4 + 64 * 1024
 }

@@ -15,6 +15,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
+use hvacrl_bench::process::alive;
 use hvacrl_schema::Rng;
 use serde::Serialize;
 use serde_json::Value;
@@ -138,7 +139,6 @@ fn fds(pid: u32) -> u64 {
 
 /// The domain's files in `/dev/shm` (name, bytes on disk).
 fn shm_files(domain: &str) -> Vec<(String, u64)> {
-    use std::os::unix::fs::MetadataExt;
     let prefix = format!("iox2_{domain}_");
     std::fs::read_dir("/dev/shm")
         .into_iter()
@@ -149,8 +149,7 @@ fn shm_files(domain: &str) -> Vec<(String, u64)> {
             if !name.starts_with(&prefix) {
                 return None;
             }
-            let bytes = e.metadata().map_or(0, |m| m.blocks() * 512);
-            Some((name, bytes))
+            Some((name, crate::disk::allocated_bytes(&e.path())))
         })
         .collect()
 }
@@ -185,18 +184,6 @@ fn signal(pid: u32, sig: libc::c_int) {
     }
 }
 
-fn alive(pid: u32) -> bool {
-    std::fs::read_to_string(format!("/proc/{pid}/stat"))
-        .map(|s| {
-            !s.rsplit(')')
-                .next()
-                .unwrap_or("")
-                .trim_start()
-                .starts_with('Z')
-        })
-        .unwrap_or(false)
-}
-
 struct Learner {
     child: Child,
     /// Its lost and foreign batches so far (a new learner counts from 0).
@@ -225,9 +212,11 @@ pub fn soak(ctx: &Context, a: SoakArgs) -> Result<()> {
             .to_string(),
     );
     let train_run = format!("{}-train", a.run);
-    let algo_dir = Path::new(&cfg.data.output_dir)
-        .join(&train_run)
-        .join("masked-dqn-s0");
+    let algo_dir = crate::commands::train::algo_dir(
+        &crate::commands::train::run_dir(&cfg, &train_run)?,
+        "masked-dqn",
+        0,
+    );
     let progress = algo_dir.join("progress.jsonl");
     let exe = std::env::current_exe().context("locating the hvacrl executable")?;
     let start = |resume: bool, n: u32| -> Result<Child> {

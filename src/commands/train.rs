@@ -276,7 +276,7 @@ pub fn run_dir(cfg: &Config, run: &str) -> Result<PathBuf> {
     Ok(Path::new(&cfg.data.output_dir).join(run))
 }
 
-fn algo_dir(run: &Path, algo: &str, seed: u64) -> PathBuf {
+pub(crate) fn algo_dir(run: &Path, algo: &str, seed: u64) -> PathBuf {
     run.join(format!("{algo}-s{seed}"))
 }
 
@@ -383,16 +383,7 @@ fn check_disk(
                     plan.frees(crate::disk::allocated_bytes(&replay));
                 }
                 // The new checkpoint is written beside the old one, then renamed over it.
-                let one = match algo.pg() {
-                    None => needs.checkpoint,
-                    Some(p) => {
-                        let mut widths = vec![hvacrl_schema::layout::OBS_DIM];
-                        widths.extend(&p.hidden);
-                        widths.push(hvacrl_schema::N_ACTIONS);
-                        // Policy, its two Adam moments, and room for the value network's.
-                        hvacrl_learner::train::mlp_checkpoint_bytes(&widths, 4)
-                    }
-                };
+                let one = algo.pg().map_or(needs.checkpoint, |p| p.checkpoint_bytes());
                 let copies = if checkpoint_path(&adir).exists() {
                     1
                 } else {
@@ -476,7 +467,8 @@ pub fn train(ctx: &Context, a: TrainArgs) -> Result<()> {
     let dir = run_dir(&cfg, &a.run)?;
     let _locks = lock_training(&a, &seeds, std::slice::from_ref(&dir))?;
     check_disk(&cfg, &a, &seeds, std::slice::from_ref(&dir), &dir)?;
-    let s = setup(ctx)?;
+    let record = ctx.record(&cfg)?;
+    let s = setup_with(cfg, &record)?;
     match train_split(ctx, &s, &a, &seeds, &dir, started)? {
         Some(inputs) => finish(&dir, inputs, started),
         None => Ok(()),

@@ -8,6 +8,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
 use plotters::coord::types::RangedCoordf64;
+use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use super::stats::{algo_order, mean_std, seed_means, MeanCurve, KNOWN_ALGOS};
@@ -40,6 +41,23 @@ fn perr(path: &Path, e: impl std::fmt::Display) -> ReportError {
         path: path.to_path_buf(),
         message: e.to_string(),
     }
+}
+
+/// The report's single-panel chart on `root`: caption, margins and label areas.
+fn single_panel<'a, 'b>(
+    root: &'a DrawingArea<BitMapBackend<'b>, Shift>,
+    path: &Path,
+    caption: &str,
+    x: std::ops::Range<f64>,
+    y: std::ops::Range<f64>,
+) -> Result<Chart<'a, 'b>, ReportError> {
+    ChartBuilder::on(root)
+        .caption(caption, ("sans-serif", 26))
+        .margin(16)
+        .x_label_area_size(50)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x, y)
+        .map_err(|e| perr(path, e))
 }
 
 /// Tableau-10 colours plus eight, one per known algorithm.
@@ -233,13 +251,7 @@ pub fn training_curves(
     } else {
         "Training curves (mean ± std over seeds)"
     };
-    let mut chart = ChartBuilder::on(&root)
-        .caption(caption, ("sans-serif", 26))
-        .margin(16)
-        .x_label_area_size(50)
-        .y_label_area_size(70)
-        .build_cartesian_2d(x0.max(0.0)..x1, y0..y1)
-        .map_err(|e| perr(path, e))?;
+    let mut chart = single_panel(&root, path, caption, x0.max(0.0)..x1, y0..y1)?;
     chart
         .configure_mesh()
         .x_desc("environment steps")
@@ -462,16 +474,13 @@ pub fn cold_start(path: &Path, traces: &[StepTrace]) -> Result<Drawn, ReportErro
     );
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(|e| perr(path, e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!("Cold start: per-step reward on {day} (mean ± std over seeds)"),
-            ("sans-serif", 26),
-        )
-        .margin(16)
-        .x_label_area_size(50)
-        .y_label_area_size(70)
-        .build_cartesian_2d(x0..x1, y0..y1)
-        .map_err(|e| perr(path, e))?;
+    let mut chart = single_panel(
+        &root,
+        path,
+        &format!("Cold start: per-step reward on {day} (mean ± std over seeds)"),
+        x0..x1,
+        y0..y1,
+    )?;
     chart
         .configure_mesh()
         .x_desc("time of day")
@@ -787,13 +796,7 @@ pub fn loss_curves(
     let (y0, y1) = padded_range(train.iter().chain(val).map(|p| p.1), 0.05, 0.1, (0.0, 1.0));
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(|e| perr(path, e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 26))
-        .margin(16)
-        .x_label_area_size(50)
-        .y_label_area_size(70)
-        .build_cartesian_2d(x0.max(0.0)..x1, y0.max(0.0)..y1)
-        .map_err(|e| perr(path, e))?;
+    let mut chart = single_panel(&root, path, title, x0.max(0.0)..x1, y0.max(0.0)..y1)?;
     chart
         .configure_mesh()
         .x_desc("optimiser step")
@@ -944,13 +947,7 @@ pub fn time_series(
     let (_, y1) = padded_range(all().map(|p| p.1), 0.08, 1.0, (0.0, 1.0));
     let root = BitMapBackend::new(path, SIZE).into_drawing_area();
     root.fill(&WHITE).map_err(|e| perr(path, e))?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 26))
-        .margin(16)
-        .x_label_area_size(50)
-        .y_label_area_size(70)
-        .build_cartesian_2d(x0.max(0.0)..x1, 0.0..y1)
-        .map_err(|e| perr(path, e))?;
+    let mut chart = single_panel(&root, path, title, x0.max(0.0)..x1, 0.0..y1)?;
     chart
         .configure_mesh()
         .x_desc(axes.0)

@@ -289,50 +289,42 @@ fn open(
 /// nodes were cleaned.
 pub fn cleanup_dead_nodes() -> u64 {
     quiet_iceoryx2_logs();
-    let mut n = 0;
     let Ok(cfg) = iceoryx2_config() else {
         return 0;
     };
+    let (mut n, stuck) = clean_dead_nodes(&cfg, None);
     // Dead nodes iceoryx2 could not clean and whose details file is already gone
-    // (`drop_orphan_service_tags`).
-    let mut half_removed = Vec::new();
-    let _ = Node::<ipc::Service>::list(&cfg, |state| {
+    // (`drop_orphan_service_tags`): once their orphaned tags are gone, once more.
+    let mut dropped = false;
+    for &id in &stuck {
+        dropped |= drop_orphan_service_tags(&cfg, id);
+    }
+    if dropped {
+        n += clean_dead_nodes(&cfg, Some(&stuck)).0;
+    }
+    n
+}
+
+/// One round of iceoryx2's own cleanup over the dead nodes (those of `only`, if given):
+/// how many were cleaned, and the ids of those that failed without a details file.
+fn clean_dead_nodes(cfg: &Config, only: Option<&[u128]>) -> (u64, Vec<u128>) {
+    let mut n = 0;
+    let mut stuck = Vec::new();
+    let _ = Node::<ipc::Service>::list(cfg, |state| {
         if let NodeState::<ipc::Service>::Dead(view) = state {
             let (id, no_details) = (view.id().value(), view.details().is_none());
+            if only.is_some_and(|o| !o.contains(&id)) {
+                return CallbackProgression::Continue;
+            }
             if view.try_remove_stale_resources().is_ok() {
                 n += 1;
             } else if no_details {
-                half_removed.push(id);
+                stuck.push(id);
             }
         }
         CallbackProgression::Continue
     });
-    let mut dropped = false;
-    for &id in &half_removed {
-        dropped |= drop_orphan_service_tags(&cfg, id);
-    }
-    if dropped {
-        // One node a listing: a cleanup changes the directory the listing walks.
-        for _ in 0..half_removed.len() {
-            let mut cleaned = false;
-            let _ = Node::<ipc::Service>::list(&cfg, |state| {
-                if let NodeState::<ipc::Service>::Dead(view) = state {
-                    if half_removed.contains(&view.id().value())
-                        && view.try_remove_stale_resources().is_ok()
-                    {
-                        cleaned = true;
-                        return CallbackProgression::Stop;
-                    }
-                }
-                CallbackProgression::Continue
-            });
-            if !cleaned {
-                break;
-            }
-            n += 1;
-        }
-    }
-    n
+    (n, stuck)
 }
 
 /// A process killed while it opens a service leaves that service's tag in its node's
