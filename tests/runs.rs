@@ -47,7 +47,8 @@ fn checkpoint_steps(dir: &Path) -> u64 {
 }
 
 /// Small networks, a two-thermostat tuned rule and a short MPC: a run of a few seconds.
-const TINY: &str = "[dqn]\nhidden = [16, 16]\nlearning_starts = 120\ntrain_freq = 40\ngradient_steps = 4\nbuffer_size = 20000\nbatch_size = 16\n[tuned_rule]\nsetpoints_c = [24.0, 26.0]\ndead_bands_k = [1.0]\nlevel_steps_k = [1.0]\noff_when_empty = [true]\nseeds = 1\n";
+/// The teacher acts two episodes and labels every 40th step after them.
+const TINY: &str = "[dqn]\nhidden = [16, 16]\nlearning_starts = 120\ntrain_freq = 40\ngradient_steps = 4\nbuffer_size = 20000\nbatch_size = 16\nteacher_episodes = 2\nteacher_every = 40\n[tuned_rule]\nsetpoints_c = [24.0, 26.0]\ndead_bands_k = [1.0]\nlevel_steps_k = [1.0]\noff_when_empty = [true]\nseeds = 1\n";
 
 #[test]
 fn one_process_a_second_run_is_refused_and_ctrl_c_checkpoints_for_resume() {
@@ -128,6 +129,11 @@ fn one_process_a_second_run_is_refused_and_ctrl_c_checkpoints_for_resume() {
     assert!(check.is_clean(), "{check}");
     // The n-step windows' last transitions are flushed with the commit.
     assert!(check.kept >= at - 3 && check.kept <= at, "{check} at {at}");
+    // The teacher's decisions too: 240 acted, then one every 40th step.
+    let taught = |steps: u64| 240 + ((steps - 1) / 40 - 240 / 40 + 1);
+    let demos = hvacrl_learner::replay::check(dir.join("demos.bin")).expect("demos verify");
+    assert!(demos.is_clean(), "{demos}");
+    assert_eq!(demos.kept, taught(at), "{demos} at {at}");
 
     // --resume says where it starts and finishes the budget.
     let o = command(&s.0, &resume).output().expect("resume");
@@ -146,6 +152,9 @@ fn one_process_a_second_run_is_refused_and_ctrl_c_checkpoints_for_resume() {
     );
     assert!(err.contains("replay"), "{err}");
     assert_eq!(checkpoint_steps(&dir), 20000);
+    // The resumed run kept the decisions and added the rest.
+    let demos = hvacrl_learner::replay::check(dir.join("demos.bin")).expect("demos verify");
+    assert_eq!(demos.kept, taught(20000), "{demos}");
 }
 
 #[test]

@@ -369,10 +369,37 @@ mod tests {
             (1, 0.99, 2.3e-3)
         );
         assert_eq!((c.dqn.reward_scale, c.dqn.lr_final_fraction), (1.0, 1.0));
+        assert_eq!(c.dqn.teacher, "none");
         let err = Config::from_toml_str("[dqn]\nhead = \"joint\"\ndecomposed = true\n")
             .unwrap_err()
             .to_string();
         assert!(err.contains("dqn.decomposed"), "{err}");
+    }
+
+    /// `[dqn] teacher`: the shipped one, and an unknown planner, a teacher for the joint
+    /// head and an empty buffer refused by key.
+    #[test]
+    fn the_teacher_is_checked_by_key() {
+        assert_eq!(Config::defaults().dqn.teacher, "mpc-forecast");
+        for (text, key, expect) in [
+            ("teacher = \"mpc\"", "dqn.teacher", "mpc-oracle"),
+            (
+                "head = \"joint\"\ndecomposed = false",
+                "dqn.teacher",
+                "factored",
+            ),
+            ("teacher_buffer = 0", "dqn.teacher_buffer", ""),
+            ("teacher_weight = -1.0", "dqn.teacher_weight", ""),
+        ] {
+            let err = Config::from_toml_str(&format!("[dqn]\n{text}\n"))
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(key) && err.contains(expect), "{text}: {err}");
+        }
+        let plain = Config::from_toml_str(
+            "[dqn]\nhead = \"joint\"\ndecomposed = false\nteacher = \"none\"\n",
+        );
+        assert!(plain.is_ok(), "{plain:?}");
     }
 
     /// `[mpc]`: the shipped controllers, and bad names, repeats and block sizes refused by

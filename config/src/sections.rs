@@ -432,7 +432,23 @@ pub struct DqnConfig {
     pub decomposed: bool,
     pub lr_final_fraction: f64,
     pub policy_average: f64,
+    /// A planner whose decisions the learner is taught from (DQfD): `"none"` or one of
+    /// [`TEACHERS`]. A masked learner's teacher plans inside its masks.
+    pub teacher: String,
+    /// Training episodes acted by the teacher at the start of the run (demonstrations).
+    pub teacher_episodes: u32,
+    /// After those, the teacher labels every this many states the learner visits (0: none).
+    pub teacher_every: u32,
+    /// Weight of the large-margin loss on the teacher's decisions.
+    pub teacher_weight: f64,
+    /// Margin by which the teacher's action must beat every other action (scaled Q units).
+    pub teacher_margin: f64,
+    /// Decisions kept (a ring; the oldest go first).
+    pub teacher_buffer: u64,
 }
+
+/// The planners `[dqn] teacher` names (besides `"none"`).
+pub const TEACHERS: [&str; 2] = ["mpc-oracle", "mpc-forecast"];
 
 /// The Q-network's output head (`[dqn] head`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]

@@ -649,6 +649,25 @@ impl Config {
                 "false unless dqn.head = \"factored\" (the zones' parts need a branch each)",
             );
         }
+        if d.teacher != "none" {
+            if !crate::TEACHERS.contains(&d.teacher.as_str()) {
+                return fail(
+                    "dqn.teacher",
+                    &d.teacher,
+                    format!("\"none\" or one of {:?}", crate::TEACHERS),
+                );
+            }
+            if d.head != crate::QHead::Factored {
+                return fail(
+                    "dqn.teacher",
+                    &d.teacher,
+                    "\"none\" unless dqn.head = \"factored\" (the margin loss takes the factored head's exact max)",
+                );
+            }
+        }
+        within("dqn.teacher_weight", d.teacher_weight, 0.0, 1e6)?;
+        within("dqn.teacher_margin", d.teacher_margin, 0.0, 1e6)?;
+        int_within("dqn.teacher_buffer", d.teacher_buffer, 1, 100_000_000)?;
 
         let mp = &self.mpc;
         for (i, name) in mp.controllers.iter().enumerate() {

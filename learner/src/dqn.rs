@@ -27,8 +27,8 @@ use hvacrl_schema::{JointAction, Mask, Rng, Transition, N_ACTIONS};
 
 use crate::nn::{clip_scale, Adam, Grads, Mlp, Workspace};
 use crate::qhead::{
-    factored_expand, factored_grad, factored_max, factored_parts, factored_parts_grad, factored_q,
-    head_of_width, head_width, Head, FACTORED_OUT, N_PARTS,
+    factored_expand, factored_grad, factored_margin, factored_max, factored_parts,
+    factored_parts_grad, factored_q, head_of_width, head_width, Head, FACTORED_OUT, N_PARTS,
 };
 
 /// Greedy actions inside masks of at most this many actions come from dot products with
@@ -293,6 +293,16 @@ pub struct UpdateStats {
     pub loss: f64,
     pub mean_q: f64,
     pub grad_norm: f64,
+    /// Mean large-margin loss on the teacher's decisions ([`Dqn::update_taught`]).
+    pub teacher_loss: f64,
+}
+
+/// The large-margin loss on a teacher's decisions (`[dqn] teacher_weight`,
+/// `teacher_margin`), added to an update by [`Dqn::update_taught`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Teaching {
+    pub weight: f32,
+    pub margin: f32,
 }
 
 /// The learner's state: online and target networks, optimizer, buffers.
@@ -547,10 +557,30 @@ impl Dqn {
 
     /// One gradient step on a batch of transitions.
     pub fn update(&mut self, batch: &[Transition]) -> UpdateStats {
+        self.update_taught(batch, &[], None)
+    }
+
+    /// One gradient step on a batch of transitions plus, with `teaching`, DQfD's
+    /// large-margin loss ([`crate::qhead::factored_margin`]) on a batch of a teacher's
+    /// decisions (`demos`: each one's `obs`, `mask` and `action`; the factored head only,
+    /// which the config validator enforces; other heads ignore `demos`). One forward and
+    /// one backward pass serve both batches.
+    pub fn update_taught(
+        &mut self,
+        batch: &[Transition],
+        demos: &[Transition],
+        teaching: Option<Teaching>,
+    ) -> UpdateStats {
         self.compute_targets(batch);
         let net = &self.online;
-        net.load(&mut self.ws_online, batch.iter().map(|t| &t.obs));
+        let demos = match (teaching, net.head()) {
+            (Some(t), Head::Factored) if t.weight > 0.0 => demos,
+            _ => &[],
+        };
+        let obs: Vec<&ObsWindow> = batch.iter().chain(demos).map(|t| &t.obs).collect();
+        net.load(&mut self.ws_online, obs.into_iter());
         let b = batch.len() as f32;
+        let mut teacher_loss = 0f64;
         let (mut loss, mut mean_q) = (0f64, 0f64);
         let mut huber = |e: f32| {
             // Huber with δ = 1: gradient clipped to ±1.
@@ -565,7 +595,8 @@ impl Dqn {
             Head::Factored => {
                 net.mlp.forward(&mut self.ws_online);
                 self.d.clear();
-                self.d.resize(batch.len() * FACTORED_OUT, 0.0);
+                self.d
+                    .resize((batch.len() + demos.len()) * FACTORED_OUT, 0.0);
                 let out = self.ws_online.output();
                 let decomposed = self.params.decomposed;
                 for (i, t) in batch.iter().enumerate() {
@@ -582,6 +613,27 @@ impl Dqn {
                     } else {
                         let g = huber(q - self.targets[i]);
                         factored_grad(a, g, d);
+                    }
+                }
+                if let Some(t) = teaching.filter(|_| !demos.is_empty()) {
+                    let w = t.weight / demos.len() as f32;
+                    let n = batch.len();
+                    let mut de = [0f32; FACTORED_OUT];
+                    for (j, demo) in demos.iter().enumerate() {
+                        let i = n + j;
+                        let o = &out[i * FACTORED_OUT..(i + 1) * FACTORED_OUT];
+                        let d = &mut self.d[i * FACTORED_OUT..(i + 1) * FACTORED_OUT];
+                        let e = demo.joint_action().unwrap_or(JointAction::OFF);
+                        let mask = Mask::new(demo.mask).unwrap_or(Mask::FULL);
+                        let (l, best) = factored_margin(o, mask, e, t.margin);
+                        teacher_loss += l as f64;
+                        if l > 0.0 {
+                            factored_grad(best, w, d);
+                            factored_grad(e, -w, &mut de);
+                            for (x, y) in d.iter_mut().zip(&de) {
+                                *x += y;
+                            }
+                        }
                     }
                 }
                 net.mlp
@@ -626,6 +678,7 @@ impl Dqn {
             loss: loss / batch.len() as f64,
             mean_q: mean_q / batch.len() as f64,
             grad_norm: norm,
+            teacher_loss: teacher_loss / demos.len().max(1) as f64,
         }
     }
 }
@@ -903,6 +956,69 @@ mod tests {
         let mut one = Vec::new();
         d.online.q_at(&[batch[0].obs], &[a], &mut ws, &mut one);
         assert!((one[0] - best).abs() < 1e-4);
+    }
+
+    /// The margin loss teaches a teacher's decisions: after updates on a batch of TD
+    /// transitions plus a teacher's batch (actions a fixed function of the state, inside
+    /// each state's mask), the greedy action inside the mask is the teacher's on every
+    /// taught state, and the teacher loss has fallen to 0; without teaching it is not.
+    #[test]
+    fn the_margin_loss_teaches_the_teachers_actions() {
+        let mut rng = Rng::seed_from_u64(40);
+        let batch: Vec<Transition> = (0..16)
+            .map(|_| transition(&mut rng, Mask::FULL, Mask::FULL))
+            .collect();
+        let masks = [small_mask(), Mask::FULL];
+        let demos: Vec<Transition> = (0..16)
+            .map(|i| {
+                let m = masks[i % 2];
+                let mut t = transition(&mut rng, m, m);
+                // The teacher: each FCU's highest allowed level below 1 + 3·obs[zone].
+                let levels: [u8; 7] = std::array::from_fn(|z| {
+                    let cap = (1.0 + 3.0 * t.obs[z]) as u8;
+                    m.zone_levels(z).filter(|&l| l <= cap).max().unwrap_or(
+                        m.zone_levels(z)
+                            .min()
+                            .expect("a mask allows a level per FCU"),
+                    )
+                });
+                t.action = JointAction::from_levels(levels).expect("valid").index();
+                t
+            })
+            .collect();
+        let teaching = Teaching {
+            weight: 1.0,
+            margin: 0.5,
+        };
+        let agree = |d: &mut Dqn| {
+            demos
+                .iter()
+                .filter(|t| {
+                    let m = Mask::new(t.mask).expect("valid");
+                    d.greedy(&[t.obs], &[m])[0].index() == t.action
+                })
+                .count()
+        };
+        let mut plain = dqn_with(41, Head::Factored, true);
+        let mut taught = dqn_with(41, Head::Factored, true);
+        let mut last = UpdateStats::default();
+        for _ in 0..400 {
+            plain.update(&batch);
+            last = taught.update_taught(&batch, &demos, Some(teaching));
+        }
+        assert_eq!(agree(&mut taught), demos.len(), "{last:?}");
+        assert!(last.teacher_loss < 1e-3, "{last:?}");
+        assert!(agree(&mut plain) < demos.len() / 2);
+        // Other heads and a zero weight ignore the teacher: the same step as `update`.
+        let mut a = dqn_with(42, Head::Factored, true);
+        let mut b = dqn_with(42, Head::Factored, true);
+        a.update(&batch);
+        let zero = Teaching {
+            weight: 0.0,
+            margin: 0.5,
+        };
+        b.update_taught(&batch, &demos, Some(zero));
+        assert_eq!(a.online, b.online);
     }
 
     #[test]

@@ -168,6 +168,34 @@ pub fn factored_max(out: &[f32], mask: Mask) -> (f32, JointAction) {
     (base + v, a)
 }
 
+/// DQfD's large-margin loss (Hester et al. 2018) on one sample's factored outputs:
+/// `max_{a ∈ mask} [Q(s, a) + margin · #{i : a_i ≠ e_i}] − Q(s, e)` for the teacher's
+/// action `e`, with the maximising action. The margin is separable over the FCUs, so the
+/// max is [`factored_max`] of outputs whose non-teacher levels are raised by `margin`:
+/// exact in O(28). The loss is 0 when `e` beats every other allowed action by the margin
+/// per differing FCU; a teacher action outside the mask gives 0 (no signal).
+pub fn factored_margin(
+    out: &[f32],
+    mask: Mask,
+    teacher: JointAction,
+    margin: f32,
+) -> (f32, JointAction) {
+    if !mask.contains(teacher) {
+        return (0.0, teacher);
+    }
+    let mut raised = [0f32; FACTORED_OUT];
+    raised.copy_from_slice(&out[..FACTORED_OUT]);
+    for z in 0..N_ZONES {
+        for l in 0..N_LEVELS {
+            if l != teacher.level(z) as usize {
+                raised[1 + z * N_LEVELS + l] += margin;
+            }
+        }
+    }
+    let (best, a) = factored_max(&raised, mask);
+    ((best - factored_q(out, teacher)).max(0.0), a)
+}
+
 /// Every joint action's Q from one sample's factored outputs (diagnostics and tests).
 pub fn factored_expand(out: &[f32]) -> Vec<f32> {
     (0..N_ACTIONS as u32)
@@ -293,6 +321,83 @@ mod tests {
             };
             assert_gradient(f, &out, &d);
         }
+    }
+
+    /// The margin loss equals its brute-force definition over all 16,384 joint actions,
+    /// is 0 once the teacher's action leads by the margin, and its gradient (that of
+    /// `Q(a*) − Q(e)`) matches finite differences.
+    #[test]
+    fn margin_loss_equals_brute_force_over_all_joint_actions() {
+        let mut rng = Rng::seed_from_u64(4);
+        for case in 0..200 {
+            let shared = rng.normal() as f32 * if case % 2 == 0 { 0.3 } else { 3.0 };
+            let out = outputs(&mut rng, shared);
+            let mask = if case % 3 == 0 {
+                Mask::FULL
+            } else {
+                random_mask(&mut rng)
+            };
+            let allowed: Vec<JointAction> = mask.iter().collect();
+            let e = allowed[rng.below(allowed.len() as u64) as usize];
+            let margin = 0.1 + rng.uniform() as f32;
+            let (loss, a) = factored_margin(&out, mask, e, margin);
+            let q_e = factored_q(&out, e);
+            let brute = allowed
+                .iter()
+                .map(|&b| {
+                    let differ = (0..N_ZONES).filter(|&z| b.level(z) != e.level(z)).count();
+                    factored_q(&out, b) + margin * differ as f32
+                })
+                .fold(f32::NEG_INFINITY, f32::max)
+                - q_e;
+            assert!(
+                (loss - brute).abs() < 1e-4,
+                "case {case}: {loss} vs {brute}"
+            );
+            assert!(
+                mask.contains(a),
+                "case {case}: the maximiser is outside the mask"
+            );
+            let differ = (0..N_ZONES).filter(|&z| a.level(z) != e.level(z)).count();
+            let attained = factored_q(&out, a) + margin * differ as f32 - q_e;
+            assert!((attained - loss).abs() < 1e-4, "case {case}");
+            // The gradient of Q(a*) − Q(e) away from ties.
+            let mut d = vec![0f32; FACTORED_OUT];
+            let mut de = vec![0f32; FACTORED_OUT];
+            factored_grad(a, 1.0, &mut d);
+            factored_grad(e, -1.0, &mut de);
+            for (x, y) in d.iter_mut().zip(&de) {
+                *x += y;
+            }
+            // Central differences wherever the maximiser stays the same at both ends (the
+            // loss is piecewise linear: a step across a tie measures a kink, not a slope).
+            if loss > 0.05 {
+                for k in 0..FACTORED_OUT {
+                    let at = |x: f32| {
+                        let mut o = out.clone();
+                        o[k] += x;
+                        factored_margin(&o, mask, e, margin)
+                    };
+                    let ((lp, ap), (lm, am)) = (at(1e-2), at(-1e-2));
+                    if ap == a && am == a {
+                        let fd = (lp - lm) / 2e-2;
+                        assert!(
+                            (fd - d[k]).abs() < 1e-3,
+                            "case {case}, output {k}: {fd} vs {}",
+                            d[k]
+                        );
+                    }
+                }
+            }
+        }
+        // The teacher's action far ahead: no loss.
+        let mut out = vec![0f32; FACTORED_OUT];
+        let e = JointAction::from_levels([1, 2, 3, 0, 1, 2, 3]).expect("valid");
+        for z in 0..N_ZONES {
+            out[1 + z * N_LEVELS + e.level(z) as usize] = 1.0;
+        }
+        assert_eq!(factored_margin(&out, Mask::FULL, e, 0.5).0, 0.0);
+        assert!(factored_margin(&out, Mask::FULL, e, 1.5).0 > 0.0);
     }
 
     #[test]

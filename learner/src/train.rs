@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::agents::QPolicy;
 use crate::baselines::{Thermostat, ThermostatParams};
 use crate::checkpoint::{Loaded, TensorSet};
-use crate::dqn::{epsilon, learning_rate_at, Dqn, DqnParams, Normalizer, QNetwork};
+use crate::dqn::{epsilon, learning_rate_at, Dqn, DqnParams, Normalizer, QNetwork, Teaching};
 use crate::error::LearnError;
 use crate::nstep::NStep;
 use crate::replay::ReplayFile;
@@ -148,6 +148,9 @@ pub struct Timings {
     /// The reference's episodes and the periodic greedy evaluations.
     #[serde(default)]
     pub monitor_s: f64,
+    /// The teacher's decisions (`[dqn] teacher`).
+    #[serde(default)]
+    pub teacher_s: f64,
 }
 
 /// The result of a run.
@@ -220,6 +223,8 @@ pub struct DiskNeeds {
     pub replay: u64,
     /// One checkpoint: online, target and averaged networks and Adam's two moments.
     pub checkpoint: u64,
+    /// The teacher's decisions (`demos.bin`, allocated in full; 0 without a teacher).
+    pub demos: u64,
 }
 
 impl DiskNeeds {
@@ -233,6 +238,11 @@ impl DiskNeeds {
             replay: crate::replay::file_bytes(d.buffer_size)?,
             // Online, target, averaged policy, Adam's m and v.
             checkpoint: mlp_checkpoint_bytes(&widths, 5),
+            demos: if d.teacher == "none" {
+                0
+            } else {
+                crate::replay::file_bytes(d.teacher_buffer)?
+            },
         })
     }
 }
@@ -409,12 +419,18 @@ pub(crate) fn new_or_resumed(
 
 /// The run directory's replay file: kept with `spec.resume`, replaced otherwise.
 pub(crate) fn open_replay(cfg: &Config, spec: &TrainSpec) -> Result<ReplayFile, LearnError> {
-    let replay_path = spec.dir.join("replay.bin");
+    open_ring(spec, "replay.bin", cfg.dqn.buffer_size)
+}
+
+/// A replay-format file `name` of the run directory with `capacity` records: kept with
+/// `spec.resume`, replaced otherwise.
+fn open_ring(spec: &TrainSpec, name: &str, capacity: u64) -> Result<ReplayFile, LearnError> {
+    let replay_path = spec.dir.join(name);
     if !spec.resume && replay_path.exists() {
         std::fs::remove_file(&replay_path)
             .map_err(|e| LearnError::Invalid(format!("removing {}: {e}", replay_path.display())))?;
     }
-    let (replay, report) = ReplayFile::create_or_open(&replay_path, cfg.dqn.buffer_size)?;
+    let (replay, report) = ReplayFile::create_or_open(&replay_path, capacity)?;
     if let Some(r) = report {
         tracing::info!(
             "replay {}: {} transitions kept, {} discarded",
@@ -424,6 +440,97 @@ pub(crate) fn open_replay(cfg: &Config, spec: &TrainSpec) -> Result<ReplayFile, 
         );
     }
     Ok(replay)
+}
+
+/// The planner a learner is taught from (`[dqn] teacher`): it acts the first
+/// `teacher_episodes` training episodes, then labels every `teacher_every`-th state the
+/// learner visits; its decisions (state, mask, action) are kept in the run directory's
+/// `demos.bin` (the replay format, so `--resume` keeps them) and every update adds the
+/// large-margin loss on a batch of them. It plans inside the learner's masks (plain DQN's
+/// are full).
+pub(crate) struct Teacher {
+    mpc: crate::mpc::Mpc,
+    demos: ReplayFile,
+    /// Environment steps acted by the teacher at the start of the run.
+    acting_steps: u64,
+    every: u64,
+    teaching: Teaching,
+    batch: Vec<Transition>,
+    /// Decisions taken so far in this process.
+    decisions: u64,
+}
+
+impl Teacher {
+    /// The teacher of `cfg`, or `None` for `teacher = "none"`.
+    pub(crate) fn of(
+        cfg: &Config,
+        library: &Arc<DayLibrary>,
+        spec: &TrainSpec,
+        steps_per_episode: u64,
+    ) -> Result<Option<Teacher>, LearnError> {
+        let d = &cfg.dqn;
+        if d.teacher == "none" {
+            return Ok(None);
+        }
+        let mut plan = crate::mpc::MpcSpec::named(&d.teacher, cfg, library)?;
+        plan.masked = true;
+        Ok(Some(Teacher {
+            mpc: crate::mpc::Mpc::new(cfg, library, plan),
+            demos: open_ring(spec, "demos.bin", d.teacher_buffer)?,
+            acting_steps: d.teacher_episodes as u64 * steps_per_episode,
+            every: d.teacher_every as u64,
+            teaching: Teaching {
+                weight: d.teacher_weight as f32,
+                margin: d.teacher_margin as f32,
+            },
+            batch: Vec::new(),
+            decisions: 0,
+        }))
+    }
+
+    /// The teacher's decision at `env`'s state inside `mask`, kept as a demonstration.
+    fn decide(
+        &mut self,
+        env: &Env,
+        obs: &hvacrl_schema::layout::ObsWindow,
+        mask: hvacrl_schema::Mask,
+    ) -> Result<hvacrl_schema::JointAction, LearnError> {
+        use crate::agents::Controller;
+        let a = self.mpc.act(env, obs, mask);
+        if let Some(e) = self.mpc.take_error() {
+            return Err(e);
+        }
+        self.decisions += 1;
+        self.demos.push(&Transition {
+            obs: *obs,
+            next_obs: *obs,
+            reward: 0.0,
+            mask: mask.bits(),
+            next_mask: mask.bits(),
+            env_id: 0,
+            step: 0,
+            action: a.index(),
+            done: 0,
+            truncated: 0,
+            horizon: 1,
+            _pad: 0,
+            zone_rewards: [0.0; hvacrl_schema::N_ZONES],
+            _pad2: 0,
+            episode_id: 0,
+            policy_version: 0,
+        })?;
+        Ok(a)
+    }
+
+    /// A batch of the kept decisions for an update (empty before the first).
+    fn sample(&mut self, rng: &mut Rng, n: usize) -> (&[Transition], Option<Teaching>) {
+        if self.demos.is_empty() {
+            self.batch.clear();
+        } else {
+            self.demos.sample_uniform(rng, n, &mut self.batch);
+        }
+        (&self.batch, Some(self.teaching))
+    }
 }
 
 /// Train (masked) DQN with masks from `source` (a full-mask source makes it plain DQN).
@@ -460,6 +567,10 @@ pub fn train_dqn(
     let new_episode =
         |env: &mut Env, rng: &mut Rng, episode: u64| start_episode_at(env, rng, spec.seed, episode);
     let (mut obs, mut day, mut start) = new_episode(&mut env, &mut rng, episode)?;
+    let mut teacher = Teacher::of(cfg, library, spec, env.steps_per_episode() as u64)?;
+    if let Some(tc) = teacher.as_mut() {
+        crate::agents::Controller::reset(&mut tc.mpc, start);
+    }
     let mon = &spec.monitor;
     let mut side_env = Env::new(cfg, library.clone())?;
     let heldout = library.heldout().to_vec();
@@ -485,8 +596,26 @@ pub fn train_dqn(
             d.exploration_final_eps,
         );
         let timer = Instant::now();
-        let action = dqn.act(&obs, mask, eps, &mut rng);
-        t.act_s += timer.elapsed().as_secs_f64();
+        let action = match teacher.as_mut() {
+            Some(tc) if env_steps < tc.acting_steps => {
+                let a = tc.decide(&env, &obs, mask)?;
+                t.teacher_s += timer.elapsed().as_secs_f64();
+                a
+            }
+            Some(tc) if tc.every > 0 && env_steps.is_multiple_of(tc.every) => {
+                tc.decide(&env, &obs, mask)?;
+                t.teacher_s += timer.elapsed().as_secs_f64();
+                let timer = Instant::now();
+                let a = dqn.act(&obs, mask, eps, &mut rng);
+                t.act_s += timer.elapsed().as_secs_f64();
+                a
+            }
+            _ => {
+                let a = dqn.act(&obs, mask, eps, &mut rng);
+                t.act_s += timer.elapsed().as_secs_f64();
+                a
+            }
+        };
         let timer = Instant::now();
         let out = env.step(action)?;
         t.env_s += timer.elapsed().as_secs_f64();
@@ -539,6 +668,9 @@ pub fn train_dqn(
             ep_reward = 0.0;
             episode += 1;
             (obs, day, start) = new_episode(&mut env, &mut rng, episode)?;
+            if let Some(tc) = teacher.as_mut() {
+                crate::agents::Controller::reset(&mut tc.mpc, start);
+            }
             let timer = Instant::now();
             mask = source.mask(&obs)?;
             t.mask_s += timer.elapsed().as_secs_f64();
@@ -554,7 +686,13 @@ pub fn train_dqn(
             dqn.opt.lr = learning_rate_at(d.learning_rate, env_steps, total, d.lr_final_fraction);
             for _ in 0..d.gradient_steps {
                 replay.sample_uniform(&mut rng, d.batch_size as usize, &mut batch);
-                let u = dqn.update(&batch);
+                let u = match teacher.as_mut() {
+                    Some(tc) => {
+                        let (demos, teaching) = tc.sample(&mut rng, d.batch_size as usize);
+                        dqn.update_taught(&batch, demos, teaching)
+                    }
+                    None => dqn.update(&batch),
+                };
                 last_loss = u.loss;
                 last_q = u.mean_q;
             }
@@ -582,6 +720,9 @@ pub fn train_dqn(
             });
         }
         if spec.checkpoint_every > 0 && env_steps.is_multiple_of(spec.checkpoint_every) {
+            if let Some(tc) = &teacher {
+                tc.demos.flush()?;
+            }
             save(
                 &dqn,
                 &meta_of(spec, &dqn, env_steps, &hidden),
@@ -610,6 +751,16 @@ pub fn train_dqn(
     });
     pushed?;
     replay.flush()?;
+    if let Some(tc) = &teacher {
+        tc.demos.flush()?;
+        tracing::info!(
+            "{} seed {}: {} teacher decisions, {} kept",
+            spec.algo,
+            spec.seed,
+            tc.decisions,
+            tc.demos.len()
+        );
+    }
     save(
         &dqn,
         &meta_of(spec, &dqn, env_steps, &hidden),

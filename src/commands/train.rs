@@ -382,6 +382,18 @@ fn check_disk(
                     plan.need(format!("replay {} seed {seed}", algo.name()), needs.replay);
                     plan.frees(crate::disk::allocated_bytes(&replay));
                 }
+                let demos = adir.join("demos.bin");
+                if algo.pg().is_none()
+                    && needs.demos > 0
+                    && !a.pipeline.wanted()
+                    && !(a.resume && demos.exists())
+                {
+                    plan.need(
+                        format!("teacher's decisions {} seed {seed}", algo.name()),
+                        needs.demos,
+                    );
+                    plan.frees(crate::disk::allocated_bytes(&demos));
+                }
                 // The new checkpoint is written beside the old one, then renamed over it.
                 let one = algo.pg().map_or(needs.checkpoint, |p| p.checkpoint_bytes());
                 let copies = if checkpoint_path(&adir).exists() {
@@ -565,6 +577,26 @@ fn train_split(
             "as recorded"
         }
     ));
+    if d.teacher != "none" && a.pipeline.wanted() {
+        let note = format!(
+            "DQN learners trained through the pipeline are not taught: [dqn] teacher = {:?} applies to the one-environment loop (the workers plan nothing)",
+            d.teacher
+        );
+        if !a.quiet {
+            eprintln!("note: {note}");
+        }
+        inputs.notes.push(note);
+    } else if d.teacher != "none" {
+        inputs.notes.push(format!(
+            "DQN learners are taught by {} (inside each learner's masks) while training: it acts the first {} training episodes and labels every {}th state the learner visits; every update adds {} x the large-margin loss (margin {}) on {} of its decisions (DQfD); evaluation acts on the learner's observation alone",
+            d.teacher,
+            d.teacher_episodes,
+            d.teacher_every,
+            d.teacher_weight,
+            d.teacher_margin,
+            d.batch_size
+        ));
+    }
     let full = FullSource;
     let mut nets: Vec<(Algo, u64, Learned)> = Vec::new();
     // Ctrl-C / SIGTERM from here to the end of training: a checkpoint, then a clean exit.
@@ -718,14 +750,20 @@ fn train_split(
                 }
             };
             bar.finish_and_clear();
+            let teacher = if t.teacher_s > 0.0 {
+                format!(", teacher {:.0} s", t.teacher_s)
+            } else {
+                String::new()
+            };
             eprintln!(
-                "{} seed {seed}: {env_steps} steps, {updates} updates in {:.0} s (updates {:.0} s, acting {:.0} s, masks {:.1} s, simulator {:.1} s)",
+                "{} seed {seed}: {env_steps} steps, {updates} updates in {:.0} s (updates {:.0} s, acting {:.0} s, masks {:.1} s, simulator {:.1} s{teacher}, monitor {:.0} s)",
                 algo.name(),
                 t.total_s,
                 t.update_s,
                 t.act_s,
                 t.mask_s,
-                t.env_s
+                t.env_s,
+                t.monitor_s
             );
             inputs.curves.extend(curves);
             nets.push((algo, seed, learned));
