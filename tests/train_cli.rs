@@ -69,6 +69,7 @@ fn train_evaluates_reports_and_resumes() {
         "t/masked-dqn-s0/checkpoint.safetensors",
         "t/masked-a2c-s0/checkpoint.safetensors",
         "t/dqn-s0/replay.bin",
+        "t/dqn-s0/demos.bin",
         "t/results/episodes.json",
         "t/report/report.md",
         "t/report/overall.csv",
@@ -124,6 +125,17 @@ fn train_evaluates_reports_and_resumes() {
     assert!(out.status.success(), "{}", stderr(&out));
     let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
     assert_eq!(v["kept"], 360);
+    // The teacher (the default mpc-forecast) acted all 360 steps of this short run, and
+    // the report says the learners were taught.
+    let out = hvacrl(
+        &s.0,
+        &["replay", "check", "runs/t/masked-dqn-s0/demos.bin", "--json"],
+    );
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
+    assert_eq!(v["kept"], 360);
+    let report = std::fs::read_to_string(s.path("runs/t/report/report.md")).expect("report");
+    assert!(report.contains("taught by mpc-forecast"), "{report}");
 
     // Resume to 480 steps: the checkpoint continues from 360.
     let out = hvacrl(
