@@ -129,7 +129,12 @@ fn train_evaluates_reports_and_resumes() {
     // the report says the learners were taught.
     let out = hvacrl(
         &s.0,
-        &["replay", "check", "runs/t/masked-dqn-s0/demos.bin", "--json"],
+        &[
+            "replay",
+            "check",
+            "runs/t/masked-dqn-s0/demos.bin",
+            "--json",
+        ],
     );
     assert!(out.status.success(), "{}", stderr(&out));
     let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
