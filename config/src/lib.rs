@@ -376,18 +376,14 @@ mod tests {
         assert!(err.contains("dqn.decomposed"), "{err}");
     }
 
-    /// `[dqn] teacher`: the shipped one, and an unknown planner, a teacher for the joint
-    /// head and an empty buffer refused by key.
+    /// `[dqn] teacher`: the shipped one, and an unknown planner and an empty buffer refused
+    /// by key. (A teacher with the joint head is refused where it would teach, by the
+    /// one-process DQN loop: pipeline runs of the joint head do not use it.)
     #[test]
     fn the_teacher_is_checked_by_key() {
         assert_eq!(Config::defaults().dqn.teacher, "mpc-forecast");
         for (text, key, expect) in [
             ("teacher = \"mpc\"", "dqn.teacher", "mpc-oracle"),
-            (
-                "head = \"joint\"\ndecomposed = false",
-                "dqn.teacher",
-                "factored",
-            ),
             ("teacher_buffer = 0", "dqn.teacher_buffer", ""),
             ("teacher_weight = -1.0", "dqn.teacher_weight", ""),
         ] {
@@ -396,10 +392,8 @@ mod tests {
                 .to_string();
             assert!(err.contains(key) && err.contains(expect), "{text}: {err}");
         }
-        let plain = Config::from_toml_str(
-            "[dqn]\nhead = \"joint\"\ndecomposed = false\nteacher = \"none\"\n",
-        );
-        assert!(plain.is_ok(), "{plain:?}");
+        let joint = Config::from_toml_str("[dqn]\nhead = \"joint\"\ndecomposed = false\n");
+        assert!(joint.is_ok(), "{joint:?}");
     }
 
     /// `[mpc]`: the shipped controllers, and bad names, repeats and block sizes refused by

@@ -657,13 +657,6 @@ impl Config {
                     format!("\"none\" or one of {:?}", crate::TEACHERS),
                 );
             }
-            if d.head != crate::QHead::Factored {
-                return fail(
-                    "dqn.teacher",
-                    &d.teacher,
-                    "\"none\" unless dqn.head = \"factored\" (the margin loss takes the factored head's exact max)",
-                );
-            }
         }
         within("dqn.teacher_weight", d.teacher_weight, 0.0, 1e6)?;
         within("dqn.teacher_margin", d.teacher_margin, 0.0, 1e6)?;

@@ -461,6 +461,19 @@ pub(crate) struct Teacher {
 }
 
 impl Teacher {
+    /// Refuse a teacher the configured head cannot learn from (before a run writes).
+    pub(crate) fn check(cfg: &Config) -> Result<(), LearnError> {
+        let d = &cfg.dqn;
+        if d.teacher != "none" && d.head != crate::qhead::Head::Factored {
+            return Err(LearnError::Invalid(format!(
+                "[dqn] teacher = {:?} teaches the factored head only (its margin loss takes the factored head's exact max over the mask); with head = {:?} set [dqn] teacher = \"none\"",
+                d.teacher,
+                d.head.name()
+            )));
+        }
+        Ok(())
+    }
+
     /// The teacher of `cfg`, or `None` for `teacher = "none"`.
     pub(crate) fn of(
         cfg: &Config,
@@ -469,6 +482,7 @@ impl Teacher {
         steps_per_episode: u64,
     ) -> Result<Option<Teacher>, LearnError> {
         let d = &cfg.dqn;
+        Teacher::check(cfg)?;
         if d.teacher == "none" {
             return Ok(None);
         }
@@ -543,6 +557,7 @@ pub fn train_dqn(
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<TrainOutcome, LearnError> {
     let d = &cfg.dqn;
+    Teacher::check(cfg)?;
     prepare_run(library, spec)?;
     let Resumed {
         mut dqn,
@@ -794,5 +809,44 @@ pub(crate) fn meta_of(
         hidden: hidden.to_vec(),
         head: dqn.online.head(),
         schema_fingerprint: hvacrl_schema::schema_fingerprint(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A teacher for the joint head is refused by name before anything is written; no
+    /// teacher is no teacher.
+    #[test]
+    fn a_teacher_for_the_joint_head_is_refused_by_name() {
+        let mut cfg = Config::defaults();
+        cfg.dqn.head = hvacrl_config::QHead::Joint;
+        cfg.dqn.decomposed = false;
+        let library = crate::testing::embedded_library(&cfg);
+        let dir = std::env::temp_dir().join(format!("hvacrl-teacher-{}", std::process::id()));
+        let spec = TrainSpec {
+            algo: "dqn".into(),
+            seed: 0,
+            total_timesteps: 10,
+            dir: dir.clone(),
+            checkpoint_every: 0,
+            resume: false,
+            monitor: Monitor::default(),
+            stop: None,
+        };
+        let err = Teacher::of(&cfg, &library, &spec, 120)
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(
+            err.contains("teacher") && err.contains("joint") && err.contains("\"none\""),
+            "{err}"
+        );
+        assert!(!dir.exists(), "nothing may be written");
+        cfg.dqn.teacher = "none".into();
+        assert!(Teacher::of(&cfg, &library, &spec, 120)
+            .expect("no teacher")
+            .is_none());
     }
 }
