@@ -649,14 +649,12 @@ impl Config {
                 "false unless dqn.head = \"factored\" (the zones' parts need a branch each)",
             );
         }
-        if d.teacher != "none" {
-            if !crate::TEACHERS.contains(&d.teacher.as_str()) {
-                return fail(
-                    "dqn.teacher",
-                    &d.teacher,
-                    format!("\"none\" or one of {:?}", crate::TEACHERS),
-                );
-            }
+        if d.teacher != "none" && !crate::TEACHERS.contains(&d.teacher.as_str()) {
+            return fail(
+                "dqn.teacher",
+                &d.teacher,
+                format!("\"none\" or one of {:?}", crate::TEACHERS),
+            );
         }
         within("dqn.teacher_weight", d.teacher_weight, 0.0, 1e6)?;
         within("dqn.teacher_margin", d.teacher_margin, 0.0, 1e6)?;
