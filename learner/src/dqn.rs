@@ -562,9 +562,9 @@ impl Dqn {
 
     /// One gradient step on a batch of transitions plus, with `teaching`, DQfD's
     /// large-margin loss ([`crate::qhead::factored_margin`]) on a batch of a teacher's
-    /// decisions (`demos`: each one's `obs`, `mask` and `action`; the factored head only,
-    /// which the config validator enforces; other heads ignore `demos`). One forward and
-    /// one backward pass serve both batches.
+    /// decisions (`demos`: each one's `obs`, `mask` and `action`; the factored head only:
+    /// the training loop refuses a teacher for another head, and here other heads ignore
+    /// `demos`). One forward and one backward pass serve both batches.
     pub fn update_taught(
         &mut self,
         batch: &[Transition],
