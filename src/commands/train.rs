@@ -41,8 +41,8 @@ use crate::runlock::{self, RunLock};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Preset {
     /// 100,000 control steps per algorithm (≈ 830 simulated days, 50,000 updates): the
-    /// whole job fits in about five minutes on 2 cores with the factored head (the paper's
-    /// joint head takes about 13 minutes).
+    /// whole job takes about eight minutes on 2 cores with the factored head and the
+    /// teacher (about four untaught; the paper's joint head about 13 minutes).
     Quick,
     /// The paper code's schedule: `[dqn] total_timesteps` (5e5 steps, ≈ 250,000 updates).
     Paper,
