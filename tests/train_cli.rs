@@ -7,6 +7,14 @@ use crate::util::{hvacrl, stderr, stdout, Scratch};
 /// 4 steps ahead in one sweep.
 const TINY: &str = "[dqn]\nhidden = [16, 16]\nlearning_starts = 120\ntrain_freq = 40\ngradient_steps = 4\nbuffer_size = 2000\nbatch_size = 16\n[tuned_rule]\nsetpoints_c = [24.0, 26.0]\ndead_bands_k = [1.0]\nlevel_steps_k = [1.0]\noff_when_empty = [true]\nseeds = 1\n[mpc]\nhorizon_steps = 4\nblock_steps = 2\nsweeps = 1\n";
 
+/// `hvacrl replay check FILE --json`'s count of sound records (the check must pass).
+fn replay_kept(s: &Scratch, file: &str) -> u64 {
+    let out = hvacrl(&s.0, &["replay", "check", file, "--json"]);
+    assert!(out.status.success(), "{file}: {}", stderr(&out));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
+    v["kept"].as_u64().expect("kept")
+}
+
 #[test]
 fn train_evaluates_reports_and_resumes() {
     let s = Scratch::new("train");
@@ -118,27 +126,10 @@ fn train_evaluates_reports_and_resumes() {
     }
 
     // The replay file the run left is sound.
-    let out = hvacrl(
-        &s.0,
-        &["replay", "check", "runs/t/dqn-s0/replay.bin", "--json"],
-    );
-    assert!(out.status.success(), "{}", stderr(&out));
-    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
-    assert_eq!(v["kept"], 360);
+    assert_eq!(replay_kept(&s, "runs/t/dqn-s0/replay.bin"), 360);
     // The teacher (the default mpc-forecast) acted all 360 steps of this short run, and
     // the report says the learners were taught.
-    let out = hvacrl(
-        &s.0,
-        &[
-            "replay",
-            "check",
-            "runs/t/masked-dqn-s0/demos.bin",
-            "--json",
-        ],
-    );
-    assert!(out.status.success(), "{}", stderr(&out));
-    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
-    assert_eq!(v["kept"], 360);
+    assert_eq!(replay_kept(&s, "runs/t/masked-dqn-s0/demos.bin"), 360);
     let report = std::fs::read_to_string(s.path("runs/t/report/report.md")).expect("report");
     assert!(report.contains("taught by mpc-forecast"), "{report}");
 
@@ -162,12 +153,11 @@ fn train_evaluates_reports_and_resumes() {
         ],
     );
     assert!(out.status.success(), "{}", stderr(&out));
-    let out = hvacrl(
-        &s.0,
-        &["replay", "check", "runs/t/dqn-s0/replay.bin", "--json"],
+    assert_eq!(
+        replay_kept(&s, "runs/t/dqn-s0/replay.bin"),
+        480,
+        "resume appends to the replay"
     );
-    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
-    assert_eq!(v["kept"], 480, "resume appends to the replay");
     let curve: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(s.path("runs/t/dqn-s0/train_curve.json")).expect("curve"),
     )

@@ -577,8 +577,12 @@ impl Dqn {
             (Some(t), Head::Factored) if t.weight > 0.0 => demos,
             _ => &[],
         };
-        let obs: Vec<&ObsWindow> = batch.iter().chain(demos).map(|t| &t.obs).collect();
-        net.load(&mut self.ws_online, obs.into_iter());
+        if demos.is_empty() {
+            net.load(&mut self.ws_online, batch.iter().map(|t| &t.obs));
+        } else {
+            let obs: Vec<&ObsWindow> = batch.iter().chain(demos).map(|t| &t.obs).collect();
+            net.load(&mut self.ws_online, obs.into_iter());
+        }
         let b = batch.len() as f32;
         let mut teacher_loss = 0f64;
         let (mut loss, mut mean_q) = (0f64, 0f64);

@@ -187,6 +187,16 @@ pub fn checkpoint_path(dir: &Path) -> PathBuf {
     dir.join("checkpoint.safetensors")
 }
 
+/// The replay file of a run directory.
+pub fn replay_path(dir: &Path) -> PathBuf {
+    dir.join("replay.bin")
+}
+
+/// The teacher's decisions of a run directory (`[dqn] teacher`; the replay format).
+pub fn demos_path(dir: &Path) -> PathBuf {
+    dir.join("demos.bin")
+}
+
 fn curves_path(dir: &Path) -> PathBuf {
     dir.join("train_curve.json")
 }
@@ -419,18 +429,21 @@ pub(crate) fn new_or_resumed(
 
 /// The run directory's replay file: kept with `spec.resume`, replaced otherwise.
 pub(crate) fn open_replay(cfg: &Config, spec: &TrainSpec) -> Result<ReplayFile, LearnError> {
-    open_ring(spec, "replay.bin", cfg.dqn.buffer_size)
+    open_ring(spec, &replay_path(&spec.dir), cfg.dqn.buffer_size)
 }
 
-/// A replay-format file `name` of the run directory with `capacity` records: kept with
+/// A replay-format file of the run directory with `capacity` records: kept with
 /// `spec.resume`, replaced otherwise.
-fn open_ring(spec: &TrainSpec, name: &str, capacity: u64) -> Result<ReplayFile, LearnError> {
-    let replay_path = spec.dir.join(name);
+fn open_ring(
+    spec: &TrainSpec,
+    replay_path: &Path,
+    capacity: u64,
+) -> Result<ReplayFile, LearnError> {
     if !spec.resume && replay_path.exists() {
-        std::fs::remove_file(&replay_path)
+        std::fs::remove_file(replay_path)
             .map_err(|e| LearnError::Invalid(format!("removing {}: {e}", replay_path.display())))?;
     }
-    let (replay, report) = ReplayFile::create_or_open(&replay_path, capacity)?;
+    let (replay, report) = ReplayFile::create_or_open(replay_path, capacity)?;
     if let Some(r) = report {
         tracing::info!(
             "replay {}: {} transitions kept, {} discarded",
@@ -490,7 +503,7 @@ impl Teacher {
         plan.masked = true;
         Ok(Some(Teacher {
             mpc: crate::mpc::Mpc::new(cfg, library, plan),
-            demos: open_ring(spec, "demos.bin", d.teacher_buffer)?,
+            demos: open_ring(spec, &demos_path(&spec.dir), d.teacher_buffer)?,
             acting_steps: d.teacher_episodes as u64 * steps_per_episode,
             every: d.teacher_every as u64,
             teaching: Teaching {
@@ -518,32 +531,23 @@ impl Teacher {
         self.demos.push(&Transition {
             obs: *obs,
             next_obs: *obs,
-            reward: 0.0,
             mask: mask.bits(),
             next_mask: mask.bits(),
-            env_id: 0,
-            step: 0,
             action: a.index(),
-            done: 0,
-            truncated: 0,
             horizon: 1,
-            _pad: 0,
-            zone_rewards: [0.0; hvacrl_schema::N_ZONES],
-            _pad2: 0,
-            episode_id: 0,
-            policy_version: 0,
+            ..Transition::zeroed()
         })?;
         Ok(a)
     }
 
     /// A batch of the kept decisions for an update (empty before the first).
-    fn sample(&mut self, rng: &mut Rng, n: usize) -> (&[Transition], Option<Teaching>) {
+    fn sample(&mut self, rng: &mut Rng, n: usize) -> (&[Transition], Teaching) {
         if self.demos.is_empty() {
             self.batch.clear();
         } else {
             self.demos.sample_uniform(rng, n, &mut self.batch);
         }
-        (&self.batch, Some(self.teaching))
+        (&self.batch, self.teaching)
     }
 }
 
@@ -704,7 +708,7 @@ pub fn train_dqn(
                 let u = match teacher.as_mut() {
                     Some(tc) => {
                         let (demos, teaching) = tc.sample(&mut rng, d.batch_size as usize);
-                        dqn.update_taught(&batch, demos, teaching)
+                        dqn.update_taught(&batch, demos, Some(teaching))
                     }
                     None => dqn.update(&batch),
                 };

@@ -448,7 +448,7 @@ pub fn soak(ctx: &Context, a: SoakArgs) -> Result<()> {
     }
     // The children are gone with their learner; give them a moment to exit.
     std::thread::sleep(Duration::from_secs(2));
-    let check = hvacrl_learner::replay::check(algo_dir.join("replay.bin"));
+    let check = hvacrl_learner::replay::check(hvacrl_learner::train::replay_path(&algo_dir));
     match &check {
         Ok(r) => {
             summary.replay_kept = r.kept;

@@ -23,7 +23,8 @@ use hvacrl_learner::pg::{load_pg_policy, train_pg, PgParams, PgPolicy, PgPolicyN
 use hvacrl_learner::report::write_report;
 use hvacrl_learner::results::{ReportInputs, ShareStats};
 use hvacrl_learner::train::{
-    checkpoint_path, load_qnetwork, train_dqn, Monitor, Progress, TrainSpec,
+    checkpoint_path, demos_path, load_qnetwork, replay_path, train_dqn, Monitor, Progress,
+    TrainSpec,
 };
 use hvacrl_mask::llm::corpus::Task;
 use hvacrl_mask::llm::decode::LlmModel;
@@ -344,7 +345,7 @@ fn resume_note(algo: Algo, seed: u64, dir: &Path, total: u64) -> String {
         Ok(m) => (field(m, "env_steps"), field(m, "updates")),
         Err(_) => (None, None),
     };
-    let replay = dir.join("replay.bin");
+    let replay = replay_path(dir);
     let replay_note = match hvacrl_learner::replay::check(&replay) {
         Ok(r) => format!("replay {} of {} transitions", r.kept, r.capacity),
         Err(_) if !replay.exists() => "no replay file (it starts empty)".to_string(),
@@ -377,22 +378,20 @@ fn check_disk(
         for algo in &a.algos {
             for &seed in seeds {
                 let adir = algo_dir(d, algo.name(), seed);
-                let replay = adir.join("replay.bin");
-                if algo.pg().is_none() && !(a.resume && replay.exists()) {
-                    plan.need(format!("replay {} seed {seed}", algo.name()), needs.replay);
-                    plan.frees(crate::disk::allocated_bytes(&replay));
-                }
-                let demos = adir.join("demos.bin");
-                if algo.pg().is_none()
-                    && needs.demos > 0
-                    && !a.pipeline.wanted()
-                    && !(a.resume && demos.exists())
-                {
-                    plan.need(
-                        format!("teacher's decisions {} seed {seed}", algo.name()),
-                        needs.demos,
-                    );
-                    plan.frees(crate::disk::allocated_bytes(&demos));
+                // A replay-format file is allocated in full when created; one that
+                // `--resume` keeps needs nothing, one the run replaces is freed first.
+                let mut ring = |what: &str, path: PathBuf, bytes: u64| {
+                    if !(a.resume && path.exists()) {
+                        plan.need(format!("{what} {} seed {seed}", algo.name()), bytes);
+                        plan.frees(crate::disk::allocated_bytes(&path));
+                    }
+                };
+                if algo.pg().is_none() {
+                    ring("replay", replay_path(&adir), needs.replay);
+                    // The pipeline does not teach.
+                    if needs.demos > 0 && !a.pipeline.wanted() {
+                        ring("teacher's decisions", demos_path(&adir), needs.demos);
+                    }
                 }
                 // The new checkpoint is written beside the old one, then renamed over it.
                 let one = algo.pg().map_or(needs.checkpoint, |p| p.checkpoint_bytes());
