@@ -8,7 +8,10 @@ fn labels_build_writes_the_fine_tuning_dataset() {
     let s = Scratch::new("labels");
     let out = hvacrl(&s.0, &["labels", "build", "--out", "ds", "--json"]);
     assert!(out.status.success(), "{}", stderr(&out));
-    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).unwrap();
+    let text = stdout(&out);
+    // Each key once: a JSON object with a repeated key parses, keeping one of them.
+    assert_eq!(text.matches("\"samples\":").count(), 1, "{text}");
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
     assert_eq!(v["samples"], 1800);
     let mean = v["mean_remaining_share"].as_f64().unwrap();
     let (lo, hi) = (

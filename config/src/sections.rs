@@ -318,6 +318,12 @@ pub struct LabelsConfig {
     pub weight_prev_levels: f64,
     pub weight_time: f64,
     pub stay_put: bool,
+    /// Widen each FCU's set by the levels up to this many steps above a kept level
+    /// (more airflow; 0: none).
+    pub dilate_up: u32,
+    /// Widen each FCU's set by the levels up to this many steps below a kept level
+    /// (less airflow; 0: none).
+    pub dilate_down: u32,
     pub train_share: f64,
 }
 
@@ -491,6 +497,33 @@ pub struct MpcConfig {
     pub outdoor_error_c: f64,
     /// `mpc-forecast`'s relative irradiance forecast error at 1 h lead.
     pub irradiance_error: f64,
+    /// Which steps of a masked controller's plan stay inside the current state's mask.
+    pub mask_scope: MaskScope,
+}
+
+/// Which steps of a masked MPC's plan are kept inside the mask of the state it plans
+/// from. Only the plan's first action is executed, so both keep every executed action
+/// inside its state's mask; they differ in what the planner assumes about later masks.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MaskScope {
+    /// Every step of the horizon (later states' masks are taken to be today's): a plan
+    /// cannot count on switching a fan on later that the current mask forbids.
+    #[default]
+    Horizon,
+    /// The first block only (the steps the next decisions will be taken from); later
+    /// blocks may use any level, as the masks of the states they reach are not known.
+    FirstBlock,
+}
+
+impl MaskScope {
+    /// The config spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            MaskScope::Horizon => "horizon",
+            MaskScope::FirstBlock => "first-block",
+        }
+    }
 }
 
 /// The controller names `[mpc] controllers` takes.

@@ -458,6 +458,8 @@ impl Config {
 
         let l = &self.labels;
         int_within("labels.k", l.k as u64, 1, 100_000)?;
+        int_within("labels.dilate_up", l.dilate_up as u64, 0, 3)?;
+        int_within("labels.dilate_down", l.dilate_down as u64, 0, 3)?;
         within("labels.tau", l.tau, 0.0, 1.0)?;
         for (k, v) in [
             ("labels.weight_zone_temp", l.weight_zone_temp),

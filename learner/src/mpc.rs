@@ -21,12 +21,15 @@
 //! exact. [`Knowledge::Forecast`] plans with what a controller could know at decision time
 //! ([`Forecaster`]).
 //!
-//! **Masks.** A masked controller keeps every step of its plan inside the current state's
-//! per-FCU level sets (the masks of later states are not known when planning).
+//! **Masks.** A masked controller executes only actions inside the current state's
+//! per-FCU level sets. `[mpc] mask_scope` says which steps of its plan are held to them:
+//! the whole horizon (default: the plan assumes the current mask throughout, and cannot
+//! count on switching on later a fan the current mask keeps off) or the first block only
+//! (the masks of the states later blocks reach are not known, so those may use any level).
 
 use std::sync::Arc;
 
-use hvacrl_config::{Config, MpcConfig, OccupancyForecast};
+use hvacrl_config::{Config, MaskScope, MpcConfig, OccupancyForecast};
 use hvacrl_schema::layout::ObsWindow;
 use hvacrl_schema::{JointAction, Mask, Rng};
 use hvacrl_sim::env::{Env, EnvSnapshot};
@@ -161,6 +164,8 @@ pub struct MpcSpec {
     pub name: String,
     /// Plans inside the mask.
     pub masked: bool,
+    /// Which steps of its plan a masked controller holds to the mask.
+    pub mask_scope: MaskScope,
     pub knowledge: Knowledge,
     pub settings: PlanSettings,
 }
@@ -186,6 +191,7 @@ impl MpcSpec {
         Ok(MpcSpec {
             name: name.to_string(),
             masked,
+            mask_scope: cfg.mpc.mask_scope,
             knowledge,
             settings: PlanSettings::of(&cfg.mpc),
         })
@@ -249,6 +255,14 @@ impl Mpc {
         let n_blocks = h.div_ceil(block);
         let mask = if self.spec.masked { mask } else { Mask::FULL };
         let allowed: [Vec<u8>; N_ZONES] = std::array::from_fn(|z| mask.zone_levels(z).collect());
+        // The steps held to the mask: the first block, or the whole horizon.
+        let held = match self.spec.mask_scope {
+            MaskScope::FirstBlock => block,
+            MaskScope::Horizon => h,
+        };
+        let every: [Vec<u8>; N_ZONES] =
+            std::array::from_fn(|z| Mask::FULL.zone_levels(z).collect());
+        let levels_at = |t: usize| if t < held { &allowed } else { &every };
         let mut root = env.snapshot();
         if let Knowledge::Forecast(f) = &self.spec.knowledge {
             if let Some(day) = root.day() {
@@ -259,8 +273,9 @@ impl Mpc {
             }
         }
         let model = model_of(&mut self.model)?;
-        let project =
-            |levels: Levels| -> Levels { std::array::from_fn(|z| nearest(&allowed[z], levels[z])) };
+        let project = |t: usize, levels: Levels| -> Levels {
+            std::array::from_fn(|z| nearest(&levels_at(t)[z], levels[z]))
+        };
         // Starting plans: the last plan shifted by a step, holding the levels, all off.
         let now = env.building().levels();
         let mut shifted: Vec<Levels> = self.plan.iter().skip(1).copied().collect();
@@ -269,7 +284,11 @@ impl Mpc {
         shifted.truncate(h);
         let mut best: Option<(f64, Vec<Levels>)> = None;
         for start in [shifted, vec![now; h], vec![[0; N_ZONES]; h]] {
-            let start: Vec<Levels> = start.into_iter().map(project).collect();
+            let start: Vec<Levels> = start
+                .into_iter()
+                .enumerate()
+                .map(|(t, l)| project(t, l))
+                .collect();
             let v = simulate(model, &root, &start, &mut self.rollout_steps)?;
             if best.as_ref().is_none_or(|(b, _)| v > *b) {
                 best = Some((v, start));
@@ -290,7 +309,7 @@ impl Mpc {
                 let range = b * block..((b + 1) * block).min(h);
                 for z in 0..N_ZONES {
                     let mut choice: Option<(f64, u8)> = None;
-                    for &l in &allowed[z] {
+                    for &l in &levels_at(b * block)[z] {
                         if self.plan[range.clone()].iter().all(|s| s[z] == l) {
                             continue;
                         }
@@ -531,6 +550,51 @@ mod tests {
             z.reward
         );
         assert!(o.decision_ms.is_some_and(|ms| ms > 0.0));
+    }
+
+    /// `mask_scope`: "horizon" holds every planned step to the mask, "first-block" only
+    /// the first block; with an all-off mask after 40 steps off, the first-block plan
+    /// switches fans on later (it counts on them), and both execute only masked levels.
+    #[test]
+    fn the_mask_scope_says_which_planned_steps_keep_to_the_mask() {
+        let (mut cfg, lib) = setup();
+        let day = lib.heldout()[0];
+        let low = Mask::from_zone_sets([0b0001; N_ZONES]).unwrap();
+        let mut plans = Vec::new();
+        for scope in [MaskScope::Horizon, MaskScope::FirstBlock] {
+            cfg.mpc.mask_scope = scope;
+            let spec = MpcSpec::named("masked-mpc-oracle", &cfg, &lib).unwrap();
+            assert_eq!(spec.mask_scope, scope);
+            let mut mpc = Mpc::new(&cfg, &lib, spec);
+            let mut env = Env::new(&cfg, lib.clone()).unwrap();
+            env.reset(day, 3).unwrap();
+            mpc.reset(3);
+            for _ in 0..40 {
+                env.step(JointAction::OFF).unwrap();
+            }
+            let a = mpc.act(&env, &env.obs().clone(), low);
+            assert!(mpc.take_error().is_none());
+            assert!(
+                low.contains(a),
+                "{scope:?}: executed {a:?} outside the mask"
+            );
+            let block = cfg.mpc.block_steps as usize;
+            assert!(mpc.plan()[..block]
+                .iter()
+                .all(|s| s.iter().all(|&l| l <= 1)));
+            plans.push(mpc.plan().to_vec());
+        }
+        assert!(
+            plans[0].iter().all(|s| s.iter().all(|&l| l <= 1)),
+            "horizon: {:?}",
+            plans[0]
+        );
+        let block = cfg.mpc.block_steps as usize;
+        assert!(
+            plans[1][block..].iter().any(|s| s.iter().any(|&l| l > 0)),
+            "first-block: later blocks never left the mask: {:?}",
+            plans[1]
+        );
     }
 
     /// The forecast replaces only the horizon's minutes; persistence holds occupancy and

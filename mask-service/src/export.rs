@@ -55,7 +55,6 @@ pub struct LabelFile {
 /// What `labels build` reports.
 #[derive(Clone, Debug, Serialize)]
 pub struct LabelsReport {
-    pub samples: usize,
     pub train_samples: usize,
     pub val_samples: usize,
     pub test_samples: usize,
@@ -64,6 +63,7 @@ pub struct LabelsReport {
     pub test_days: Vec<String>,
     pub k: u32,
     pub tau: f64,
+    /// The label statistics, flattened into the report (their `samples` is every state).
     #[serde(flatten)]
     pub stats: LabelStats,
     pub dataset: DatasetReport,
@@ -208,7 +208,6 @@ pub fn write_dataset(
     std::fs::write(&p, bytes).map_err(io(&p))?;
     let names = |v: &[Date]| v.iter().map(|d| d.to_string()).collect::<Vec<_>>();
     Ok(LabelsReport {
-        samples: data.samples.len(),
         train_samples: counts[0],
         val_samples: counts[1],
         test_samples: counts[2],
@@ -248,12 +247,15 @@ mod tests {
         let record = Record::load(&DataSource::Embedded).unwrap();
         let dir = std::env::temp_dir().join(format!("hvacrl-labels-{}", std::process::id()));
         let r = write_dataset(&record, &cfg, &dir).unwrap();
-        assert_eq!(r.train_samples + r.val_samples + r.test_samples, r.samples);
+        assert_eq!(
+            r.train_samples + r.val_samples + r.test_samples,
+            r.stats.samples
+        );
         assert_eq!(r.test_days, cfg.episodes.heldout_days);
         assert!(!r.val_days.is_empty() && r.val_days.iter().all(|d| !r.train_days.contains(d)));
         // Every JSONL row has the Alpaca fields, and its output parses to the labelled mask.
         let file = read_label_file(&dir.join("labels.bin")).unwrap();
-        assert_eq!(file.samples.len(), r.samples);
+        assert_eq!(file.samples.len(), r.stats.samples);
         let train = std::fs::read_to_string(dir.join("train.jsonl")).unwrap();
         let train_samples: Vec<&LabelledSample> = file
             .samples

@@ -79,6 +79,8 @@ pub struct KnnIndex {
     k: usize,
     tau: f64,
     stay_put: bool,
+    dilate_up: u32,
+    dilate_down: u32,
 }
 
 /// Feasible sets of one state.
@@ -144,6 +146,8 @@ impl KnnIndex {
             k: cfg.k as usize,
             tau: cfg.tau,
             stay_put: cfg.stay_put,
+            dilate_up: cfg.dilate_up,
+            dilate_down: cfg.dilate_down,
         }
     }
 
@@ -277,6 +281,7 @@ impl KnnIndex {
                     sets[z] |= 1 << (prev.round() as usize);
                 }
             }
+            sets[z] = dilate(sets[z], self.dilate_up, self.dilate_down);
         }
         // Every zone set is non-empty by construction.
         let mask = Mask::from_zone_sets(sets).unwrap_or(Mask::FULL);
@@ -290,6 +295,19 @@ impl KnnIndex {
             .map(|i| self.label(&data.samples[i].step_features(), Some(i)))
             .collect()
     }
+}
+
+/// A zone's level set (bit l = level l) with every level up to `up` steps above and
+/// `down` steps below a level in it added.
+fn dilate(set: u8, up: u32, down: u32) -> u8 {
+    let (mut high, mut low) = (set, set);
+    for _ in 0..up {
+        high |= high << 1;
+    }
+    for _ in 0..down {
+        low |= low >> 1;
+    }
+    (high | low) & 0xF
 }
 
 /// The label statistics the paper's Table reports, re-measured.
@@ -514,6 +532,37 @@ mod tests {
             differ > 0,
             "stay-put changed no mask: the test sees nothing"
         );
+    }
+
+    #[test]
+    fn dilation_adds_the_levels_next_to_the_kept_ones() {
+        assert_eq!(dilate(0b0001, 0, 0), 0b0001);
+        assert_eq!(dilate(0b0001, 1, 0), 0b0011);
+        assert_eq!(dilate(0b0001, 0, 1), 0b0001);
+        assert_eq!(dilate(0b0100, 1, 1), 0b1110);
+        assert_eq!(dilate(0b0100, 1, 0), 0b1100);
+        assert_eq!(dilate(0b0100, 0, 1), 0b0110);
+        assert_eq!(dilate(0b0101, 1, 0), 0b1111);
+        assert_eq!(dilate(0b1000, 0, 2), 0b1110);
+        assert_eq!(dilate(0b1000, 3, 0), 0b1000);
+        assert_eq!(dilate(0b0001, 3, 0), 0b1111);
+        // On the record: a label dilated up is its plain label plus one level more.
+        let (cfg, data, index) = setup();
+        let mut wide = cfg.labels.clone();
+        wide.dilate_up = 1;
+        let wide_index = KnnIndex::build(&data, &wide);
+        let mut grew = 0;
+        for q in (0..data.samples.len()).step_by(41) {
+            let f = data.samples[q].step_features();
+            let (plain, widened) = (index.label(&f, Some(q)), wide_index.label(&f, Some(q)));
+            for z in 0..N_ZONES {
+                let p = plain.mask.zone_set(z);
+                let want = (p | (p << 1)) & 0xF;
+                assert_eq!(widened.mask.zone_set(z), want, "sample {q} zone {z}");
+                grew += (want != p) as usize;
+            }
+        }
+        assert!(grew > 0, "dilation changed no set: the test sees nothing");
     }
 
     #[test]

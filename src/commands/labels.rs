@@ -56,7 +56,7 @@ pub fn run(ctx: &Context, cmd: LabelsCmd) -> Result<()> {
             }
             println!(
                 "{} labelled states (k = {}, tau = {}): train {} ({} days), val {} ({}), test {} ({})",
-                r.samples,
+                r.stats.samples,
                 r.k,
                 r.tau,
                 r.train_samples,

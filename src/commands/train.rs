@@ -517,7 +517,7 @@ fn train_split(
         "knn" => {
             let l = &s.cfg.labels;
             format!(
-                "kNN over the record's training days (k = {}, {}, distance weights zone temperatures {} / occupancy {} / outdoor {} / previous levels {} / time {}{})",
+                "kNN over the record's training days (k = {}, {}, distance weights zone temperatures {} / occupancy {} / outdoor {} / previous levels {} / time {}{}{})",
                 l.k,
                 if l.tau == 0.0 {
                     "every level seen among the neighbours".to_string()
@@ -529,7 +529,11 @@ fn train_split(
                 l.weight_outdoor_temp,
                 l.weight_prev_levels,
                 l.weight_time,
-                if l.stay_put { ", previous level always allowed" } else { "" }
+                if l.stay_put { ", previous level always allowed" } else { "" },
+                match (l.dilate_up, l.dilate_down) {
+                    (0, 0) => String::new(),
+                    (u, d) => format!(", each set widened by {u} level(s) up and {d} down"),
+                }
             )
         }
         "llm" => "the embedded language model (LoRA mask adapter, kNN-labelled training days)"
