@@ -17,7 +17,7 @@ use faer::{Accum, MatMut, MatRef, Par};
 use hvacrl_schema::math::exp_nonpos;
 use rayon::prelude::*;
 
-use super::model::{check_chunk, Llama, LlmError, Result};
+use super::model::{check_chunk, Llama, LlmError, Proj, Result};
 
 struct ELayer {
     /// `[(d + 2·kv) × d]` row-major: q, k, v rows stacked.
@@ -30,6 +30,11 @@ struct ELayer {
     wdown: Vec<f32>,
     ln1: Vec<f32>,
     ln2: Vec<f32>,
+    /// Biases in the same layouts (empty where the projections have none).
+    bqkv: Vec<f32>,
+    bo: Vec<f32>,
+    bgu: Vec<f32>,
+    bdown: Vec<f32>,
 }
 
 /// The decoder's weights in the engine's layout.
@@ -121,6 +126,18 @@ fn gemm(out: &mut [f32], x: &[f32], w: &[f32], n: usize, i: usize, o: usize, acc
     let om = MatMut::from_column_major_slice_mut(out, o, n);
     let accum = if acc { Accum::Add } else { Accum::Replace };
     matmul(om, accum, wt.transpose(), xm, 1.0, par_for(n * i * o));
+}
+
+/// Add `bias` to every row of `out` (rows of `bias.len()`); nothing when it is empty.
+fn add_bias(out: &mut [f32], bias: &[f32]) {
+    if bias.is_empty() {
+        return;
+    }
+    for row in out.chunks_exact_mut(bias.len()) {
+        for (o, b) in row.iter_mut().zip(bias) {
+            *o += b;
+        }
+    }
 }
 
 fn rms_norm(out: &mut [f32], x: &[f32], g: &[f32], d: usize, eps: f32) {
@@ -380,6 +397,15 @@ impl Engine {
             wqkv.extend(to_vec(&l.v_proj.weight)?);
             let mut wgu = to_vec(&l.gate_proj.weight)?;
             wgu.extend(to_vec(&l.up_proj.weight)?);
+            let biases = |ps: &[&Proj]| -> Result<Vec<f32>> {
+                let mut v = Vec::new();
+                for p in ps {
+                    if let Some(b) = &p.bias {
+                        v.extend(to_vec(b)?);
+                    }
+                }
+                Ok(v)
+            };
             layers.push(ELayer {
                 wqkv,
                 wo: to_vec(&l.o_proj.weight)?,
@@ -387,6 +413,10 @@ impl Engine {
                 wdown: to_vec(&l.down_proj.weight)?,
                 ln1: to_vec(&l.input_layernorm)?,
                 ln2: to_vec(&l.post_attention_layernorm)?,
+                bqkv: biases(&[&l.q_proj, &l.k_proj, &l.v_proj])?,
+                bo: biases(&[&l.o_proj])?,
+                bgu: biases(&[&l.gate_proj, &l.up_proj])?,
+                bdown: biases(&[&l.down_proj])?,
             });
         }
         let (cos, sin) = m.rope();
@@ -543,6 +573,7 @@ impl Engine {
         for (li, l) in self.layers.iter().enumerate() {
             rms_norm(&mut hn, &x, &l.ln1, d, self.eps);
             gemm(&mut qkv, &hn, &l.wqkv, n, d, qkv_w, false);
+            add_bias(&mut qkv, &l.bqkv);
             // rotary embeddings on q and k heads
             for (row, &p) in qkv.chunks_exact_mut(qkv_w).zip(&pos) {
                 let cs = &self.cos[p as usize * half..(p as usize + 1) * half];
@@ -612,14 +643,17 @@ impl Engine {
                 }
             }
             gemm(&mut x, &y, &l.wo, n, d, d, true);
+            add_bias(&mut x, &l.bo);
             rms_norm(&mut hn, &x, &l.ln2, d, self.eps);
             gemm(&mut gu, &hn, &l.wgu, n, d, 2 * f, false);
+            add_bias(&mut gu, &l.bgu);
             for (a, g) in act.chunks_exact_mut(f).zip(gu.chunks_exact(2 * f)) {
                 for k in 0..f {
                     a[k] = silu_mul(g[k], g[f + k]);
                 }
             }
             gemm(&mut x, &act, &l.wdown, n, f, d, true);
+            add_bias(&mut x, &l.bdown);
         }
         cache.len = start + t;
         let mut last = vec![0f32; b * d];
@@ -650,13 +684,13 @@ mod tests {
             num_key_value_heads: Some(2),
             vocab_size: 50,
             rms_norm_eps: 1e-5,
-            rope_theta: 10_000.0,
+            rope_theta: Some(10_000.0),
             max_position_embeddings: 64,
             tie_word_embeddings: false,
             hidden_act: "silu".into(),
-            rope_scaling: None,
             model_type: None,
             architectures: vec![],
+            ..LlamaConfig::embedded(0)
         }
     }
 

@@ -26,18 +26,105 @@ fn default_bias() -> String {
     "none".to_string()
 }
 
-/// `adapter_config.json` (the fields this project reads and writes; others are ignored).
+/// `target_modules`: PEFT's list of module names (a name matches a module whose full name
+/// is it or ends with `.name`) or a regular expression over the full module name.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum TargetModules {
+    List(Vec<String>),
+    Regex(String),
+}
+
+/// `layers_to_transform`: one layer index or a list of them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum LayerIndexes {
+    One(usize),
+    Many(Vec<usize>),
+}
+
+/// `rank_pattern` / `alpha_pattern`: module-name patterns and their values, in the file's
+/// order (PEFT takes the first pattern that matches).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Patterns(pub Vec<(String, f64)>);
+
+impl Serialize for Patterns {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let mut m = s.serialize_map(Some(self.0.len()))?;
+        for (k, v) in &self.0 {
+            m.serialize_entry(k, v)?;
+        }
+        m.end()
+    }
+}
+
+impl<'de> Deserialize<'de> for Patterns {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = Patterns;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("an object of module-name patterns to numbers, or null")
+            }
+            fn visit_unit<E>(self) -> std::result::Result<Patterns, E> {
+                Ok(Patterns::default())
+            }
+            fn visit_none<E>(self) -> std::result::Result<Patterns, E> {
+                Ok(Patterns::default())
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(
+                self,
+                mut map: A,
+            ) -> std::result::Result<Patterns, A::Error> {
+                let mut v = Vec::new();
+                while let Some((k, x)) = map.next_entry::<String, f64>()? {
+                    v.push((k, x));
+                }
+                Ok(Patterns(v))
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+impl Patterns {
+    fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// The value of the first pattern matching module `key` as PEFT's `get_pattern_key`
+    /// does (`re.match(rf"(.*\.)?({pattern})$", key)`).
+    fn lookup(&self, key: &str, what: &str) -> Result<Option<f64>> {
+        for (pattern, value) in &self.0 {
+            let re = regex::Regex::new(&format!(r"^(.*\.)?({pattern})$")).map_err(|e| {
+                LlmError::Invalid(format!(
+                    "{what} pattern `{pattern}` is not a regular expression this loader reads: {e}"
+                ))
+            })?;
+            if re.is_match(key) {
+                return Ok(Some(*value));
+            }
+        }
+        Ok(None)
+    }
+}
+
+/// `adapter_config.json`: the fields this project reads and writes. Other fields are
+/// checked by [`LoraConfig::parse`]: those that only describe training or provenance are
+/// accepted, any other one set to a value that would change what the adapter computes is
+/// refused by name.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LoraConfig {
     pub r: usize,
     pub lora_alpha: f64,
     #[serde(default)]
     pub lora_dropout: f64,
-    pub target_modules: Vec<String>,
+    pub target_modules: TargetModules,
     #[serde(default = "default_peft")]
     pub peft_type: String,
-    #[serde(default = "default_task")]
-    pub task_type: String,
+    #[serde(default = "default_task_opt")]
+    pub task_type: Option<String>,
     #[serde(default = "default_bias")]
     pub bias: String,
     #[serde(default)]
@@ -46,6 +133,63 @@ pub struct LoraConfig {
     pub fan_in_fan_out: bool,
     #[serde(default)]
     pub base_model_name_or_path: Option<String>,
+    /// Per-module ranks (PEFT `rank_pattern`).
+    #[serde(default, skip_serializing_if = "Patterns::is_empty")]
+    pub rank_pattern: Patterns,
+    /// Per-module alphas (PEFT `alpha_pattern`).
+    #[serde(default, skip_serializing_if = "Patterns::is_empty")]
+    pub alpha_pattern: Patterns,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layers_to_transform: Option<LayerIndexes>,
+}
+
+fn default_task_opt() -> Option<String> {
+    Some(default_task())
+}
+
+/// `adapter_config.json` keys that describe how an adapter was initialised or trained, or
+/// where it came from: they do not change what a saved adapter computes.
+const INERT_KEYS: [&str; 14] = [
+    "auto_mapping",
+    "revision",
+    "inference_mode",
+    "peft_version",
+    "init_lora_weights",
+    "loftq_config",
+    "eva_config",
+    "corda_config",
+    "lora_ga_config",
+    "megatron_core",
+    "qalora_group_size",
+    "layers_pattern",
+    "exclude_modules",
+    "ensure_weight_tying",
+];
+
+/// Keys that change the computation, with what to do instead.
+fn unsupported_key_hint(key: &str) -> &'static str {
+    match key {
+        "use_dora" => "DoRA: merge the adapter into the base with peft's `merge_and_unload()`, save that model and load it as the base",
+        "lora_bias" => "a bias on lora_B: merge it with peft's `merge_and_unload()` and load the merged model as the base",
+        "modules_to_save" => "fully trained modules (e.g. an lm_head) saved beside the adapter: merge with `merge_and_unload()` and load the merged model",
+        "layer_replication" => "layer replication changes the model's depth",
+        "trainable_token_indices" => "trainable token embeddings: merge with `merge_and_unload()` and load the merged model",
+        "alora_invocation_tokens" => "activated LoRA switches on at invocation tokens",
+        "use_qalora" => "QA-LoRA pools the input groups",
+        _ => "merge the adapter into the base with peft's `merge_and_unload()` and load the merged model",
+    }
+}
+
+/// Whether a JSON value is the "off" value of a config field (null, false, 0, "", [], {}).
+fn is_off(v: &serde_json::Value) -> bool {
+    match v {
+        serde_json::Value::Null => true,
+        serde_json::Value::Bool(b) => !b,
+        serde_json::Value::Number(n) => n.as_f64() == Some(0.0),
+        serde_json::Value::String(s) => s.is_empty(),
+        serde_json::Value::Array(a) => a.is_empty(),
+        serde_json::Value::Object(o) => o.is_empty(),
+    }
 }
 
 impl LoraConfig {
@@ -55,23 +199,119 @@ impl LoraConfig {
             r,
             lora_alpha: alpha,
             lora_dropout: dropout,
-            target_modules: PROJ_NAMES.iter().map(|s| s.to_string()).collect(),
+            target_modules: TargetModules::List(PROJ_NAMES.iter().map(|s| s.to_string()).collect()),
             peft_type: default_peft(),
-            task_type: default_task(),
+            task_type: default_task_opt(),
             bias: default_bias(),
             use_rslora: false,
             fan_in_fan_out: false,
             base_model_name_or_path: None,
+            rank_pattern: Patterns::default(),
+            alpha_pattern: Patterns::default(),
+            layers_to_transform: None,
         }
     }
 
-    /// `alpha / r` (rsLoRA: `alpha / √r`).
-    pub fn scale(&self) -> f64 {
-        if self.use_rslora {
-            self.lora_alpha / (self.r as f64).sqrt()
-        } else {
-            self.lora_alpha / self.r as f64
+    /// Read `adapter_config.json` text (`origin` names it in errors), refusing by name
+    /// every field set to something this loader would not compute.
+    pub fn parse(text: &str, origin: &str) -> Result<LoraConfig> {
+        let bad = |message: String| LlmError::Config {
+            path: origin.to_string(),
+            message,
+        };
+        let value: serde_json::Value =
+            serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
+        let serde_json::Value::Object(fields) = &value else {
+            return Err(bad("expected a JSON object".into()));
+        };
+        const READ: [&str; 13] = [
+            "r",
+            "lora_alpha",
+            "lora_dropout",
+            "target_modules",
+            "peft_type",
+            "task_type",
+            "bias",
+            "use_rslora",
+            "fan_in_fan_out",
+            "base_model_name_or_path",
+            "rank_pattern",
+            "alpha_pattern",
+            "layers_to_transform",
+        ];
+        for (key, v) in fields {
+            if READ.contains(&key.as_str()) || INERT_KEYS.contains(&key.as_str()) || is_off(v) {
+                continue;
+            }
+            return Err(bad(format!(
+                "`{key}` = {v} changes what the adapter computes and is not supported here ({})",
+                unsupported_key_hint(key)
+            )));
         }
+        let cfg: LoraConfig = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
+        cfg.check(origin)?;
+        Ok(cfg)
+    }
+
+    /// The full PEFT module name of layer `layer`'s projection `module`.
+    fn key(layer: usize, module: &str) -> String {
+        proj_path(layer, module)
+    }
+
+    /// Whether this config puts an adapter on layer `layer`'s `module`, as PEFT's
+    /// `check_target_module_exists` decides (list names, regex, `layers_to_transform`).
+    pub fn targets(&self, layer: usize, module: &str) -> Result<bool> {
+        let key = Self::key(layer, module);
+        Ok(match &self.target_modules {
+            TargetModules::Regex(re) => regex::Regex::new(&format!("^(?:{re})$"))
+                .map_err(|e| {
+                    LlmError::Invalid(format!(
+                        "target_modules `{re}` is not a regular expression this loader reads: {e}"
+                    ))
+                })?
+                .is_match(&key),
+            TargetModules::List(names) => {
+                let found = names
+                    .iter()
+                    .any(|t| *t == key || key.ends_with(&format!(".{t}")));
+                found
+                    && match &self.layers_to_transform {
+                        None => true,
+                        Some(LayerIndexes::One(i)) => *i == layer,
+                        Some(LayerIndexes::Many(v)) => v.is_empty() || v.contains(&layer),
+                    }
+            }
+        })
+    }
+
+    /// The rank of layer `layer`'s `module`: its `rank_pattern` entry, else `r`.
+    pub fn rank(&self, layer: usize, module: &str) -> Result<usize> {
+        match self
+            .rank_pattern
+            .lookup(&Self::key(layer, module), "rank_pattern")?
+        {
+            Some(r) if r >= 1.0 && r.fract() == 0.0 => Ok(r as usize),
+            Some(r) => Err(LlmError::Invalid(format!(
+                "rank_pattern gives {} the rank {r}: expected a positive integer",
+                Self::key(layer, module)
+            ))),
+            None => Ok(self.r),
+        }
+    }
+
+    /// The scale of layer `layer`'s `module`: `alpha / r` (rsLoRA `alpha / √r`) with its
+    /// `alpha_pattern` and `rank_pattern` entries.
+    pub fn scale_of(&self, layer: usize, module: &str) -> Result<f64> {
+        let r = self.rank(layer, module)? as f64;
+        let alpha = self
+            .alpha_pattern
+            .lookup(&Self::key(layer, module), "alpha_pattern")?
+            .unwrap_or(self.lora_alpha);
+        Ok(if self.use_rslora {
+            alpha / r.sqrt()
+        } else {
+            alpha / r
+        })
     }
 
     fn check(&self, origin: &str) -> Result<()> {
@@ -96,12 +336,36 @@ impl LoraConfig {
         if !(0.0..1.0).contains(&self.lora_dropout) {
             return bad(format!("lora_dropout {} outside [0, 1)", self.lora_dropout));
         }
-        for m in &self.target_modules {
-            if !PROJ_NAMES.contains(&m.as_str()) {
-                return bad(format!(
-                    "target module `{m}`: expected some of {}",
-                    PROJ_NAMES.join(", ")
-                ));
+        match &self.target_modules {
+            TargetModules::List(names) => {
+                for m in names {
+                    let last = m.rsplit('.').next().unwrap_or(m);
+                    if !PROJ_NAMES.contains(&last) {
+                        return bad(format!(
+                            "target module `{m}`: expected some of {} (or a full module name ending in one)",
+                            PROJ_NAMES.join(", ")
+                        ));
+                    }
+                }
+            }
+            TargetModules::Regex(re) => {
+                if let Err(e) = regex::Regex::new(re) {
+                    return bad(format!(
+                        "target_modules `{re}` is not a regular expression this loader reads: {e}"
+                    ));
+                }
+            }
+        }
+        for (what, p) in [
+            ("rank_pattern", &self.rank_pattern),
+            ("alpha_pattern", &self.alpha_pattern),
+        ] {
+            for (pattern, _) in &p.0 {
+                if let Err(e) = regex::Regex::new(pattern) {
+                    return bad(format!(
+                        "{what} pattern `{pattern}` is not a regular expression this loader reads: {e}"
+                    ));
+                }
             }
         }
         Ok(())
@@ -124,21 +388,25 @@ pub fn attach(model: &mut Llama, cfg: &LoraConfig, seed: u64) -> Result<NamedVar
     let mut vars = Vec::new();
     let dev = Device::Cpu;
     for (i, layer) in model.layers.iter_mut().enumerate() {
-        for m in &cfg.target_modules {
+        for m in PROJ_NAMES {
+            if !cfg.targets(i, m)? {
+                continue;
+            }
             let Some(p) = layer.proj_mut(m) else {
                 continue;
             };
+            let r = cfg.rank(i, m)?;
             let (out, inp) = p.weight.dims2()?;
             let bound = 1.0 / (inp as f64).sqrt();
-            let a: Vec<f32> = (0..cfg.r * inp)
+            let a: Vec<f32> = (0..r * inp)
                 .map(|_| ((rng.uniform() * 2.0 - 1.0) * bound) as f32)
                 .collect();
-            let a = Var::from_tensor(&Tensor::from_vec(a, (cfg.r, inp), &dev)?)?;
-            let b = Var::from_tensor(&Tensor::zeros((out, cfg.r), p.weight.dtype(), &dev)?)?;
+            let a = Var::from_tensor(&Tensor::from_vec(a, (r, inp), &dev)?)?;
+            let b = Var::from_tensor(&Tensor::zeros((out, r), p.weight.dtype(), &dev)?)?;
             p.lora = Some(LoraWeights {
                 a: a.as_tensor().clone(),
                 b: b.as_tensor().clone(),
-                scale: cfg.scale(),
+                scale: cfg.scale_of(i, m)?,
                 dropout: cfg.lora_dropout as f32,
                 merged: false,
             });
@@ -187,13 +455,14 @@ pub fn load(model: &mut Llama, dir: &Path) -> Result<LoraConfig> {
         path: cfg_path.display().to_string(),
         message: e.to_string(),
     })?;
-    let cfg: LoraConfig = serde_json::from_str(&text).map_err(|e| LlmError::Config {
-        path: cfg_path.display().to_string(),
-        message: e.to_string(),
-    })?;
-    let origin = cfg_path.display().to_string();
-    cfg.check(&origin)?;
+    let cfg = LoraConfig::parse(&text, &cfg_path.display().to_string())?;
     let wpath = dir.join("adapter_model.safetensors");
+    if !wpath.exists() && dir.join("adapter_model.bin").exists() {
+        return Err(LlmError::Read {
+            path: dir.join("adapter_model.bin").display().to_string(),
+            message: "a pickled PyTorch adapter: save it as safetensors (peft: `model.save_pretrained(dir, safe_serialization=True)`)".into(),
+        });
+    }
     let tensors = load_safetensors(&wpath)?;
     apply(model, &cfg, &tensors, &wpath.display().to_string())?;
     Ok(cfg)
@@ -201,11 +470,7 @@ pub fn load(model: &mut Llama, dir: &Path) -> Result<LoraConfig> {
 
 /// Load an adapter from its config and weights in memory (the embedded adapter).
 pub fn load_bytes(model: &mut Llama, cfg_json: &str, weights: &[u8]) -> Result<LoraConfig> {
-    let cfg: LoraConfig = serde_json::from_str(cfg_json).map_err(|e| LlmError::Config {
-        path: "embedded adapter_config.json".into(),
-        message: e.to_string(),
-    })?;
-    cfg.check("embedded adapter_config.json")?;
+    let cfg = LoraConfig::parse(cfg_json, "embedded adapter_config.json")?;
     let tensors = candle_core::safetensors::load_buffer(weights, &Device::Cpu)?;
     apply(model, &cfg, &tensors, "embedded adapter")?;
     Ok(cfg)
@@ -241,23 +506,34 @@ fn apply(
             let Some(p) = layer.proj_mut(m) else {
                 continue;
             };
-            let (out, inp) = p.weight.dims2()?;
-            if a.dims() != [cfg.r, inp] {
+            if !cfg.targets(i, m)? {
                 return Err(werr(
                     &an,
-                    format!("has shape {:?}, expected [{}, {inp}]", a.dims(), cfg.r),
+                    format!(
+                        "adapts {}, which the config's target_modules {:?} does not name",
+                        proj_path(i, m),
+                        cfg.target_modules
+                    ),
                 ));
             }
-            if b.dims() != [out, cfg.r] {
+            let r = cfg.rank(i, m)?;
+            let (out, inp) = p.weight.dims2()?;
+            if a.dims() != [r, inp] {
+                return Err(werr(
+                    &an,
+                    format!("has shape {:?}, expected [{r}, {inp}] (rank {r})", a.dims()),
+                ));
+            }
+            if b.dims() != [out, r] {
                 return Err(werr(
                     &bn,
-                    format!("has shape {:?}, expected [{out}, {}]", b.dims(), cfg.r),
+                    format!("has shape {:?}, expected [{out}, {r}] (rank {r})", b.dims()),
                 ));
             }
             p.lora = Some(LoraWeights {
                 a: a.to_dtype(candle_core::DType::F32)?,
                 b: b.to_dtype(candle_core::DType::F32)?,
-                scale: cfg.scale(),
+                scale: cfg.scale_of(i, m)?,
                 dropout: cfg.lora_dropout as f32,
                 merged: false,
             });
@@ -308,13 +584,13 @@ mod tests {
             num_key_value_heads: Some(2),
             vocab_size: 40,
             rms_norm_eps: 1e-5,
-            rope_theta: 10_000.0,
+            rope_theta: Some(10_000.0),
             max_position_embeddings: 64,
             tie_word_embeddings: true,
             hidden_act: "silu".into(),
-            rope_scaling: None,
             model_type: None,
             architectures: vec![],
+            ..LlamaConfig::embedded(0)
         }
     }
 
@@ -412,7 +688,9 @@ mod tests {
             "{err}"
         );
         let mut bad = lc.clone();
-        bad.target_modules.push("wq".into());
+        if let TargetModules::List(v) = &mut bad.target_modules {
+            v.push("wq".into());
+        }
         std::fs::write(
             dir.join("adapter_config.json"),
             serde_json::to_string(&bad).unwrap(),

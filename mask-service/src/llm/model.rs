@@ -24,6 +24,8 @@ use candle_core::{DType, Device, Tensor, Var, D};
 use hvacrl_schema::Rng;
 use serde::{Deserialize, Serialize};
 
+use super::rope::{Rope, DEFAULT_THETA};
+
 /// Errors of the language model.
 #[derive(Debug, thiserror::Error)]
 pub enum LlmError {
@@ -51,8 +53,8 @@ pub type Result<T> = std::result::Result<T, LlmError>;
 fn default_eps() -> f64 {
     1e-5
 }
-fn default_theta() -> f64 {
-    10_000.0
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 fn default_max_pos() -> usize {
     2048
@@ -75,17 +77,39 @@ pub struct LlamaConfig {
     pub vocab_size: usize,
     #[serde(default = "default_eps")]
     pub rms_norm_eps: f64,
-    #[serde(default = "default_theta")]
-    pub rope_theta: f64,
+    /// transformers 4.x: the rotary base at the top level (absent: in `rope_parameters`, or
+    /// 10,000).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rope_theta: Option<f64>,
     #[serde(default = "default_max_pos")]
     pub max_position_embeddings: usize,
     #[serde(default)]
     pub tie_word_embeddings: bool,
     #[serde(default = "default_act")]
     pub hidden_act: String,
-    /// Only `null` / absent is supported (Llama 3.1's "llama3" scaling is refused).
+    /// transformers 4.x rotary scaling (`{"rope_type": "llama3", "factor": …}`); see
+    /// [`super::rope`] for what is supported.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rope_scaling: Option<serde_json::Value>,
+    /// transformers ≥ 5: the rotary embedding with its `rope_theta`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rope_parameters: Option<serde_json::Value>,
+    /// Biases on the q/k/v/o projections.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub attention_bias: bool,
+    /// Biases on the gate/up/down projections.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub mlp_bias: bool,
+    /// Width of one head when the config gives it; only `hidden_size / num_attention_heads`
+    /// is supported.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub head_dim: Option<usize>,
+    /// Share of each head that is rotated; only 1 is supported.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub partial_rotary_factor: Option<f64>,
+    /// Megatron tensor-parallel slicing of the projections; only 1 (no slicing).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pretraining_tp: Option<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model_type: Option<String>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -105,13 +129,38 @@ impl LlamaConfig {
             num_key_value_heads: Some(2),
             vocab_size,
             rms_norm_eps: 1e-5,
-            rope_theta: 10_000.0,
+            rope_theta: Some(DEFAULT_THETA),
             max_position_embeddings: 1024,
             tie_word_embeddings: true,
             hidden_act: "silu".to_string(),
             rope_scaling: None,
+            rope_parameters: None,
+            attention_bias: false,
+            mlp_bias: false,
+            head_dim: None,
+            partial_rotary_factor: None,
+            pretraining_tp: None,
             model_type: Some("llama".to_string()),
             architectures: vec!["LlamaForCausalLM".to_string()],
+        }
+    }
+
+    /// The rotary embedding the config describes (either transformers layout).
+    pub fn rope(&self) -> std::result::Result<Rope, String> {
+        Rope::from_config(
+            self.rope_theta,
+            self.rope_scaling.as_ref(),
+            self.rope_parameters.as_ref(),
+            self.max_position_embeddings,
+        )
+    }
+
+    /// Whether projection `name` (one of [`PROJ_NAMES`]) carries a bias.
+    pub fn has_bias(&self, name: &str) -> bool {
+        if Layer::module_path(name) == "self_attn" {
+            self.attention_bias
+        } else {
+            self.mlp_bias
         }
     }
 
@@ -138,10 +187,28 @@ impl LlamaConfig {
                 self.hidden_act
             ));
         }
-        if self.rope_scaling.as_ref().is_some_and(|v| !v.is_null()) {
-            return Err("rope_scaling is not supported (expected null)".to_string());
-        }
+        self.rope()?;
         let h = self.num_attention_heads;
+        if let Some(hd) = self.head_dim {
+            if h == 0 || hd * h != self.hidden_size {
+                return Err(format!(
+                    "head_dim {hd}: only hidden_size / num_attention_heads ({} / {h}) is supported",
+                    self.hidden_size
+                ));
+            }
+        }
+        if let Some(f) = self.partial_rotary_factor {
+            if f != 1.0 {
+                return Err(format!(
+                    "partial_rotary_factor {f}: only 1 (the whole head rotated) is supported"
+                ));
+            }
+        }
+        if let Some(tp) = self.pretraining_tp {
+            if tp != 1 {
+                return Err(format!("pretraining_tp {tp}: only 1 is supported"));
+            }
+        }
         if h == 0 || !self.hidden_size.is_multiple_of(h) || !self.head_dim().is_multiple_of(2) {
             return Err(format!(
                 "hidden_size {} must split into {h} heads of even width",
@@ -181,7 +248,13 @@ impl LlamaConfig {
     pub fn parameters(&self) -> usize {
         let d = self.hidden_size;
         let kv = self.kv_heads() * self.head_dim();
-        let layer = d * d * 2 + d * kv * 2 + 3 * d * self.intermediate_size + 2 * d;
+        let f = self.intermediate_size;
+        let biases = if self.attention_bias {
+            2 * d + 2 * kv
+        } else {
+            0
+        } + if self.mlp_bias { 2 * f + d } else { 0 };
+        let layer = d * d * 2 + d * kv * 2 + 3 * d * f + 2 * d + biases;
         let head = if self.tie_word_embeddings {
             0
         } else {
@@ -204,17 +277,23 @@ pub struct LoraWeights {
     pub merged: bool,
 }
 
-/// A bias-free projection with an optional LoRA adapter.
+/// A projection (with a bias where the config asks for one) and an optional LoRA adapter.
 #[derive(Clone, Debug)]
 pub struct Proj {
     /// `[out, in]`.
     pub weight: Tensor,
+    /// `[out]` (`attention_bias` / `mlp_bias`).
+    pub bias: Option<Tensor>,
     pub lora: Option<LoraWeights>,
 }
 
 impl Proj {
     fn forward(&self, x: &Tensor, drop: Option<&mut Rng>) -> Result<Tensor> {
         let y = x.matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
         match &self.lora {
             Some(l) if !l.merged => {
                 let xd = match drop {
@@ -404,11 +483,11 @@ pub struct Llama {
 fn rope_tables(cfg: &LlamaConfig, dev: &Device) -> Result<(Tensor, Tensor)> {
     let hd = cfg.head_dim();
     let n = cfg.max_position_embeddings;
+    let inv_freq = cfg.rope().map_err(LlmError::Invalid)?.inv_freq(hd);
     let mut cos = Vec::with_capacity(n * hd / 2);
     let mut sin = Vec::with_capacity(n * hd / 2);
     for p in 0..n {
-        for i in 0..hd / 2 {
-            let inv = 1.0 / cfg.rope_theta.powf(2.0 * i as f64 / hd as f64);
+        for &inv in &inv_freq {
             let a = p as f64 * inv;
             cos.push(a.cos() as f32);
             sin.push(a.sin() as f32);
@@ -418,6 +497,13 @@ fn rope_tables(cfg: &LlamaConfig, dev: &Device) -> Result<(Tensor, Tensor)> {
         Tensor::from_vec(cos, (n, hd / 2), dev)?,
         Tensor::from_vec(sin, (n, hd / 2), dev)?,
     ))
+}
+
+/// The rotary inverse-frequency buffers older transformers versions saved with a
+/// checkpoint (`model.layers.{i}.self_attn.rotary_emb.inv_freq`): recomputed from the
+/// config, as transformers does.
+fn is_rope_buffer(name: &str) -> bool {
+    name.ends_with(".rotary_emb.inv_freq")
 }
 
 /// The named trainable variables of a freshly initialised model.
@@ -438,7 +524,9 @@ impl Llama {
         let dev = Device::Cpu;
         let d = cfg.hidden_size;
         let kv = cfg.kv_heads() * cfg.head_dim();
+        let used = std::cell::RefCell::new(std::collections::HashSet::<String>::new());
         let get = |name: &str, shape: &[usize]| -> Result<Tensor> {
+            used.borrow_mut().insert(name.to_string());
             let t = tensors.get(name).ok_or_else(|| LlmError::Weight {
                 path: origin.to_string(),
                 name: name.to_string(),
@@ -454,8 +542,15 @@ impl Llama {
             Ok(t.to_dtype(DType::F32)?.to_device(&dev)?)
         };
         let proj = |i: usize, name: &str, shape: &[usize]| -> Result<Proj> {
+            let path = proj_path(i, name);
+            let biased = cfg.has_bias(name);
             Ok(Proj {
-                weight: get(&format!("{}.weight", proj_path(i, name)), shape)?,
+                weight: get(&format!("{path}.weight"), shape)?,
+                bias: if biased {
+                    Some(get(&format!("{path}.bias"), &shape[..1])?)
+                } else {
+                    None
+                },
                 lora: None,
             })
         };
@@ -484,6 +579,30 @@ impl Llama {
             Some(get("lm_head.weight", &[cfg.vocab_size, d])?)
         };
         let norm = get("model.norm.weight", &[d])?;
+        let used = used.into_inner();
+        let mut leftover: Vec<&String> = tensors
+            .keys()
+            .filter(|k| !used.contains(*k) && !is_rope_buffer(k))
+            .collect();
+        if !leftover.is_empty() {
+            leftover.sort();
+            let n = leftover.len();
+            let hint = if leftover.iter().any(|k| k.ends_with(".bias")) {
+                " (biases: the config's attention_bias / mlp_bias say whether the model has them)"
+            } else if leftover.iter().any(|k| k.contains("lora_")) {
+                " (LoRA tensors belong in an adapter directory, loaded with --adapter)"
+            } else {
+                ""
+            };
+            return Err(LlmError::Weight {
+                path: origin.to_string(),
+                name: leftover[0].clone(),
+                message: format!(
+                    "is not part of a Llama with this config ({n} such tensor(s), e.g. {:?}){hint}",
+                    &leftover[..n.min(3)]
+                ),
+            });
+        }
         let (cos, sin) = rope_tables(&cfg, &dev)?;
         Ok(Llama {
             cfg,
@@ -510,10 +629,13 @@ impl Llama {
         let mut vars: NamedVars = Vec::new();
         let mut tensors = HashMap::new();
         let resid = 0.02 / (2.0 * cfg.num_hidden_layers as f64).sqrt();
+        // std > 0: normal(0, std); 0: ones (norms); < 0: zeros (biases).
         let mut add = |name: String, shape: &[usize], std: f64| -> Result<()> {
             let n: usize = shape.iter().product();
             let data: Vec<f32> = if std == 0.0 {
                 vec![1.0; n]
+            } else if std < 0.0 {
+                vec![0.0; n]
             } else {
                 (0..n).map(|_| (rng.normal() * std) as f32).collect()
             };
@@ -538,6 +660,9 @@ impl Llama {
                 ("down_proj", [d, f], resid),
             ] {
                 add(format!("{}.weight", proj_path(i, name)), &shape, std)?;
+                if cfg.has_bias(name) {
+                    add(format!("{}.bias", proj_path(i, name)), &shape[..1], -1.0)?;
+                }
             }
             add(
                 format!("model.layers.{i}.input_layernorm.weight"),
@@ -609,6 +734,9 @@ impl Llama {
             for name in PROJ_NAMES {
                 if let Some(p) = l.proj(name) {
                     m.insert(format!("{}.weight", proj_path(i, name)), p.weight.clone());
+                    if let Some(b) = &p.bias {
+                        m.insert(format!("{}.bias", proj_path(i, name)), b.clone());
+                    }
                 }
             }
             m.insert(
@@ -992,13 +1120,13 @@ mod tests {
             num_key_value_heads: Some(2),
             vocab_size: 40,
             rms_norm_eps: 1e-5,
-            rope_theta: 10_000.0,
+            rope_theta: Some(10_000.0),
             max_position_embeddings: 64,
             tie_word_embeddings: tied,
             hidden_act: "silu".into(),
-            rope_scaling: None,
             model_type: Some("llama".into()),
             architectures: vec![],
+            ..LlamaConfig::embedded(0)
         }
     }
 
@@ -1028,12 +1156,12 @@ mod tests {
             let r = 1.0 / (ms + c.rms_norm_eps as f32).sqrt();
             x.iter().zip(g).map(|(v, g)| v * r * g).collect()
         };
+        let inv_freq = c.rope().unwrap().inv_freq(hd);
         let rope = |x: &mut [f32], p: usize| {
             let half = hd / 2;
             let orig = x.to_vec();
             for i in 0..hd {
-                let j = i % half;
-                let inv = 1.0 / c.rope_theta.powf(2.0 * j as f64 / hd as f64);
+                let inv = inv_freq[i % half];
                 let (s, co) = ((p as f64 * inv).sin() as f32, (p as f64 * inv).cos() as f32);
                 let rot = if i < half {
                     -orig[i + half]
@@ -1114,6 +1242,35 @@ mod tests {
         let gn = m.norm.to_vec1::<f32>().unwrap();
         let head = mat(m.head());
         xs.iter().map(|x| lin(&head, &rms(x, &gn))).collect()
+    }
+
+    /// With `attention_bias` and `mlp_bias` every projection has a `[out]` bias, counted by
+    /// `parameters()`, saved and loaded back, and a bias changes the logits.
+    #[test]
+    fn biases_are_counted_saved_and_applied() {
+        let mut cfg = tiny_cfg(false);
+        cfg.attention_bias = true;
+        cfg.mlp_bias = true;
+        let (m, vars) = Llama::init(cfg.clone(), 4).unwrap();
+        let total: usize = vars.iter().map(|(_, v)| v.elem_count()).sum();
+        assert_eq!(cfg.parameters(), total);
+        assert!(vars.iter().any(|(n, _)| n.ends_with("mlp.down_proj.bias")));
+        let ids = Tensor::from_slice(&[1u32, 2, 3], (1, 3), &Device::Cpu).unwrap();
+        let before = m.forward_train(&ids, None).unwrap().flatten_all().unwrap();
+        let mut shifted = m.clone();
+        let b = shifted.layers[1].v_proj.bias.as_ref().unwrap();
+        shifted.layers[1].v_proj.bias = Some(b.affine(1.0, 0.5).unwrap());
+        let after = shifted.forward_train(&ids, None).unwrap().flatten_all().unwrap();
+        let diff = (before - after).unwrap().abs().unwrap().max(0).unwrap();
+        assert!(diff.to_scalar::<f32>().unwrap() > 1e-4);
+        let dir = std::env::temp_dir().join(format!("hvacrl-bias-{}", std::process::id()));
+        shifted.save_dir(&dir).unwrap();
+        let back = Llama::load_dir(&dir).unwrap();
+        assert_eq!(back.cfg, shifted.cfg);
+        let x = back.forward_train(&ids, None).unwrap().flatten_all().unwrap();
+        let y = shifted.forward_train(&ids, None).unwrap().flatten_all().unwrap();
+        assert_eq!(x.to_vec1::<f32>().unwrap(), y.to_vec1::<f32>().unwrap());
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     fn close(a: &[f32], b: &[f32], tol: f32) {
