@@ -324,7 +324,6 @@ pub struct LabelsConfig {
     /// Widen each FCU's set by the levels up to this many steps below a kept level
     /// (less airflow; 0: none).
     pub dilate_down: u32,
-    pub train_share: f64,
 }
 
 /// The tuned rule baseline: a thermostat family searched on the training days.

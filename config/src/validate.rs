@@ -470,7 +470,6 @@ impl Config {
         ] {
             non_negative(k, v)?;
         }
-        within("labels.train_share", l.train_share, 0.0, 1.0)?;
         if l.weight_zone_temp + l.weight_occupancy + l.weight_outdoor_temp == 0.0
             && l.weight_prev_levels + l.weight_time == 0.0
         {

@@ -3,9 +3,12 @@
 //! user with a GPU can fine-tune Llama-3-8B as the paper did, and in a compact binary form
 //! for the project's own training.
 //!
-//! Splits are by day: the episode config's held-out days form `test`; of the remaining
-//! days a share `1 - labels.train_share` (at least one day) forms `val`, picked by a fixed
-//! seed; the rest `train`.
+//! One split and one labelling, the same as `llm finetune`, `llm pretrain` and `llm eval`
+//! use: the episode config's held-out days form `test`; of the remaining days a share
+//! `[llm] validation_share` (at least one day when the share is above 0, never all) forms
+//! `val`, picked by a fixed seed ([`validation_days`]); the rest `train`. The kNN index
+//! holds only the non-held-out days: their states are labelled leave-one-out, the held-out
+//! states against it, so no target draws on a held-out day's operator actions.
 
 use std::io::Write;
 use std::path::Path;
@@ -99,38 +102,80 @@ pub struct DaySplit {
     pub test: Vec<Date>,
 }
 
+/// The validation days among `days` (the non-held-out days, in order): a share `share`
+/// of them, at least one when `share > 0`, never all; picked with a fixed seed. The one
+/// rule `labels build` and the language model's training and evaluation share.
+pub fn validation_days(mut days: Vec<String>, share: f64) -> Vec<String> {
+    days.dedup();
+    let wanted = (share * days.len() as f64).round() as usize;
+    let n_val = wanted
+        .max(usize::from(share > 0.0))
+        .min(days.len().saturating_sub(1));
+    let mut rng = Rng::seed_from_u64(0x006c_6c6d_7661);
+    let mut val = Vec::new();
+    for _ in 0..n_val {
+        let i = rng.below(days.len() as u64) as usize;
+        val.push(days.remove(i));
+    }
+    val.sort();
+    val
+}
+
 /// The splits by day.
 pub fn split_days(record: &Record, cfg: &Config) -> Result<DaySplit, ExportError> {
     let test = config_days(record, "heldout_days", &cfg.episodes.heldout_days)
         .map_err(|e| ExportError::Invalid(e.to_string()))?;
-    let mut rest: Vec<Date> = record
+    let rest: Vec<String> = record
+        .days()
+        .iter()
+        .filter(|d| !test.contains(d))
+        .map(|d| d.to_string())
+        .collect();
+    let val_names = validation_days(rest, cfg.llm.validation_share);
+    let (val, train): (Vec<Date>, Vec<Date>) = record
         .days()
         .iter()
         .copied()
         .filter(|d| !test.contains(d))
-        .collect();
-    let n_val = (((1.0 - cfg.labels.train_share) * rest.len() as f64).round() as usize)
-        .clamp(1, rest.len().saturating_sub(1).max(1));
-    let mut rng = Rng::seed_from_u64(0x6c6162656c73);
-    let mut val = Vec::new();
-    for _ in 0..n_val.min(rest.len()) {
-        let i = rng.below(rest.len() as u64) as usize;
-        val.push(rest.remove(i));
-    }
-    val.sort();
-    Ok(DaySplit {
-        train: rest,
-        val,
-        test,
-    })
+        .partition(|d| val_names.contains(&d.to_string()));
+    Ok(DaySplit { train, val, test })
 }
 
-/// Build the labels of the whole record.
-pub fn build_labels(record: &Record, cfg: &Config) -> (Dataset, KnnIndex, Vec<KnnLabel>) {
+/// The record's states and their kNN labels: an index over the states outside the
+/// held-out days labels those leave-one-out and the held-out states as new queries. The
+/// labels are in the dataset's order; the index is returned for further queries.
+pub fn build_labels(
+    record: &Record,
+    cfg: &Config,
+) -> Result<(Dataset, KnnIndex, Vec<KnnLabel>), ExportError> {
+    let heldout: Vec<String> = config_days(record, "heldout_days", &cfg.episodes.heldout_days)
+        .map_err(|e| ExportError::Invalid(e.to_string()))?
+        .iter()
+        .map(|d| d.to_string())
+        .collect();
     let data = Dataset::build(record, cfg);
-    let index = KnnIndex::build(&data, &cfg.labels);
-    let labels = index.label_all(&data);
-    (data, index, labels)
+    let (fit, _) = data.split_off_days(&heldout);
+    if fit.samples.is_empty() {
+        return Err(ExportError::Invalid(format!(
+            "the record has no states outside the held-out days {heldout:?}"
+        )));
+    }
+    let index = KnnIndex::build(&fit, &cfg.labels);
+    // `split_off_days` keeps the order: the j-th non-held-out state is the index's j-th.
+    let mut j = 0;
+    let labels = data
+        .samples
+        .iter()
+        .map(|s| {
+            if heldout.contains(&s.date) {
+                index.label(&s.step_features(), None)
+            } else {
+                j += 1;
+                index.label(&s.step_features(), Some(j - 1))
+            }
+        })
+        .collect();
+    Ok((data, index, labels))
 }
 
 /// Write `train.jsonl`, `val.jsonl`, `test.jsonl`, `dataset_info.json` and `labels.bin`
@@ -141,7 +186,7 @@ pub fn write_dataset(
     out: &Path,
 ) -> Result<LabelsReport, ExportError> {
     std::fs::create_dir_all(out).map_err(io(out))?;
-    let (data, _, labels) = build_labels(record, cfg);
+    let (data, _, labels) = build_labels(record, cfg)?;
     let DaySplit { train, val, test } = split_days(record, cfg)?;
     let split_of = |date: &str| -> Split {
         if test.iter().any(|d| d.to_string() == date) {
@@ -269,6 +314,34 @@ mod tests {
             assert_eq!(v["input"].as_str().unwrap().lines().count(), 5);
             let parsed = crate::parse::parse_mask_output(v["output"].as_str().unwrap()).unwrap();
             assert_eq!(parsed.mask.bits(), s.mask);
+        }
+        // One labelling and one split with the language model's training and evaluation:
+        // the index holds the non-held-out days only (held-out states are new queries, the
+        // others leave-one-out), and the validation days are `validation_days`'.
+        let data = Dataset::build(&record, &cfg);
+        let (fit, test) = data.split_off_days(&cfg.episodes.heldout_days);
+        let index = KnnIndex::build(&fit, &cfg.labels);
+        let fit_days: Vec<String> = fit.samples.iter().map(|s| s.date.clone()).collect();
+        assert_eq!(
+            r.val_days,
+            validation_days(fit_days, cfg.llm.validation_share)
+        );
+        let held: Vec<&LabelledSample> = file
+            .samples
+            .iter()
+            .filter(|s| s.split == Split::Test)
+            .collect();
+        assert_eq!(held.len(), test.samples.len());
+        for (s, t) in held.iter().zip(&test.samples) {
+            assert_eq!(s.mask, index.label(&t.step_features(), None).mask.bits());
+        }
+        let kept: Vec<&LabelledSample> = file
+            .samples
+            .iter()
+            .filter(|s| s.split != Split::Test)
+            .collect();
+        for (j, (s, f)) in kept.iter().zip(&fit.samples).enumerate().step_by(53) {
+            assert_eq!(s.mask, index.label(&f.step_features(), Some(j)).mask.bits());
         }
         let info: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join("dataset_info.json")).unwrap())

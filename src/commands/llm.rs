@@ -19,7 +19,7 @@ use hvacrl_mask::llm::embedded;
 use hvacrl_mask::llm::eval::{direct_quality, mask_quality, EvalState};
 use hvacrl_mask::llm::lora::{self, LoraConfig};
 use hvacrl_mask::llm::model::{Llama, LlamaConfig};
-use hvacrl_mask::llm::tokenizer::VOCAB_SIZE;
+use hvacrl_mask::llm::tokenizer::{ByteTokenizer, BOS_ID, EOS_ID, PAD_ID, VOCAB_SIZE};
 use hvacrl_mask::llm::train::{train, CurvePoint, LossOn, TrainOptions};
 use hvacrl_schema::Rng;
 use hvacrl_sim::episode::DayLibrary;
@@ -168,21 +168,9 @@ impl LlmData {
         let index = KnnIndex::build(&fit, &cfg.labels);
         let all = record_states(&fit, &index, true);
         // validation: a share of the non-held-out days (by day, so neighbouring 5-minute
-        // states do not sit on both sides), fixed seed
-        let mut days: Vec<String> = fit.samples.iter().map(|s| s.date.clone()).collect();
-        days.dedup();
-        // at least one validation day when asked for, never every day
-        let wanted = (cfg.llm.validation_share * days.len() as f64).round() as usize;
-        let n_val = wanted
-            .max(usize::from(cfg.llm.validation_share > 0.0))
-            .min(days.len().saturating_sub(1));
-        let mut rng = Rng::seed_from_u64(0x006c_6c6d_7661);
-        let mut val_days = Vec::new();
-        for _ in 0..n_val {
-            let i = rng.below(days.len() as u64) as usize;
-            val_days.push(days.remove(i));
-        }
-        val_days.sort();
+        // states do not sit on both sides), the rule `labels build` exports with
+        let days: Vec<String> = fit.samples.iter().map(|s| s.date.clone()).collect();
+        let val_days = hvacrl_mask::export::validation_days(days, cfg.llm.validation_share);
         let (mut train, mut val) = (Vec::new(), Vec::new());
         let (mut train_logged, mut val_logged) = (Vec::new(), Vec::new());
         for (s, l) in fit.samples.iter().zip(all) {
@@ -401,6 +389,9 @@ fn base_config(cfg: &Config) -> LlamaConfig {
     c.num_key_value_heads = Some(m.num_kv_heads as usize);
     c.intermediate_size = m.intermediate_size as usize;
     c.max_position_embeddings = m.max_positions as usize;
+    c.bos_token_id = Some(BOS_ID.into());
+    c.eos_token_id = Some(EOS_ID.into());
+    c.pad_token_id = Some(PAD_ID.into());
     c
 }
 
@@ -494,6 +485,9 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
                 &mut || model.save_dir(&out),
             )?;
             model.save_dir(&out)?;
+            // transformers' AutoTokenizer and generate() read these beside config.json.
+            ByteTokenizer::write_hf_files(&out, model.cfg.max_position_embeddings)
+                .with_context(|| format!("writing the tokenizer files into {}", out.display()))?;
             write_curve(&out, "Base model pretraining (all tokens)", &curve)?;
             let params = model.cfg.parameters();
             let s = summarize(

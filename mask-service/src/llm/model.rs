@@ -110,6 +110,14 @@ pub struct LlamaConfig {
     /// Megatron tensor-parallel slicing of the projections; only 1 (no slicing).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pretraining_tp: Option<usize>,
+    /// Special token ids (Llama 3 gives a list of EOS ids); written so that transformers'
+    /// `generate()` knows where a sequence ends. The decoder takes them from the tokenizer.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bos_token_id: Option<serde_json::Value>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eos_token_id: Option<serde_json::Value>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pad_token_id: Option<serde_json::Value>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model_type: Option<String>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -140,6 +148,9 @@ impl LlamaConfig {
             head_dim: None,
             partial_rotary_factor: None,
             pretraining_tp: None,
+            bos_token_id: None,
+            eos_token_id: None,
+            pad_token_id: None,
             model_type: Some("llama".to_string()),
             architectures: vec!["LlamaForCausalLM".to_string()],
         }
@@ -1260,15 +1271,27 @@ mod tests {
         let mut shifted = m.clone();
         let b = shifted.layers[1].v_proj.bias.as_ref().unwrap();
         shifted.layers[1].v_proj.bias = Some(b.affine(1.0, 0.5).unwrap());
-        let after = shifted.forward_train(&ids, None).unwrap().flatten_all().unwrap();
+        let after = shifted
+            .forward_train(&ids, None)
+            .unwrap()
+            .flatten_all()
+            .unwrap();
         let diff = (before - after).unwrap().abs().unwrap().max(0).unwrap();
         assert!(diff.to_scalar::<f32>().unwrap() > 1e-4);
         let dir = std::env::temp_dir().join(format!("hvacrl-bias-{}", std::process::id()));
         shifted.save_dir(&dir).unwrap();
         let back = Llama::load_dir(&dir).unwrap();
         assert_eq!(back.cfg, shifted.cfg);
-        let x = back.forward_train(&ids, None).unwrap().flatten_all().unwrap();
-        let y = shifted.forward_train(&ids, None).unwrap().flatten_all().unwrap();
+        let x = back
+            .forward_train(&ids, None)
+            .unwrap()
+            .flatten_all()
+            .unwrap();
+        let y = shifted
+            .forward_train(&ids, None)
+            .unwrap()
+            .flatten_all()
+            .unwrap();
         assert_eq!(x.to_vec1::<f32>().unwrap(), y.to_vec1::<f32>().unwrap());
         std::fs::remove_dir_all(&dir).ok();
     }

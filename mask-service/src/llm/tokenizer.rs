@@ -118,6 +118,110 @@ impl ByteTokenizer {
     }
 }
 
+/// Names of the [`ByteTokenizer`]'s special tokens in its Hugging Face files.
+pub const BOS_TEXT: &str = "<|bos|>";
+/// End of sequence.
+pub const EOS_TEXT: &str = "<|eos|>";
+/// Padding.
+pub const PAD_TEXT: &str = "<|pad|>";
+
+impl ByteTokenizer {
+    /// The vocabulary as a Hugging Face `tokenizer.json`: a BPE model without merges whose
+    /// 256 byte tokens `<0x00>`…`<0xFF>` take every byte (`byte_fallback`, as
+    /// SentencePiece-converted Llama tokenizers do), BOS/EOS/PAD and six unused ids as
+    /// special added tokens, the 15 level sets as added tokens with their text (matched
+    /// longest first, as [`ByteTokenizer::encode_with_sets`] does), BOS prepended to every
+    /// encoding (the prompts start with it). `AutoTokenizer` then gives the ids hvacrl's
+    /// prompts and targets use.
+    pub fn hf_tokenizer_json() -> serde_json::Value {
+        use serde_json::json;
+        let vocab: serde_json::Map<String, serde_json::Value> = (0..256u32)
+            .map(|b| (format!("<0x{b:02X}>"), json!(b)))
+            .collect();
+        let added = |id: u32, content: &str, special: bool| {
+            json!({"id": id, "content": content, "single_word": false, "lstrip": false,
+                   "rstrip": false, "normalized": false, "special": special})
+        };
+        let mut added_tokens = vec![
+            added(BOS_ID, BOS_TEXT, true),
+            added(EOS_ID, EOS_TEXT, true),
+            added(PAD_ID, PAD_TEXT, true),
+        ];
+        for bits in 1..=15u32 {
+            added_tokens.push(added(
+                SET_TOKEN_BASE + bits,
+                SET_TEXTS[bits as usize - 1],
+                false,
+            ));
+        }
+        for (i, id) in (SET_TOKEN_BASE + 16..VOCAB_SIZE as u32).enumerate() {
+            added_tokens.push(added(id, &format!("<|unused{i}|>"), true));
+        }
+        let bos = json!({"SpecialToken": {"id": BOS_TEXT, "type_id": 0}});
+        json!({
+            "version": "1.0",
+            "truncation": null,
+            "padding": null,
+            "added_tokens": added_tokens,
+            "normalizer": null,
+            "pre_tokenizer": null,
+            "post_processor": {
+                "type": "TemplateProcessing",
+                "single": [bos, {"Sequence": {"id": "A", "type_id": 0}}],
+                "pair": [bos, {"Sequence": {"id": "A", "type_id": 0}}, {"Sequence": {"id": "B", "type_id": 1}}],
+                "special_tokens": {BOS_TEXT: {"id": BOS_TEXT, "ids": [BOS_ID], "tokens": [BOS_TEXT]}}
+            },
+            "decoder": {"type": "Sequence", "decoders": [{"type": "ByteFallback"}, {"type": "Fuse"}]},
+            "model": {
+                "type": "BPE", "dropout": null, "unk_token": null,
+                "continuing_subword_prefix": null, "end_of_word_suffix": null,
+                "fuse_unk": false, "byte_fallback": true, "ignore_merges": false,
+                "vocab": vocab, "merges": []
+            }
+        })
+    }
+
+    /// `tokenizer_config.json` for [`ByteTokenizer::hf_tokenizer_json`].
+    pub fn hf_tokenizer_config(max_positions: usize) -> serde_json::Value {
+        serde_json::json!({
+            "tokenizer_class": "PreTrainedTokenizerFast",
+            "bos_token": BOS_TEXT,
+            "eos_token": EOS_TEXT,
+            "pad_token": PAD_TEXT,
+            "model_max_length": max_positions,
+            "clean_up_tokenization_spaces": false,
+            "padding_side": "left"
+        })
+    }
+
+    /// `generation_config.json`: the special ids, so `generate()` stops at EOS.
+    pub fn hf_generation_config() -> serde_json::Value {
+        serde_json::json!({
+            "bos_token_id": BOS_ID,
+            "eos_token_id": EOS_ID,
+            "pad_token_id": PAD_ID
+        })
+    }
+
+    /// Write the three files beside a base model's `config.json` in `dir`.
+    pub fn write_hf_files(dir: &std::path::Path, max_positions: usize) -> std::io::Result<()> {
+        for (name, v) in [
+            ("tokenizer.json", Self::hf_tokenizer_json()),
+            (
+                "tokenizer_config.json",
+                Self::hf_tokenizer_config(max_positions),
+            ),
+            ("generation_config.json", Self::hf_generation_config()),
+        ] {
+            let text = serde_json::to_string_pretty(&v).map_err(std::io::Error::other)?;
+            let tmp = dir.join(format!("{name}.tmp"));
+            std::fs::write(&tmp, text + "\n")?;
+            std::fs::rename(&tmp, dir.join(name))?;
+        }
+        Ok(())
+    }
+}
+
 impl Tokenizer for ByteTokenizer {
     fn vocab_size(&self) -> usize {
         VOCAB_SIZE
@@ -393,6 +497,59 @@ mod hf {
 
 #[cfg(test)]
 mod tests {
+
+    /// The tokenizer files shipped beside the embedded base are the ones
+    /// [`ByteTokenizer::write_hf_files`] writes (regenerate: `HVACRL_BLESS=1 cargo test -p
+    /// hvacrl-mask --lib shipped_tokenizer`), and say what the byte vocabulary is: byte b
+    /// is `<0xbb>` = id b, the specials and the set tokens at their ids.
+    #[test]
+    fn shipped_tokenizer_files_are_the_byte_vocabulary() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/llm/base");
+        let cfg: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap())
+                .unwrap();
+        let max = cfg["max_position_embeddings"].as_u64().unwrap() as usize;
+        if std::env::var_os("HVACRL_BLESS").is_some() {
+            ByteTokenizer::write_hf_files(&dir, max).unwrap();
+        }
+        let read = |name: &str| -> serde_json::Value {
+            serde_json::from_str(&std::fs::read_to_string(dir.join(name)).unwrap()).unwrap()
+        };
+        assert_eq!(read("tokenizer.json"), ByteTokenizer::hf_tokenizer_json());
+        assert_eq!(
+            read("tokenizer_config.json"),
+            ByteTokenizer::hf_tokenizer_config(max)
+        );
+        assert_eq!(
+            read("generation_config.json"),
+            ByteTokenizer::hf_generation_config()
+        );
+        for (key, id) in [
+            ("bos_token_id", BOS_ID),
+            ("eos_token_id", EOS_ID),
+            ("pad_token_id", PAD_ID),
+        ] {
+            assert_eq!(cfg[key], id, "config.json {key}");
+        }
+        let t = ByteTokenizer::hf_tokenizer_json();
+        let vocab = t["model"]["vocab"].as_object().unwrap();
+        assert_eq!(vocab.len(), 256);
+        assert_eq!(vocab["<0x41>"], 65);
+        let added = t["added_tokens"].as_array().unwrap();
+        assert_eq!(
+            vocab.len() + added.len(),
+            VOCAB_SIZE,
+            "every embedding row has a token"
+        );
+        let tok = ByteTokenizer;
+        for a in added {
+            let id = a["id"].as_u64().unwrap() as u32;
+            match tok.token_bytes(id) {
+                Some(b) => assert_eq!(a["content"].as_str().unwrap().as_bytes(), b, "id {id}"),
+                None => assert_eq!(a["special"], true, "id {id}"),
+            }
+        }
+    }
     use super::*;
     use crate::render_mask_output;
     use hvacrl_schema::{Mask, Rng};
