@@ -57,6 +57,9 @@ fn pretrain_then_finetune_then_eval_round_trip() {
     for f in [
         "config.json",
         "model.safetensors",
+        "tokenizer.json",
+        "tokenizer_config.json",
+        "generation_config.json",
         "curve.csv",
         "loss.png",
         "train.json",
@@ -96,4 +99,63 @@ fn pretrain_then_finetune_then_eval_round_trip() {
     let out = hvacrl(&s.0, &["llm", "eval", "--base", "nowhere"]);
     assert!(!out.status.success());
     assert!(stderr(&out).contains("nowhere"), "{}", stderr(&out));
+}
+
+/// `llm generate`: the prompt (BOS, header, window, answer mark), the first token's top
+/// logits in order, the greedy continuation ending at EOS, and a constrained answer that
+/// parses; a state the record does not have is named.
+#[test]
+fn llm_generate_shows_what_the_model_says_for_a_state() {
+    let s = Scratch::new("llm-generate");
+    let v = json(&hvacrl(
+        &s.0,
+        &[
+            "llm",
+            "generate",
+            "--day",
+            "2021-08-07",
+            "--step",
+            "30",
+            "--top",
+            "5",
+            "--json",
+        ],
+    ));
+    let i = &v["inspection"];
+    let ids: Vec<u64> = i["prompt_ids"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_u64().unwrap())
+        .collect();
+    assert_eq!(ids[0], 256, "BOS first: {v}");
+    let text = i["prompt_text"].as_str().unwrap();
+    assert!(
+        text.starts_with("hvacrl: feasible fan-level sets") && text.ends_with("=>"),
+        "{text}"
+    );
+    // every prompt byte is its own id after BOS
+    assert_eq!(
+        &ids[1..],
+        text.bytes().map(u64::from).collect::<Vec<_>>().as_slice()
+    );
+    let top = i["first_top"].as_array().unwrap();
+    assert_eq!(top.len(), 5);
+    let logits: Vec<f64> = top.iter().map(|t| t["logit"].as_f64().unwrap()).collect();
+    assert!(logits.windows(2).all(|w| w[0] >= w[1]), "{logits:?}");
+    assert_eq!(i["greedy_stopped_at_eos"], true, "{v}");
+    let answer = i["constrained_text"].as_str().unwrap();
+    let parsed: serde_json::Value =
+        serde_json::from_str(answer).expect("the constrained answer is JSON");
+    assert!(parsed["recommendations"]["FCU_7"].is_array(), "{answer}");
+    let out = hvacrl(
+        &s.0,
+        &["llm", "generate", "--day", "2021-09-01", "--step", "3"],
+    );
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("2021-09-01") && stderr(&out).contains("2021-08-07"),
+        "{}",
+        stderr(&out)
+    );
 }

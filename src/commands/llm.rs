@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{Context as _, Result};
+use anyhow::{bail, Context as _, Result};
 use clap::{Subcommand, ValueEnum};
 use hvacrl_config::Config;
 use hvacrl_learner::report::figures::loss_curves;
@@ -111,6 +111,37 @@ pub enum LlmCmd {
         /// is the embedded one, none otherwise).
         #[arg(long)]
         adapter: Option<PathBuf>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// What the model says for one recorded state, for cross-checks from outside (e.g.
+    /// against transformers' `generate()`): the prompt's ids and text, the most likely
+    /// first tokens with their logits, the greedy continuation without the grammar and the
+    /// constrained answer hvacrl decodes.
+    Generate {
+        /// The state's day (YYYY-MM-DD, any day of the record).
+        #[arg(long)]
+        day: String,
+        /// The state's control step of that day (0 = 09:00).
+        #[arg(long)]
+        step: u32,
+        /// Which model: the mask sets or the direct-control answers.
+        #[arg(long, value_enum, default_value = "mask")]
+        task: TaskArg,
+        /// Base model directory (default: the embedded model).
+        #[arg(long)]
+        base: Option<PathBuf>,
+        /// LoRA adapter directory (default: the embedded adapter of the task when the base
+        /// is the embedded one, none otherwise).
+        #[arg(long)]
+        adapter: Option<PathBuf>,
+        /// First tokens listed, by logit.
+        #[arg(long, default_value_t = 10)]
+        top: usize,
+        /// Most tokens of the unconstrained greedy continuation.
+        #[arg(long, default_value_t = 400)]
+        max_tokens: usize,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -574,6 +605,72 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
                 started.elapsed().as_secs_f64(),
             );
             print_summary(&out, &s, json)
+        }
+        LlmCmd::Generate {
+            day,
+            step,
+            task,
+            base,
+            adapter,
+            top,
+            max_tokens,
+            json,
+        } => {
+            let cfg = ctx.config()?;
+            let record = ctx.record(&cfg)?;
+            let data = hvacrl_mask::dataset::Dataset::build(&record, &cfg);
+            let Some(i) = data
+                .samples
+                .iter()
+                .position(|s| s.date == day && s.step == step)
+            else {
+                let days: Vec<&str> = {
+                    let mut d: Vec<&str> = data.samples.iter().map(|s| s.date.as_str()).collect();
+                    d.dedup();
+                    d
+                };
+                bail!(
+                    "no recorded state on {day} at step {step}: the record's days are {} and a day's steps run 0..{}",
+                    days.join(", "),
+                    cfg.episodes.steps_per_episode()
+                );
+            };
+            let task: Task = task.into();
+            let model = load_model(base.as_deref(), adapter.as_deref(), task)?;
+            let lm = LlmModel::new(&model, task, decode_options(&cfg))?;
+            let window = data.window(i);
+            let out = lm.inspect(&window, top, max_tokens)?;
+            if json {
+                let v = serde_json::json!({
+                    "day": day,
+                    "step": step,
+                    "task": task.name(),
+                    "inspection": out,
+                });
+                println!("{}", serde_json::to_string_pretty(&v)?);
+                return Ok(());
+            }
+            println!(
+                "prompt ({} tokens):\n{}",
+                out.prompt_ids.len(),
+                out.prompt_text
+            );
+            println!("first token, top {}:", out.first_top.len());
+            for t in &out.first_top {
+                println!("  {:>5}  {:>10.4}  {:?}", t.id, t.logit, t.text);
+            }
+            println!(
+                "greedy, no grammar ({} tokens, {}):\n{}",
+                out.greedy_ids.len(),
+                if out.greedy_stopped_at_eos {
+                    "ended at EOS"
+                } else {
+                    "stopped at the token limit"
+                },
+                out.greedy_text
+            );
+            println!("constrained (hvacrl's answer):\n{}", out.constrained_text);
+            Ok(())
         }
         LlmCmd::Eval {
             task,

@@ -55,6 +55,32 @@ pub struct Decoded {
     pub output_tokens: usize,
 }
 
+/// One of the most likely next tokens.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct TopToken {
+    pub id: u32,
+    /// Its text (empty for special tokens).
+    pub text: String,
+    pub logit: f32,
+}
+
+/// [`LlmModel::inspect`]'s answer.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Inspection {
+    /// BOS, the task header, the window and the answer mark.
+    pub prompt_ids: Vec<u32>,
+    pub prompt_text: String,
+    /// The most likely first tokens after the prompt, by logit (ties: lower id first).
+    pub first_top: Vec<TopToken>,
+    /// Greedy decoding without the grammar (what `generate(do_sample=False)` gives).
+    pub greedy_ids: Vec<u32>,
+    pub greedy_text: String,
+    /// Whether the greedy run ended at EOS (else at the token limit).
+    pub greedy_stopped_at_eos: bool,
+    /// The answer under the output grammar (what masks are parsed from).
+    pub constrained_text: String,
+}
+
 /// A language model ready to answer one task.
 pub struct LlmModel {
     engine: Engine,
@@ -244,6 +270,77 @@ impl LlmModel {
                 output_tokens: n,
             })
             .collect())
+    }
+
+    /// What the model says for one window, for cross-checks from outside (`hvacrl llm
+    /// generate`): the prompt's ids and text, the `top` most likely first tokens after the
+    /// prompt (unconstrained), the greedy continuation without the grammar up to EOS or
+    /// `max_tokens`, and the constrained answer hvacrl decodes.
+    pub fn inspect(&self, window: &ObsWindow, top: usize, max_tokens: usize) -> Result<Inspection> {
+        let tok = self.tok.as_ref();
+        let mut query = tok.encode(&serialize_recent(window, self.opts.prompt_steps));
+        query.extend(tok.encode(ANSWER_MARK));
+        let mut prompt_ids = self.prefix.tokens.clone();
+        prompt_ids.extend_from_slice(&query);
+        let cap = (prompt_ids.len() + max_tokens).min(self.engine.max_positions());
+        if prompt_ids.len() >= cap {
+            return Err(LlmError::Invalid(format!(
+                "the prompt's {} tokens leave no room within the model's {} positions",
+                prompt_ids.len(),
+                self.engine.max_positions()
+            )));
+        }
+        let mut cache = self.engine.new_cache(1, cap, Some(&self.prefix))?;
+        let mut logits = self.engine.forward(&mut cache, &query, &[0])?;
+        let mut order: Vec<u32> = (0..logits.len() as u32).collect();
+        order.sort_by(|&a, &b| {
+            logits[b as usize]
+                .total_cmp(&logits[a as usize])
+                .then(a.cmp(&b))
+        });
+        let first_top = order
+            .iter()
+            .take(top)
+            .map(|&id| TopToken {
+                id,
+                text: tok.decode(&[id]),
+                logit: logits[id as usize],
+            })
+            .collect();
+        let mut greedy = Vec::new();
+        let mut stopped_at_eos = false;
+        while prompt_ids.len() + greedy.len() < cap {
+            let best = (0..logits.len() as u32)
+                .max_by(|&a, &b| {
+                    logits[a as usize]
+                        .total_cmp(&logits[b as usize])
+                        .then(b.cmp(&a))
+                })
+                .unwrap_or(0);
+            if Some(best) == tok.eos() {
+                stopped_at_eos = true;
+                break;
+            }
+            greedy.push(best);
+            if prompt_ids.len() + greedy.len() >= cap {
+                break;
+            }
+            logits = self.engine.forward(&mut cache, &[best], &[0])?;
+        }
+        let constrained = self.generate(std::slice::from_ref(window))?;
+        Ok(Inspection {
+            prompt_text: tok.decode(&prompt_ids),
+            prompt_ids,
+            first_top,
+            greedy_text: tok.decode(&greedy),
+            greedy_ids: greedy,
+            greedy_stopped_at_eos: stopped_at_eos,
+            constrained_text: constrained
+                .into_iter()
+                .next()
+                .map(|d| d.text)
+                .unwrap_or_default(),
+        })
     }
 
     /// Append the grammar's forced run (if any) to `chunk`.
