@@ -248,7 +248,8 @@ impl LoraConfig {
                 unsupported_key_hint(key)
             )));
         }
-        let cfg: LoraConfig = serde_json::from_value(value).map_err(|e| bad(e.to_string()))?;
+        // From the text, not the parsed value: the patterns keep the file's order.
+        let cfg: LoraConfig = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
         cfg.check(origin)?;
         Ok(cfg)
     }
@@ -659,6 +660,37 @@ mod tests {
         assert_eq!(back, lc);
         assert_eq!(logits(&again), adapted);
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// peft takes the first pattern in the file that matches a module: the order of
+    /// `rank_pattern` / `alpha_pattern` is kept, and a pattern matches whole name segments.
+    #[test]
+    fn patterns_match_as_peft_does() {
+        let text = |patterns: &str| {
+            format!(
+                r#"{{"r": 4, "lora_alpha": 8, "target_modules": ["q_proj"], "alpha_pattern": {patterns}}}"#
+            )
+        };
+        let first = LoraConfig::parse(
+            &text(r#"{"q_proj": 2, "layers.1.self_attn.q_proj": 6}"#),
+            "t",
+        )
+        .unwrap();
+        let second = LoraConfig::parse(
+            &text(r#"{"layers.1.self_attn.q_proj": 6, "q_proj": 2}"#),
+            "t",
+        )
+        .unwrap();
+        assert_eq!(first.scale_of(1, "q_proj").unwrap(), 0.5);
+        assert_eq!(second.scale_of(1, "q_proj").unwrap(), 1.5);
+        assert_eq!(second.scale_of(0, "q_proj").unwrap(), 0.5);
+        // `proj` is not a whole segment of `q_proj`: no match, the default alpha.
+        let partial = LoraConfig::parse(&text(r#"{"proj": 2}"#), "t").unwrap();
+        assert_eq!(partial.scale_of(0, "q_proj").unwrap(), 2.0);
+        let bad = LoraConfig::parse(&text(r#"{"(q_proj": 2}"#), "t")
+            .unwrap_err()
+            .to_string();
+        assert!(bad.contains("(q_proj"), "{bad}");
     }
 
     #[test]
