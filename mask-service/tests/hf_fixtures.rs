@@ -117,6 +117,19 @@ fn edited_base(tag: &str, edit: impl FnOnce(&mut Value)) -> PathBuf {
     dir
 }
 
+/// A scratch copy of the `lora-patterns` adapter with `config` as its adapter_config.json.
+fn edited_adapter(tag: &str, config: &Value) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("hvacrl-hf-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("adapter_config.json"), config.to_string()).unwrap();
+    std::fs::copy(
+        base_dir().join("lora-patterns/adapter_model.safetensors"),
+        dir.join("adapter_model.safetensors"),
+    )
+    .unwrap();
+    dir
+}
+
 /// transformers-5 `rope_parameters` with Llama-3.1 scaling, attention and MLP biases, an
 /// untied head, grouped-query attention, f16 weights.
 #[test]
@@ -239,14 +252,7 @@ fn what_cannot_be_computed_is_refused_by_name() {
     ] {
         let mut c: Value = serde_json::from_str(&text).unwrap();
         c[key] = value;
-        let dir = std::env::temp_dir().join(format!("hvacrl-hf-{key}-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(dir.join("adapter_config.json"), c.to_string()).unwrap();
-        std::fs::copy(
-            adapter.join("adapter_model.safetensors"),
-            dir.join("adapter_model.safetensors"),
-        )
-        .unwrap();
+        let dir = edited_adapter(key, &c);
         let mut m = Llama::load_dir(&base_dir()).unwrap();
         let err = lora::load(&mut m, &dir).unwrap_err().to_string();
         assert!(err.contains(key) && err.contains(says), "{key}: {err}");
@@ -255,14 +261,7 @@ fn what_cannot_be_computed_is_refused_by_name() {
     // An adapter whose tensors adapt a module its target_modules does not name.
     let mut c: Value = serde_json::from_str(&text).unwrap();
     c["target_modules"] = serde_json::json!(["q_proj", "v_proj", "down_proj"]);
-    let dir = std::env::temp_dir().join(format!("hvacrl-hf-targets-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    std::fs::write(dir.join("adapter_config.json"), c.to_string()).unwrap();
-    std::fs::copy(
-        adapter.join("adapter_model.safetensors"),
-        dir.join("adapter_model.safetensors"),
-    )
-    .unwrap();
+    let dir = edited_adapter("targets", &c);
     let mut m = Llama::load_dir(&base_dir()).unwrap();
     let err = lora::load(&mut m, &dir).unwrap_err().to_string();
     assert!(

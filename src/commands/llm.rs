@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
-use clap::{Subcommand, ValueEnum};
+use clap::{Args, Subcommand, ValueEnum};
 use hvacrl_config::Config;
 use hvacrl_learner::report::figures::loss_curves;
 use hvacrl_mask::dataset::Dataset;
@@ -101,16 +101,8 @@ pub enum LlmCmd {
     /// precision and recall of allowed levels, the share of steps whose logged action lies
     /// inside the model's mask, the valid-output rate, the remaining action share.
     Eval {
-        /// Which model: the mask sets or the direct-control answers.
-        #[arg(long, value_enum, default_value = "mask")]
-        task: TaskArg,
-        /// Base model directory (default: the embedded model).
-        #[arg(long)]
-        base: Option<PathBuf>,
-        /// LoRA adapter directory (default: the embedded adapter of the task when the base
-        /// is the embedded one, none otherwise).
-        #[arg(long)]
-        adapter: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArgs,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -126,16 +118,8 @@ pub enum LlmCmd {
         /// The state's control step of that day (0 = 09:00).
         #[arg(long)]
         step: u32,
-        /// Which model: the mask sets or the direct-control answers.
-        #[arg(long, value_enum, default_value = "mask")]
-        task: TaskArg,
-        /// Base model directory (default: the embedded model).
-        #[arg(long)]
-        base: Option<PathBuf>,
-        /// LoRA adapter directory (default: the embedded adapter of the task when the base
-        /// is the embedded one, none otherwise).
-        #[arg(long)]
-        adapter: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArgs,
         /// First tokens listed, by logit.
         #[arg(long, default_value_t = 10)]
         top: usize,
@@ -146,6 +130,32 @@ pub enum LlmCmd {
         #[arg(long)]
         json: bool,
     },
+}
+
+/// Which model answers: the task, the base and the adapter.
+#[derive(Args, Debug)]
+pub struct ModelArgs {
+    /// Which model: the mask sets or the direct-control answers.
+    #[arg(long, value_enum, default_value = "mask")]
+    task: TaskArg,
+    /// Base model directory (default: the embedded model).
+    #[arg(long)]
+    base: Option<PathBuf>,
+    /// LoRA adapter directory (default: the embedded adapter of the task when the base is
+    /// the embedded one, none otherwise).
+    #[arg(long)]
+    adapter: Option<PathBuf>,
+}
+
+impl ModelArgs {
+    /// The task and its model.
+    fn load(&self) -> Result<(Task, Llama)> {
+        let task: Task = self.task.into();
+        Ok((
+            task,
+            load_model(self.base.as_deref(), self.adapter.as_deref(), task)?,
+        ))
+    }
 }
 
 /// Decoding settings from the config.
@@ -609,9 +619,7 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
         LlmCmd::Generate {
             day,
             step,
-            task,
-            base,
-            adapter,
+            model,
             top,
             max_tokens,
             json,
@@ -635,8 +643,7 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
                     cfg.episodes.steps_per_episode()
                 );
             };
-            let task: Task = task.into();
-            let model = load_model(base.as_deref(), adapter.as_deref(), task)?;
+            let (task, model) = model.load()?;
             let lm = LlmModel::new(&model, task, decode_options(&cfg))?;
             let window = data.window(i);
             let out = lm.inspect(&window, top, max_tokens)?;
@@ -672,15 +679,9 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             println!("constrained (hvacrl's answer):\n{}", out.constrained_text);
             Ok(())
         }
-        LlmCmd::Eval {
-            task,
-            base,
-            adapter,
-            json,
-        } => {
-            let task: Task = task.into();
+        LlmCmd::Eval { model, json } => {
             let data = LlmData::load(ctx)?;
-            let model = load_model(base.as_deref(), adapter.as_deref(), task)?;
+            let (task, model) = model.load()?;
             let lm = LlmModel::new(&model, task, decode_options(&data.cfg))?;
             let states = data.eval_states();
             match task {
