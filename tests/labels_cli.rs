@@ -9,8 +9,9 @@ fn labels_build_writes_the_fine_tuning_dataset() {
     let out = hvacrl(&s.0, &["labels", "build", "--out", "ds", "--json"]);
     assert!(out.status.success(), "{}", stderr(&out));
     let text = stdout(&out);
-    // Each key once: a JSON object with a repeated key parses, keeping one of them.
-    assert_eq!(text.matches("\"samples\":").count(), 1, "{text}");
+    // Each top-level key once (a JSON object with a repeated key parses, keeping one of
+    // them); the pretty printer indents the top level by two spaces.
+    assert_eq!(text.matches("\n  \"samples\":").count(), 1, "{text}");
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
     assert_eq!(v["samples"], 1800);
     let mean = v["mean_remaining_share"].as_f64().unwrap();
