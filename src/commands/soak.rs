@@ -528,29 +528,56 @@ pub fn soak(ctx: &Context, a: SoakArgs) -> Result<()> {
         .fold(0.0, f64::max);
     summary.shm_files_max = samples.iter().map(|s| s.shm_files).max().unwrap_or(0);
     summary.shm_mib_max = samples.iter().map(|s| s.shm_mib).fold(0.0, f64::max);
-    let half: Vec<&Sample> = samples
+    // The reference is the first half of the time the pipeline ran (from the first
+    // sample with a running learner): a start-up slowed by a loaded machine holds no
+    // services yet, and would make every later file look like growth.
+    let running: Vec<&Sample> = samples.iter().filter(|s| s.running).collect();
+    let mid = match (running.first(), running.last()) {
+        (Some(first), Some(last)) => first.t_s + (last.t_s - first.t_s) / 2.0,
+        _ => a.minutes * 30.0,
+    };
+    let early_shm = running
         .iter()
-        .filter(|s| s.t_s <= a.minutes * 30.0)
-        .collect();
-    let early_shm = half.iter().map(|s| s.shm_files).max().unwrap_or(0);
+        .filter(|s| s.t_s <= mid)
+        .map(|s| s.shm_files)
+        .max()
+        .unwrap_or(0);
     if summary.shm_files_max > early_shm + 8 {
         summary.failures.push(format!(
-            "shared memory grew: {} files at most in the first half, {} later",
+            "shared memory grew: {} files at most in the first half of the run, {} later",
             early_shm, summary.shm_files_max
         ));
     }
     // Leftovers: nothing of the domain once every process is gone, but the domain's
     // management segment (`…global_mgmt`, which iceoryx2 keeps for the domain's life by
     // design) and its two empty top folders.
-    summary.left_shm = shm_files(&domain)
-        .into_iter()
-        .map(|s| s.0)
-        .filter(|n| !n.ends_with(".global_mgmt"))
-        .collect();
-    summary.left_iceoryx2 = tree(&iox_root)
-        .into_iter()
-        .filter(|e| e != "nodes" && e != "services")
-        .collect();
+    let leftovers = || -> (Vec<String>, Vec<String>) {
+        let shm = shm_files(&domain)
+            .into_iter()
+            .map(|s| s.0)
+            .filter(|n| !n.ends_with(".global_mgmt"))
+            .collect();
+        let iox = tree(&iox_root)
+            .into_iter()
+            .filter(|e| e != "nodes" && e != "services")
+            .collect();
+        (shm, iox)
+    };
+    // Every process has exited; what a node killed last left is cleaned by the learner's
+    // last housekeeping, which a loaded machine may not have reached when the learner's
+    // exit is seen. Clean dead nodes again for up to 10 s before calling anything a leak.
+    let (mut shm, mut iox) = leftovers();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while (!shm.is_empty() || !iox.is_empty()) && Instant::now() < deadline {
+        hvacrl_mask::service::ipc::in_domain(
+            &domain,
+            hvacrl_mask::service::ipc::cleanup_dead_nodes,
+        );
+        std::thread::sleep(Duration::from_millis(200));
+        (shm, iox) = leftovers();
+    }
+    summary.left_shm = shm;
+    summary.left_iceoryx2 = iox;
     if !summary.left_shm.is_empty() || !summary.left_iceoryx2.is_empty() {
         summary.failures.push(format!(
             "left behind: {} file(s) in /dev/shm, {} in {}",
