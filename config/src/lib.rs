@@ -376,6 +376,28 @@ mod tests {
         assert!(err.contains("dqn.decomposed"), "{err}");
     }
 
+    /// `config/masks/wide.toml` widens the kNN sets one level up and nothing else; the
+    /// defaults keep the paper's labels; a widening past the three levels is refused by key.
+    #[test]
+    fn the_wide_masks_file_sets_only_the_upward_dilation() {
+        let d = Config::defaults();
+        assert_eq!((d.labels.dilate_up, d.labels.dilate_down), (0, 0));
+        assert_eq!(d.mpc.mask_scope, MaskScope::Horizon);
+        let c = Config::from_toml_str(include_str!("../masks/wide.toml")).unwrap();
+        assert_eq!((c.labels.dilate_up, c.labels.dilate_down), (1, 0));
+        let mut back = c.clone();
+        back.labels.dilate_up = 0;
+        assert_eq!(back, d, "the file changes nothing else");
+        let err = Config::from_toml_str("[labels]\ndilate_down = 4\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("labels.dilate_down"), "{err}");
+        let err = Config::from_toml_str("[mpc]\nmask_scope = \"tomorrow\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("mask_scope"), "{err}");
+    }
+
     /// `[dqn] teacher`: the shipped one, and an unknown planner and an empty buffer refused
     /// by key. (A teacher with the joint head is refused where it would teach, by the
     /// one-process DQN loop: pipeline runs of the joint head do not use it.)
