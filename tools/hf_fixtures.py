@@ -139,10 +139,11 @@ def main():
         d = os.path.join(base_dir, name)
         pm.save_pretrained(d)
         os.remove(os.path.join(d, "README.md"))  # peft's model-card template
-        # Name the base by a path relative to the adapter, not this machine's.
+        # Not this machine's absolute path of the base (hvacrl's tests never read the
+        # field; peft would resolve it from the working directory).
         cpath = os.path.join(d, "adapter_config.json")
         c = json.load(open(cpath))
-        c["base_model_name_or_path"] = ".."
+        c["base_model_name_or_path"] = "llama3-bias"
         json.dump(c, open(cpath, "w"), indent=2, sort_keys=True)
         logits[name] = last_logits(pm)
         # Reload through peft from the files written, to check they say what was computed.
