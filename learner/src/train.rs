@@ -495,7 +495,6 @@ impl Teacher {
         steps_per_episode: u64,
     ) -> Result<Option<Teacher>, LearnError> {
         let d = &cfg.dqn;
-        Teacher::check(cfg)?;
         if d.teacher == "none" {
             return Ok(None);
         }
@@ -820,8 +819,9 @@ pub(crate) fn meta_of(
 mod tests {
     use super::*;
 
-    /// A teacher for the joint head is refused by name before anything is written; no
-    /// teacher is no teacher.
+    /// A teacher for the joint head is refused by name by the training loop before it
+    /// writes anything (`Teacher::check`, ahead of the run directory); no teacher is no
+    /// teacher.
     #[test]
     fn a_teacher_for_the_joint_head_is_refused_by_name() {
         let mut cfg = Config::defaults();
@@ -839,16 +839,24 @@ mod tests {
             monitor: Monitor::default(),
             stop: None,
         };
-        let err = Teacher::of(&cfg, &library, &spec, 120)
-            .err()
-            .expect("refused")
-            .to_string();
+        let err = train_dqn(
+            &cfg,
+            &library,
+            &hvacrl_mask::source::FullSource,
+            Normalizer::identity(),
+            &spec,
+            &mut |_| {},
+        )
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_else(|| panic!("a teacher for the joint head trained"));
         assert!(
             err.contains("teacher") && err.contains("joint") && err.contains("\"none\""),
             "{err}"
         );
         assert!(!dir.exists(), "nothing may be written");
         cfg.dqn.teacher = "none".into();
+        assert!(Teacher::check(&cfg).is_ok());
         assert!(Teacher::of(&cfg, &library, &spec, 120)
             .expect("no teacher")
             .is_none());
