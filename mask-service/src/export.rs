@@ -141,6 +141,39 @@ pub fn split_days(record: &Record, cfg: &Config) -> Result<DaySplit, ExportError
     Ok(DaySplit { train, val, test })
 }
 
+/// The held-out days of `cfg` (`[episodes] heldout_days`), checked against the record.
+pub fn heldout_days(record: &Record, cfg: &Config) -> Result<Vec<String>, ExportError> {
+    Ok(
+        config_days(record, "heldout_days", &cfg.episodes.heldout_days)
+            .map_err(|e| ExportError::Invalid(e.to_string()))?
+            .iter()
+            .map(|d| d.to_string())
+            .collect(),
+    )
+}
+
+/// `data` split into the states outside the days `heldout` and those on them, each in
+/// the dataset's order; an error when nothing is left outside them.
+pub fn split_off_heldout(
+    data: &Dataset,
+    heldout: &[String],
+) -> Result<(Dataset, Dataset), ExportError> {
+    let (fit, test) = data.split_off_days(heldout);
+    if fit.samples.is_empty() {
+        return Err(ExportError::Invalid(format!(
+            "the record has no training states outside the held-out days {heldout:?}"
+        )));
+    }
+    Ok((fit, test))
+}
+
+/// The record's states outside the held-out days (the kNN index, the language model's
+/// training and validation) and the held-out ones: the one split every command uses.
+pub fn split_dataset(record: &Record, cfg: &Config) -> Result<(Dataset, Dataset), ExportError> {
+    let heldout = heldout_days(record, cfg)?;
+    split_off_heldout(&Dataset::build(record, cfg), &heldout)
+}
+
 /// The record's states and their kNN labels: an index over the states outside the
 /// held-out days labels those leave-one-out and the held-out states as new queries. The
 /// labels are in the dataset's order; the index is returned for further queries.
@@ -148,18 +181,9 @@ pub fn build_labels(
     record: &Record,
     cfg: &Config,
 ) -> Result<(Dataset, KnnIndex, Vec<KnnLabel>), ExportError> {
-    let heldout: Vec<String> = config_days(record, "heldout_days", &cfg.episodes.heldout_days)
-        .map_err(|e| ExportError::Invalid(e.to_string()))?
-        .iter()
-        .map(|d| d.to_string())
-        .collect();
+    let heldout = heldout_days(record, cfg)?;
     let data = Dataset::build(record, cfg);
-    let (fit, _) = data.split_off_days(&heldout);
-    if fit.samples.is_empty() {
-        return Err(ExportError::Invalid(format!(
-            "the record has no states outside the held-out days {heldout:?}"
-        )));
-    }
+    let (fit, _) = split_off_heldout(&data, &heldout)?;
     let index = KnnIndex::build(&fit, &cfg.labels);
     // `split_off_days` keeps the order: the j-th non-held-out state is the index's j-th.
     let mut j = 0;

@@ -18,7 +18,6 @@ use hvacrl_mask::service::ipc::{cleanup_dead_nodes, IpcServer};
 use hvacrl_mask::service::{Service, ServiceSettings};
 use hvacrl_mask::source::{FixedSource, FullSource, KnnSource, MaskSource};
 use hvacrl_schema::Mask;
-use hvacrl_sim::episode::config_days;
 use hvacrl_sim::record::Record;
 
 use crate::context::Context;
@@ -33,16 +32,10 @@ pub struct BuiltSource {
     pub cache: Option<Arc<MaskCache>>,
 }
 
-/// The record's states outside the held-out days, and the held-out ones.
+/// The record's states outside the held-out days, and the held-out ones (the split
+/// `labels build` exports, [`hvacrl_mask::export::split_dataset`]).
 pub fn split_dataset(cfg: &Config, record: &Record) -> Result<(Dataset, Dataset)> {
-    let heldout = config_days(record, "heldout_days", &cfg.episodes.heldout_days)?;
-    let data = Dataset::build(record, cfg);
-    let names: Vec<String> = heldout.iter().map(|d| d.to_string()).collect();
-    let (train, test) = data.split_off_days(&names);
-    if train.samples.is_empty() {
-        bail!("the record has no training states outside the held-out days {names:?}");
-    }
-    Ok((train, test))
+    Ok(hvacrl_mask::export::split_dataset(record, cfg)?)
 }
 
 /// The kNN source over the training days (never the held-out days' operator actions).
