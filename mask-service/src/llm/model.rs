@@ -209,11 +209,7 @@ impl LlamaConfig {
             }
         }
         if let Some(f) = self.partial_rotary_factor {
-            if f != 1.0 {
-                return Err(format!(
-                    "partial_rotary_factor {f}: only 1 (the whole head rotated) is supported"
-                ));
-            }
+            super::rope::check_partial_rotary_factor(f, "partial_rotary_factor")?;
         }
         if let Some(tp) = self.pretraining_tp {
             if tp != 1 {
@@ -535,9 +531,7 @@ impl Llama {
         let dev = Device::Cpu;
         let d = cfg.hidden_size;
         let kv = cfg.kv_heads() * cfg.head_dim();
-        let used = std::cell::RefCell::new(std::collections::HashSet::<String>::new());
         let get = |name: &str, shape: &[usize]| -> Result<Tensor> {
-            used.borrow_mut().insert(name.to_string());
             let t = tensors.get(name).ok_or_else(|| LlmError::Weight {
                 path: origin.to_string(),
                 name: name.to_string(),
@@ -590,10 +584,22 @@ impl Llama {
             Some(get("lm_head.weight", &[cfg.vocab_size, d])?)
         };
         let norm = get("model.norm.weight", &[d])?;
-        let used = used.into_inner();
+        let (cos, sin) = rope_tables(&cfg, &dev)?;
+        let model = Llama {
+            cfg,
+            embed_tokens,
+            layers,
+            norm,
+            lm_head,
+            cos,
+            sin,
+            device: dev,
+        };
+        // What the model holds is what it would save: every other tensor is a leftover.
+        let used = model.named_tensors();
         let mut leftover: Vec<&String> = tensors
             .keys()
-            .filter(|k| !used.contains(*k) && !is_rope_buffer(k))
+            .filter(|k| !used.contains_key(*k) && !is_rope_buffer(k))
             .collect();
         if !leftover.is_empty() {
             leftover.sort();
@@ -614,17 +620,7 @@ impl Llama {
                 ),
             });
         }
-        let (cos, sin) = rope_tables(&cfg, &dev)?;
-        Ok(Llama {
-            cfg,
-            embed_tokens,
-            layers,
-            norm,
-            lm_head,
-            cos,
-            sin,
-            device: dev,
-        })
+        Ok(model)
     }
 
     /// A freshly initialised model (normal(0, 0.02) matrices, the output projections scaled

@@ -99,12 +99,8 @@ impl Rope {
             Some(other) => return Err(format!("{source}.rope_type must be a string, got {other}")),
         };
         if let Some(v) = p.remove("partial_rotary_factor") {
-            let f = number(&v, &format!("{source}.partial_rotary_factor"))?;
-            if f != 1.0 {
-                return Err(format!(
-                    "{source}.partial_rotary_factor {f}: only 1 (the whole head rotated) is supported"
-                ));
-            }
+            let key = format!("{source}.partial_rotary_factor");
+            check_partial_rotary_factor(number(&v, &key)?, &key)?;
         }
         if kind == "llama3" && !p.contains_key("original_max_position_embeddings") {
             p.insert(
@@ -195,6 +191,18 @@ impl Rope {
                     .collect()
             }
         }
+    }
+}
+
+/// A `partial_rotary_factor` (at `key`: the config's top level or inside the rope
+/// object): only 1, the whole head rotated, is computed here.
+pub fn check_partial_rotary_factor(f: f64, key: &str) -> Result<(), String> {
+    if f == 1.0 {
+        Ok(())
+    } else {
+        Err(format!(
+            "{key} {f}: only 1 (the whole head rotated) is supported"
+        ))
     }
 }
 
