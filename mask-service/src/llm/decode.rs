@@ -201,9 +201,7 @@ impl LlmModel {
         // first chunk: the window, then the forced opening of the answer
         let mut chunks: Vec<Vec<u32>> = Vec::with_capacity(b);
         for (r, w) in windows.iter().enumerate() {
-            // the byte tokenizer gives exactly `corpus::window_tokens`
-            let mut c = tok.encode(&serialize_recent(w, self.opts.prompt_steps));
-            c.extend(tok.encode(ANSWER_MARK));
+            let mut c = self.query_tokens(w);
             self.push_forced(&mut cons[r], &mut c, &mut counts[r])?;
             chunks.push(c);
         }
@@ -272,14 +270,23 @@ impl LlmModel {
             .collect())
     }
 
+    /// The per-query part of the prompt: the window's newest steps and the answer mark
+    /// (with the byte tokenizer exactly `corpus::window_tokens`).
+    fn query_tokens(&self, window: &ObsWindow) -> Vec<u32> {
+        let mut q = self
+            .tok
+            .encode(&serialize_recent(window, self.opts.prompt_steps));
+        q.extend(self.tok.encode(ANSWER_MARK));
+        q
+    }
+
     /// What the model says for one window, for cross-checks from outside (`hvacrl llm
     /// generate`): the prompt's ids and text, the `top` most likely first tokens after the
     /// prompt (unconstrained), the greedy continuation without the grammar up to EOS or
     /// `max_tokens`, and the constrained answer hvacrl decodes.
     pub fn inspect(&self, window: &ObsWindow, top: usize, max_tokens: usize) -> Result<Inspection> {
         let tok = self.tok.as_ref();
-        let mut query = tok.encode(&serialize_recent(window, self.opts.prompt_steps));
-        query.extend(tok.encode(ANSWER_MARK));
+        let query = self.query_tokens(window);
         let mut prompt_ids = self.prefix.tokens.clone();
         prompt_ids.extend_from_slice(&query);
         let cap = (prompt_ids.len() + max_tokens).min(self.engine.max_positions());
@@ -309,7 +316,8 @@ impl LlmModel {
             .collect();
         let mut greedy = Vec::new();
         let mut stopped_at_eos = false;
-        while prompt_ids.len() + greedy.len() < cap {
+        // The prompt leaves room (checked above): at least one token is generated.
+        loop {
             let best = (0..logits.len() as u32)
                 .max_by(|&a, &b| {
                     logits[a as usize]

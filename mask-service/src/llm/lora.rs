@@ -97,17 +97,30 @@ impl Patterns {
     /// does (`re.match(rf"(.*\.)?({pattern})$", key)`).
     fn lookup(&self, key: &str, what: &str) -> Result<Option<f64>> {
         for (pattern, value) in &self.0 {
-            let re = regex::Regex::new(&format!(r"^(.*\.)?({pattern})$")).map_err(|e| {
-                LlmError::Invalid(format!(
-                    "{what} pattern `{pattern}` is not a regular expression this loader reads: {e}"
-                ))
-            })?;
-            if re.is_match(key) {
+            if pattern_regex(what, pattern)
+                .map_err(LlmError::Invalid)?
+                .is_match(key)
+            {
                 return Ok(Some(*value));
             }
         }
         Ok(None)
     }
+}
+
+/// A regex `target_modules` as PEFT matches it (`re.fullmatch` over the module name).
+fn target_regex(re: &str) -> std::result::Result<regex::Regex, String> {
+    regex::Regex::new(&format!("^(?:{re})$")).map_err(|e| {
+        format!("target_modules `{re}` is not a regular expression this loader reads: {e}")
+    })
+}
+
+/// A `rank_pattern` / `alpha_pattern` key as PEFT's `get_pattern_key` matches it
+/// (`re.match(rf"(.*\.)?({pattern})$", key)`).
+fn pattern_regex(what: &str, pattern: &str) -> std::result::Result<regex::Regex, String> {
+    regex::Regex::new(&format!(r"^(.*\.)?({pattern})$")).map_err(|e| {
+        format!("{what} pattern `{pattern}` is not a regular expression this loader reads: {e}")
+    })
 }
 
 /// `adapter_config.json`: the fields this project reads and writes. Other fields are
@@ -264,13 +277,7 @@ impl LoraConfig {
     pub fn targets(&self, layer: usize, module: &str) -> Result<bool> {
         let key = Self::key(layer, module);
         Ok(match &self.target_modules {
-            TargetModules::Regex(re) => regex::Regex::new(&format!("^(?:{re})$"))
-                .map_err(|e| {
-                    LlmError::Invalid(format!(
-                        "target_modules `{re}` is not a regular expression this loader reads: {e}"
-                    ))
-                })?
-                .is_match(&key),
+            TargetModules::Regex(re) => target_regex(re).map_err(LlmError::Invalid)?.is_match(&key),
             TargetModules::List(names) => {
                 let found = names
                     .iter()
@@ -350,10 +357,8 @@ impl LoraConfig {
                 }
             }
             TargetModules::Regex(re) => {
-                if let Err(e) = regex::Regex::new(re) {
-                    return bad(format!(
-                        "target_modules `{re}` is not a regular expression this loader reads: {e}"
-                    ));
+                if let Err(m) = target_regex(re) {
+                    return bad(m);
                 }
             }
         }
@@ -362,10 +367,8 @@ impl LoraConfig {
             ("alpha_pattern", &self.alpha_pattern),
         ] {
             for (pattern, _) in &p.0 {
-                if let Err(e) = regex::Regex::new(pattern) {
-                    return bad(format!(
-                        "{what} pattern `{pattern}` is not a regular expression this loader reads: {e}"
-                    ));
+                if let Err(m) = pattern_regex(what, pattern) {
+                    return bad(m);
                 }
             }
         }
