@@ -204,7 +204,7 @@ impl ByteTokenizer {
     }
 
     /// Write the three files beside a base model's `config.json` in `dir`.
-    pub fn write_hf_files(dir: &std::path::Path, max_positions: usize) -> std::io::Result<()> {
+    pub fn write_hf_files(dir: &std::path::Path, max_positions: usize) -> super::model::Result<()> {
         for (name, v) in [
             ("tokenizer.json", Self::hf_tokenizer_json()),
             (
@@ -213,10 +213,9 @@ impl ByteTokenizer {
             ),
             ("generation_config.json", Self::hf_generation_config()),
         ] {
-            let text = serde_json::to_string_pretty(&v).map_err(std::io::Error::other)?;
-            let tmp = dir.join(format!("{name}.tmp"));
-            std::fs::write(&tmp, text + "\n")?;
-            std::fs::rename(&tmp, dir.join(name))?;
+            let text = serde_json::to_string_pretty(&v)
+                .map_err(|e| super::model::LlmError::Invalid(e.to_string()))?;
+            super::model::write_atomic(&dir.join(name), (text + "\n").as_bytes())?;
         }
         Ok(())
     }
