@@ -159,3 +159,131 @@ fn llm_generate_shows_what_the_model_says_for_a_state() {
         stderr(&out)
     );
 }
+
+/// A real vocabulary from the command line, end to end: a base pretrained over a
+/// byte-level BPE tokenizer of Llama 3's shape (the 2,048-token fixture of
+/// `mask-service/tests/fixtures/bpe`) with the `paper` template, LoRA fine-tuned, evaluated,
+/// inspected and served by `hvacrl mask-service`, each finding the tokenizer in the base
+/// directory; decoding the adapter with another template is refused by name.
+#[test]
+fn a_bpe_vocabulary_with_the_paper_template_trains_decodes_and_serves() {
+    let s = Scratch::new("llm-bpe");
+    let tok = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("mask-service/tests/fixtures/bpe/tokenizer.json");
+    let tok = tok.to_str().unwrap();
+    let v = json(&hvacrl(
+        &s.0,
+        &[
+            "llm",
+            "pretrain",
+            "--out",
+            "base",
+            "--tokenizer",
+            tok,
+            "--template",
+            "paper",
+            "--limit",
+            "8",
+            "--epochs",
+            "1",
+            "--sim-days",
+            "1",
+            "--quiet",
+            "--json",
+        ],
+    ));
+    assert_eq!(v["steps"], 1, "{v}");
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(s.path("base/config.json")).unwrap())
+            .unwrap();
+    assert_eq!(cfg["vocab_size"], 2048, "{cfg}");
+    assert_eq!(cfg["bos_token_id"], 0, "<|begin_of_text|>: {cfg}");
+    assert!(
+        s.path("base/tokenizer.json").exists() && s.path("base/tokenizer_config.json").exists()
+    );
+    let v = json(&hvacrl(
+        &s.0,
+        &[
+            "llm",
+            "finetune",
+            "--base",
+            "base",
+            "--out",
+            "lora",
+            "--template",
+            "paper",
+            "--limit",
+            "8",
+            "--epochs",
+            "1",
+            "--quiet",
+            "--json",
+        ],
+    ));
+    assert_eq!(v["steps"], 1, "{v}");
+    let format: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(s.path("lora/hvacrl_format.json")).unwrap())
+            .unwrap();
+    assert_eq!(format["template"], "paper", "{format}");
+    let model = ["--base", "base", "--adapter", "lora", "--template", "paper"];
+    let v = json(&hvacrl(
+        &s.0,
+        &[&["llm", "eval", "--json"][..], &model[..]].concat(),
+    ));
+    assert_eq!(v["valid_output_rate"], 1.0, "{v}");
+    assert_eq!(v["states"], 360, "{v}");
+    // The template the adapter was trained with is the one it decodes with.
+    let out = hvacrl(
+        &s.0,
+        &["llm", "eval", "--base", "base", "--adapter", "lora"],
+    );
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("template paper") && stderr(&out).contains("--template paper"),
+        "{}",
+        stderr(&out)
+    );
+    let v = json(&hvacrl(
+        &s.0,
+        &[
+            &[
+                "llm",
+                "generate",
+                "--day",
+                "2021-08-07",
+                "--step",
+                "30",
+                "--json",
+            ][..],
+            &model[..],
+        ]
+        .concat(),
+    ));
+    let i = &v["inspection"];
+    assert_eq!(i["prompt_ids"][0], 0, "BOS = <|begin_of_text|>: {v}");
+    let text = i["prompt_text"].as_str().unwrap();
+    assert!(
+        text.contains("Domain knowledge") && text.contains("assistant"),
+        "{text}"
+    );
+    let answer = i["constrained_text"].as_str().unwrap();
+    assert!(hvacrl_mask::parse_mask_output(answer).is_ok(), "{answer}");
+    // The mask service decodes with it too.
+    s.write(
+        "c.toml",
+        "[mask_service]\nsource = \"llm\"\nrequest_timeout_ms = 5000\n",
+    );
+    let run = crate::mask_service::run_id("bpe");
+    let service = crate::mask_service::spawn_service(&s, "c.toml", &run, &model);
+    let out = hvacrl(
+        &s.0,
+        &[
+            "--config", "c.toml", "mask", "request", "--run", &run, "--count", "8", "--batch", "4",
+            "--json",
+        ],
+    );
+    drop(service);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let rep: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
+    assert_eq!(rep["sources"]["llm"], 8, "{rep}");
+}

@@ -21,7 +21,7 @@ use hvacrl_schema::{Mask, MaskSourceKind};
 
 use crate::util::{unique, Scratch};
 
-fn run_id(name: &str) -> String {
+pub(crate) fn run_id(name: &str) -> String {
     unique(&format!("test-{name}"))
 }
 
@@ -258,7 +258,12 @@ fn a_client_without_a_service_falls_back_at_once() {
 
 /// `hvacrl mask-service` as a child process, up once it printed its banner; stopped when
 /// dropped (the benchmark's [`ServiceProcess`]), so a failing test leaves no service behind.
-fn spawn_service(dir: &Scratch, config: &str, run: &str, extra: &[&str]) -> ServiceProcess {
+pub(crate) fn spawn_service(
+    dir: &Scratch,
+    config: &str,
+    run: &str,
+    extra: &[&str],
+) -> ServiceProcess {
     static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
     let log = dir.path(&format!(
         "service-{}.log",

@@ -31,7 +31,11 @@ pub struct Latency {
 #[derive(Clone, Debug, Serialize)]
 pub struct MaskBench {
     pub threads: usize,
+    /// The prompt template, the tokenizer's vocabulary and the tokens of a query.
+    pub template: String,
+    pub vocab_size: usize,
     pub prefix_tokens: usize,
+    pub query_tokens: usize,
     pub batch_1: Latency,
     pub batch_8: BatchRate,
     pub batch_32: BatchRate,
@@ -109,7 +113,10 @@ pub fn bench_mask(
     let knn_us = t0.elapsed().as_secs_f64() * 1e6 / windows.len().max(1) as f64;
     MaskBench {
         threads: rayon::current_num_threads(),
+        template: model.format().template().name.name().to_string(),
+        vocab_size: model.format().tokenizer().vocab_size(),
         prefix_tokens: model.prefix_len(),
+        query_tokens: model.format().query_tokens(&windows[0]).len(),
         batch_1,
         batch_8,
         batch_32,

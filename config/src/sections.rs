@@ -352,6 +352,11 @@ pub struct LlmConfig {
     pub skip_analysis: bool,
     pub max_analysis_bytes: u32,
     pub prompt_steps: u32,
+    /// How states become prompts and labels answers, for export, training and decoding.
+    pub template: PromptTemplateName,
+    /// A Hugging Face `tokenizer.json` for a base with a real vocabulary ("" = the base's
+    /// own `tokenizer.json`, else the embedded byte vocabulary).
+    pub tokenizer: String,
     pub sft_include_logged: bool,
     pub analysis_share: f64,
     pub hidden_size: u32,
@@ -365,6 +370,29 @@ pub struct LlmConfig {
     pub pretrain_sim_days: u32,
     pub sim_explore: f64,
     pub seed: u64,
+}
+
+/// A prompt template ([`LlmConfig::template`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PromptTemplateName {
+    /// The embedded model's: BOS, a one-line task header, `prompt_steps` steps of the
+    /// window, `=>`, the answer, EOS.
+    Compact,
+    /// The paper's: its instruction, domain knowledge and output schema, the 5-step
+    /// window and the answer with its analysis, in Llama 3's chat format as LLaMA-Factory's
+    /// `llama3` template applies it to the Alpaca rows `labels build` writes.
+    Paper,
+}
+
+impl PromptTemplateName {
+    /// The name in files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            PromptTemplateName::Compact => "compact",
+            PromptTemplateName::Paper => "paper",
+        }
+    }
 }
 
 /// Which mask source serves requests.

@@ -22,8 +22,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::dataset::{Dataset, DatasetReport};
 use crate::knn::{label_stats, KnnIndex, KnnLabel, LabelStats};
-use crate::parse::render_mask_output;
-use crate::prompt::{analysis, instruction, serialize_window};
+use crate::llm::corpus::Task;
+use crate::llm::template::Template;
 
 /// Which split a sample belongs to.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -66,6 +66,8 @@ pub struct LabelsReport {
     pub test_days: Vec<String>,
     pub k: u32,
     pub tau: f64,
+    /// The prompt template of the rows (`[llm] template`).
+    pub template: String,
     /// The label statistics, flattened into the report (their `samples` is every state).
     #[serde(flatten)]
     pub stats: LabelStats,
@@ -221,7 +223,8 @@ pub fn write_dataset(
             Split::Train
         }
     };
-    let instr = instruction();
+    let template = Template::new(cfg.llm.template, Task::Mask, cfg.llm.prompt_steps as usize);
+    let instr = template.instruction();
     let mut files = Vec::new();
     for name in ["train.jsonl", "val.jsonl", "test.jsonl"] {
         let p = out.join(name);
@@ -234,10 +237,11 @@ pub fn write_dataset(
         let window = data.window(i);
         let split = split_of(&s.date);
         let idx = split as usize;
-        let target = render_mask_output(label.mask, Some(&analysis(&window, label.mask)));
+        let action = crate::llm::corpus::logged_or_rule(&window, &s.action);
+        let target = template.answer(&window, label.mask, action, true);
         let row = serde_json::json!({
             "instruction": instr,
-            "input": serialize_window(&window),
+            "input": template.input(&window),
             "output": target,
         });
         let (p, w) = &mut files[idx];
@@ -263,6 +267,19 @@ pub fn write_dataset(
     });
     let p = out.join("dataset_info.json");
     std::fs::write(&p, serde_json::to_string_pretty(&info).unwrap_or_default()).map_err(io(&p))?;
+    // Which template the rows follow, and the LLaMA-Factory template that rebuilds its
+    // prompts from them, so a model fine-tuned on them is prompted alike at run time.
+    let meta = serde_json::json!({
+        "template": template.name.name(),
+        "window_steps": template.steps,
+        "llamafactory_template": template.llamafactory_template(),
+        "note": match template.llamafactory_template() {
+            Some(t) => format!("fine-tune with LLaMA-Factory's `template: {t}`; decode with `--template {}`", template.name.name()),
+            None => "the compact template is the embedded model's (BOS, header, window, `=>`, answer, EOS); no LLaMA-Factory template reproduces it: export with `--template paper` for LLaMA-Factory".to_string(),
+        },
+    });
+    let p = out.join("template.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&meta).unwrap_or_default()).map_err(io(&p))?;
     let p = out.join("labels.bin");
     let file = LabelFile {
         schema_fingerprint: schema_fingerprint(),
@@ -285,6 +302,7 @@ pub fn write_dataset(
         test_days: names(&test),
         k: cfg.labels.k,
         tau: cfg.labels.tau,
+        template: template.name.name().to_string(),
         stats: label_stats(&data, &labels),
         dataset: data.report,
     })
@@ -312,7 +330,8 @@ mod tests {
 
     #[test]
     fn dataset_files_are_complete_and_reload() {
-        let cfg = Config::defaults();
+        let mut cfg = Config::defaults();
+        cfg.llm.template = hvacrl_config::PromptTemplateName::Paper;
         let record = Record::load(&DataSource::Embedded).unwrap();
         let dir = std::env::temp_dir().join(format!("hvacrl-labels-{}", std::process::id()));
         let r = write_dataset(&record, &cfg, &dir).unwrap();
@@ -371,6 +390,26 @@ mod tests {
             serde_json::from_str(&std::fs::read_to_string(dir.join("dataset_info.json")).unwrap())
                 .unwrap();
         assert_eq!(info["hvacrl_train"]["file_name"], "train.jsonl");
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("template.json")).unwrap())
+                .unwrap();
+        assert_eq!(meta["template"], "paper");
+        assert_eq!(meta["llamafactory_template"], "llama3");
+        assert_eq!(r.template, "paper");
+        // The compact template's rows are the embedded model's prompt text.
+        cfg.llm.template = hvacrl_config::PromptTemplateName::Compact;
+        let r = write_dataset(&record, &cfg, &dir).unwrap();
+        assert_eq!(r.template, "compact");
+        let first = std::fs::read_to_string(dir.join("train.jsonl")).unwrap();
+        let v: serde_json::Value = serde_json::from_str(first.lines().next().unwrap()).unwrap();
+        assert_eq!(
+            v["instruction"],
+            crate::llm::corpus::Task::Mask.header().trim_end()
+        );
+        let input = v["input"].as_str().unwrap();
+        // The window's lines, then the answer mark on its own line.
+        assert_eq!(input.lines().count(), cfg.llm.prompt_steps as usize + 1);
+        assert!(input.ends_with("\n=>"), "{input}");
         // A foreign file is refused.
         std::fs::write(dir.join("bad.bin"), b"not labels").unwrap();
         assert!(read_label_file(&dir.join("bad.bin")).is_err());

@@ -28,6 +28,19 @@ pub fn instruction() -> String {
     format!("{SYSTEM_INSTRUCTION}\n{DOMAIN_KNOWLEDGE}\n{OUTPUT_SCHEMA}")
 }
 
+/// The system instruction of the direct-control baseline (one level per FCU).
+pub const DIRECT_SYSTEM_INSTRUCTION: &str = "You are a building-management assistant for a 7-zone office cooled by fan coil units (FCU_1..FCU_7). \
+Balance occupant comfort (PMV near 0, low PPD) against HVAC energy. \
+For each FCU, choose the fan level to run next (0 = off, 1 = low, 2 = mid, 3 = high).";
+
+/// The direct-control output schema.
+pub const DIRECT_OUTPUT_SCHEMA: &str = "Answer with JSON only, exactly: {\"analysis\": \"<one or two sentences>\", \"actions\": {\"FCU_1\": level, \"FCU_2\": level, \"FCU_3\": level, \"FCU_4\": level, \"FCU_5\": level, \"FCU_6\": level, \"FCU_7\": level}} with each level an integer from 0 to 3.";
+
+/// [`instruction`] for the direct-control baseline.
+pub fn direct_instruction() -> String {
+    format!("{DIRECT_SYSTEM_INSTRUCTION}\n{DOMAIN_KNOWLEDGE}\n{DIRECT_OUTPUT_SCHEMA}")
+}
+
 fn fmt_temp(v: f32) -> String {
     if v.is_finite() {
         format!("{v:.1}")

@@ -57,12 +57,8 @@ pub enum BenchCmd {
         /// Multiplies the timed queries (100) and batches.
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
         scale: u32,
-        /// Base model directory (default: the embedded model).
-        #[arg(long)]
-        base: Option<std::path::PathBuf>,
-        /// LoRA adapter directory.
-        #[arg(long)]
-        adapter: Option<std::path::PathBuf>,
+        #[command(flatten)]
+        lm: crate::commands::llm::LmArgs,
         /// Print JSON (`batch_1.p50_ms`, `batch_32.masks_per_s`, ...).
         #[arg(long)]
         json: bool,
@@ -139,21 +135,12 @@ pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
             batches,
             json,
         } => bench_mask_service(ctx, seconds, &clients, &batches, json)?,
-        BenchCmd::Mask {
-            scale,
-            base,
-            adapter,
-            json,
-        } => {
-            use crate::commands::llm::{decode_options, load_model, LlmData};
+        BenchCmd::Mask { scale, lm, json } => {
+            use crate::commands::llm::LlmData;
             use hvacrl_mask::llm::corpus::Task;
             let data = LlmData::load(ctx)?;
-            let model = load_model(base.as_deref(), adapter.as_deref(), Task::Mask)?;
-            let lm = hvacrl_mask::llm::decode::LlmModel::new(
-                &model,
-                Task::Mask,
-                decode_options(&data.cfg),
-            )?;
+            let built = lm.build(&data.cfg, Task::Mask)?;
+            let lm = built.lm;
             let knn = hvacrl_mask::source::KnnSource::new(data.index.clone());
             let windows: Vec<_> = data.test.iter().map(|l| l.obs).collect();
             if windows.is_empty() {
@@ -164,11 +151,15 @@ pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
-                    "mask model ({} parameters, {} threads, {}-token cached prefix, prompt of {} window step(s)):",
-                    model.cfg.parameters(),
+                    "mask model ({} parameters, {} threads; template {}, {} window step(s); {} ({} tokens); {}-token cached prefix, {}-token query):",
+                    built.parameters,
                     r.threads,
+                    r.template,
+                    lm.format().template().steps,
+                    built.tokenizer,
+                    r.vocab_size,
                     r.prefix_tokens,
-                    data.cfg.llm.prompt_steps
+                    r.query_tokens
                 );
                 println!(
                     "  batch 1: p50 {:.2} ms, p99 {:.2} ms, {:.0} masks/s ({} queries)",
@@ -266,7 +257,6 @@ fn bench_mask_service(
     use hvacrl_bench::mask_service::{in_process, measure, Plan, ServicePoint, ServiceProcess};
     use hvacrl_mask::cache::CachedSource;
     use hvacrl_mask::llm::corpus::Task;
-    use hvacrl_mask::llm::embedded;
     use hvacrl_mask::service::ServiceSettings;
     use hvacrl_mask::source::MaskSource;
 
@@ -304,9 +294,9 @@ fn bench_mask_service(
     let wait = cfg.mask_service.max_wait_us;
 
     // In-process references, and a cache holding every state asked about.
-    let opts = crate::commands::llm::decode_options(&cfg);
-    let llm: std::sync::Arc<dyn MaskSource> = std::sync::Arc::new(embedded::llm(Task::Mask, opts)?);
-    let cache = crate::commands::maskservice::open_cache(&cfg, None)?;
+    let llm: std::sync::Arc<dyn MaskSource> =
+        std::sync::Arc::new(crate::commands::llm::configured_llm(&cfg, Task::Mask)?);
+    let cache = crate::commands::maskservice::open_cache(&cfg, None, llm.model_version())?;
     let cached = CachedSource::new(llm.clone(), cache.clone());
     crate::commands::mask::fill_distinct(&cached, &windows, 32, false);
     let cache_file = scratch.join("cache.bin");

@@ -18,6 +18,10 @@ pub enum LabelsCmd {
         /// Output directory.
         #[arg(long, default_value = "runs/labels")]
         out: PathBuf,
+        /// Prompt template of the rows (default: `[llm] template`): `paper` for
+        /// LLaMA-Factory (its `llama3` template), `compact` for the embedded model's prompt.
+        #[arg(long, value_enum)]
+        template: Option<crate::commands::llm::TemplateArg>,
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
@@ -46,8 +50,15 @@ struct GridRow {
 pub fn run(ctx: &Context, cmd: LabelsCmd) -> Result<()> {
     match cmd {
         LabelsCmd::Grid { json } => grid(ctx, json)?,
-        LabelsCmd::Build { out, json } => {
-            let cfg = ctx.config()?;
+        LabelsCmd::Build {
+            out,
+            template,
+            json,
+        } => {
+            let mut cfg = ctx.config()?;
+            if let Some(t) = template {
+                cfg.llm.template = t.into();
+            }
             let record = ctx.record(&cfg)?;
             let r = write_dataset(&record, &cfg, &out)?;
             if json {
@@ -87,7 +98,11 @@ pub fn run(ctx: &Context, cmd: LabelsCmd) -> Result<()> {
                 "dropped steps (no FCU action known): {} of {}",
                 r.dataset.dropped_no_action, r.dataset.steps_considered
             );
-            println!("written to {}", out.display());
+            println!(
+                "written to {} (template {}: see template.json)",
+                out.display(),
+                r.template
+            );
         }
     }
     Ok(())

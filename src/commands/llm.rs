@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand, ValueEnum};
-use hvacrl_config::Config;
+use hvacrl_config::{Config, PromptTemplateName};
 use hvacrl_learner::report::figures::loss_curves;
 use hvacrl_mask::dataset::Dataset;
 use hvacrl_mask::knn::KnnIndex;
@@ -19,7 +19,8 @@ use hvacrl_mask::llm::embedded;
 use hvacrl_mask::llm::eval::{direct_quality, mask_quality, EvalState};
 use hvacrl_mask::llm::lora::{self, LoraConfig};
 use hvacrl_mask::llm::model::{Llama, LlamaConfig};
-use hvacrl_mask::llm::tokenizer::{ByteTokenizer, BOS_ID, EOS_ID, PAD_ID, VOCAB_SIZE};
+use hvacrl_mask::llm::template::{PromptFormat, Template};
+use hvacrl_mask::llm::tokenizer::{ByteTokenizer, HfTokenizer, Tokenizer, VOCAB_SIZE};
 use hvacrl_mask::llm::train::{train, CurvePoint, LossOn, TrainOptions};
 use hvacrl_schema::Rng;
 use hvacrl_sim::episode::DayLibrary;
@@ -64,6 +65,13 @@ pub enum LlmCmd {
         /// Train on at most this many examples (a random subset; for smoke runs).
         #[arg(long)]
         limit: Option<usize>,
+        /// A Hugging Face tokenizer.json: the base gets its vocabulary (default: `[llm]
+        /// tokenizer`, else the embedded byte vocabulary); it is copied into the output.
+        #[arg(long)]
+        tokenizer: Option<PathBuf>,
+        /// Prompt template of the training text (default: `[llm] template`).
+        #[arg(long, value_enum)]
+        template: Option<TemplateArg>,
         /// Print the summary as JSON.
         #[arg(long)]
         json: bool,
@@ -90,6 +98,14 @@ pub enum LlmCmd {
         /// Train on at most this many examples (a random subset; for smoke runs).
         #[arg(long)]
         limit: Option<usize>,
+        /// A Hugging Face tokenizer.json (default: `[llm] tokenizer`, else the base
+        /// directory's tokenizer.json, else the embedded byte vocabulary).
+        #[arg(long)]
+        tokenizer: Option<PathBuf>,
+        /// Prompt template (default: `[llm] template`); recorded beside the adapter, and
+        /// decoding it with another is refused.
+        #[arg(long, value_enum)]
+        template: Option<TemplateArg>,
         /// Print the summary as JSON.
         #[arg(long)]
         json: bool,
@@ -132,29 +148,261 @@ pub enum LlmCmd {
     },
 }
 
-/// Which model answers: the task, the base and the adapter.
+/// A prompt template on the command line.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum TemplateArg {
+    /// The embedded model's: BOS, a one-line header, the window, `=>`, the answer, EOS.
+    Compact,
+    /// The paper's instruction and 5-step window in Llama 3's chat format (LLaMA-Factory's
+    /// `llama3` template).
+    Paper,
+}
+
+impl From<TemplateArg> for PromptTemplateName {
+    fn from(t: TemplateArg) -> PromptTemplateName {
+        match t {
+            TemplateArg::Compact => PromptTemplateName::Compact,
+            TemplateArg::Paper => PromptTemplateName::Paper,
+        }
+    }
+}
+
+/// Which language model answers: the base, the adapter, the tokenizer, the template.
+#[derive(Args, Debug, Clone, Default)]
+pub struct LmArgs {
+    /// Base model directory (Hugging Face layout; default: the embedded model).
+    #[arg(long)]
+    pub base: Option<PathBuf>,
+    /// LoRA adapter directory (PEFT layout; default: the embedded adapter of the task when
+    /// the base is the embedded one, none otherwise).
+    #[arg(long)]
+    pub adapter: Option<PathBuf>,
+    /// A Hugging Face tokenizer.json (default: `[llm] tokenizer`, else the base
+    /// directory's tokenizer.json, else the embedded byte vocabulary).
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
+    /// Prompt template (default: `[llm] template`).
+    #[arg(long, value_enum)]
+    pub template: Option<TemplateArg>,
+}
+
+impl LmArgs {
+    /// The template these arguments and the config name.
+    pub fn template(&self, cfg: &Config) -> PromptTemplateName {
+        self.template.map_or(cfg.llm.template, Into::into)
+    }
+
+    /// True when nothing but the embedded model and its format is asked for.
+    fn is_embedded(&self, cfg: &Config) -> bool {
+        self.base.is_none()
+            && self.adapter.is_none()
+            && self.tokenizer.is_none()
+            && cfg.llm.tokenizer.is_empty()
+            && self.template(cfg) == PromptTemplateName::Compact
+    }
+
+    /// The model ready to decode `task`, its parameter count, and where its tokenizer came
+    /// from.
+    pub fn build(&self, cfg: &Config, task: Task) -> Result<BuiltLm> {
+        let opts = decode_options(cfg);
+        if self.is_embedded(cfg) {
+            let lm = embedded::llm(task, opts)?;
+            return Ok(BuiltLm {
+                lm,
+                parameters: embedded::base()?.cfg.parameters(),
+                tokenizer: "the embedded byte vocabulary".into(),
+            });
+        }
+        let model = load_model(self.base.as_deref(), self.adapter.as_deref(), task)?;
+        let (tok, source) = resolve_tokenizer(
+            cfg,
+            self.tokenizer.as_deref(),
+            self.base.as_deref(),
+            model.cfg.vocab_size,
+        )?;
+        let template = Template::new(self.template(cfg), task, cfg.llm.prompt_steps as usize);
+        if let Some(dir) = &self.adapter {
+            check_adapter_format(dir, &template, tok.as_ref())?;
+        }
+        let format = PromptFormat::new(template, tok)?;
+        let version = match (&self.base, &self.adapter) {
+            (None, None) => embedded::weights_checksum(task),
+            _ => weights_checksum(self.base.as_deref(), self.adapter.as_deref())?,
+        };
+        let lm = LlmModel::with_format(&model, format, opts)?.with_version(version);
+        Ok(BuiltLm {
+            lm,
+            parameters: model.cfg.parameters(),
+            tokenizer: source,
+        })
+    }
+}
+
+/// The language model `[llm]` configures for `task` (the embedded one by default): what
+/// every command without model flags decodes with.
+pub fn configured_llm(cfg: &Config, task: Task) -> Result<LlmModel> {
+    Ok(LmArgs::default().build(cfg, task)?.lm)
+}
+
+/// A language model built from [`LmArgs`].
+pub struct BuiltLm {
+    pub lm: LlmModel,
+    pub parameters: usize,
+    /// Where the tokenizer came from, for messages.
+    pub tokenizer: String,
+}
+
+/// The tokenizer for a base with `vocab` embedding rows: `explicit`, else `[llm]
+/// tokenizer`, else `<base>/tokenizer.json`, else the byte vocabulary (only for a base of
+/// its size: a real vocabulary without its tokenizer is refused, naming the flag).
+pub fn resolve_tokenizer(
+    cfg: &Config,
+    explicit: Option<&Path>,
+    base: Option<&Path>,
+    vocab: usize,
+) -> Result<(Arc<dyn Tokenizer>, String)> {
+    let configured = (!cfg.llm.tokenizer.is_empty()).then(|| PathBuf::from(&cfg.llm.tokenizer));
+    let beside = base
+        .map(|b| b.join("tokenizer.json"))
+        .filter(|p| p.is_file());
+    let path = explicit.map(Path::to_path_buf).or(configured).or(beside);
+    match path {
+        Some(p) => {
+            let t = HfTokenizer::from_file(&p)?;
+            Ok((Arc::new(t), p.display().to_string()))
+        }
+        None if vocab == VOCAB_SIZE => Ok((
+            Arc::new(ByteTokenizer),
+            "the embedded byte vocabulary".into(),
+        )),
+        None => bail!(
+            "the base has {vocab} embedding rows and no tokenizer.json beside its config.json: \
+             pass its tokenizer with --tokenizer <tokenizer.json> (or set [llm] tokenizer)"
+        ),
+    }
+}
+
+/// What `llm finetune` records beside an adapter: the template and tokenizer it was
+/// trained with, so that decoding it with another is refused instead of answering badly.
+const ADAPTER_FORMAT_FILE: &str = "hvacrl_format.json";
+
+fn write_adapter_format(dir: &Path, template: &Template, tok: &dyn Tokenizer) -> Result<()> {
+    let v = serde_json::json!({
+        "template": template.name.name(),
+        "task": template.task.name(),
+        "window_steps": template.steps,
+        "tokenizer_fingerprint": format!("{:016x}", tok.fingerprint()),
+        "tokenizer_vocab_size": tok.vocab_size(),
+    });
+    let p = dir.join(ADAPTER_FORMAT_FILE);
+    std::fs::write(&p, serde_json::to_string_pretty(&v)? + "\n")
+        .with_context(|| format!("writing {}", p.display()))
+}
+
+/// Refuse to decode an adapter with a template or tokenizer other than the ones
+/// `llm finetune` trained it with (adapters without the record, e.g. from LLaMA-Factory,
+/// pass: the user names their template).
+fn check_adapter_format(dir: &Path, template: &Template, tok: &dyn Tokenizer) -> Result<()> {
+    let p = dir.join(ADAPTER_FORMAT_FILE);
+    let Ok(text) = std::fs::read_to_string(&p) else {
+        return Ok(());
+    };
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", p.display()))?;
+    let trained = v["template"].as_str().unwrap_or("?");
+    if trained != template.name.name() || v["window_steps"].as_u64() != Some(template.steps as u64)
+    {
+        bail!(
+            "the adapter {} was fine-tuned with template {trained} ({} window steps); decoding \
+             asked for template {} ({} steps): pass --template {trained} (and the same \
+             [llm] prompt_steps)",
+            dir.display(),
+            v["window_steps"],
+            template.name.name(),
+            template.steps
+        );
+    }
+    let fp = format!("{:016x}", tok.fingerprint());
+    if v["tokenizer_fingerprint"].as_str() != Some(fp.as_str()) {
+        bail!(
+            "the adapter {} was fine-tuned with another tokenizer ({} tokens, fingerprint {}) \
+             than the one given ({} tokens, fingerprint {fp}): pass the tokenizer it was \
+             trained with (--tokenizer)",
+            dir.display(),
+            v["tokenizer_vocab_size"],
+            v["tokenizer_fingerprint"],
+            tok.vocab_size()
+        );
+    }
+    Ok(())
+}
+
+/// A checksum of a base's and an adapter's weight files (the cache's model version): every
+/// byte of files up to 1 GiB; for larger ones their length, first and last 16 MiB and 64
+/// evenly spaced 1 MiB blocks (an 8B model is 16 GB).
+pub fn weights_checksum(base: Option<&Path>, adapter: Option<&Path>) -> Result<u64> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut h = 0u64;
+    for (i, dir) in [base, adapter].into_iter().enumerate() {
+        let Some(dir) = dir else {
+            continue;
+        };
+        let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+            .with_context(|| format!("reading {}", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.extension().is_some_and(|x| x == "safetensors")
+                    || p.file_name()
+                        .is_some_and(|n| n == "config.json" || n == "adapter_config.json")
+            })
+            .collect();
+        files.sort();
+        for f in files {
+            let mut file =
+                std::fs::File::open(&f).with_context(|| format!("reading {}", f.display()))?;
+            let len = file.metadata()?.len();
+            let mut bytes = Vec::new();
+            if len <= 1 << 30 {
+                file.read_to_end(&mut bytes)
+                    .with_context(|| format!("reading {}", f.display()))?;
+            } else {
+                bytes.extend_from_slice(&len.to_le_bytes());
+                let mut take = |at: u64, n: u64| -> Result<()> {
+                    file.seek(SeekFrom::Start(at))?;
+                    let start = bytes.len();
+                    bytes.resize(start + n as usize, 0);
+                    file.read_exact(&mut bytes[start..])
+                        .with_context(|| format!("reading {}", f.display()))?;
+                    Ok(())
+                };
+                take(0, 16 << 20)?;
+                take(len - (16 << 20), 16 << 20)?;
+                for k in 0..64 {
+                    take(len / 64 * k, 1 << 20)?;
+                }
+            }
+            h ^= hvacrl_schema::checksum_words(&bytes).rotate_left(i as u32 + 1);
+            h = h.rotate_left(7);
+        }
+    }
+    Ok(h)
+}
+
+/// Which model answers: the task and the model.
 #[derive(Args, Debug)]
 pub struct ModelArgs {
     /// Which model: the mask sets or the direct-control answers.
     #[arg(long, value_enum, default_value = "mask")]
     task: TaskArg,
-    /// Base model directory (default: the embedded model).
-    #[arg(long)]
-    base: Option<PathBuf>,
-    /// LoRA adapter directory (default: the embedded adapter of the task when the base is
-    /// the embedded one, none otherwise).
-    #[arg(long)]
-    adapter: Option<PathBuf>,
+    #[command(flatten)]
+    lm: LmArgs,
 }
 
 impl ModelArgs {
-    /// The task and its model.
-    fn load(&self) -> Result<(Task, Llama)> {
+    /// The task and its model ready to decode.
+    fn build(&self, cfg: &Config) -> Result<(Task, BuiltLm)> {
         let task: Task = self.task.into();
-        Ok((
-            task,
-            load_model(self.base.as_deref(), self.adapter.as_deref(), task)?,
-        ))
+        Ok((task, self.lm.build(cfg, task)?))
     }
 }
 
@@ -405,6 +653,27 @@ fn limited(
     (train, val)
 }
 
+/// Refuse examples longer than the model's positions, naming the longest.
+fn check_fits(examples: &[Example], max_positions: usize) -> Result<()> {
+    if let Some(e) = examples
+        .iter()
+        .max_by_key(|e| e.prompt.len() + e.target.len())
+    {
+        let n = e.prompt.len() + e.target.len();
+        if n > max_positions {
+            bail!(
+                "the longest training example has {n} tokens ({} prompt, {} answer) but the \
+                 model has {max_positions} positions: use a shorter template (compact, or fewer \
+                 [llm] prompt_steps) or a base with more positions ([llm] max_positions for \
+                 llm pretrain)",
+                e.prompt.len(),
+                e.target.len()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// The `[llm]` recipe shared by pretraining and fine-tuning (batch, warm-up, seed; no
 /// weight decay, gradient-norm clip 1.0).
 fn train_options(cfg: &Config, epochs: u32, learning_rate: f64, loss_on: LossOn) -> TrainOptions {
@@ -421,19 +690,32 @@ fn train_options(cfg: &Config, epochs: u32, learning_rate: f64, loss_on: LossOn)
     }
 }
 
-fn base_config(cfg: &Config) -> LlamaConfig {
+/// The base model of `[llm]`'s shape over `tok`'s vocabulary.
+fn base_config(cfg: &Config, tok: &dyn Tokenizer) -> LlamaConfig {
     let m = &cfg.llm;
-    let mut c = LlamaConfig::embedded(VOCAB_SIZE);
+    let mut c = LlamaConfig::embedded(tok.vocab_size());
     c.hidden_size = m.hidden_size as usize;
     c.num_hidden_layers = m.num_layers as usize;
     c.num_attention_heads = m.num_heads as usize;
     c.num_key_value_heads = Some(m.num_kv_heads as usize);
     c.intermediate_size = m.intermediate_size as usize;
     c.max_position_embeddings = m.max_positions as usize;
-    c.bos_token_id = Some(BOS_ID.into());
-    c.eos_token_id = Some(EOS_ID.into());
-    c.pad_token_id = Some(PAD_ID.into());
+    c.bos_token_id = tok.bos().map(Into::into);
+    c.eos_token_id = tok.eos().map(Into::into);
+    c.pad_token_id = Some(tok.pad().into());
     c
+}
+
+/// Copy a tokenizer.json (and the tokenizer_config.json beside it, if any) into `out`.
+fn copy_tokenizer_files(src: &Path, out: &Path) -> Result<()> {
+    std::fs::copy(src, out.join("tokenizer.json"))
+        .with_context(|| format!("copying {} into {}", src.display(), out.display()))?;
+    let cfg = src.with_file_name("tokenizer_config.json");
+    if cfg.is_file() {
+        std::fs::copy(&cfg, out.join("tokenizer_config.json"))
+            .with_context(|| format!("copying {} into {}", cfg.display(), out.display()))?;
+    }
+    Ok(())
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -482,6 +764,8 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             epochs,
             sim_days,
             limit,
+            tokenizer,
+            template,
             json,
             quiet,
         } => {
@@ -497,12 +781,24 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
                 m.sim_explore,
                 m.seed,
             )?;
-            let tasks = [Task::Mask, Task::Direct];
-            let mut train_ex = examples(&data.train, &tasks, m.analysis_share, steps, m.seed);
-            train_ex.extend(examples(&sim, &tasks, m.analysis_share, steps, m.seed + 1));
-            let val_ex = examples(&data.val, &tasks, m.analysis_share, steps, m.seed + 2);
+            let tok_path = tokenizer
+                .or_else(|| (!m.tokenizer.is_empty()).then(|| PathBuf::from(&m.tokenizer)));
+            let tok: Arc<dyn Tokenizer> = match &tok_path {
+                Some(p) => Arc::new(HfTokenizer::from_file(p)?),
+                None => Arc::new(ByteTokenizer),
+            };
+            let name = template.map_or(m.template, Into::into);
+            let formats = [Task::Mask, Task::Direct]
+                .map(|t| PromptFormat::new(Template::new(name, t, steps), tok.clone()));
+            let [mask_f, direct_f] = formats;
+            let (mask_f, direct_f) = (mask_f?, direct_f?);
+            let fs = [&mask_f, &direct_f];
+            let mut train_ex = examples(&data.train, &fs, m.analysis_share, m.seed);
+            train_ex.extend(examples(&sim, &fs, m.analysis_share, m.seed + 1));
+            let val_ex = examples(&data.val, &fs, m.analysis_share, m.seed + 2);
             let (train_ex, val_ex) = limited(train_ex, val_ex, limit, m.seed);
-            let (model, vars) = Llama::init(base_config(&data.cfg), m.seed)?;
+            check_fits(&train_ex, m.max_positions as usize)?;
+            let (model, vars) = Llama::init(base_config(&data.cfg, tok.as_ref()), m.seed)?;
             let epochs = epochs.unwrap_or(m.pretrain_epochs);
             let opts = train_options(&data.cfg, epochs, m.pretrain_learning_rate, LossOn::All);
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -527,8 +823,13 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             )?;
             model.save_dir(&out)?;
             // transformers' AutoTokenizer and generate() read these beside config.json.
-            ByteTokenizer::write_hf_files(&out, model.cfg.max_position_embeddings)
-                .with_context(|| format!("writing the tokenizer files into {}", out.display()))?;
+            match &tok_path {
+                Some(p) => copy_tokenizer_files(p, &out)?,
+                None => ByteTokenizer::write_hf_files(&out, model.cfg.max_position_embeddings)
+                    .with_context(|| {
+                        format!("writing the tokenizer files into {}", out.display())
+                    })?,
+            }
             write_curve(&out, "Base model pretraining (all tokens)", &curve)?;
             let params = model.cfg.parameters();
             let s = summarize(
@@ -551,6 +852,8 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             out,
             epochs,
             limit,
+            tokenizer,
+            template,
             json,
             quiet,
         } => {
@@ -563,6 +866,14 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             let steps = m.prompt_steps as usize;
             let mut model = Llama::load_dir(&base)
                 .with_context(|| format!("loading the base model from {}", base.display()))?;
+            let (tok, _) = resolve_tokenizer(
+                &data.cfg,
+                tokenizer.as_deref(),
+                Some(&base),
+                model.cfg.vocab_size,
+            )?;
+            let tpl = Template::new(template.map_or(m.template, Into::into), task, steps);
+            let format = PromptFormat::new(tpl, tok.clone())?;
             let lc = LoraConfig {
                 base_model_name_or_path: Some(base.display().to_string()),
                 ..LoraConfig::all_projections(m.lora_rank as usize, m.lora_alpha, m.lora_dropout)
@@ -580,9 +891,10 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
                 }
             }
             let trainable: usize = vars.iter().map(|(_, v)| v.elem_count()).sum();
-            let train_ex = examples(&train_states, &[task], m.analysis_share, steps, m.seed + 3);
-            let val_ex = examples(&val_states, &[task], m.analysis_share, steps, m.seed + 4);
+            let train_ex = examples(&train_states, &[&format], m.analysis_share, m.seed + 3);
+            let val_ex = examples(&val_states, &[&format], m.analysis_share, m.seed + 4);
             let (train_ex, val_ex) = limited(train_ex, val_ex, limit, m.seed);
+            check_fits(&train_ex, model.cfg.max_position_embeddings)?;
             let epochs = epochs.unwrap_or(m.epochs);
             let opts = train_options(&data.cfg, epochs, m.learning_rate, LossOn::Target);
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -597,6 +909,7 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
                 &mut || lora::save(&model, &lc, &out),
             )?;
             lora::save(&model, &lc, &out)?;
+            write_adapter_format(&out, &tpl, tok.as_ref())?;
             write_curve(
                 &out,
                 &format!("LoRA fine-tuning, {} task (answer tokens)", task.name()),
@@ -643,8 +956,8 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
                     cfg.episodes.steps_per_episode()
                 );
             };
-            let (task, model) = model.load()?;
-            let lm = LlmModel::new(&model, task, decode_options(&cfg))?;
+            let (task, built) = model.build(&cfg)?;
+            let lm = built.lm;
             let window = data.window(i);
             let out = lm.inspect(&window, top, max_tokens)?;
             if json {
@@ -681,8 +994,8 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
         }
         LlmCmd::Eval { model, json } => {
             let data = LlmData::load(ctx)?;
-            let (task, model) = model.load()?;
-            let lm = LlmModel::new(&model, task, decode_options(&data.cfg))?;
+            let (task, built) = model.build(&data.cfg)?;
+            let lm = built.lm;
             let states = data.eval_states();
             match task {
                 Task::Mask => {

@@ -13,7 +13,6 @@ use clap::Subcommand;
 use hvacrl_mask::cache::CachedSource;
 use hvacrl_mask::client::{Fallback, MaskClient, MaskQuery};
 use hvacrl_mask::llm::corpus::{simulated_states, Task};
-use hvacrl_mask::llm::embedded;
 use hvacrl_mask::parse::parse_mask_output_with;
 use hvacrl_mask::service::ipc::IpcClient;
 use hvacrl_mask::service::ServiceSettings;
@@ -103,11 +102,9 @@ fn warm_cache(
         states.truncate(n);
     }
     let out = out.unwrap_or_else(|| PathBuf::from(&cfg.data.output_dir).join("mask-cache.bin"));
-    let cache = open_cache(&cfg, None)?;
-    let model: Arc<dyn MaskSource> = Arc::new(embedded::llm(
-        Task::Mask,
-        crate::commands::llm::decode_options(&cfg),
-    )?);
+    let model: Arc<dyn MaskSource> =
+        Arc::new(crate::commands::llm::configured_llm(&cfg, Task::Mask)?);
+    let cache = open_cache(&cfg, None, model.model_version())?;
     let src = CachedSource::new(model, cache.clone());
     let batch = cfg.mask_service.max_batch.max(1) as usize;
     let t = Instant::now();
@@ -372,12 +369,12 @@ fn cache_table(
             None => Box::new(MaskedRandom::new()),
         }
     };
-    let opts = crate::commands::llm::decode_options(&cfg);
-    let llm: Arc<dyn MaskSource> = Arc::new(embedded::llm(Task::Mask, opts)?);
+    let llm: Arc<dyn MaskSource> =
+        Arc::new(crate::commands::llm::configured_llm(&cfg, Task::Mask)?);
 
     // The cache, pre-warmed offline from the record's states (as `hvacrl mask warm-cache`).
     let t = Instant::now();
-    let cache = open_cache(&cfg, None)?;
+    let cache = open_cache(&cfg, None, llm.model_version())?;
     let cached = CachedSource::new(llm.clone(), cache.clone());
     let (states, _) = warm_states(&cfg, &record, sim_days)?;
     fill_distinct(&cached, &states, cfg.mask_service.max_batch as usize, false);

@@ -13,13 +13,13 @@ use hvacrl_mask::cache::{CachedSource, MaskCache, Quantisation};
 use hvacrl_mask::dataset::Dataset;
 use hvacrl_mask::knn::KnnIndex;
 use hvacrl_mask::llm::corpus::Task;
-use hvacrl_mask::llm::embedded;
 use hvacrl_mask::service::ipc::{cleanup_dead_nodes, IpcServer};
 use hvacrl_mask::service::{Service, ServiceSettings};
 use hvacrl_mask::source::{FixedSource, FullSource, KnnSource, MaskSource};
 use hvacrl_schema::Mask;
 use hvacrl_sim::record::Record;
 
+use crate::commands::llm::LmArgs;
 use crate::context::Context;
 
 /// A mask source built from config.
@@ -49,12 +49,12 @@ pub fn knn_over(cfg: &Config, train: &Dataset) -> KnnSource {
     KnnSource::new(KnnIndex::build(train, &cfg.labels))
 }
 
-/// The embedded mask model's cache: loaded from `file` (or `[mask_service] cache_file`)
-/// when one is named, else empty.
-pub fn open_cache(cfg: &Config, file: Option<&Path>) -> Result<Arc<MaskCache>> {
+/// The mask model's cache: loaded from `file` (or `[mask_service] cache_file`) when one is
+/// named, else empty; `version` is the model's ([`MaskSource::model_version`]), and a file
+/// another model filled is refused.
+pub fn open_cache(cfg: &Config, file: Option<&Path>, version: u64) -> Result<Arc<MaskCache>> {
     let ms = &cfg.mask_service;
     let quant = Quantisation::from_config(ms);
-    let version = embedded::llm_version(Task::Mask, &crate::commands::llm::decode_options(cfg));
     let path: Option<PathBuf> = file
         .map(Path::to_path_buf)
         .or_else(|| (!ms.cache_file.is_empty()).then(|| PathBuf::from(&ms.cache_file)));
@@ -69,13 +69,14 @@ pub fn open_cache(cfg: &Config, file: Option<&Path>) -> Result<Arc<MaskCache>> {
     Ok(Arc::new(cache))
 }
 
-/// The source `[mask_service] source` names (`knn` is built over the training days).
+/// The source `[mask_service] source` names (`knn` is built over the training days); the
+/// language model is the one `lm` and `[llm]` name.
 pub fn build_source(
     cfg: &Config,
     knn: impl FnOnce() -> Result<KnnSource>,
     cache_file: Option<&Path>,
+    lm: &LmArgs,
 ) -> Result<BuiltSource> {
-    let opts = crate::commands::llm::decode_options(cfg);
     let ms = &cfg.mask_service;
     Ok(match ms.source {
         MaskSourceName::Knn => BuiltSource {
@@ -84,13 +85,13 @@ pub fn build_source(
             cache: None,
         },
         MaskSourceName::Llm => BuiltSource {
-            source: Arc::new(embedded::llm(Task::Mask, opts)?),
+            source: Arc::new(lm.build(cfg, Task::Mask)?.lm),
             name: "llm",
             cache: None,
         },
         MaskSourceName::CacheLlm => {
-            let cache = open_cache(cfg, cache_file)?;
-            let model: Arc<dyn MaskSource> = Arc::new(embedded::llm(Task::Mask, opts)?);
+            let model: Arc<dyn MaskSource> = Arc::new(lm.build(cfg, Task::Mask)?.lm);
+            let cache = open_cache(cfg, cache_file, model.model_version())?;
             BuiltSource {
                 source: Arc::new(CachedSource::new(model, cache.clone())),
                 name: "cache+llm",
@@ -139,6 +140,9 @@ pub struct MaskServiceArgs {
     /// Save the cache here at exit (`cache+llm`), so its misses are kept for the next start.
     #[arg(long)]
     pub save_cache: Option<PathBuf>,
+    /// The language model of `llm` and `cache+llm` (default: the embedded one).
+    #[command(flatten)]
+    pub lm: LmArgs,
 }
 
 /// Apply `--source`, `--max-batch` and `--max-wait-us`.
@@ -176,6 +180,7 @@ pub fn run(ctx: &Context, a: MaskServiceArgs) -> Result<()> {
             knn_source(&cfg, &record)
         },
         a.cache.as_deref(),
+        &a.lm,
     )?;
     let mut server = IpcServer::create(&a.run, &settings, true)
         .with_context(|| format!("starting the mask service of run {:?}", a.run))?;

@@ -28,7 +28,6 @@ use hvacrl_learner::train::{
 };
 use hvacrl_mask::llm::corpus::Task;
 use hvacrl_mask::llm::decode::LlmModel;
-use hvacrl_mask::llm::embedded;
 use hvacrl_mask::source::{FullSource, MaskSource};
 use hvacrl_sim::episode::DayLibrary;
 use hvacrl_sim::record::Record;
@@ -234,12 +233,16 @@ fn setup_with(cfg: Config, record: &Record) -> Result<Setup> {
     // operator actions must not leak into the masks the controllers are evaluated with.
     let (train, test) = crate::commands::maskservice::split_dataset(&cfg, record)?;
     let knn = crate::commands::maskservice::knn_over(&cfg, &train);
-    let opts = crate::commands::llm::decode_options(&cfg);
-    // `cache+llm` runs the cache in this process, in front of the embedded model.
-    let built = crate::commands::maskservice::build_source(&cfg, || Ok(knn.clone()), None)?;
+    // `cache+llm` runs the cache in this process, in front of the configured model.
+    let built = crate::commands::maskservice::build_source(
+        &cfg,
+        || Ok(knn.clone()),
+        None,
+        &crate::commands::llm::LmArgs::default(),
+    )?;
     let knn: Arc<dyn MaskSource> = Arc::new(knn);
     let (masks, mask_name, mask_cache) = (built.source, built.name, built.cache);
-    let llm_direct = Arc::new(embedded::llm(Task::Direct, opts)?);
+    let llm_direct = Arc::new(crate::commands::llm::configured_llm(&cfg, Task::Direct)?);
     let windows: Vec<_> = (0..train.samples.len()).map(|i| train.window(i)).collect();
     let norm = Normalizer::fit(&windows);
     let heldout_windows = (0..test.samples.len()).map(|i| test.window(i)).collect();

@@ -1,15 +1,8 @@
 //! The embedded model's prompts and its training text.
 //!
-//! # Prompt template
-//!
-//! `BOS` + task header + the state window ([`crate::prompt::serialize_window`], the 5-step
-//! window of the paper's prompt) + `=>`, then the answer in the strict schema with the
-//! level sets as set tokens, then `EOS`. The header is the constant prefix whose keys and
-//! values are cached once. The embedded model's header is one short line per task instead
-//! of the paper's 1,000-byte instruction and domain knowledge: a byte-level model this
-//! small cannot use the prose, and training on it would cost 3× the tokens per example
-//! (`hvacrl labels build` still exports the paper's full prompts for fine-tuning a real
-//! Llama; [`super::decode`] takes any prefix).
+//! The prompts and answers are the configured template's ([`super::template`]: `compact`
+//! for the embedded model, `paper` for a real Llama), the same that `labels build` exports
+//! and the decoder prompts with.
 //!
 //! # Examples
 //!
@@ -31,11 +24,9 @@ use hvacrl_schema::{JointAction, Mask, Rng, N_LEVELS, N_ZONES};
 use hvacrl_sim::env::Env;
 use hvacrl_sim::episode::DayLibrary;
 
-use super::tokenizer::{ByteTokenizer, Tokenizer, BOS_ID, EOS_ID};
+use super::template::PromptFormat;
 use crate::dataset::Dataset;
 use crate::knn::{KnnIndex, KnnLabel};
-use crate::parse::{render_action_output, render_mask_output};
-use crate::prompt::{analysis, serialize_recent};
 use crate::source::newest_step;
 
 /// What the model is asked for.
@@ -69,21 +60,6 @@ impl Task {
 /// Ends the prompt; the answer follows.
 pub const ANSWER_MARK: &str = "=>";
 
-/// The cached part of a prompt: BOS and the header.
-pub fn prefix_tokens(task: Task) -> Vec<u32> {
-    let mut v = vec![BOS_ID];
-    v.extend(ByteTokenizer.encode(task.header()));
-    v
-}
-
-/// The per-query part of a prompt: the newest `steps` steps of the window and the answer
-/// mark.
-pub fn window_tokens(obs: &ObsWindow, steps: usize) -> Vec<u32> {
-    let mut v = ByteTokenizer.encode(&serialize_recent(obs, steps));
-    v.extend(ByteTokenizer.encode(ANSWER_MARK));
-    v
-}
-
 /// One training sequence: prefix + window (prompt) and the answer (target).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Example {
@@ -98,43 +74,6 @@ impl Example {
         let mut v = self.prompt.clone();
         v.extend_from_slice(&self.target);
         v
-    }
-}
-
-/// The answer tokens of a mask target (set tokens), optionally with the analysis.
-pub fn mask_target(mask: Mask, analysis: Option<&str>) -> Vec<u32> {
-    let mut v = ByteTokenizer.encode_with_sets(&render_mask_output(mask, analysis));
-    v.push(EOS_ID);
-    v
-}
-
-/// The answer tokens of a direct-control target.
-pub fn action_target(action: JointAction, analysis: Option<&str>) -> Vec<u32> {
-    let mut v = ByteTokenizer.encode(&render_action_output(action, analysis));
-    v.push(EOS_ID);
-    v
-}
-
-/// One example for `task` from a window and its labels.
-pub fn example(
-    task: Task,
-    obs: &ObsWindow,
-    mask: Mask,
-    action: JointAction,
-    with_analysis: bool,
-    steps: usize,
-) -> Example {
-    let mut prompt = prefix_tokens(task);
-    prompt.extend(window_tokens(obs, steps));
-    let text = with_analysis.then(|| analysis(obs, mask));
-    let target = match task {
-        Task::Mask => mask_target(mask, text.as_deref()),
-        Task::Direct => action_target(action, text.as_deref()),
-    };
-    Example {
-        task,
-        prompt,
-        target,
     }
 }
 
@@ -249,21 +188,20 @@ pub fn simulated_states(
     Ok(out)
 }
 
-/// Examples for both tasks from labelled states; a share `analysis_share` of them carry the
-/// rule-based analysis text.
+/// Examples for each format's task from labelled states; a share `analysis_share` of them
+/// carry the rule-based analysis text.
 pub fn examples(
     states: &[Labelled],
-    tasks: &[Task],
+    formats: &[&PromptFormat],
     analysis_share: f64,
-    steps: usize,
     seed: u64,
 ) -> Vec<Example> {
     let mut rng = Rng::seed_from_u64(seed);
-    let mut out = Vec::with_capacity(states.len() * tasks.len());
+    let mut out = Vec::with_capacity(states.len() * formats.len());
     for s in states {
-        for &t in tasks {
+        for f in formats {
             let with = rng.uniform() < analysis_share;
-            out.push(example(t, &s.obs, s.mask, s.action, with, steps));
+            out.push(f.example(&s.obs, s.mask, s.action, with));
         }
     }
     out
@@ -272,30 +210,16 @@ pub fn examples(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::parse::{parse_action_output, parse_mask_output};
 
     #[test]
-    fn examples_decode_to_strict_outputs_and_prefixes_are_constant() {
+    fn unknown_logged_levels_follow_the_rule() {
         let obs = [0.5f32; layout::OBS_DIM];
-        let mask = Mask::from_zone_sets([1, 3, 15, 2, 6, 8, 9]).unwrap();
-        let action = JointAction::from_levels([0, 1, 3, 1, 2, 3, 0]).unwrap();
-        for with in [false, true] {
-            let e = example(Task::Mask, &obs, mask, action, with, 5);
-            assert!(e.prompt.starts_with(&prefix_tokens(Task::Mask)));
-            assert_eq!(*e.target.last().unwrap(), EOS_ID);
-            let text = ByteTokenizer.decode(&e.target);
-            assert_eq!(parse_mask_output(&text).unwrap().mask, mask);
-            // one set token per FCU
-            assert_eq!(e.target.iter().filter(|&&t| t > 258 && t < 274).count(), 7);
-            let d = example(Task::Direct, &obs, mask, action, with, 1);
-            let text = ByteTokenizer.decode(&d.target);
-            assert_eq!(parse_action_output(&text).unwrap().levels, action.levels());
-        }
         let mut unknown = [Some(2u8); N_ZONES];
         unknown[2] = None;
         let mut o = obs;
         o[4 * layout::STEP_DIM + layout::OCCUPANCY.offset + 2] = 0.0;
         assert_eq!(logged_or_rule(&o, &unknown).level(2), 0);
         assert_eq!(logged_or_rule(&obs, &unknown).level(2), 1);
+        assert_eq!(logged_or_rule(&obs, &unknown).level(0), 2);
     }
 }

@@ -16,13 +16,13 @@ use std::sync::Arc;
 use hvacrl_schema::layout::ObsWindow;
 use hvacrl_schema::{JointAction, Mask, MaskSourceKind};
 
-use super::corpus::{prefix_tokens, Task, ANSWER_MARK};
+use super::corpus::Task;
 use super::engine::{Engine, EnginePrefix};
 use super::grammar::{Constraint, GrammarOptions, Next, OutputSchema};
 use super::model::{Llama, LlmError, Result};
-use super::tokenizer::{ByteTokenizer, Tokenizer};
+use super::template::PromptFormat;
+use super::tokenizer::Tokenizer;
 use crate::parse::{parse_action_output, parse_mask_output};
-use crate::prompt::serialize_recent;
 use crate::source::{MaskSource, MaskSourceError};
 
 /// Decoding settings.
@@ -85,7 +85,7 @@ pub struct Inspection {
 pub struct LlmModel {
     engine: Engine,
     tok: Arc<dyn Tokenizer>,
-    task: Task,
+    format: PromptFormat,
     prefix: EnginePrefix,
     opts: DecodeOptions,
     version: u64,
@@ -93,34 +93,30 @@ pub struct LlmModel {
 
 impl LlmModel {
     /// Wrap a candle model (LoRA merged into the engine's weights) for `task`, with the
-    /// embedded prompt template and the byte tokenizer.
+    /// embedded prompt template (`compact`) and the byte tokenizer.
     pub fn new(model: &Llama, task: Task, opts: DecodeOptions) -> Result<LlmModel> {
         if model.cfg.vocab_size != super::tokenizer::VOCAB_SIZE {
             return Err(LlmError::Invalid(format!(
-                "the model has a vocabulary of {} tokens, the byte-level template needs {}: \
-                 a real Llama checkpoint decodes through `LlmModel::with_tokenizer` with its \
-                 tokenizer.json (cargo feature `hf-tokenizer`)",
+                "the model has a vocabulary of {} tokens, the byte tokenizer has {}: a base \
+                 with a real vocabulary decodes with its tokenizer.json (`--tokenizer`, or \
+                 the tokenizer.json in the base directory)",
                 model.cfg.vocab_size,
                 super::tokenizer::VOCAB_SIZE
             )));
         }
-        Self::with_tokenizer(
-            model,
-            Arc::new(ByteTokenizer),
-            task,
-            prefix_tokens(task),
-            opts,
-        )
+        let format = PromptFormat::embedded(task, opts.prompt_steps);
+        Self::with_format(model, format, opts)
     }
 
-    /// Any tokenizer and constant prompt prefix (e.g. a real Llama with its chat header).
-    pub fn with_tokenizer(
+    /// Any tokenizer and template ([`PromptFormat`]), e.g. a real Llama with its
+    /// tokenizer.json and the `paper` template. The compact template's window must be
+    /// `opts.prompt_steps` steps.
+    pub fn with_format(
         model: &Llama,
-        tok: Arc<dyn Tokenizer>,
-        task: Task,
-        prefix: Vec<u32>,
+        format: PromptFormat,
         opts: DecodeOptions,
     ) -> Result<LlmModel> {
+        let tok = format.tokenizer().clone();
         if tok.vocab_size() > model.cfg.vocab_size {
             return Err(LlmError::Invalid(format!(
                 "the tokenizer has {} ids but the model only {} embedding rows",
@@ -134,14 +130,21 @@ impl LlmModel {
                 opts.prompt_steps, opts.max_batch
             )));
         }
+        let t = format.template();
+        if t.name == hvacrl_config::PromptTemplateName::Compact && t.steps != opts.prompt_steps {
+            return Err(LlmError::Invalid(format!(
+                "the compact template carries {} window steps but the decode options say {}",
+                t.steps, opts.prompt_steps
+            )));
+        }
         let engine = Engine::from_model(model)?;
-        let prefix = engine.prefix(&prefix)?;
+        let prefix = engine.prefix(&format.prefix_tokens())?;
         Ok(LlmModel {
             engine,
             tok,
-            task,
+            version: model_version(0, &opts) ^ format.fingerprint(),
+            format,
             prefix,
-            version: model_version(0, &opts),
             opts,
         })
     }
@@ -150,13 +153,18 @@ impl LlmModel {
     /// model record it and refuse another model's). The decode options are mixed in, since
     /// they change the answers too.
     pub fn with_version(mut self, weights_checksum: u64) -> LlmModel {
-        self.version = model_version(weights_checksum, &self.opts);
+        self.version = model_version(weights_checksum, &self.opts) ^ self.format.fingerprint();
         self
     }
 
     /// The task this model answers.
     pub fn task(&self) -> Task {
-        self.task
+        self.format.task()
+    }
+
+    /// The prompt template and tokenizer.
+    pub fn format(&self) -> &PromptFormat {
+        &self.format
     }
 
     /// Settings.
@@ -171,7 +179,7 @@ impl LlmModel {
 
     fn grammar(&self) -> GrammarOptions {
         GrammarOptions {
-            schema: match self.task {
+            schema: match self.task() {
                 Task::Mask => OutputSchema::Mask,
                 Task::Direct => OutputSchema::Action,
             },
@@ -270,14 +278,9 @@ impl LlmModel {
             .collect())
     }
 
-    /// The per-query part of the prompt: the window's newest steps and the answer mark
-    /// (with the byte tokenizer exactly `corpus::window_tokens`).
+    /// The per-query part of the prompt: the template's query for the window.
     fn query_tokens(&self, window: &ObsWindow) -> Vec<u32> {
-        let mut q = self
-            .tok
-            .encode(&serialize_recent(window, self.opts.prompt_steps));
-        q.extend(self.tok.encode(ANSWER_MARK));
-        q
+        self.format.query_tokens(window)
     }
 
     /// What the model says for one window, for cross-checks from outside (`hvacrl llm
@@ -325,7 +328,7 @@ impl LlmModel {
                         .then(b.cmp(&a))
                 })
                 .unwrap_or(0);
-            if Some(best) == tok.eos() {
+            if best == self.format.stop() || Some(best) == tok.eos() {
                 stopped_at_eos = true;
                 break;
             }
@@ -371,7 +374,7 @@ impl LlmModel {
 
     /// Masks for a batch (mask task).
     pub fn masks(&self, windows: &[ObsWindow]) -> Result<Vec<Mask>> {
-        if self.task != Task::Mask {
+        if self.task() != Task::Mask {
             return Err(LlmError::Invalid(
                 "this model answers the direct task, not masks".into(),
             ));
@@ -388,7 +391,7 @@ impl LlmModel {
 
     /// Joint actions for a batch (direct task).
     pub fn actions(&self, windows: &[ObsWindow]) -> Result<Vec<JointAction>> {
-        if self.task != Task::Direct {
+        if self.task() != Task::Direct {
             return Err(LlmError::Invalid(
                 "this model answers masks, not actions".into(),
             ));

@@ -838,6 +838,9 @@ mod tests {
         fn set_token(&self, bits: u8) -> Option<u32> {
             ByteTokenizer.set_token(bits)
         }
+        fn token_id(&self, content: &str) -> Option<u32> {
+            ByteTokenizer.token_id(content)
+        }
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! The mask language model (issue #5): a Llama-architecture decoder in candle with a
 //! preallocated KV cache and batched left-padded inference ([`model`]), LoRA adapters in
-//! the PEFT format ([`lora`]), rotary embeddings as configs describe them ([`rope`]), the fast CPU inference engine ([`engine`]), tokenizers ([`tokenizer`]), the output grammar for
+//! the PEFT format ([`lora`]), rotary embeddings as configs describe them ([`rope`]), the fast CPU inference engine ([`engine`]), tokenizers ([`tokenizer`]), prompt templates ([`template`]), the output grammar for
 //! constrained decoding ([`grammar`]).
 
 pub mod corpus;
@@ -12,6 +12,7 @@ pub mod grammar;
 pub mod lora;
 pub mod model;
 pub mod rope;
+pub mod template;
 pub mod tokenizer;
 pub mod train;
 

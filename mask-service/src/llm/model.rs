@@ -820,7 +820,23 @@ impl Llama {
 
     /// Logits `[batch, seq, vocab]` of a right-padded batch `[batch, seq]` (u32 ids), causal
     /// attention, differentiable. `dropout` drives the LoRA dropout (None: evaluation).
-    pub fn forward_train(&self, ids: &Tensor, mut dropout: Option<&mut Rng>) -> Result<Tensor> {
+    pub fn forward_train(&self, ids: &Tensor, dropout: Option<&mut Rng>) -> Result<Tensor> {
+        let (b, t) = ids.dims2()?;
+        let logits = self.forward_train_rows(ids, None, dropout)?;
+        Ok(logits.reshape((b, t, self.cfg.vocab_size))?)
+    }
+
+    /// Logits `[n, vocab]` of the positions `rows` (u32 indices into the flattened
+    /// `batch × seq` positions; None: all of them) of a right-padded batch, as
+    /// [`Llama::forward_train`] computes them. Training asks only for the positions its loss
+    /// weighs: with a real vocabulary (128k for Llama 3) the head's logits and their
+    /// gradients are most of the memory, and most positions are prompt or padding.
+    pub fn forward_train_rows(
+        &self,
+        ids: &Tensor,
+        rows: Option<&Tensor>,
+        mut dropout: Option<&mut Rng>,
+    ) -> Result<Tensor> {
         let (b, t) = ids.dims2()?;
         if t > self.cfg.max_position_embeddings {
             return Err(LlmError::Invalid(format!(
@@ -871,9 +887,12 @@ impl Llama {
             let m = (candle_nn::ops::silu(&gate)? * up)?;
             x = (x + l.down_proj.forward(&m, dropout.as_deref_mut())?)?;
         }
+        let x = match rows {
+            Some(r) => x.index_select(r, 0)?,
+            None => x,
+        };
         let x = candle_nn::ops::rms_norm_slow(&x, &self.norm, eps)?;
-        let logits = x.matmul(&self.head().t()?)?;
-        Ok(logits.reshape((b, t, cfg.vocab_size))?)
+        Ok(x.matmul(&self.head().t()?)?)
     }
 
     /// An empty cache for `batch` rows and `cap` slots, with `prefix` (if any) already in

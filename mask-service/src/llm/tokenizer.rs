@@ -34,6 +34,38 @@ pub trait Tokenizer: Send + Sync {
     fn is_byte_tokenizer(&self) -> bool {
         false
     }
+    /// The id of the token whose text is exactly `content` (special tokens such as
+    /// `<|eot_id|>` included), if the vocabulary has one.
+    fn token_id(&self, content: &str) -> Option<u32>;
+    /// An answer's text to ids: like [`Tokenizer::encode`], but every level set's canonical
+    /// text becomes its set token where the vocabulary has set tokens (what constrained
+    /// decoding produces, so training sees the same ids).
+    fn encode_answer(&self, text: &str) -> Vec<u32> {
+        self.encode(text)
+    }
+    /// A digest of what the decoder sees of this tokenizer (every token's bytes, the
+    /// special ids, the set tokens): two tokenizers with the same fingerprint decode alike.
+    fn fingerprint(&self) -> u64 {
+        let mut buf = Vec::with_capacity(self.vocab_size() * 4 + 256);
+        let mut put = |v: u64| buf.extend_from_slice(&v.to_le_bytes());
+        put(self.vocab_size() as u64);
+        for v in [self.bos(), self.eos(), Some(self.pad())] {
+            put(v.map_or(u64::MAX, u64::from));
+        }
+        for bits in 1..=15 {
+            put(self.set_token(bits).map_or(u64::MAX, u64::from));
+        }
+        for id in 0..self.vocab_size() as u32 {
+            match self.token_bytes(id) {
+                Some(b) => {
+                    buf.extend_from_slice(&(b.len() as u32 + 1).to_le_bytes());
+                    buf.extend_from_slice(b);
+                }
+                None => buf.extend_from_slice(&0u32.to_le_bytes()),
+            }
+        }
+        hvacrl_schema::checksum64(&buf)
+    }
 }
 
 /// Size of the [`ByteTokenizer`] vocabulary (the embedded model's embedding rows).
@@ -269,10 +301,26 @@ impl Tokenizer for ByteTokenizer {
     fn is_byte_tokenizer(&self) -> bool {
         true
     }
+
+    fn token_id(&self, content: &str) -> Option<u32> {
+        match content {
+            BOS_TEXT => Some(BOS_ID),
+            EOS_TEXT => Some(EOS_ID),
+            PAD_TEXT => Some(PAD_ID),
+            _ => {
+                let bits = SET_TEXTS.iter().position(|&t| t == content)? as u32 + 1;
+                Some(SET_TOKEN_BASE + bits)
+            }
+        }
+    }
+
+    fn encode_answer(&self, text: &str) -> Vec<u32> {
+        self.encode_with_sets(text)
+    }
 }
 
 #[cfg(feature = "hf-tokenizer")]
-pub use hf::{HfTokenizer, TokenizerError};
+pub use hf::{HfTokenizer, SpecialNames, TokenizerError};
 
 #[cfg(feature = "hf-tokenizer")]
 mod hf {
@@ -304,6 +352,10 @@ mod hf {
         bos: Option<u32>,
         eos: Option<u32>,
         pad: u32,
+        /// Set tokens by bits (index 1..=15).
+        sets: [Option<u32>; 16],
+        /// True when this is the byte vocabulary ([`Tokenizer::is_byte_tokenizer`]).
+        byte_vocabulary: bool,
     }
 
     impl std::fmt::Debug for HfTokenizer {
@@ -349,19 +401,63 @@ mod hf {
         token.replace('\u{2581}', " ").into_bytes()
     }
 
+    /// The special tokens a `tokenizer_config.json` names (`bos_token`, `eos_token`,
+    /// `pad_token`: a string, or an object with its `content`).
+    #[derive(Clone, Debug, Default, PartialEq, Eq)]
+    pub struct SpecialNames {
+        pub bos: Option<String>,
+        pub eos: Option<String>,
+        pub pad: Option<String>,
+    }
+
+    impl SpecialNames {
+        /// Read from a `tokenizer_config.json` value.
+        pub fn from_config(cfg: &serde_json::Value) -> SpecialNames {
+            let name = |key: &str| match &cfg[key] {
+                serde_json::Value::String(s) => Some(s.clone()),
+                serde_json::Value::Object(o) => {
+                    o.get("content").and_then(|c| c.as_str()).map(String::from)
+                }
+                _ => None,
+            };
+            SpecialNames {
+                bos: name("bos_token"),
+                eos: name("eos_token"),
+                pad: name("pad_token"),
+            }
+        }
+    }
+
     impl HfTokenizer {
-        /// Load a `tokenizer.json`.
+        /// Load a `tokenizer.json`; the special tokens are the ones the
+        /// `tokenizer_config.json` beside it names (as `AutoTokenizer` reads them), else
+        /// found by the usual names (`<s>`, `<|begin_of_text|>`, `</s>`, `<|eot_id|>`, …).
         pub fn from_file(path: impl AsRef<Path>) -> Result<HfTokenizer, TokenizerError> {
             let path = path.as_ref();
-            let inner = tokenizers::Tokenizer::from_file(path).map_err(|e| TokenizerError {
+            let err = |reason: String| TokenizerError {
                 path: path.to_owned(),
-                reason: e.to_string(),
-            })?;
-            Ok(Self::from_tokenizer(inner))
+                reason,
+            };
+            let inner = tokenizers::Tokenizer::from_file(path).map_err(|e| err(e.to_string()))?;
+            let cfg_path = path.with_file_name("tokenizer_config.json");
+            let names = match std::fs::read_to_string(&cfg_path) {
+                Ok(text) => {
+                    let v: serde_json::Value = serde_json::from_str(&text)
+                        .map_err(|e| err(format!("{} is not JSON: {e}", cfg_path.display())))?;
+                    SpecialNames::from_config(&v)
+                }
+                Err(_) => SpecialNames::default(),
+            };
+            Self::from_tokenizer(inner, &names).map_err(err)
         }
 
-        /// Wrap an already loaded tokenizer.
-        pub fn from_tokenizer(inner: tokenizers::Tokenizer) -> HfTokenizer {
+        /// Wrap an already loaded tokenizer, with the special tokens `names` gives (the
+        /// ones it leaves out found by the usual names). An error names a special token
+        /// the vocabulary does not have.
+        pub fn from_tokenizer(
+            inner: tokenizers::Tokenizer,
+            names: &SpecialNames,
+        ) -> Result<HfTokenizer, String> {
             let byte_level = inner
                 .get_decoder()
                 .and_then(|d| serde_json::to_string(d).ok())
@@ -393,19 +489,54 @@ mod hf {
                 }
             }
             let longest = by_bytes.keys().map(Vec::len).max().unwrap_or(0);
-            let find = |names: &[&str]| names.iter().find_map(|n| inner.token_to_id(n));
-            let bos = find(&["<s>", "<|begin_of_text|>", "<|startoftext|>", "<bos>"]);
-            let eos = find(&[
-                "</s>",
-                "<|end_of_text|>",
-                "<|eot_id|>",
-                "<|endoftext|>",
-                "<eos>",
-            ]);
-            let pad = find(&["<pad>", "<|pad|>", "[PAD]", "<unk>"])
-                .or(eos)
-                .unwrap_or(0);
-            HfTokenizer {
+            // A level set's canonical text as one non-special added token: a set token.
+            let mut sets = [None; 16];
+            for (&id, a) in &added {
+                if let Some(i) = super::SET_TEXTS.iter().position(|&t| t == a.content) {
+                    if !a.special {
+                        sets[i + 1] = Some(id);
+                    }
+                }
+            }
+            let named = |which: &str, name: &Option<String>, usual: &[&str]| {
+                match name {
+                Some(n) => inner.token_to_id(n).map(Some).ok_or(format!(
+                    "tokenizer_config.json names the {which} token {n:?}, which the vocabulary does not have"
+                )),
+                None => Ok(usual.iter().find_map(|n| inner.token_to_id(n))),
+            }
+            };
+            let bos = named(
+                "bos",
+                &names.bos,
+                &[
+                    "<s>",
+                    "<|begin_of_text|>",
+                    "<|startoftext|>",
+                    "<bos>",
+                    super::BOS_TEXT,
+                ],
+            )?;
+            let eos = named(
+                "eos",
+                &names.eos,
+                &[
+                    "</s>",
+                    "<|end_of_text|>",
+                    "<|eot_id|>",
+                    "<|endoftext|>",
+                    "<eos>",
+                    super::EOS_TEXT,
+                ],
+            )?;
+            let pad = named(
+                "pad",
+                &names.pad,
+                &["<pad>", "<|pad|>", "[PAD]", "<unk>", super::PAD_TEXT],
+            )?
+            .or(eos)
+            .unwrap_or(0);
+            let mut t = HfTokenizer {
                 inner,
                 bytes,
                 by_bytes,
@@ -413,7 +544,15 @@ mod hf {
                 bos,
                 eos,
                 pad,
-            }
+                sets,
+                byte_vocabulary: false,
+            };
+            // The embedded model's vocabulary read from its tokenizer.json: ids 0..=255
+            // the bytes, every other token special or a set token.
+            t.byte_vocabulary = (0..256u32).all(|b| t.token_bytes(b) == Some(&[b as u8][..]))
+                && (256..t.bytes.len() as u32)
+                    .all(|id| t.token_bytes(id).is_none() || sets.contains(&Some(id)));
+            Ok(t)
         }
 
         /// The wrapped Hugging Face tokenizer.
@@ -488,8 +627,16 @@ mod hf {
             self.pad
         }
 
-        fn set_token(&self, _bits: u8) -> Option<u32> {
-            None
+        fn set_token(&self, bits: u8) -> Option<u32> {
+            *self.sets.get(usize::from(bits))?
+        }
+
+        fn is_byte_tokenizer(&self) -> bool {
+            self.byte_vocabulary
+        }
+
+        fn token_id(&self, content: &str) -> Option<u32> {
+            self.inner.token_to_id(content)
         }
     }
 }
@@ -726,6 +873,36 @@ mod tests {
             assert_eq!(t.decode(&t.encode("{\n")), "{\n");
             assert_eq!((t.bos(), t.eos(), t.pad()), (Some(1), Some(2), 0));
             std::fs::remove_dir_all(path.parent().unwrap()).unwrap();
+        }
+
+        /// The shipped base's tokenizer.json, read as any Hugging Face tokenizer, is the
+        /// byte tokenizer: the special ids `tokenizer_config.json` names, the set tokens,
+        /// the byte-vocabulary fast path, the same ids for prompts and answers, the same
+        /// fingerprint (so caches filled through either are interchangeable).
+        #[test]
+        fn the_shipped_tokenizer_json_is_the_byte_tokenizer() {
+            use super::super::{ByteTokenizer, BOS_ID, EOS_ID, PAD_ID};
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../data/llm/base/tokenizer.json");
+            let t = HfTokenizer::from_file(&path).unwrap();
+            let b = ByteTokenizer;
+            assert_eq!(
+                (t.bos(), t.eos(), t.pad()),
+                (Some(BOS_ID), Some(EOS_ID), PAD_ID)
+            );
+            assert!(t.is_byte_tokenizer());
+            for bits in 1..=15 {
+                assert_eq!(t.set_token(bits), b.set_token(bits), "set {bits}");
+            }
+            assert_eq!(t.set_token(0), None);
+            assert_eq!(t.fingerprint(), b.fingerprint());
+            let prompt = "hvacrl: feasible fan-level sets per FCU for the state below\n\
+                          09:25 31.2|26.0,?,26.2|0,1|0123012\n=> caf\u{e9}";
+            assert_eq!(t.encode(prompt), b.encode(prompt));
+            let answer = "{\"recommendations\": {\"FCU_1\": [0, 1, 2], \"FCU_2\": [3]}}";
+            assert_eq!(t.encode_answer(answer), b.encode_answer(answer));
+            assert_eq!(t.token_id("<|eos|>"), Some(EOS_ID));
+            assert_eq!(t.token_id("[0, 2]"), b.token_id("[0, 2]"));
         }
 
         #[test]

@@ -15,7 +15,6 @@ use serde::Serialize;
 
 use super::corpus::Example;
 use super::model::{Llama, LlmError, NamedVars, Result};
-use super::tokenizer::PAD_ID;
 
 /// Which tokens the loss covers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -62,9 +61,11 @@ pub fn cosine_lr(base: f64, step: usize, warmup: usize, total: usize) -> f64 {
     base * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
 }
 
-/// A padded batch: inputs `[b, t]`, next-token targets `[b·t]`, loss weights `[b·t]`.
+/// A padded batch: inputs `[b, t]`; the flat positions the loss weighs (`rows`), their
+/// next-token targets and weights.
 struct Batch {
     inputs: Tensor,
+    rows: Tensor,
     targets: Tensor,
     weights: Tensor,
     weight_sum: f64,
@@ -79,9 +80,10 @@ fn make_batch(examples: &[&Example], loss_on: LossOn, dev: &Device) -> Result<Ba
         .unwrap_or(1)
         .max(1);
     let b = examples.len();
-    let mut inputs = vec![PAD_ID; b * t];
-    let mut targets = vec![0u32; b * t];
-    let mut weights = vec![0f32; b * t];
+    // Right padding: causal attention keeps it from every real position and no loss
+    // weighs it, so any id in every vocabulary (0) serves.
+    let mut inputs = vec![0u32; b * t];
+    let (mut rows, mut targets, mut weights) = (Vec::new(), Vec::new(), Vec::new());
     let mut tokens = 0;
     for (r, e) in examples.iter().enumerate() {
         let seq = e.tokens();
@@ -89,28 +91,37 @@ fn make_batch(examples: &[&Example], loss_on: LossOn, dev: &Device) -> Result<Ba
         tokens += n;
         for j in 0..n {
             inputs[r * t + j] = seq[j];
-            targets[r * t + j] = seq[j + 1];
             let on = match loss_on {
                 LossOn::All => true,
                 LossOn::Target => j + 1 >= e.prompt.len(),
             };
-            weights[r * t + j] = if on { 1.0 } else { 0.0 };
+            if on {
+                rows.push((r * t + j) as u32);
+                targets.push(seq[j + 1]);
+                weights.push(1f32);
+            }
         }
     }
+    if rows.is_empty() {
+        return Err(LlmError::Invalid(
+            "a training batch with no token to learn (empty answers?)".into(),
+        ));
+    }
     let weight_sum = weights.iter().map(|&w| w as f64).sum();
+    let n = rows.len();
     Ok(Batch {
         inputs: Tensor::from_vec(inputs, (b, t), dev)?,
-        targets: Tensor::from_vec(targets, b * t, dev)?,
-        weights: Tensor::from_vec(weights, b * t, dev)?,
+        rows: Tensor::from_vec(rows, n, dev)?,
+        targets: Tensor::from_vec(targets, n, dev)?,
+        weights: Tensor::from_vec(weights, n, dev)?,
         weight_sum,
         tokens,
     })
 }
 
 fn batch_loss(model: &Llama, batch: &Batch, dropout: Option<&mut Rng>) -> Result<Tensor> {
-    let logits = model.forward_train(&batch.inputs, dropout)?;
-    let (b, t, v) = logits.dims3()?;
-    let logp = candle_nn::ops::log_softmax(&logits.reshape((b * t, v))?, D::Minus1)?;
+    let logits = model.forward_train_rows(&batch.inputs, Some(&batch.rows), dropout)?;
+    let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
     let picked = logp.gather(&batch.targets.unsqueeze(1)?, 1)?.squeeze(1)?;
     let nll = (picked.neg()? * &batch.weights)?.sum_all()?;
     Ok((nll / batch.weight_sum.max(1.0))?)
