@@ -232,6 +232,17 @@ fn a_bpe_vocabulary_with_the_paper_template_trains_decodes_and_serves() {
     ));
     assert_eq!(v["valid_output_rate"], 1.0, "{v}");
     assert_eq!(v["states"], 360, "{v}");
+    // The same model named in the config serves every command without flags.
+    s.write(
+        "model.toml",
+        "[llm]\nbase = \"base\"\nmask_adapter = \"lora\"\ntemplate = \"paper\"\n",
+    );
+    let v = json(&hvacrl(
+        &s.0,
+        &["--config", "model.toml", "llm", "eval", "--json"],
+    ));
+    assert_eq!(v["valid_output_rate"], 1.0, "{v}");
+    assert_eq!(v["states"], 360, "{v}");
     // The template the adapter was trained with is the one it decodes with.
     let out = hvacrl(
         &s.0,
@@ -268,6 +279,25 @@ fn a_bpe_vocabulary_with_the_paper_template_trains_decodes_and_serves() {
     );
     let answer = i["constrained_text"].as_str().unwrap();
     assert!(hvacrl_mask::parse_mask_output(answer).is_ok(), "{answer}");
+    // Model flags with a source that has no model are refused, not ignored.
+    let out = hvacrl(
+        &s.0,
+        &[
+            "mask-service",
+            "--run",
+            &crate::mask_service::run_id("bpe-knn"),
+            "--source",
+            "knn",
+            "--base",
+            "base",
+        ],
+    );
+    assert!(!out.status.success());
+    assert!(
+        stderr(&out).contains("--base") && stderr(&out).contains("--source llm"),
+        "{}",
+        stderr(&out)
+    );
     // The mask service decodes with it too.
     s.write(
         "c.toml",

@@ -357,6 +357,13 @@ pub struct LlmConfig {
     /// A Hugging Face `tokenizer.json` for a base with a real vocabulary ("" = the base's
     /// own `tokenizer.json`, else the embedded byte vocabulary).
     pub tokenizer: String,
+    /// A base model directory in Hugging Face layout ("" = the embedded base).
+    pub base: String,
+    /// The mask task's LoRA adapter directory ("" = the embedded one on the embedded base,
+    /// none on another base).
+    pub mask_adapter: String,
+    /// The direct-control task's adapter, likewise.
+    pub direct_adapter: String,
     pub sft_include_logged: bool,
     pub analysis_share: f64,
     pub hidden_size: u32,

@@ -5,6 +5,11 @@
 
 use std::path::{Path, PathBuf};
 
+// The BPE vocabulary under the paper template, in this test binary (one link fewer).
+#[cfg(feature = "hf-tokenizer")]
+#[path = "interop/bpe_template.rs"]
+mod bpe_template;
+
 use candle_core::{Device, Tensor};
 use hvacrl_mask::llm::engine::Engine;
 use hvacrl_mask::llm::{lora, Llama};

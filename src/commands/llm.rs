@@ -170,11 +170,13 @@ impl From<TemplateArg> for PromptTemplateName {
 /// Which language model answers: the base, the adapter, the tokenizer, the template.
 #[derive(Args, Debug, Clone, Default)]
 pub struct LmArgs {
-    /// Base model directory (Hugging Face layout; default: the embedded model).
+    /// Base model directory (Hugging Face layout; default: `[llm] base`, else the embedded
+    /// model).
     #[arg(long)]
     pub base: Option<PathBuf>,
-    /// LoRA adapter directory (PEFT layout; default: the embedded adapter of the task when
-    /// the base is the embedded one, none otherwise).
+    /// LoRA adapter directory (PEFT layout; default: `[llm] mask_adapter` /
+    /// `direct_adapter`, else the embedded adapter of the task when the base is the
+    /// embedded one, none otherwise).
     #[arg(long)]
     pub adapter: Option<PathBuf>,
     /// A Hugging Face tokenizer.json (default: `[llm] tokenizer`, else the base
@@ -192,10 +194,40 @@ impl LmArgs {
         self.template.map_or(cfg.llm.template, Into::into)
     }
 
+    /// The model flags given on the command line, by name.
+    pub fn given(&self) -> Vec<&'static str> {
+        [
+            ("--base", self.base.is_some()),
+            ("--adapter", self.adapter.is_some()),
+            ("--tokenizer", self.tokenizer.is_some()),
+            ("--template", self.template.is_some()),
+        ]
+        .into_iter()
+        .filter_map(|(n, on)| on.then_some(n))
+        .collect()
+    }
+
+    /// The base directory: `--base`, else `[llm] base` (None: the embedded base).
+    fn base(&self, cfg: &Config) -> Option<PathBuf> {
+        let configured = (!cfg.llm.base.is_empty()).then(|| PathBuf::from(&cfg.llm.base));
+        self.base.clone().or(configured)
+    }
+
+    /// The adapter directory for `task`: `--adapter`, else `[llm] mask_adapter` /
+    /// `direct_adapter`.
+    fn adapter(&self, cfg: &Config, task: Task) -> Option<PathBuf> {
+        let key = match task {
+            Task::Mask => &cfg.llm.mask_adapter,
+            Task::Direct => &cfg.llm.direct_adapter,
+        };
+        let configured = (!key.is_empty()).then(|| PathBuf::from(key));
+        self.adapter.clone().or(configured)
+    }
+
     /// True when nothing but the embedded model and its format is asked for.
-    fn is_embedded(&self, cfg: &Config) -> bool {
-        self.base.is_none()
-            && self.adapter.is_none()
+    fn is_embedded(&self, cfg: &Config, task: Task) -> bool {
+        self.base(cfg).is_none()
+            && self.adapter(cfg, task).is_none()
             && self.tokenizer.is_none()
             && cfg.llm.tokenizer.is_empty()
             && self.template(cfg) == PromptTemplateName::Compact
@@ -205,7 +237,7 @@ impl LmArgs {
     /// from.
     pub fn build(&self, cfg: &Config, task: Task) -> Result<BuiltLm> {
         let opts = decode_options(cfg);
-        if self.is_embedded(cfg) {
+        if self.is_embedded(cfg, task) {
             let lm = embedded::llm(task, opts)?;
             return Ok(BuiltLm {
                 lm,
@@ -213,21 +245,26 @@ impl LmArgs {
                 tokenizer: "the embedded byte vocabulary".into(),
             });
         }
-        let model = load_model(self.base.as_deref(), self.adapter.as_deref(), task)?;
+        let (base, adapter) = (self.base(cfg), self.adapter(cfg, task));
+        let model = load_model(base.as_deref(), adapter.as_deref(), task)?;
         let (tok, source) = resolve_tokenizer(
             cfg,
             self.tokenizer.as_deref(),
-            self.base.as_deref(),
+            base.as_deref(),
             model.cfg.vocab_size,
         )?;
         let template = Template::new(self.template(cfg), task, cfg.llm.prompt_steps as usize);
-        if let Some(dir) = &self.adapter {
+        if let Some(dir) = &adapter {
             check_adapter_format(dir, &template, tok.as_ref())?;
         }
         let format = PromptFormat::new(template, tok)?;
-        let version = match (&self.base, &self.adapter) {
+        let version = match (&base, &adapter) {
             (None, None) => embedded::weights_checksum(task),
-            _ => weights_checksum(self.base.as_deref(), self.adapter.as_deref())?,
+            // another adapter on the embedded base
+            (None, Some(_)) => {
+                embedded::base_checksum() ^ weights_checksum(None, adapter.as_deref())?
+            }
+            _ => weights_checksum(base.as_deref(), adapter.as_deref())?,
         };
         let lm = LlmModel::with_format(&model, format, opts)?.with_version(version);
         Ok(BuiltLm {

@@ -170,6 +170,20 @@ pub fn run(ctx: &Context, a: MaskServiceArgs) -> Result<()> {
     let _lock = crate::runlock::named("mask-service", &a.run)?;
     let mut cfg = ctx.config()?;
     apply_overrides(&mut cfg, &a)?;
+    let given = a.lm.given();
+    if !given.is_empty()
+        && !matches!(
+            cfg.mask_service.source,
+            MaskSourceName::Llm | MaskSourceName::CacheLlm
+        )
+    {
+        bail!(
+            "{} name the language model of the llm and cache+llm sources, but the source is \
+             {}: add --source llm (or cache+llm)",
+            given.join(", "),
+            serde_json::to_string(&cfg.mask_service.source)?
+        );
+    }
     let run_dir = crate::commands::train::run_dir(&cfg, &a.run)?;
     let settings = ServiceSettings::from_config(&cfg.mask_service);
     let t = Instant::now();

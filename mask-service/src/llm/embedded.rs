@@ -54,6 +54,12 @@ pub fn llm_version(task: Task, opts: &DecodeOptions) -> u64 {
     super::decode::model_version(weights_checksum(task), opts)
 }
 
+/// FNV-1a over the embedded base's weights (for a model of the embedded base with another
+/// adapter).
+pub fn base_checksum() -> u64 {
+    hvacrl_schema::checksum64(BASE_WEIGHTS)
+}
+
 /// FNV-1a over the embedded base and `task`'s adapter weights.
 pub fn weights_checksum(task: Task) -> u64 {
     let adapter = match task {

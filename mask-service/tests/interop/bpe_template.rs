@@ -1,4 +1,3 @@
-#![cfg(feature = "hf-tokenizer")]
 //! A byte-level BPE vocabulary of Llama 3's shape (`tools/bpe_tokenizer.py`: Llama 3's
 //! pre-tokenizer and chat tokens, 2,048 tokens trained on a `labels build --template
 //! paper` export) under the `paper` template: hvacrl's prompt and answer ids are the ones
