@@ -1,10 +1,17 @@
 //! `hvacrl`: one command line for the whole system.
+//!
+//! This crate is arguments, their conversion to the library crates' specs, and rendering
+//! (progress bars, tables): `commands/` has one module per subcommand, none of which imports
+//! another; the flags several commands share are in `args`, the terminal display in
+//! `display`. The work itself is in the library crates: experiments, the pipeline and
+//! process supervision in `hvacrl_run`, mask sources in `hvacrl_mask::factory`.
 
+mod args;
 mod commands;
-mod context;
-mod disk;
-mod interrupt;
-mod runlock;
+mod display;
+
+// The run crate's modules under the names every command uses.
+pub(crate) use hvacrl_run::{context, interrupt, runlock};
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -67,13 +74,13 @@ enum Command {
     MaskService(commands::maskservice::MaskServiceArgs),
     /// One simulator worker process of a pipeline run (started by `hvacrl train --workers N
     /// --processes`).
-    SimWorker(commands::pipeline::SimWorkerArgs),
+    SimWorker(commands::workers::SimWorkerArgs),
     /// Carry a pipeline run's services to and from other hosts (iceoryx2's link tunnel over
     /// Zenoh): its policy snapshots, remote workers' transitions and their receipts.
     Tunnel(commands::tunnel::TunnelArgs),
     /// Simulator workers on this host for a learner on another (`hvacrl train
     /// --remote-workers`): a tunnel, a mask service and the workers, supervised.
-    Workers(commands::pipeline::WorkersArgs),
+    Workers(commands::workers::WorkersArgs),
     /// The memory-mapped replay file: check its integrity.
     #[command(subcommand)]
     Replay(commands::replay::ReplayCmd),
@@ -83,22 +90,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    // Die quietly when stdout goes away (`hvacrl data report | head`), like other Unix tools.
-    #[cfg(unix)]
-    // SAFETY: restoring the default SIGPIPE disposition before any thread starts or any
-    // output is written; no Rust state depends on the handler.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
-    }
-    // Keep freed memory in the heap: candle allocates and frees tensors of several MB per
-    // op, and glibc's default (mmap above 128 KiB, trim on free) turned every one into
-    // page faults, 30 % of the language model's training time.
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only tunes glibc's allocator; called before any thread starts.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-    }
+    hvacrl_run::supervise::prepare_process();
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -122,9 +114,9 @@ fn main() -> ExitCode {
         Command::Llm(c) => commands::llm::run(&ctx, c),
         Command::Mask(c) => commands::mask::run(&ctx, c),
         Command::MaskService(a) => commands::maskservice::run(&ctx, a),
-        Command::SimWorker(a) => commands::pipeline::sim_worker(&ctx, a),
+        Command::SimWorker(a) => commands::workers::sim_worker(&ctx, a),
         Command::Tunnel(a) => commands::tunnel::run(&ctx, a),
-        Command::Workers(a) => commands::pipeline::remote_workers(&ctx, a),
+        Command::Workers(a) => commands::workers::remote_workers(&ctx, a),
         Command::Replay(c) => commands::replay::run(&ctx, c),
         Command::Bench(c) => commands::bench::run(&ctx, c),
     };
@@ -136,11 +128,31 @@ fn main() -> ExitCode {
                 ExitCode::from(130)
             }
             None => {
-                eprintln!("error: {e:#}");
+                eprintln!("error: {}", chain(&e));
                 ExitCode::FAILURE
             }
         },
     }
+}
+
+/// An error and its causes, `: `-separated (as anyhow's `{:#}`), leaving out a cause whose
+/// text the message before it already carries (errors that print their source as well as
+/// returning it, such as iceoryx2's inside `hvacrl_ipc::IpcError`).
+fn chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    let mut last = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if !last.is_empty() && last.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+        last = text;
+    }
+    out
 }
 
 #[cfg(test)]
@@ -152,5 +164,36 @@ mod tests {
     #[test]
     fn the_command_line_is_consistent() {
         super::Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn an_error_chain_names_each_cause_once() {
+        #[derive(Debug)]
+        struct Inner;
+        impl std::fmt::Display for Inner {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                write!(f, "no such service")
+            }
+        }
+        impl std::error::Error for Inner {}
+        #[derive(Debug)]
+        struct Outer(Inner);
+        impl std::fmt::Display for Outer {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                write!(f, "cannot open run/mask: {}", self.0)
+            }
+        }
+        impl std::error::Error for Outer {
+            fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+                Some(&self.0)
+            }
+        }
+        let e = anyhow::Error::new(Outer(Inner)).context("starting the mask service");
+        assert_eq!(
+            super::chain(&e),
+            "starting the mask service: cannot open run/mask: no such service"
+        );
+        let plain = anyhow::anyhow!("disk full").context("writing the replay");
+        assert_eq!(super::chain(&plain), format!("{plain:#}"));
     }
 }

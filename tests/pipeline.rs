@@ -294,7 +294,7 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
     // Nothing of the killed learner (pid {learner}) is left in iceoryx2's shared memory.
     let mut leftovers = Vec::new();
     use iceoryx2::node::NodeView as _;
-    hvacrl_mask::service::ipc::quiet_iceoryx2_logs();
+    hvacrl_ipc::quiet_iceoryx2_logs();
     let _ = iceoryx2::prelude::Node::<iceoryx2::prelude::ipc::Service>::list(
         iceoryx2::prelude::Config::global_config(),
         |state| {

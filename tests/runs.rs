@@ -366,11 +366,11 @@ fn a_one_minute_chaos_soak_survives_its_kills_and_leaves_nothing_behind() {
 /// removed, its service tag made writable again.
 #[test]
 fn a_half_removed_dead_node_is_cleaned() {
-    use hvacrl_mask::service::ipc::{cleanup_dead_nodes, iceoryx2_config};
+    use hvacrl_ipc::{cleanup_dead_nodes, iceoryx2_config};
     let s = Scratch::new("runs-node");
     let run = unique("halfnode");
     let mut c = command(&s.0, &["mask-service", "--run", &run, "--source", "full"]);
-    c.env_remove(hvacrl_mask::service::ipc::DOMAIN_ENV);
+    c.env_remove(hvacrl_ipc::DOMAIN_ENV);
     let mut service = Background::start(c, &s.0);
     let root = std::path::PathBuf::from(
         iceoryx2_config()

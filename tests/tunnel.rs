@@ -127,8 +127,8 @@ impl Drop for Hosts {
             let _ = ip(&["netns", "del", ns]);
         }
         std::thread::sleep(Duration::from_millis(200));
-        hvacrl_mask::service::ipc::remove_domain(&self.domain_a);
-        hvacrl_mask::service::ipc::remove_domain(&self.domain_b);
+        hvacrl_ipc::remove_domain(&self.domain_a);
+        hvacrl_ipc::remove_domain(&self.domain_b);
     }
 }
 

@@ -3,6 +3,7 @@
 //! Timings are wall-clock on one thread (the simulator step is single-threaded; run with
 //! nothing else on the core for stable numbers).
 
+pub mod end_to_end;
 pub mod learner;
 pub mod mask;
 pub mod mask_service;

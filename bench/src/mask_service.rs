@@ -5,8 +5,8 @@
 //! closed loop (one request in flight per client) for the masks of recorded states. The
 //! same source is also called in-process, so the IPC overhead is a measured ratio.
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::Command;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -65,143 +65,41 @@ pub struct Plan<'a> {
     pub scratch: &'a Path,
 }
 
-/// A running `hvacrl mask-service` child, stopped (SIGINT, then SIGKILL) when dropped so
-/// that no caller, a failing test included, leaves one behind.
-pub struct ServiceProcess {
-    child: Option<Child>,
-    /// Its run id.
-    pub run: String,
-    /// Where it writes its statistics (when the command line says so).
-    pub stats: Option<PathBuf>,
-}
+/// A running `hvacrl mask-service` child (the supervisor's, [`hvacrl_run::supervise`]).
+pub use hvacrl_run::supervise::ServiceProcess;
 
-impl ServiceProcess {
-    /// Start one for the benchmark and wait for its banner.
-    pub fn start(
-        plan: &Plan<'_>,
-        source: &str,
-        max_batch: u32,
-        max_wait_us: u64,
-        cache: Option<&Path>,
-    ) -> Result<ServiceProcess, String> {
-        static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
-        let run = format!(
-            "bench-{}-{}-b{max_batch}-{}",
-            std::process::id(),
-            source.replace('+', "-"),
-            NEXT.fetch_add(1, Ordering::Relaxed)
-        );
-        let log = plan.scratch.join(format!("{run}.log"));
-        let stats = plan.scratch.join(format!("{run}.json"));
-        let mut cmd = Command::new(plan.exe);
-        if let Some(c) = plan.config {
-            cmd.arg("--config").arg(c);
-        }
-        cmd.args(["mask-service", "--run", &run, "--source", source])
-            .arg("--max-batch")
-            .arg(max_batch.to_string())
-            .arg("--max-wait-us")
-            .arg(max_wait_us.to_string())
-            .arg("--stats")
-            .arg(&stats);
-        if let Some(c) = cache {
-            cmd.arg("--cache").arg(c);
-        }
-        Self::spawn(cmd, &run, &log, Some(stats), Duration::from_secs(120))
+/// Start one `hvacrl mask-service` for the benchmark and wait for its banner.
+pub fn start(
+    plan: &Plan<'_>,
+    source: &str,
+    max_batch: u32,
+    max_wait_us: u64,
+    cache: Option<&Path>,
+) -> Result<ServiceProcess, String> {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let run = format!(
+        "bench-{}-{}-b{max_batch}-{}",
+        std::process::id(),
+        source.replace('+', "-"),
+        NEXT.fetch_add(1, Ordering::Relaxed)
+    );
+    let log = plan.scratch.join(format!("{run}.log"));
+    let stats = plan.scratch.join(format!("{run}.json"));
+    let mut cmd = Command::new(plan.exe);
+    if let Some(c) = plan.config {
+        cmd.arg("--config").arg(c);
     }
-
-    /// Spawn `cmd` (an `hvacrl … mask-service --run RUN …` command line) with its stderr in
-    /// `log`, and wait up to `start_timeout` for its banner.
-    pub fn spawn(
-        mut cmd: Command,
-        run: &str,
-        log: &Path,
-        stats: Option<PathBuf>,
-        start_timeout: Duration,
-    ) -> Result<ServiceProcess, String> {
-        let err = std::fs::File::create(log).map_err(|e| format!("{}: {e}", log.display()))?;
-        let mut child = cmd
-            .stdout(Stdio::null())
-            .stderr(err)
-            .spawn()
-            .map_err(|e| format!("starting {:?}: {e}", cmd.get_program()))?;
-        let t = Instant::now();
-        loop {
-            let text = std::fs::read_to_string(log).unwrap_or_default();
-            if text.contains("Ctrl-C stops") {
-                return Ok(ServiceProcess {
-                    child: Some(child),
-                    run: run.to_string(),
-                    stats,
-                });
-            }
-            if let Ok(Some(status)) = child.try_wait() {
-                return Err(format!("mask-service exited with {status}: {text}"));
-            }
-            if t.elapsed() > start_timeout {
-                let _ = child.kill();
-                let _ = child.wait();
-                return Err(format!(
-                    "mask-service did not start in {start_timeout:?}: {text}"
-                ));
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
+    cmd.args(["mask-service", "--run", &run, "--source", source])
+        .arg("--max-batch")
+        .arg(max_batch.to_string())
+        .arg("--max-wait-us")
+        .arg(max_wait_us.to_string())
+        .arg("--stats")
+        .arg(&stats);
+    if let Some(c) = cache {
+        cmd.arg("--cache").arg(c);
     }
-
-    /// Its process id, while it runs.
-    pub fn pid(&self) -> Option<u32> {
-        self.child.as_ref().map(|c| c.id())
-    }
-
-    /// Its exit status, once it has exited (the supervisor's liveness check).
-    pub fn exited(&mut self) -> Option<std::process::ExitStatus> {
-        let status = self.child.as_mut()?.try_wait().ok().flatten()?;
-        self.child = None;
-        Some(status)
-    }
-
-    /// `kill -9` it: no cleanup at all (what a crash leaves behind).
-    pub fn kill9(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-
-    fn interrupt(&mut self) {
-        let Some(mut child) = self.child.take() else {
-            return;
-        };
-        // SAFETY: signalling our own child by its pid.
-        unsafe {
-            libc::kill(child.id() as libc::pid_t, libc::SIGINT);
-        }
-        let t = Instant::now();
-        while t.elapsed() < Duration::from_secs(30) {
-            if let Ok(Some(_)) = child.try_wait() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let _ = child.kill();
-        let _ = child.wait();
-    }
-
-    /// Stop it with SIGINT (it answers what is queued and writes its statistics), wait, and
-    /// read the statistics.
-    pub fn stop(mut self) -> Option<serde_json::Value> {
-        self.interrupt();
-        std::fs::read_to_string(self.stats.as_ref()?)
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-    }
-}
-
-impl Drop for ServiceProcess {
-    fn drop(&mut self) {
-        self.interrupt();
-    }
+    ServiceProcess::spawn(cmd, &run, &log, Some(stats), Duration::from_secs(120))
 }
 
 /// Closed-loop clients against a running service for `plan.seconds`.

@@ -1,10 +1,10 @@
 //! `hvacrl bench tunnel`: what the tunnel (iceoryx2's link tunnel over Zenoh) adds over
 //! local shared memory.
 //!
-//! Two iceoryx2 domains in this process play two hosts (`hvacrl_mask::service::ipc::
-//! in_domain`): host B's publishers send through B's tunnel, Zenoh over TCP on the
-//! loopback interface, A's tunnel, to A's subscriber. The same code measures the same
-//! thing inside one domain, without a tunnel.
+//! Two iceoryx2 domains in this process play two hosts (`hvacrl_ipc::in_domain`): host B's
+//! publishers send through B's tunnel, Zenoh over TCP on the loopback interface, A's
+//! tunnel, to A's subscriber. The same code measures the same thing inside one domain,
+//! without a tunnel.
 //!
 //! - Throughput: the pipeline's own remote sender (with its window of receipts) and the
 //!   learner's remote receiver, as in `hvacrl bench pipeline`'s transport part.
@@ -19,11 +19,11 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use hvacrl_ipc::{in_domain, names, node, remove_domain};
 use hvacrl_learner::pipeline::ipc::{
     tunnelled_services, IpcLimits, IpcTransitionReceiver, IpcTransitionSender, TunnelledServices,
 };
 use hvacrl_learner::pipeline::transport::TransitionReceiver;
-use hvacrl_mask::service::ipc::{in_domain, node, remove_domain};
 use hvacrl_schema::MaskRequest;
 use hvacrl_tunnel::TunnelSpec;
 use iceoryx2::prelude::*;
@@ -178,22 +178,17 @@ pub fn throughput(
     ))
 }
 
-const PING: &str = "bench/ping";
-const PONG: &str = "bench/pong";
-
 fn ping_pong_services(run: &str, name: &str) -> bool {
-    name == format!("{run}/{PING}") || name == format!("{run}/{PONG}")
+    name == names::bench_ping(run) || name == names::bench_pong(run)
 }
 
 type Bytes =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
 
-fn open(n: &Node<ipc::Service>, run: &str, which: &str) -> Result<Bytes, String> {
-    let name = format!("{run}/{which}");
-    let sn: iceoryx2::service::service_name::ServiceName = name
-        .as_str()
-        .try_into()
-        .map_err(|e| format!("{name}: {e:?}"))?;
+/// Service `name` ([`names::bench_ping`] or [`names::bench_pong`]).
+fn open(n: &Node<ipc::Service>, name: &str) -> Result<Bytes, String> {
+    let sn: iceoryx2::service::service_name::ServiceName =
+        name.try_into().map_err(|e| format!("{name}: {e:?}"))?;
     n.service_builder(&sn)
         .publish_subscribe::<[u8]>()
         .enable_safe_overflow(true)
@@ -226,7 +221,11 @@ pub fn round_trip(requests: usize, seconds: f64, tunnel: bool) -> Result<RoundTr
     for d in [&a, &b] {
         in_domain(d, || -> Result<(), String> {
             let n = node("hold", &run, false).map_err(|e| e.to_string())?;
-            held.push((open(&n, &run, PING)?, open(&n, &run, PONG)?, n));
+            held.push((
+                open(&n, &names::bench_ping(&run))?,
+                open(&n, &names::bench_pong(&run))?,
+                n,
+            ));
             Ok(())
         })?;
     }
@@ -241,7 +240,10 @@ pub fn round_trip(requests: usize, seconds: f64, tunnel: bool) -> Result<RoundTr
         scope.spawn(move || {
             let r = in_domain(a_e, || -> Result<(), String> {
                 let n = node("echo", run_e, false).map_err(|e| e.to_string())?;
-                let (ping, pong) = (open(&n, run_e, PING)?, open(&n, run_e, PONG)?);
+                let (ping, pong) = (
+                    open(&n, &names::bench_ping(run_e))?,
+                    open(&n, &names::bench_pong(run_e))?,
+                );
                 let sub = ping
                     .subscriber_builder()
                     .create()
@@ -278,7 +280,10 @@ pub fn round_trip(requests: usize, seconds: f64, tunnel: bool) -> Result<RoundTr
         // The requester on host B (or A).
         let r = in_domain(&far, || -> Result<Vec<f64>, String> {
             let n = node("ask", &run, false).map_err(|e| e.to_string())?;
-            let (ping, pong) = (open(&n, &run, PING)?, open(&n, &run, PONG)?);
+            let (ping, pong) = (
+                open(&n, &names::bench_ping(&run))?,
+                open(&n, &names::bench_pong(&run))?,
+            );
             let sub = pong
                 .subscriber_builder()
                 .create()

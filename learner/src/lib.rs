@@ -17,6 +17,7 @@ pub mod qhead;
 pub mod replay;
 pub mod report;
 pub mod results;
+pub mod session;
 pub mod train;
 
 #[cfg(test)]

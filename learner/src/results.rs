@@ -32,7 +32,7 @@ use std::path::Path;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use crate::report::ReportError;
+use crate::error::ReportError;
 
 /// One evaluated episode (one algorithm, one seed, one held-out day).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

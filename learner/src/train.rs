@@ -6,9 +6,11 @@
 //! `exploration_fraction` of the run; after `learning_starts` steps, every `train_freq`
 //! steps run `gradient_steps` updates at `batch_size`; the target network is copied every
 //! `target_update_interval` steps.
+//!
+//! The run bookkeeping it shares with PPO / A2C and the pipeline learner (the run spec,
+//! progress, the run directory's files, checkpoints and `--resume`) is in
+//! [`crate::session`]; its public items are re-exported here under their older paths.
 
-use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -17,61 +19,23 @@ use hvacrl_mask::source::MaskSource;
 use hvacrl_schema::{Rng, Transition};
 use hvacrl_sim::env::Env;
 use hvacrl_sim::episode::DayLibrary;
-use serde::{Deserialize, Serialize};
 
 use crate::agents::QPolicy;
-use crate::baselines::{Thermostat, ThermostatParams};
-use crate::checkpoint::{Loaded, TensorSet};
-use crate::dqn::{epsilon, learning_rate_at, Dqn, DqnParams, Normalizer, QNetwork, Teaching};
+use crate::baselines::Thermostat;
+use crate::dqn::{epsilon, learning_rate_at, Normalizer, QNetwork, Teaching};
 use crate::error::LearnError;
 use crate::nstep::NStep;
 use crate::replay::ReplayFile;
 use crate::results::CurvePoint;
+pub use crate::session::{
+    checkpoint_path, demos_path, load_qnetwork, replay_path, CheckpointMeta, DiskNeeds, Monitor,
+    Progress, Timings, TrainSpec,
+};
+use crate::session::{
+    meta_of, new_or_resumed, open_replay, open_ring, prepare_run, save, start_episode_at, Resumed,
+};
 
-/// What to train and where its files go.
-#[derive(Clone, Debug)]
-pub struct TrainSpec {
-    /// Name in tables ("masked-dqn" or "dqn").
-    pub algo: String,
-    pub seed: u64,
-    /// Environment steps of the run (overrides `[dqn] total_timesteps`).
-    pub total_timesteps: u64,
-    /// Directory for the replay file and checkpoints.
-    pub dir: PathBuf,
-    /// Checkpoint every this many environment steps (0: only at the end).
-    pub checkpoint_every: u64,
-    /// Continue from `dir`'s checkpoint and replay.
-    pub resume: bool,
-    /// Periodic greedy evaluation and the reference controller of the curves.
-    pub monitor: Monitor,
-    /// Set (by a signal handler) to stop early: the loop finishes the current step and
-    /// update, commits the replay, writes the checkpoint and returns with
-    /// `interrupted` set; `--resume` continues from there.
-    pub stop: Option<&'static AtomicBool>,
-}
-
-impl TrainSpec {
-    /// Whether [`TrainSpec::stop`] asks the loop to stop.
-    pub fn stop_requested(&self) -> bool {
-        self.stop.is_some_and(|s| s.load(Ordering::Relaxed))
-    }
-}
-
-/// What the one-process DQN loop measures while it trains, for curves that show learning
-/// (SB3's `EvalCallback`): every training episode's reward relative to the reference
-/// controller on the same start, and a periodic greedy evaluation on the held-out days.
-#[derive(Clone, Debug, Default)]
-pub struct Monitor {
-    /// Evaluate the greedy policy every this many environment steps (0: never).
-    pub eval_every: u64,
-    /// Starts per held-out day of each evaluation (evaluation seeds `0..eval_seeds`, the
-    /// final evaluation's first starts).
-    pub eval_seeds: u32,
-    /// The reference (the tuned rule): each training episode and each evaluation is also
-    /// scored as the difference to this thermostat's reward on the same start.
-    pub reference: Option<ThermostatParams>,
-}
-
+// The DQN loop's monitoring (the settings, [`Monitor`], are part of the run spec).
 impl Monitor {
     /// Reward of the reference on `(day, seed)`'s start, if there is a reference.
     fn reference_reward(
@@ -122,37 +86,6 @@ impl Monitor {
     }
 }
 
-/// Progress, for bars and logs.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct Progress {
-    pub env_steps: u64,
-    pub total: u64,
-    pub updates: u64,
-    pub episodes: u64,
-    pub last_episode_reward: f64,
-    pub epsilon: f64,
-    pub loss: f64,
-    /// Mean Q(s, a) of the last update's batch (scaled units).
-    pub mean_q: f64,
-}
-
-/// Where the time went, seconds.
-#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
-pub struct Timings {
-    pub total_s: f64,
-    pub env_s: f64,
-    pub mask_s: f64,
-    pub act_s: f64,
-    pub update_s: f64,
-    pub replay_s: f64,
-    /// The reference's episodes and the periodic greedy evaluations.
-    #[serde(default)]
-    pub monitor_s: f64,
-    /// The teacher's decisions (`[dqn] teacher`).
-    #[serde(default)]
-    pub teacher_s: f64,
-}
-
 /// The result of a run.
 #[derive(Debug)]
 pub struct TrainOutcome {
@@ -164,295 +97,6 @@ pub struct TrainOutcome {
     /// Stopped by [`TrainSpec::stop`] before `total_timesteps` (the checkpoint holds
     /// `env_steps`).
     pub interrupted: bool,
-}
-
-/// Checkpoint metadata.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct CheckpointMeta {
-    pub algo: String,
-    pub seed: u64,
-    pub env_steps: u64,
-    pub updates: u64,
-    pub adam_t: u64,
-    pub total_timesteps: u64,
-    pub hidden: Vec<usize>,
-    /// The Q-network's head (checkpoints before it existed hold the joint head).
-    #[serde(default)]
-    pub head: hvacrl_config::QHead,
-    pub schema_fingerprint: u64,
-}
-
-/// The checkpoint file of a run directory.
-pub fn checkpoint_path(dir: &Path) -> PathBuf {
-    dir.join("checkpoint.safetensors")
-}
-
-/// The replay file of a run directory.
-pub fn replay_path(dir: &Path) -> PathBuf {
-    dir.join("replay.bin")
-}
-
-/// The teacher's decisions of a run directory (`[dqn] teacher`; the replay format).
-pub fn demos_path(dir: &Path) -> PathBuf {
-    dir.join("demos.bin")
-}
-
-fn curves_path(dir: &Path) -> PathBuf {
-    dir.join("train_curve.json")
-}
-
-/// Write the learner's state.
-pub(crate) fn save(
-    dqn: &Dqn,
-    meta: &CheckpointMeta,
-    curves: &[CurvePoint],
-    dir: &Path,
-) -> Result<(), LearnError> {
-    let mut set = TensorSet::new();
-    set.add_mlp("online", &dqn.online.mlp);
-    set.add_norm("online", &dqn.online.norm);
-    set.add_mlp("target", &dqn.target.mlp);
-    if let Some(avg) = &dqn.average {
-        // The trained policy (`[dqn] policy_average`): what `hvacrl eval` loads.
-        set.add_mlp("policy", avg);
-    }
-    let (m, v) = dqn.opt.moments();
-    set.add_grads("adam.m", &dqn.online.mlp, m);
-    set.add_grads("adam.v", &dqn.online.mlp, v);
-    write_curves(dir, curves)?;
-    set.save(&checkpoint_path(dir), meta)?;
-    Ok(())
-}
-
-/// What one DQN run of `cfg` writes to disk at most: its replay file (allocated in full
-/// when created) and its checkpoint (the new one is written beside the old before the
-/// rename, so two exist for a moment). PPO/A2C: [`crate::pg::PgParams::checkpoint_bytes`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct DiskNeeds {
-    /// The replay file's length.
-    pub replay: u64,
-    /// One checkpoint: online, target and averaged networks and Adam's two moments.
-    pub checkpoint: u64,
-    /// The teacher's decisions (`demos.bin`, allocated in full; 0 without a teacher).
-    pub demos: u64,
-}
-
-impl DiskNeeds {
-    /// For a DQN-family run of `cfg`.
-    pub fn of(cfg: &Config) -> Result<DiskNeeds, LearnError> {
-        let d = &cfg.dqn;
-        let mut widths = vec![hvacrl_schema::layout::OBS_DIM];
-        widths.extend(d.hidden.iter().map(|&h| h as usize));
-        widths.push(crate::qhead::head_width(d.head));
-        Ok(DiskNeeds {
-            replay: crate::replay::file_bytes(d.buffer_size)?,
-            // Online, target, averaged policy, Adam's m and v.
-            checkpoint: mlp_checkpoint_bytes(&widths, 5),
-            demos: if d.teacher == "none" {
-                0
-            } else {
-                crate::replay::file_bytes(d.teacher_buffer)?
-            },
-        })
-    }
-}
-
-/// A checkpoint of `copies` f32 tensor sets of an MLP with layer widths `widths` (input
-/// first), with room for the metadata.
-pub(crate) fn mlp_checkpoint_bytes(widths: &[usize], copies: u64) -> u64 {
-    let params: u64 = widths.windows(2).map(|w| (w[0] * w[1] + w[1]) as u64).sum();
-    copies * params * 4 + 64 * 1024
-}
-
-/// Check that the run has training days and create its directory.
-pub(crate) fn prepare_run(library: &DayLibrary, spec: &TrainSpec) -> Result<(), LearnError> {
-    if library.train().is_empty() {
-        return Err(LearnError::Invalid(
-            "no training days: every day is held out or excluded ([episodes] heldout_days / excluded_days)".into(),
-        ));
-    }
-    std::fs::create_dir_all(&spec.dir)
-        .map_err(|e| LearnError::Invalid(format!("creating {}: {e}", spec.dir.display())))?;
-    Ok(())
-}
-
-/// Reset `env` to a training day drawn uniformly by `rng`
-/// ([`hvacrl_sim::env::draw_training_day`]), with a start-temperature seed fixed by the
-/// run's seed and the episode number.
-pub(crate) fn start_episode(
-    env: &mut Env,
-    rng: &mut Rng,
-    seed: u64,
-    episode: u64,
-) -> Result<hvacrl_schema::layout::ObsWindow, hvacrl_sim::SimError> {
-    start_episode_at(env, rng, seed, episode).map(|(obs, _, _)| obs)
-}
-
-/// [`start_episode`], also returning the days (the day, the day of its occupancy:
-/// `[episodes] mix_training_days`) and the start seed.
-pub(crate) fn start_episode_at(
-    env: &mut Env,
-    rng: &mut Rng,
-    seed: u64,
-    episode: u64,
-) -> Result<(hvacrl_schema::layout::ObsWindow, (usize, usize), u64), hvacrl_sim::SimError> {
-    let (day, occupancy_day) = hvacrl_sim::env::draw_training_day(env, rng);
-    let start = seed.wrapping_mul(1_000_003).wrapping_add(episode);
-    Ok((
-        env.reset_mixed(day, occupancy_day, start)?,
-        (day, occupancy_day),
-        start,
-    ))
-}
-
-/// Write a run's training curve (`train_curve.json`) atomically.
-pub(crate) fn write_curves(dir: &Path, curves: &[CurvePoint]) -> Result<(), LearnError> {
-    let json = serde_json::to_vec(curves).map_err(|e| LearnError::Invalid(e.to_string()))?;
-    let cp = curves_path(dir);
-    let tmp = cp.with_extension("json.tmp");
-    std::fs::write(&tmp, json)
-        .and_then(|_| std::fs::rename(&tmp, &cp))
-        .map_err(|e| LearnError::Invalid(format!("writing {}: {e}", cp.display())))
-}
-
-/// Refuse a checkpoint written with another wire schema.
-pub(crate) fn check_checkpoint_fingerprint(path: &Path, theirs: u64) -> Result<(), LearnError> {
-    hvacrl_schema::check_fingerprint(theirs)
-        .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", path.display())))
-}
-
-/// Load a Q-network (online, with its normaliser) from a checkpoint file.
-pub fn load_qnetwork(path: &Path) -> Result<(QNetwork, CheckpointMeta), LearnError> {
-    let l = Loaded::open(path)?;
-    let meta: CheckpointMeta = l.meta()?;
-    check_checkpoint_fingerprint(path, meta.schema_fingerprint)?;
-    // The averaged policy where the run kept one, else the online network.
-    let prefix = if l.has("policy.0.weight") {
-        "policy"
-    } else {
-        "online"
-    };
-    let net = QNetwork::from_parts(l.mlp(prefix)?, l.norm("online")?)
-        .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", path.display())))?;
-    Ok((net, meta))
-}
-
-/// A learner's starting state: fresh, or resumed from the run directory's checkpoint.
-pub(crate) struct Resumed {
-    pub dqn: Dqn,
-    pub env_steps: u64,
-    pub curves: Vec<CurvePoint>,
-    pub rng: Rng,
-    pub hidden: Vec<usize>,
-}
-
-/// A fresh DQN learner for `spec`, or (with `spec.resume` and a checkpoint in its
-/// directory) the one the checkpoint holds.
-pub(crate) fn new_or_resumed(
-    cfg: &Config,
-    norm: Normalizer,
-    spec: &TrainSpec,
-) -> Result<Resumed, LearnError> {
-    let d = &cfg.dqn;
-    let hidden: Vec<usize> = d.hidden.iter().map(|&h| h as usize).collect();
-    let params = DqnParams {
-        gamma: d.gamma,
-        learning_rate: d.learning_rate,
-        max_grad_norm: d.max_grad_norm,
-        reward_scale: d.reward_scale,
-        double: d.double,
-        decomposed: d.decomposed,
-        policy_average: d.policy_average,
-    };
-    let mut rng = Rng::derive(spec.seed, 0x7472_6169);
-    let mut dqn = Dqn::new(
-        QNetwork::new(&hidden, d.head, norm, &mut rng),
-        params.clone(),
-    );
-    let mut env_steps = 0u64;
-    let mut curves = Vec::new();
-    let ckpt = checkpoint_path(&spec.dir);
-    if spec.resume && ckpt.exists() {
-        let l = Loaded::open(&ckpt)?;
-        let meta: CheckpointMeta = l.meta()?;
-        if meta.algo != spec.algo || meta.hidden != hidden || meta.head != d.head {
-            return Err(LearnError::Invalid(format!(
-                "cannot resume {}: it holds {} with hidden layers {:?} and the {} head, this run is {} with {:?} and the {} head",
-                ckpt.display(),
-                meta.algo,
-                meta.hidden,
-                meta.head.name(),
-                spec.algo,
-                hidden,
-                d.head.name()
-            )));
-        }
-        dqn.online = QNetwork::from_parts(l.mlp("online")?, l.norm("online")?)
-            .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", ckpt.display())))?;
-        dqn.target.mlp = l.mlp("target")?;
-        if l.has("policy.0.weight") {
-            dqn.average = Some(l.mlp("policy")?);
-        }
-        dqn.target.norm = dqn.online.norm.clone();
-        let (m, v) = dqn.opt.moments_mut();
-        l.grads_into("adam.m", m)?;
-        l.grads_into("adam.v", v)?;
-        dqn.opt.t = meta.adam_t;
-        dqn.updates = meta.updates;
-        env_steps = meta.env_steps;
-        let cp = curves_path(&spec.dir);
-        if let Ok(bytes) = std::fs::read(&cp) {
-            curves = serde_json::from_slice(&bytes).map_err(|e| {
-                LearnError::Invalid(format!(
-                    "cannot resume: the training curve {} does not parse ({e}); move it away to resume without the earlier curve",
-                    cp.display()
-                ))
-            })?;
-        }
-        // A resumed run draws a fresh stream (the generator's state is not saved).
-        rng = Rng::derive(spec.seed ^ env_steps, 0x7265_7375);
-        tracing::info!(
-            "resuming {} from {} at step {env_steps} ({} updates)",
-            spec.algo,
-            ckpt.display(),
-            meta.updates
-        );
-    }
-    Ok(Resumed {
-        dqn,
-        env_steps,
-        curves,
-        rng,
-        hidden,
-    })
-}
-
-/// The run directory's replay file: kept with `spec.resume`, replaced otherwise.
-pub(crate) fn open_replay(cfg: &Config, spec: &TrainSpec) -> Result<ReplayFile, LearnError> {
-    open_ring(spec, &replay_path(&spec.dir), cfg.dqn.buffer_size)
-}
-
-/// A replay-format file of the run directory with `capacity` records: kept with
-/// `spec.resume`, replaced otherwise.
-fn open_ring(
-    spec: &TrainSpec,
-    replay_path: &Path,
-    capacity: u64,
-) -> Result<ReplayFile, LearnError> {
-    if !spec.resume && replay_path.exists() {
-        std::fs::remove_file(replay_path)
-            .map_err(|e| LearnError::Invalid(format!("removing {}: {e}", replay_path.display())))?;
-    }
-    let (replay, report) = ReplayFile::create_or_open(replay_path, capacity)?;
-    if let Some(r) = report {
-        tracing::info!(
-            "replay {}: {} transitions kept, {} discarded",
-            replay_path.display(),
-            r.kept,
-            r.discarded
-        );
-    }
-    Ok(replay)
 }
 
 /// The planner a learner is taught from (`[dqn] teacher`): it acts the first
@@ -794,25 +438,6 @@ pub fn train_dqn(
         timings: t,
         interrupted,
     })
-}
-
-pub(crate) fn meta_of(
-    spec: &TrainSpec,
-    dqn: &Dqn,
-    env_steps: u64,
-    hidden: &[usize],
-) -> CheckpointMeta {
-    CheckpointMeta {
-        algo: spec.algo.clone(),
-        seed: spec.seed,
-        env_steps,
-        updates: dqn.updates,
-        adam_t: dqn.opt.t,
-        total_timesteps: spec.total_timesteps,
-        hidden: hidden.to_vec(),
-        head: dqn.online.head(),
-        schema_fingerprint: hvacrl_schema::schema_fingerprint(),
-    }
 }
 
 #[cfg(test)]

@@ -21,6 +21,7 @@ pub mod cache;
 pub mod client;
 pub mod dataset;
 pub mod export;
+pub mod factory;
 pub mod knn;
 pub mod llm;
 pub mod parse;

@@ -2,12 +2,14 @@
 
 use std::sync::Arc;
 
-use anyhow::{Context as _, Result};
+use anyhow::Result;
 use clap::Subcommand;
 use hvacrl_bench::sim::{sim_throughput, Workload};
 use hvacrl_sim::episode::DayLibrary;
 
 use crate::context::Context;
+
+mod soak;
 
 #[derive(Subcommand, Debug)]
 pub enum BenchCmd {
@@ -58,7 +60,7 @@ pub enum BenchCmd {
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
         scale: u32,
         #[command(flatten)]
-        lm: crate::commands::llm::LmArgs,
+        lm: crate::args::LmArgs,
         /// Print JSON (`batch_1.p50_ms`, `batch_32.masks_per_s`, ...).
         #[arg(long)]
         json: bool,
@@ -110,12 +112,12 @@ pub enum BenchCmd {
     /// memory, descriptors and shared memory sampled; fails unless the replay verifies,
     /// batches were lost only where workers died, the replay ratio held, nothing grew and
     /// nothing was left in iceoryx2's folders or /dev/shm.
-    Soak(crate::commands::soak::SoakArgs),
+    Soak(soak::SoakArgs),
 }
 
 pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
     match cmd {
-        BenchCmd::Soak(a) => crate::commands::soak::soak(ctx, a)?,
+        BenchCmd::Soak(a) => soak::soak(ctx, a)?,
         BenchCmd::Tunnel {
             seconds,
             batches,
@@ -136,10 +138,11 @@ pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
             json,
         } => bench_mask_service(ctx, seconds, &clients, &batches, json)?,
         BenchCmd::Mask { scale, lm, json } => {
-            use crate::commands::llm::LlmData;
             use hvacrl_mask::llm::corpus::Task;
-            let data = LlmData::load(ctx)?;
-            let built = lm.build(&data.cfg, Task::Mask)?;
+            let cfg = ctx.config()?;
+            let record = ctx.record(&cfg)?;
+            let data = hvacrl_mask::factory::LlmData::new(cfg, &record)?;
+            let built = lm.choice().build(&data.cfg, Task::Mask)?;
             let lm = built.lm;
             let knn = hvacrl_mask::source::KnnSource::new(data.index.clone());
             let windows: Vec<_> = data.test.iter().map(|l| l.obs).collect();
@@ -254,7 +257,7 @@ fn bench_mask_service(
     batches: &[u32],
     json: bool,
 ) -> Result<()> {
-    use hvacrl_bench::mask_service::{in_process, measure, Plan, ServicePoint, ServiceProcess};
+    use hvacrl_bench::mask_service::{in_process, measure, Plan, ServicePoint};
     use hvacrl_mask::cache::CachedSource;
     use hvacrl_mask::llm::corpus::Task;
     use hvacrl_mask::service::ServiceSettings;
@@ -277,7 +280,7 @@ fn bench_mask_service(
         );
     }
     let record = ctx.record(&cfg)?;
-    let (train, test) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
+    let (train, test) = hvacrl_mask::factory::split_dataset(&cfg, &record)?;
     let windows: Vec<_> = (0..test.samples.len()).map(|i| test.window(i)).collect();
     let exe = std::env::current_exe()?;
     let scratch =
@@ -295,13 +298,13 @@ fn bench_mask_service(
 
     // In-process references, and a cache holding every state asked about.
     let llm: std::sync::Arc<dyn MaskSource> =
-        std::sync::Arc::new(crate::commands::llm::configured_llm(&cfg, Task::Mask)?);
-    let cache = crate::commands::maskservice::open_cache(&cfg, None, llm.model_version())?;
+        std::sync::Arc::new(hvacrl_mask::factory::configured_llm(&cfg, Task::Mask)?);
+    let cache = hvacrl_mask::factory::open_cache(&cfg, None, llm.model_version())?;
     let cached = CachedSource::new(llm.clone(), cache.clone());
-    crate::commands::mask::fill_distinct(&cached, &windows, 32, false);
+    hvacrl_mask::factory::fill_distinct(&cached, &windows, 32, &mut |_, _| {});
     let cache_file = scratch.join("cache.bin");
     cache.save(&cache_file)?;
-    let knn = crate::commands::maskservice::knn_over(&cfg, &train);
+    let knn = hvacrl_mask::factory::knn_over(&cfg, &train);
     let inproc = vec![
         in_process("llm", llm.as_ref(), &windows, 100),
         in_process("cache+llm", &cached, &windows, 20_000),
@@ -315,8 +318,8 @@ fn bench_mask_service(
     runs.push(("cache+llm", 32, Some(cache_file.as_path())));
     runs.push(("knn", 32, None));
     for (source, b, file) in runs {
-        let svc =
-            ServiceProcess::start(&plan, source, b, wait, file).map_err(anyhow::Error::msg)?;
+        let svc = hvacrl_bench::mask_service::start(&plan, source, b, wait, file)
+            .map_err(anyhow::Error::msg)?;
         for &n in clients {
             let p = measure(&plan, &svc, source, b, wait, n);
             if !json {
@@ -396,31 +399,6 @@ fn bench_mask_service(
         }
     }
     Ok(())
-}
-
-/// One end-to-end point of `bench pipeline`.
-#[derive(serde::Serialize)]
-struct EndToEnd {
-    /// `dqn` (every action allowed, no mask service) or `masked-dqn` (kNN masks from the
-    /// mask service).
-    algo: &'static str,
-    /// The Q-network's head: `joint` (16,384 outputs) or `factored` (30).
-    head: &'static str,
-    mode: &'static str,
-    workers: u32,
-    envs_per_worker: u32,
-    transitions: u64,
-    transitions_per_s: f64,
-    /// Σ worker time in the transport's send / Σ worker busy time (not waiting).
-    transport_share_of_worker_cpu: f64,
-    /// Worker time shares: simulator, masks, acting, sending, waiting on a full queue.
-    worker_sim_s: f64,
-    worker_act_s: f64,
-    worker_mask_s: f64,
-    worker_send_s: f64,
-    worker_wait_s: f64,
-    worker_busy_s: f64,
-    lost_batches: u64,
 }
 
 fn bench_tunnel(
@@ -529,134 +507,30 @@ fn bench_pipeline(
             })
         })
         .collect();
-    let mut e2e = Vec::new();
-    if steps > 0 {
-        let record = ctx.record(&cfg)?;
-        let library = Arc::new(DayLibrary::build(&record, &cfg)?);
-        let mut run_cfg = cfg.clone();
-        // Take into the replay only: the learner's updates would set the pace.
-        run_cfg.dqn.learning_starts = steps + 1;
-        // Every mode and head acts greedily on every step after the first (ε = 0), so the
-        // rows compare the same work: with the default schedule ε depends on the
-        // transitions the learner has taken when a worker acts, which differs by mode.
-        run_cfg.dqn.exploration_fraction = 0.0;
-        run_cfg.dqn.exploration_final_eps = 0.0;
-        let knn: Arc<dyn hvacrl_mask::source::MaskSource> =
-            Arc::new(crate::commands::maskservice::knn_source(&cfg, &record)?);
-        let masked = crate::commands::pipeline::Masks {
-            source: knn.clone(),
-            name: "knn".into(),
-            cache: None,
-            knn,
-        };
-        let variants = [
-            ("dqn", hvacrl_config::QHead::Joint, None),
-            (
-                "masked-dqn",
-                hvacrl_config::QHead::Joint,
-                Some(masked.clone()),
-            ),
-            ("dqn", hvacrl_config::QHead::Factored, None),
-            ("masked-dqn", hvacrl_config::QHead::Factored, Some(masked)),
-        ];
-        for (algo, head, masks) in variants {
-            let mut run_cfg = run_cfg.clone();
-            run_cfg.dqn.head = head;
-            // Decomposed targets need the factored head (the config refuses them with the
-            // joint one, in the workers too).
-            run_cfg.dqn.decomposed &= head == hvacrl_config::QHead::Factored;
-            for processes in [true, false] {
-                for n in bp::publisher_counts() {
-                    let mode = if processes {
-                        "processes"
-                    } else {
-                        "one-process"
-                    };
-                    let run = format!(
-                        "bench-pipeline-{}-{algo}-{}-{mode}-{n}",
-                        std::process::id(),
-                        head.name()
-                    );
-                    let dir = std::path::Path::new(&cfg.data.output_dir).join(&run);
-                    // Worker processes read their configuration from files: hand them
-                    // this benchmark's (head, ε, no learning) as a whole file.
-                    std::fs::create_dir_all(&cfg.data.output_dir)?;
-                    let cfg_file =
-                        std::path::Path::new(&cfg.data.output_dir).join(format!("{run}.toml"));
-                    std::fs::write(&cfg_file, run_cfg.to_toml_string())
-                        .with_context(|| format!("writing {}", cfg_file.display()))?;
-                    let child_ctx = Context::new(
-                        Some(cfg_file.clone()),
-                        ctx.data_dir().map(|p| p.to_path_buf()),
-                        ctx.task().map(str::to_string),
-                    );
-                    let job = crate::commands::pipeline::Job {
-                        ctx: &child_ctx,
-                        cfg: &run_cfg,
-                        library: &library,
-                        masks: masks.clone(),
-                        norm: hvacrl_learner::dqn::Normalizer::identity(),
-                        algo: algo.into(),
-                        seed: 0,
-                        steps,
-                        dir: dir.clone(),
-                        run_id: run.clone(),
-                        layout: crate::commands::pipeline::Layout {
-                            workers: n as u32,
-                            remote: 0,
-                            envs,
-                            processes,
-                        },
-                        checkpoint_every: 0,
-                        resume: false,
-                        quiet: true,
-                        tunnel: Default::default(),
-                    };
-                    let out = crate::commands::pipeline::run_job(&job);
-                    let _ = std::fs::remove_file(&cfg_file);
-                    let out = out?;
-                    let _ = std::fs::remove_dir_all(&dir);
-                    let w = &out.workers;
-                    let sum = |f: &dyn Fn(&hvacrl_learner::pipeline::WorkerReport) -> f64| {
-                        w.iter().map(f).sum::<f64>()
-                    };
-                    let busy = sum(&|r| r.total_s - r.wait_s - r.snapshot_s);
-                    let p = EndToEnd {
-                        algo,
-                        head: head.name(),
-                        mode,
-                        workers: n as u32,
-                        envs_per_worker: envs,
-                        transitions: out.progress.consumed,
-                        transitions_per_s: out.progress.consumed as f64 / out.progress.elapsed_s,
-                        transport_share_of_worker_cpu: sum(&|r| r.send_s) / busy.max(1e-9),
-                        worker_sim_s: sum(&|r| r.sim_s),
-                        worker_act_s: sum(&|r| r.act_s),
-                        worker_mask_s: sum(&|r| r.mask_s),
-                        worker_send_s: sum(&|r| r.send_s),
-                        worker_wait_s: sum(&|r| r.wait_s),
-                        worker_busy_s: busy,
-                        lost_batches: out.progress.lost_batches,
-                    };
-                    if !json {
-                        eprintln!(
-                        "end to end, {algo}, {} head, {mode}, {n} worker(s) × {envs}: {:.0} transitions/s; transport {:.2} % of worker CPU (send {:.3} s of {:.2} s busy; simulator {:.2} s, masks {:.2} s, acting {:.2} s, waiting {:.2} s)",
-                        p.head,
-                        p.transitions_per_s,
-                        100.0 * p.transport_share_of_worker_cpu,
-                        p.worker_send_s,
-                        p.worker_busy_s,
-                        p.worker_sim_s,
-                        p.worker_mask_s,
-                        p.worker_act_s,
-                        p.worker_wait_s
-                    );
-                    }
-                    e2e.push(p);
-                }
+    let e2e = if steps > 0 {
+        hvacrl_bench::end_to_end::end_to_end(ctx, &cfg, steps, envs, &mut |p| {
+            if !json {
+                eprintln!(
+                    "end to end, {}, {} head, {}, {} worker(s) × {}: {:.0} transitions/s; transport {:.2} % of worker CPU (send {:.3} s of {:.2} s busy; simulator {:.2} s, masks {:.2} s, acting {:.2} s, waiting {:.2} s)",
+                    p.algo,
+                    p.head,
+                    p.mode,
+                    p.workers,
+                    p.envs_per_worker,
+                    p.transitions_per_s,
+                    100.0 * p.transport_share_of_worker_cpu,
+                    p.worker_send_s,
+                    p.worker_busy_s,
+                    p.worker_sim_s,
+                    p.worker_mask_s,
+                    p.worker_act_s,
+                    p.worker_wait_s
+                );
             }
-        }
-    }
+        })?
+    } else {
+        Vec::new()
+    };
     let cores = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);

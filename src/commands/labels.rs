@@ -21,7 +21,7 @@ pub enum LabelsCmd {
         /// Prompt template of the rows (default: `[llm] template`): `paper` for
         /// LLaMA-Factory (its `llama3` template), `compact` for the embedded model's prompt.
         #[arg(long, value_enum)]
-        template: Option<crate::commands::llm::TemplateArg>,
+        template: Option<crate::args::TemplateArg>,
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
@@ -111,7 +111,7 @@ pub fn run(ctx: &Context, cmd: LabelsCmd) -> Result<()> {
 fn grid(ctx: &Context, json: bool) -> Result<()> {
     let cfg = ctx.config()?;
     let record = ctx.record(&cfg)?;
-    let (train, test) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
+    let (train, test) = hvacrl_mask::factory::split_dataset(&cfg, &record)?;
     let mut rows = Vec::new();
     // Which row is the configured rule (every `[labels]` key equal).
     let mut configured = Vec::new();

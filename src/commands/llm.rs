@@ -7,27 +7,29 @@ use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand, ValueEnum};
-use hvacrl_config::{Config, PromptTemplateName};
+use hvacrl_config::Config;
 use hvacrl_learner::report::figures::loss_curves;
-use hvacrl_mask::dataset::Dataset;
-use hvacrl_mask::knn::KnnIndex;
-use hvacrl_mask::llm::corpus::{
-    examples, record_states, simulated_states, with_logged, Example, Labelled, Task,
-};
-use hvacrl_mask::llm::decode::{DecodeOptions, LlmModel};
-use hvacrl_mask::llm::embedded;
-use hvacrl_mask::llm::eval::{direct_quality, mask_quality, EvalState};
+use hvacrl_mask::factory::{resolve_tokenizer, write_adapter_format, BuiltLm, LlmData};
+use hvacrl_mask::llm::corpus::{examples, simulated_states, with_logged, Example, Task};
+use hvacrl_mask::llm::eval::{direct_quality, mask_quality};
 use hvacrl_mask::llm::lora::{self, LoraConfig};
 use hvacrl_mask::llm::model::{Llama, LlamaConfig};
 use hvacrl_mask::llm::template::{PromptFormat, Template};
-use hvacrl_mask::llm::tokenizer::{ByteTokenizer, HfTokenizer, Tokenizer, VOCAB_SIZE};
+use hvacrl_mask::llm::tokenizer::{ByteTokenizer, HfTokenizer, Tokenizer};
 use hvacrl_mask::llm::train::{train, CurvePoint, LossOn, TrainOptions};
 use hvacrl_schema::Rng;
-use hvacrl_sim::episode::DayLibrary;
 use serde::Serialize;
 
-use crate::commands::train::bar;
+use crate::args::{LmArgs, TemplateArg};
 use crate::context::Context;
+use crate::display::bar;
+
+/// The record split the language model trains and is evaluated on.
+fn llm_data(ctx: &Context) -> Result<LlmData> {
+    let cfg = ctx.config()?;
+    let record = ctx.record(&cfg)?;
+    Ok(LlmData::new(cfg, &record)?)
+}
 
 /// Which output the model is trained for.
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -148,283 +150,6 @@ pub enum LlmCmd {
     },
 }
 
-/// A prompt template on the command line.
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum TemplateArg {
-    /// The embedded model's: BOS, a one-line header, the window, `=>`, the answer, EOS.
-    Compact,
-    /// The paper's instruction and 5-step window in Llama 3's chat format (LLaMA-Factory's
-    /// `llama3` template).
-    Paper,
-}
-
-impl From<TemplateArg> for PromptTemplateName {
-    fn from(t: TemplateArg) -> PromptTemplateName {
-        match t {
-            TemplateArg::Compact => PromptTemplateName::Compact,
-            TemplateArg::Paper => PromptTemplateName::Paper,
-        }
-    }
-}
-
-/// Which language model answers: the base, the adapter, the tokenizer, the template.
-#[derive(Args, Debug, Clone, Default)]
-pub struct LmArgs {
-    /// Base model directory (Hugging Face layout; default: `[llm] base`, else the embedded
-    /// model).
-    #[arg(long)]
-    pub base: Option<PathBuf>,
-    /// LoRA adapter directory (PEFT layout; default: `[llm] mask_adapter` /
-    /// `direct_adapter`, else the embedded adapter of the task when the base is the
-    /// embedded one, none otherwise).
-    #[arg(long)]
-    pub adapter: Option<PathBuf>,
-    /// A Hugging Face tokenizer.json (default: `[llm] tokenizer`, else the base
-    /// directory's tokenizer.json, else the embedded byte vocabulary).
-    #[arg(long)]
-    pub tokenizer: Option<PathBuf>,
-    /// Prompt template (default: `[llm] template`).
-    #[arg(long, value_enum)]
-    pub template: Option<TemplateArg>,
-}
-
-impl LmArgs {
-    /// The template these arguments and the config name.
-    pub fn template(&self, cfg: &Config) -> PromptTemplateName {
-        self.template.map_or(cfg.llm.template, Into::into)
-    }
-
-    /// The model flags given on the command line, by name.
-    pub fn given(&self) -> Vec<&'static str> {
-        [
-            ("--base", self.base.is_some()),
-            ("--adapter", self.adapter.is_some()),
-            ("--tokenizer", self.tokenizer.is_some()),
-            ("--template", self.template.is_some()),
-        ]
-        .into_iter()
-        .filter_map(|(n, on)| on.then_some(n))
-        .collect()
-    }
-
-    /// The base directory: `--base`, else `[llm] base` (None: the embedded base).
-    fn base(&self, cfg: &Config) -> Option<PathBuf> {
-        let configured = (!cfg.llm.base.is_empty()).then(|| PathBuf::from(&cfg.llm.base));
-        self.base.clone().or(configured)
-    }
-
-    /// The adapter directory for `task`: `--adapter`, else `[llm] mask_adapter` /
-    /// `direct_adapter`.
-    fn adapter(&self, cfg: &Config, task: Task) -> Option<PathBuf> {
-        let key = match task {
-            Task::Mask => &cfg.llm.mask_adapter,
-            Task::Direct => &cfg.llm.direct_adapter,
-        };
-        let configured = (!key.is_empty()).then(|| PathBuf::from(key));
-        self.adapter.clone().or(configured)
-    }
-
-    /// True when nothing but the embedded model and its format is asked for.
-    fn is_embedded(&self, cfg: &Config, task: Task) -> bool {
-        self.base(cfg).is_none()
-            && self.adapter(cfg, task).is_none()
-            && self.tokenizer.is_none()
-            && cfg.llm.tokenizer.is_empty()
-            && self.template(cfg) == PromptTemplateName::Compact
-    }
-
-    /// The model ready to decode `task`, its parameter count, and where its tokenizer came
-    /// from.
-    pub fn build(&self, cfg: &Config, task: Task) -> Result<BuiltLm> {
-        let opts = decode_options(cfg);
-        if self.is_embedded(cfg, task) {
-            let lm = embedded::llm(task, opts)?;
-            return Ok(BuiltLm {
-                lm,
-                parameters: embedded::base()?.cfg.parameters(),
-                tokenizer: "the embedded byte vocabulary".into(),
-            });
-        }
-        let (base, adapter) = (self.base(cfg), self.adapter(cfg, task));
-        let model = load_model(base.as_deref(), adapter.as_deref(), task)?;
-        let (tok, source) = resolve_tokenizer(
-            cfg,
-            self.tokenizer.as_deref(),
-            base.as_deref(),
-            model.cfg.vocab_size,
-        )?;
-        let template = Template::new(self.template(cfg), task, cfg.llm.prompt_steps as usize);
-        if let Some(dir) = &adapter {
-            check_adapter_format(dir, &template, tok.as_ref())?;
-        }
-        let format = PromptFormat::new(template, tok)?;
-        let version = match (&base, &adapter) {
-            (None, None) => embedded::weights_checksum(task),
-            // another adapter on the embedded base
-            (None, Some(_)) => {
-                embedded::base_checksum() ^ weights_checksum(None, adapter.as_deref())?
-            }
-            _ => weights_checksum(base.as_deref(), adapter.as_deref())?,
-        };
-        let lm = LlmModel::with_format(&model, format, opts)?.with_version(version);
-        Ok(BuiltLm {
-            lm,
-            parameters: model.cfg.parameters(),
-            tokenizer: source,
-        })
-    }
-}
-
-/// The language model `[llm]` configures for `task` (the embedded one by default): what
-/// every command without model flags decodes with.
-pub fn configured_llm(cfg: &Config, task: Task) -> Result<LlmModel> {
-    Ok(LmArgs::default().build(cfg, task)?.lm)
-}
-
-/// A language model built from [`LmArgs`].
-pub struct BuiltLm {
-    pub lm: LlmModel,
-    pub parameters: usize,
-    /// Where the tokenizer came from, for messages.
-    pub tokenizer: String,
-}
-
-/// The tokenizer for a base with `vocab` embedding rows: `explicit`, else `[llm]
-/// tokenizer`, else `<base>/tokenizer.json`, else the byte vocabulary (only for a base of
-/// its size: a real vocabulary without its tokenizer is refused, naming the flag).
-pub fn resolve_tokenizer(
-    cfg: &Config,
-    explicit: Option<&Path>,
-    base: Option<&Path>,
-    vocab: usize,
-) -> Result<(Arc<dyn Tokenizer>, String)> {
-    let configured = (!cfg.llm.tokenizer.is_empty()).then(|| PathBuf::from(&cfg.llm.tokenizer));
-    let beside = base
-        .map(|b| b.join("tokenizer.json"))
-        .filter(|p| p.is_file());
-    let path = explicit.map(Path::to_path_buf).or(configured).or(beside);
-    match path {
-        Some(p) => {
-            let t = HfTokenizer::from_file(&p)?;
-            Ok((Arc::new(t), p.display().to_string()))
-        }
-        None if vocab == VOCAB_SIZE => Ok((
-            Arc::new(ByteTokenizer),
-            "the embedded byte vocabulary".into(),
-        )),
-        None => bail!(
-            "the base has {vocab} embedding rows and no tokenizer.json beside its config.json: \
-             pass its tokenizer with --tokenizer <tokenizer.json> (or set [llm] tokenizer)"
-        ),
-    }
-}
-
-/// What `llm finetune` records beside an adapter: the template and tokenizer it was
-/// trained with, so that decoding it with another is refused instead of answering badly.
-const ADAPTER_FORMAT_FILE: &str = "hvacrl_format.json";
-
-fn write_adapter_format(dir: &Path, template: &Template, tok: &dyn Tokenizer) -> Result<()> {
-    let v = serde_json::json!({
-        "template": template.name.name(),
-        "task": template.task.name(),
-        "window_steps": template.steps,
-        "tokenizer_fingerprint": format!("{:016x}", tok.fingerprint()),
-        "tokenizer_vocab_size": tok.vocab_size(),
-    });
-    let p = dir.join(ADAPTER_FORMAT_FILE);
-    std::fs::write(&p, serde_json::to_string_pretty(&v)? + "\n")
-        .with_context(|| format!("writing {}", p.display()))
-}
-
-/// Refuse to decode an adapter with a template or tokenizer other than the ones
-/// `llm finetune` trained it with (adapters without the record, e.g. from LLaMA-Factory,
-/// pass: the user names their template).
-fn check_adapter_format(dir: &Path, template: &Template, tok: &dyn Tokenizer) -> Result<()> {
-    let p = dir.join(ADAPTER_FORMAT_FILE);
-    let Ok(text) = std::fs::read_to_string(&p) else {
-        return Ok(());
-    };
-    let v: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", p.display()))?;
-    let trained = v["template"].as_str().unwrap_or("?");
-    if trained != template.name.name() || v["window_steps"].as_u64() != Some(template.steps as u64)
-    {
-        bail!(
-            "the adapter {} was fine-tuned with template {trained} ({} window steps); decoding \
-             asked for template {} ({} steps): pass --template {trained} (and the same \
-             [llm] prompt_steps)",
-            dir.display(),
-            v["window_steps"],
-            template.name.name(),
-            template.steps
-        );
-    }
-    let fp = format!("{:016x}", tok.fingerprint());
-    if v["tokenizer_fingerprint"].as_str() != Some(fp.as_str()) {
-        bail!(
-            "the adapter {} was fine-tuned with another tokenizer ({} tokens, fingerprint {}) \
-             than the one given ({} tokens, fingerprint {fp}): pass the tokenizer it was \
-             trained with (--tokenizer)",
-            dir.display(),
-            v["tokenizer_vocab_size"],
-            v["tokenizer_fingerprint"],
-            tok.vocab_size()
-        );
-    }
-    Ok(())
-}
-
-/// A checksum of a base's and an adapter's weight files (the cache's model version): every
-/// byte of files up to 1 GiB; for larger ones their length, first and last 16 MiB and 64
-/// evenly spaced 1 MiB blocks (an 8B model is 16 GB).
-pub fn weights_checksum(base: Option<&Path>, adapter: Option<&Path>) -> Result<u64> {
-    use std::io::{Read, Seek, SeekFrom};
-    let mut h = 0u64;
-    for (i, dir) in [base, adapter].into_iter().enumerate() {
-        let Some(dir) = dir else {
-            continue;
-        };
-        let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-            .with_context(|| format!("reading {}", dir.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                p.extension().is_some_and(|x| x == "safetensors")
-                    || p.file_name()
-                        .is_some_and(|n| n == "config.json" || n == "adapter_config.json")
-            })
-            .collect();
-        files.sort();
-        for f in files {
-            let mut file =
-                std::fs::File::open(&f).with_context(|| format!("reading {}", f.display()))?;
-            let len = file.metadata()?.len();
-            let mut bytes = Vec::new();
-            if len <= 1 << 30 {
-                file.read_to_end(&mut bytes)
-                    .with_context(|| format!("reading {}", f.display()))?;
-            } else {
-                bytes.extend_from_slice(&len.to_le_bytes());
-                let mut take = |at: u64, n: u64| -> Result<()> {
-                    file.seek(SeekFrom::Start(at))?;
-                    let start = bytes.len();
-                    bytes.resize(start + n as usize, 0);
-                    file.read_exact(&mut bytes[start..])
-                        .with_context(|| format!("reading {}", f.display()))?;
-                    Ok(())
-                };
-                take(0, 16 << 20)?;
-                take(len - (16 << 20), 16 << 20)?;
-                for k in 0..64 {
-                    take(len / 64 * k, 1 << 20)?;
-                }
-            }
-            h ^= hvacrl_schema::checksum_words(&bytes).rotate_left(i as u32 + 1);
-            h = h.rotate_left(7);
-        }
-    }
-    Ok(h)
-}
-
 /// Which model answers: the task and the model.
 #[derive(Args, Debug)]
 pub struct ModelArgs {
@@ -439,103 +164,7 @@ impl ModelArgs {
     /// The task and its model ready to decode.
     fn build(&self, cfg: &Config) -> Result<(Task, BuiltLm)> {
         let task: Task = self.task.into();
-        Ok((task, self.lm.build(cfg, task)?))
-    }
-}
-
-/// Decoding settings from the config.
-pub fn decode_options(cfg: &Config) -> DecodeOptions {
-    DecodeOptions {
-        analysis: (!cfg.llm.skip_analysis).then_some(cfg.llm.max_analysis_bytes as usize),
-        prompt_steps: cfg.llm.prompt_steps as usize,
-        max_batch: 128,
-    }
-}
-
-/// The base (embedded when `base` is None) with the task's adapter.
-pub fn load_model(base: Option<&Path>, adapter: Option<&Path>, task: Task) -> Result<Llama> {
-    let mut m = match base {
-        None if adapter.is_none() => return Ok(embedded::model(task)?),
-        None => embedded::base()?,
-        Some(dir) => Llama::load_dir(dir)
-            .with_context(|| format!("loading the base model from {}", dir.display()))?,
-    };
-    if let Some(dir) = adapter {
-        lora::load(&mut m, dir)
-            .with_context(|| format!("loading the LoRA adapter from {}", dir.display()))?;
-    }
-    Ok(m)
-}
-
-/// The record split the language model trains and is evaluated on.
-pub struct LlmData {
-    pub cfg: Config,
-    pub library: Arc<DayLibrary>,
-    /// kNN over the non-held-out days (the index `hvacrl train` uses).
-    pub index: KnnIndex,
-    pub train: Vec<Labelled>,
-    pub val: Vec<Labelled>,
-    /// The held-out days' states, with their kNN labels and logged actions.
-    pub test: Vec<Labelled>,
-    /// Held-out days' raw dataset (logged actions with unknowns).
-    pub test_data: Dataset,
-    pub val_days: Vec<String>,
-    /// The logged levels (None = unknown) of `train` and `val`, in order.
-    pub train_logged: Vec<[Option<u8>; 7]>,
-    pub val_logged: Vec<[Option<u8>; 7]>,
-}
-
-impl LlmData {
-    pub fn load(ctx: &Context) -> Result<LlmData> {
-        let cfg = ctx.config()?;
-        let record = ctx.record(&cfg)?;
-        let library = Arc::new(DayLibrary::build(&record, &cfg)?);
-        let (fit, test_data) = crate::commands::maskservice::split_dataset(&cfg, &record)?;
-        let index = KnnIndex::build(&fit, &cfg.labels);
-        let all = record_states(&fit, &index, true);
-        // validation: a share of the non-held-out days (by day, so neighbouring 5-minute
-        // states do not sit on both sides), the rule `labels build` exports with
-        let days: Vec<String> = fit.samples.iter().map(|s| s.date.clone()).collect();
-        let val_days = hvacrl_mask::export::validation_days(days, cfg.llm.validation_share);
-        let (mut train, mut val) = (Vec::new(), Vec::new());
-        let (mut train_logged, mut val_logged) = (Vec::new(), Vec::new());
-        for (s, l) in fit.samples.iter().zip(all) {
-            if val_days.contains(&s.date) {
-                val.push(l);
-                val_logged.push(s.action);
-            } else {
-                train.push(l);
-                train_logged.push(s.action);
-            }
-        }
-        let test = record_states(&test_data, &index, false);
-        Ok(LlmData {
-            cfg,
-            library,
-            index,
-            train,
-            val,
-            test,
-            test_data,
-            val_days,
-            train_logged,
-            val_logged,
-        })
-    }
-}
-
-impl LlmData {
-    /// The held-out states for `llm eval`.
-    pub fn eval_states(&self) -> Vec<EvalState> {
-        self.test
-            .iter()
-            .zip(&self.test_data.samples)
-            .map(|(l, s)| EvalState {
-                obs: l.obs,
-                knn: l.mask,
-                logged: s.action,
-            })
-            .collect()
+        Ok((task, self.lm.choice().build(cfg, task)?))
     }
 }
 
@@ -807,7 +436,7 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             quiet,
         } => {
             let started = Instant::now();
-            let data = LlmData::load(ctx)?;
+            let data = llm_data(ctx)?;
             let m = &data.cfg.llm;
             let steps = m.prompt_steps as usize;
             let sim = simulated_states(
@@ -898,7 +527,7 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             let task: Task = task.into();
             let out =
                 out.unwrap_or_else(|| PathBuf::from(format!("runs/llm/{}-lora", task.name())));
-            let data = LlmData::load(ctx)?;
+            let data = llm_data(ctx)?;
             let m = &data.cfg.llm;
             let steps = m.prompt_steps as usize;
             let mut model = Llama::load_dir(&base)
@@ -1030,7 +659,7 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             Ok(())
         }
         LlmCmd::Eval { model, json } => {
-            let data = LlmData::load(ctx)?;
+            let data = llm_data(ctx)?;
             let (task, built) = model.build(&data.cfg)?;
             let lm = built.lm;
             let states = data.eval_states();

@@ -2,7 +2,7 @@
 //! `hvacrl mask warm-cache`: fill the mask cache offline from the record's states.
 //! `hvacrl mask request`: ask a running mask service for the record's states' masks.
 
-use std::collections::{BTreeMap, HashSet};
+use std::collections::BTreeMap;
 use std::io::{IsTerminal, Read};
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -20,8 +20,8 @@ use hvacrl_mask::source::MaskSource;
 use hvacrl_schema::layout::ObsWindow;
 use hvacrl_sim::episode::DayLibrary;
 
-use crate::commands::maskservice::{knn_over, open_cache, split_dataset};
 use crate::context::Context;
+use hvacrl_mask::factory::{configured_llm, knn_over, open_cache, split_dataset};
 
 #[derive(Subcommand, Debug)]
 pub enum MaskCmd {
@@ -102,8 +102,7 @@ fn warm_cache(
         states.truncate(n);
     }
     let out = out.unwrap_or_else(|| PathBuf::from(&cfg.data.output_dir).join("mask-cache.bin"));
-    let model: Arc<dyn MaskSource> =
-        Arc::new(crate::commands::llm::configured_llm(&cfg, Task::Mask)?);
+    let model: Arc<dyn MaskSource> = Arc::new(configured_llm(&cfg, Task::Mask)?);
     let cache = open_cache(&cfg, None, model.model_version())?;
     let src = CachedSource::new(model, cache.clone());
     let batch = cfg.mask_service.max_batch.max(1) as usize;
@@ -297,30 +296,24 @@ fn warm_states(
     Ok((states, n_record))
 }
 
-/// Run the model once per distinct cache key of `states` (in batches) and insert the
-/// answers; returns the distinct keys and the failures.
-pub(crate) fn fill_distinct(
+/// Fill `src`'s cache with the masks of `states`' distinct keys (a bar when `progress` and
+/// stderr is a terminal); (distinct states, failed ones).
+fn fill_distinct(
     src: &CachedSource,
     states: &[ObsWindow],
     batch: usize,
     progress: bool,
 ) -> (usize, usize) {
-    let cache = src.cache();
-    let mut seen = HashSet::new();
-    let unique: Vec<ObsWindow> = states
-        .iter()
-        .filter(|o| seen.insert(cache.key(o)))
-        .copied()
-        .collect();
     let quiet = !progress || !std::io::stderr().is_terminal();
-    let pb = crate::commands::train::bar(quiet, unique.len() as u64, "warming");
-    let mut failed = 0usize;
-    for chunk in unique.chunks(batch.max(1)) {
-        failed += src.fill(chunk).iter().filter(|r| r.is_err()).count();
-        pb.inc(chunk.len() as u64);
+    let mut pb = None;
+    let out = hvacrl_mask::factory::fill_distinct(src, states, batch, &mut |done, of| {
+        pb.get_or_insert_with(|| crate::display::bar(quiet, of as u64, "warming"))
+            .set_position(done as u64);
+    });
+    if let Some(pb) = pb {
+        pb.finish_and_clear();
     }
-    pb.finish_and_clear();
-    (unique.len(), failed)
+    out
 }
 
 fn cache_table(
@@ -351,7 +344,7 @@ fn cache_table(
             .first()
             .ok_or_else(|| anyhow::anyhow!("no held-out days in [episodes] heldout_days"))?,
     };
-    let dir = crate::commands::train::run_dir(&cfg, run)?;
+    let dir = hvacrl_run::experiment::run_dir(&cfg, run)?;
     let ckpt = checkpoint_path(&dir.join(format!("{algo}-s0")));
     let (controller_name, net) = if ckpt.exists() {
         let (net, _) = load_qnetwork(&ckpt)?;
@@ -369,8 +362,7 @@ fn cache_table(
             None => Box::new(MaskedRandom::new()),
         }
     };
-    let llm: Arc<dyn MaskSource> =
-        Arc::new(crate::commands::llm::configured_llm(&cfg, Task::Mask)?);
+    let llm: Arc<dyn MaskSource> = Arc::new(configured_llm(&cfg, Task::Mask)?);
 
     // The cache, pre-warmed offline from the record's states (as `hvacrl mask warm-cache`).
     let t = Instant::now();

@@ -1,119 +1,20 @@
-//! `hvacrl mask-service`: the batched mask service of a run, and the source builder that
-//! `hvacrl train`, `hvacrl mask warm-cache` and the benchmarks share.
+//! `hvacrl mask-service`: the batched mask service of a run (its source built by
+//! [`hvacrl_mask::factory`]).
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
 use hvacrl_config::{Config, MaskSourceName};
-use hvacrl_mask::cache::{CachedSource, MaskCache, Quantisation};
-use hvacrl_mask::dataset::Dataset;
-use hvacrl_mask::knn::KnnIndex;
-use hvacrl_mask::llm::corpus::Task;
-use hvacrl_mask::service::ipc::{cleanup_dead_nodes, IpcServer};
+use hvacrl_ipc::cleanup_dead_nodes;
+use hvacrl_mask::factory::{build_source, knn_source};
+use hvacrl_mask::service::ipc::IpcServer;
 use hvacrl_mask::service::{Service, ServiceSettings};
-use hvacrl_mask::source::{FixedSource, FullSource, KnnSource, MaskSource};
-use hvacrl_schema::Mask;
-use hvacrl_sim::record::Record;
 
-use crate::commands::llm::LmArgs;
+use crate::args::LmArgs;
 use crate::context::Context;
-
-/// A mask source built from config.
-pub struct BuiltSource {
-    /// The source the service (or trainer) calls.
-    pub source: Arc<dyn MaskSource>,
-    /// Its config name.
-    pub name: &'static str,
-    /// The cache, for `cache+llm`.
-    pub cache: Option<Arc<MaskCache>>,
-}
-
-/// The record's states outside the held-out days, and the held-out ones (the split
-/// `labels build` exports, [`hvacrl_mask::export::split_dataset`]).
-pub fn split_dataset(cfg: &Config, record: &Record) -> Result<(Dataset, Dataset)> {
-    Ok(hvacrl_mask::export::split_dataset(record, cfg)?)
-}
-
-/// The kNN source over the training days (never the held-out days' operator actions).
-pub fn knn_source(cfg: &Config, record: &Record) -> Result<KnnSource> {
-    let (train, _) = split_dataset(cfg, record)?;
-    Ok(knn_over(cfg, &train))
-}
-
-/// The kNN source over an already split-off training set (see [`split_dataset`]).
-pub fn knn_over(cfg: &Config, train: &Dataset) -> KnnSource {
-    KnnSource::new(KnnIndex::build(train, &cfg.labels))
-}
-
-/// The mask model's cache: loaded from `file` (or `[mask_service] cache_file`) when one is
-/// named, else empty; `version` is the model's ([`MaskSource::model_version`]), and a file
-/// another model filled is refused.
-pub fn open_cache(cfg: &Config, file: Option<&Path>, version: u64) -> Result<Arc<MaskCache>> {
-    let ms = &cfg.mask_service;
-    let quant = Quantisation::from_config(ms);
-    let path: Option<PathBuf> = file
-        .map(Path::to_path_buf)
-        .or_else(|| (!ms.cache_file.is_empty()).then(|| PathBuf::from(&ms.cache_file)));
-    let cache = match path {
-        Some(p) => {
-            let c = MaskCache::load(&p, quant, "llm", version, ms.cache_max_entries as usize)?;
-            tracing::info!("mask cache {}: {} entries", p.display(), c.len());
-            c
-        }
-        None => MaskCache::new(quant, "llm", version, ms.cache_max_entries as usize),
-    };
-    Ok(Arc::new(cache))
-}
-
-/// The source `[mask_service] source` names (`knn` is built over the training days); the
-/// language model is the one `lm` and `[llm]` name.
-pub fn build_source(
-    cfg: &Config,
-    knn: impl FnOnce() -> Result<KnnSource>,
-    cache_file: Option<&Path>,
-    lm: &LmArgs,
-) -> Result<BuiltSource> {
-    let ms = &cfg.mask_service;
-    Ok(match ms.source {
-        MaskSourceName::Knn => BuiltSource {
-            source: Arc::new(knn()?),
-            name: "knn",
-            cache: None,
-        },
-        MaskSourceName::Llm => BuiltSource {
-            source: Arc::new(lm.build(cfg, Task::Mask)?.lm),
-            name: "llm",
-            cache: None,
-        },
-        MaskSourceName::CacheLlm => {
-            let model: Arc<dyn MaskSource> = Arc::new(lm.build(cfg, Task::Mask)?.lm);
-            let cache = open_cache(cfg, cache_file, model.model_version())?;
-            BuiltSource {
-                source: Arc::new(CachedSource::new(model, cache.clone())),
-                name: "cache+llm",
-                cache: Some(cache),
-            }
-        }
-        MaskSourceName::Full => BuiltSource {
-            source: Arc::new(FullSource),
-            name: "full",
-            cache: None,
-        },
-        MaskSourceName::Fixed => {
-            let mut sets = [0u8; 7];
-            sets.copy_from_slice(&ms.fixed_zone_sets);
-            BuiltSource {
-                source: Arc::new(FixedSource(Mask::from_zone_sets(sets)?)),
-                name: "fixed",
-                cache: None,
-            }
-        }
-    })
-}
 
 /// `hvacrl mask-service`.
 #[derive(Args, Debug)]
@@ -184,17 +85,17 @@ pub fn run(ctx: &Context, a: MaskServiceArgs) -> Result<()> {
             serde_json::to_string(&cfg.mask_service.source)?
         );
     }
-    let run_dir = crate::commands::train::run_dir(&cfg, &a.run)?;
+    let run_dir = hvacrl_run::experiment::run_dir(&cfg, &a.run)?;
     let settings = ServiceSettings::from_config(&cfg.mask_service);
     let t = Instant::now();
-    let built = build_source(
+    let built = build_source::<anyhow::Error>(
         &cfg,
         || {
             let record = ctx.record(&cfg)?;
-            knn_source(&cfg, &record)
+            Ok(knn_source(&cfg, &record)?)
         },
         a.cache.as_deref(),
-        &a.lm,
+        &a.lm.choice(),
     )?;
     let mut server = IpcServer::create(&a.run, &settings, true)
         .with_context(|| format!("starting the mask service of run {:?}", a.run))?;
@@ -210,7 +111,7 @@ pub fn run(ctx: &Context, a: MaskServiceArgs) -> Result<()> {
         .unwrap_or_else(|| run_dir.join("mask-service.json"));
     eprintln!(
         "mask service {:?}: source {}, max_batch {}, max_wait {} µs, up to {} clients × {} requests (ready in {:.2} s; Ctrl-C stops)",
-        hvacrl_mask::service::ipc::service_name(&a.run),
+        hvacrl_ipc::names::mask(&a.run),
         built.name,
         settings.max_batch,
         settings.max_wait.as_micros(),

@@ -1,4 +1,5 @@
-//! One module per subcommand.
+//! One module per subcommand (none imports another: shared flags are in `crate::args`,
+//! the terminal display in `crate::display`).
 pub mod bench;
 pub mod calibrate;
 pub mod comfort;
@@ -8,10 +9,9 @@ pub mod labels;
 pub mod llm;
 pub mod mask;
 pub mod maskservice;
-pub mod pipeline;
 pub mod replay;
 pub mod sim;
-pub mod soak;
 pub mod train;
 pub mod tune;
 pub mod tunnel;
+pub mod workers;

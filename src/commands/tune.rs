@@ -58,7 +58,7 @@ pub fn run(ctx: &Context, a: TuneArgs) -> Result<()> {
     let library = Arc::new(DayLibrary::build(&record, &cfg)?);
     let days = library.train().to_vec();
     let n = hvacrl_learner::baselines::grid(&cfg).len();
-    let bar = crate::commands::train::bar(a.quiet || a.json, n as u64, "tuned rule");
+    let bar = crate::display::bar(a.quiet || a.json, n as u64, "tuned rule");
     let s = search(&cfg, &library, &days, &|_, _| bar.inc(1))?;
     bar.finish_and_clear();
     let lambda = cfg.reward.lambda_p;

@@ -36,6 +36,7 @@ use iceoryx2::port::BackpressureAction;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
+use hvacrl_ipc::{names, parse_service_name, IpcError, Port};
 use hvacrl_schema::{PolicyHeader, Transition, TransitionBatchHeader};
 
 use super::transport::{
@@ -64,50 +65,16 @@ pub struct IpcLimits {
     pub window_batches: usize,
 }
 
-fn err(what: impl Into<String>, detail: impl std::fmt::Debug) -> PipeError {
-    PipeError::Ipc(format!("{}: {detail:?}", what.into()))
-}
-
-/// The iceoryx2 service names of a run.
-pub fn transitions_service(run: &str) -> String {
-    format!("{run}/transitions")
-}
-
-/// The policy service of a run.
-pub fn policy_service(run: &str) -> String {
-    format!("{run}/policy")
-}
-
-/// The transitions of a run's workers on other hosts.
-pub fn remote_transitions_service(run: &str) -> String {
-    format!("{run}/remote/transitions")
-}
-
-/// The learner's receipts to the remote workers.
-pub fn acks_service(run: &str) -> String {
-    format!("{run}/remote/acks")
-}
-
-/// The services of pipeline run `run` that a tunnel carries to other hosts.
-pub fn tunnelled_services(run: &str) -> [String; 3] {
-    [
-        policy_service(run),
-        remote_transitions_service(run),
-        acks_service(run),
-    ]
-}
-
-fn service_name(raw: &str) -> Result<ServiceName, PipeError> {
-    raw.try_into()
-        .map_err(|e| err(format!("service name {raw:?}"), e))
-}
+/// The services of pipeline run `run` that a tunnel carries to other hosts
+/// ([`hvacrl_ipc::names::tunnelled`]; kept here for the binary, which takes it from here).
+pub use hvacrl_ipc::names::tunnelled as tunnelled_services;
 
 /// A node for a pipeline role (`learner`, `worker-3`, …).
 pub fn node(role: &str, run: &str) -> Result<Node<ipc::Service>, PipeError> {
-    hvacrl_mask::service::ipc::node(role, run, false).map_err(|e| PipeError::Ipc(e.to_string()))
+    Ok(hvacrl_ipc::node(role, run, false)?)
 }
 
-const HINT: &str = " (it exists with other limits or another build's payload types: every process of a run must come from one hvacrl build and the same [pipeline] settings; a crashed run's leftovers are cleaned at the next start)";
+const HINT: &str = "it exists with other limits or another build's payload types: every process of a run must come from one hvacrl build and the same [pipeline] settings; a crashed run's leftovers are cleaned at the next start";
 
 /// `remote`: the remote workers' service, where the tunnel's bridge is a second
 /// subscriber and one more publisher.
@@ -116,11 +83,11 @@ fn open_transitions(
     run: &str,
     l: &IpcLimits,
     remote: bool,
-) -> Result<TrFactory, PipeError> {
+) -> Result<TrFactory, IpcError> {
     let raw = if remote {
-        remote_transitions_service(run)
+        names::remote_transitions(run)
     } else {
-        transitions_service(run)
+        names::transitions(run)
     };
     let bridge = remote as usize;
     // The remote queue overflows (a tunnel's bridge publishes into it and reads its own
@@ -133,7 +100,7 @@ fn open_transitions(
     } else {
         l.queue_batches.max(1)
     };
-    node.service_builder(&service_name(&raw)?)
+    node.service_builder(&parse_service_name(&raw)?)
         .publish_subscribe::<[Transition]>()
         .user_header::<TransitionBatchHeader>()
         .enable_safe_overflow(remote)
@@ -144,7 +111,7 @@ fn open_transitions(
         .max_publishers(l.max_workers.max(1) + 2 + bridge)
         .max_nodes(l.max_workers.max(1) + 4 + bridge)
         .open_or_create()
-        .map_err(|e| err(format!("cannot open {raw:?}{HINT}"), e))
+        .map_err(|e| IpcError::open_service(raw, HINT, e))
 }
 
 /// Entries of the receipts: the run tag, then (generation, next batch number) per worker.
@@ -152,9 +119,9 @@ fn acks_len(l: &IpcLimits) -> usize {
     1 + 2 * l.max_workers.max(1)
 }
 
-fn open_acks(node: &Node<ipc::Service>, run: &str, l: &IpcLimits) -> Result<AckFactory, PipeError> {
-    let raw = acks_service(run);
-    node.service_builder(&service_name(&raw)?)
+fn open_acks(node: &Node<ipc::Service>, run: &str, l: &IpcLimits) -> Result<AckFactory, IpcError> {
+    let raw = names::remote_acks(run);
+    node.service_builder(&parse_service_name(&raw)?)
         .publish_subscribe::<[u64]>()
         .enable_safe_overflow(true)
         .subscriber_max_buffer_size(1)
@@ -164,16 +131,16 @@ fn open_acks(node: &Node<ipc::Service>, run: &str, l: &IpcLimits) -> Result<AckF
         .max_publishers(2)
         .max_nodes(l.max_workers.max(1) + 6)
         .open_or_create()
-        .map_err(|e| err(format!("cannot open {raw:?}{HINT}"), e))
+        .map_err(|e| IpcError::open_service(raw, HINT, e))
 }
 
 fn open_policy(
     node: &Node<ipc::Service>,
     run: &str,
     l: &IpcLimits,
-) -> Result<PolFactory, PipeError> {
-    let raw = policy_service(run);
-    node.service_builder(&service_name(&raw)?)
+) -> Result<PolFactory, IpcError> {
+    let raw = names::policy(run);
+    node.service_builder(&parse_service_name(&raw)?)
         .publish_subscribe::<[u8]>()
         .user_header::<PolicyHeader>()
         .enable_safe_overflow(true)
@@ -184,11 +151,13 @@ fn open_policy(
         .max_publishers(2)
         .max_nodes(l.max_workers.max(1) + 6)
         .open_or_create()
-        .map_err(|e| err(format!("cannot open {raw:?}{HINT}"), e))
+        .map_err(|e| IpcError::open_service(raw, HINT, e))
 }
 
 /// A remote worker's view of the learner's receipts.
 struct Receipts {
+    /// The service's name, [`names::remote_acks`].
+    name: String,
     _service: AckFactory,
     subscriber: Subscriber<ipc::Service, [u64], ()>,
     run_tag: u64,
@@ -220,7 +189,13 @@ impl Receipts {
                     }
                 }
                 Ok(None) => return Ok(()),
-                Err(e) => return Err(err("cannot receive the learner's receipts", e)),
+                Err(source) => {
+                    return Err(IpcError::Receive {
+                        service: self.name.clone(),
+                        source,
+                    }
+                    .into())
+                }
             }
         }
     }
@@ -244,6 +219,8 @@ impl Receipts {
 
 /// A worker's publisher of transitions.
 pub struct IpcTransitionSender {
+    /// The service's name ([`names::transitions`] or [`names::remote_transitions`]).
+    name: String,
     _node: Node<ipc::Service>,
     _service: TrFactory,
     publisher: Publisher<ipc::Service, [Transition], TransitionBatchHeader>,
@@ -278,14 +255,20 @@ impl IpcTransitionSender {
     fn open(run: &str, role: &str, l: &IpcLimits, window: Option<u64>) -> Result<Self, PipeError> {
         let node = node(role, run)?;
         let service = open_transitions(&node, run, l, window.is_some())?;
+        let name = if window.is_some() {
+            names::remote_transitions(run)
+        } else {
+            names::transitions(run)
+        };
         let receipts = match window {
             Some(window) => {
                 let acks = open_acks(&node, run, l)?;
-                let subscriber = acks
-                    .subscriber_builder()
-                    .create()
-                    .map_err(|e| err(format!("cannot subscribe to {:?}", acks_service(run)), e))?;
+                let acks_name = names::remote_acks(run);
+                let subscriber = acks.subscriber_builder().create().map_err(|e| {
+                    IpcError::create_port(Port::Subscriber, acks_name.clone(), "", e)
+                })?;
                 Some(Receipts {
+                    name: acks_name,
                     _service: acks,
                     subscriber,
                     run_tag: hvacrl_schema::run_tag(run),
@@ -305,13 +288,9 @@ impl IpcTransitionSender {
             // and send the same batch again.
             .set_backpressure_handler(|_: &_| BackpressureAction::DiscardDataAndFail)
             .create()
-            .map_err(|e| {
-                err(
-                    format!("cannot publish on {:?}", transitions_service(run)),
-                    e,
-                )
-            })?;
+            .map_err(|e| IpcError::create_port(Port::Publisher, name.clone(), "", e))?;
         Ok(IpcTransitionSender {
+            name,
             _node: node,
             _service: service,
             publisher,
@@ -328,10 +307,11 @@ impl TransitionSender for IpcTransitionSender {
         batch: &[Transition],
     ) -> Result<Delivery, PipeError> {
         if batch.len() > self.max_batch {
-            return Err(PipeError::Ipc(format!(
-                "a batch of {} transitions exceeds the service's slice of {}",
+            return Err(PipeError::Invalid(format!(
+                "a batch of {} transitions exceeds the slice of {} that {:?} was opened with",
                 batch.len(),
-                self.max_batch
+                self.max_batch,
+                self.name
             )));
         }
         if let Some(r) = self.receipts.as_mut() {
@@ -343,14 +323,21 @@ impl TransitionSender for IpcTransitionSender {
         let mut sample = self
             .publisher
             .loan_slice_uninit(batch.len())
-            .map_err(|e| err("cannot loan a transition batch", e))?;
+            .map_err(|source| IpcError::Loan {
+                service: self.name.clone(),
+                source,
+            })?;
         *sample.user_header_mut() = *header;
         let sample = sample.write_from_slice(batch);
         match sample.send() {
             Ok(0) => Ok(Delivery::NoReceiver),
             Ok(_) => Ok(Delivery::Delivered),
             Err(iceoryx2::port::SendError::UnableToDeliver) => Ok(Delivery::Full),
-            Err(e) => Err(err("cannot send a transition batch", e)),
+            Err(source) => Err(IpcError::Send {
+                service: self.name.clone(),
+                source,
+            }
+            .into()),
         }
     }
 }
@@ -359,6 +346,9 @@ type TrSubscriber = Subscriber<ipc::Service, [Transition], TransitionBatchHeader
 
 /// The learner's end of the remote workers' transitions, and its receipts to them.
 struct RemoteInbox {
+    /// [`names::remote_transitions`] and [`names::remote_acks`].
+    name: String,
+    acks_name: String,
     _service: TrFactory,
     subscriber: TrSubscriber,
     _acks_service: AckFactory,
@@ -388,21 +378,29 @@ impl RemoteInbox {
         let sample = self
             .acks
             .loan_slice_uninit(self.table.len())
-            .map_err(|e| err("cannot loan a receipt", e))?;
+            .map_err(|source| IpcError::Loan {
+                service: self.acks_name.clone(),
+                source,
+            })?;
         sample
             .write_from_slice(&self.table)
             .send()
-            .map_err(|e| err("cannot send a receipt", e))?;
+            .map_err(|source| IpcError::Send {
+                service: self.acks_name.clone(),
+                source,
+            })?;
         self.unacked = false;
         self.last_receipt = std::time::Instant::now();
         Ok(())
     }
 }
 
-fn subscribe(service: &TrFactory, raw: &str) -> Result<TrSubscriber, PipeError> {
+fn subscribe(service: &TrFactory, raw: &str) -> Result<TrSubscriber, IpcError> {
     service.subscriber_builder().create().map_err(|e| {
-        err(
-            format!("cannot subscribe to {raw:?} (is another learner running this run?)"),
+        IpcError::create_port(
+            Port::Subscriber,
+            raw,
+            "is another learner running this run?",
             e,
         )
     })
@@ -410,6 +408,8 @@ fn subscribe(service: &TrFactory, raw: &str) -> Result<TrSubscriber, PipeError> 
 
 /// The learner's subscriber of transitions.
 pub struct IpcTransitionReceiver {
+    /// [`names::transitions`].
+    name: String,
     _node: Node<ipc::Service>,
     _service: TrFactory,
     subscriber: TrSubscriber,
@@ -423,8 +423,10 @@ impl IpcTransitionReceiver {
     pub fn connect(run: &str, l: &IpcLimits) -> Result<Self, PipeError> {
         let node = node("learner", run)?;
         let service = open_transitions(&node, run, l, false)?;
-        let subscriber = subscribe(&service, &transitions_service(run))?;
+        let name = names::transitions(run);
+        let subscriber = subscribe(&service, &name)?;
         Ok(IpcTransitionReceiver {
+            name,
             _node: node,
             _service: service,
             subscriber,
@@ -437,16 +439,20 @@ impl IpcTransitionReceiver {
     /// send them receipts.
     pub fn with_remote(mut self, run: &str, l: &IpcLimits) -> Result<Self, PipeError> {
         let service = open_transitions(&self._node, run, l, true)?;
-        let subscriber = subscribe(&service, &remote_transitions_service(run))?;
+        let name = names::remote_transitions(run);
+        let subscriber = subscribe(&service, &name)?;
         let acks_factory = open_acks(&self._node, run, l)?;
+        let acks_name = names::remote_acks(run);
         let acks = acks_factory
             .publisher_builder()
             .initial_max_slice_len(acks_len(l))
             .create()
-            .map_err(|e| err(format!("cannot publish on {:?}", acks_service(run)), e))?;
+            .map_err(|e| IpcError::create_port(Port::Publisher, acks_name.clone(), "", e))?;
         let mut table = vec![0u64; acks_len(l)];
         table[0] = hvacrl_schema::run_tag(run);
         self.remote = Some(RemoteInbox {
+            name,
+            acks_name,
             _service: service,
             subscriber,
             _acks_service: acks_factory,
@@ -459,8 +465,10 @@ impl IpcTransitionReceiver {
     }
 }
 
+/// Take one batch from `subscriber` of service `name`.
 fn take(
     subscriber: &TrSubscriber,
+    name: &str,
     f: &mut dyn FnMut(&TransitionBatchHeader, &[Transition]),
     mut seen: impl FnMut(&TransitionBatchHeader),
 ) -> Result<bool, PipeError> {
@@ -471,7 +479,11 @@ fn take(
             Ok(true)
         }
         Ok(None) => Ok(false),
-        Err(e) => Err(err("cannot receive transitions", e)),
+        Err(source) => Err(IpcError::Receive {
+            service: name.to_string(),
+            source,
+        }
+        .into()),
     }
 }
 
@@ -481,20 +493,21 @@ impl TransitionReceiver for IpcTransitionReceiver {
         f: &mut dyn FnMut(&TransitionBatchHeader, &[Transition]),
     ) -> Result<bool, PipeError> {
         let Some(remote) = self.remote.as_mut() else {
-            return take(&self.subscriber, f, |_| {});
+            return take(&self.subscriber, &self.name, f, |_| {});
         };
         self.remote_first = !self.remote_first;
         for from_remote in [self.remote_first, !self.remote_first] {
             let got = if from_remote {
                 let RemoteInbox {
+                    name,
                     subscriber,
                     table,
                     unacked,
                     ..
                 } = &mut *remote;
-                take(subscriber, f, |h| note(table, unacked, h))?
+                take(subscriber, name, f, |h| note(table, unacked, h))?
             } else {
-                take(&self.subscriber, f, |_| {})?
+                take(&self.subscriber, &self.name, f, |_| {})?
             };
             if got {
                 // A learner that never runs dry still sends receipts, every 2 ms.
@@ -516,6 +529,8 @@ impl TransitionReceiver for IpcTransitionReceiver {
 
 /// The learner's publisher of snapshots.
 pub struct IpcPolicyPublisher {
+    /// [`names::policy`].
+    name: String,
     _node: Node<ipc::Service>,
     _service: PolFactory,
     publisher: Publisher<ipc::Service, [u8], PolicyHeader>,
@@ -527,6 +542,7 @@ impl IpcPolicyPublisher {
     pub fn connect(run: &str, l: &IpcLimits) -> Result<Self, PipeError> {
         let node = node("policy", run)?;
         let service = open_policy(&node, run, l)?;
+        let name = names::policy(run);
         let publisher = service
             .publisher_builder()
             .initial_max_slice_len(l.snapshot_bytes.max(1))
@@ -536,8 +552,9 @@ impl IpcPolicyPublisher {
             // borrow) would be hundreds. Keep a few: when all are in use, skip a snapshot.
             .override_sample_preallocation(|_| 6)
             .create()
-            .map_err(|e| err(format!("cannot publish on {:?}", policy_service(run)), e))?;
+            .map_err(|e| IpcError::create_port(Port::Publisher, name.clone(), "", e))?;
         Ok(IpcPolicyPublisher {
+            name,
             _node: node,
             _service: service,
             publisher,
@@ -549,10 +566,11 @@ impl IpcPolicyPublisher {
 impl PolicyPublisher for IpcPolicyPublisher {
     fn publish(&mut self, header: &PolicyHeader, weights: &[u8]) -> Result<bool, PipeError> {
         if weights.len() > self.max_bytes {
-            return Err(PipeError::Ipc(format!(
-                "a snapshot of {} bytes exceeds the policy service's {} bytes",
+            return Err(PipeError::Invalid(format!(
+                "a snapshot of {} bytes exceeds the {} bytes that {:?} was opened with",
                 weights.len(),
-                self.max_bytes
+                self.max_bytes,
+                self.name
             )));
         }
         let Ok(mut sample) = self.publisher.loan_slice_uninit(weights.len()) else {
@@ -560,22 +578,29 @@ impl PolicyPublisher for IpcPolicyPublisher {
         };
         *sample.user_header_mut() = *header;
         let sample = sample.write_from_slice(weights);
-        sample
-            .send()
-            .map_err(|e| err("cannot send a policy snapshot", e))?;
+        sample.send().map_err(|source| IpcError::Send {
+            service: self.name.clone(),
+            source,
+        })?;
         Ok(true)
     }
 
     fn connect_new(&mut self) -> Result<(), PipeError> {
         // Delivers the history (the newest snapshot) to subscribers that came since.
-        self.publisher
-            .update_connections()
-            .map_err(|e| err("cannot connect new policy subscribers", e))
+        self.publisher.update_connections().map_err(|source| {
+            IpcError::UpdateConnections {
+                service: self.name.clone(),
+                source,
+            }
+            .into()
+        })
     }
 }
 
 /// A worker's subscriber of snapshots.
 pub struct IpcPolicySubscriber {
+    /// [`names::policy`].
+    name: String,
     _node: Node<ipc::Service>,
     _service: PolFactory,
     subscriber: Subscriber<ipc::Service, [u8], PolicyHeader>,
@@ -586,11 +611,13 @@ impl IpcPolicySubscriber {
     pub fn connect(run: &str, role: &str, l: &IpcLimits) -> Result<Self, PipeError> {
         let node = node(&format!("{role}-policy"), run)?;
         let service = open_policy(&node, run, l)?;
+        let name = names::policy(run);
         let subscriber = service
             .subscriber_builder()
             .create()
-            .map_err(|e| err(format!("cannot subscribe to {:?}", policy_service(run)), e))?;
+            .map_err(|e| IpcError::create_port(Port::Subscriber, name.clone(), "", e))?;
         Ok(IpcPolicySubscriber {
+            name,
             _node: node,
             _service: service,
             subscriber,
@@ -609,7 +636,13 @@ impl PolicySubscriber for IpcPolicySubscriber {
             match self.subscriber.receive() {
                 Ok(Some(s)) => newest = Some(s),
                 Ok(None) => break,
-                Err(e) => return Err(err("cannot receive a policy snapshot", e)),
+                Err(source) => {
+                    return Err(IpcError::Receive {
+                        service: self.name.clone(),
+                        source,
+                    }
+                    .into())
+                }
             }
         }
         let Some(s) = newest else {

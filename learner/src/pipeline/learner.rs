@@ -1,7 +1,7 @@
 //! The learner of the pipeline: drains the workers' transition batches into the
 //! memory-mapped replay, does the gradient updates the replay ratio asks for, and publishes
 //! versioned policy snapshots. Checkpoints and `--resume` as in the one-environment loop
-//! (`crate::train`).
+//! (both use [`crate::session`]).
 //!
 //! The replay ratio holds whatever the number of workers: the learner takes what is queued
 //! and then does the updates the transitions so far owe (`replay_ratio` per transition
@@ -23,7 +23,8 @@ use super::PipeError;
 use crate::dqn::{epsilon, learning_rate_at, Dqn, Normalizer, QNetwork};
 use crate::nstep::NStep;
 use crate::results::CurvePoint;
-use crate::train::{meta_of, new_or_resumed, open_replay, save, Resumed, TrainSpec};
+pub use crate::session::LearnerProgress;
+use crate::session::{meta_of, new_or_resumed, open_replay, save, Resumed, TrainSpec};
 
 /// While no batch arrives, the snapshot is published again this often.
 const IDLE_REPUBLISH: Duration = Duration::from_secs(1);
@@ -92,38 +93,6 @@ fn seen(workers: &HashMap<u32, WorkerSeen>) -> Vec<WorkerSeen> {
         .collect();
     v.sort_by_key(|w| w.worker_id);
     v
-}
-
-/// The learner's live counters.
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct LearnerProgress {
-    pub consumed: u64,
-    pub total: u64,
-    pub updates: u64,
-    pub episodes: u64,
-    pub last_episode_reward: f64,
-    pub epsilon: f64,
-    pub loss: f64,
-    pub mean_q: f64,
-    pub batches: u64,
-    pub snapshots: u64,
-    /// Snapshots the transport could not place (all its buffers in use).
-    pub snapshots_skipped: u64,
-    /// Batches missing from a worker's sequence (never expected: the transport does not drop).
-    pub lost_batches: u64,
-    /// Batches of another run or schema (never expected).
-    pub foreign_batches: u64,
-    /// Transitions still queued when the run had all it needed (counted, not used).
-    pub unused_at_end: u64,
-    /// Updates per transition taken since the start of learning.
-    pub replay_ratio: f64,
-    pub elapsed_s: f64,
-    /// Seconds spent in updates, in taking batches into the replay, in snapshots, idle.
-    pub update_s: f64,
-    pub replay_s: f64,
-    pub snapshot_s: f64,
-    pub idle_s: f64,
-    pub workers: Vec<WorkerSeen>,
 }
 
 /// The result of a pipeline run's learner.

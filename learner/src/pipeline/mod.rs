@@ -23,8 +23,10 @@ use crate::error::LearnError;
 /// Why a pipeline component stopped.
 #[derive(Debug, thiserror::Error)]
 pub enum PipeError {
-    #[error("iceoryx2: {0}")]
-    Ipc(String),
+    /// iceoryx2 failed (the message names the node or service; iceoryx2's error is the
+    /// source).
+    #[error(transparent)]
+    Ipc(#[from] hvacrl_ipc::IpcError),
     #[error("{0}")]
     Closed(String),
     #[error("{0}")]

@@ -258,7 +258,7 @@ pub fn run_worker(
                 return Err(PipeError::Closed(format!(
                     "worker {}: no policy snapshot on {:?} within {:.0} s (is the learner running?)",
                     spec.worker_id,
-                    super::ipc::policy_service(&spec.run),
+                    hvacrl_ipc::names::policy(&spec.run),
                     spec.stall_timeout.as_secs_f64()
                 )));
             }
@@ -480,7 +480,7 @@ fn deliver(
                     return Err(PipeError::Closed(format!(
                         "worker {}: no learner on {:?} for {:.0} s",
                         spec.worker_id,
-                        super::ipc::transitions_service(&spec.run),
+                        hvacrl_ipc::names::transitions(&spec.run),
                         spec.stall_timeout.as_secs_f64()
                     )));
                 }

@@ -36,7 +36,6 @@
 //! Missing inputs never fail the report: their rows say "not measured" and their figures
 //! are listed in [`ReportSummary::skipped`].
 
-mod error;
 pub mod figures;
 pub mod stats;
 pub mod tables;
@@ -50,7 +49,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-pub use error::ReportError;
+pub use crate::error::ReportError;
 pub use figures::Drawn;
 pub use stats::{AucRow, ClaimNumbers, ClaimRow, ColdStartRow, MeanStd, OverallRow, Tables};
 

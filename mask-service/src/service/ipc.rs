@@ -15,7 +15,6 @@ use std::time::Duration;
 
 use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::node::Node;
-use iceoryx2::node::NodeView as _;
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
 use iceoryx2::port::listener::Listener;
@@ -24,6 +23,7 @@ use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::request_response::PortFactory;
 
+use hvacrl_ipc::{cleanup_dead_nodes, names, node, parse_service_name, IpcError, Port};
 use hvacrl_schema::{MaskRequest, MaskResponse};
 
 use super::{Queued, ServerPort, ServiceError, ServiceSettings};
@@ -42,19 +42,15 @@ fn wake_service(
     node: &Node<ipc::Service>,
     run: &str,
     client_id: u32,
-) -> Result<EventFactory, ServiceError> {
-    let raw = format!("{run}/mask/wake/{client_id}");
-    let name: ServiceName = raw
-        .as_str()
-        .try_into()
-        .map_err(|e| ipc_err(format!("service name {raw:?}"), e, ""))?;
-    node.service_builder(&name)
+) -> Result<EventFactory, IpcError> {
+    let raw = names::mask_wake(run, client_id);
+    node.service_builder(&parse_service_name(&raw)?)
         .event()
         .max_listeners(2)
         .max_notifiers(4)
         .max_nodes(6)
         .open_or_create()
-        .map_err(|e| ipc_err(format!("cannot open the wake-up event {raw:?}"), e, ""))
+        .map_err(|e| IpcError::open_service(raw, "", e))
 }
 
 /// How long a waiting side yields the CPU before it starts to sleep: long enough to cover
@@ -70,19 +66,6 @@ const MAX_NAP: Duration = Duration::from_millis(1);
 /// one service thread that answers them (measured: 64 clients took the cache's throughput
 /// from 150,000 to 11,000 requests/s).
 const CLIENT_SPIN: Duration = Duration::from_micros(50);
-
-/// The iceoryx2 service name of a run's mask service.
-pub fn service_name(run: &str) -> String {
-    format!("{run}/mask")
-}
-
-fn ipc_err(what: impl Into<String>, detail: impl std::fmt::Debug, hint: &str) -> ServiceError {
-    ServiceError::Ipc {
-        what: what.into(),
-        detail: format!("{detail:?}"),
-        hint: hint.to_string(),
-    }
-}
 
 /// File descriptors and `/dev/shm` bytes the limits need (rough upper bounds).
 pub fn needed_resources(s: &ServiceSettings) -> (u64, u64) {
@@ -154,119 +137,13 @@ pub fn check_limits(s: &ServiceSettings) -> Result<(), ServiceError> {
     Ok(())
 }
 
-/// iceoryx2 logs to stderr at warning level by default (e.g. that no iceoryx2 config file
-/// exists, which is how this project runs); keep errors only unless `IOX2_LOG_LEVEL` says
-/// otherwise.
-/// iceoryx2 logs at error level only, unless `IOX2_LOG_LEVEL` says otherwise.
-pub fn quiet_iceoryx2_logs() {
-    static ONCE: std::sync::Once = std::sync::Once::new();
-    ONCE.call_once(|| set_log_level_from_env_or(LogLevel::Error));
-}
-
-/// The environment variable that names this process's iceoryx2 domain (see [`iceoryx2_config`]).
-pub const DOMAIN_ENV: &str = "HVACRL_IPC_DOMAIN";
-
-thread_local! {
-    /// A domain set for this thread by [`in_domain`], over [`DOMAIN_ENV`].
-    static DOMAIN: std::cell::RefCell<Option<String>> = const { std::cell::RefCell::new(None) };
-}
-
-/// Run `f` with this thread's nodes created in `domain` (benchmarks and tests that play two
-/// hosts in one process); the nodes keep their domain afterwards.
-pub fn in_domain<R>(domain: &str, f: impl FnOnce() -> R) -> R {
-    let before = DOMAIN.with(|d| d.replace(Some(domain.to_string())));
-    let out = f();
-    DOMAIN.with(|d| *d.borrow_mut() = before);
-    out
-}
-
-/// The iceoryx2 configuration of the current domain. Without one (neither [`in_domain`] nor
-/// `HVACRL_IPC_DOMAIN`), iceoryx2's own (its config file or defaults). A domain `D` is a
-/// separate iceoryx2 system on the same machine: its files live under
-/// `/tmp/iceoryx2/domains/D/` and its shared memory is named `iox2_D_…`, so processes of two
-/// domains never meet; each host of a tunnelled run can be played by a domain.
-pub fn iceoryx2_config() -> Result<Config, ServiceError> {
-    let domain = DOMAIN
-        .with(|d| d.borrow().clone())
-        .or_else(|| std::env::var(DOMAIN_ENV).ok().filter(|d| !d.is_empty()));
-    let mut cfg = Config::global_config().clone();
-    let Some(d) = domain else {
-        return Ok(cfg);
-    };
-    if d.len() > 48
-        || !d
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
-    {
-        return Err(ipc_err(
-            format!("{DOMAIN_ENV}={d:?}"),
-            "not an iceoryx2 domain",
-            " (a domain is 1 to 48 letters, digits, '-' or '_')",
-        ));
-    }
-    let bad = |what: &str, e: SemanticStringError| {
-        ipc_err(
-            format!("{DOMAIN_ENV}={d:?}"),
-            e,
-            &format!(" (as an iceoryx2 {what})"),
-        )
-    };
-    let root = format!("{}domains/{d}/", cfg.global.root_path());
-    cfg.global
-        .set_root_path(&Path::new(root.as_bytes()).map_err(|e| bad("root path", e))?);
-    cfg.global.prefix =
-        FileName::new(format!("iox2_{d}_").as_bytes()).map_err(|e| bad("file prefix", e))?;
-    Ok(cfg)
-}
-
-/// Remove what iceoryx2 keeps of domain `domain` once none of its processes runs: its
-/// directory and its shared-memory files (iceoryx2 keeps a management file per domain).
-/// Only for domains made for one run (benchmarks, tests), never a shared one.
-pub fn remove_domain(domain: &str) {
-    let Ok(cfg) = in_domain(domain, iceoryx2_config) else {
-        return;
-    };
-    let _ = std::fs::remove_dir_all(cfg.global.root_path().to_string());
-    let prefix = format!("iox2_{domain}_");
-    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
-        for e in entries.flatten() {
-            if e.file_name().to_string_lossy().starts_with(&prefix) {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
-    }
-}
-
-/// An iceoryx2 node named `hvacrl-<role>-<run>` (so `iox2 node list` shows who is who).
-/// With `signals`, SIGINT/SIGTERM are caught by iceoryx2 (the process polls for them);
-/// otherwise they keep their default action.
-pub fn node(role: &str, run: &str, signals: bool) -> Result<Node<ipc::Service>, ServiceError> {
-    quiet_iceoryx2_logs();
-    let raw = format!("hvacrl-{role}-{run}");
-    let name = NodeName::new(&raw).map_err(|e| ipc_err(format!("node name {raw:?}"), e, ""))?;
-    NodeBuilder::new()
-        .config(&iceoryx2_config()?)
-        .name(&name)
-        .signal_handling_mode(if signals {
-            SignalHandlingMode::HandleTerminationRequests
-        } else {
-            SignalHandlingMode::Disabled
-        })
-        .create::<ipc::Service>()
-        .map_err(|e| ipc_err("cannot create an iceoryx2 node", e, ""))
-}
-
 fn open(
     node: &Node<ipc::Service>,
     run: &str,
     s: &ServiceSettings,
 ) -> Result<Factory, ServiceError> {
-    let raw = service_name(run);
-    let name: ServiceName = raw
-        .as_str()
-        .try_into()
-        .map_err(|e| ipc_err(format!("service name {raw:?} (from the run id)"), e, ""))?;
-    node.service_builder(&name)
+    let raw = names::mask(run);
+    node.service_builder(&parse_service_name(&raw)?)
         .request_response::<MaskRequest, MaskResponse>()
         .max_clients(s.max_clients)
         .max_servers(2)
@@ -276,90 +153,14 @@ fn open(
         .max_response_buffer_size(2)
         .open_or_create()
         .map_err(|e| {
-            ipc_err(
-                format!("cannot open the mask service {raw:?}"),
+            IpcError::open_service(
+                raw,
+                "it exists with other limits or another build's payload types: every process of a run must come from one hvacrl build and use the same \
+                 [mask_service] max_clients and max_requests_per_client",
                 e,
-                " (it exists with other limits or another build's payload types: every process of a run must come from one hvacrl build and use the same \
-                 [mask_service] max_clients and max_requests_per_client)",
             )
+            .into()
         })
-}
-
-/// Remove what crashed processes left in iceoryx2's shared memory; returns how many dead
-/// nodes were cleaned.
-pub fn cleanup_dead_nodes() -> u64 {
-    quiet_iceoryx2_logs();
-    let Ok(cfg) = iceoryx2_config() else {
-        return 0;
-    };
-    let (mut n, stuck) = clean_dead_nodes(&cfg, None);
-    // Dead nodes iceoryx2 could not clean and whose details file is already gone
-    // (`drop_orphan_service_tags`): once their orphaned tags are gone, once more.
-    let mut dropped = false;
-    for &id in &stuck {
-        dropped |= drop_orphan_service_tags(&cfg, id);
-    }
-    if dropped {
-        n += clean_dead_nodes(&cfg, Some(&stuck)).0;
-    }
-    n
-}
-
-/// One round of iceoryx2's own cleanup over the dead nodes (those of `only`, if given):
-/// how many were cleaned, and the ids of those that failed without a details file.
-fn clean_dead_nodes(cfg: &Config, only: Option<&[u128]>) -> (u64, Vec<u128>) {
-    let mut n = 0;
-    let mut stuck = Vec::new();
-    let _ = Node::<ipc::Service>::list(cfg, |state| {
-        if let NodeState::<ipc::Service>::Dead(view) = state {
-            let (id, no_details) = (view.id().value(), view.details().is_none());
-            if only.is_some_and(|o| !o.contains(&id)) {
-                return CallbackProgression::Continue;
-            }
-            if view.try_remove_stale_resources().is_ok() {
-                n += 1;
-            } else if no_details {
-                stuck.push(id);
-            }
-        }
-        CallbackProgression::Continue
-    });
-    (n, stuck)
-}
-
-/// A process killed while it opens a service leaves that service's tag in its node's
-/// directory unfinished (still writable; iceoryx2 lists only finished, read-only ones). The
-/// next cleanup of the dead node removes its details and port tags, does not see the tag,
-/// and fails to remove the directory the tag keeps non-empty; every later cleanup fails the
-/// same way, so the node stays in `<root>/nodes/` for good (the node full test runs left
-/// behind). Remove the tags, finished or not, of services that no longer exist (a live
-/// service's tag is kept: that service still counts the node), so that the next cleanup
-/// can finish. Returns whether any tag was removed. (iceoryx2 looks for a details-less node
-/// under the default root whatever the domain, so this helps in the default domain only.)
-fn drop_orphan_service_tags(cfg: &Config, node_id: u128) -> bool {
-    let root = cfg.global.root_path().to_string();
-    let root = std::path::Path::new(&root);
-    let nodes = root.join(cfg.global.node.directory.to_string());
-    let services = root.join(cfg.global.service.directory.to_string());
-    let tag_suffix = cfg.global.node.service_tag_suffix.to_string();
-    let static_suffix = cfg.global.service.static_config_storage_suffix.to_string();
-    let mut removed = false;
-    for e in std::fs::read_dir(nodes.join(node_id.to_string()))
-        .into_iter()
-        .flatten()
-        .flatten()
-    {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let Some(service) = name.strip_suffix(&tag_suffix) else {
-            continue;
-        };
-        if !services.join(format!("{service}{static_suffix}")).exists()
-            && std::fs::remove_file(e.path()).is_ok()
-        {
-            removed = true;
-        }
-    }
-    removed
 }
 
 /// The server side of `<run>/mask`.
@@ -391,10 +192,11 @@ impl IpcServer {
         }
         let service = open(&node, run, s)?;
         let server = service.server_builder().create().map_err(|e| {
-            ipc_err(
-                format!("cannot create the server of {:?}", service_name(run)),
+            IpcError::create_port(
+                Port::Server,
+                names::mask(run),
+                "is another mask service already serving this run?",
                 e,
-                " (is another mask service already serving this run?)",
             )
         })?;
         Ok(IpcServer {
@@ -510,10 +312,11 @@ impl IpcClient {
         let node = node("mask-client", run, false)?;
         let service = open(&node, run, s)?;
         let client = service.client_builder().create().map_err(|e| {
-            ipc_err(
-                format!("cannot create a client of {:?}", service_name(run)),
+            IpcError::create_port(
+                Port::Client,
+                names::mask(run),
+                "more clients than [mask_service] max_clients? dead ones are cleaned by the service",
                 e,
-                " (more clients than [mask_service] max_clients? dead ones are cleaned by the service)",
             )
         })?;
         let client_id = crate::client::next_client_id();

@@ -147,13 +147,9 @@ pub trait ServerPort {
 /// Why the service stopped or could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
-    /// iceoryx2 refused an operation.
-    #[error("{what}: {detail}{hint}")]
-    Ipc {
-        what: String,
-        detail: String,
-        hint: String,
-    },
+    /// iceoryx2 refused an operation (the message names the node or service).
+    #[error(transparent)]
+    Ipc(#[from] hvacrl_ipc::IpcError),
     /// The machine cannot provide what the config asks for.
     #[error("{0}")]
     Limits(String),

@@ -299,6 +299,545 @@ fn median(mut v: Vec<f32>) -> Option<f32> {
     Some(v[v.len() / 2])
 }
 
+/// `(day, zone, minute)` → index into the zone grids (zone-major inside a day).
+fn zone_index(d: usize, z: usize, m: usize) -> usize {
+    (d * ZONES + z) * MINUTES_PER_DAY + m
+}
+
+/// The zone grids read from the room tables (index [`zone_index`]), before the occupancy
+/// fill ([`Record::assemble`]).
+struct ZoneGrids {
+    air_temp: Vec<f32>,
+    rh: Vec<f32>,
+    fan: Vec<u8>,
+    occ_measured: Vec<f32>,
+    water_flow: Vec<f32>,
+    supply_t: Vec<f32>,
+    return_t: Vec<f32>,
+    /// `FCU_temp_feedback`: only the initial temperatures use it.
+    fcu_temp: Vec<f32>,
+}
+
+/// The zone grids of the room tables, with each zone's quality counters and notes (zone by
+/// zone, then the note on zones whose two air sensors are identical).
+fn zone_grids(
+    days: &[Date],
+    rooms: &[RoomTable],
+    notes: &mut Vec<String>,
+) -> (ZoneGrids, Vec<ZoneQuality>) {
+    let nd = days.len();
+    let zn = nd * ZONES * MINUTES_PER_DAY;
+    let mut air_temp = vec![f32::NAN; zn];
+    let mut rh = vec![f32::NAN; zn];
+    let mut fan = vec![FAN_UNKNOWN; zn];
+    let mut occ_measured = vec![f32::NAN; zn];
+    let mut water_flow = vec![f32::NAN; zn];
+    let mut supply_t = vec![f32::NAN; zn];
+    let mut return_t = vec![f32::NAN; zn];
+    let mut fcu_temp = vec![f32::NAN; zn];
+    let mut zones_q: Vec<ZoneQuality> = Vec::with_capacity(ZONES);
+    let mut identical_sensors = Vec::new();
+
+    for (z, room) in rooms.iter().enumerate() {
+        let col = |name: &str| on_record_days(room, name, days);
+        let t1 = col("room_temp1");
+        let t2 = col("room_temp2");
+        let h1 = col("room_RH1");
+        let h2 = col("room_RH2");
+        let onoff = col("FCU_onoff_feedback");
+        let fanfb = col("FCU_fan_feedback");
+        let occ = col("occupant_num");
+        let wf = col("waterflow");
+        let st = col("supply_temp");
+        let rt = col("return_temp");
+        let ft = col("FCU_temp_feedback");
+        let mut zq = ZoneQuality {
+            zone: z + 1,
+            file: room.file().to_string(),
+            days_absent: days
+                .iter()
+                .copied()
+                .filter(|d| room.day_index(*d).is_none())
+                .collect(),
+            ..ZoneQuality::default()
+        };
+        let (mut both, mut differ) = (0usize, 0usize);
+        let mut occ_sum = 0f64;
+        let mut off = 0usize;
+        let (mut t1_missing, mut t2_missing) = (0usize, 0usize);
+        for d in 0..nd {
+            for m in 0..MINUTES_PER_DAY {
+                let k = d * MINUTES_PER_DAY + m;
+                let o = zone_index(d, z, m);
+                let (a, b) = (t1[k], t2[k]);
+                air_temp[o] = match (a.is_nan(), b.is_nan()) {
+                    (false, false) => 0.5 * (a + b),
+                    (false, true) => a,
+                    (true, false) => b,
+                    (true, true) => f32::NAN,
+                };
+                if !a.is_nan() && !b.is_nan() {
+                    both += 1;
+                    differ += usize::from(a != b);
+                }
+                rh[o] = match (h1[k].is_nan(), h2[k].is_nan()) {
+                    (false, false) => 0.5 * (h1[k] + h2[k]),
+                    (false, true) => h1[k],
+                    (true, false) => h2[k],
+                    (true, true) => f32::NAN,
+                };
+                fan[o] = if onoff[k] == 0.0 {
+                    0
+                } else if onoff[k] == 1.0 && !fanfb[k].is_nan() {
+                    fanfb[k] as u8
+                } else {
+                    FAN_UNKNOWN
+                };
+                occ_measured[o] = occ[k];
+                water_flow[o] = wf[k];
+                supply_t[o] = st[k];
+                return_t[o] = rt[k];
+                fcu_temp[o] = ft[k];
+                if (WORK_START_MINUTE..WORK_END_MINUTE).contains(&m) {
+                    zq.working_minutes += 1;
+                    if !occ[k].is_nan() {
+                        zq.occupancy_working_hours.measured += 1;
+                        occ_sum += f64::from(occ[k]);
+                    }
+                    if fan[o] != FAN_UNKNOWN {
+                        zq.fan_level_known += 1;
+                        off += usize::from(fan[o] == 0);
+                    }
+                    match (a.is_nan(), b.is_nan()) {
+                        (false, false) => zq.air_temp_both_sensors += 1,
+                        (true, true) => zq.air_temp_missing += 1,
+                        _ => zq.air_temp_one_sensor += 1,
+                    }
+                    t1_missing += usize::from(a.is_nan());
+                    t2_missing += usize::from(b.is_nan());
+                }
+            }
+        }
+        let w = zq.working_minutes;
+        zq.occupancy_mean_measured = (zq.occupancy_working_hours.measured > 0)
+            .then(|| occ_sum / zq.occupancy_working_hours.measured as f64);
+        zq.fcu_off_share = (zq.fan_level_known > 0).then(|| off as f64 / zq.fan_level_known as f64);
+        if both > 0 && differ == 0 {
+            identical_sensors.push(z + 1);
+        }
+        let zone = z + 1;
+        if !zq.days_absent.is_empty() {
+            let ds: Vec<String> = zq.days_absent.iter().map(|d| d.to_string()).collect();
+            notes.push(format!(
+                "zone {zone}: {} has no rows for {}: all its values are missing there",
+                room.file(),
+                ds.join(", ")
+            ));
+        }
+        if occ.iter().all(|v| v.is_nan()) {
+            notes.push(format!(
+                "zone {zone}: no occupancy measured on any day (`occupant_num` empty \
+                 throughout): occupancy is the {} profile at every minute",
+                PROFILE_FILES[z]
+            ));
+        } else if zq.occupancy_working_hours.measured < w {
+            notes.push(format!(
+                "zone {zone}: occupancy missing on {} of working minutes (filled, see the zone table)",
+                pct(w - zq.occupancy_working_hours.measured, w)
+            ));
+        }
+        if fan
+            .chunks(MINUTES_PER_DAY)
+            .skip(z)
+            .step_by(ZONES)
+            .all(|c| c.iter().all(|&l| l == FAN_UNKNOWN))
+        {
+            notes.push(format!(
+                "zone {zone}: no FCU feedback on any day (`FCU_onoff_feedback`, \
+                 `FCU_fan_feedback` empty throughout): fan_level is None everywhere, the \
+                 operators' fan levels for this zone are unknown"
+            ));
+        } else if zq.fan_level_known < w {
+            notes.push(format!(
+                "zone {zone}: applied fan level unknown on {} of working minutes",
+                pct(w - zq.fan_level_known, w)
+            ));
+        }
+        if zq.air_temp_missing + zq.air_temp_one_sensor > 0 {
+            notes.push(format!(
+                "zone {zone}: working minutes without room_temp1 {}, without room_temp2 {}, \
+                 without either (air temperature None) {}",
+                pct(t1_missing, w),
+                pct(t2_missing, w),
+                pct(zq.air_temp_missing, w)
+            ));
+        }
+        zones_q.push(zq);
+    }
+    if !identical_sensors.is_empty() {
+        notes.push(format!(
+            "zones {}: room_temp1 and room_temp2 are identical wherever both are present \
+             (one sensor exported twice); the air temperature is that sensor",
+            identical_sensors
+                .iter()
+                .map(|z| z.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+    }
+    (
+        ZoneGrids {
+            air_temp,
+            rh,
+            fan,
+            occ_measured,
+            water_flow,
+            supply_t,
+            return_t,
+            fcu_temp,
+        },
+        zones_q,
+    )
+}
+
+/// Notes on the water-flow regimes and the supply/return orientation, per zone.
+fn water_notes(nd: usize, grids: &ZoneGrids, notes: &mut Vec<String>) {
+    let ZoneGrids {
+        fan,
+        water_flow,
+        supply_t,
+        return_t,
+        ..
+    } = grids;
+    let mut flows = Vec::new();
+    let mut swapped = Vec::new();
+    for z in 0..ZONES {
+        let mut lo = f32::INFINITY;
+        let mut hi = f32::NEG_INFINITY;
+        let (mut s_on, mut r_on) = (Vec::new(), Vec::new());
+        for d in 0..nd {
+            for m in 0..MINUTES_PER_DAY {
+                let o = zone_index(d, z, m);
+                if !water_flow[o].is_nan() {
+                    lo = lo.min(water_flow[o]);
+                    hi = hi.max(water_flow[o]);
+                }
+                if fan[o] != FAN_UNKNOWN && fan[o] > 0 {
+                    if !supply_t[o].is_nan() {
+                        s_on.push(supply_t[o]);
+                    }
+                    if !return_t[o].is_nan() {
+                        r_on.push(return_t[o]);
+                    }
+                }
+            }
+        }
+        if lo <= hi {
+            flows.push(format!("zone {} {lo}..{hi}", z + 1));
+        }
+        if let (Some(s), Some(r)) = (median(s_on), median(r_on)) {
+            if s > r + 2.0 {
+                swapped.push(format!("zone {} (median {s} vs {r} °C)", z + 1));
+            }
+        }
+    }
+    notes.push(format!(
+        "waterflow has no documented unit; ranges: {} (two regimes: not one unit or sensor type)",
+        flows.join(", ")
+    ));
+    if !swapped.is_empty() {
+        notes.push(format!(
+            "supply_temp above return_temp while the FCU runs in {}: the sensors look \
+             swapped; returned as recorded",
+            swapped.join(", ")
+        ));
+    }
+}
+
+/// Notes on each file's columns without a plausible value or with many implausible ones, and
+/// on its repaired dates.
+fn file_notes(files: &[FileQuality], notes: &mut Vec<String>) {
+    for f in files {
+        for c in &f.columns {
+            if c.implausible > 0 && c.values == 0 {
+                notes.push(format!(
+                    "{}: `{}` has no plausible value: all {} numbers lie in {}..{} \
+                     (outside {}..{} {}) and are set missing",
+                    f.file,
+                    c.name,
+                    c.implausible,
+                    c.implausible_min.unwrap_or(f64::NAN),
+                    c.implausible_max.unwrap_or(f64::NAN),
+                    c.plausible_range.as_ref().map_or(f64::NAN, |r| r.min),
+                    c.plausible_range.as_ref().map_or(f64::NAN, |r| r.max),
+                    c.plausible_range.as_ref().map_or("", |r| r.unit.as_str()),
+                ));
+            } else if c.implausible * 20 > c.values + c.implausible {
+                notes.push(format!(
+                    "{}: `{}`: {} of {} numbers implausible ({}..{}), set missing",
+                    f.file,
+                    c.name,
+                    c.implausible,
+                    c.values + c.implausible,
+                    c.implausible_min.unwrap_or(f64::NAN),
+                    c.implausible_max.unwrap_or(f64::NAN),
+                ));
+            }
+        }
+        if let Some(r) = &f.date_repair {
+            if r.applied && !r.blocks.is_empty() {
+                notes.push(format!(
+                    "{}: {} rows with an empty date and {} rows repeating an earlier day's \
+                     date were dated from their position ({} blocks, listed above)",
+                    f.file,
+                    r.empty_or_bad_date_rows,
+                    r.relabelled_rows,
+                    r.blocks.len()
+                ));
+            }
+        }
+    }
+}
+
+/// The occupancy fill (see the module docs): the filled grid and each value's source (the
+/// record day it came from, or `OCC_PROFILE`), counted per zone into `zones_q`.
+fn fill_occupancy(
+    days: &[Date],
+    occ_measured: &[f32],
+    profiles: &[Vec<f32>],
+    zones_q: &mut [ZoneQuality],
+) -> (Vec<f32>, Vec<u16>) {
+    let nd = days.len();
+    let zn = nd * ZONES * MINUTES_PER_DAY;
+    let mut occ = occ_measured.to_vec();
+    let mut occ_src: Vec<u16> = (0..zn)
+        .map(|o| ((o / MINUTES_PER_DAY / ZONES) as u16).min(OCC_PROFILE - 1))
+        .collect();
+    // Donor order per day: same kind (weekday / weekend), nearest, earlier first.
+    let donors: Vec<Vec<usize>> = (0..nd)
+        .map(|d| {
+            let mut v: Vec<usize> = (0..nd).filter(|&e| e != d).collect();
+            v.sort_by_key(|&e| {
+                let dist = days[e].days_since_epoch() - days[d].days_since_epoch();
+                (
+                    days[e].is_weekend() != days[d].is_weekend(),
+                    dist.abs(),
+                    dist > 0,
+                )
+            });
+            v
+        })
+        .collect();
+    for z in 0..ZONES {
+        for (d, day_donors) in donors.iter().enumerate() {
+            for m in 0..MINUTES_PER_DAY {
+                let o = zone_index(d, z, m);
+                let work = (WORK_START_MINUTE..WORK_END_MINUTE).contains(&m);
+                let zq = &mut zones_q[z];
+                if !occ[o].is_nan() {
+                    zq.occupancy_all_day.measured += 1;
+                    continue;
+                }
+                if let Some(&e) = day_donors
+                    .iter()
+                    .find(|&&e| !occ_measured[zone_index(e, z, m)].is_nan())
+                {
+                    occ[o] = occ_measured[zone_index(e, z, m)];
+                    occ_src[o] = e as u16;
+                    zq.occupancy_all_day.same_minute_other_day += 1;
+                    if work {
+                        zq.occupancy_working_hours.same_minute_other_day += 1;
+                    }
+                } else {
+                    occ[o] = profiles[z][m];
+                    occ_src[o] = OCC_PROFILE;
+                    zq.occupancy_all_day.profile += 1;
+                    if work {
+                        zq.occupancy_working_hours.profile += 1;
+                    }
+                }
+            }
+        }
+    }
+    (occ, occ_src)
+}
+
+/// The outdoor temperature of every minute (the fill rules of the module docs), each
+/// minute's source, and how often each rule was used.
+fn outdoor_temps(
+    days: &[Date],
+    pump: &MinuteTable,
+    weather: &Weather,
+) -> (Vec<f32>, Vec<u8>, OutdoorFill) {
+    let nd = days.len();
+    let measured_ot = on_record_days(pump, "outdoor_temp", days);
+    let mut outdoor = measured_ot.clone();
+    let mut outdoor_src = vec![0u8; nd * MINUTES_PER_DAY];
+    let mut of = OutdoorFill::default();
+    for (d, date) in days.iter().enumerate() {
+        let base = d * MINUTES_PER_DAY;
+        let day = &measured_ot[base..base + MINUTES_PER_DAY];
+        let mut m = 0;
+        while m < MINUTES_PER_DAY {
+            if !day[m].is_nan() {
+                of.measured += 1;
+                m += 1;
+                continue;
+            }
+            let a = m;
+            while m < MINUTES_PER_DAY && day[m].is_nan() {
+                m += 1;
+            }
+            let b = m; // gap [a, b)
+            let left = a.checked_sub(1).map(|i| day[i]);
+            let right = (b < MINUTES_PER_DAY).then(|| day[b]);
+            let short = b - a <= MAX_OUTDOOR_GAP_MIN;
+            for g in a..b {
+                let (v, s) = match (short, left, right) {
+                    (true, Some(l), Some(r)) => {
+                        let t = (g + 1 - a) as f32 / (b - a + 1) as f32;
+                        of.interpolated += 1;
+                        (l + (r - l) * t, 1)
+                    }
+                    (true, Some(x), None) | (true, None, Some(x)) => {
+                        of.held += 1;
+                        (x, 2)
+                    }
+                    _ => {
+                        of.weather += 1;
+                        (weather.at(date.day_of_year(), g).dry_bulb_c as f32, 3)
+                    }
+                };
+                outdoor[base + g] = v;
+                outdoor_src[base + g] = s;
+            }
+        }
+    }
+    (outdoor, outdoor_src, of)
+}
+
+/// Notes on the pump's power meter and its frequency feedback while off.
+fn pump_notes(pump_power: &[f32], pump_freq: &[f32], pump_on: &[f32], notes: &mut Vec<String>) {
+    let running: Vec<f32> = pump_power
+        .iter()
+        .zip(pump_on)
+        .filter(|(p, on)| **on == 1.0 && **p > 2.0)
+        .map(|(p, _)| *p)
+        .collect();
+    let off_minutes = pump_on.iter().filter(|&&x| x == 0.0).count();
+    let off_freq = pump_on
+        .iter()
+        .zip(pump_freq)
+        .filter(|(on, f)| **on == 0.0 && **f > 0.0)
+        .count();
+    if let Some(med) = median(running) {
+        notes.push(format!(
+            "pump Active_power (kW, consistent with the Active_energy counter) has a \
+             median of {med} kW while running, above the pump's rated 3.0 kW: the meter \
+             likely covers more than the pump"
+        ));
+    }
+    if off_freq > 0 {
+        notes.push(format!(
+            "pump_frequency_feedback stays above 0 Hz on {off_freq} of {off_minutes} \
+             minutes with pump_onoff_feedback = 0 (it holds the last setpoint): use pump_on"
+        ));
+    }
+}
+
+/// The initial zone temperatures at 09:00 of every day (the rules of the module docs).
+struct InitialTemps {
+    initial: Vec<[f64; ZONES]>,
+    initial_src: Vec<[InitialTempSource; ZONES]>,
+    /// The zone-days that did not use the 09:00 reading.
+    fills: Vec<InitialTempFill>,
+    /// How often each rule was used.
+    rules: Vec<(InitialTempSource, usize)>,
+}
+
+fn initial_temps(
+    days: &[Date],
+    air_temp: &[f32],
+    fcu_temp: &[f32],
+    outdoor: &[f32],
+) -> InitialTemps {
+    let nd = days.len();
+    let mut initial = vec![[0f64; ZONES]; nd];
+    let mut initial_src = vec![[InitialTempSource::Sensor; ZONES]; nd];
+    let mut fills = Vec::new();
+    let window = |grid: &[f32], d: usize, z: usize| -> Option<f32> {
+        (0..=INITIAL_TEMP_WINDOW_MIN).find_map(|k| {
+            [WORK_START_MINUTE - k, WORK_START_MINUTE + k]
+                .into_iter()
+                .map(|m| grid[zone_index(d, z, m)])
+                .find(|v| !v.is_nan())
+        })
+    };
+    for d in 0..nd {
+        let mut pending = Vec::new();
+        let mut sensor_vals = Vec::new();
+        for z in 0..ZONES {
+            let at = air_temp[zone_index(d, z, WORK_START_MINUTE)];
+            let (v, s) = if !at.is_nan() {
+                (Some(at), InitialTempSource::Sensor)
+            } else if let Some(v) = window(air_temp, d, z) {
+                (Some(v), InitialTempSource::NearbyMinute)
+            } else if let Some(v) = window(fcu_temp, d, z) {
+                (Some(v), InitialTempSource::FcuSensor)
+            } else {
+                (None, InitialTempSource::OtherZonesMean)
+            };
+            initial_src[d][z] = s;
+            match v {
+                Some(v) => {
+                    initial[d][z] = f64::from(v);
+                    if matches!(
+                        s,
+                        InitialTempSource::Sensor | InitialTempSource::NearbyMinute
+                    ) {
+                        sensor_vals.push(f64::from(v));
+                    }
+                }
+                None => pending.push(z),
+            }
+        }
+        for z in pending {
+            if sensor_vals.is_empty() {
+                initial[d][z] = f64::from(outdoor[d * MINUTES_PER_DAY + WORK_START_MINUTE]);
+                initial_src[d][z] = InitialTempSource::Outdoor;
+            } else {
+                initial[d][z] = sensor_vals.iter().sum::<f64>() / sensor_vals.len() as f64;
+            }
+        }
+        for z in 0..ZONES {
+            if initial_src[d][z] != InitialTempSource::Sensor {
+                fills.push(InitialTempFill {
+                    day: days[d],
+                    zone: z + 1,
+                    source: initial_src[d][z],
+                    value_c: initial[d][z],
+                });
+            }
+        }
+    }
+    let initial_temp_rules = [
+        InitialTempSource::Sensor,
+        InitialTempSource::NearbyMinute,
+        InitialTempSource::FcuSensor,
+        InitialTempSource::OtherZonesMean,
+        InitialTempSource::Outdoor,
+    ]
+    .into_iter()
+    .map(|s| (s, initial_src.iter().flatten().filter(|&&x| x == s).count()))
+    .collect();
+    InitialTemps {
+        initial,
+        initial_src,
+        fills,
+        rules: initial_temp_rules,
+    }
+}
+
 impl Record {
     /// Loads the main record from `src`; bad rows are dropped and counted
     /// ([`BadRowPolicy::DropAndCount`]), the heat pump's lost dates repaired from position.
@@ -388,456 +927,41 @@ impl Record {
         weather_file: String,
     ) -> Record {
         let nd = days.len();
-        let zn = nd * ZONES * MINUTES_PER_DAY;
-        let zi = |d: usize, z: usize, m: usize| (d * ZONES + z) * MINUTES_PER_DAY + m;
-        let mut air_temp = vec![f32::NAN; zn];
-        let mut rh = vec![f32::NAN; zn];
-        let mut fan = vec![FAN_UNKNOWN; zn];
-        let mut occ_measured = vec![f32::NAN; zn];
-        let mut water_flow = vec![f32::NAN; zn];
-        let mut supply_t = vec![f32::NAN; zn];
-        let mut return_t = vec![f32::NAN; zn];
-        let mut fcu_temp = vec![f32::NAN; zn];
-        let mut zones_q: Vec<ZoneQuality> = Vec::with_capacity(ZONES);
         let mut notes: Vec<String> = vec![
             "applied fan level = FCU_onoff_feedback × FCU_fan_feedback (README); on/off = 0 \
              gives level 0 even where the fan feedback is absent"
                 .to_string(),
         ];
-        let mut identical_sensors = Vec::new();
-
-        for (z, room) in rooms.iter().enumerate() {
-            let col = |name: &str| on_record_days(room, name, &days);
-            let t1 = col("room_temp1");
-            let t2 = col("room_temp2");
-            let h1 = col("room_RH1");
-            let h2 = col("room_RH2");
-            let onoff = col("FCU_onoff_feedback");
-            let fanfb = col("FCU_fan_feedback");
-            let occ = col("occupant_num");
-            let wf = col("waterflow");
-            let st = col("supply_temp");
-            let rt = col("return_temp");
-            let ft = col("FCU_temp_feedback");
-            let mut zq = ZoneQuality {
-                zone: z + 1,
-                file: room.file().to_string(),
-                days_absent: days
-                    .iter()
-                    .copied()
-                    .filter(|d| room.day_index(*d).is_none())
-                    .collect(),
-                ..ZoneQuality::default()
-            };
-            let (mut both, mut differ) = (0usize, 0usize);
-            let mut occ_sum = 0f64;
-            let mut off = 0usize;
-            let (mut t1_missing, mut t2_missing) = (0usize, 0usize);
-            for d in 0..nd {
-                for m in 0..MINUTES_PER_DAY {
-                    let k = d * MINUTES_PER_DAY + m;
-                    let o = zi(d, z, m);
-                    let (a, b) = (t1[k], t2[k]);
-                    air_temp[o] = match (a.is_nan(), b.is_nan()) {
-                        (false, false) => 0.5 * (a + b),
-                        (false, true) => a,
-                        (true, false) => b,
-                        (true, true) => f32::NAN,
-                    };
-                    if !a.is_nan() && !b.is_nan() {
-                        both += 1;
-                        differ += usize::from(a != b);
-                    }
-                    rh[o] = match (h1[k].is_nan(), h2[k].is_nan()) {
-                        (false, false) => 0.5 * (h1[k] + h2[k]),
-                        (false, true) => h1[k],
-                        (true, false) => h2[k],
-                        (true, true) => f32::NAN,
-                    };
-                    fan[o] = if onoff[k] == 0.0 {
-                        0
-                    } else if onoff[k] == 1.0 && !fanfb[k].is_nan() {
-                        fanfb[k] as u8
-                    } else {
-                        FAN_UNKNOWN
-                    };
-                    occ_measured[o] = occ[k];
-                    water_flow[o] = wf[k];
-                    supply_t[o] = st[k];
-                    return_t[o] = rt[k];
-                    fcu_temp[o] = ft[k];
-                    if (WORK_START_MINUTE..WORK_END_MINUTE).contains(&m) {
-                        zq.working_minutes += 1;
-                        if !occ[k].is_nan() {
-                            zq.occupancy_working_hours.measured += 1;
-                            occ_sum += f64::from(occ[k]);
-                        }
-                        if fan[o] != FAN_UNKNOWN {
-                            zq.fan_level_known += 1;
-                            off += usize::from(fan[o] == 0);
-                        }
-                        match (a.is_nan(), b.is_nan()) {
-                            (false, false) => zq.air_temp_both_sensors += 1,
-                            (true, true) => zq.air_temp_missing += 1,
-                            _ => zq.air_temp_one_sensor += 1,
-                        }
-                        t1_missing += usize::from(a.is_nan());
-                        t2_missing += usize::from(b.is_nan());
-                    }
-                }
-            }
-            let w = zq.working_minutes;
-            zq.occupancy_mean_measured = (zq.occupancy_working_hours.measured > 0)
-                .then(|| occ_sum / zq.occupancy_working_hours.measured as f64);
-            zq.fcu_off_share =
-                (zq.fan_level_known > 0).then(|| off as f64 / zq.fan_level_known as f64);
-            if both > 0 && differ == 0 {
-                identical_sensors.push(z + 1);
-            }
-            let zone = z + 1;
-            if !zq.days_absent.is_empty() {
-                let ds: Vec<String> = zq.days_absent.iter().map(|d| d.to_string()).collect();
-                notes.push(format!(
-                    "zone {zone}: {} has no rows for {}: all its values are missing there",
-                    room.file(),
-                    ds.join(", ")
-                ));
-            }
-            if occ.iter().all(|v| v.is_nan()) {
-                notes.push(format!(
-                    "zone {zone}: no occupancy measured on any day (`occupant_num` empty \
-                     throughout): occupancy is the {} profile at every minute",
-                    PROFILE_FILES[z]
-                ));
-            } else if zq.occupancy_working_hours.measured < w {
-                notes.push(format!(
-                    "zone {zone}: occupancy missing on {} of working minutes (filled, see the zone table)",
-                    pct(w - zq.occupancy_working_hours.measured, w)
-                ));
-            }
-            if fan
-                .chunks(MINUTES_PER_DAY)
-                .skip(z)
-                .step_by(ZONES)
-                .all(|c| c.iter().all(|&l| l == FAN_UNKNOWN))
-            {
-                notes.push(format!(
-                    "zone {zone}: no FCU feedback on any day (`FCU_onoff_feedback`, \
-                     `FCU_fan_feedback` empty throughout): fan_level is None everywhere, the \
-                     operators' fan levels for this zone are unknown"
-                ));
-            } else if zq.fan_level_known < w {
-                notes.push(format!(
-                    "zone {zone}: applied fan level unknown on {} of working minutes",
-                    pct(w - zq.fan_level_known, w)
-                ));
-            }
-            if zq.air_temp_missing + zq.air_temp_one_sensor > 0 {
-                notes.push(format!(
-                    "zone {zone}: working minutes without room_temp1 {}, without room_temp2 {}, \
-                     without either (air temperature None) {}",
-                    pct(t1_missing, w),
-                    pct(t2_missing, w),
-                    pct(zq.air_temp_missing, w)
-                ));
-            }
-            zones_q.push(zq);
-        }
-        if !identical_sensors.is_empty() {
-            notes.push(format!(
-                "zones {}: room_temp1 and room_temp2 are identical wherever both are present \
-                 (one sensor exported twice); the air temperature is that sensor",
-                identical_sensors
-                    .iter()
-                    .map(|z| z.to_string())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ));
-        }
+        let (grids, mut zones_q) = zone_grids(&days, &rooms, &mut notes);
 
         // Water flow regimes and supply/return orientation, per zone.
-        let mut flows = Vec::new();
-        let mut swapped = Vec::new();
-        for z in 0..ZONES {
-            let mut lo = f32::INFINITY;
-            let mut hi = f32::NEG_INFINITY;
-            let (mut s_on, mut r_on) = (Vec::new(), Vec::new());
-            for d in 0..nd {
-                for m in 0..MINUTES_PER_DAY {
-                    let o = zi(d, z, m);
-                    if !water_flow[o].is_nan() {
-                        lo = lo.min(water_flow[o]);
-                        hi = hi.max(water_flow[o]);
-                    }
-                    if fan[o] != FAN_UNKNOWN && fan[o] > 0 {
-                        if !supply_t[o].is_nan() {
-                            s_on.push(supply_t[o]);
-                        }
-                        if !return_t[o].is_nan() {
-                            r_on.push(return_t[o]);
-                        }
-                    }
-                }
-            }
-            if lo <= hi {
-                flows.push(format!("zone {} {lo}..{hi}", z + 1));
-            }
-            if let (Some(s), Some(r)) = (median(s_on), median(r_on)) {
-                if s > r + 2.0 {
-                    swapped.push(format!("zone {} (median {s} vs {r} °C)", z + 1));
-                }
-            }
-        }
-        notes.push(format!(
-            "waterflow has no documented unit; ranges: {} (two regimes: not one unit or sensor type)",
-            flows.join(", ")
-        ));
-        if !swapped.is_empty() {
-            notes.push(format!(
-                "supply_temp above return_temp while the FCU runs in {}: the sensors look \
-                 swapped; returned as recorded",
-                swapped.join(", ")
-            ));
-        }
-        for f in &files {
-            for c in &f.columns {
-                if c.implausible > 0 && c.values == 0 {
-                    notes.push(format!(
-                        "{}: `{}` has no plausible value: all {} numbers lie in {}..{} \
-                         (outside {}..{} {}) and are set missing",
-                        f.file,
-                        c.name,
-                        c.implausible,
-                        c.implausible_min.unwrap_or(f64::NAN),
-                        c.implausible_max.unwrap_or(f64::NAN),
-                        c.plausible_range.as_ref().map_or(f64::NAN, |r| r.min),
-                        c.plausible_range.as_ref().map_or(f64::NAN, |r| r.max),
-                        c.plausible_range.as_ref().map_or("", |r| r.unit.as_str()),
-                    ));
-                } else if c.implausible * 20 > c.values + c.implausible {
-                    notes.push(format!(
-                        "{}: `{}`: {} of {} numbers implausible ({}..{}), set missing",
-                        f.file,
-                        c.name,
-                        c.implausible,
-                        c.values + c.implausible,
-                        c.implausible_min.unwrap_or(f64::NAN),
-                        c.implausible_max.unwrap_or(f64::NAN),
-                    ));
-                }
-            }
-            if let Some(r) = &f.date_repair {
-                if r.applied && !r.blocks.is_empty() {
-                    notes.push(format!(
-                        "{}: {} rows with an empty date and {} rows repeating an earlier day's \
-                         date were dated from their position ({} blocks, listed above)",
-                        f.file,
-                        r.empty_or_bad_date_rows,
-                        r.relabelled_rows,
-                        r.blocks.len()
-                    ));
-                }
-            }
-        }
+        water_notes(nd, &grids, &mut notes);
+        file_notes(&files, &mut notes);
 
         // Occupancy fill.
-        let mut occ = occ_measured.clone();
-        let mut occ_src: Vec<u16> = (0..zn)
-            .map(|o| ((o / MINUTES_PER_DAY / ZONES) as u16).min(OCC_PROFILE - 1))
-            .collect();
-        // Donor order per day: same kind (weekday / weekend), nearest, earlier first.
-        let donors: Vec<Vec<usize>> = (0..nd)
-            .map(|d| {
-                let mut v: Vec<usize> = (0..nd).filter(|&e| e != d).collect();
-                v.sort_by_key(|&e| {
-                    let dist = days[e].days_since_epoch() - days[d].days_since_epoch();
-                    (
-                        days[e].is_weekend() != days[d].is_weekend(),
-                        dist.abs(),
-                        dist > 0,
-                    )
-                });
-                v
-            })
-            .collect();
-        for z in 0..ZONES {
-            for (d, day_donors) in donors.iter().enumerate() {
-                for m in 0..MINUTES_PER_DAY {
-                    let o = zi(d, z, m);
-                    let work = (WORK_START_MINUTE..WORK_END_MINUTE).contains(&m);
-                    let zq = &mut zones_q[z];
-                    if !occ[o].is_nan() {
-                        zq.occupancy_all_day.measured += 1;
-                        continue;
-                    }
-                    if let Some(&e) = day_donors
-                        .iter()
-                        .find(|&&e| !occ_measured[zi(e, z, m)].is_nan())
-                    {
-                        occ[o] = occ_measured[zi(e, z, m)];
-                        occ_src[o] = e as u16;
-                        zq.occupancy_all_day.same_minute_other_day += 1;
-                        if work {
-                            zq.occupancy_working_hours.same_minute_other_day += 1;
-                        }
-                    } else {
-                        occ[o] = profiles[z][m];
-                        occ_src[o] = OCC_PROFILE;
-                        zq.occupancy_all_day.profile += 1;
-                        if work {
-                            zq.occupancy_working_hours.profile += 1;
-                        }
-                    }
-                }
-            }
-        }
+        let (occ, occ_src) = fill_occupancy(&days, &grids.occ_measured, &profiles, &mut zones_q);
 
         // Plant.
-        let measured_ot = on_record_days(&pump, "outdoor_temp", &days);
-        let mut outdoor = measured_ot.clone();
-        let mut outdoor_src = vec![0u8; nd * MINUTES_PER_DAY];
-        let mut of = OutdoorFill::default();
-        for (d, date) in days.iter().enumerate() {
-            let base = d * MINUTES_PER_DAY;
-            let day = &measured_ot[base..base + MINUTES_PER_DAY];
-            let mut m = 0;
-            while m < MINUTES_PER_DAY {
-                if !day[m].is_nan() {
-                    of.measured += 1;
-                    m += 1;
-                    continue;
-                }
-                let a = m;
-                while m < MINUTES_PER_DAY && day[m].is_nan() {
-                    m += 1;
-                }
-                let b = m; // gap [a, b)
-                let left = a.checked_sub(1).map(|i| day[i]);
-                let right = (b < MINUTES_PER_DAY).then(|| day[b]);
-                let short = b - a <= MAX_OUTDOOR_GAP_MIN;
-                for g in a..b {
-                    let (v, s) = match (short, left, right) {
-                        (true, Some(l), Some(r)) => {
-                            let t = (g + 1 - a) as f32 / (b - a + 1) as f32;
-                            of.interpolated += 1;
-                            (l + (r - l) * t, 1)
-                        }
-                        (true, Some(x), None) | (true, None, Some(x)) => {
-                            of.held += 1;
-                            (x, 2)
-                        }
-                        _ => {
-                            of.weather += 1;
-                            (weather.at(date.day_of_year(), g).dry_bulb_c as f32, 3)
-                        }
-                    };
-                    outdoor[base + g] = v;
-                    outdoor_src[base + g] = s;
-                }
-            }
-        }
+        let (outdoor, outdoor_src, of) = outdoor_temps(&days, &pump, &weather);
         let pump_power = on_record_days(&pump, "Active_power", &days);
         let pump_freq = on_record_days(&pump, "pump_frequency_feedback", &days);
         let pump_on = on_record_days(&pump, "pump_onoff_feedback", &days);
         let supply_water = on_record_days(&heatpump, "heatpump_supplytemp_feedback", &days);
-        {
-            let running: Vec<f32> = pump_power
-                .iter()
-                .zip(&pump_on)
-                .filter(|(p, on)| **on == 1.0 && **p > 2.0)
-                .map(|(p, _)| *p)
-                .collect();
-            let off_minutes = pump_on.iter().filter(|&&x| x == 0.0).count();
-            let off_freq = pump_on
-                .iter()
-                .zip(&pump_freq)
-                .filter(|(on, f)| **on == 0.0 && **f > 0.0)
-                .count();
-            if let Some(med) = median(running) {
-                notes.push(format!(
-                    "pump Active_power (kW, consistent with the Active_energy counter) has a \
-                     median of {med} kW while running, above the pump's rated 3.0 kW: the meter \
-                     likely covers more than the pump"
-                ));
-            }
-            if off_freq > 0 {
-                notes.push(format!(
-                    "pump_frequency_feedback stays above 0 Hz on {off_freq} of {off_minutes} \
-                     minutes with pump_onoff_feedback = 0 (it holds the last setpoint): use pump_on"
-                ));
-            }
-        }
+        pump_notes(&pump_power, &pump_freq, &pump_on, &mut notes);
 
         // Initial temperatures at 09:00.
-        let mut initial = vec![[0f64; ZONES]; nd];
-        let mut initial_src = vec![[InitialTempSource::Sensor; ZONES]; nd];
-        let mut fills = Vec::new();
-        let window = |grid: &[f32], d: usize, z: usize| -> Option<f32> {
-            (0..=INITIAL_TEMP_WINDOW_MIN).find_map(|k| {
-                [WORK_START_MINUTE - k, WORK_START_MINUTE + k]
-                    .into_iter()
-                    .map(|m| grid[zi(d, z, m)])
-                    .find(|v| !v.is_nan())
-            })
-        };
-        for d in 0..nd {
-            let mut pending = Vec::new();
-            let mut sensor_vals = Vec::new();
-            for z in 0..ZONES {
-                let at = air_temp[zi(d, z, WORK_START_MINUTE)];
-                let (v, s) = if !at.is_nan() {
-                    (Some(at), InitialTempSource::Sensor)
-                } else if let Some(v) = window(&air_temp, d, z) {
-                    (Some(v), InitialTempSource::NearbyMinute)
-                } else if let Some(v) = window(&fcu_temp, d, z) {
-                    (Some(v), InitialTempSource::FcuSensor)
-                } else {
-                    (None, InitialTempSource::OtherZonesMean)
-                };
-                initial_src[d][z] = s;
-                match v {
-                    Some(v) => {
-                        initial[d][z] = f64::from(v);
-                        if matches!(
-                            s,
-                            InitialTempSource::Sensor | InitialTempSource::NearbyMinute
-                        ) {
-                            sensor_vals.push(f64::from(v));
-                        }
-                    }
-                    None => pending.push(z),
-                }
-            }
-            for z in pending {
-                if sensor_vals.is_empty() {
-                    initial[d][z] = f64::from(outdoor[d * MINUTES_PER_DAY + WORK_START_MINUTE]);
-                    initial_src[d][z] = InitialTempSource::Outdoor;
-                } else {
-                    initial[d][z] = sensor_vals.iter().sum::<f64>() / sensor_vals.len() as f64;
-                }
-            }
-            for z in 0..ZONES {
-                if initial_src[d][z] != InitialTempSource::Sensor {
-                    fills.push(InitialTempFill {
-                        day: days[d],
-                        zone: z + 1,
-                        source: initial_src[d][z],
-                        value_c: initial[d][z],
-                    });
-                }
-            }
-        }
-        let initial_temp_rules = [
-            InitialTempSource::Sensor,
-            InitialTempSource::NearbyMinute,
-            InitialTempSource::FcuSensor,
-            InitialTempSource::OtherZonesMean,
-            InitialTempSource::Outdoor,
-        ]
-        .into_iter()
-        .map(|s| (s, initial_src.iter().flatten().filter(|&&x| x == s).count()))
-        .collect();
+        let initial = initial_temps(&days, &grids.air_temp, &grids.fcu_temp, &outdoor);
 
+        let ZoneGrids {
+            air_temp,
+            rh,
+            fan,
+            occ_measured,
+            water_flow,
+            supply_t,
+            return_t,
+            fcu_temp: _,
+        } = grids;
         let quality = QualityReport {
             source,
             days: days.clone(),
@@ -849,8 +973,8 @@ impl Record {
             },
             zones: zones_q,
             outdoor_temp: of,
-            initial_temp_rules,
-            initial_temp_fills: fills,
+            initial_temp_rules: initial.rules,
+            initial_temp_fills: initial.fills,
             notes,
         };
         Record {
@@ -875,8 +999,8 @@ impl Record {
             pump_freq,
             pump_on,
             supply_water,
-            initial,
-            initial_src,
+            initial: initial.initial,
+            initial_src: initial.initial_src,
             quality,
         }
     }

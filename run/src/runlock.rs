@@ -79,7 +79,7 @@ pub fn algo_seed(run_dir: &Path, algo: &str, seed: u64) -> Result<RunLock> {
 /// are seen by every process of the machine and its domain, whatever directory a run
 /// writes to. `kind` is "pipeline", "mask-service", "tunnel", "workers".
 pub fn named(kind: &str, name: &str) -> Result<RunLock> {
-    let domain = std::env::var(hvacrl_mask::service::ipc::DOMAIN_ENV)
+    let domain = std::env::var(hvacrl_ipc::DOMAIN_ENV)
         .ok()
         .filter(|d| !d.is_empty())
         .unwrap_or_else(|| "default".into());

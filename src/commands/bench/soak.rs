@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context as _, Result};
 use clap::Args;
-use hvacrl_bench::process::alive;
+use hvacrl_run::supervise::{alive, signal};
 use hvacrl_schema::Rng;
 use serde::Serialize;
 use serde_json::Value;
@@ -149,7 +149,7 @@ fn shm_files(domain: &str) -> Vec<(String, u64)> {
             if !name.starts_with(&prefix) {
                 return None;
             }
-            Some((name, crate::disk::allocated_bytes(&e.path())))
+            Some((name, hvacrl_run::disk::allocated_bytes(&e.path())))
         })
         .collect()
 }
@@ -176,14 +176,6 @@ fn tree(root: &Path) -> Vec<String> {
     out
 }
 
-fn signal(pid: u32, sig: libc::c_int) {
-    // SAFETY: signalling a process this command started (the learner or one of its
-    // children, read from the learner's own progress log).
-    unsafe {
-        libc::kill(pid as libc::pid_t, sig);
-    }
-}
-
 struct Learner {
     child: Child,
     /// Its lost and foreign batches so far (a new learner counts from 0).
@@ -195,25 +187,25 @@ pub fn soak(ctx: &Context, a: SoakArgs) -> Result<()> {
     if a.minutes <= 0.0 || a.kill_every_s <= 0.0 {
         bail!("--minutes and --kill-every-s must be positive");
     }
-    hvacrl_mask::service::ipc::quiet_iceoryx2_logs();
+    hvacrl_ipc::quiet_iceoryx2_logs();
     let mut cfg = ctx.config()?;
     // Every kill is a restart: the soak must not run out of them.
     cfg.pipeline.max_restarts = 1_000_000;
-    let dir = crate::commands::train::run_dir(&cfg, &a.run)?;
+    let dir = hvacrl_run::experiment::run_dir(&cfg, &a.run)?;
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let cfg_path = dir.join("soak.toml");
     std::fs::write(&cfg_path, cfg.to_toml_string())
         .with_context(|| format!("writing {}", cfg_path.display()))?;
     let domain = format!("soak-{}", std::process::id());
     let iox_root = PathBuf::from(
-        hvacrl_mask::service::ipc::in_domain(&domain, hvacrl_mask::service::ipc::iceoryx2_config)?
+        hvacrl_ipc::in_domain(&domain, hvacrl_ipc::iceoryx2_config)?
             .global
             .root_path()
             .to_string(),
     );
     let train_run = format!("{}-train", a.run);
-    let algo_dir = crate::commands::train::algo_dir(
-        &crate::commands::train::run_dir(&cfg, &train_run)?,
+    let algo_dir = hvacrl_run::experiment::algo_dir(
+        &hvacrl_run::experiment::run_dir(&cfg, &train_run)?,
         "masked-dqn",
         0,
     );
@@ -245,7 +237,7 @@ pub fn soak(ctx: &Context, a: SoakArgs) -> Result<()> {
             c.arg("--resume");
         }
         let log = dir.join(format!("learner-{n}.log"));
-        c.env(hvacrl_mask::service::ipc::DOMAIN_ENV, &domain)
+        c.env(hvacrl_ipc::DOMAIN_ENV, &domain)
             .stdout(Stdio::null())
             .stderr(
                 std::fs::File::create(&log)
@@ -569,10 +561,7 @@ pub fn soak(ctx: &Context, a: SoakArgs) -> Result<()> {
     let (mut shm, mut iox) = leftovers();
     let deadline = Instant::now() + Duration::from_secs(10);
     while (!shm.is_empty() || !iox.is_empty()) && Instant::now() < deadline {
-        hvacrl_mask::service::ipc::in_domain(
-            &domain,
-            hvacrl_mask::service::ipc::cleanup_dead_nodes,
-        );
+        hvacrl_ipc::in_domain(&domain, hvacrl_ipc::cleanup_dead_nodes);
         std::thread::sleep(Duration::from_millis(200));
         (shm, iox) = leftovers();
     }
@@ -586,7 +575,7 @@ pub fn soak(ctx: &Context, a: SoakArgs) -> Result<()> {
             iox_root.display()
         ));
     }
-    hvacrl_mask::service::ipc::remove_domain(&domain);
+    hvacrl_ipc::remove_domain(&domain);
     let png = dir.join("soak.png");
     let line = |f: fn(&Sample) -> f64| samples.iter().map(|s| (s.t_s / 60.0, f(s))).collect();
     let kill_at = learner_kill_minute.map(|m| vec![(m, "learner killed, resumed")]);

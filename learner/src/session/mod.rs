@@ -1,0 +1,33 @@
+//! The run bookkeeping the learners share: the one-process DQN loop ([`crate::train`]),
+//! PPO / A2C ([`crate::pg`]) and the pipeline learner ([`crate::pipeline::learner`]).
+//!
+//! - what a run is and where its files go: [`TrainSpec`] (with the DQN loop's
+//!   [`Monitor`]);
+//! - progress and time: [`Progress`] (the one-process loops), [`LearnerProgress`] (the
+//!   pipeline learner; how the two differ is on [`Progress`]) and [`Timings`];
+//! - the run directory: its files ([`checkpoint_path`], [`replay_path`], [`demos_path`],
+//!   the training curve), the disk a run needs ([`DiskNeeds`]), the checkpoints' schema
+//!   fingerprint check, and preparing the directory;
+//! - episode bookkeeping: the training day and start of each episode;
+//! - DQN-family checkpoints and `--resume` ([`CheckpointMeta`], [`load_qnetwork`], and the
+//!   learner state a run starts from), shared by the one-process loop and the pipeline
+//!   learner.
+//!
+//! The public items keep their older paths too: `crate::train::{TrainSpec, Progress, …}`
+//! and `crate::pipeline::LearnerProgress` re-export them.
+
+mod episode;
+mod files;
+mod progress;
+mod resume;
+mod spec;
+
+pub(crate) use episode::{start_episode, start_episode_at};
+pub(crate) use files::{
+    check_checkpoint_fingerprint, mlp_checkpoint_bytes, prepare_run, write_curves,
+};
+pub use files::{checkpoint_path, demos_path, replay_path, DiskNeeds};
+pub use progress::{LearnerProgress, Progress, Timings};
+pub use resume::{load_qnetwork, CheckpointMeta};
+pub(crate) use resume::{meta_of, new_or_resumed, open_replay, open_ring, save, Resumed};
+pub use spec::{Monitor, TrainSpec};

@@ -1,0 +1,80 @@
+//! Progress and timing of a run.
+
+use serde::{Deserialize, Serialize};
+
+use crate::pipeline::WorkerSeen;
+
+/// Progress of a one-process run, for bars and logs: the DQN loop ([`crate::train`]) and
+/// PPO / A2C ([`crate::pg`]) report it to their callback.
+///
+/// Not merged with the pipeline learner's [`LearnerProgress`]: this one counts the
+/// environment steps the loop itself took (`env_steps`) and is a small `Copy` value that is
+/// not serialised; [`LearnerProgress`] counts the transitions the learner consumed from its
+/// workers (`consumed`), adds the transport's, snapshots', timing and per-worker counters,
+/// and derives `Serialize` (and, holding the workers, is not `Copy`). `total`, `updates`,
+/// `episodes`, `last_episode_reward`, `epsilon`, `loss` and `mean_q` carry the same
+/// quantities in both (PPO / A2C report ε = 0 and a NaN mean Q).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Progress {
+    pub env_steps: u64,
+    pub total: u64,
+    pub updates: u64,
+    pub episodes: u64,
+    pub last_episode_reward: f64,
+    pub epsilon: f64,
+    pub loss: f64,
+    /// Mean Q(s, a) of the last update's batch (scaled units).
+    pub mean_q: f64,
+}
+
+/// The pipeline learner's live counters ([`crate::pipeline::run_learner`] reports them).
+///
+/// Beside the one-process loops' [`Progress`] (see there how the two differ): `consumed`
+/// counts transitions taken from the workers, not environment steps of this process.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct LearnerProgress {
+    pub consumed: u64,
+    pub total: u64,
+    pub updates: u64,
+    pub episodes: u64,
+    pub last_episode_reward: f64,
+    pub epsilon: f64,
+    pub loss: f64,
+    pub mean_q: f64,
+    pub batches: u64,
+    pub snapshots: u64,
+    /// Snapshots the transport could not place (all its buffers in use).
+    pub snapshots_skipped: u64,
+    /// Batches missing from a worker's sequence (never expected: the transport does not drop).
+    pub lost_batches: u64,
+    /// Batches of another run or schema (never expected).
+    pub foreign_batches: u64,
+    /// Transitions still queued when the run had all it needed (counted, not used).
+    pub unused_at_end: u64,
+    /// Updates per transition taken since the start of learning.
+    pub replay_ratio: f64,
+    pub elapsed_s: f64,
+    /// Seconds spent in updates, in taking batches into the replay, in snapshots, idle.
+    pub update_s: f64,
+    pub replay_s: f64,
+    pub snapshot_s: f64,
+    pub idle_s: f64,
+    pub workers: Vec<WorkerSeen>,
+}
+
+/// Where the time went, seconds.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+pub struct Timings {
+    pub total_s: f64,
+    pub env_s: f64,
+    pub mask_s: f64,
+    pub act_s: f64,
+    pub update_s: f64,
+    pub replay_s: f64,
+    /// The reference's episodes and the periodic greedy evaluations.
+    #[serde(default)]
+    pub monitor_s: f64,
+    /// The teacher's decisions (`[dqn] teacher`).
+    #[serde(default)]
+    pub teacher_s: f64,
+}
