@@ -10,4 +10,5 @@ pub mod mask_service;
 pub mod pipeline;
 pub mod process;
 pub mod sim;
+pub mod soak;
 pub mod tunnel;
