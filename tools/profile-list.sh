@@ -1,8 +1,16 @@
 #!/usr/bin/env bash
-# The crates that only the tunnel's Zenoh stack uses: `cargo tree -p hvacrl-tunnel` less
-# `cargo tree -p hvacrl-learner` (normal and build dependencies, by name). Cargo.toml's
-# `[profile.dev.package]` list leaves them unoptimised in dev and test builds (the test
-# profile inherits it); release builds optimise everything.
+# The dependencies that dev and test builds leave unoptimised (Cargo.toml's
+# `[profile.dev.package]` list; the test profile inherits it; release builds optimise
+# everything). `[profile.dev.package."*"] opt-level = 3` optimises every other dependency,
+# and it outranks cargo's own `build-override`, so without the list these would be built at
+# opt-level 3 too:
+#
+# - build-time crates: proc macros, build scripts and what only they use (`cargo tree
+#   --workspace` with and without proc-macro and build edges); they generate the same code
+#   at any opt-level, and at 3 they were the largest part of a clean test build's first
+#   minutes (syn, bindgen, serde_derive, darling, thiserror-impl, zerocopy-derive, ...);
+# - the tunnel's Zenoh stack: `cargo tree -p hvacrl-tunnel` less `cargo tree -p
+#   hvacrl-learner`; tests move little data through it.
 #
 #   tools/profile-list.sh           print the list as Cargo.toml holds it
 #   tools/profile-list.sh --check   fail, with the difference, if Cargo.toml's list is not
@@ -11,15 +19,17 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# Package names of `cargo tree ARGS...`.
 names() {
-    cargo tree --locked -p "$1" -e normal,build --prefix none --format '{p}' \
-        | awk '{print $1}' | sort -u
+    cargo tree --locked "$@" --prefix none --format '{p}' | awk '{print $1}' | sort -u
 }
 
 wanted() {
-    comm -23 <(names hvacrl-tunnel) <(names hvacrl-learner) \
-        | grep -v '^hvacrl-' \
-        | sed 's/$/ = { opt-level = 0 }/'
+    {
+        comm -23 <(names --workspace -e normal,build,dev) \
+            <(names --workspace -e normal,dev,no-proc-macro)
+        comm -23 <(names -p hvacrl-tunnel -e normal,build) <(names -p hvacrl-learner -e normal,build)
+    } | grep -v '^hvacrl-' | sort -u | sed 's/$/ = { opt-level = 0 }/'
 }
 
 # Cargo.toml's list: the lines of the `[profile.dev.package]` table.
