@@ -536,8 +536,10 @@ fn train_split(
         Preset::Quick => 100_000,
         Preset::Paper => s.cfg.dqn.total_timesteps,
     });
-    let mut inputs = ReportInputs::default();
-    inputs.notes = run_notes(s, a, seeds, steps, obs);
+    let mut inputs = ReportInputs {
+        notes: run_notes(s, a, seeds, steps, obs),
+        ..ReportInputs::default()
+    };
     let full = FullSource;
     let mut nets: Vec<(Algo, u64, Learned)> = Vec::new();
     // Ctrl-C / SIGTERM from here to the end of training: a checkpoint, then a clean exit.
