@@ -49,33 +49,3 @@ impl Progress for Silent {
     fn status(&self, _: &str) {}
     fn finish(&self) {}
 }
-
-/// Plain lines on stderr, no bars: [`Progress::status`] and events are printed,
-/// positions and messages are not.
-#[derive(Clone, Copy, Debug, Default)]
-pub struct Lines;
-
-impl Observer for Lines {
-    fn progress(&self, _: &str, _: u64) -> Box<dyn Progress> {
-        Box::new(Lines)
-    }
-    fn say(&self, line: &str) {
-        eprintln!("{line}");
-    }
-    fn result(&self, text: &str) {
-        println!("{text}");
-    }
-}
-
-impl Progress for Lines {
-    fn set(&self, _: u64) {}
-    fn inc(&self, _: u64) {}
-    fn message(&self, _: String) {}
-    fn event(&self, line: &str) {
-        eprintln!("{line}");
-    }
-    fn status(&self, line: &str) {
-        eprintln!("{line}");
-    }
-    fn finish(&self) {}
-}

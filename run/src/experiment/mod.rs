@@ -553,9 +553,7 @@ fn train_split(
         reference: Some(tuned.best().params),
     };
     let t = &a.tunnel;
-    if a.pipeline.remote_workers.is_none()
-        && (!t.listen.is_empty() || !t.connect.is_empty() || t.zenoh_config.is_some())
-    {
+    if a.pipeline.remote_workers.is_none() && !t.is_empty() {
         bail!("--listen / --connect / --zenoh-config set up a tunnel for --remote-workers K; without remote workers nothing would use it");
     }
     if a.pipeline.remote_workers.is_some() && (seeds.len() > 1 || a.algos.len() > 1) {
