@@ -117,6 +117,45 @@ impl Config {
             .unwrap_or_else(|e| panic!("embedded defaults.toml is invalid: {e}"))
     }
 
+    /// The layers a command line (or the Python package) gives, in order: the config file,
+    /// then the task preset (`--task-preset`), which wins over the file.
+    pub fn user_layers(file: Option<&Path>, task: Option<&str>) -> Result<Vec<Layer>, ConfigError> {
+        let mut out: Vec<Layer> = file
+            .map(Layer::from_file)
+            .transpose()?
+            .into_iter()
+            .collect();
+        if let Some(t) = task {
+            let value = toml::Value::String(t.to_string());
+            out.push(Layer::new(
+                "--task-preset",
+                format!("[task]\npreset = {value}\n"),
+            ));
+        }
+        Ok(out)
+    }
+
+    /// The effective configuration of a command: the defaults, the shipped calibration, a
+    /// fit saved by `hvacrl calibrate` under `[data] output_dir` (when that file exists),
+    /// then `user` (see [`Config::user_layers`]).
+    pub fn effective(user: &[Layer]) -> Result<Config, ConfigError> {
+        // Where would a saved fit be? Resolve with the user's settings first.
+        let probe = Config::from_layers(true, user)?;
+        let fitted = probe.fitted_path();
+        let mut layers = Vec::with_capacity(user.len() + 1);
+        if fitted.exists() {
+            layers.push(Layer::from_file(&fitted)?);
+        }
+        layers.extend_from_slice(user);
+        Config::from_layers(true, &layers)
+    }
+
+    /// Where `hvacrl calibrate` saves its fit: `[calibration] fitted_file` under
+    /// `[data] output_dir`.
+    pub fn fitted_path(&self) -> PathBuf {
+        Path::new(&self.data.output_dir).join(&self.calibration.fitted_file)
+    }
+
     /// Overrides in TOML text merged over the defaults.
     pub fn from_toml_str(text: &str) -> Result<Config, ConfigError> {
         Self::from_layers(true, &[Layer::new("config", text)])

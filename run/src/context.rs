@@ -43,38 +43,24 @@ impl Context {
 
     /// The user's layers: the config file, then `--task-preset` (the command line wins).
     fn user_layers(&self) -> Result<Vec<Layer>> {
-        let mut out: Vec<Layer> = self
-            .config_file
-            .as_deref()
-            .map(Layer::from_file)
-            .transpose()?
-            .into_iter()
-            .collect();
-        if let Some(t) = &self.task {
-            // A JSON string is a valid TOML basic string.
-            let value = serde_json::to_string(t)?;
-            out.push(Layer::new(
-                "--task-preset",
-                format!("[task]\npreset = {value}\n"),
-            ));
-        }
-        Ok(out)
+        Ok(Config::user_layers(
+            self.config_file.as_deref(),
+            self.task.as_deref(),
+        )?)
     }
 
     /// The effective configuration: defaults, the shipped calibration, a fit saved by
     /// `hvacrl calibrate` under the output directory (when present), the user's file.
     pub fn config(&self) -> Result<Config> {
         let user = self.user_layers()?;
-        // Where would a saved fit be? Resolve with the user's settings first.
         let probe = Config::from_layers(true, &user)?;
-        let fitted = self.fitted_path(&probe);
-        let mut layers = Vec::new();
-        if fitted.exists() {
-            tracing::info!("using fitted zone parameters from {}", fitted.display());
-            layers.push(Layer::from_file(&fitted)?);
+        if probe.fitted_path().exists() {
+            tracing::info!(
+                "using fitted zone parameters from {}",
+                probe.fitted_path().display()
+            );
         }
-        layers.extend(user);
-        Ok(Config::from_layers(true, &layers)?)
+        Ok(Config::effective(&user)?)
     }
 
     /// The configuration without any fitted parameters (user overrides kept).
@@ -85,7 +71,7 @@ impl Context {
 
     /// Where `hvacrl calibrate` saves its fit.
     pub fn fitted_path(&self, cfg: &Config) -> PathBuf {
-        Path::new(&cfg.data.output_dir).join(&cfg.calibration.fitted_file)
+        cfg.fitted_path()
     }
 
     /// The record source: `--data`, else the config's `data.record_dir`, else embedded.

@@ -7,10 +7,12 @@
 //! needs the pipe network solved (Newton, [`crate::hydraulics`]) and the water loop's flow
 //! order rebuilt. Both depend on nothing else, so each distinct hydraulic state is solved
 //! once and kept (with on/off valves there are at most 2^7 of them); a later change back to
-//! it is a lookup. Every physics step in between is a few hundred flops.
+//! it is a lookup. Every physics step in between is a few hundred flops. Buildings of one
+//! configuration can share what they solved ([`SolvedStates`]): n environments stepped side
+//! by side then solve each state once between them, not n times.
 
 use std::collections::HashMap;
-use std::sync::Arc;
+use std::sync::{Arc, PoisonError, RwLock};
 
 use hvacrl_config::{Config, PlantSchedule};
 
@@ -117,6 +119,48 @@ type StateKey = [u64; N_ZONES + 1];
 /// Solved states kept; more than on/off valves can produce only with fractional openings.
 const MAX_SOLVED_STATES: usize = 4096;
 
+/// One solved hydraulic state: the FCU coil flows and the water loop's flow order.
+type Solved = ([f64; N_ZONES], Arc<FlowPlan>);
+
+/// Hydraulic states solved by the buildings of one configuration, shared between them
+/// ([`Building::share_solved`]). A solve is cold (it does not depend on what was solved
+/// before), so a shared entry is bit-identical to the one each building would have solved.
+#[derive(Clone, Debug, Default)]
+pub struct SolvedStates(Arc<RwLock<HashMap<StateKey, Solved>>>);
+
+impl SolvedStates {
+    /// An empty set.
+    pub fn new() -> SolvedStates {
+        SolvedStates::default()
+    }
+
+    /// How many states are held.
+    pub fn len(&self) -> usize {
+        self.0.read().unwrap_or_else(PoisonError::into_inner).len()
+    }
+
+    /// True when none is held.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn get(&self, key: &StateKey) -> Option<Solved> {
+        self.0
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+            .get(key)
+            .cloned()
+    }
+
+    fn insert(&self, key: StateKey, solved: Solved) {
+        let mut map = self.0.write().unwrap_or_else(PoisonError::into_inner);
+        if map.len() >= MAX_SOLVED_STATES {
+            map.clear();
+        }
+        map.insert(key, solved);
+    }
+}
+
 fn state_key(s: &NetworkState) -> StateKey {
     std::array::from_fn(|i| {
         if i < N_ZONES {
@@ -165,7 +209,10 @@ pub struct Building {
     branch_zone: Vec<Option<usize>>,
     water: WaterLoop,
     /// Solved hydraulic states: FCU flows and the water loop's flow order.
-    solved: HashMap<StateKey, ([f64; N_ZONES], Arc<FlowPlan>)>,
+    solved: HashMap<StateKey, Solved>,
+    /// The states shared with other buildings of the configuration, looked up (and filled)
+    /// when `solved` misses.
+    shared: Option<SolvedStates>,
     /// Pump power while it runs at its configured frequency, W.
     pump_run_w: f64,
     fan_w: f64,
@@ -202,6 +249,7 @@ impl Building {
             branch_zone,
             water: WaterLoop::default(),
             solved: HashMap::new(),
+            shared: None,
             pump_run_w: 0.0,
             fan_w: 0.0,
             pump_on: false,
@@ -312,6 +360,21 @@ impl Building {
         }
     }
 
+    /// Keep a solved state in this building's own table.
+    fn remember(&mut self, key: StateKey, solved: Solved) {
+        if self.solved.len() >= MAX_SOLVED_STATES {
+            self.solved.clear();
+        }
+        self.solved.insert(key, solved);
+    }
+
+    /// Share solved hydraulic states with the other buildings given `states`: a state one
+    /// of them solved is looked up, not solved again. Only for buildings of the same
+    /// configuration and pipe network (the caller's to ensure; [`crate::env::Env`] checks).
+    pub fn share_solved(&mut self, states: SolvedStates) {
+        self.shared = Some(states);
+    }
+
     /// Apply fan levels; re-solves the network only when they change.
     pub fn set_levels(&mut self, levels: [u8; N_ZONES]) -> Result<(), SimError> {
         if levels == self.levels {
@@ -328,10 +391,15 @@ impl Building {
         let freq = if pump_on { self.pump_freq_hz } else { 0.0 };
         let state = NetworkState::from_fan_levels(freq, &levels, &self.hydraulics)?;
         let key = state_key(&state);
-        let fcu_flow = match self.solved.get(&key) {
+        let known = self.solved.get(&key).cloned().or_else(|| {
+            let hit = self.shared.as_ref()?.get(&key)?;
+            self.remember(key, hit.clone());
+            Some(hit)
+        });
+        let fcu_flow = match known {
             Some((flow, plan)) => {
-                self.water.set_plan(plan.clone());
-                *flow
+                self.water.set_plan(plan);
+                flow
             }
             None => {
                 // Cold start: the cached solution must not depend on what was solved before.
@@ -341,10 +409,10 @@ impl Building {
                     network.topology(),
                     &network.solution().branch_flow_m3_per_s,
                 )?);
-                if self.solved.len() >= MAX_SOLVED_STATES {
-                    self.solved.clear();
+                if let Some(shared) = &self.shared {
+                    shared.insert(key, (flow, plan.clone()));
                 }
-                self.solved.insert(key, (flow, plan.clone()));
+                self.remember(key, (flow, plan.clone()));
                 self.water.set_plan(plan);
                 flow
             }
@@ -580,6 +648,40 @@ mod tests {
         b.set_levels([3, 0, 1, 1, 1, 1, 1]).unwrap();
         assert_eq!(b.network().solves(), before + 2);
         assert!(b.set_levels([4, 0, 0, 0, 0, 0, 0]).is_err());
+    }
+
+    #[test]
+    fn buildings_sharing_solved_states_solve_each_once_with_identical_physics() {
+        let cfg = Config::defaults();
+        let shared = SolvedStates::new();
+        let (mut a, mut b, mut alone) = (
+            Building::new(&cfg).unwrap(),
+            Building::new(&cfg).unwrap(),
+            Building::new(&cfg).unwrap(),
+        );
+        a.share_solved(shared.clone());
+        b.share_solved(shared.clone());
+        let patterns = [[1, 2, 0, 3, 0, 1, 2], [0, 0, 3, 3, 1, 0, 0], [2; 7]];
+        for p in patterns {
+            a.set_levels(p).unwrap();
+        }
+        assert_eq!(shared.len(), 3);
+        let before = b.network().solves();
+        for p in patterns {
+            b.set_levels(p).unwrap();
+            alone.set_levels(p).unwrap();
+            for _ in 0..5 {
+                let pb = b.step(&hot_inputs(), 7.0, Scheduled::NONE, 60.0);
+                let pa = alone.step(&hot_inputs(), 7.0, Scheduled::NONE, 60.0);
+                assert_eq!(pb, pa);
+            }
+            assert_eq!(b.temps(), alone.temps());
+        }
+        // b found every state a had solved; a new one it solves and shares.
+        assert_eq!(b.network().solves(), before);
+        b.set_levels([3, 3, 3, 0, 0, 0, 0]).unwrap();
+        assert_eq!(b.network().solves(), before + 1);
+        assert_eq!(shared.len(), 4);
     }
 
     #[test]

@@ -16,7 +16,7 @@ use hvacrl_schema::{JointAction, Rng};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::building::{Building, BuildingState, StepPower};
+use crate::building::{Building, BuildingState, SolvedStates, StepPower};
 use crate::comfort::ComfortModel;
 use crate::episode::{DayDrivers, DayLibrary};
 use crate::thermal::ZoneInputs;
@@ -47,6 +47,10 @@ pub struct StepInfo {
     pub occupancy: [f64; N_ZONES],
     /// PMV per zone at the end of the step.
     pub zone_pmv: [f64; N_ZONES],
+    /// PPD per zone at the end of the step, % (not in the serialised form, which predates
+    /// it: it follows from `zone_pmv`).
+    #[serde(skip)]
+    pub zone_ppd: [f64; N_ZONES],
     /// Fan levels applied during the step.
     pub levels: [u8; N_ZONES],
     /// Heat removed by the coils, mean over the step, kW.
@@ -164,6 +168,26 @@ impl EnvSnapshot {
     }
 }
 
+/// Solved hydraulic states shared by the envs of one configuration
+/// ([`Env::share_solved_states`]).
+#[derive(Clone, Debug)]
+pub struct SharedSolved {
+    model: u64,
+    states: SolvedStates,
+}
+
+impl SharedSolved {
+    /// How many states are held.
+    pub fn len(&self) -> usize {
+        self.states.len()
+    }
+
+    /// True when none is held.
+    pub fn is_empty(&self) -> bool {
+        self.states.is_empty()
+    }
+}
+
 /// A cheap identity of the configuration an env was built from (snapshots restore only
 /// into an env of the same configuration).
 fn model_id(cfg: &Config) -> u64 {
@@ -218,6 +242,29 @@ impl Env {
             rng: Rng::seed_from_u64(0),
             episode_id: 0,
         })
+    }
+
+    /// Solve each hydraulic state once between this env and every other env given the same
+    /// `states` (see [`SolvedStates`]); `states` must have been made for this env's
+    /// configuration ([`Env::solved_states_for`]), else it is refused. Results are
+    /// bit-identical with and without sharing.
+    pub fn share_solved_states(&mut self, states: &SharedSolved) -> Result<(), SimError> {
+        if states.model != self.model {
+            return Err(SimError::InvalidInput(
+                "the solved hydraulic states were made for an environment of another configuration"
+                    .into(),
+            ));
+        }
+        self.building.share_solved(states.states.clone());
+        Ok(())
+    }
+
+    /// An empty set of solved hydraulic states for the envs of `cfg` to share.
+    pub fn solved_states_for(cfg: &Config) -> SharedSolved {
+        SharedSolved {
+            model: model_id(cfg),
+            states: SolvedStates::new(),
+        }
     }
 
     /// Save the state (see [`EnvSnapshot`]).
@@ -478,6 +525,7 @@ impl Env {
                 zone_temps_c: temps,
                 occupancy,
                 zone_pmv,
+                zone_ppd,
                 levels: self.building.levels(),
                 cooling_kw: acc.water_heat_w * inv / 1000.0,
             },
@@ -884,5 +932,37 @@ mod tests {
             .iter()
             .all(|e| lib.train().contains(&e.day().unwrap().record_day)));
         assert!(v.step(&[JointAction::OFF]).is_err());
+    }
+
+    #[test]
+    fn envs_sharing_solved_states_step_bit_identically() {
+        let cfg = Config::defaults();
+        let lib = library(&cfg);
+        let shared = Env::solved_states_for(&cfg);
+        let mut a = Env::new(&cfg, lib.clone()).unwrap();
+        let mut b = Env::new(&cfg, lib.clone()).unwrap();
+        let mut alone = Env::new(&cfg, lib.clone()).unwrap();
+        a.share_solved_states(&shared).unwrap();
+        b.share_solved_states(&shared).unwrap();
+        let day = lib.train()[0];
+        let mut rng = Rng::seed_from_u64(3);
+        let actions: Vec<JointAction> = (0..60).map(|_| Mask::FULL.sample(&mut rng)).collect();
+        for env in [&mut a, &mut b, &mut alone] {
+            env.reset(day, 1).unwrap();
+        }
+        for &act in &actions {
+            a.step(act).unwrap();
+        }
+        let solved = shared.len();
+        assert!(solved > 1);
+        for &act in &actions {
+            assert_eq!(b.step(act).unwrap(), alone.step(act).unwrap());
+        }
+        assert_eq!(shared.len(), solved, "b solved nothing a had not");
+        // Another configuration's states are refused.
+        let mut other = Config::defaults();
+        other.reward.lambda_p += 1.0;
+        let mut c = Env::new(&other, lib).unwrap();
+        assert!(c.share_solved_states(&shared).is_err());
     }
 }

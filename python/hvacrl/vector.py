@@ -1,0 +1,94 @@
+"""``VectorEnv``: n offices stepped in Rust across cores, the GIL released."""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv as _GymVectorEnv
+from gymnasium.vector.utils import batch_space
+
+from . import _hvacrl, _spaces
+from .env import _check_seed
+
+
+class VectorEnv(_GymVectorEnv):
+    """``n`` copies of :class:`hvacrl.Office7Env` (same arguments), stepped together in
+    Rust on rayon's threads (``RAYON_NUM_THREADS``) with the GIL released.
+
+    Results are written by Rust into NumPy arrays allocated once. With ``copy=True`` (the
+    default, as Gymnasium's own vector envs) ``step`` returns copies; with ``copy=False``
+    it returns those arrays themselves, overwritten by the next step (no Python object is
+    made per step). ``info`` is a dict of arrays: ``ppd``, ``abs_pmv``, ``zone_temp_c``
+    (n, 7), ``power_kw`` (n, 4: fans, pump, plant, total), ``minute`` and ``day`` (n,;
+    ``day`` indexes :attr:`dates`).
+
+    Autoreset is Gymnasium's "next step": the step after an episode ends resets that
+    environment (its action ignored), returning the new episode's first observation with
+    reward 0.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(
+        self,
+        n: int,
+        task: Optional[str] = None,
+        days: Any = None,
+        mask: Optional[str] = None,
+        config: Any = None,
+        data: Optional[str] = None,
+        copy: bool = True,
+    ):
+        if not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n = {n!r}: expected a positive number of environments")
+        self._core = _hvacrl.VecCore(
+            int(n), task=task, days=days, mask=mask, config=config, data=data
+        )
+        self.num_envs = int(n)
+        self.single_observation_space = _spaces.observation_space()
+        self.single_action_space = _spaces.action_space()
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        self._copy = copy
+
+    def _out(self, out=None):
+        obs, rew, term, trunc, info = out or self._core.buffers()
+        if self._copy:
+            return (
+                obs.copy(),
+                rew.copy(),
+                term.copy(),
+                trunc.copy(),
+                {k: v.copy() for k, v in info.items()},
+            )
+        return obs, rew, term, trunc, info
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+        """Reset every environment; environment ``i`` gets ``seed + i``."""
+        _check_seed(seed)
+        day = None
+        if options:
+            unknown = set(options) - {"day"}
+            if unknown:
+                raise KeyError(f"reset options {sorted(unknown)}: the only option is 'day'")
+            day = options.get("day")
+        self._core.reset(seed=seed, day=day)
+        obs, _, _, _, info = self._out()
+        return obs, {"day": info["day"], "minute": info["minute"]}
+
+    def step(self, actions):
+        out = self._core.step(actions)
+        return self._out(out) if self._copy else out
+
+    def action_masks(self) -> np.ndarray:
+        """(n, 28) booleans: every environment's feasible levels."""
+        return self._core.action_masks()
+
+    @property
+    def dates(self) -> list:
+        return self._core.dates
+
+    def close_extras(self, **kwargs):
+        pass

@@ -1,0 +1,73 @@
+"""Masks: the CLI's sources, in MaskablePPO's form and the joint form."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import hvacrl
+
+
+def test_flat_mask_is_maskable_ppos_multidiscrete_form():
+    env = hvacrl.Office7Env(mask="knn")
+    env.reset(seed=0, options={"day": "2021-08-12"})
+    m = env.action_masks()
+    assert m.dtype == np.bool_ and m.shape == (28,)
+    # Every FCU keeps at least one level.
+    assert m.reshape(7, 4).any(axis=1).all()
+    assert np.array_equal(m, env.masks_for(env.unwrapped._core.obs()[None, :])[0])
+
+
+def test_joint_mask_is_the_product_of_the_per_fcu_sets():
+    env = hvacrl.Office7Env(mask="knn")
+    env.reset(seed=0, options={"day": "2021-08-17"})
+    for _ in range(30):
+        env.step(env.record_action())
+    flat = env.action_masks().reshape(7, 4)
+    joint = env.action_masks_joint()
+    assert joint.shape == (16384,) and joint.dtype == np.bool_
+    assert joint.sum() == np.prod(flat.sum(axis=1))
+    for i in np.random.default_rng(1).integers(0, 16384, size=500):
+        levels = hvacrl.joint_levels(int(i))
+        assert hvacrl.joint_index(levels) == i
+        assert joint[i] == all(flat[z, levels[z]] for z in range(7))
+
+
+def test_full_and_fixed_sources():
+    env = hvacrl.Office7Env(mask="full")
+    env.reset(seed=0)
+    assert env.action_masks().all()
+    env = hvacrl.Office7Env(
+        mask="fixed", config={"mask_service": {"fixed_zone_sets": [1, 3, 15, 8, 1, 1, 12]}}
+    )
+    env.reset(seed=0)
+    m = env.action_masks().reshape(7, 4)
+    assert m[0].tolist() == [True, False, False, False]
+    assert m[6].tolist() == [False, False, True, True]
+
+
+def test_knn_masks_equal_the_clis_labels_on_the_held_out_states(labels):
+    env = hvacrl.Office7Env(mask="knn")
+    held = [i for i, s in enumerate(labels["split"]) if s == "test"]
+    assert len(held) > 100
+    assert {labels["date"][i] for i in held} == set(env.split[1])
+    got = env.masks_for(labels["window"][held])
+    assert np.array_equal(got, labels["mask"][held])
+
+
+def test_language_model_masks_equal_hvacrl_llm_generate(cli, labels):
+    env = hvacrl.Office7Env(mask="llm")
+    picks = [(d, s) for d, s in (("2021-08-12", 10), ("2021-08-17", 60), ("2021-08-20", 100))]
+    for day, step in picks:
+        i = next(
+            k for k, (d, s) in enumerate(zip(labels["date"], labels["step"])) if (d, s) == (day, step)
+        )
+        want = cli.json("llm", "generate", "--day", day, "--step", str(step))
+        text = want["inspection"]["constrained_text"]
+        got = env.masks_for(labels["window"][i : i + 1])[0]
+        assert np.array_equal(got, hvacrl.parse_mask(text)), (day, step, text)
+
+
+def test_a_malformed_model_output_is_refused_with_the_parsers_message():
+    with pytest.raises(ValueError, match="FCU"):
+        hvacrl.parse_mask('{"FCU_1": [0]}')

@@ -1,0 +1,71 @@
+"""VectorEnv: n single environments, stepped in Rust."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import hvacrl
+
+
+def test_the_vector_env_equals_n_single_envs():
+    n, steps = 3, 260  # past two episode ends, through the autoreset
+    cfg = {"episodes": {"initial_temp_noise_c": 0.3}}
+    vec = hvacrl.VectorEnv(n, config=cfg)
+    singles = [hvacrl.Office7Env(config=cfg) for _ in range(n)]
+    obs, info = vec.reset(seed=40)
+    want = np.stack([e.reset(seed=40 + i)[0] for i, e in enumerate(singles)])
+    assert np.array_equal(obs, want)
+    actions = np.random.default_rng(2).integers(0, 4, size=(steps, n, 7))
+    need_reset = [False] * n
+    for t in range(steps):
+        obs, rew, term, trunc, info = vec.step(actions[t])
+        for i, e in enumerate(singles):
+            if need_reset[i]:
+                o, _ = e.reset()
+                r, te, tr = 0.0, False, False
+                need_reset[i] = False
+            else:
+                o, r, te, tr, inf = e.step(actions[t, i])
+                need_reset[i] = te or tr
+                assert np.array_equal(info["ppd"][i], inf["ppd"])
+                assert info["power_kw"][i].tolist() == [
+                    inf["power_kw"][k] for k in ("fans", "pump", "plant", "total")
+                ]
+                assert info["minute"][i] == inf["minute"]
+            assert np.array_equal(obs[i], o), (t, i)
+            assert rew[i] == r and term[i] == te and trunc[i] == tr, (t, i)
+            assert vec.dates[info["day"][i]] == e.day
+
+
+def test_spaces_masks_and_copies():
+    vec = hvacrl.VectorEnv(4, mask="knn")
+    assert vec.observation_space.shape == (4, hvacrl.OBS_DIM)
+    assert vec.action_space.shape == (4, 7)
+    obs, _ = vec.reset(seed=0)
+    assert vec.observation_space.contains(obs)
+    m = vec.action_masks()
+    assert m.shape == (4, 28) and m.dtype == np.bool_
+    single = hvacrl.Office7Env(mask="knn")
+    single.reset(seed=2)
+    assert np.array_equal(m[2], single.action_masks())
+    a, *_ = vec.step(np.zeros((4, 7), dtype=np.int64))
+    b, *_ = vec.step(np.zeros((4, 7), dtype=np.int64))
+    assert not np.array_equal(a, b)  # copies: the first result was not overwritten
+    shared = hvacrl.VectorEnv(2, copy=False)
+    o1, _ = shared.reset(seed=0)
+    o2, *_ = shared.step(np.zeros((2, 7), dtype=np.int64))
+    assert o1 is o2  # no copy: the arrays Rust writes
+
+
+def test_bad_actions_are_refused_by_row_and_element():
+    vec = hvacrl.VectorEnv(2)
+    vec.reset(seed=0)
+    with pytest.raises(ValueError, match=r"actions\[1\]\[3\] = 4"):
+        vec.step(np.array([[0] * 7, [0, 0, 0, 4, 0, 0, 0]]))
+    with pytest.raises(ValueError, match=r"actions\[0\]\[0\] is NaN"):
+        vec.step(np.array([[np.nan] + [0] * 6, [0] * 7]))
+    with pytest.raises(ValueError, match="one per environment"):
+        vec.step(np.zeros((3, 7), dtype=np.int64))
+    with pytest.raises(ValueError, match="n = 0"):
+        hvacrl.VectorEnv(0)
