@@ -104,12 +104,20 @@ def main() -> None:
         line = f"  {names[k]:<32} {med[k]:>10,.0f} ({top[k]:,.0f}) steps/s"
         if k.startswith("vector8"):
             line += f"   per core {med[k] / threads:,.0f} ({top[k] / threads:,.0f})"
-            if "rust_single_core" in med:
-                line += (
-                    f" = {100 * med[k] / threads / med['rust_single_core']:.0f} % "
-                    f"({100 * top[k] / threads / top['rust_single_core']:.0f} %) of Rust's"
-                )
         print(line)
+    if "rust_single_core" in runs:
+        # The machine's speed drifts between rounds: compare within each round.
+        print("  per round, against the same round's Rust figure (median; every round):")
+        for k in work:
+            if k == "rust_single_core":
+                continue
+            per = threads if k.startswith("vector8") else 1
+            ratios = [v / per / r for v, r in zip(runs[k], runs["rust_single_core"])]
+            what = "per core" if per > 1 else "one env"
+            print(
+                f"    {names[k]:<32} {what} {100 * float(np.median(ratios)):.0f} % "
+                f"({', '.join(f'{100 * x:.0f}' for x in ratios)})"
+            )
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"threads": threads, "episodes": args.episodes, "runs": runs}, f, indent=2)

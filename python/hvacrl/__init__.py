@@ -56,4 +56,8 @@ __all__ = [
 ENV_ID = "hvacrl/Office7-v0"
 
 if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="hvacrl.env:Office7Env")
+    gymnasium.register(
+        id=ENV_ID,
+        entry_point="hvacrl.env:Office7Env",
+        vector_entry_point="hvacrl.vector:VectorEnv",
+    )

@@ -13,8 +13,10 @@ from .env import _check_seed
 
 
 class VectorEnv(_GymVectorEnv):
-    """``n`` copies of :class:`hvacrl.Office7Env` (same arguments), stepped together in
-    Rust on rayon's threads (``RAYON_NUM_THREADS``) with the GIL released.
+    """``num_envs`` copies of :class:`hvacrl.Office7Env` (same arguments), stepped together
+    in Rust on a team of threads (``RAYON_NUM_THREADS``, default every core) with the GIL
+    released. Also ``gymnasium.make_vec("hvacrl/Office7-v0", num_envs=n,
+    vectorization_mode="vector_entry_point")``.
 
     Results are written by Rust into NumPy arrays allocated once. With ``copy=True`` (the
     default, as Gymnasium's own vector envs) ``step`` returns copies; with ``copy=False``
@@ -32,7 +34,7 @@ class VectorEnv(_GymVectorEnv):
 
     def __init__(
         self,
-        n: int,
+        num_envs: int,
         task: Optional[str] = None,
         days: Any = None,
         mask: Optional[str] = None,
@@ -40,8 +42,9 @@ class VectorEnv(_GymVectorEnv):
         data: Optional[str] = None,
         copy: bool = True,
     ):
-        if not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"n = {n!r}: expected a positive number of environments")
+        n = num_envs
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"num_envs = {n!r}: expected a positive number of environments")
         self._core = _hvacrl.VecCore(
             int(n), task=task, days=days, mask=mask, config=config, data=data
         )

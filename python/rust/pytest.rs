@@ -107,9 +107,14 @@ fn python_package_tests_pass() {
 
     let py = python(target);
     let mut cmd = Command::new(&py);
+    // From the staging directory: Python puts the working directory first on its path, and
+    // from python/ the source package (without this build's module) would shadow the
+    // staged one. HVACRL_STAGED makes conftest.py check which one was imported.
     cmd.args(["-m", "pytest", "-q", "-p", "no:cacheprovider"])
         .arg(repo().join("python").join("tests"))
+        .current_dir(&stage)
         .env("PYTHONPATH", &stage)
+        .env("HVACRL_STAGED", &pkg)
         .env("PYTHONDONTWRITEBYTECODE", "1");
     let cli = profile_dir.join("hvacrl");
     if cli.exists() {

@@ -12,6 +12,17 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
+def pytest_sessionstart(session):
+    """Under `cargo test` (python/rust/pytest.rs), the package must be the staged build."""
+    staged = os.environ.get("HVACRL_STAGED")
+    if staged:
+        import hvacrl
+
+        got = pathlib.Path(hvacrl.__file__).resolve().parent
+        if got != pathlib.Path(staged).resolve():
+            raise pytest.UsageError(f"imported hvacrl from {got}, expected the staged {staged}")
+
+
 def _find_cli():
     named = os.environ.get("HVACRL_BIN")
     if named:

@@ -71,3 +71,19 @@ def test_language_model_masks_equal_hvacrl_llm_generate(cli, labels):
 def test_a_malformed_model_output_is_refused_with_the_parsers_message():
     with pytest.raises(ValueError, match="FCU"):
         hvacrl.parse_mask('{"FCU_1": [0]}')
+
+
+def test_the_joint_discrete_wrapper_steps_and_masks_the_16384_way_form():
+    env = hvacrl.JointDiscrete(hvacrl.Office7Env(mask="knn"))
+    plain = hvacrl.Office7Env(mask="knn")
+    assert env.action_space.n == 16384
+    env.reset(seed=4, options={"day": "2021-08-12"})
+    plain.reset(seed=4, options={"day": "2021-08-12"})
+    for i in (0, 16383, 1234, 777):
+        a, *_ = env.step(i)
+        b, *_ = plain.step(hvacrl.joint_levels(i))
+        assert np.array_equal(a, b)
+    m = env.action_masks()
+    assert m.shape == (16384,) and m.sum() == np.prod(plain.action_masks().reshape(7, 4).sum(1))
+    with pytest.raises(ValueError, match="joint index"):
+        env.step(16384)

@@ -67,5 +67,17 @@ def test_bad_actions_are_refused_by_row_and_element():
         vec.step(np.array([[np.nan] + [0] * 6, [0] * 7]))
     with pytest.raises(ValueError, match="one per environment"):
         vec.step(np.zeros((3, 7), dtype=np.int64))
-    with pytest.raises(ValueError, match="n = 0"):
+    with pytest.raises(ValueError, match="num_envs = 0"):
         hvacrl.VectorEnv(0)
+
+
+def test_make_vec_gives_the_rust_vector_env():
+    import gymnasium as gym
+
+    vec = gym.make_vec(
+        "hvacrl/Office7-v0", num_envs=3, vectorization_mode="vector_entry_point", task="paper"
+    )
+    assert isinstance(vec, hvacrl.VectorEnv) and vec.num_envs == 3
+    obs, _ = vec.reset(seed=5)
+    single = hvacrl.Office7Env(task="paper")
+    assert np.array_equal(obs[1], single.reset(seed=6)[0])
