@@ -10,7 +10,9 @@
 #   at any opt-level, and at 3 they were the largest part of a clean test build's first
 #   minutes (syn, bindgen, serde_derive, darling, thiserror-impl, zerocopy-derive, ...);
 # - the tunnel's Zenoh stack: `cargo tree -p hvacrl-tunnel` less `cargo tree -p
-#   hvacrl-learner`; tests move little data through it.
+#   hvacrl-learner`; tests move little data through it;
+# - the Python package's own stack (pyo3, numpy, ndarray): `cargo tree -p hvacrl-python`
+#   less `cargo tree -p hvacrl-learner`; its tests step a few days through it.
 #
 #   tools/profile-list.sh           print the list as Cargo.toml holds it
 #   tools/profile-list.sh --check   fail, with the difference, if Cargo.toml's list is not
@@ -29,6 +31,7 @@ wanted() {
         comm -23 <(names --workspace -e normal,build,dev) \
             <(names --workspace -e normal,dev,no-proc-macro)
         comm -23 <(names -p hvacrl-tunnel -e normal,build) <(names -p hvacrl-learner -e normal,build)
+        comm -23 <(names -p hvacrl-python -e normal,build) <(names -p hvacrl-learner -e normal,build)
     } | grep -v '^hvacrl-' | sort -u | sed 's/$/ = { opt-level = 0 }/'
 }
 

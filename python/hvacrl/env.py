@@ -19,6 +19,16 @@ def _check_seed(seed) -> None:
         raise ValueError(f"seed = {seed} is out of range: expected 0..2**64")
 
 
+def _day_option(options: Optional[dict]) -> Optional[str]:
+    """The day of ``reset(options=...)``; any other option is refused by name."""
+    if not options:
+        return None
+    unknown = set(options) - {"day"}
+    if unknown:
+        raise KeyError(f"reset options {sorted(unknown)}: the only option is 'day'")
+    return options.get("day")
+
+
 class Office7Env(gymnasium.Env):
     """The 7-zone fan-coil office of hvacrl, driven by the building's August 2021 record.
 
@@ -64,13 +74,7 @@ class Office7Env(gymnasium.Env):
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         _check_seed(seed)
         super().reset(seed=seed)
-        day = None
-        if options:
-            unknown = set(options) - {"day"}
-            if unknown:
-                raise KeyError(f"reset options {sorted(unknown)}: the only option is 'day'")
-            day = options.get("day")
-        obs = self._core.reset(seed=seed, day=day)
+        obs = self._core.reset(seed=seed, day=_day_option(options))
         return obs, {"day": self._core.day, "minute": self._core.minute}
 
     def step(self, action):

@@ -9,7 +9,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv as _GymVectorEnv
 from gymnasium.vector.utils import batch_space
 
 from . import _hvacrl, _spaces
-from .env import _check_seed
+from .env import _check_seed, _day_option
 
 
 class VectorEnv(_GymVectorEnv):
@@ -71,13 +71,7 @@ class VectorEnv(_GymVectorEnv):
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         """Reset every environment; environment ``i`` gets ``seed + i``."""
         _check_seed(seed)
-        day = None
-        if options:
-            unknown = set(options) - {"day"}
-            if unknown:
-                raise KeyError(f"reset options {sorted(unknown)}: the only option is 'day'")
-            day = options.get("day")
-        self._core.reset(seed=seed, day=day)
+        self._core.reset(seed=seed, day=_day_option(options))
         obs, _, _, _, info = self._out()
         return obs, {"day": info["day"], "minute": info["minute"]}
 

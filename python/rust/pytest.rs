@@ -65,6 +65,7 @@ fn python(target: &Path) -> PathBuf {
                 "install",
                 "--quiet",
                 "--disable-pip-version-check",
+                "--no-compile",
                 "-r",
             ])
             .arg(&requirements),

@@ -12,7 +12,7 @@ use pyo3::types::{PyDict, PyTuple};
 
 use crate::errors;
 use crate::slot::Slot;
-use crate::world::{Spec, World};
+use crate::world::World;
 
 /// A seed from Python: an integer in 0..2^64.
 pub fn seed_of(seed: Option<&Bound<'_, PyAny>>) -> PyResult<Option<u64>> {
@@ -49,6 +49,20 @@ pub fn write_joint(mask: Mask, out: &mut [bool]) {
     for a in mask.iter() {
         out[a.index() as usize] = true;
     }
+}
+
+/// Masks as an `(n, 28)` array of booleans (see [`write_flat`]).
+pub fn flat_masks<'py>(py: Python<'py>, masks: &[Mask]) -> PyResult<Bound<'py, PyArray2<bool>>> {
+    let width = N_ZONES * N_LEVELS;
+    let out = PyArray2::<bool>::zeros(py, [masks.len(), width], false);
+    {
+        let mut w = out.readwrite();
+        let flat = w.as_slice_mut()?;
+        for (m, row) in masks.iter().zip(flat.chunks_exact_mut(width)) {
+            write_flat(*m, row);
+        }
+    }
+    Ok(out)
 }
 
 /// The step's `info` dict.
@@ -98,13 +112,7 @@ impl Core {
         config: Option<Bound<'_, PyAny>>,
         data: Option<PathBuf>,
     ) -> PyResult<Core> {
-        let world = Arc::new(World::build(Spec {
-            task,
-            days,
-            mask,
-            config,
-            data,
-        })?);
+        let world = World::shared(task, days, mask, config, data)?;
         let slot = Slot::new(&world, entropy()).map_err(errors::sim)?;
         Ok(Core { world, slot })
     }
@@ -187,15 +195,7 @@ impl Core {
             .collect();
         let world = self.world.clone();
         let masks = py.detach(|| world.masks(&windows))?;
-        let out = PyArray2::<bool>::zeros(py, [masks.len(), N_ZONES * N_LEVELS], false);
-        {
-            let mut w = out.readwrite();
-            let flat = w.as_slice_mut()?;
-            for (m, row) in masks.iter().zip(flat.chunks_exact_mut(N_ZONES * N_LEVELS)) {
-                write_flat(*m, row);
-            }
-        }
-        Ok(out)
+        flat_masks(py, &masks)
     }
 
     /// What the recorded operators did in the coming step (7 levels), as

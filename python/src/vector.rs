@@ -10,19 +10,19 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use hvacrl_schema::layout::{ObsWindow, OBS_DIM};
-use hvacrl_schema::{JointAction, N_LEVELS, N_ZONES};
+use hvacrl_schema::{JointAction, N_ZONES};
 use hvacrl_sim::env::StepOut;
 use hvacrl_sim::SimError;
 use numpy::ndarray::{Array1, Array2};
-use numpy::{PyArray1, PyArray2, PyArrayMethods};
+use numpy::{PyArray1, PyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use crate::env::{entropy, seed_of, write_flat};
+use crate::env::{entropy, flat_masks, seed_of};
 use crate::errors;
 use crate::slot::Slot;
 use crate::team::{Cells, Team};
-use crate::world::{Spec, World};
+use crate::world::World;
 
 /// The arrays a step writes: Rust's memory, allocated once and never reallocated, which
 /// Python sees through NumPy views whose base object is the `VecCore` (so the memory
@@ -231,13 +231,7 @@ impl VecCore {
                 "n = 0: a vector environment needs at least one environment",
             ));
         }
-        let world = Arc::new(World::build(Spec {
-            task,
-            days,
-            mask,
-            config,
-            data,
-        })?);
+        let world = World::shared(task, days, mask, config, data)?;
         let base = entropy();
         let slots = (0..n)
             .map(|i| Slot::new(&world, base.wrapping_add(i as u64)))
@@ -342,16 +336,7 @@ impl VecCore {
         let windows: Vec<ObsWindow> = self.slots.iter().map(|s| *s.env.obs()).collect();
         let world = self.world.clone();
         let masks = py.detach(|| world.masks(&windows))?;
-        let width = N_ZONES * N_LEVELS;
-        let out = PyArray2::<bool>::zeros(py, [masks.len(), width], false);
-        {
-            let mut w = out.readwrite();
-            let flat = w.as_slice_mut()?;
-            for (m, row) in masks.iter().zip(flat.chunks_exact_mut(width)) {
-                write_flat(*m, row);
-            }
-        }
-        Ok(out)
+        flat_masks(py, &masks)
     }
 
     /// Every day of the record, in order (what `info["day"]` indexes).

@@ -42,6 +42,23 @@ pub struct Spec<'py> {
 }
 
 impl World {
+    /// [`World::build`], shared.
+    pub fn shared(
+        task: Option<String>,
+        days: Option<Bound<'_, PyAny>>,
+        mask: Option<String>,
+        config: Option<Bound<'_, PyAny>>,
+        data: Option<PathBuf>,
+    ) -> PyResult<Arc<World>> {
+        Ok(Arc::new(World::build(Spec {
+            task,
+            days,
+            mask,
+            config,
+            data,
+        })?))
+    }
+
     /// Build from the arguments, with the CLI's layering: defaults, the shipped
     /// calibration, a saved fit, the config (file or dict), the task preset, the mask
     /// source.
