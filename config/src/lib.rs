@@ -137,17 +137,18 @@ impl Config {
 
     /// The effective configuration of a command: the defaults, the shipped calibration, a
     /// fit saved by `hvacrl calibrate` under `[data] output_dir` (when that file exists),
-    /// then `user` (see [`Config::user_layers`]).
-    pub fn effective(user: &[Layer]) -> Result<Config, ConfigError> {
+    /// then `user` (see [`Config::user_layers`]). Also returns the fit file when one was used.
+    pub fn effective(user: &[Layer]) -> Result<(Config, Option<PathBuf>), ConfigError> {
         // Where would a saved fit be? Resolve with the user's settings first.
         let probe = Config::from_layers(true, user)?;
         let fitted = probe.fitted_path();
+        let fit = fitted.exists().then_some(fitted);
         let mut layers = Vec::with_capacity(user.len() + 1);
-        if fitted.exists() {
-            layers.push(Layer::from_file(&fitted)?);
+        if let Some(f) = &fit {
+            layers.push(Layer::from_file(f)?);
         }
         layers.extend_from_slice(user);
-        Config::from_layers(true, &layers)
+        Ok((Config::from_layers(true, &layers)?, fit))
     }
 
     /// Where `hvacrl calibrate` saves its fit: `[calibration] fitted_file` under

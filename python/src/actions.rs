@@ -50,6 +50,22 @@ fn from_i64(row: &[i64], prefix: &dyn Fn() -> String) -> PyResult<JointAction> {
     Ok(from_levels(levels))
 }
 
+/// Seven levels from numbers (any that Python converts), each checked; `name` names the
+/// row in messages.
+fn from_f64(row: &[f64], name: &str) -> PyResult<JointAction> {
+    if row.len() != N_ZONES {
+        return Err(errors::value(format!(
+            "{name} has {} elements: expected {N_ZONES} fan levels, FCU_1 first",
+            row.len()
+        )));
+    }
+    let mut levels = [0u8; N_ZONES];
+    for (z, &v) in row.iter().enumerate() {
+        levels[z] = level(v, &|| format!("{name}[{z}]"))?;
+    }
+    Ok(from_levels(levels))
+}
+
 /// One joint action from `action` (seven levels).
 pub fn one(action: &Bound<'_, PyAny>) -> PyResult<JointAction> {
     if let Ok(a) = action.cast::<PyArray1<i64>>() {
@@ -68,17 +84,7 @@ pub fn one(action: &Bound<'_, PyAny>) -> PyResult<JointAction> {
             action.repr().map_or_else(|_| "?".into(), |r| r.to_string())
         ))
     })?;
-    if values.len() != N_ZONES {
-        return Err(errors::value(format!(
-            "action has {} elements: expected {N_ZONES} fan levels, FCU_1 first",
-            values.len()
-        )));
-    }
-    let mut levels = [0u8; N_ZONES];
-    for (z, &v) in values.iter().enumerate() {
-        levels[z] = level(v, &|| format!("action[{z}]"))?;
-    }
-    Ok(from_levels(levels))
+    from_f64(&values, "action")
 }
 
 /// `n` joint actions from `actions` (shape `(n, 7)`).
@@ -109,18 +115,6 @@ pub fn batch(actions: &Bound<'_, PyAny>, n: usize) -> PyResult<Vec<JointAction>>
     }
     rows.iter()
         .enumerate()
-        .map(|(i, row)| {
-            if row.len() != N_ZONES {
-                return Err(errors::value(format!(
-                    "actions[{i}] has {} elements: expected {N_ZONES} fan levels",
-                    row.len()
-                )));
-            }
-            let mut levels = [0u8; N_ZONES];
-            for (z, &v) in row.iter().enumerate() {
-                levels[z] = level(v, &|| format!("actions[{i}][{z}]"))?;
-            }
-            Ok(from_levels(levels))
-        })
+        .map(|(i, row)| from_f64(row, &format!("actions[{i}]")))
         .collect()
 }

@@ -281,9 +281,3 @@ impl Core {
         crate::world::source_name(self.world.cfg.mask_service.source).to_string()
     }
 }
-
-impl Core {
-    pub fn world(&self) -> &Arc<World> {
-        &self.world
-    }
-}

@@ -24,10 +24,6 @@ pub struct Slot {
     pub day: usize,
     /// Whether an episode is running (reset and not yet over).
     pub running: bool,
-    /// A vector step's action and a vector reset's seed for this environment, set before
-    /// the team runs (each thread then reads only its own slot's).
-    pub pending_action: JointAction,
-    pub pending_seed: Option<u64>,
 }
 
 impl Slot {
@@ -40,8 +36,6 @@ impl Slot {
             last_record: [0; N_ZONES],
             day: world.pool[0],
             running: false,
-            pending_action: JointAction::OFF,
-            pending_seed: None,
         })
     }
 

@@ -182,15 +182,15 @@ fn threads_for(n: usize) -> usize {
         .max(1)
 }
 
-/// Run `f(slot, row)` for every environment on `team`, each writing its own rows of
-/// `storage`.
+/// Run `f(i, slot, row)` for every environment `i` on `team`, each writing its own rows
+/// of `storage`.
 ///
 /// The writes happen with the GIL released. A Python thread that reads the arrays while
 /// another steps the environment sees some rows old and some new, as with any NumPy array
 /// an extension fills without the GIL; hvacrl's own classes never do.
 fn for_each_env<F>(team: &Team, slots: &mut [Slot], storage: &mut Storage, f: F) -> PyResult<()>
 where
-    F: Fn(&mut Slot, &mut Row<'_>) -> Result<(), SimError> + Sync,
+    F: Fn(usize, &mut Slot, &mut Row<'_>) -> Result<(), SimError> + Sync,
 {
     let n = slots.len();
     let slots = Cells::new(slots);
@@ -199,7 +199,7 @@ where
         // SAFETY: the team hands out each index once per run, and `storage` is borrowed
         // mutably for the whole run.
         let (slot, mut row) = unsafe { (slots.get(i), rows.row(i)) };
-        f(slot, &mut row).map_err(|e| format!("environment {i}: {}", errors::chain(&e)))
+        f(i, slot, &mut row).map_err(|e| format!("environment {i}: {}", errors::chain(&e)))
     };
     team.run(n, &job).map_err(errors::value)
 }
@@ -306,13 +306,9 @@ impl VecCore {
         let day = day.map(|d| self.world.day_index(d)).transpose()?;
         let world = self.world.clone();
         let (team, slots, storage) = (&self.team, &mut self.slots, &mut self.storage);
-        for (i, slot) in slots.iter_mut().enumerate() {
-            slot.pending_seed = seed.map(|s| s.wrapping_add(i as u64));
-        }
         py.detach(|| {
-            for_each_env(team, slots, storage, |slot, row| {
-                let s = slot.pending_seed.take();
-                slot.reset(&world, s, day)?;
+            for_each_env(team, slots, storage, |i, slot, row| {
+                slot.reset(&world, seed.map(|s| s.wrapping_add(i as u64)), day)?;
                 row.reset(slot);
                 Ok(())
             })
@@ -363,13 +359,10 @@ impl VecCore {
         let acts: Vec<JointAction> = crate::actions::batch(actions, self.slots.len())?;
         let world = self.world.clone();
         let (team, slots, storage) = (&self.team, &mut self.slots, &mut self.storage);
-        for (slot, a) in slots.iter_mut().zip(&acts) {
-            slot.pending_action = *a;
-        }
         py.detach(|| {
-            for_each_env(team, slots, storage, |slot, row| {
+            for_each_env(team, slots, storage, |i, slot, row| {
                 if slot.running {
-                    let out = slot.step(slot.pending_action)?;
+                    let out = slot.step(acts[i])?;
                     row.stepped(&out, slot.day);
                 } else {
                     slot.reset(&world, None, None)?;

@@ -25,8 +25,6 @@ pub struct World {
     pub library: Arc<DayLibrary>,
     /// Library indices of the days an episode without an explicit day is drawn from.
     pub pool: Vec<usize>,
-    /// The name of the pool (`train`, `heldout`, `all`, or `list`).
-    pub pool_name: String,
     /// The hydraulic states its environments have solved, shared between them.
     pub solved: SharedSolved,
     masks: OnceLock<Arc<dyn MaskSource>>,
@@ -76,31 +74,23 @@ impl World {
                 format!("[mask_service]\nsource = {value}\n"),
             ));
         }
-        let cfg = Config::effective(&user).map_err(errors::config)?;
-        let src = match (&spec.data, cfg.data.record_dir.as_str()) {
-            (Some(d), _) => DataSource::Dir(d.clone()),
-            (None, "") => DataSource::Embedded,
-            (None, d) => DataSource::Dir(PathBuf::from(d)),
-        };
+        let (cfg, _fit) = Config::effective(&user).map_err(errors::config)?;
+        let src = DataSource::resolve(spec.data.as_deref(), &cfg.data.record_dir);
         let record = Record::load(&src).map_err(|e| {
-            let from = match &src {
-                DataSource::Embedded => "the embedded copy".to_string(),
-                DataSource::Dir(d) => d.display().to_string(),
-            };
             errors::value(format!(
-                "loading the building record from {from}: {}",
+                "loading the building record from {}: {}",
+                src.name(),
                 errors::chain(&e)
             ))
         })?;
         let library = Arc::new(DayLibrary::build(&record, &cfg).map_err(errors::sim)?);
-        let (pool, pool_name) = day_pool(&library, spec.days.as_ref())?;
+        let pool = day_pool(&library, spec.days.as_ref())?;
         Ok(World {
             solved: Env::solved_states_for(&cfg),
             cfg,
             record,
             library,
             pool,
-            pool_name,
             masks: OnceLock::new(),
         })
     }
@@ -175,13 +165,10 @@ pub fn day_index(library: &DayLibrary, day: &str) -> PyResult<usize> {
 
 /// The days episodes are drawn from: `None` or "train" the training days, "heldout", "all",
 /// or a list of dates.
-fn day_pool(
-    library: &DayLibrary,
-    days: Option<&Bound<'_, PyAny>>,
-) -> PyResult<(Vec<usize>, String)> {
+fn day_pool(library: &DayLibrary, days: Option<&Bound<'_, PyAny>>) -> PyResult<Vec<usize>> {
     let expected = "expected \"train\", \"heldout\", \"all\" or a list of dates (YYYY-MM-DD)";
     let Some(days) = days.filter(|d| !d.is_none()) else {
-        return Ok((library.train().to_vec(), "train".into()));
+        return Ok(library.train().to_vec());
     };
     if let Ok(name) = days.cast::<PyString>() {
         let name: String = name.extract()?;
@@ -204,7 +191,7 @@ fn day_pool(
                 "days = {name:?}: the configuration has no such days ([episodes] heldout_days)"
             )));
         }
-        return Ok((pool, name.to_string()));
+        return Ok(pool);
     }
     let items: Vec<String> = days.extract().map_err(|_| {
         errors::value(format!(
@@ -219,7 +206,7 @@ fn day_pool(
         .iter()
         .map(|d| day_index(library, d))
         .collect::<PyResult<Vec<_>>>()?;
-    Ok((pool, "list".into()))
+    Ok(pool)
 }
 
 /// A config layer from a path (a TOML file of overrides) or a dict of sections.

@@ -52,15 +52,11 @@ impl Context {
     /// The effective configuration: defaults, the shipped calibration, a fit saved by
     /// `hvacrl calibrate` under the output directory (when present), the user's file.
     pub fn config(&self) -> Result<Config> {
-        let user = self.user_layers()?;
-        let probe = Config::from_layers(true, &user)?;
-        if probe.fitted_path().exists() {
-            tracing::info!(
-                "using fitted zone parameters from {}",
-                probe.fitted_path().display()
-            );
+        let (cfg, fit) = Config::effective(&self.user_layers()?)?;
+        if let Some(fit) = fit {
+            tracing::info!("using fitted zone parameters from {}", fit.display());
         }
-        Ok(Config::effective(&user)?)
+        Ok(cfg)
     }
 
     /// The configuration without any fitted parameters (user overrides kept).
@@ -76,11 +72,7 @@ impl Context {
 
     /// The record source: `--data`, else the config's `data.record_dir`, else embedded.
     pub fn data_source(&self, cfg: &Config) -> DataSource {
-        match (&self.data_dir, cfg.data.record_dir.as_str()) {
-            (Some(d), _) => DataSource::Dir(d.clone()),
-            (None, "") => DataSource::Embedded,
-            (None, d) => DataSource::Dir(PathBuf::from(d)),
-        }
+        DataSource::resolve(self.data_dir.as_deref(), &cfg.data.record_dir)
     }
 
     /// Load the record (bad rows dropped and counted in its quality report).
@@ -92,13 +84,6 @@ impl Context {
     pub fn record_with_policy(&self, cfg: &Config, policy: BadRowPolicy) -> Result<Record> {
         let src = self.data_source(cfg);
         Record::load_with_policy(&src, policy)
-            .with_context(|| format!("loading the building record from {}", describe(&src)))
-    }
-}
-
-fn describe(src: &DataSource) -> String {
-    match src {
-        DataSource::Embedded => "the embedded copy".to_string(),
-        DataSource::Dir(d) => d.display().to_string(),
+            .with_context(|| format!("loading the building record from {}", src.name()))
     }
 }

@@ -77,7 +77,7 @@ mod weather;
 #[cfg(test)]
 mod tests;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
@@ -144,6 +144,24 @@ pub enum DataSource {
 }
 
 impl DataSource {
+    /// The record a command reads: the directory given (`--data`), else `[data] record_dir`
+    /// when it is set, else the embedded copy.
+    pub fn resolve(given: Option<&Path>, record_dir: &str) -> DataSource {
+        match (given, record_dir) {
+            (Some(d), _) => DataSource::Dir(d.to_path_buf()),
+            (None, "") => DataSource::Embedded,
+            (None, d) => DataSource::Dir(PathBuf::from(d)),
+        }
+    }
+
+    /// What the source is, for messages: "the embedded copy" or the directory.
+    pub fn name(&self) -> String {
+        match self {
+            DataSource::Embedded => "the embedded copy".to_string(),
+            DataSource::Dir(d) => d.display().to_string(),
+        }
+    }
+
     /// The name of `rel` used in messages: `embedded:<rel>` or the full path.
     pub fn describe(&self, rel: &str) -> String {
         match self {
