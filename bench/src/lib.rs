@@ -9,6 +9,8 @@ pub mod mask;
 pub mod mask_service;
 pub mod pipeline;
 pub mod process;
-pub mod sim;
+/// The simulator's throughput (it lives with the simulator, which the Python package's
+/// benchmark also measures it from).
+pub use hvacrl_sim::throughput as sim;
 pub mod soak;
 pub mod tunnel;

@@ -1,13 +1,27 @@
 """Control steps per second from Python, beside the Rust figure, in one run.
 
-    python examples/bench.py [--episodes 200] [--hvacrl target/release/hvacrl] [--json FILE]
+    python examples/bench.py [--episodes 200] [--rounds 15] [--num-envs 8]
+                             [--hvacrl target/release/hvacrl] [--json FILE]
 
-Workload: uniformly random joint actions on the training days (drawn beforehand, as
-``hvacrl bench sim`` draws them), hydraulics and comfort included. Measured:
-- ``Office7Env`` stepped directly (``step`` returns obs, reward, flags and the info dict);
-- the same through ``gymnasium.make`` (Gymnasium's checker and order wrappers);
-- ``VectorEnv(8)``, with ``copy=False`` (the arrays Rust writes) and ``copy=True``;
-- the Rust single-core rate, ``hvacrl bench sim --json`` (its random-actions workload).
+Workload: uniformly random joint actions on the training days, drawn beforehand as
+``hvacrl bench sim`` draws them (one NumPy array per step, as a policy hands one over),
+hydraulics and comfort included. Each round measures:
+- the Rust single-core rate, twice (before and after the vector env): the code of
+  ``hvacrl bench sim`` (its random workload) run in this process with the GIL released,
+  so that it is measured within a fraction of a second of what it is compared with;
+- ``VectorEnv(8)`` (``--num-envs``), with ``copy=False`` (the arrays Rust writes) and
+  ``copy=True``;
+- the Rust rate with one copy per core running at once, per copy: what one core of this
+  machine does while every core is busy, as they are under ``VectorEnv`` (cores that share
+  caches, memory bandwidth or a power budget are slower each then);
+- ``Office7Env`` stepped directly (``step`` returns obs, reward, flags and the info dict),
+  and the same through ``gymnasium.make`` (Gymnasium's checker and order wrappers);
+- ``hvacrl bench sim --json`` itself, the CLI in a process of its own, for reference.
+
+The environments are made once and warmed up (as ``hvacrl bench sim`` warms its own up with
+one episode); every measurement goes on from where the last one stopped. This machine's
+speed drifts between and within rounds, so each round's Python figures are compared with
+the same round's Rust figure, and the medians over rounds are reported.
 """
 
 from __future__ import annotations
@@ -25,94 +39,123 @@ import numpy as np
 import hvacrl
 
 
-def single(env, episodes: int, rng) -> float:
+def singles(env, episodes: int, rng):
+    """A measurement of ``episodes`` episodes of ``env``, each call."""
     steps = env.unwrapped.steps_per_episode
-    actions = rng.integers(0, 4, size=(episodes, steps, 7))
     env.reset(seed=0)
-    t = time.perf_counter()
-    n = 0
-    for e in range(episodes):
-        env.reset()
-        step = env.step
-        for a in actions[e]:
-            step(a)
-        n += steps
-    return n / (time.perf_counter() - t)
+
+    def measure() -> float:
+        actions = [list(e) for e in rng.integers(0, 4, size=(episodes, steps, 7))]
+        step, reset = env.step, env.reset
+        t = time.perf_counter()
+        for episode in actions:
+            reset()
+            for a in episode:
+                step(a)
+        return episodes * steps / (time.perf_counter() - t)
+
+    measure()  # warm-up
+    return measure
 
 
-def vector(n_envs: int, episodes: int, copy: bool, rng) -> float:
-    vec = hvacrl.VectorEnv(n_envs, copy=copy)
-    per_env_steps = episodes * vec._core.steps_per_episode // n_envs
-    actions = rng.integers(0, 4, size=(per_env_steps, n_envs, 7))
+def vectors(vec, episodes: int, rng):
+    """A measurement of ``episodes`` episodes' worth of steps of ``vec``, each call."""
+    n = vec.num_envs
+    rounds = episodes * vec._core.steps_per_episode // n
     vec.reset(seed=0)
-    step = vec.step
-    t = time.perf_counter()
-    for a in actions:
-        step(a)
-    return per_env_steps * n_envs / (time.perf_counter() - t)
+
+    def measure() -> float:
+        actions = list(rng.integers(0, 4, size=(rounds, n, 7)))
+        step = vec.step
+        t = time.perf_counter()
+        for a in actions:
+            step(a)
+        return rounds * n / (time.perf_counter() - t)
+
+    measure()  # warm-up
+    return measure
 
 
-def rust(binary: str, episodes: int):
+def cli(binary: str, episodes: int) -> float:
+    """The random workload's rate of ``hvacrl bench sim`` in a process of its own."""
     out = subprocess.run(
         [binary, "bench", "sim", "--episodes", str(episodes), "--json"],
-        capture_output=True, text=True, check=True,
+        capture_output=True, text=True,
         env={**os.environ, "RAYON_NUM_THREADS": "1"},
-    ).stdout
-    data = json.loads(out)
+    )
+    if out.returncode != 0:
+        raise SystemExit(f"{binary} bench sim failed ({out.returncode}): {out.stderr.strip()}")
+    data = json.loads(out.stdout)
     rows = data if isinstance(data, list) else data.get("workloads", data)
-    return {r["workload"]: r["control_steps_per_s"] for r in rows}
+    return {r["workload"]: r["control_steps_per_s"] for r in rows}["random"]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=500, help="episodes per measurement")
-    ap.add_argument("--rounds", type=int, default=5, help="rounds, each measuring everything once")
+    ap.add_argument("--episodes", type=int, default=200, help="episodes per measurement")
+    ap.add_argument("--rounds", type=int, default=15, help="rounds, each measuring everything once")
+    ap.add_argument("--num-envs", type=int, default=8, help="environments of the vector env")
     ap.add_argument("--hvacrl", default="target/release/hvacrl", help="the CLI, for its figure")
-    ap.add_argument("--json", help="also write the figures here")
+    ap.add_argument("--json", help="also write every round's figures here")
     args = ap.parse_args()
+    if min(args.episodes, args.rounds, args.num_envs) < 1:
+        raise SystemExit("--episodes, --rounds and --num-envs: expected at least 1")
     rng = np.random.default_rng(0)
-    threads = hvacrl.VectorEnv(8)._core.threads
+    n = args.num_envs
+    nocopy = hvacrl.VectorEnv(n, copy=False)
+    threads = nocopy._core.threads
+    core = nocopy._core
+    rust = lambda copies: lambda: core.rust_steps_per_s(args.episodes, copies)  # noqa: E731
+    # In this order within a round: the vector env sits between the two single-core figures.
     work = {
-        "office7env": lambda: single(hvacrl.Office7Env(), args.episodes, rng),
-        "gym_make": lambda: single(gym.make("hvacrl/Office7-v0"), args.episodes, rng),
-        "vector8_nocopy": lambda: vector(8, args.episodes, False, rng),
-        "vector8_copy": lambda: vector(8, args.episodes, True, rng),
+        "rust_1": rust(1),
+        "vector_nocopy": vectors(nocopy, args.episodes, rng),
+        "vector_copy": vectors(hvacrl.VectorEnv(n, copy=True), args.episodes, rng),
+        "rust_1_after": rust(1),
+        "rust_all_cores": rust(threads),
+        "office7env": singles(hvacrl.Office7Env(), args.episodes, rng),
+        "gym_make": singles(gym.make("hvacrl/Office7-v0"), args.episodes, rng),
     }
     if os.path.exists(args.hvacrl):
-        work["rust_single_core"] = lambda: rust(args.hvacrl, args.episodes)["random"]
+        work["cli"] = lambda: cli(args.hvacrl, args.episodes)
     else:
-        print(f"(no {args.hvacrl}: build it with cargo build --release for the Rust figure)")
-    # Interleaved rounds: a machine whose speed drifts affects every figure alike.
+        print(f"(no {args.hvacrl}: build it with cargo build --release for the CLI's figure)")
     runs = {k: [] for k in work}
     for _ in range(args.rounds):
         for k, f in work.items():
             runs[k].append(f())
-    med = {k: float(np.median(v)) for k, v in runs.items()}
-    top = {k: float(np.max(v)) for k, v in runs.items()}
-    print(
-        f"hvacrl {hvacrl.__version__}, Python {sys.version.split()[0]}; VectorEnv(8) on "
-        f"{threads} threads; {args.rounds} rounds of {args.episodes} episodes; median (best)"
-    )
+    # The round's single-core reference: the mean of the figures before and after.
+    runs["rust_single_core"] = [(a + b) / 2 for a, b in zip(runs["rust_1"], runs["rust_1_after"])]
     names = {
+        "rust_single_core": "Rust, 1 core (in process)",
+        "rust_all_cores": f"Rust, {threads} at once, each",
+        "cli": "hvacrl bench sim (CLI, 1 core)",
+        "vector_nocopy": f"VectorEnv({n}, copy=False).step",
+        "vector_copy": f"VectorEnv({n}, copy=True).step",
         "office7env": "Office7Env.step",
         "gym_make": "gymnasium.make(...).step",
-        "vector8_nocopy": "VectorEnv(8, copy=False).step",
-        "vector8_copy": "VectorEnv(8, copy=True).step",
-        "rust_single_core": "Rust, hvacrl bench sim (1 core)",
     }
-    for k in work:
-        line = f"  {names[k]:<32} {med[k]:>10,.0f} ({top[k]:,.0f}) steps/s"
-        if k.startswith("vector8"):
-            line += f"   per core {med[k] / threads:,.0f} ({top[k] / threads:,.0f})"
+    print(
+        f"hvacrl {hvacrl.__version__}, Python {sys.version.split()[0]}; VectorEnv({n}) on "
+        f"{threads} threads; {args.rounds} rounds of {args.episodes} episodes; median (best)"
+    )
+    for k, name in names.items():
+        if k not in runs:
+            continue
+        v = runs[k]
+        line = f"  {name:<32} {np.median(v):>10,.0f} ({np.max(v):,.0f}) steps/s"
+        if k.startswith("vector"):
+            line += f"   per core {np.median(v) / threads:,.0f}"
         print(line)
-    if "rust_single_core" in runs:
+    for ref, against in (
+        ("rust_single_core", "the Rust single-core figure"),
+        ("rust_all_cores", f"Rust with {threads} at once"),
+    ):
         # The machine's speed drifts between rounds: compare within each round.
-        print("  per round, against the same round's Rust figure (median; every round):")
-        for k in work:
-            if k == "rust_single_core":
-                continue
-            per = threads if k.startswith("vector8") else 1
-            ratios = [v / per / r for v, r in zip(runs[k], runs["rust_single_core"])]
+        print(f"  against the same round's {against} (median of rounds; every round):")
+        for k in ("vector_nocopy", "vector_copy", "office7env", "gym_make"):
+            per = threads if k.startswith("vector") else 1
+            ratios = [v / per / r for v, r in zip(runs[k], runs[ref])]
             what = "per core" if per > 1 else "one env"
             print(
                 f"    {names[k]:<32} {what} {100 * float(np.median(ratios)):.0f} % "
@@ -120,7 +163,10 @@ def main() -> None:
             )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"threads": threads, "episodes": args.episodes, "runs": runs}, f, indent=2)
+            json.dump(
+                {"threads": threads, "num_envs": n, "episodes": args.episodes, "runs": runs},
+                f, indent=2,
+            )
 
 
 if __name__ == "__main__":

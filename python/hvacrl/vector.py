@@ -56,28 +56,15 @@ class VectorEnv(_GymVectorEnv):
         self.render_mode = None
         self._copy = copy
 
-    def _out(self, out=None):
-        obs, rew, term, trunc, info = out or self._core.buffers()
-        if self._copy:
-            return (
-                obs.copy(),
-                rew.copy(),
-                term.copy(),
-                trunc.copy(),
-                {k: v.copy() for k, v in info.items()},
-            )
-        return obs, rew, term, trunc, info
-
     def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
         """Reset every environment; environment ``i`` gets ``seed + i``."""
         _check_seed(seed)
         self._core.reset(seed=seed, day=_day_option(options))
-        obs, _, _, _, info = self._out()
+        obs, _, _, _, info = self._core.copies() if self._copy else self._core.buffers()
         return obs, {"day": info["day"], "minute": info["minute"]}
 
     def step(self, actions):
-        out = self._core.step(actions)
-        return self._out(out) if self._copy else out
+        return self._core.step(actions, self._copy)
 
     def action_masks(self) -> np.ndarray:
         """(n, 28) booleans: every environment's feasible levels."""

@@ -87,17 +87,17 @@ pub fn one(action: &Bound<'_, PyAny>) -> PyResult<JointAction> {
     from_f64(&values, "action")
 }
 
-/// `n` joint actions from `actions` (shape `(n, 7)`).
-pub fn batch(actions: &Bound<'_, PyAny>, n: usize) -> PyResult<Vec<JointAction>> {
+/// `n` joint actions from `actions` (shape `(n, 7)`) into `out` (emptied first).
+pub fn batch(actions: &Bound<'_, PyAny>, n: usize, out: &mut Vec<JointAction>) -> PyResult<()> {
+    out.clear();
     if let Ok(a) = actions.cast::<PyArray2<i64>>() {
         if a.shape() == [n, N_ZONES] {
             // SAFETY: as in `one`.
             if let Ok(s) = unsafe { a.as_slice() } {
-                return s
-                    .chunks_exact(N_ZONES)
-                    .enumerate()
-                    .map(|(i, row)| from_i64(row, &|| format!("actions[{i}]")))
-                    .collect();
+                for (i, row) in s.chunks_exact(N_ZONES).enumerate() {
+                    out.push(from_i64(row, &|| format!("actions[{i}]"))?);
+                }
+                return Ok(());
             }
         }
     }
@@ -113,8 +113,8 @@ pub fn batch(actions: &Bound<'_, PyAny>, n: usize) -> PyResult<Vec<JointAction>>
             rows.len()
         )));
     }
-    rows.iter()
-        .enumerate()
-        .map(|(i, row)| from_f64(row, &format!("actions[{i}]")))
-        .collect()
+    for (i, row) in rows.iter().enumerate() {
+        out.push(from_f64(row, &format!("actions[{i}]"))?);
+    }
+    Ok(())
 }

@@ -6,8 +6,14 @@
 //! microseconds on a virtual machine), so a pool whose threads sleep between steps loses
 //! most of the parallelism. Here the helpers spin for a while after each step (`spin`,
 //! `HVACRL_SPIN_US`, default 50 µs) watching for the next one, and only then sleep; the
-//! caller publishes a step by bumping an epoch, takes items itself, and waits for the
-//! helpers to finish theirs. Items are handed out one at a time from a shared counter.
+//! caller publishes a step by bumping an epoch, works on items itself, and waits for the
+//! helpers to finish theirs.
+//!
+//! Items are dealt in contiguous blocks, one per thread, which each thread takes from the
+//! front; a thread that has finished its block takes what is left of the others' from
+//! their backs (a helper the system has descheduled holds up nobody). Each block's cursor
+//! and the epoch have cache lines of their own, and a thread touches another's only when
+//! it steals, so the threads do not contend for lines while they work.
 //!
 //! A panic in a job is caught where it happens and comes back as the step's error: no
 //! thread is left waiting, and the panic does not cross into Python.
@@ -23,19 +29,69 @@ use std::time::{Duration, Instant};
 type JobFn<'a> = dyn Fn(usize) -> Result<(), String> + Sync + 'a;
 type Job<'a> = &'a JobFn<'a>;
 
+/// A value on cache lines of its own (two: the adjacent-line prefetcher pairs them).
+#[repr(align(128))]
+pub struct Padded<T>(pub T);
+
+impl<T> std::ops::Deref for Padded<T> {
+    type Target = T;
+    fn deref(&self) -> &T {
+        &self.0
+    }
+}
+
+/// A block of items, `[front, back)`, packed in one word so that its owner (taking from the
+/// front) and a thief (taking from the back) agree on every item with one CAS.
+struct Block(Padded<AtomicU64>);
+
+impl Block {
+    fn new() -> Block {
+        Block(Padded(AtomicU64::new(0)))
+    }
+
+    fn set(&self, front: u32, back: u32) {
+        self.0.store(
+            (u64::from(front) << 32) | u64::from(back),
+            Ordering::Release,
+        );
+    }
+
+    /// Take the item at the front (`steal`: at the back), if any is left.
+    fn take(&self, steal: bool) -> Option<usize> {
+        let mut v = self.0.load(Ordering::Acquire);
+        loop {
+            let (front, back) = ((v >> 32) as u32, v as u32);
+            if front >= back {
+                return None;
+            }
+            let (next, item) = if steal {
+                ((u64::from(front) << 32) | u64::from(back - 1), back - 1)
+            } else {
+                ((u64::from(front + 1) << 32) | u64::from(back), front)
+            };
+            match self
+                .0
+                .compare_exchange_weak(v, next, Ordering::AcqRel, Ordering::Acquire)
+            {
+                Ok(_) => return Some(item as usize),
+                Err(now) => v = now,
+            }
+        }
+    }
+}
+
 /// What the caller and the helpers share.
 struct Shared {
     /// Bumped once per step; helpers watch it.
-    epoch: AtomicU64,
+    epoch: Padded<AtomicU64>,
     /// The step's job (lifetime erased; see [`Team::run`]). Written by the caller only
     /// while no helper is in a step, before the epoch that publishes it; read by helpers
     /// only after they see that epoch.
     job: UnsafeCell<Option<JobPtr>>,
-    /// Items of the step, and the next one to take.
-    items: AtomicUsize,
-    next: AtomicUsize,
+    /// The step's items, one block per thread (the caller's first).
+    blocks: Vec<Block>,
     /// Helpers still working on the current step.
-    busy: AtomicUsize,
+    busy: Padded<AtomicUsize>,
     /// The first error of the step (`failed` says whether there is one).
     error: Mutex<Option<String>>,
     failed: AtomicBool,
@@ -59,21 +115,25 @@ unsafe impl Send for JobPtr {}
 unsafe impl Sync for Shared {}
 
 impl Shared {
-    /// Take items until none is left.
-    fn work(&self, job: Job<'_>) {
-        let n = self.items.load(Ordering::Acquire);
-        loop {
-            let i = self.next.fetch_add(1, Ordering::AcqRel);
-            if i >= n {
-                return;
+    /// Thread `me`'s part of a step: its own block from the front, then what is left of
+    /// the others' from their backs.
+    fn work(&self, me: usize, job: Job<'_>) {
+        let t = self.blocks.len();
+        for k in 0..t {
+            let (block, steal) = (&self.blocks[(me + k) % t], k > 0);
+            while let Some(i) = block.take(steal) {
+                self.run_one(i, job);
             }
-            let outcome = catch_unwind(AssertUnwindSafe(|| job(i)))
-                .unwrap_or_else(|p| Err(format!("environment {i} panicked: {}", panic_text(&p))));
-            if let Err(e) = outcome {
-                let mut slot = self.error.lock().unwrap_or_else(PoisonError::into_inner);
-                slot.get_or_insert(e);
-                self.failed.store(true, Ordering::Release);
-            }
+        }
+    }
+
+    fn run_one(&self, i: usize, job: Job<'_>) {
+        let outcome = catch_unwind(AssertUnwindSafe(|| job(i)))
+            .unwrap_or_else(|p| Err(format!("environment {i} panicked: {}", panic_text(&p))));
+        if let Err(e) = outcome {
+            let mut slot = self.error.lock().unwrap_or_else(PoisonError::into_inner);
+            slot.get_or_insert(e);
+            self.failed.store(true, Ordering::Release);
         }
     }
 }
@@ -85,9 +145,9 @@ fn panic_text(p: &Box<dyn std::any::Any + Send>) -> String {
         .unwrap_or_else(|| "(no message)".into())
 }
 
-/// A helper's loop; `seen` is the epoch when it was made (a step published before the
-/// thread got going is still its to join).
-fn helper(shared: Arc<Shared>, mut seen: u64) {
+/// Helper `me`'s loop (`me` ≥ 1: its block); `seen` is the epoch when it was made (a step
+/// published before the thread got going is still its to join).
+fn helper(shared: Arc<Shared>, me: usize, mut seen: u64) {
     loop {
         // Spin for the next step, then sleep.
         let start = Instant::now();
@@ -127,7 +187,7 @@ fn helper(shared: Arc<Shared>, mut seen: u64) {
             // SAFETY: `Team::run` waits for `busy` to reach zero before it returns, so the
             // closure is alive here.
             let f = unsafe { &*ptr };
-            shared.work(f);
+            shared.work(me, f);
         }
         shared.busy.fetch_sub(1, Ordering::AcqRel);
     }
@@ -147,11 +207,11 @@ impl Team {
             .and_then(|v| v.parse::<u64>().ok())
             .unwrap_or(50);
         let shared = Arc::new(Shared {
-            epoch: AtomicU64::new(0),
+            epoch: Padded(AtomicU64::new(0)),
             job: UnsafeCell::new(None),
-            items: AtomicUsize::new(0),
-            next: AtomicUsize::new(0),
-            busy: AtomicUsize::new(0),
+            // A helper that fails to start leaves its block to be stolen by the others.
+            blocks: (0..threads.max(1)).map(|_| Block::new()).collect(),
+            busy: Padded(AtomicUsize::new(0)),
             error: Mutex::new(None),
             failed: AtomicBool::new(false),
             wake: Condvar::new(),
@@ -165,7 +225,7 @@ impl Team {
                 let s = shared.clone();
                 std::thread::Builder::new()
                     .name(format!("hvacrl-vec-{i}"))
-                    .spawn(move || helper(s, 0))
+                    .spawn(move || helper(s, i, 0))
                     .ok()
             })
             .collect();
@@ -180,6 +240,12 @@ impl Team {
     /// Run `job(i)` for every `i < items`, spread over the team; the first error, if any.
     pub fn run(&self, items: usize, job: Job<'_>) -> Result<(), String> {
         let s = &*self.shared;
+        let Ok(n) = u32::try_from(items) else {
+            return Err(format!(
+                "{items} items: a team runs at most {} at once",
+                u32::MAX
+            ));
+        };
         if self.helpers.is_empty() || items <= 1 {
             for i in 0..items {
                 catch_unwind(AssertUnwindSafe(|| job(i))).unwrap_or_else(|p| {
@@ -197,15 +263,18 @@ impl Team {
         // SAFETY: no helper is in a step (the last run waited for `busy` == 0), so none
         // reads `job` until the epoch below publishes it.
         unsafe { *s.job.get() = Some(ptr) };
-        s.items.store(items, Ordering::Release);
-        s.next.store(0, Ordering::Release);
+        let t = s.blocks.len() as u64;
+        for (k, block) in s.blocks.iter().enumerate() {
+            let edge = |k: u64| (u64::from(n) * k / t) as u32;
+            block.set(edge(k as u64), edge(k as u64 + 1));
+        }
         s.busy.store(self.helpers.len(), Ordering::Release);
         s.epoch.fetch_add(1, Ordering::SeqCst);
         if s.sleepers.load(Ordering::SeqCst) > 0 {
             let _guard = s.sleep.lock().unwrap_or_else(PoisonError::into_inner);
             s.wake.notify_all();
         }
-        s.work(job);
+        s.work(0, job);
         while s.busy.load(Ordering::Acquire) > 0 {
             std::hint::spin_loop();
         }

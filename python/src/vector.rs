@@ -12,6 +12,7 @@ use std::sync::Arc;
 use hvacrl_schema::layout::{ObsWindow, OBS_DIM};
 use hvacrl_schema::{JointAction, N_ZONES};
 use hvacrl_sim::env::StepOut;
+use hvacrl_sim::throughput::{sim_throughput, Workload};
 use hvacrl_sim::SimError;
 use numpy::ndarray::{Array1, Array2};
 use numpy::{PyArray1, PyArray2};
@@ -21,13 +22,13 @@ use pyo3::types::PyDict;
 use crate::env::{entropy, flat_masks, seed_of};
 use crate::errors;
 use crate::slot::Slot;
-use crate::team::{Cells, Team};
+use crate::team::{Cells, Padded, Team};
 use crate::world::World;
 
 /// The arrays a step writes: Rust's memory, allocated once and never reallocated, which
 /// Python sees through NumPy views whose base object is the `VecCore` (so the memory
-/// outlives every view). Rust writes them only while it holds the GIL, so no Python code
-/// reads them half-written; writing needs no borrow bookkeeping per array and step.
+/// outlives every view). Writing them needs no borrow bookkeeping per array and step; see
+/// [`for_each_env`] for what a Python thread that reads them meanwhile sees.
 struct Storage {
     obs: Array2<f32>,
     rewards: Array1<f64>,
@@ -58,26 +59,45 @@ impl Storage {
     }
 }
 
-/// Environment `i`'s rows of the arrays.
+/// Environment `i`'s one-number results. The arrays of these hold all n environments in
+/// a cache line or two, so the threads do not write them there (each write would take the
+/// line from the other thread): each environment's go to a line of its own, and the caller
+/// copies them into the arrays after the step ([`Storage::set_scalars`]).
+#[derive(Clone, Copy, Default)]
+struct Scalars {
+    reward: f64,
+    terminated: bool,
+    truncated: bool,
+    minute: i64,
+    day: i64,
+}
+
+impl Storage {
+    fn set_scalars(&mut self, scalars: &[Padded<Scalars>]) {
+        for (i, s) in scalars.iter().enumerate() {
+            self.rewards[i] = s.reward;
+            self.terminated[i] = s.terminated;
+            self.truncated[i] = s.truncated;
+            self.minute[i] = s.minute;
+            self.day[i] = s.day;
+        }
+    }
+}
+
+/// Environment `i`'s rows of the arrays (the rows of different environments share a cache
+/// line only at their ends) and its scalars.
 struct Row<'a> {
     obs: &'a mut [f32],
-    reward: &'a mut f64,
-    terminated: &'a mut bool,
-    truncated: &'a mut bool,
     ppd: &'a mut [f64],
     abs_pmv: &'a mut [f64],
     temp: &'a mut [f64],
     power: &'a mut [f64],
-    minute: &'a mut i64,
-    day: &'a mut i64,
+    scalars: &'a mut Scalars,
 }
 
 impl Row<'_> {
     fn stepped(&mut self, s: &StepOut, day: usize) {
         self.obs.copy_from_slice(&s.obs);
-        *self.reward = s.reward;
-        *self.terminated = s.done && !s.truncated;
-        *self.truncated = s.truncated;
         let i = &s.info;
         for z in 0..N_ZONES {
             self.ppd[z] = i.zone_ppd[z];
@@ -86,38 +106,39 @@ impl Row<'_> {
         }
         self.power
             .copy_from_slice(&[i.fan_kw, i.pump_kw, i.plant_kw, i.total_kw]);
-        *self.minute = i64::from(i.minute);
-        *self.day = day as i64;
+        *self.scalars = Scalars {
+            reward: s.reward,
+            terminated: s.done && !s.truncated,
+            truncated: s.truncated,
+            minute: i64::from(i.minute),
+            day: day as i64,
+        };
     }
 
     /// A new episode's first observation: reward 0, no comfort or power yet.
     fn reset(&mut self, slot: &Slot) {
         self.obs.copy_from_slice(slot.env.obs());
-        *self.reward = 0.0;
-        *self.terminated = false;
-        *self.truncated = false;
         self.ppd.fill(0.0);
         self.abs_pmv.fill(0.0);
         self.temp.copy_from_slice(slot.env.building().temps());
         self.power.fill(0.0);
-        *self.minute = i64::from(slot.env.minute_of_day());
-        *self.day = slot.day as i64;
+        *self.scalars = Scalars {
+            minute: i64::from(slot.env.minute_of_day()),
+            day: slot.day as i64,
+            ..Scalars::default()
+        };
     }
 }
 
-/// Raw access to the arrays of [`Storage`] by environment: each environment's rows are
-/// written by the one thread that steps it.
+/// Raw access to the row arrays of [`Storage`] and the scalars by environment: each
+/// environment's are written by the one thread that steps it.
 struct Rows {
     obs: *mut f32,
-    reward: *mut f64,
-    terminated: *mut bool,
-    truncated: *mut bool,
     ppd: *mut f64,
     abs_pmv: *mut f64,
     temp: *mut f64,
     power: *mut f64,
-    minute: *mut i64,
-    day: *mut i64,
+    scalars: *mut Padded<Scalars>,
     n: usize,
 }
 
@@ -125,19 +146,21 @@ struct Rows {
 unsafe impl Sync for Rows {}
 
 impl Rows {
-    fn new(st: &mut Storage) -> Rows {
+    fn new(st: &mut Storage, scalars: &mut [Padded<Scalars>]) -> Rows {
         let n = st.rewards.len();
+        assert_eq!(
+            scalars.len(),
+            n,
+            "scalars of {} environments for {n}",
+            scalars.len()
+        );
         Rows {
             obs: st.obs.as_mut_ptr(),
-            reward: st.rewards.as_mut_ptr(),
-            terminated: st.terminated.as_mut_ptr(),
-            truncated: st.truncated.as_mut_ptr(),
             ppd: st.ppd.as_mut_ptr(),
             abs_pmv: st.abs_pmv.as_mut_ptr(),
             temp: st.zone_temp_c.as_mut_ptr(),
             power: st.power_kw.as_mut_ptr(),
-            minute: st.minute.as_mut_ptr(),
-            day: st.day.as_mut_ptr(),
+            scalars: scalars.as_mut_ptr(),
             n,
         }
     }
@@ -156,18 +179,30 @@ impl Rows {
             use std::slice::from_raw_parts_mut as rows;
             Row {
                 obs: rows(self.obs.add(i * OBS_DIM), OBS_DIM),
-                reward: &mut *self.reward.add(i),
-                terminated: &mut *self.terminated.add(i),
-                truncated: &mut *self.truncated.add(i),
                 ppd: rows(self.ppd.add(i * N_ZONES), N_ZONES),
                 abs_pmv: rows(self.abs_pmv.add(i * N_ZONES), N_ZONES),
                 temp: rows(self.temp.add(i * N_ZONES), N_ZONES),
                 power: rows(self.power.add(i * 4), 4),
-                minute: &mut *self.minute.add(i),
-                day: &mut *self.day.add(i),
+                scalars: &mut (*self.scalars.add(i)).0,
             }
         }
     }
+}
+
+/// The results tuple `(obs, rewards, terminated, truncated, info)` of `arrays`, in the
+/// order of [`Storage`]'s fields.
+fn results<'py>(py: Python<'py>, arrays: [Bound<'py, PyAny>; 10]) -> PyResult<Bound<'py, PyAny>> {
+    let [obs, rewards, terminated, truncated, ppd, abs_pmv, temp, power, minute, day] = arrays;
+    let info = PyDict::new(py);
+    info.set_item("ppd", ppd)?;
+    info.set_item("abs_pmv", abs_pmv)?;
+    info.set_item("zone_temp_c", temp)?;
+    info.set_item("power_kw", power)?;
+    info.set_item("minute", minute)?;
+    info.set_item("day", day)?;
+    Ok((obs, rewards, terminated, truncated, info)
+        .into_pyobject(py)?
+        .into_any())
 }
 
 /// Threads a vector env steps on: `RAYON_NUM_THREADS` (the same knob as the rest of
@@ -188,30 +223,42 @@ fn threads_for(n: usize) -> usize {
 /// The writes happen with the GIL released. A Python thread that reads the arrays while
 /// another steps the environment sees some rows old and some new, as with any NumPy array
 /// an extension fills without the GIL; hvacrl's own classes never do.
-fn for_each_env<F>(team: &Team, slots: &mut [Slot], storage: &mut Storage, f: F) -> PyResult<()>
+fn for_each_env<F>(team: &Team, envs: &mut Envs, f: F) -> PyResult<()>
 where
     F: Fn(usize, &mut Slot, &mut Row<'_>) -> Result<(), SimError> + Sync,
 {
-    let n = slots.len();
-    let slots = Cells::new(slots);
-    let rows = Rows::new(storage);
+    let n = envs.slots.len();
+    let slots = Cells::new(&mut envs.slots);
+    let rows = Rows::new(&mut envs.storage, &mut envs.scalars);
     let job = |i: usize| {
-        // SAFETY: the team hands out each index once per run, and `storage` is borrowed
-        // mutably for the whole run.
+        // SAFETY: the team hands out each index once per run, and `storage` and `scalars`
+        // are borrowed mutably for the whole run.
         let (slot, mut row) = unsafe { (slots.get(i), rows.row(i)) };
         f(i, slot, &mut row).map_err(|e| format!("environment {i}: {}", errors::chain(&e)))
     };
-    team.run(n, &job).map_err(errors::value)
+    let done = team.run(n, &job).map_err(errors::value);
+    envs.storage.set_scalars(&envs.scalars);
+    done
+}
+
+/// The environments and what they write.
+struct Envs {
+    slots: Vec<Slot>,
+    storage: Storage,
+    scalars: Vec<Padded<Scalars>>,
 }
 
 #[pyclass(module = "hvacrl._hvacrl")]
 pub struct VecCore {
     world: Arc<World>,
-    slots: Vec<Slot>,
-    storage: Storage,
+    envs: Envs,
     team: Team,
     /// The tuple `buffers` made (views of `storage`), which `step` returns.
     views: Option<Py<PyAny>>,
+    /// Whether `reset` has run (`step` before it is refused, as Gymnasium's envs refuse it).
+    reset_done: bool,
+    /// The step's actions (kept to reuse the allocation).
+    actions: Vec<JointAction>,
 }
 
 #[pymethods]
@@ -239,58 +286,75 @@ impl VecCore {
             .map_err(errors::sim)?;
         Ok(VecCore {
             world,
-            slots,
-            storage: Storage::new(n),
+            envs: Envs {
+                slots,
+                storage: Storage::new(n),
+                scalars: (0..n).map(|_| Padded(Scalars::default())).collect(),
+            },
             team: Team::new(threads_for(n)),
             views: None,
+            reset_done: false,
+            actions: Vec::with_capacity(n),
         })
     }
 
     /// Number of environments.
     fn __len__(&self) -> usize {
-        self.slots.len()
+        self.envs.slots.len()
     }
 
     /// The arrays every step writes: `(obs, rewards, terminated, truncated, info)`, `info`
     /// a dict of arrays (`ppd`, `abs_pmv`, `zone_temp_c`: (n, 7); `power_kw`: (n, 4) fans,
-    /// pump, plant, total; `minute`, `day`: (n,), `day` an index into `dates`).
+    /// pump, plant, total; `minute`, `day`: (n,), `day` an index into `dates`). The next
+    /// step overwrites them.
     fn buffers<'py>(this: Bound<'py, Self>) -> PyResult<Bound<'py, PyAny>> {
         let py = this.py();
-        if let Some(v) = &this.borrow().views {
+        let me = this.try_borrow()?;
+        if let Some(v) = &me.views {
             return Ok(v.bind(py).clone());
         }
-        let me = this.borrow();
-        let st = &me.storage;
+        let st = &me.envs.storage;
         let base = || this.clone().into_any();
         // SAFETY: the views' base is this object, so the memory outlives them, and the
         // arrays of `storage` are never reallocated (only their elements are written).
-        let (obs, rewards, terminated, truncated, ppd, abs_pmv, temp, power, minute, day) = unsafe {
-            (
-                PyArray2::borrow_from_array(&st.obs, base()),
-                PyArray1::borrow_from_array(&st.rewards, base()),
-                PyArray1::borrow_from_array(&st.terminated, base()),
-                PyArray1::borrow_from_array(&st.truncated, base()),
-                PyArray2::borrow_from_array(&st.ppd, base()),
-                PyArray2::borrow_from_array(&st.abs_pmv, base()),
-                PyArray2::borrow_from_array(&st.zone_temp_c, base()),
-                PyArray2::borrow_from_array(&st.power_kw, base()),
-                PyArray1::borrow_from_array(&st.minute, base()),
-                PyArray1::borrow_from_array(&st.day, base()),
-            )
+        let arrays = unsafe {
+            [
+                PyArray2::borrow_from_array(&st.obs, base()).into_any(),
+                PyArray1::borrow_from_array(&st.rewards, base()).into_any(),
+                PyArray1::borrow_from_array(&st.terminated, base()).into_any(),
+                PyArray1::borrow_from_array(&st.truncated, base()).into_any(),
+                PyArray2::borrow_from_array(&st.ppd, base()).into_any(),
+                PyArray2::borrow_from_array(&st.abs_pmv, base()).into_any(),
+                PyArray2::borrow_from_array(&st.zone_temp_c, base()).into_any(),
+                PyArray2::borrow_from_array(&st.power_kw, base()).into_any(),
+                PyArray1::borrow_from_array(&st.minute, base()).into_any(),
+                PyArray1::borrow_from_array(&st.day, base()).into_any(),
+            ]
         };
-        let info = PyDict::new(py);
-        info.set_item("ppd", ppd)?;
-        info.set_item("abs_pmv", abs_pmv)?;
-        info.set_item("zone_temp_c", temp)?;
-        info.set_item("power_kw", power)?;
-        info.set_item("minute", minute)?;
-        info.set_item("day", day)?;
-        let views = (obs, rewards, terminated, truncated, info)
-            .into_pyobject(py)?
-            .into_any();
+        let views = results(py, arrays)?;
         drop(me);
-        this.borrow_mut().views = Some(views.clone().unbind());
+        this.try_borrow_mut()?.views = Some(views.clone().unbind());
         Ok(views)
+    }
+
+    /// What [`buffers`](Self::buffers) holds, copied into new arrays.
+    fn copies<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let st = &self.envs.storage;
+        results(
+            py,
+            [
+                PyArray2::from_array(py, &st.obs).into_any(),
+                PyArray1::from_array(py, &st.rewards).into_any(),
+                PyArray1::from_array(py, &st.terminated).into_any(),
+                PyArray1::from_array(py, &st.truncated).into_any(),
+                PyArray2::from_array(py, &st.ppd).into_any(),
+                PyArray2::from_array(py, &st.abs_pmv).into_any(),
+                PyArray2::from_array(py, &st.zone_temp_c).into_any(),
+                PyArray2::from_array(py, &st.power_kw).into_any(),
+                PyArray1::from_array(py, &st.minute).into_any(),
+                PyArray1::from_array(py, &st.day).into_any(),
+            ],
+        )
     }
 
     /// Reset every environment: environment `i` with seed `seed + i` (Gymnasium's
@@ -305,31 +369,50 @@ impl VecCore {
         let seed = seed_of(seed.as_ref())?;
         let day = day.map(|d| self.world.day_index(d)).transpose()?;
         let world = self.world.clone();
-        let (team, slots, storage) = (&self.team, &mut self.slots, &mut self.storage);
+        let (team, envs) = (&self.team, &mut self.envs);
         py.detach(|| {
-            for_each_env(team, slots, storage, |i, slot, row| {
+            for_each_env(team, envs, |i, slot, row| {
                 slot.reset(&world, seed.map(|s| s.wrapping_add(i as u64)), day)?;
                 row.reset(slot);
                 Ok(())
             })
-        })
+        })?;
+        self.reset_done = true;
+        Ok(())
     }
 
-    /// Step every environment with its row of `actions` ((n, 7) fan levels); results in
-    /// the buffers, whose tuple (`buffers()`) it returns.
-    fn step(this: Bound<'_, Self>, actions: &Bound<'_, PyAny>) -> PyResult<Py<PyAny>> {
+    /// Step every environment with its row of `actions` ((n, 7) fan levels); the results
+    /// are in the buffers, whose tuple (`buffers()`) it returns, or with `copy` in new
+    /// arrays (`copies()`).
+    #[pyo3(signature = (actions, copy=false))]
+    fn step<'py>(
+        this: Bound<'py, Self>,
+        actions: &Bound<'py, PyAny>,
+        copy: bool,
+    ) -> PyResult<Bound<'py, PyAny>> {
         let py = this.py();
-        let views = match &this.borrow().views {
-            Some(v) => v.clone_ref(py),
-            None => Self::buffers(this.clone())?.unbind(),
+        if copy {
+            let mut me = this.try_borrow_mut()?;
+            me.step_inner(py, actions)?;
+            return me.copies(py);
+        }
+        // `try_`: another Python thread stepping this env meanwhile gets an exception.
+        let views = this
+            .try_borrow()?
+            .views
+            .as_ref()
+            .map(|v| v.bind(py).clone());
+        let views = match views {
+            Some(v) => v,
+            None => Self::buffers(this.clone())?,
         };
-        this.borrow_mut().step_inner(py, actions)?;
+        this.try_borrow_mut()?.step_inner(py, actions)?;
         Ok(views)
     }
 
     /// The feasible levels of every environment's state: (n, 28) booleans.
     fn action_masks<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<bool>>> {
-        let windows: Vec<ObsWindow> = self.slots.iter().map(|s| *s.env.obs()).collect();
+        let windows: Vec<ObsWindow> = self.envs.slots.iter().map(|s| *s.env.obs()).collect();
         let world = self.world.clone();
         let masks = py.detach(|| world.masks(&windows))?;
         flat_masks(py, &masks)
@@ -344,7 +427,48 @@ impl VecCore {
     /// Control steps per episode.
     #[getter]
     fn steps_per_episode(&self) -> u32 {
-        self.slots[0].env.steps_per_episode()
+        self.envs.slots[0].env.steps_per_episode()
+    }
+
+    /// The benchmark's Rust reference (`examples/bench.py`): control steps/s of one
+    /// environment of this configuration stepped by a Rust loop with no Python in it,
+    /// uniformly random joint actions drawn beforehand on `episodes` training days; the
+    /// code of `hvacrl bench sim` (its random workload), run in this process with the GIL
+    /// released. With `copies` > 1, that many run at once, one thread each: the mean of
+    /// their rates.
+    #[pyo3(signature = (episodes=200, copies=1))]
+    fn rust_steps_per_s(&self, py: Python<'_>, episodes: u32, copies: usize) -> PyResult<f64> {
+        if episodes == 0 || copies == 0 {
+            return Err(errors::value(format!(
+                "episodes = {episodes}, copies = {copies}: expected at least one of each"
+            )));
+        }
+        let world = &*self.world;
+        let one = || {
+            sim_throughput(
+                &world.cfg,
+                world.library.clone(),
+                Workload::Random,
+                episodes,
+                0,
+            )
+            .map(|b| b.control_steps_per_s)
+            .map_err(|e| errors::chain(&e))
+        };
+        let rates = py
+            .detach(|| {
+                std::thread::scope(|s| {
+                    let runs: Vec<_> = (0..copies).map(|_| s.spawn(one)).collect();
+                    runs.into_iter()
+                        .map(|r| {
+                            r.join()
+                                .unwrap_or_else(|_| Err("a benchmark thread panicked".into()))
+                        })
+                        .collect::<Result<Vec<f64>, String>>()
+                })
+            })
+            .map_err(errors::value)?;
+        Ok(rates.iter().sum::<f64>() / rates.len() as f64)
     }
 
     /// Threads the environments are stepped on, the caller's included.
@@ -356,16 +480,19 @@ impl VecCore {
 
 impl VecCore {
     fn step_inner(&mut self, py: Python<'_>, actions: &Bound<'_, PyAny>) -> PyResult<()> {
-        let acts: Vec<JointAction> = crate::actions::batch(actions, self.slots.len())?;
-        let world = self.world.clone();
-        let (team, slots, storage) = (&self.team, &mut self.slots, &mut self.storage);
+        if !self.reset_done {
+            return Err(errors::sim(SimError::NotReset));
+        }
+        crate::actions::batch(actions, self.envs.slots.len(), &mut self.actions)?;
+        let (world, acts) = (&*self.world, &self.actions);
+        let (team, envs) = (&self.team, &mut self.envs);
         py.detach(|| {
-            for_each_env(team, slots, storage, |i, slot, row| {
+            for_each_env(team, envs, |i, slot, row| {
                 if slot.running {
                     let out = slot.step(acts[i])?;
                     row.stepped(&out, slot.day);
                 } else {
-                    slot.reset(&world, None, None)?;
+                    slot.reset(world, None, None)?;
                     row.reset(slot);
                 }
                 Ok(())

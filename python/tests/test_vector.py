@@ -8,10 +8,16 @@ import pytest
 import hvacrl
 
 
-def test_the_vector_env_equals_n_single_envs():
-    n, steps = 3, 260  # past two episode ends, through the autoreset
+# (environments, threads, copy): two threads on blocks of 1 and 2, and three on blocks of
+# 2, 3 and 3 (more threads than CI's two cores: they steal each other's environments
+# whenever one of them is descheduled). CI sets RAYON_NUM_THREADS=1 for everything else.
+@pytest.mark.parametrize("n,threads,copy", [(3, 2, True), (8, 3, False)])
+def test_the_vector_env_equals_n_single_envs(monkeypatch, n, threads, copy):
+    steps = 260  # past two episode ends, through the autoreset
+    monkeypatch.setenv("RAYON_NUM_THREADS", str(threads))
     cfg = {"episodes": {"initial_temp_noise_c": 0.3}}
-    vec = hvacrl.VectorEnv(n, config=cfg)
+    vec = hvacrl.VectorEnv(n, config=cfg, copy=copy)
+    assert vec._core.threads == threads
     singles = [hvacrl.Office7Env(config=cfg) for _ in range(n)]
     obs, info = vec.reset(seed=40)
     want = np.stack([e.reset(seed=40 + i)[0] for i, e in enumerate(singles)])
@@ -56,6 +62,18 @@ def test_spaces_masks_and_copies():
     o1, _ = shared.reset(seed=0)
     o2, *_ = shared.step(np.zeros((2, 7), dtype=np.int64))
     assert o1 is o2  # no copy: the arrays Rust writes
+    fresh = hvacrl.VectorEnv(2)
+    o3, i3 = fresh.reset(seed=0)
+    o4, _, _, _, i4 = fresh.step(np.zeros((2, 7), dtype=np.int64))
+    assert o3 is not o4 and i3["minute"] is not i4["minute"]
+    assert not np.array_equal(o3, o4)  # the reset's observation was not overwritten
+    assert o4.flags.writeable and o4.flags.c_contiguous and o4.flags.owndata
+
+
+def test_step_before_reset_is_refused():
+    for vec in (hvacrl.VectorEnv(2), hvacrl._hvacrl.VecCore(2)):
+        with pytest.raises(RuntimeError, match=r"call reset\(\) before step\(\)"):
+            vec.step(np.zeros((2, 7), dtype=np.int64))
 
 
 def test_bad_actions_are_refused_by_row_and_element():
@@ -81,3 +99,11 @@ def test_make_vec_gives_the_rust_vector_env():
     obs, _ = vec.reset(seed=5)
     single = hvacrl.Office7Env(task="paper")
     assert np.array_equal(obs[1], single.reset(seed=6)[0])
+
+
+def test_the_benchmark_reference_runs_the_rust_loop():
+    core = hvacrl.VectorEnv(2)._core
+    assert core.rust_steps_per_s(1) > 0
+    assert core.rust_steps_per_s(1, copies=2) > 0
+    with pytest.raises(ValueError, match="episodes = 0"):
+        core.rust_steps_per_s(0)

@@ -36,6 +36,7 @@ pub mod plot;
 pub mod policy;
 pub mod record;
 pub mod thermal;
+pub mod throughput;
 pub mod water;
 
 pub use error::SimError;

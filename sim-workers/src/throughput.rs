@@ -1,17 +1,18 @@
 //! Simulator throughput: control steps per second for one environment, and where the time
-//! goes (hydraulics, comfort, zones and water loop).
+//! goes (hydraulics, comfort, zones and water loop). `hvacrl bench sim` prints it, and the
+//! Python package's benchmark measures it in its own process as the Rust reference.
 
 use std::sync::Arc;
 use std::time::Instant;
 
+use crate::building::Building;
+use crate::comfort::ComfortModel;
+use crate::env::Env;
+use crate::episode::DayLibrary;
+use crate::policy::record_action;
+use crate::{SimError, N_ZONES};
 use hvacrl_config::Config;
 use hvacrl_schema::{JointAction, Mask, Rng};
-use hvacrl_sim::building::Building;
-use hvacrl_sim::comfort::ComfortModel;
-use hvacrl_sim::env::Env;
-use hvacrl_sim::episode::DayLibrary;
-use hvacrl_sim::policy::record_action;
-use hvacrl_sim::{SimError, N_ZONES};
 use serde::Serialize;
 
 /// Which actions drive the benchmark.
