@@ -27,7 +27,8 @@ class VectorEnv(_GymVectorEnv):
 
     Autoreset is Gymnasium's "next step": the step after an episode ends resets that
     environment (its action ignored), returning the new episode's first observation with
-    reward 0.
+    reward 0. A step that raises names the environment that failed; the others have
+    stepped, and the one that failed starts a new episode at the next step.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}

@@ -115,6 +115,21 @@ unsafe impl Send for JobPtr {}
 unsafe impl Sync for Shared {}
 
 impl Shared {
+    /// The step's first error, cleared for the next step.
+    fn first_error(&self) -> Result<(), String> {
+        if self.failed.swap(false, Ordering::AcqRel) {
+            if let Some(e) = self
+                .error
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .take()
+            {
+                return Err(e);
+            }
+        }
+        Ok(())
+    }
+
     /// Thread `me`'s part of a step: its own block from the front, then what is left of
     /// the others' from their backs.
     fn work(&self, me: usize, job: Job<'_>) {
@@ -127,9 +142,10 @@ impl Shared {
         }
     }
 
+    /// Run item `i`, keeping the step's first error (a panic is one).
     fn run_one(&self, i: usize, job: Job<'_>) {
         let outcome = catch_unwind(AssertUnwindSafe(|| job(i)))
-            .unwrap_or_else(|p| Err(format!("environment {i} panicked: {}", panic_text(&p))));
+            .unwrap_or_else(|p| Err(format!("environment {i} panicked: {}", panic_message(p))));
         if let Err(e) = outcome {
             let mut slot = self.error.lock().unwrap_or_else(PoisonError::into_inner);
             slot.get_or_insert(e);
@@ -138,11 +154,18 @@ impl Shared {
     }
 }
 
-fn panic_text(p: &Box<dyn std::any::Any + Send>) -> String {
-    p.downcast_ref::<&str>()
+/// A panic's message. The payload is dropped here, where a `Drop` of its own that panics
+/// cannot unwind out of a step (its second payload is leaked instead).
+pub fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
+    let text = p
+        .downcast_ref::<&str>()
         .map(|s| s.to_string())
         .or_else(|| p.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "(no message)".into())
+        .unwrap_or_else(|| "(no message)".into());
+    if let Err(again) = catch_unwind(AssertUnwindSafe(move || drop(p))) {
+        std::mem::forget(again);
+    }
+    text
 }
 
 /// Helper `me`'s loop (`me` ≥ 1: its block); `seen` is the epoch when it was made (a step
@@ -237,8 +260,10 @@ impl Team {
         self.helpers.len() + 1
     }
 
-    /// Run `job(i)` for every `i < items`, spread over the team; the first error, if any.
-    pub fn run(&self, items: usize, job: Job<'_>) -> Result<(), String> {
+    /// Run `job(i)` for every `i < items`, spread over the team; the first error, if any
+    /// (every item runs, whether or not another failed). `&mut`: one step at a time, and
+    /// no job can start another on the same team.
+    pub fn run(&mut self, items: usize, job: Job<'_>) -> Result<(), String> {
         let s = &*self.shared;
         let Ok(n) = u32::try_from(items) else {
             return Err(format!(
@@ -248,20 +273,20 @@ impl Team {
         };
         if self.helpers.is_empty() || items <= 1 {
             for i in 0..items {
-                catch_unwind(AssertUnwindSafe(|| job(i))).unwrap_or_else(|p| {
-                    Err(format!("environment {i} panicked: {}", panic_text(&p)))
-                })?;
+                s.run_one(i, job);
             }
-            return Ok(());
+            return s.first_error();
         }
-        // SAFETY (the lifetime erasure): this function does not return before every helper
-        // has left the step (`busy` back to zero), and none touches the job after that.
+        // SAFETY (the lifetime erasure): this function does not return (nor unwind: jobs'
+        // panics and their payloads are caught in `run_one`) before every helper has left
+        // the step (`busy` back to zero), and none touches the job after that.
         let erased: *const JobFn<'_> = job;
         let ptr = JobPtr(unsafe {
             std::mem::transmute::<*const JobFn<'_>, *const JobFn<'static>>(erased)
         });
-        // SAFETY: no helper is in a step (the last run waited for `busy` == 0), so none
-        // reads `job` until the epoch below publishes it.
+        // SAFETY: no helper is in a step (the last run waited for `busy` == 0, and `&mut
+        // self` rules out another run meanwhile), so none reads `job` until the epoch below
+        // publishes it.
         unsafe { *s.job.get() = Some(ptr) };
         let t = s.blocks.len() as u64;
         for (k, block) in s.blocks.iter().enumerate() {
@@ -280,17 +305,7 @@ impl Team {
         }
         // SAFETY: every helper is out of the step.
         unsafe { *s.job.get() = None };
-        if s.failed.swap(false, Ordering::AcqRel) {
-            if let Some(e) = s
-                .error
-                .lock()
-                .unwrap_or_else(PoisonError::into_inner)
-                .take()
-            {
-                return Err(e);
-            }
-        }
-        Ok(())
+        s.first_error()
     }
 }
 

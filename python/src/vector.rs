@@ -6,6 +6,7 @@
 //! (Gymnasium's "next step" autoreset): that step ignores the environment's action and
 //! returns the new episode's first observation with reward 0.
 
+use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -22,7 +23,7 @@ use pyo3::types::PyDict;
 use crate::env::{entropy, flat_masks, seed_of};
 use crate::errors;
 use crate::slot::Slot;
-use crate::team::{Cells, Padded, Team};
+use crate::team::{panic_message, Cells, Padded, Team};
 use crate::world::World;
 
 /// The arrays a step writes: Rust's memory, allocated once and never reallocated, which
@@ -73,13 +74,32 @@ struct Scalars {
 }
 
 impl Storage {
+    /// Write the scalars into the arrays. Written through raw pointers, never read: Python
+    /// can put any byte into the arrays' memory (a `bool` 2 through a `uint8` view), which
+    /// no Rust reference may point at.
     fn set_scalars(&mut self, scalars: &[Padded<Scalars>]) {
+        assert_eq!(
+            scalars.len(),
+            self.rewards.len(),
+            "scalars for every environment"
+        );
+        let (reward, terminated, truncated, minute, day) = (
+            self.rewards.as_mut_ptr(),
+            self.terminated.as_mut_ptr(),
+            self.truncated.as_mut_ptr(),
+            self.minute.as_mut_ptr(),
+            self.day.as_mut_ptr(),
+        );
         for (i, s) in scalars.iter().enumerate() {
-            self.rewards[i] = s.reward;
-            self.terminated[i] = s.terminated;
-            self.truncated[i] = s.truncated;
-            self.minute[i] = s.minute;
-            self.day[i] = s.day;
+            // SAFETY: every array has one element per environment (`Storage::new`), `i` is
+            // in bounds (checked above), and `&mut self` excludes any other Rust access.
+            unsafe {
+                reward.add(i).write(s.reward);
+                terminated.add(i).write(s.terminated);
+                truncated.add(i).write(s.truncated);
+                minute.add(i).write(s.minute);
+                day.add(i).write(s.day);
+            }
         }
     }
 }
@@ -189,6 +209,9 @@ impl Rows {
     }
 }
 
+/// Most copies `VecCore::rust_steps_per_s` runs at once (a thread each).
+const MAX_BENCH_COPIES: usize = 256;
+
 /// The results tuple `(obs, rewards, terminated, truncated, info)` of `arrays`, in the
 /// order of [`Storage`]'s fields.
 fn results<'py>(py: Python<'py>, arrays: [Bound<'py, PyAny>; 10]) -> PyResult<Bound<'py, PyAny>> {
@@ -218,42 +241,58 @@ fn threads_for(n: usize) -> usize {
 }
 
 /// Run `f(i, slot, row)` for every environment `i` on `team`, each writing its own rows
-/// of `storage`.
+/// of `storage`. An environment whose `f` fails (or panics) is left in whatever state the
+/// failure left it, so it is marked to start a new episode on the next step.
 ///
 /// The writes happen with the GIL released. A Python thread that reads the arrays while
 /// another steps the environment sees some rows old and some new, as with any NumPy array
 /// an extension fills without the GIL; hvacrl's own classes never do.
-fn for_each_env<F>(team: &Team, envs: &mut Envs, f: F) -> PyResult<()>
+fn for_each_env<F>(team: &mut Team, envs: &mut Envs, storage: &mut Storage, f: F) -> PyResult<()>
 where
     F: Fn(usize, &mut Slot, &mut Row<'_>) -> Result<(), SimError> + Sync,
 {
     let n = envs.slots.len();
     let slots = Cells::new(&mut envs.slots);
-    let rows = Rows::new(&mut envs.storage, &mut envs.scalars);
+    let rows = Rows::new(storage, &mut envs.scalars);
     let job = |i: usize| {
         // SAFETY: the team hands out each index once per run, and `storage` and `scalars`
         // are borrowed mutably for the whole run.
         let (slot, mut row) = unsafe { (slots.get(i), rows.row(i)) };
-        f(i, slot, &mut row).map_err(|e| format!("environment {i}: {}", errors::chain(&e)))
+        let failure = match catch_unwind(AssertUnwindSafe(|| f(i, &mut *slot, &mut row))) {
+            Ok(Ok(())) => return Ok(()),
+            Ok(Err(e)) => format!("environment {i}: {}", errors::chain(&e)),
+            Err(p) => format!("environment {i} panicked: {}", panic_message(p)),
+        };
+        slot.running = false;
+        Err(failure)
     };
     let done = team.run(n, &job).map_err(errors::value);
-    envs.storage.set_scalars(&envs.scalars);
+    storage.set_scalars(&envs.scalars);
     done
 }
 
-/// The environments and what they write.
+/// The environments, and their scalars (see [`Scalars`]).
 struct Envs {
     slots: Vec<Slot>,
-    storage: Storage,
     scalars: Vec<Padded<Scalars>>,
+}
+
+/// The memory of the arrays a step writes, a Python object of its own: the NumPy views'
+/// base. Were the base the `VecCore`, whose cached tuple holds the views, the two would be
+/// a reference cycle that Python's collector cannot see (NumPy arrays do not show it their
+/// base), and neither, nor the team's threads, would ever be freed.
+#[pyclass(module = "hvacrl._hvacrl")]
+struct Buffers {
+    storage: Storage,
 }
 
 #[pyclass(module = "hvacrl._hvacrl")]
 pub struct VecCore {
     world: Arc<World>,
     envs: Envs,
+    buffers: Py<Buffers>,
     team: Team,
-    /// The tuple `buffers` made (views of `storage`), which `step` returns.
+    /// The tuple `buffers` made (views of `Buffers`' storage), which `step` returns.
     views: Option<Py<PyAny>>,
     /// Whether `reset` has run (`step` before it is refused, as Gymnasium's envs refuse it).
     reset_done: bool,
@@ -266,6 +305,7 @@ impl VecCore {
     #[new]
     #[pyo3(signature = (n, task=None, days=None, mask=None, config=None, data=None))]
     fn new(
+        py: Python<'_>,
         n: usize,
         task: Option<String>,
         days: Option<Bound<'_, PyAny>>,
@@ -288,9 +328,14 @@ impl VecCore {
             world,
             envs: Envs {
                 slots,
-                storage: Storage::new(n),
                 scalars: (0..n).map(|_| Padded(Scalars::default())).collect(),
             },
+            buffers: Py::new(
+                py,
+                Buffers {
+                    storage: Storage::new(n),
+                },
+            )?,
             team: Team::new(threads_for(n)),
             views: None,
             reset_done: false,
@@ -313,10 +358,13 @@ impl VecCore {
         if let Some(v) = &me.views {
             return Ok(v.bind(py).clone());
         }
-        let st = &me.envs.storage;
-        let base = || this.clone().into_any();
-        // SAFETY: the views' base is this object, so the memory outlives them, and the
-        // arrays of `storage` are never reallocated (only their elements are written).
+        let owner = me.buffers.bind(py);
+        let held = owner.try_borrow()?;
+        let st = &held.storage;
+        let base = || owner.clone().into_any();
+        // SAFETY: the views' base is the `Buffers` object that owns the memory, so the
+        // memory outlives them, and its arrays are never reallocated (only their elements
+        // are written).
         let arrays = unsafe {
             [
                 PyArray2::borrow_from_array(&st.obs, base()).into_any(),
@@ -332,27 +380,30 @@ impl VecCore {
             ]
         };
         let views = results(py, arrays)?;
+        drop(held);
         drop(me);
         this.try_borrow_mut()?.views = Some(views.clone().unbind());
         Ok(views)
     }
 
-    /// What [`buffers`](Self::buffers) holds, copied into new arrays.
+    /// What [`buffers`](Self::buffers) holds, copied into new arrays. The scalars come from
+    /// Rust's own copy of them, which Python cannot write (see [`Storage::set_scalars`]).
     fn copies<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let st = &self.envs.storage;
+        let held = self.buffers.bind(py).try_borrow()?;
+        let (st, sc) = (&held.storage, &self.envs.scalars);
         results(
             py,
             [
                 PyArray2::from_array(py, &st.obs).into_any(),
-                PyArray1::from_array(py, &st.rewards).into_any(),
-                PyArray1::from_array(py, &st.terminated).into_any(),
-                PyArray1::from_array(py, &st.truncated).into_any(),
+                PyArray1::from_iter(py, sc.iter().map(|s| s.0.reward)).into_any(),
+                PyArray1::from_iter(py, sc.iter().map(|s| s.0.terminated)).into_any(),
+                PyArray1::from_iter(py, sc.iter().map(|s| s.0.truncated)).into_any(),
                 PyArray2::from_array(py, &st.ppd).into_any(),
                 PyArray2::from_array(py, &st.abs_pmv).into_any(),
                 PyArray2::from_array(py, &st.zone_temp_c).into_any(),
                 PyArray2::from_array(py, &st.power_kw).into_any(),
-                PyArray1::from_array(py, &st.minute).into_any(),
-                PyArray1::from_array(py, &st.day).into_any(),
+                PyArray1::from_iter(py, sc.iter().map(|s| s.0.minute)).into_any(),
+                PyArray1::from_iter(py, sc.iter().map(|s| s.0.day)).into_any(),
             ],
         )
     }
@@ -369,9 +420,10 @@ impl VecCore {
         let seed = seed_of(seed.as_ref())?;
         let day = day.map(|d| self.world.day_index(d)).transpose()?;
         let world = self.world.clone();
-        let (team, envs) = (&self.team, &mut self.envs);
+        let mut held = self.buffers.bind(py).try_borrow_mut()?;
+        let (team, envs, storage) = (&mut self.team, &mut self.envs, &mut held.storage);
         py.detach(|| {
-            for_each_env(team, envs, |i, slot, row| {
+            for_each_env(team, envs, storage, |i, slot, row| {
                 slot.reset(&world, seed.map(|s| s.wrapping_add(i as u64)), day)?;
                 row.reset(slot);
                 Ok(())
@@ -438,9 +490,10 @@ impl VecCore {
     /// their rates.
     #[pyo3(signature = (episodes=200, copies=1))]
     fn rust_steps_per_s(&self, py: Python<'_>, episodes: u32, copies: usize) -> PyResult<f64> {
-        if episodes == 0 || copies == 0 {
+        if episodes == 0 || !(1..=MAX_BENCH_COPIES).contains(&copies) {
             return Err(errors::value(format!(
-                "episodes = {episodes}, copies = {copies}: expected at least one of each"
+                "episodes = {episodes}, copies = {copies}: expected at least one episode and \
+                 1..={MAX_BENCH_COPIES} copies"
             )));
         }
         let world = &*self.world;
@@ -458,7 +511,10 @@ impl VecCore {
         let rates = py
             .detach(|| {
                 std::thread::scope(|s| {
-                    let runs: Vec<_> = (0..copies).map(|_| s.spawn(one)).collect();
+                    let runs = (0..copies)
+                        .map(|_| std::thread::Builder::new().spawn_scoped(s, one))
+                        .collect::<Result<Vec<_>, _>>()
+                        .map_err(|e| format!("copies = {copies}: cannot start its threads: {e}"))?;
                     runs.into_iter()
                         .map(|r| {
                             r.join()
@@ -485,9 +541,10 @@ impl VecCore {
         }
         crate::actions::batch(actions, self.envs.slots.len(), &mut self.actions)?;
         let (world, acts) = (&*self.world, &self.actions);
-        let (team, envs) = (&self.team, &mut self.envs);
+        let mut held = self.buffers.bind(py).try_borrow_mut()?;
+        let (team, envs, storage) = (&mut self.team, &mut self.envs, &mut held.storage);
         py.detach(|| {
-            for_each_env(team, envs, |i, slot, row| {
+            for_each_env(team, envs, storage, |i, slot, row| {
                 if slot.running {
                     let out = slot.step(acts[i])?;
                     row.stepped(&out, slot.day);

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import gc
+import os
+
 import numpy as np
 import pytest
 
@@ -107,3 +110,36 @@ def test_the_benchmark_reference_runs_the_rust_loop():
     assert core.rust_steps_per_s(1, copies=2) > 0
     with pytest.raises(ValueError, match="episodes = 0"):
         core.rust_steps_per_s(0)
+    with pytest.raises(ValueError, match="copies = 10000000"):
+        core.rust_steps_per_s(1, copies=10**7)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")
+def test_a_dropped_vector_env_frees_its_threads(monkeypatch):
+    # The env keeps the views it returns with copy=False; their base is not the env (that
+    # would be a cycle the collector cannot see through NumPy arrays, leaking the threads).
+    monkeypatch.setenv("RAYON_NUM_THREADS", "3")
+    gc.collect()
+    before = len(os.listdir("/proc/self/task"))
+    for copy in (False, True):
+        vec = hvacrl.VectorEnv(3, copy=copy)
+        vec.reset(seed=0)
+        obs, *_ = vec.step(np.zeros((3, 7), dtype=np.int64))
+        want = obs.copy()
+        assert len(os.listdir("/proc/self/task")) == before + 2
+        del vec
+        gc.collect()
+        assert len(os.listdir("/proc/self/task")) == before, copy
+        assert np.array_equal(obs, want)  # the arrays outlive the env
+
+
+def test_copies_are_rusts_own_flags():
+    # Python may write anything into the arrays a copy=False env exposes; the copies'
+    # flags come from Rust's own record of them.
+    core = hvacrl._hvacrl.VecCore(2)
+    core.reset(seed=0)
+    obs, rew, term, trunc, info = core.step(np.zeros((2, 7), dtype=np.int64))
+    term.view(np.uint8)[:] = 2
+    rew[:] = 7.0
+    _, rew2, term2, _, _ = core.copies()
+    assert term2.tolist() == [False, False] and not np.any(rew2 == 7.0)
