@@ -14,6 +14,10 @@ hydraulics and comfort included. Each round measures:
 - the Rust rate with one copy per core running at once, per copy: what one core of this
   machine does while every core is busy, as they are under ``VectorEnv`` (cores that share
   caches, memory bandwidth or a power budget are slower each then);
+- the same with each copy stepping its share of the vector env's environments in turn
+  (8 on 2 threads: 4 each), sharing solved hydraulic states as the vector env's do: the
+  vector env's threads with nothing of the vector env (no Python, no synchronisation, no
+  arrays), the most its steps could reach per core on this machine at that moment;
 - ``Office7Env`` stepped directly (``step`` returns obs, reward, flags and the info dict),
   and the same through ``gymnasium.make`` (Gymnasium's checker and order wrappers);
 - ``hvacrl bench sim --json`` itself, the CLI in a process of its own, for reference.
@@ -105,7 +109,11 @@ def main() -> None:
     nocopy = hvacrl.VectorEnv(n, copy=False)
     threads = nocopy._core.threads
     core = nocopy._core
-    rust = lambda copies: lambda: core.rust_steps_per_s(args.episodes, copies)  # noqa: E731
+    per_thread = max(1, n // threads)
+
+    def rust(copies: int, envs: int = 1):
+        return lambda: core.rust_steps_per_s(args.episodes, copies, envs)
+
     # In this order within a round: the vector env sits between the two single-core figures.
     work = {
         "rust_1": rust(1),
@@ -113,6 +121,7 @@ def main() -> None:
         "vector_copy": vectors(hvacrl.VectorEnv(n, copy=True), args.episodes, rng),
         "rust_1_after": rust(1),
         "rust_all_cores": rust(threads),
+        "rust_parallel": rust(threads, per_thread),
         "office7env": singles(hvacrl.Office7Env(), args.episodes, rng),
         "gym_make": singles(gym.make("hvacrl/Office7-v0"), args.episodes, rng),
     }
@@ -129,6 +138,7 @@ def main() -> None:
     names = {
         "rust_single_core": "Rust, 1 core (in process)",
         "rust_all_cores": f"Rust, {threads} at once, each",
+        "rust_parallel": f"Rust, {threads} at once x {per_thread} envs, each",
         "cli": "hvacrl bench sim (CLI, 1 core)",
         "vector_nocopy": f"VectorEnv({n}, copy=False).step",
         "vector_copy": f"VectorEnv({n}, copy=True).step",
@@ -147,16 +157,26 @@ def main() -> None:
         if k.startswith("vector"):
             line += f"   per core {np.median(v) / threads:,.0f}"
         print(line)
-    for ref, against in (
-        ("rust_single_core", "the Rust single-core figure"),
-        ("rust_all_cores", f"Rust with {threads} at once"),
+    singles_too = ("vector_nocopy", "vector_copy", "office7env", "gym_make")
+    for ref, against, rows in (
+        (
+            "rust_single_core",
+            "the Rust single-core figure",
+            singles_too + ("rust_all_cores", "rust_parallel"),
+        ),
+        ("rust_all_cores", f"Rust with {threads} at once", singles_too),
+        (
+            "rust_parallel",
+            f"Rust with {threads} at once, {per_thread} envs each",
+            ("vector_nocopy", "vector_copy"),
+        ),
     ):
         # The machine's speed drifts between rounds: compare within each round.
         print(f"  against the same round's {against} (median of rounds; every round):")
-        for k in ("vector_nocopy", "vector_copy", "office7env", "gym_make"):
+        for k in rows:
             per = threads if k.startswith("vector") else 1
             ratios = [v / per / r for v, r in zip(runs[k], runs[ref])]
-            what = "per core" if per > 1 else "one env"
+            what = "per core" if k.startswith(("vector", "rust")) else "one env"
             print(
                 f"    {names[k]:<32} {what} {100 * float(np.median(ratios)):.0f} % "
                 f"({', '.join(f'{100 * x:.0f}' for x in ratios)})"

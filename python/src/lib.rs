@@ -7,7 +7,6 @@ mod actions;
 mod env;
 mod errors;
 mod slot;
-mod team;
 mod vector;
 mod world;
 

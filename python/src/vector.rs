@@ -13,7 +13,7 @@ use std::sync::Arc;
 use hvacrl_schema::layout::{ObsWindow, OBS_DIM};
 use hvacrl_schema::{JointAction, N_ZONES};
 use hvacrl_sim::env::StepOut;
-use hvacrl_sim::throughput::{sim_throughput, Workload};
+use hvacrl_sim::throughput::{round_robin, sim_throughput, Workload};
 use hvacrl_sim::SimError;
 use numpy::ndarray::{Array1, Array2};
 use numpy::{PyArray1, PyArray2};
@@ -23,8 +23,8 @@ use pyo3::types::PyDict;
 use crate::env::{entropy, flat_masks, seed_of};
 use crate::errors;
 use crate::slot::Slot;
-use crate::team::{panic_message, Cells, Padded, Team};
 use crate::world::World;
+use hvacrl_sim::team::{panic_message, Cells, Padded, Team};
 
 /// The arrays a step writes: Rust's memory, allocated once and never reallocated, which
 /// Python sees through NumPy views whose base object is the `VecCore` (so the memory
@@ -486,28 +486,44 @@ impl VecCore {
     /// environment of this configuration stepped by a Rust loop with no Python in it,
     /// uniformly random joint actions drawn beforehand on `episodes` training days; the
     /// code of `hvacrl bench sim` (its random workload), run in this process with the GIL
-    /// released. With `copies` > 1, that many run at once, one thread each: the mean of
-    /// their rates.
-    #[pyo3(signature = (episodes=200, copies=1))]
-    fn rust_steps_per_s(&self, py: Python<'_>, episodes: u32, copies: usize) -> PyResult<f64> {
-        if episodes == 0 || !(1..=MAX_BENCH_COPIES).contains(&copies) {
+    /// released, on the calling thread (as the vector env's own share of a step runs on
+    /// it). With `copies` > 1, that many run at once, one thread each: the mean of their
+    /// rates. With `envs` > 1, each copy steps that many environments in turn, sharing
+    /// their solved hydraulic states (`hvacrl_sim::throughput::round_robin`): a vector
+    /// env's threads without the vector env, the most its steps could reach per core.
+    #[pyo3(signature = (episodes=200, copies=1, envs=1))]
+    fn rust_steps_per_s(
+        &self,
+        py: Python<'_>,
+        episodes: u32,
+        copies: usize,
+        envs: usize,
+    ) -> PyResult<f64> {
+        if episodes == 0 || !(1..=MAX_BENCH_COPIES).contains(&copies) || envs == 0 {
             return Err(errors::value(format!(
-                "episodes = {episodes}, copies = {copies}: expected at least one episode and \
-                 1..={MAX_BENCH_COPIES} copies"
+                "episodes = {episodes}, copies = {copies}, envs = {envs}: expected at least \
+                 one episode, 1..={MAX_BENCH_COPIES} copies and at least one environment"
             )));
         }
         let world = &*self.world;
         let one = || {
-            sim_throughput(
-                &world.cfg,
-                world.library.clone(),
-                Workload::Random,
-                episodes,
-                0,
-            )
-            .map(|b| b.control_steps_per_s)
-            .map_err(|e| errors::chain(&e))
+            let rate = if envs == 1 {
+                sim_throughput(
+                    &world.cfg,
+                    world.library.clone(),
+                    Workload::Random,
+                    episodes,
+                    0,
+                )
+                .map(|b| b.control_steps_per_s)
+            } else {
+                round_robin(&world.cfg, world.library.clone(), episodes, envs, 0)
+            };
+            rate.map_err(|e| errors::chain(&e))
         };
+        if copies == 1 {
+            return py.detach(one).map_err(errors::value);
+        }
         let rates = py
             .detach(|| {
                 std::thread::scope(|s| {

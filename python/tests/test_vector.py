@@ -108,10 +108,13 @@ def test_the_benchmark_reference_runs_the_rust_loop():
     core = hvacrl.VectorEnv(2)._core
     assert core.rust_steps_per_s(1) > 0
     assert core.rust_steps_per_s(1, copies=2) > 0
+    assert core.rust_steps_per_s(1, copies=2, envs=3) > 0
     with pytest.raises(ValueError, match="episodes = 0"):
         core.rust_steps_per_s(0)
     with pytest.raises(ValueError, match="copies = 10000000"):
         core.rust_steps_per_s(1, copies=10**7)
+    with pytest.raises(ValueError, match="envs = 0"):
+        core.rust_steps_per_s(1, envs=0)
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")

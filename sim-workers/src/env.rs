@@ -436,7 +436,9 @@ impl Env {
 
     /// Apply `action` for one control step.
     pub fn step(&mut self, action: JointAction) -> Result<StepOut, SimError> {
-        let Some(day) = self.day.clone() else {
+        // Borrowed, not cloned: every environment on a day shares it, and a clone would
+        // write its count twice a step from every thread stepping one.
+        let Some(day) = self.day.as_deref() else {
             return Err(SimError::NotReset);
         };
         if self.step_index >= self.steps_per_episode {
@@ -450,7 +452,7 @@ impl Env {
         for k in 0..substeps {
             let m = (m0 + k * self.physics_min).min(day.minutes() - 1);
             let p = self.building.step(
-                &Self::zone_inputs(&day, m),
+                &Self::zone_inputs(day, m),
                 day.supply_water_c[m],
                 day.scheduled(m),
                 dt,

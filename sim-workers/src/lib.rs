@@ -7,6 +7,8 @@
 //! - [`building`]: all of it coupled, one physics step at a time.
 //! - [`episode`], [`env`]: recorded-day episodes, the control environment, `VecEnv`.
 //! - [`calibration`]: fitting the zone parameters to the record.
+//! - [`team`]: spinning threads that step many environments in lock-step (the Python
+//!   package's vector environment).
 //!
 //! ```no_run
 //! use std::sync::Arc;
@@ -35,6 +37,7 @@ pub mod plant;
 pub mod plot;
 pub mod policy;
 pub mod record;
+pub mod team;
 pub mod thermal;
 pub mod throughput;
 pub mod water;

@@ -136,3 +136,77 @@ pub fn sim_throughput(
         newton_solves,
     })
 }
+
+/// Control steps per second of `envs` environments stepped in turn on the calling thread:
+/// what one thread of a vector environment does, with nothing of the vector environment
+/// (no synchronisation, no results written anywhere). `episodes` episodes' worth of
+/// uniformly random joint actions in all, drawn beforehand, on the training days; each
+/// environment starts its next day when its episode ends, and they share their solved
+/// hydraulic states, as a vector environment's do. Each environment runs one episode
+/// first, untimed.
+pub fn round_robin(
+    cfg: &Config,
+    library: Arc<DayLibrary>,
+    episodes: u32,
+    envs: usize,
+    seed: u64,
+) -> Result<f64, SimError> {
+    if envs == 0 || episodes == 0 {
+        return Err(SimError::InvalidInput(format!(
+            "{envs} environments, {episodes} episodes: expected at least one of each"
+        )));
+    }
+    let train = library.train().to_vec();
+    if train.is_empty() {
+        return Err(SimError::InvalidInput(
+            "the library has no training days".into(),
+        ));
+    }
+    let solved = Env::solved_states_for(cfg);
+    let mut rng = Rng::seed_from_u64(seed);
+    let mut pool = Vec::with_capacity(envs);
+    let mut next_day = 0usize;
+    for _ in 0..envs {
+        let mut env = Env::new(cfg, library.clone())?;
+        env.share_solved_states(&solved)?;
+        env.reset(train[next_day % train.len()], seed)?;
+        for _ in 0..env.steps_per_episode() {
+            env.step(Mask::FULL.sample(&mut rng))?;
+        }
+        next_day += 1;
+        env.reset(train[next_day % train.len()], seed)?;
+        next_day += 1;
+        pool.push(env);
+    }
+    let steps = episodes as usize * pool[0].steps_per_episode() as usize;
+    let actions: Vec<JointAction> = (0..steps).map(|_| Mask::FULL.sample(&mut rng)).collect();
+    let t0 = Instant::now();
+    for (k, a) in actions.iter().enumerate() {
+        let env = &mut pool[k % envs];
+        if env.step_index() >= env.steps_per_episode() {
+            env.reset(train[next_day % train.len()], seed)?;
+            next_day += 1;
+        }
+        std::hint::black_box(env.step(*a)?);
+    }
+    Ok(steps as f64 / t0.elapsed().as_secs_f64())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::{DataSource, Record};
+
+    #[test]
+    fn round_robin_steps_every_environment_and_refuses_none() {
+        let cfg = Config::defaults();
+        let record = Record::load(&DataSource::Embedded).unwrap();
+        let library = Arc::new(DayLibrary::build(&record, &cfg).unwrap());
+        let rate = round_robin(&cfg, library.clone(), 2, 3, 7).unwrap();
+        assert!(rate.is_finite() && rate > 0.0, "{rate}");
+        for (episodes, envs) in [(0, 3), (2, 0)] {
+            let err = round_robin(&cfg, library.clone(), episodes, envs, 7).unwrap_err();
+            assert!(err.to_string().contains("expected at least one"), "{err}");
+        }
+    }
+}

@@ -15,6 +15,15 @@
 //! and the epoch have cache lines of their own, and a thread touches another's only when
 //! it steals, so the threads do not contend for lines while they work.
 //!
+//! The caller never waits for a helper that has not started on a step: a helper joins a
+//! step only while it is open, and the caller closes it when every item is taken, then
+//! waits only for the helpers that joined (and are finishing an item). A helper that is
+//! asleep, or that the system has put on the caller's own core, costs the step its share
+//! of the parallelism, never a wait for the scheduler (which had the caller spin for
+//! milliseconds waiting for a helper that could not run; steps per second fell eightfold
+//! for a while after the process had run other threads). While it waits, the caller
+//! spins briefly and then yields its core, so that a helper sharing it can finish.
+//!
 //! A panic in a job is caught where it happens and comes back as the step's error: no
 //! thread is left waiting, and the panic does not cross into Python.
 
@@ -80,18 +89,23 @@ impl Block {
     }
 }
 
+/// `Shared::open` between steps.
+const CLOSED: u64 = u64::MAX;
+
 /// What the caller and the helpers share.
 struct Shared {
     /// Bumped once per step; helpers watch it.
     epoch: Padded<AtomicU64>,
+    /// The epoch of the step helpers may join, or [`CLOSED`].
+    open: Padded<AtomicU64>,
     /// The step's job (lifetime erased; see [`Team::run`]). Written by the caller only
-    /// while no helper is in a step, before the epoch that publishes it; read by helpers
-    /// only after they see that epoch.
+    /// while the team is closed and no helper is in it (`active` zero), before the epoch
+    /// that publishes it; read by helpers only after they have joined that epoch's step.
     job: UnsafeCell<Option<JobPtr>>,
     /// The step's items, one block per thread (the caller's first).
     blocks: Vec<Block>,
-    /// Helpers still working on the current step.
-    busy: Padded<AtomicUsize>,
+    /// Helpers in the current step (or checking whether they may join it).
+    active: Padded<AtomicUsize>,
     /// The first error of the step (`failed` says whether there is one).
     error: Mutex<Option<String>>,
     failed: AtomicBool,
@@ -101,6 +115,10 @@ struct Shared {
     sleepers: AtomicUsize,
     stop: AtomicBool,
     spin: Duration,
+    /// Tests: helpers wait here until it is opened before they look for steps (a helper
+    /// the system has not run yet).
+    #[cfg(test)]
+    gate: Arc<(Mutex<bool>, Condvar)>,
 }
 
 /// The job pointer, lifetime erased.
@@ -169,8 +187,16 @@ pub fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
 }
 
 /// Helper `me`'s loop (`me` ≥ 1: its block); `seen` is the epoch when it was made (a step
-/// published before the thread got going is still its to join).
+/// published before the thread got going is still its to join, if it is still open).
 fn helper(shared: Arc<Shared>, me: usize, mut seen: u64) {
+    #[cfg(test)]
+    {
+        let (open, cv) = &*shared.gate;
+        let mut g = open.lock().unwrap_or_else(PoisonError::into_inner);
+        while !*g {
+            g = cv.wait(g).unwrap_or_else(PoisonError::into_inner);
+        }
+    }
     loop {
         // Spin for the next step, then sleep.
         let start = Instant::now();
@@ -204,15 +230,22 @@ fn helper(shared: Arc<Shared>, me: usize, mut seen: u64) {
             }
             std::hint::spin_loop();
         }
-        // SAFETY: the epoch just seen was published after the job was written, and the
-        // caller does not touch `job` again before `busy` is back to zero.
-        if let Some(JobPtr(ptr)) = unsafe { *shared.job.get() } {
-            // SAFETY: `Team::run` waits for `busy` to reach zero before it returns, so the
-            // closure is alive here.
-            let f = unsafe { &*ptr };
-            shared.work(me, f);
+        // Join the step if it is still open. Both sides are SeqCst: the caller closes and
+        // then reads `active`, a helper counts itself and then reads `open`, so either the
+        // caller sees this helper and waits for it, or this helper sees the step closed
+        // (or a later one open: it goes round again and joins that) and leaves the job be.
+        shared.active.fetch_add(1, Ordering::SeqCst);
+        if shared.open.load(Ordering::SeqCst) == seen {
+            // SAFETY: the job was written before the epoch just seen was published, and the
+            // caller does not touch it again before `active` is back to zero.
+            if let Some(JobPtr(ptr)) = unsafe { *shared.job.get() } {
+                // SAFETY: `Team::run` waits for `active` to reach zero before it returns, so
+                // the closure is alive here.
+                let f = unsafe { &*ptr };
+                shared.work(me, f);
+            }
         }
-        shared.busy.fetch_sub(1, Ordering::AcqRel);
+        shared.active.fetch_sub(1, Ordering::SeqCst);
     }
 }
 
@@ -225,16 +258,30 @@ pub struct Team {
 impl Team {
     /// A team of `threads` (the caller and `threads - 1` helpers).
     pub fn new(threads: usize) -> Team {
+        #[cfg(test)]
+        return Team::gated(threads, Arc::new((Mutex::new(true), Condvar::new())));
+        #[cfg(not(test))]
+        Team::build(threads)
+    }
+
+    /// A team whose helpers start looking for steps once `gate` holds `true`.
+    #[cfg(test)]
+    fn gated(threads: usize, gate: Arc<(Mutex<bool>, Condvar)>) -> Team {
+        Team::build(threads, gate)
+    }
+
+    fn build(threads: usize, #[cfg(test)] gate: Arc<(Mutex<bool>, Condvar)>) -> Team {
         let spin = std::env::var("HVACRL_SPIN_US")
             .ok()
             .and_then(|v| v.parse::<u64>().ok())
             .unwrap_or(50);
         let shared = Arc::new(Shared {
             epoch: Padded(AtomicU64::new(0)),
+            open: Padded(AtomicU64::new(CLOSED)),
             job: UnsafeCell::new(None),
             // A helper that fails to start leaves its block to be stolen by the others.
             blocks: (0..threads.max(1)).map(|_| Block::new()).collect(),
-            busy: Padded(AtomicUsize::new(0)),
+            active: Padded(AtomicUsize::new(0)),
             error: Mutex::new(None),
             failed: AtomicBool::new(false),
             wake: Condvar::new(),
@@ -242,6 +289,8 @@ impl Team {
             sleepers: AtomicUsize::new(0),
             stop: AtomicBool::new(false),
             spin: Duration::from_micros(spin),
+            #[cfg(test)]
+            gate,
         });
         let helpers = (1..threads.max(1))
             .filter_map(|i| {
@@ -278,32 +327,45 @@ impl Team {
             return s.first_error();
         }
         // SAFETY (the lifetime erasure): this function does not return (nor unwind: jobs'
-        // panics and their payloads are caught in `run_one`) before every helper has left
-        // the step (`busy` back to zero), and none touches the job after that.
+        // panics and their payloads are caught in `run_one`) before it has closed the step
+        // and every helper that joined it has left (`active` back to zero); a helper that
+        // comes later finds the step closed and does not touch the job.
         let erased: *const JobFn<'_> = job;
         let ptr = JobPtr(unsafe {
             std::mem::transmute::<*const JobFn<'_>, *const JobFn<'static>>(erased)
         });
-        // SAFETY: no helper is in a step (the last run waited for `busy` == 0, and `&mut
-        // self` rules out another run meanwhile), so none reads `job` until the epoch below
-        // publishes it.
+        // SAFETY: the team is closed and no helper is in it (the last run closed it and
+        // waited for `active` == 0; a helper that comes meanwhile finds it closed), and
+        // `&mut self` rules out another run, so none reads `job` until the step below
+        // opens and its epoch publishes it.
         unsafe { *s.job.get() = Some(ptr) };
         let t = s.blocks.len() as u64;
         for (k, block) in s.blocks.iter().enumerate() {
             let edge = |k: u64| (u64::from(n) * k / t) as u32;
             block.set(edge(k as u64), edge(k as u64 + 1));
         }
-        s.busy.store(self.helpers.len(), Ordering::Release);
-        s.epoch.fetch_add(1, Ordering::SeqCst);
+        let epoch = s.epoch.load(Ordering::Relaxed).wrapping_add(1);
+        s.open.store(epoch, Ordering::SeqCst);
+        s.epoch.store(epoch, Ordering::SeqCst);
         if s.sleepers.load(Ordering::SeqCst) > 0 {
             let _guard = s.sleep.lock().unwrap_or_else(PoisonError::into_inner);
             s.wake.notify_all();
         }
+        // Every item is taken when the caller's `work` returns (it empties every block).
         s.work(0, job);
-        while s.busy.load(Ordering::Acquire) > 0 {
-            std::hint::spin_loop();
+        s.open.store(CLOSED, Ordering::SeqCst);
+        let mut spins = 0u32;
+        while s.active.load(Ordering::SeqCst) > 0 {
+            // A joined helper is finishing an item: spin while it likely runs on a core of
+            // its own, then give the core up in case it waits for this one.
+            spins = spins.saturating_add(1);
+            if spins < 4096 {
+                std::hint::spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
         }
-        // SAFETY: every helper is out of the step.
+        // SAFETY: the step is closed and every helper that joined it is out.
         unsafe { *s.job.get() = None };
         s.first_error()
     }
@@ -355,5 +417,100 @@ impl<'a, T> Cells<'a, T> {
         assert!(i < self.len, "index {i} of {}", self.len);
         // SAFETY: in bounds (checked), and unaliased by the caller's contract.
         unsafe { &mut *self.ptr.add(i) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::HashSet;
+    use std::sync::atomic::AtomicU32;
+
+    /// Run `steps` steps of `items` items on `team`; every item must run exactly once per
+    /// step. Returns the threads that ran items.
+    fn steps(team: &mut Team, items: usize, steps: usize) -> HashSet<std::thread::ThreadId> {
+        let runs: Vec<AtomicU32> = (0..items).map(|_| AtomicU32::new(0)).collect();
+        let who = Mutex::new(HashSet::new());
+        for step in 0..steps {
+            let job = |i: usize| -> Result<(), String> {
+                runs[i].fetch_add(1, Ordering::Relaxed);
+                who.lock().unwrap().insert(std::thread::current().id());
+                // Enough work that helpers get to take part.
+                std::hint::black_box((0..2_000u64).fold(i as u64, |a, b| a.wrapping_mul(31) ^ b));
+                Ok(())
+            };
+            team.run(items, &job).unwrap();
+            for (i, r) in runs.iter().enumerate() {
+                assert_eq!(
+                    r.load(Ordering::Relaxed),
+                    step as u32 + 1,
+                    "item {i} at step {step}"
+                );
+            }
+        }
+        who.into_inner().unwrap()
+    }
+
+    #[test]
+    fn every_item_runs_once_per_step() {
+        for threads in 1..=4 {
+            let mut team = Team::new(threads);
+            assert_eq!(team.threads(), threads);
+            for items in [0, 1, 2, 3, 7, 8, 33] {
+                steps(&mut team, items, 50);
+            }
+        }
+    }
+
+    #[test]
+    fn the_caller_never_waits_for_a_helper_that_has_not_started() {
+        // Helpers that cannot run (asleep, or waiting for the caller's own core) leave the
+        // caller to run every item; once they run, they join later steps, never a stale one.
+        let gate = Arc::new((Mutex::new(false), Condvar::new()));
+        let mut team = Team::gated(3, gate.clone());
+        let me = std::thread::current().id();
+        let who = steps(&mut team, 8, 200);
+        assert_eq!(
+            who,
+            HashSet::from([me]),
+            "only the caller ran while helpers were held"
+        );
+        *gate.0.lock().unwrap() = true;
+        gate.1.notify_all();
+        // The helpers start, with the epoch far ahead of what they saw; each step still
+        // runs every item once, and the helpers take part (within a generous time).
+        let start = Instant::now();
+        let mut who = HashSet::new();
+        while who.len() < 2 && start.elapsed() < Duration::from_secs(20) {
+            who.extend(steps(&mut team, 64, 20));
+        }
+        assert!(
+            who.len() >= 2,
+            "no helper joined a step after the gate opened"
+        );
+    }
+
+    #[test]
+    fn errors_and_panics_come_back_and_every_item_still_runs() {
+        for threads in [1, 3] {
+            let mut team = Team::new(threads);
+            let ran = AtomicU32::new(0);
+            let job = |i: usize| -> Result<(), String> {
+                ran.fetch_add(1, Ordering::Relaxed);
+                match i {
+                    5 => Err("item five failed".into()),
+                    9 => panic!("item nine panicked"),
+                    _ => Ok(()),
+                }
+            };
+            let err = team.run(12, &job).unwrap_err();
+            assert_eq!(ran.load(Ordering::Relaxed), 12, "{threads} threads");
+            assert!(
+                err == "item five failed" || err.contains("item nine panicked"),
+                "{err}"
+            );
+            // The error is the step's: the next step starts clean.
+            team.run(12, &|_| Ok(())).unwrap();
+        }
     }
 }
