@@ -24,6 +24,14 @@
 //! for a while after the process had run other threads). While it waits, the caller
 //! spins briefly and then yields its core, so that a helper sharing it can finish.
 //!
+//! Waking sleeping helpers is worth it only when they will be useful: when steps come
+//! densely (the last ended within the spin window, so the helpers will stay awake for the
+//! next ones) or when a step's work is long against the time a helper takes to wake (both
+//! measured as the team runs). Otherwise, as when a policy computes for a few hundred
+//! microseconds between steps, the caller runs the step alone and the helpers sleep on: a
+//! helper woken then joined only at the end of the step, and made it slower than one
+//! thread's.
+//!
 //! A panic in a job is caught where it happens and comes back as the step's error: no
 //! thread is left waiting, and the panic does not cross into Python.
 
@@ -115,6 +123,10 @@ struct Shared {
     sleepers: AtomicUsize,
     stop: AtomicBool,
     spin: Duration,
+    /// When the first helper woken for a step joined it: nanoseconds since `base`, plus 1
+    /// (0: none since the caller last woke them).
+    joined_at: Padded<AtomicU64>,
+    base: Instant,
     /// Tests: helpers wait here until it is opened before they look for steps (a helper
     /// the system has not run yet).
     #[cfg(test)]
@@ -150,14 +162,17 @@ impl Shared {
 
     /// Thread `me`'s part of a step: its own block from the front, then what is left of
     /// the others' from their backs.
-    fn work(&self, me: usize, job: Job<'_>) {
+    fn work(&self, me: usize, job: Job<'_>) -> usize {
         let t = self.blocks.len();
+        let mut done = 0;
         for k in 0..t {
             let (block, steal) = (&self.blocks[(me + k) % t], k > 0);
             while let Some(i) = block.take(steal) {
                 self.run_one(i, job);
+                done += 1;
             }
         }
+        done
     }
 
     /// Run item `i`, keeping the step's first error (a panic is one).
@@ -189,6 +204,7 @@ pub fn panic_message(p: Box<dyn std::any::Any + Send>) -> String {
 /// Helper `me`'s loop (`me` ≥ 1: its block); `seen` is the epoch when it was made (a step
 /// published before the thread got going is still its to join, if it is still open).
 fn helper(shared: Arc<Shared>, me: usize, mut seen: u64) {
+    let mut woken = false;
     #[cfg(test)]
     {
         let (open, cv) = &*shared.gate;
@@ -226,6 +242,7 @@ fn helper(shared: Arc<Shared>, me: usize, mut seen: u64) {
                         .unwrap_or_else(PoisonError::into_inner);
                 }
                 shared.sleepers.fetch_sub(1, Ordering::SeqCst);
+                woken = true;
                 continue;
             }
             std::hint::spin_loop();
@@ -236,6 +253,13 @@ fn helper(shared: Arc<Shared>, me: usize, mut seen: u64) {
         // (or a later one open: it goes round again and joins that) and leaves the job be.
         shared.active.fetch_add(1, Ordering::SeqCst);
         if shared.open.load(Ordering::SeqCst) == seen {
+            if std::mem::take(&mut woken) {
+                let at = shared.base.elapsed().as_nanos() as u64 + 1;
+                let _ =
+                    shared
+                        .joined_at
+                        .compare_exchange(0, at, Ordering::AcqRel, Ordering::Relaxed);
+            }
             // SAFETY: the job was written before the epoch just seen was published, and the
             // caller does not touch it again before `active` is back to zero.
             if let Some(JobPtr(ptr)) = unsafe { *shared.job.get() } {
@@ -253,7 +277,16 @@ fn helper(shared: Arc<Shared>, me: usize, mut seen: u64) {
 pub struct Team {
     shared: Arc<Shared>,
     helpers: Vec<JoinHandle<()>>,
+    /// When the last step ended.
+    last_end: Option<Instant>,
+    /// Moving means, ns: the caller's time per item, and a sleeping helper's time from
+    /// being woken to joining a step.
+    item_ns: f64,
+    wake_ns: f64,
 }
+
+/// Weight of a new sample in the team's moving means.
+const EMA: f64 = 0.1;
 
 impl Team {
     /// A team of `threads` (the caller and `threads - 1` helpers).
@@ -289,6 +322,8 @@ impl Team {
             sleepers: AtomicUsize::new(0),
             stop: AtomicBool::new(false),
             spin: Duration::from_micros(spin),
+            joined_at: Padded(AtomicU64::new(0)),
+            base: Instant::now(),
             #[cfg(test)]
             gate,
         });
@@ -301,7 +336,14 @@ impl Team {
                     .ok()
             })
             .collect();
-        Team { shared, helpers }
+        Team {
+            shared,
+            helpers,
+            last_end: None,
+            item_ns: 0.0,
+            // A futex wake and a reschedule on a virtual machine, until measured.
+            wake_ns: 50_000.0,
+        }
     }
 
     /// Threads in the team, the caller included.
@@ -309,6 +351,31 @@ impl Team {
         self.helpers.len() + 1
     }
 
+    /// Whether sleeping helpers are worth waking for a step of `items` (module doc).
+    fn worth_waking(&self, items: usize) -> bool {
+        let dense = self
+            .last_end
+            .is_some_and(|end| end.elapsed() < self.shared.spin);
+        dense || items as f64 * self.item_ns > 2.0 * self.wake_ns
+    }
+}
+
+/// What the caller learns from its part of a step: it ran `mine` items since `start`, and
+/// the step ends now. (A function of the two fields: `run` holds the shared state.)
+fn ended(item_ns: &mut f64, last_end: &mut Option<Instant>, start: Instant, mine: usize) {
+    let now = Instant::now();
+    if mine > 0 {
+        let per = (now - start).as_nanos() as f64 / mine as f64;
+        *item_ns = if *item_ns == 0.0 {
+            per
+        } else {
+            *item_ns + EMA * (per - *item_ns)
+        };
+    }
+    *last_end = Some(now);
+}
+
+impl Team {
     /// Run `job(i)` for every `i < items`, spread over the team; the first error, if any
     /// (every item runs, whether or not another failed). `&mut`: one step at a time, and
     /// no job can start another on the same team.
@@ -320,10 +387,13 @@ impl Team {
                 u32::MAX
             ));
         };
-        if self.helpers.is_empty() || items <= 1 {
+        let asleep = s.sleepers.load(Ordering::SeqCst) >= self.helpers.len();
+        if self.helpers.is_empty() || items <= 1 || (asleep && !self.worth_waking(items)) {
+            let start = Instant::now();
             for i in 0..items {
                 s.run_one(i, job);
             }
+            ended(&mut self.item_ns, &mut self.last_end, start, items);
             return s.first_error();
         }
         // SAFETY (the lifetime erasure): this function does not return (nor unwind: jobs'
@@ -347,13 +417,28 @@ impl Team {
         let epoch = s.epoch.load(Ordering::Relaxed).wrapping_add(1);
         s.open.store(epoch, Ordering::SeqCst);
         s.epoch.store(epoch, Ordering::SeqCst);
-        if s.sleepers.load(Ordering::SeqCst) > 0 {
+        let start = Instant::now();
+        let woke = s.sleepers.load(Ordering::SeqCst) > 0;
+        if woke {
+            s.joined_at.store(0, Ordering::Relaxed);
             let _guard = s.sleep.lock().unwrap_or_else(PoisonError::into_inner);
             s.wake.notify_all();
         }
+        let woke_at = s.base.elapsed().as_nanos() as u64;
         // Every item is taken when the caller's `work` returns (it empties every block).
-        s.work(0, job);
+        let mine = s.work(0, job);
         s.open.store(CLOSED, Ordering::SeqCst);
+        ended(&mut self.item_ns, &mut self.last_end, start, mine);
+        if woke {
+            // A helper that had not joined by now took at least the step to wake.
+            let joined = s.joined_at.swap(0, Ordering::AcqRel);
+            let waited = if joined > 0 {
+                (joined - 1).saturating_sub(woke_at)
+            } else {
+                s.base.elapsed().as_nanos() as u64 - woke_at
+            };
+            self.wake_ns += EMA * (waited as f64 - self.wake_ns);
+        }
         let mut spins = 0u32;
         while s.active.load(Ordering::SeqCst) > 0 {
             // A joined helper is finishing an item: spin while it likely runs on a core of
@@ -488,6 +573,45 @@ mod tests {
             who.len() >= 2,
             "no helper joined a step after the gate opened"
         );
+    }
+
+    /// Steps of `items` items of about `work_us` each, `gap` apart; how many of them the
+    /// caller ran alone.
+    fn sparse_steps(team: &mut Team, items: usize, work_us: u64, gap: Duration) -> usize {
+        let me = std::thread::current().id();
+        let mut alone = 0;
+        for _ in 0..30 {
+            std::thread::sleep(gap);
+            let others = AtomicU32::new(0);
+            let job = |_: usize| -> Result<(), String> {
+                if std::thread::current().id() != me {
+                    others.fetch_add(1, Ordering::Relaxed);
+                }
+                let end = Instant::now() + Duration::from_micros(work_us);
+                while Instant::now() < end {
+                    std::hint::spin_loop();
+                }
+                Ok(())
+            };
+            team.run(items, &job).unwrap();
+            alone += usize::from(others.load(Ordering::Relaxed) == 0);
+        }
+        alone
+    }
+
+    #[test]
+    fn sleeping_helpers_are_woken_only_when_worth_it() {
+        let mut team = Team::new(2);
+        // Short steps far apart (a policy computing between them): the helper sleeps, and
+        // waking it would cost more than the step; the caller runs them alone.
+        let alone = sparse_steps(&mut team, 4, 2, Duration::from_millis(3));
+        assert!(
+            alone >= 20,
+            "the caller ran {alone} of 30 short, sparse steps alone"
+        );
+        // Long steps far apart: worth waking the helper for.
+        let alone = sparse_steps(&mut team, 8, 2_000, Duration::from_millis(3));
+        assert!(alone < 30, "no helper joined a step of 16 ms of work");
     }
 
     #[test]
