@@ -2,6 +2,7 @@
 
     python examples/bench.py [--episodes 200] [--rounds 15] [--num-envs 8]
                              [--hvacrl target/release/hvacrl] [--json FILE]
+                             [--policy-us 200]
 
 Workload: uniformly random joint actions on the training days, drawn beforehand as
 ``hvacrl bench sim`` draws them (one NumPy array per step, as a policy hands one over),
@@ -17,10 +18,17 @@ hydraulics and comfort included. Each round measures:
 - the same with each copy stepping its share of the vector env's environments in turn
   (8 on 2 threads: 4 each), sharing solved hydraulic states as the vector env's do: the
   vector env's threads with nothing of the vector env (no Python, no synchronisation, no
-  arrays), the most its steps could reach per core on this machine at that moment;
+  arrays): the mean of the copies' rates, and the slowest copy's. A vector env's step waits
+  for its slowest thread, so the slowest copy's rate is the most its steps could reach per
+  core on this machine at that moment;
 - ``Office7Env`` stepped directly (``step`` returns obs, reward, flags and the info dict),
   and the same through ``gymnasium.make`` (Gymnasium's checker and order wrappers);
 - ``hvacrl bench sim --json`` itself, the CLI in a process of its own, for reference.
+
+With ``--policy-us T``, it then times ``VectorEnv.step`` alone when T µs of Python work
+(a busy loop, as a policy's forward pass) come before every step, on the team of threads
+and on one thread (``RAYON_NUM_THREADS=1`` when the env is made): whether the threads
+still pay when steps come sparsely.
 
 The environments are made once and warmed up (as ``hvacrl bench sim`` warms its own up with
 one episode); every measurement goes on from where the last one stopped. This machine's
@@ -80,6 +88,48 @@ def vectors(vec, episodes: int, rng):
     return measure
 
 
+def gapped(n: int, policy_us: float, rounds: int, rng) -> None:
+    """µs per ``VectorEnv(n).step`` with ``policy_us`` of Python work before each, on the
+    team and on one thread, measured in alternation; medians of ``rounds``."""
+    envs = {}
+    for name, threads in (("team", os.environ.get("RAYON_NUM_THREADS")), ("one thread", "1")):
+        saved = os.environ.get("RAYON_NUM_THREADS")
+        if threads is None:
+            os.environ.pop("RAYON_NUM_THREADS", None)
+        else:
+            os.environ["RAYON_NUM_THREADS"] = threads
+        envs[name] = hvacrl.VectorEnv(n, copy=False)
+        if saved is None:
+            os.environ.pop("RAYON_NUM_THREADS", None)
+        else:
+            os.environ["RAYON_NUM_THREADS"] = saved
+        envs[name].reset(seed=0)
+    actions = list(rng.integers(0, 4, size=(1000, n, 7)))
+    clock = time.perf_counter
+
+    def measure(vec) -> float:
+        step, spent = vec.step, 0.0
+        for a in actions:
+            end = clock() + policy_us * 1e-6
+            while clock() < end:
+                pass
+            t = clock()
+            step(a)
+            spent += clock() - t
+        return spent / len(actions) * 1e6
+
+    times = {k: [] for k in envs}
+    for name, vec in envs.items():
+        measure(vec)  # warm-up
+    for _ in range(rounds):
+        for name, vec in envs.items():
+            times[name].append(measure(vec))
+    print(f"  with {policy_us:g} µs of Python before every step, µs per VectorEnv({n}).step "
+          f"(median of {rounds} rounds of 1,000 steps):")
+    for name, vec in envs.items():
+        print(f"    on {vec._core.threads} thread(s) ({name}): {np.median(times[name]):.1f}")
+
+
 def cli(binary: str, episodes: int) -> float:
     """The random workload's rate of ``hvacrl bench sim`` in a process of its own."""
     out = subprocess.run(
@@ -101,6 +151,10 @@ def main() -> None:
     ap.add_argument("--num-envs", type=int, default=8, help="environments of the vector env")
     ap.add_argument("--hvacrl", default="target/release/hvacrl", help="the CLI, for its figure")
     ap.add_argument("--json", help="also write every round's figures here")
+    ap.add_argument(
+        "--policy-us", type=float,
+        help="also time steps with this much Python work before each (µs)",
+    )
     args = ap.parse_args()
     if min(args.episodes, args.rounds, args.num_envs) < 1:
         raise SystemExit("--episodes, --rounds and --num-envs: expected at least 1")
@@ -111,8 +165,8 @@ def main() -> None:
     core = nocopy._core
     per_thread = max(1, n // threads)
 
-    def rust(copies: int, envs: int = 1):
-        return lambda: core.rust_steps_per_s(args.episodes, copies, envs)
+    def rust(copies: int, envs: int = 1, slowest: bool = False):
+        return lambda: core.rust_steps_per_s(args.episodes, copies, envs, slowest)
 
     # In this order within a round: the vector env sits between the two single-core figures.
     work = {
@@ -122,6 +176,7 @@ def main() -> None:
         "rust_1_after": rust(1),
         "rust_all_cores": rust(threads),
         "rust_parallel": rust(threads, per_thread),
+        "rust_lockstep": rust(threads, per_thread, slowest=True),
         "office7env": singles(hvacrl.Office7Env(), args.episodes, rng),
         "gym_make": singles(gym.make("hvacrl/Office7-v0"), args.episodes, rng),
     }
@@ -139,6 +194,7 @@ def main() -> None:
         "rust_single_core": "Rust, 1 core (in process)",
         "rust_all_cores": f"Rust, {threads} at once, each",
         "rust_parallel": f"Rust, {threads} at once x {per_thread} envs, each",
+        "rust_lockstep": f"  the same, the slowest of the {threads}",
         "cli": "hvacrl bench sim (CLI, 1 core)",
         "vector_nocopy": f"VectorEnv({n}, copy=False).step",
         "vector_copy": f"VectorEnv({n}, copy=True).step",
@@ -162,12 +218,17 @@ def main() -> None:
         (
             "rust_single_core",
             "the Rust single-core figure",
-            singles_too + ("rust_all_cores", "rust_parallel"),
+            singles_too + ("rust_all_cores", "rust_parallel", "rust_lockstep"),
         ),
         ("rust_all_cores", f"Rust with {threads} at once", singles_too),
         (
             "rust_parallel",
             f"Rust with {threads} at once, {per_thread} envs each",
+            ("vector_nocopy", "vector_copy"),
+        ),
+        (
+            "rust_lockstep",
+            f"Rust with {threads} at once, {per_thread} envs each, the slowest",
             ("vector_nocopy", "vector_copy"),
         ),
     ):
@@ -181,6 +242,8 @@ def main() -> None:
                 f"    {names[k]:<32} {what} {100 * float(np.median(ratios)):.0f} % "
                 f"({', '.join(f'{100 * x:.0f}' for x in ratios)})"
             )
+    if args.policy_us is not None:
+        gapped(n, args.policy_us, args.rounds, rng)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(

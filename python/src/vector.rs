@@ -1,5 +1,5 @@
 //! `hvacrl._hvacrl.VecCore`: `n` environments stepped in Rust across cores (a team of
-//! spinning threads, `team.rs`) with the GIL released, the engine under `hvacrl.VectorEnv`.
+//! spinning threads, `hvacrl_sim::team`) with the GIL released, the engine under `hvacrl.VectorEnv`.
 //!
 //! The results are written into NumPy arrays allocated once, which Python reads: a step
 //! makes no Python object per environment. Episodes that end are reset on the next step
@@ -488,16 +488,19 @@ impl VecCore {
     /// code of `hvacrl bench sim` (its random workload), run in this process with the GIL
     /// released, on the calling thread (as the vector env's own share of a step runs on
     /// it). With `copies` > 1, that many run at once, one thread each: the mean of their
-    /// rates. With `envs` > 1, each copy steps that many environments in turn, sharing
-    /// their solved hydraulic states (`hvacrl_sim::throughput::round_robin`): a vector
-    /// env's threads without the vector env, the most its steps could reach per core.
-    #[pyo3(signature = (episodes=200, copies=1, envs=1))]
+    /// rates (with `slowest`, the slowest's). With `envs` > 1, each copy steps that many
+    /// environments in turn, sharing their solved hydraulic states
+    /// (`hvacrl_sim::throughput::round_robin`): a vector env's threads without the vector
+    /// env. A vector env's step waits for its slowest thread, so the slowest copy's rate is
+    /// the most its steps could reach per core.
+    #[pyo3(signature = (episodes=200, copies=1, envs=1, slowest=false))]
     fn rust_steps_per_s(
         &self,
         py: Python<'_>,
         episodes: u32,
         copies: usize,
         envs: usize,
+        slowest: bool,
     ) -> PyResult<f64> {
         if episodes == 0 || !(1..=MAX_BENCH_COPIES).contains(&copies) || envs == 0 {
             return Err(errors::value(format!(
@@ -540,7 +543,11 @@ impl VecCore {
                 })
             })
             .map_err(errors::value)?;
-        Ok(rates.iter().sum::<f64>() / rates.len() as f64)
+        Ok(if slowest {
+            rates.iter().copied().fold(f64::INFINITY, f64::min)
+        } else {
+            rates.iter().sum::<f64>() / rates.len() as f64
+        })
     }
 
     /// Threads the environments are stepped on, the caller's included.

@@ -109,6 +109,7 @@ def test_the_benchmark_reference_runs_the_rust_loop():
     assert core.rust_steps_per_s(1) > 0
     assert core.rust_steps_per_s(1, copies=2) > 0
     assert core.rust_steps_per_s(1, copies=2, envs=3) > 0
+    assert 0 < core.rust_steps_per_s(1, copies=2, envs=3, slowest=True) < float("inf")
     with pytest.raises(ValueError, match="episodes = 0"):
         core.rust_steps_per_s(0)
     with pytest.raises(ValueError, match="copies = 10000000"):
