@@ -11,7 +11,8 @@ hydraulics and comfort included. Each round measures:
   ``hvacrl bench sim`` (its random workload) run in this process with the GIL released,
   so that it is measured within a fraction of a second of what it is compared with;
 - ``VectorEnv(8)`` (``--num-envs``), with ``copy=False`` (the arrays Rust writes) and
-  ``copy=True``;
+  ``copy=True``, and the same env's step run by a Rust loop with no Python in it
+  (``VecCore.rust_loop_steps_per_s``): what Python's loop and call cost;
 - the Rust rate with one copy per core running at once, per copy: what one core of this
   machine does while every core is busy, as they are under ``VectorEnv`` (cores that share
   caches, memory bandwidth or a power budget are slower each then);
@@ -172,6 +173,9 @@ def main() -> None:
     work = {
         "rust_1": rust(1),
         "vector_nocopy": vectors(nocopy, args.episodes, rng),
+        "vector_rust_loop": lambda: core.rust_loop_steps_per_s(
+            args.episodes * core.steps_per_episode // n
+        ),
         "vector_copy": vectors(hvacrl.VectorEnv(n, copy=True), args.episodes, rng),
         "rust_1_after": rust(1),
         "rust_all_cores": rust(threads),
@@ -197,6 +201,7 @@ def main() -> None:
         "rust_lockstep": f"  the same, the slowest of the {threads}",
         "cli": "hvacrl bench sim (CLI, 1 core)",
         "vector_nocopy": f"VectorEnv({n}, copy=False).step",
+        "vector_rust_loop": "  the same step, a Rust loop",
         "vector_copy": f"VectorEnv({n}, copy=True).step",
         "office7env": "Office7Env.step",
         "gym_make": "gymnasium.make(...).step",
@@ -213,7 +218,7 @@ def main() -> None:
         if k.startswith("vector"):
             line += f"   per core {np.median(v) / threads:,.0f}"
         print(line)
-    singles_too = ("vector_nocopy", "vector_copy", "office7env", "gym_make")
+    singles_too = ("vector_nocopy", "vector_rust_loop", "vector_copy", "office7env", "gym_make")
     for ref, against, rows in (
         (
             "rust_single_core",
@@ -224,12 +229,12 @@ def main() -> None:
         (
             "rust_parallel",
             f"Rust with {threads} at once, {per_thread} envs each",
-            ("vector_nocopy", "vector_copy"),
+            ("vector_nocopy", "vector_rust_loop", "vector_copy"),
         ),
         (
             "rust_lockstep",
             f"Rust with {threads} at once, {per_thread} envs each, the slowest",
-            ("vector_nocopy", "vector_copy"),
+            ("vector_nocopy", "vector_rust_loop", "vector_copy"),
         ),
     ):
         # The machine's speed drifts between rounds: compare within each round.

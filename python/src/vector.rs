@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use hvacrl_schema::layout::{ObsWindow, OBS_DIM};
-use hvacrl_schema::{JointAction, N_ZONES};
+use hvacrl_schema::{JointAction, Mask, Rng, N_ZONES};
 use hvacrl_sim::env::StepOut;
 use hvacrl_sim::throughput::{round_robin, sim_throughput, Workload};
 use hvacrl_sim::SimError;
@@ -550,6 +550,37 @@ impl VecCore {
         })
     }
 
+    /// The benchmark's vector env without Python: `rounds` steps of every environment by
+    /// a Rust loop, on the same team and code as `step`, with the GIL released and
+    /// uniformly random joint actions drawn beforehand (seed `seed`); control steps per
+    /// second, all environments together. The environments go on from where they were.
+    #[pyo3(signature = (rounds=3000, seed=0))]
+    fn rust_loop_steps_per_s(&mut self, py: Python<'_>, rounds: usize, seed: u64) -> PyResult<f64> {
+        if !self.reset_done {
+            return Err(errors::sim(SimError::NotReset));
+        }
+        let n = self.envs.slots.len();
+        let Some(total) = rounds.checked_mul(n).filter(|&t| t > 0 && t <= 1 << 26) else {
+            return Err(errors::value(format!(
+                "rounds = {rounds}: expected 1 to {} rounds of {n} environments",
+                (1usize << 26) / n
+            )));
+        };
+        let mut rng = Rng::seed_from_u64(seed);
+        let plan: Vec<JointAction> = (0..total).map(|_| Mask::FULL.sample(&mut rng)).collect();
+        let world = &*self.world;
+        let mut held = self.buffers.bind(py).try_borrow_mut()?;
+        let (team, envs, storage) = (&mut self.team, &mut self.envs, &mut held.storage);
+        let secs = py.detach(|| -> PyResult<f64> {
+            let start = std::time::Instant::now();
+            for acts in plan.chunks_exact(n) {
+                step_all(team, envs, storage, world, acts)?;
+            }
+            Ok(start.elapsed().as_secs_f64())
+        })?;
+        Ok(total as f64 / secs)
+    }
+
     /// Threads the environments are stepped on, the caller's included.
     #[getter]
     fn threads(&self) -> usize {
@@ -566,17 +597,27 @@ impl VecCore {
         let (world, acts) = (&*self.world, &self.actions);
         let mut held = self.buffers.bind(py).try_borrow_mut()?;
         let (team, envs, storage) = (&mut self.team, &mut self.envs, &mut held.storage);
-        py.detach(|| {
-            for_each_env(team, envs, storage, |i, slot, row| {
-                if slot.running {
-                    let out = slot.step(acts[i])?;
-                    row.stepped(&out, slot.day);
-                } else {
-                    slot.reset(world, None, None)?;
-                    row.reset(slot);
-                }
-                Ok(())
-            })
-        })
+        py.detach(|| step_all(team, envs, storage, world, acts))
     }
+}
+
+/// One step of every environment with its action (`acts[i]`); an environment whose episode
+/// has ended starts a new one instead (Gymnasium's next-step autoreset).
+fn step_all(
+    team: &mut Team,
+    envs: &mut Envs,
+    storage: &mut Storage,
+    world: &World,
+    acts: &[JointAction],
+) -> PyResult<()> {
+    for_each_env(team, envs, storage, |i, slot, row| {
+        if slot.running {
+            let out = slot.step(acts[i])?;
+            row.stepped(&out, slot.day);
+        } else {
+            slot.reset(world, None, None)?;
+            row.reset(slot);
+        }
+        Ok(())
+    })
 }

@@ -116,6 +116,18 @@ def test_the_benchmark_reference_runs_the_rust_loop():
         core.rust_steps_per_s(1, copies=10**7)
     with pytest.raises(ValueError, match="envs = 0"):
         core.rust_steps_per_s(1, envs=0)
+    with pytest.raises(RuntimeError):
+        core.rust_loop_steps_per_s(10)  # before reset, as step
+    vec = hvacrl.VectorEnv(2)
+    vec.reset(seed=3)
+    off = np.zeros((2, 7), dtype=np.int64)
+    m1 = vec.step(off)[4]["minute"].copy()
+    m2 = vec.step(off)[4]["minute"].copy()
+    assert vec._core.rust_loop_steps_per_s(5) > 0
+    m3 = vec.step(off)[4]["minute"]
+    assert np.array_equal(m3, m2 + 6 * (m2 - m1))  # five loop rounds and this step went by
+    with pytest.raises(ValueError, match="rounds = 0"):
+        vec._core.rust_loop_steps_per_s(0)
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="counts threads in /proc")
