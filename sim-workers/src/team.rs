@@ -419,12 +419,12 @@ impl Team {
         s.epoch.store(epoch, Ordering::SeqCst);
         let start = Instant::now();
         let woke = s.sleepers.load(Ordering::SeqCst) > 0;
+        let woke_at = s.base.elapsed().as_nanos() as u64;
         if woke {
             s.joined_at.store(0, Ordering::Relaxed);
             let _guard = s.sleep.lock().unwrap_or_else(PoisonError::into_inner);
             s.wake.notify_all();
         }
-        let woke_at = s.base.elapsed().as_nanos() as u64;
         // Every item is taken when the caller's `work` returns (it empties every block).
         let mine = s.work(0, job);
         s.open.store(CLOSED, Ordering::SeqCst);
