@@ -92,19 +92,19 @@ def vectors(vec, episodes: int, rng):
 def gapped(n: int, policy_us: float, rounds: int, rng) -> None:
     """µs per ``VectorEnv(n).step`` with ``policy_us`` of Python work before each, on the
     team and on one thread, measured in alternation; medians of ``rounds``."""
-    envs = {}
-    for name, threads in (("team", os.environ.get("RAYON_NUM_THREADS")), ("one thread", "1")):
-        saved = os.environ.get("RAYON_NUM_THREADS")
-        if threads is None:
-            os.environ.pop("RAYON_NUM_THREADS", None)
-        else:
-            os.environ["RAYON_NUM_THREADS"] = threads
-        envs[name] = hvacrl.VectorEnv(n, copy=False)
+    team = hvacrl.VectorEnv(n, copy=False)
+    saved = os.environ.get("RAYON_NUM_THREADS")
+    os.environ["RAYON_NUM_THREADS"] = "1"  # read when an env is made
+    try:
+        alone = hvacrl.VectorEnv(n, copy=False)
+    finally:
         if saved is None:
-            os.environ.pop("RAYON_NUM_THREADS", None)
+            del os.environ["RAYON_NUM_THREADS"]
         else:
             os.environ["RAYON_NUM_THREADS"] = saved
-        envs[name].reset(seed=0)
+    envs = {"team": team, "one thread": alone}
+    for vec in envs.values():
+        vec.reset(seed=0)
     actions = list(rng.integers(0, 4, size=(1000, n, 7)))
     clock = time.perf_counter
 
@@ -120,7 +120,7 @@ def gapped(n: int, policy_us: float, rounds: int, rng) -> None:
         return spent / len(actions) * 1e6
 
     times = {k: [] for k in envs}
-    for name, vec in envs.items():
+    for vec in envs.values():
         measure(vec)  # warm-up
     for _ in range(rounds):
         for name, vec in envs.items():

@@ -292,17 +292,13 @@ impl Team {
     /// A team of `threads` (the caller and `threads - 1` helpers).
     pub fn new(threads: usize) -> Team {
         #[cfg(test)]
-        return Team::gated(threads, Arc::new((Mutex::new(true), Condvar::new())));
+        return Team::build(threads, Arc::new((Mutex::new(true), Condvar::new())));
         #[cfg(not(test))]
         Team::build(threads)
     }
 
-    /// A team whose helpers start looking for steps once `gate` holds `true`.
-    #[cfg(test)]
-    fn gated(threads: usize, gate: Arc<(Mutex<bool>, Condvar)>) -> Team {
-        Team::build(threads, gate)
-    }
-
+    /// The team of [`Team::new`]; in tests, its helpers start looking for steps once
+    /// `gate` holds `true`.
     fn build(threads: usize, #[cfg(test)] gate: Arc<(Mutex<bool>, Condvar)>) -> Team {
         let spin = std::env::var("HVACRL_SPIN_US")
             .ok()
@@ -552,7 +548,7 @@ mod tests {
         // Helpers that cannot run (asleep, or waiting for the caller's own core) leave the
         // caller to run every item; once they run, they join later steps, never a stale one.
         let gate = Arc::new((Mutex::new(false), Condvar::new()));
-        let mut team = Team::gated(3, gate.clone());
+        let mut team = Team::build(3, gate.clone());
         let me = std::thread::current().id();
         let who = steps(&mut team, 8, 200);
         assert_eq!(
