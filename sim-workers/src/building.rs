@@ -12,6 +12,7 @@
 //! by side then solve each state once between them, not n times.
 
 use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
 use std::sync::{Arc, PoisonError, RwLock};
 
 use hvacrl_config::{Config, PlantSchedule};
@@ -116,6 +117,38 @@ pub fn pump_curve(cfg: &Config) -> PumpCurve {
 /// Bit pattern of a hydraulic state (valve openings and pump frequency).
 type StateKey = [u64; N_ZONES + 1];
 
+/// Hashes a [`StateKey`]: bit patterns the building made itself, never input chosen to
+/// collide, so a multiply-rotate per word and a final mix (murmur3's) serve instead of
+/// SipHash, which cost more than the rest of a cached valve switch.
+#[derive(Default)]
+struct KeyHasher(u64);
+
+impl Hasher for KeyHasher {
+    fn write(&mut self, bytes: &[u8]) {
+        for chunk in bytes.chunks(8) {
+            let mut word = [0u8; 8];
+            word[..chunk.len()].copy_from_slice(chunk);
+            self.write_u64(u64::from_le_bytes(word));
+        }
+    }
+
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(23) ^ v).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    }
+
+    fn finish(&self) -> u64 {
+        let mut h = self.0;
+        h ^= h >> 33;
+        h = h.wrapping_mul(0xff51_afd7_ed55_8ccd);
+        h ^= h >> 33;
+        h = h.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
+        h ^ (h >> 33)
+    }
+}
+
+/// The solved-state maps.
+type StateMap = HashMap<StateKey, Solved, BuildHasherDefault<KeyHasher>>;
+
 /// Solved states kept; more than on/off valves can produce only with fractional openings.
 const MAX_SOLVED_STATES: usize = 4096;
 
@@ -126,7 +159,7 @@ type Solved = ([f64; N_ZONES], Arc<FlowPlan>);
 /// ([`Building::share_solved`]). A solve is cold (it does not depend on what was solved
 /// before), so a shared entry is bit-identical to the one each building would have solved.
 #[derive(Clone, Debug, Default)]
-pub struct SolvedStates(Arc<RwLock<HashMap<StateKey, Solved>>>);
+pub struct SolvedStates(Arc<RwLock<StateMap>>);
 
 impl SolvedStates {
     /// An empty set.
@@ -209,7 +242,7 @@ pub struct Building {
     branch_zone: Vec<Option<usize>>,
     water: WaterLoop,
     /// Solved hydraulic states: FCU flows and the water loop's flow order.
-    solved: HashMap<StateKey, Solved>,
+    solved: StateMap,
     /// The states shared with other buildings of the configuration, looked up (and filled)
     /// when `solved` misses.
     shared: Option<SolvedStates>,
@@ -248,7 +281,7 @@ impl Building {
             fcu_flow: [0.0; N_ZONES],
             branch_zone,
             water: WaterLoop::default(),
-            solved: HashMap::new(),
+            solved: StateMap::default(),
             shared: None,
             pump_run_w: 0.0,
             fan_w: 0.0,
@@ -391,31 +424,30 @@ impl Building {
         let freq = if pump_on { self.pump_freq_hz } else { 0.0 };
         let state = NetworkState::from_fan_levels(freq, &levels, &self.hydraulics)?;
         let key = state_key(&state);
-        let known = self.solved.get(&key).cloned().or_else(|| {
-            let hit = self.shared.as_ref()?.get(&key)?;
-            self.remember(key, hit.clone());
-            Some(hit)
-        });
-        let fcu_flow = match known {
-            Some((flow, plan)) => {
-                self.water.set_plan(plan);
-                flow
+        // The plan is copied out of the cache (`set_plan`), never cloned as an `Arc`: a
+        // count shared with buildings on other cores would be written at every switch.
+        let fcu_flow = if let Some((flow, plan)) = self.solved.get(&key) {
+            self.water.set_plan(plan);
+            *flow
+        } else if let Some(hit) = self.shared.as_ref().and_then(|s| s.get(&key)) {
+            self.water.set_plan(&hit.1);
+            let flow = hit.0;
+            self.remember(key, hit);
+            flow
+        } else {
+            // Cold start: the cached solution must not depend on what was solved before.
+            let flow = self.network.solve_cold(&state)?.fcu_flow_m3_per_s;
+            let network = &self.network;
+            let plan = Arc::new(FlowPlan::new(
+                network.topology(),
+                &network.solution().branch_flow_m3_per_s,
+            )?);
+            if let Some(shared) = &self.shared {
+                shared.insert(key, (flow, plan.clone()));
             }
-            None => {
-                // Cold start: the cached solution must not depend on what was solved before.
-                let flow = self.network.solve_cold(&state)?.fcu_flow_m3_per_s;
-                let network = &self.network;
-                let plan = Arc::new(FlowPlan::new(
-                    network.topology(),
-                    &network.solution().branch_flow_m3_per_s,
-                )?);
-                if let Some(shared) = &self.shared {
-                    shared.insert(key, (flow, plan.clone()));
-                }
-                self.remember(key, (flow, plan.clone()));
-                self.water.set_plan(plan);
-                flow
-            }
+            self.water.set_plan(&plan);
+            self.remember(key, (flow, plan));
+            flow
         };
         self.fcu_flow = fcu_flow;
         self.levels = levels;

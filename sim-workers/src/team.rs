@@ -415,7 +415,12 @@ impl Team {
         s.epoch.store(epoch, Ordering::SeqCst);
         let start = Instant::now();
         let woke = s.sleepers.load(Ordering::SeqCst) > 0;
-        let woke_at = s.base.elapsed().as_nanos() as u64;
+        // Read only when waking: a dense step (helpers awake) needs no clock read for it.
+        let woke_at = if woke {
+            s.base.elapsed().as_nanos() as u64
+        } else {
+            0
+        };
         if woke {
             s.joined_at.store(0, Ordering::Relaxed);
             let _guard = s.sleep.lock().unwrap_or_else(PoisonError::into_inner);

@@ -9,38 +9,55 @@
 //! temperature is that of the pump's suction node. Heat taken up by the water at the plant
 //! then equals the sum of the coil heats exactly (up to rounding), which a test checks.
 
-use std::sync::Arc;
-
 use crate::fcu::WATER_RHO_CP_J_PER_M3K;
 use crate::hydraulics::Topology;
 
 /// Flows below this, m³/s (0.0036 L/h), carry no heat and impose no order.
 const MIN_FLOW_M3_PER_S: f64 = 1e-9;
 
-/// The flow-ordered traversal for one hydraulic solution (immutable; shared between the
-/// states that produced it).
+/// The flow-ordered traversal for one hydraulic solution (immutable once built).
+///
+/// Compact and flat (index arrays of `u32`, no nested vectors): a building switches plans
+/// whenever its valve pattern changes, copying the plan into its own [`WaterLoop`]
+/// (a few hundred bytes in two copies) rather than sharing it, so environments stepped on
+/// different cores never write a line that another core reads (a shared `Arc`'s count
+/// would be written at every switch).
 #[derive(Clone, Debug, Default)]
 pub struct FlowPlan {
     /// Node fed at the supply temperature (pump discharge); `None` when nothing flows.
     source: Option<usize>,
     /// Pump suction node (return temperature).
     return_node: usize,
-    /// Nodes in topological order, source first.
-    order: Vec<usize>,
-    /// For each node, its inflow edges (index into `edges`).
-    inflows: Vec<Vec<usize>>,
-    /// For each node, its outflow edges.
-    outflows: Vec<Vec<usize>>,
-    /// Directed edges: (branch, from node, to node, |flow| m³/s).
-    edges: Vec<(usize, usize, usize, f64)>,
     /// Pump flow, m³/s.
     pump_flow_m3_per_s: f64,
+    /// Every index array, one after the other (see [`Spans`]).
+    index: Vec<u32>,
+    spans: Spans,
+    /// |flow| of each directed edge, m³/s.
+    edge_flow: Vec<f64>,
+}
+
+/// Where each array lies in [`FlowPlan::index`]. Edges are the flowing branches (pump
+/// excepted) in branch order, directed with their flow; a node's inflow and outflow edges
+/// are listed in edge order.
+#[derive(Clone, Copy, Debug, Default)]
+struct Spans {
+    /// Nodes in topological order, source first.
+    order: (usize, usize),
+    /// n + 1 offsets: node `v`'s inflow edges are `inflow[in_at[v]..in_at[v + 1]]`.
+    in_at: (usize, usize),
+    inflow: (usize, usize),
+    /// Likewise for outflow edges.
+    out_at: (usize, usize),
+    outflow: (usize, usize),
+    /// Each edge's branch.
+    edge_branch: (usize, usize),
 }
 
 /// A [`FlowPlan`] with the scratch space to propagate temperatures through it.
 #[derive(Clone, Debug, Default)]
 pub struct WaterLoop {
-    plan: Arc<FlowPlan>,
+    plan: FlowPlan,
     /// Node temperatures and edge outlet temperatures of the last propagation.
     node_c: Vec<f64>,
     edge_out_c: Vec<f64>,
@@ -53,6 +70,15 @@ pub enum WaterLoopError {
     /// exists: a circulation that the adiabatic-pipe model cannot assign temperatures to.
     #[error("the solved flows contain a circulation through nodes {nodes:?} that does not pass the pump: no flow order for the water temperatures")]
     Cycle { nodes: Vec<usize> },
+    /// The plan indexes nodes and branches with `u32`.
+    #[error("a pipe network of {nodes} nodes and {branches} branches: at most 2^32 - 2 of each")]
+    TooLarge { nodes: usize, branches: usize },
+}
+
+/// `v` (a node, a branch or an edge: [`FlowPlan::new`] has checked that they fit) as an
+/// index entry.
+fn idx(v: usize) -> u32 {
+    v as u32
 }
 
 impl FlowPlan {
@@ -62,67 +88,125 @@ impl FlowPlan {
         branch_flow_m3_per_s: &[f64],
     ) -> Result<FlowPlan, WaterLoopError> {
         let n = topology.n_nodes();
+        let branches = branch_flow_m3_per_s.len();
+        if n >= u32::MAX as usize || branches >= u32::MAX as usize {
+            return Err(WaterLoopError::TooLarge { nodes: n, branches });
+        }
         let pump = topology.pump_branch();
         let q_pump = branch_flow_m3_per_s[pump];
         let (pu, pd) = topology.branch_ends(pump);
-        let mut lp = FlowPlan {
-            inflows: vec![Vec::new(); n],
-            outflows: vec![Vec::new(); n],
-            ..Default::default()
-        };
-        if q_pump.abs() < MIN_FLOW_M3_PER_S {
-            return Ok(lp);
-        }
-        let (Some(pu), Some(pd)) = (pu, pd) else {
-            return Ok(lp);
-        };
-        let (suction, discharge) = if q_pump > 0.0 { (pu, pd) } else { (pd, pu) };
-        lp.source = Some(discharge);
-        lp.return_node = suction;
-        lp.pump_flow_m3_per_s = q_pump.abs();
-        for (b, &q) in branch_flow_m3_per_s.iter().enumerate() {
-            if b == pump || q.abs() < MIN_FLOW_M3_PER_S {
-                continue;
-            }
-            let (Some(u), Some(d)) = topology.branch_ends(b) else {
-                continue; // a branch to the pressure reference carries no circulating flow
-            };
-            let (from, to) = if q > 0.0 { (u, d) } else { (d, u) };
-            let e = lp.edges.len();
-            lp.edges.push((b, from, to, q.abs()));
-            lp.outflows[from].push(e);
-            lp.inflows[to].push(e);
-        }
-        // Kahn's algorithm from the discharge node.
-        let mut indegree: Vec<usize> = lp.inflows.iter().map(|v| v.len()).collect();
-        let mut stack = vec![discharge];
-        let mut seen = vec![false; n];
-        while let Some(node) = stack.pop() {
-            if seen[node] {
-                continue;
-            }
-            seen[node] = true;
-            lp.order.push(node);
-            for &e in &lp.outflows[node] {
-                let to = lp.edges[e].2;
-                indegree[to] -= 1;
-                if indegree[to] == 0 {
-                    stack.push(to);
+        let mut lp = FlowPlan::default();
+        // Edges: (branch, from, to), with their flows.
+        let mut edges: Vec<(usize, usize, usize)> = Vec::new();
+        let mut source = None;
+        let mut return_node = 0;
+        if q_pump.abs() >= MIN_FLOW_M3_PER_S {
+            if let (Some(pu), Some(pd)) = (pu, pd) {
+                let (suction, discharge) = if q_pump > 0.0 { (pu, pd) } else { (pd, pu) };
+                source = Some(discharge);
+                return_node = suction;
+                lp.pump_flow_m3_per_s = q_pump.abs();
+                for (b, &q) in branch_flow_m3_per_s.iter().enumerate() {
+                    if b == pump || q.abs() < MIN_FLOW_M3_PER_S {
+                        continue;
+                    }
+                    let (Some(u), Some(d)) = topology.branch_ends(b) else {
+                        continue; // a branch to the pressure reference carries no circulating flow
+                    };
+                    let (from, to) = if q > 0.0 { (u, d) } else { (d, u) };
+                    edges.push((b, from, to));
+                    lp.edge_flow.push(q.abs());
                 }
             }
         }
-        let stuck: Vec<usize> = (0..n)
-            .filter(|&v| !seen[v] && !lp.inflows[v].is_empty())
-            .collect();
-        if !stuck.is_empty() {
-            return Err(WaterLoopError::Cycle { nodes: stuck });
+        // Inflow and outflow lists (CSR), each node's in edge order.
+        let csr = |end: fn(&(usize, usize, usize)) -> usize| {
+            let mut at = vec![0u32; n + 1];
+            for e in &edges {
+                at[end(e) + 1] += 1;
+            }
+            for v in 0..n {
+                at[v + 1] += at[v];
+            }
+            let mut fill: Vec<u32> = at[..n].to_vec();
+            let mut list = vec![0u32; edges.len()];
+            for (k, e) in edges.iter().enumerate() {
+                let v = end(e);
+                list[fill[v] as usize] = idx(k);
+                fill[v] += 1;
+            }
+            (at, list)
+        };
+        let (in_at, inflow) = csr(|e| e.2);
+        let (out_at, outflow) = csr(|e| e.1);
+        // Kahn's algorithm from the discharge node.
+        let mut order = Vec::new();
+        if let Some(discharge) = source {
+            let mut indegree: Vec<u32> = (0..n).map(|v| in_at[v + 1] - in_at[v]).collect();
+            let mut stack = vec![discharge];
+            let mut seen = vec![false; n];
+            while let Some(node) = stack.pop() {
+                if seen[node] {
+                    continue;
+                }
+                seen[node] = true;
+                order.push(idx(node));
+                for &e in &outflow[out_at[node] as usize..out_at[node + 1] as usize] {
+                    let to = edges[e as usize].2;
+                    indegree[to] -= 1;
+                    if indegree[to] == 0 {
+                        stack.push(to);
+                    }
+                }
+            }
+            let stuck: Vec<usize> = (0..n)
+                .filter(|&v| !seen[v] && in_at[v + 1] > in_at[v])
+                .collect();
+            if !stuck.is_empty() {
+                return Err(WaterLoopError::Cycle { nodes: stuck });
+            }
         }
+        lp.source = source;
+        lp.return_node = return_node;
+        let mut push = |part: &[u32]| {
+            let start = lp.index.len();
+            lp.index.extend_from_slice(part);
+            (start, lp.index.len())
+        };
+        let branches: Vec<u32> = edges.iter().map(|e| idx(e.0)).collect();
+        lp.spans = Spans {
+            order: push(&order),
+            in_at: push(&in_at),
+            inflow: push(&inflow),
+            out_at: push(&out_at),
+            outflow: push(&outflow),
+            edge_branch: push(&branches),
+        };
         Ok(lp)
     }
 
     /// Pump flow, m³/s (0 when stopped).
     pub fn pump_flow_m3_per_s(&self) -> f64 {
         self.pump_flow_m3_per_s
+    }
+
+    fn part(&self, (start, end): (usize, usize)) -> &[u32] {
+        &self.index[start..end]
+    }
+
+    /// Become a copy of `other`, reusing this plan's buffers.
+    fn copy_from(&mut self, other: &FlowPlan) {
+        self.source = other.source;
+        self.return_node = other.return_node;
+        self.pump_flow_m3_per_s = other.pump_flow_m3_per_s;
+        self.index.clone_from(&other.index);
+        self.spans = other.spans;
+        self.edge_flow.clone_from(&other.edge_flow);
+    }
+
+    /// Nodes in the network the plan was built for.
+    fn n_nodes(&self) -> usize {
+        self.part(self.spans.in_at).len().saturating_sub(1)
     }
 }
 
@@ -133,21 +217,21 @@ impl WaterLoop {
         branch_flow_m3_per_s: &[f64],
     ) -> Result<WaterLoop, WaterLoopError> {
         let mut w = WaterLoop::default();
-        w.set_plan(Arc::new(FlowPlan::new(topology, branch_flow_m3_per_s)?));
+        w.set_plan(&FlowPlan::new(topology, branch_flow_m3_per_s)?);
         Ok(w)
     }
 
-    /// Switch to another plan, reusing the scratch space.
-    pub fn set_plan(&mut self, plan: Arc<FlowPlan>) {
-        self.node_c.resize(plan.inflows.len(), 0.0);
-        self.edge_out_c.resize(plan.edges.len(), 0.0);
-        self.plan = plan;
+    /// Switch to (a copy of) another plan, reusing the buffers.
+    pub fn set_plan(&mut self, plan: &FlowPlan) {
+        self.plan.copy_from(plan);
+        self.node_c.resize(plan.n_nodes(), 0.0);
+        self.edge_out_c.resize(plan.edge_flow.len(), 0.0);
     }
 
     /// Become a copy of `other`, reusing this loop's buffers (no allocation once their
     /// sizes match: environment snapshots restore through this).
     pub fn copy_from(&mut self, other: &WaterLoop) {
-        self.plan = other.plan.clone();
+        self.plan.copy_from(&other.plan);
         self.node_c.clone_from(&other.node_c);
         self.edge_out_c.clone_from(&other.edge_out_c);
     }
@@ -165,20 +249,25 @@ impl WaterLoop {
         supply_c: f64,
         mut heat_w: impl FnMut(usize, f64, f64) -> f64,
     ) -> f64 {
-        let plan = &*self.plan;
+        let plan = &self.plan;
         let Some(source) = plan.source else {
             return supply_c;
         };
-        for &node in &plan.order {
+        let (in_at, inflow) = (plan.part(plan.spans.in_at), plan.part(plan.spans.inflow));
+        let (out_at, outflow) = (plan.part(plan.spans.out_at), plan.part(plan.spans.outflow));
+        let branch = plan.part(plan.spans.edge_branch);
+        let flow = &plan.edge_flow[..];
+        for &node in plan.part(plan.spans.order) {
+            let node = node as usize;
             let t = if node == source {
                 supply_c
             } else {
                 let mut q_sum = 0.0;
                 let mut qt_sum = 0.0;
-                for &e in &plan.inflows[node] {
-                    let q = plan.edges[e].3;
+                for &e in &inflow[in_at[node] as usize..in_at[node + 1] as usize] {
+                    let q = flow[e as usize];
                     q_sum += q;
-                    qt_sum += q * self.edge_out_c[e];
+                    qt_sum += q * self.edge_out_c[e as usize];
                 }
                 if q_sum > 0.0 {
                     qt_sum / q_sum
@@ -187,10 +276,10 @@ impl WaterLoop {
                 }
             };
             self.node_c[node] = t;
-            for &e in &plan.outflows[node] {
-                let (b, _, _, q) = plan.edges[e];
+            for &e in &outflow[out_at[node] as usize..out_at[node + 1] as usize] {
+                let (b, q) = (branch[e as usize] as usize, flow[e as usize]);
                 let heat = heat_w(b, t, q);
-                self.edge_out_c[e] = t + heat / (WATER_RHO_CP_J_PER_M3K * q);
+                self.edge_out_c[e as usize] = t + heat / (WATER_RHO_CP_J_PER_M3K * q);
             }
         }
         self.node_c[plan.return_node]
@@ -199,5 +288,85 @@ impl WaterLoop {
     /// Node temperatures of the last propagation, °C.
     pub fn node_temperatures_c(&self) -> &[f64] {
         &self.node_c
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::building::{hydraulic_params, pump_curve};
+    use crate::hydraulics::{NetworkState, PipeNetwork};
+    use hvacrl_config::Config;
+
+    /// Every on/off valve pattern's plan, checked against its flows: the edges are exactly
+    /// the flowing branches but the pump's, in branch order; each node's inflow and
+    /// outflow lists are its edges in edge order; the order is topological; and a loop
+    /// that adds no heat carries the supply temperature everywhere.
+    #[test]
+    fn plans_list_every_flowing_branch_in_flow_order() {
+        let cfg = Config::defaults();
+        let params = hydraulic_params(&cfg);
+        let topology = Topology::embedded();
+        let mut network = PipeNetwork::new(topology.clone(), pump_curve(&cfg), &params).unwrap();
+        let mut water = WaterLoop::default();
+        for pattern in 1u32..128 {
+            let levels: [u8; 7] =
+                std::array::from_fn(|z| if pattern >> z & 1 == 1 { 3 } else { 0 });
+            let state = NetworkState::from_fan_levels(cfg.pump.freq_hz, &levels, &params).unwrap();
+            let flow = network
+                .solve_cold(&state)
+                .unwrap()
+                .branch_flow_m3_per_s
+                .clone();
+            let plan = FlowPlan::new(&topology, &flow).unwrap();
+            let pump = topology.pump_branch();
+            let expect: Vec<(usize, usize, usize, f64)> = (0..flow.len())
+                .filter(|&b| b != pump && flow[b].abs() >= MIN_FLOW_M3_PER_S)
+                .filter_map(|b| match topology.branch_ends(b) {
+                    (Some(u), Some(d)) if flow[b] > 0.0 => Some((b, u, d, flow[b])),
+                    (Some(u), Some(d)) => Some((b, d, u, -flow[b])),
+                    _ => None,
+                })
+                .collect();
+            let branch = plan.part(plan.spans.edge_branch);
+            assert_eq!(branch.len(), expect.len(), "{levels:?}");
+            let n = topology.n_nodes();
+            let (in_at, inflow) = (plan.part(plan.spans.in_at), plan.part(plan.spans.inflow));
+            let (out_at, outflow) = (plan.part(plan.spans.out_at), plan.part(plan.spans.outflow));
+            for (e, &(b, from, to, q)) in expect.iter().enumerate() {
+                assert_eq!(branch[e] as usize, b);
+                assert_eq!(plan.edge_flow[e], q);
+                assert!(inflow[in_at[to] as usize..in_at[to + 1] as usize].contains(&(e as u32)));
+                assert!(
+                    outflow[out_at[from] as usize..out_at[from + 1] as usize].contains(&(e as u32))
+                );
+            }
+            for v in 0..n {
+                for list in [
+                    &inflow[in_at[v] as usize..in_at[v + 1] as usize],
+                    &outflow[out_at[v] as usize..out_at[v + 1] as usize],
+                ] {
+                    assert!(list.windows(2).all(|w| w[0] < w[1]), "node {v}: {list:?}");
+                }
+            }
+            let order: Vec<usize> = plan
+                .part(plan.spans.order)
+                .iter()
+                .map(|&v| v as usize)
+                .collect();
+            let rank = |v: usize| order.iter().position(|&o| o == v);
+            for &(_, from, to, _) in &expect {
+                assert!(
+                    rank(from).unwrap() < rank(to).unwrap(),
+                    "{levels:?}: {from} -> {to}"
+                );
+            }
+            water.set_plan(&plan);
+            let ret = water.propagate(7.5, |_, _, _| 0.0);
+            // Mixing equal temperatures rounds in the last place.
+            let near = |t: f64| (t - 7.5).abs() < 1e-12;
+            assert!(near(ret), "{levels:?}: {ret}");
+            assert!(order.iter().all(|&v| near(water.node_temperatures_c()[v])));
+        }
     }
 }
