@@ -17,11 +17,11 @@ const MIN_FLOW_M3_PER_S: f64 = 1e-9;
 
 /// The flow-ordered traversal for one hydraulic solution (immutable once built).
 ///
-/// Compact and flat (index arrays of `u32`, no nested vectors): a building switches plans
-/// whenever its valve pattern changes, copying the plan into its own [`WaterLoop`]
-/// (a few hundred bytes in two copies) rather than sharing it, so environments stepped on
-/// different cores never write a line that another core reads (a shared `Arc`'s count
-/// would be written at every switch).
+/// Compact and flat (index arrays of `u32`, no nested vectors: at most 0.8 kB for the shipped
+/// network, in two allocations). A building switches plans whenever its valve pattern
+/// changes, and copies the plan into its own [`WaterLoop`] rather than holding the cached
+/// one: environments stepped on different cores then never write a cache line that another
+/// core reads, as they did when each switch cloned a shared `Arc` (its count is written).
 #[derive(Clone, Debug, Default)]
 pub struct FlowPlan {
     /// Node fed at the supply temperature (pump discharge); `None` when nothing flows.
