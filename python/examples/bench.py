@@ -26,6 +26,10 @@ hydraulics and comfort included. Each round measures:
   and the same through ``gymnasium.make`` (Gymnasium's checker and order wrappers);
 - ``hvacrl bench sim --json`` itself, the CLI in a process of its own, for reference.
 
+The vector env's rounds are then grouped by the machine's own ceiling in them (the slowest
+copy's rate against the single-core figure: under 85 %, 85–95 %, 95 % and over), so that
+a spell in which the machine's two busy cores could not keep up shows as such.
+
 With ``--policy-us T``, it then times ``VectorEnv.step`` alone when T µs of Python work
 (a busy loop, as a policy's forward pass) come before every step, on the team of threads
 and on one thread (``RAYON_NUM_THREADS=1`` when the env is made): whether the threads
@@ -129,6 +133,33 @@ def gapped(n: int, policy_us: float, rounds: int, rng) -> None:
           f"(median of {rounds} rounds of 1,000 steps):")
     for name, vec in envs.items():
         print(f"    on {vec._core.threads} thread(s) ({name}): {np.median(times[name]):.1f}")
+
+
+def by_ceiling(runs: dict, threads: int) -> None:
+    """The vector env's rounds grouped by what the machine itself allowed in them: the
+    slowest of the Rust copies stepping their share of the environments with no
+    synchronisation, against the same round's single-core figure."""
+    ceiling = [s / r for s, r in zip(runs["rust_lockstep"], runs["rust_single_core"])]
+    print(
+        f"  rounds by this machine's own ceiling in them (the slowest of {threads} Rust "
+        "copies, no synchronisation, vs 1 core):"
+    )
+    for lo, hi in ((0.0, 0.85), (0.85, 0.95), (0.95, float("inf"))):
+        rounds = [i for i, c in enumerate(ceiling) if lo <= c < hi]
+        label = f"ceiling {100 * lo:.0f}–{100 * hi:.0f} %"
+        if hi == float("inf"):
+            label = f"ceiling ≥ {100 * lo:.0f} %"
+        if not rounds:
+            print(f"    {label:<18} no rounds")
+            continue
+        row = []
+        for k, name in (
+            ("vector_nocopy", "VectorEnv copy=False"),
+            ("vector_rust_loop", "its Rust loop"),
+        ):
+            ratios = [runs[k][i] / threads / runs["rust_single_core"][i] for i in rounds]
+            row.append(f"{name} {100 * float(np.median(ratios)):.0f} %")
+        print(f"    {label:<18} {len(rounds):>3} rounds: per core, median: {', '.join(row)}")
 
 
 def cli(binary: str, episodes: int) -> float:
@@ -247,6 +278,8 @@ def main() -> None:
                 f"    {names[k]:<32} {what} {100 * float(np.median(ratios)):.0f} % "
                 f"({', '.join(f'{100 * x:.0f}' for x in ratios)})"
             )
+    if threads > 1:
+        by_ceiling(runs, threads)
     if args.policy_us is not None:
         gapped(n, args.policy_us, args.rounds, rng)
     if args.json:
