@@ -118,8 +118,8 @@ pub fn pump_curve(cfg: &Config) -> PumpCurve {
 type StateKey = [u64; N_ZONES + 1];
 
 /// Hashes a [`StateKey`]: bit patterns the building made itself, never input chosen to
-/// collide, so a multiply-rotate per word and a final mix (murmur3's) serve instead of
-/// SipHash, which cost more than the rest of a cached valve switch.
+/// collide, so a multiply-rotate per word and a final mix (murmur3's) serve instead of the
+/// standard maps' SipHash, which is built to resist chosen keys.
 #[derive(Default)]
 struct KeyHasher(u64);
 
@@ -424,8 +424,8 @@ impl Building {
         let freq = if pump_on { self.pump_freq_hz } else { 0.0 };
         let state = NetworkState::from_fan_levels(freq, &levels, &self.hydraulics)?;
         let key = state_key(&state);
-        // The plan is copied out of the cache (`set_plan`), never cloned as an `Arc`: a
-        // count shared with buildings on other cores would be written at every switch.
+        // The plan is copied out of the cache (`set_plan`), not cloned as an `Arc` at every
+        // switch: the count, shared with buildings on other cores, would be written each time.
         let fcu_flow = if let Some((flow, plan)) = self.solved.get(&key) {
             self.water.set_plan(plan);
             *flow
