@@ -232,17 +232,6 @@ fn a_bpe_vocabulary_with_the_paper_template_trains_decodes_and_serves() {
     ));
     assert_eq!(v["valid_output_rate"], 1.0, "{v}");
     assert_eq!(v["states"], 360, "{v}");
-    // The same model named in the config serves every command without flags.
-    s.write(
-        "model.toml",
-        "[llm]\nbase = \"base\"\nmask_adapter = \"lora\"\ntemplate = \"paper\"\n",
-    );
-    let v = json(&hvacrl(
-        &s.0,
-        &["--config", "model.toml", "llm", "eval", "--json"],
-    ));
-    assert_eq!(v["valid_output_rate"], 1.0, "{v}");
-    assert_eq!(v["states"], 360, "{v}");
     // The template the adapter was trained with is the one it decodes with.
     let out = hvacrl(
         &s.0,
@@ -254,22 +243,30 @@ fn a_bpe_vocabulary_with_the_paper_template_trains_decodes_and_serves() {
         "{}",
         stderr(&out)
     );
-    let v = json(&hvacrl(
+    let state = [
+        "llm",
+        "generate",
+        "--day",
+        "2021-08-07",
+        "--step",
+        "30",
+        "--json",
+    ];
+    let v = json(&hvacrl(&s.0, &[&state[..], &model[..]].concat()));
+    // The same model named in the config serves every command without flags: the same
+    // prompt, tokens and answers for the same state.
+    s.write(
+        "model.toml",
+        "[llm]\nbase = \"base\"\nmask_adapter = \"lora\"\ntemplate = \"paper\"\n",
+    );
+    let by_config = json(&hvacrl(
         &s.0,
-        &[
-            &[
-                "llm",
-                "generate",
-                "--day",
-                "2021-08-07",
-                "--step",
-                "30",
-                "--json",
-            ][..],
-            &model[..],
-        ]
-        .concat(),
+        &[&["--config", "model.toml"][..], &state[..]].concat(),
     ));
+    assert_eq!(
+        by_config, v,
+        "the config's model answered differently from the flags'"
+    );
     let i = &v["inspection"];
     assert_eq!(i["prompt_ids"][0], 0, "BOS = <|begin_of_text|>: {v}");
     let text = i["prompt_text"].as_str().unwrap();

@@ -194,7 +194,9 @@ fn a_killed_worker_is_restarted_and_the_learner_carries_on() {
     let s = Scratch::new("pipe-worker");
     let cfg = s.write("c.toml", &format!("{SLOW_CONFIG}stall_timeout_s = 60.0\n"));
     let run = unique("w");
-    let mut r = start(&s.0, &train_args(&cfg, &run, "4000", "2", &["--processes"]));
+    // 2,000 steps: the restarted worker has ~1,600 left to send (the joint head's learner
+    // takes about 60 a second on 2 shared cores; a restart takes about a second).
+    let mut r = start(&s.0, &train_args(&cfg, &run, "2000", "2", &["--processes"]));
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
     let line = progress_until(
         &dir,
@@ -212,7 +214,7 @@ fn a_killed_worker_is_restarted_and_the_learner_carries_on() {
     );
     let summary = json(&dir.join("pipeline.json"));
     assert!(summary["restarts"].as_u64().unwrap_or(0) >= 1, "{summary}");
-    assert_whole(&summary, 4000);
+    assert_whole(&summary, 2000);
     // The restarted worker (start 1) sent batches after its restart.
     let w0 = summary["learner"]["workers"]
         .as_array()
@@ -230,16 +232,16 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
     let args = train_args(
         &cfg,
         &run,
-        "4000",
+        "2000",
         "1",
-        &["--processes", "--checkpoint-every", "1000"],
+        &["--processes", "--checkpoint-every", "500"],
     );
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
     let mut r = start(&s.0, &args);
     let line = progress_until(
         &dir,
         &r,
-        |v| v["transitions"].as_u64().unwrap_or(0) >= 1600,
+        |v| v["transitions"].as_u64().unwrap_or(0) >= 800,
         Duration::from_secs(180),
     );
     let children = [pid_of(&line, "w0"), pid_of(&line, "mask")];
@@ -260,7 +262,7 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
     let o = command(&s.0, &args2).output().expect("resume");
     ok(&o);
     let summary = json(&dir.join("pipeline.json"));
-    assert_whole(&summary, 4000);
+    assert_whole(&summary, 2000);
     let curve = json(&dir.join("train_curve.json"));
     let steps: Vec<u64> = curve
         .as_array()
@@ -269,10 +271,10 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
         .filter_map(|c| c["env_step"].as_u64())
         .collect();
     // The curve holds the episodes before the kill (kept from the checkpoint) and after.
-    assert!(steps.first().is_some_and(|&s| s < 1000), "{steps:?}");
-    assert!(steps.last().is_some_and(|&s| s >= 3800), "{steps:?}");
+    assert!(steps.first().is_some_and(|&s| s < 500), "{steps:?}");
+    assert!(steps.last().is_some_and(|&s| s >= 1800), "{steps:?}");
     // It started from the checkpoint, not from 0: its first progress line after the
-    // resume is past the 1000-step checkpoint.
+    // resume is past the 500-step checkpoint.
     let text = std::fs::read_to_string(dir.join("progress.jsonl")).expect("progress");
     let lines: Vec<Value> = text
         .lines()
@@ -288,8 +290,8 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
         .position(|w| w[1] < w[0])
         .map(|i| resumed_first[i + 1]);
     assert!(
-        drop_at.is_some_and(|t| t >= 1000),
-        "the resumed run should start at a checkpoint ≥ 1000 transitions: {resumed_first:?}"
+        drop_at.is_some_and(|t| t >= 500),
+        "the resumed run should start at a checkpoint ≥ 500 transitions: {resumed_first:?}"
     );
     // Nothing of the killed learner (pid {learner}) is left in iceoryx2's shared memory.
     let mut leftovers = Vec::new();

@@ -177,6 +177,7 @@ fn until(what: &str, timeout: Duration, learner: &Background, mut ok: impl FnMut
         );
         std::thread::sleep(Duration::from_millis(200));
     }
+    eprintln!("{what}: after {:.1?}", t.elapsed());
 }
 
 #[test]
@@ -195,7 +196,8 @@ fn a_worker_on_another_host_trains_through_the_tunnel() {
     let (sa, sb) = (Scratch::new("tunnel-a"), Scratch::new("tunnel-b"));
     let (cfg_a, cfg_b) = (sa.write("c.toml", &config()), sb.write("c.toml", &config()));
     let run = unique("tun");
-    let steps = "6000";
+    // 3,000 steps: about 1,500 are left when the new remote worker takes over.
+    let steps = "3000";
     let listen = format!("tcp/{ADDR_A}:7447");
     let mut learner = start(
         &hosts.a,
@@ -276,7 +278,7 @@ fn a_worker_on_another_host_trains_through_the_tunnel() {
     )
     .expect("pipeline.json is JSON");
     let l = &summary["learner"];
-    assert!(l["consumed"].as_u64().unwrap_or(0) >= 6000, "{l}");
+    assert!(l["consumed"].as_u64().unwrap_or(0) >= 3000, "{l}");
     assert_eq!(l["foreign_batches"], 0, "{l}");
     let w0 = &l["workers"][0];
     assert_eq!(w0["worker_id"], 0, "{l}");
