@@ -66,6 +66,14 @@ fn vapour_pressure_pa(ta_c: f64, rh_pct: f64) -> f64 {
     rh_pct * 10.0 * (16.6536 - 4030.183 / (ta_c + 235.0)).exp()
 }
 
+/// `x^0.25` for `x >= 0` as two square roots: within an ulp or two of `powf(0.25)` and a
+/// fraction of its cost (libm's `pow` was a fifth of a simulator step, in the Newton solve
+/// below).
+#[inline]
+fn fourth_root(x: f64) -> f64 {
+    x.sqrt().sqrt()
+}
+
 /// Constants of the PMV equations that do not depend on the temperatures.
 #[derive(Clone, Copy, Debug)]
 struct Fixed {
@@ -120,13 +128,14 @@ impl Fixed {
         for _ in 0..50 {
             let d = tcl - ta;
             let ad = d.abs();
-            let hn = 2.38 * ad.powf(0.25);
+            let q = fourth_root(ad);
+            let hn = 2.38 * q;
             let (hc, dhc) = if hn > self.hc_forced {
-                // d(2.38 |d|^0.25)/dtcl = 0.595 |d|^-0.75 sign(d)
+                // d(2.38 |d|^0.25)/dtcl = 0.595 |d|^-0.75 sign(d), |d|^-0.75 = |d|^0.25 / |d|
                 (
                     hn,
                     if ad > 1e-12 {
-                        0.595 * ad.powf(-0.75) * d.signum()
+                        0.595 * (q / ad) * d.signum()
                     } else {
                         0.0
                     },
@@ -150,7 +159,7 @@ impl Fixed {
             return None;
         }
         let d = tcl - ta;
-        let hc = (2.38 * d.abs().powf(0.25)).max(self.hc_forced);
+        let hc = (2.38 * fourth_root(d.abs())).max(self.hc_forced);
         let m = self.m;
         let mw = self.mw;
         let hl1 = 3.05e-3 * (5733.0 - 6.99 * mw - pa);
@@ -341,6 +350,20 @@ mod tests {
         let hl6 = fcl * hc * (tcl - ta);
         let ts = 0.303 * (-0.036 * m).exp() + 0.028;
         ts * (mw - hl1 - hl2 - hl3 - hl4 - hl5 - hl6)
+    }
+
+    #[test]
+    fn fourth_root_is_powf_quarter_to_an_ulp() {
+        let ulps = |a: f64, b: f64| (a.to_bits() as i64 - b.to_bits() as i64).abs();
+        let mut x = 1e-12;
+        let mut worst = 0;
+        while x < 1e4 {
+            worst = worst.max(ulps(fourth_root(x), x.powf(0.25)));
+            x *= 1.0007;
+        }
+        assert!(worst <= 1, "{worst} ulps");
+        assert_eq!(fourth_root(0.0), 0.0);
+        assert_eq!(fourth_root(16.0), 2.0);
     }
 
     #[test]
