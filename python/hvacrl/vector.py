@@ -15,9 +15,10 @@ from .env import _check_seed, _day_option
 class VectorEnv(_GymVectorEnv):
     """``num_envs`` copies of :class:`hvacrl.Office7Env` (same arguments), stepped together
     in Rust on a team of threads (``RAYON_NUM_THREADS``, default every core) with the GIL
-    released. Between steps the other threads spin for ``HVACRL_SPIN_US`` (default 50 µs)
-    and then sleep; a step that comes later than that (a policy computing between steps)
-    runs on the calling thread alone, unless it is long enough to be worth waking them.
+    released. Between steps the other threads spin for ``HVACRL_SPIN_US`` (whole µs,
+    default 50; any other value is a ``ValueError``) and then sleep; a step that comes
+    later than that (a policy computing between steps) runs on the calling thread alone,
+    unless it is long enough to be worth waking them.
     Also ``gymnasium.make_vec("hvacrl/Office7-v0", num_envs=n,
     vectorization_mode="vector_entry_point")``.
 

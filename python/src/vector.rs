@@ -318,6 +318,7 @@ impl VecCore {
                 "n = 0: a vector environment needs at least one environment",
             ));
         }
+        let spin = hvacrl_sim::team::spin_from_env().map_err(errors::value)?;
         let world = World::shared(task, days, mask, config, data)?;
         let base = entropy();
         let slots = (0..n)
@@ -336,7 +337,7 @@ impl VecCore {
                     storage: Storage::new(n),
                 },
             )?,
-            team: Team::new(threads_for(n)),
+            team: Team::new(threads_for(n), spin),
             views: None,
             reset_done: false,
             actions: Vec::with_capacity(n),

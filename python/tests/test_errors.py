@@ -88,3 +88,11 @@ def test_other_bad_input(env):
         hvacrl.Office7Env().step(np.zeros(7, dtype=np.int64))
     with pytest.raises(OSError, match="missing.bin"):
         hvacrl.read_labels("missing.bin")
+
+
+def test_a_bad_spin_setting_is_refused_by_name(monkeypatch):
+    monkeypatch.setenv("HVACRL_SPIN_US", "fifty")
+    with pytest.raises(ValueError, match=r'HVACRL_SPIN_US = "fifty": expected whole microseconds'):
+        hvacrl.VectorEnv(2)
+    monkeypatch.setenv("HVACRL_SPIN_US", "20")
+    assert hvacrl.VectorEnv(2).num_envs == 2

@@ -288,22 +288,49 @@ pub struct Team {
 /// Weight of a new sample in the team's moving means.
 const EMA: f64 = 0.1;
 
+/// How long helpers spin for the next step before they sleep, unless `HVACRL_SPIN_US` says.
+pub const DEFAULT_SPIN: Duration = Duration::from_micros(50);
+
+/// The spin of `HVACRL_SPIN_US` (whole microseconds; unset: [`DEFAULT_SPIN`]); a value
+/// that is not one is an error naming it, never silently the default.
+pub fn spin_from_env() -> Result<Duration, String> {
+    match std::env::var("HVACRL_SPIN_US") {
+        Err(std::env::VarError::NotPresent) => Ok(DEFAULT_SPIN),
+        Ok(v) => v
+            .trim()
+            .parse::<u64>()
+            .map(Duration::from_micros)
+            .map_err(|_| {
+                format!(
+                    "HVACRL_SPIN_US = {v:?}: expected whole microseconds for the vector env's \
+                 threads to spin between steps (default {})",
+                    DEFAULT_SPIN.as_micros()
+                )
+            }),
+        Err(std::env::VarError::NotUnicode(v)) => Err(format!(
+            "HVACRL_SPIN_US = {v:?}: expected whole microseconds (default {})",
+            DEFAULT_SPIN.as_micros()
+        )),
+    }
+}
+
 impl Team {
-    /// A team of `threads` (the caller and `threads - 1` helpers).
-    pub fn new(threads: usize) -> Team {
+    /// A team of `threads` (the caller and `threads - 1` helpers) whose helpers spin for
+    /// `spin` after each step before they sleep ([`spin_from_env`]).
+    pub fn new(threads: usize, spin: Duration) -> Team {
         #[cfg(test)]
-        return Team::build(threads, Arc::new((Mutex::new(true), Condvar::new())));
+        return Team::build(threads, spin, Arc::new((Mutex::new(true), Condvar::new())));
         #[cfg(not(test))]
-        Team::build(threads)
+        Team::build(threads, spin)
     }
 
     /// The team of [`Team::new`]; in tests, its helpers start looking for steps once
     /// `gate` holds `true`.
-    fn build(threads: usize, #[cfg(test)] gate: Arc<(Mutex<bool>, Condvar)>) -> Team {
-        let spin = std::env::var("HVACRL_SPIN_US")
-            .ok()
-            .and_then(|v| v.parse::<u64>().ok())
-            .unwrap_or(50);
+    fn build(
+        threads: usize,
+        spin: Duration,
+        #[cfg(test)] gate: Arc<(Mutex<bool>, Condvar)>,
+    ) -> Team {
         let shared = Arc::new(Shared {
             epoch: Padded(AtomicU64::new(0)),
             open: Padded(AtomicU64::new(CLOSED)),
@@ -317,7 +344,7 @@ impl Team {
             sleep: Mutex::new(()),
             sleepers: AtomicUsize::new(0),
             stop: AtomicBool::new(false),
-            spin: Duration::from_micros(spin),
+            spin,
             joined_at: Padded(AtomicU64::new(0)),
             base: Instant::now(),
             #[cfg(test)]
@@ -540,7 +567,7 @@ mod tests {
     #[test]
     fn every_item_runs_once_per_step() {
         for threads in 1..=4 {
-            let mut team = Team::new(threads);
+            let mut team = Team::new(threads, DEFAULT_SPIN);
             assert_eq!(team.threads(), threads);
             for items in [0, 1, 2, 3, 7, 8, 33] {
                 steps(&mut team, items, 50);
@@ -553,7 +580,7 @@ mod tests {
         // Helpers that cannot run (asleep, or waiting for the caller's own core) leave the
         // caller to run every item; once they run, they join later steps, never a stale one.
         let gate = Arc::new((Mutex::new(false), Condvar::new()));
-        let mut team = Team::build(3, gate.clone());
+        let mut team = Team::build(3, DEFAULT_SPIN, gate.clone());
         let me = std::thread::current().id();
         let who = steps(&mut team, 8, 200);
         assert_eq!(
@@ -602,7 +629,7 @@ mod tests {
 
     #[test]
     fn sleeping_helpers_are_woken_only_when_worth_it() {
-        let mut team = Team::new(2);
+        let mut team = Team::new(2, DEFAULT_SPIN);
         // Short steps far apart (a policy computing between them): the helper sleeps, and
         // waking it would cost more than the step; the caller runs them alone.
         let alone = sparse_steps(&mut team, 4, 2, Duration::from_millis(3));
@@ -618,7 +645,7 @@ mod tests {
     #[test]
     fn errors_and_panics_come_back_and_every_item_still_runs() {
         for threads in [1, 3] {
-            let mut team = Team::new(threads);
+            let mut team = Team::new(threads, DEFAULT_SPIN);
             let ran = AtomicU32::new(0);
             let job = |i: usize| -> Result<(), String> {
                 ran.fetch_add(1, Ordering::Relaxed);
