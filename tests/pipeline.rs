@@ -194,8 +194,9 @@ fn a_killed_worker_is_restarted_and_the_learner_carries_on() {
     let s = Scratch::new("pipe-worker");
     let cfg = s.write("c.toml", &format!("{SLOW_CONFIG}stall_timeout_s = 60.0\n"));
     let run = unique("w");
-    // 2,000 steps: the restarted worker has ~1,600 left to send (the joint head's learner
-    // takes about 60 a second on 2 shared cores; a restart takes about a second).
+    // 2,000 steps: about 1,600 are left when worker 0 is killed, so its restart (about a
+    // second) comes long before the end (the joint head's learner takes about 60
+    // transitions a second on 2 shared cores).
     let mut r = start(&s.0, &train_args(&cfg, &run, "2000", "2", &["--processes"]));
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
     let line = progress_until(

@@ -66,7 +66,7 @@ fn vapour_pressure_pa(ta_c: f64, rh_pct: f64) -> f64 {
     rh_pct * 10.0 * (16.6536 - 4030.183 / (ta_c + 235.0)).exp()
 }
 
-/// `x^0.25` for `x >= 0` as two square roots: within an ulp or two of `powf(0.25)` and a
+/// `x^0.25` for `x >= 0` as two square roots: within an ulp of `powf(0.25)` (a test) and a
 /// fraction of its cost (libm's `pow` was a fifth of a simulator step, in the Newton solve
 /// below).
 #[inline]
