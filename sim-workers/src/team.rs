@@ -294,24 +294,19 @@ pub const DEFAULT_SPIN: Duration = Duration::from_micros(50);
 /// The spin of `HVACRL_SPIN_US` (whole microseconds; unset: [`DEFAULT_SPIN`]); a value
 /// that is not one is an error naming it, never silently the default.
 pub fn spin_from_env() -> Result<Duration, String> {
-    match std::env::var("HVACRL_SPIN_US") {
-        Err(std::env::VarError::NotPresent) => Ok(DEFAULT_SPIN),
-        Ok(v) => v
-            .trim()
-            .parse::<u64>()
-            .map(Duration::from_micros)
-            .map_err(|_| {
-                format!(
-                    "HVACRL_SPIN_US = {v:?}: expected whole microseconds for the vector env's \
+    let Some(v) = std::env::var_os("HVACRL_SPIN_US") else {
+        return Ok(DEFAULT_SPIN);
+    };
+    v.to_str()
+        .and_then(|s| s.trim().parse::<u64>().ok())
+        .map(Duration::from_micros)
+        .ok_or_else(|| {
+            format!(
+                "HVACRL_SPIN_US = {v:?}: expected whole microseconds for the vector env's \
                  threads to spin between steps (default {})",
-                    DEFAULT_SPIN.as_micros()
-                )
-            }),
-        Err(std::env::VarError::NotUnicode(v)) => Err(format!(
-            "HVACRL_SPIN_US = {v:?}: expected whole microseconds (default {})",
-            DEFAULT_SPIN.as_micros()
-        )),
-    }
+                DEFAULT_SPIN.as_micros()
+            )
+        })
 }
 
 impl Team {

@@ -173,14 +173,14 @@ impl FlowPlan {
             lp.index.extend_from_slice(part);
             (start, lp.index.len())
         };
-        let branches: Vec<u32> = edges.iter().map(|e| idx(e.0)).collect();
+        let edge_branch: Vec<u32> = edges.iter().map(|e| idx(e.0)).collect();
         lp.spans = Spans {
             order: push(&order),
             in_at: push(&in_at),
             inflow: push(&inflow),
             out_at: push(&out_at),
             outflow: push(&outflow),
-            edge_branch: push(&branches),
+            edge_branch: push(&edge_branch),
         };
         Ok(lp)
     }
