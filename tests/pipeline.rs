@@ -271,9 +271,16 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
         .iter()
         .filter_map(|c| c["env_step"].as_u64())
         .collect();
-    // The curve holds the episodes before the kill (kept from the checkpoint) and after.
+    // The curve holds the episodes before the kill (kept from the checkpoint) and after,
+    // up to the last whole one: an episode is 120 steps in each of the worker's 2 envs,
+    // 240 transitions, so the last one ends within 240 transitions of the 2,000. Where
+    // its boundaries fall depends on the checkpoint the run resumed from.
+    const EPISODE: u64 = 2 * 120;
     assert!(steps.first().is_some_and(|&s| s < 500), "{steps:?}");
-    assert!(steps.last().is_some_and(|&s| s >= 1800), "{steps:?}");
+    assert!(
+        steps.last().is_some_and(|&s| s + EPISODE >= 2000),
+        "{steps:?}"
+    );
     // It started from the checkpoint, not from 0: its first progress line after the
     // resume is past the 500-step checkpoint.
     let text = std::fs::read_to_string(dir.join("progress.jsonl")).expect("progress");
