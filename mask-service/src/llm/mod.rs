@@ -8,6 +8,7 @@ pub mod decode;
 pub mod embedded;
 pub mod engine;
 pub mod eval;
+pub mod fused;
 pub mod grammar;
 pub mod lora;
 pub mod model;

@@ -9,7 +9,8 @@
 //!
 //! Two forward paths share the weights:
 //! - [`Llama::forward_train`]: a whole right-padded batch with a causal mask, built only
-//!   from differentiable candle ops (training, validation loss);
+//!   from differentiable ops (training, validation loss): candle's, and the attention's
+//!   causal softmax from [`super::fused`], one pass each way;
 //! - [`Llama::forward_cached`]: incremental decoding into a preallocated [`KvCache`] with
 //!   per-row positions and a slot-validity mask, so a batch of prompts of different
 //!   lengths runs left-padded and gives the same result as each prompt alone; the fused
@@ -20,7 +21,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor, Var, D};
+use candle_core::{DType, Device, Tensor, Var};
 use hvacrl_schema::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -851,13 +852,6 @@ impl Llama {
         let eps = cfg.rms_norm_eps as f32;
         let cos = self.cos.narrow(0, 0, t)?;
         let sin = self.sin.narrow(0, 0, t)?;
-        let mut mask = vec![0f32; t * t];
-        for i in 0..t {
-            for j in i + 1..t {
-                mask[i * t + j] = f32::NEG_INFINITY;
-            }
-        }
-        let mask = Tensor::from_vec(mask, (1, 1, 1, t, t), &self.device)?;
         let scale = 1.0 / (hd as f64).sqrt();
         let mut x = self.embed_tokens.index_select(&ids.flatten_all()?, 0)?; // [b*t, d]
         for l in &self.layers {
@@ -871,9 +865,8 @@ impl Llama {
             let q = candle_nn::rotary_emb::rope_slow(&q, &cos, &sin)?;
             let k = candle_nn::rotary_emb::rope_slow(&k, &cos, &sin)?;
             let q = q.reshape((b, kvh, g * t, hd))?;
-            let att = (q.matmul(&k.t()?)? * scale)?;
-            let att = att.reshape((b, kvh, g, t, t))?.broadcast_add(&mask)?;
-            let att = candle_nn::ops::softmax(&att, D::Minus1)?.reshape((b, kvh, g * t, t))?;
+            // Scores [b, kvh, g·t, t]: the query of row r is at position r mod t.
+            let att = super::fused::causal_softmax(&q.matmul(&k.t()?)?, scale)?;
             let y = att.matmul(&v)?; // [b, kvh, g*t, hd]
             let y = y
                 .reshape((b, h, t, hd))?

@@ -8,7 +8,7 @@
 
 use std::time::Instant;
 
-use candle_core::{backprop::GradStore, DType, Device, Tensor, Var, D};
+use candle_core::{backprop::GradStore, DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use hvacrl_schema::Rng;
 use serde::Serialize;
@@ -66,8 +66,8 @@ pub fn cosine_lr(base: f64, step: usize, warmup: usize, total: usize) -> f64 {
 struct Batch {
     inputs: Tensor,
     rows: Tensor,
-    targets: Tensor,
-    weights: Tensor,
+    targets: Vec<u32>,
+    weights: Vec<f32>,
     weight_sum: f64,
     tokens: usize,
 }
@@ -112,8 +112,8 @@ fn make_batch(examples: &[&Example], loss_on: LossOn, dev: &Device) -> Result<Ba
     Ok(Batch {
         inputs: Tensor::from_vec(inputs, (b, t), dev)?,
         rows: Tensor::from_vec(rows, n, dev)?,
-        targets: Tensor::from_vec(targets, n, dev)?,
-        weights: Tensor::from_vec(weights, n, dev)?,
+        targets,
+        weights,
         weight_sum,
         tokens,
     })
@@ -121,9 +121,7 @@ fn make_batch(examples: &[&Example], loss_on: LossOn, dev: &Device) -> Result<Ba
 
 fn batch_loss(model: &Llama, batch: &Batch, dropout: Option<&mut Rng>) -> Result<Tensor> {
     let logits = model.forward_train_rows(&batch.inputs, Some(&batch.rows), dropout)?;
-    let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
-    let picked = logp.gather(&batch.targets.unsqueeze(1)?, 1)?.squeeze(1)?;
-    let nll = (picked.neg()? * &batch.weights)?.sum_all()?;
+    let nll = super::fused::weighted_nll(&logits, &batch.targets, &batch.weights)?.sum_all()?;
     Ok((nll / batch.weight_sum.max(1.0))?)
 }
 
