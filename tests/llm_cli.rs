@@ -101,6 +101,10 @@ fn pretrain_then_finetune_then_eval_round_trip() {
     assert!(stderr(&out).contains("nowhere"), "{}", stderr(&out));
 }
 
+/// `llm generate` for the record's state of 2021-08-07 at step 30.
+const GENERATE_AUG_07_STEP_30: [&str; 6] =
+    ["llm", "generate", "--day", "2021-08-07", "--step", "30"];
+
 /// `llm generate`: the prompt (BOS, header, window, answer mark), the first token's top
 /// logits in order, the greedy continuation ending at EOS, and a constrained answer that
 /// parses; a state the record does not have is named.
@@ -109,17 +113,7 @@ fn llm_generate_shows_what_the_model_says_for_a_state() {
     let s = Scratch::new("llm-generate");
     let v = json(&hvacrl(
         &s.0,
-        &[
-            "llm",
-            "generate",
-            "--day",
-            "2021-08-07",
-            "--step",
-            "30",
-            "--top",
-            "5",
-            "--json",
-        ],
+        &[&GENERATE_AUG_07_STEP_30[..], &["--top", "5", "--json"]].concat(),
     ));
     let i = &v["inspection"];
     let ids: Vec<u64> = i["prompt_ids"]
@@ -243,15 +237,7 @@ fn a_bpe_vocabulary_with_the_paper_template_trains_decodes_and_serves() {
         "{}",
         stderr(&out)
     );
-    let state = [
-        "llm",
-        "generate",
-        "--day",
-        "2021-08-07",
-        "--step",
-        "30",
-        "--json",
-    ];
+    let state = [&GENERATE_AUG_07_STEP_30[..], &["--json"]].concat();
     let v = json(&hvacrl(&s.0, &[&state[..], &model[..]].concat()));
     // The same model named in the config serves every command without flags: the same
     // prompt, tokens and answers for the same state.

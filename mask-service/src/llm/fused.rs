@@ -51,24 +51,30 @@ fn key_len(shape: &Shape, what: &str) -> Result<usize> {
 pub fn causal_softmax(x: &Tensor, scale: f64) -> Result<Tensor> {
     let t = key_len(x.shape(), "causal_softmax")?;
     if !cpu_f32(x) {
-        let mut mask = vec![0f32; t * t];
-        for i in 0..t {
-            for j in i + 1..t {
-                mask[i * t + j] = f32::NEG_INFINITY;
-            }
-        }
-        let (rows, k) = (x.dim(D::Minus2)?, x.dim(D::Minus2)? / t);
-        let mask = Tensor::from_vec(mask, (1, t, t), x.device())?
-            .to_dtype(x.dtype())?
-            .broadcast_as((k, t, t))?
-            .reshape((rows, t))?;
-        let s = (x * scale)?.broadcast_add(&mask)?;
-        return candle_nn::ops::softmax(&s, D::Minus1);
+        return composed_causal_softmax(x, scale, t);
     }
     x.contiguous()?.apply_op1(CausalSoftmax {
         scale: scale as f32,
         t,
     })
+}
+
+/// [`causal_softmax`] from candle's differentiable operations: the path for other dtypes
+/// and devices, and the tests' reference.
+fn composed_causal_softmax(x: &Tensor, scale: f64, t: usize) -> Result<Tensor> {
+    let mut mask = vec![0f32; t * t];
+    for i in 0..t {
+        for j in i + 1..t {
+            mask[i * t + j] = f32::NEG_INFINITY;
+        }
+    }
+    let rows = x.dim(D::Minus2)?;
+    let mask = Tensor::from_vec(mask, (1, t, t), x.device())?
+        .to_dtype(x.dtype())?
+        .broadcast_as((rows / t, t, t))?
+        .reshape((rows, t))?;
+    let s = (x * scale)?.broadcast_add(&mask)?;
+    candle_nn::ops::softmax(&s, D::Minus1)
 }
 
 struct CausalSoftmax {
@@ -291,16 +297,7 @@ mod tests {
     use candle_core::Var;
 
     fn composed_softmax(x: &Tensor, scale: f64) -> Tensor {
-        let t = x.dim(D::Minus1).unwrap();
-        let mut mask = vec![0f32; t * t];
-        for i in 0..t {
-            for j in i + 1..t {
-                mask[i * t + j] = f32::NEG_INFINITY;
-            }
-        }
-        let mask = Tensor::from_vec(mask, (t, t), &Device::Cpu).unwrap();
-        let s = (x * scale).unwrap().broadcast_add(&mask).unwrap();
-        candle_nn::ops::softmax(&s, D::Minus1).unwrap()
+        composed_causal_softmax(x, scale, x.dim(D::Minus1).unwrap()).unwrap()
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
