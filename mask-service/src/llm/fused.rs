@@ -188,12 +188,7 @@ pub fn weighted_nll(logits: &Tensor, targets: &[u32], weights: &[f32]) -> Result
         candle_core::bail!("weighted_nll: target {bad} outside the vocabulary of {v}");
     }
     if !cpu_f32(logits) {
-        let dev = logits.device();
-        let tg = Tensor::from_slice(targets, n, dev)?;
-        let w = Tensor::from_slice(weights, n, dev)?.to_dtype(logits.dtype())?;
-        let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
-        let picked = logp.gather(&tg.unsqueeze(1)?, 1)?.squeeze(1)?;
-        return picked.neg()? * w;
+        return composed_weighted_nll(logits, targets, weights);
     }
     let rows = Arc::new(NllRows {
         targets: targets.to_vec(),
@@ -201,6 +196,17 @@ pub fn weighted_nll(logits: &Tensor, targets: &[u32], weights: &[f32]) -> Result
         vocab: v,
     });
     logits.contiguous()?.apply_op1(WeightedNll(rows))
+}
+
+/// [`weighted_nll`] from candle's differentiable operations: the path for other dtypes and
+/// devices, and the tests' reference.
+fn composed_weighted_nll(logits: &Tensor, targets: &[u32], weights: &[f32]) -> Result<Tensor> {
+    let (dev, n) = (logits.device(), targets.len());
+    let tg = Tensor::from_slice(targets, n, dev)?;
+    let w = Tensor::from_slice(weights, n, dev)?.to_dtype(logits.dtype())?;
+    let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+    let picked = logp.gather(&tg.unsqueeze(1)?, 1)?.squeeze(1)?;
+    picked.neg()? * w
 }
 
 struct NllRows {
@@ -300,31 +306,58 @@ mod tests {
         composed_causal_softmax(x, scale, x.dim(D::Minus1).unwrap()).unwrap()
     }
 
+    /// The largest `|a − b| / max(1, |b|)`: the absolute difference where values are at
+    /// most 1 (probabilities), the relative one above (an f32 loss of 50 has an ulp of
+    /// 4e-6, so an absolute bound there would ask for less than one).
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
+        let a: Vec<f32> = a
             .flatten_all()
             .unwrap()
-            .max(0)
+            .to_dtype(DType::F32)
             .unwrap()
-            .to_scalar::<f32>()
+            .to_vec1()
+            .unwrap();
+        let b: Vec<f32> = b
+            .flatten_all()
             .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs() / y.abs().max(1.0))
+            .fold(0.0, f32::max)
+    }
+
+    /// Normal values with standard deviation `std`, the same for a seed on every run.
+    fn normal<S: Into<Shape>>(shape: S, std: f64, seed: u64) -> Tensor {
+        let shape = shape.into();
+        let mut rng = hvacrl_schema::Rng::seed_from_u64(seed);
+        let v: Vec<f32> = (0..shape.elem_count())
+            .map(|_| (rng.normal() * std) as f32)
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
     }
 
     #[test]
     fn causal_softmax_and_its_gradient_equal_the_composed_operations() {
-        let dev = Device::Cpu;
+        for seed in 0..8 {
+            check_causal_softmax(seed);
+        }
+    }
+
+    fn check_causal_softmax(seed: u64) {
         // 2 × 3 × 7 × 7 scores with large values (the max subtraction matters), and a
         // weighting of the output so that the gradient is not trivially zero.
-        let x = (Tensor::randn(0f32, 4.0, (2, 3, 7, 7), &dev).unwrap() * 3.0).unwrap();
-        let w = Tensor::randn(0f32, 1.0, (2, 3, 7, 7), &dev).unwrap();
+        let x = normal((2, 3, 7, 7), 12.0, seed);
+        let w = normal((2, 3, 7, 7), 1.0, seed + 100);
         let scale = 0.37;
         let xv = Var::from_tensor(&x).unwrap();
         let fused = causal_softmax(xv.as_tensor(), scale).unwrap();
         let composed = composed_softmax(xv.as_tensor(), scale);
-        assert!(max_diff(&fused, &composed) < 1e-6);
+        assert!(max_diff(&fused, &composed) < 1e-6, "seed {seed}");
         // Masked entries are exactly 0, rows sum to 1.
         let v: Vec<f32> = fused.flatten_all().unwrap().to_vec1().unwrap();
         for (r, row) in v.chunks(7).enumerate() {
@@ -340,7 +373,7 @@ mod tests {
             .backward()
             .unwrap();
         let (gf, gc) = (gf.get(&xv).unwrap(), gc.get(&xv).unwrap());
-        assert!(max_diff(gf, gc) < 1e-5, "{}", max_diff(gf, gc));
+        assert!(max_diff(gf, gc) < 1e-5, "seed {seed}: {}", max_diff(gf, gc));
         assert!(
             gc.abs()
                 .unwrap()
@@ -355,13 +388,13 @@ mod tests {
     #[test]
     fn causal_softmax_takes_strided_and_grouped_scores_and_refuses_ragged_ones() {
         let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 1.0, (2, 5, 5), &dev).unwrap();
+        let x = normal((2, 5, 5), 1.0, 1);
         let xt = x.transpose(1, 2).unwrap();
         let a = causal_softmax(&xt, 1.0).unwrap();
         let b = composed_softmax(&xt.contiguous().unwrap(), 1.0);
         assert!(max_diff(&a, &b) < 1e-6);
         // Two query groups over the same 5 keys: each group is masked as one.
-        let g = Tensor::randn(0f32, 1.0, (3, 10, 5), &dev).unwrap();
+        let g = normal((3, 10, 5), 1.0, 2);
         let a = causal_softmax(&g, 0.5).unwrap();
         let b = composed_softmax(&g.reshape((3, 2, 5, 5)).unwrap(), 0.5)
             .reshape((3, 10, 5))
@@ -374,9 +407,14 @@ mod tests {
 
     #[test]
     fn weighted_nll_and_its_gradient_equal_log_softmax_and_gather() {
-        let dev = Device::Cpu;
+        for seed in 0..8 {
+            check_weighted_nll(seed);
+        }
+    }
+
+    fn check_weighted_nll(seed: u64) {
         let (n, v) = (70, 11);
-        let x = (Tensor::randn(0f32, 1.0, (n, v), &dev).unwrap() * 5.0).unwrap();
+        let x = normal((n, v), 5.0, seed);
         let targets: Vec<u32> = (0..n as u32).map(|i| (i * 7) % v as u32).collect();
         let weights: Vec<f32> = (0..n)
             .map(|i| {
@@ -389,38 +427,26 @@ mod tests {
             .collect();
         let xv = Var::from_tensor(&x).unwrap();
         let fused = weighted_nll(xv.as_tensor(), &targets, &weights).unwrap();
-        let tg = Tensor::from_slice(&targets, n, &dev).unwrap();
-        let w = Tensor::from_slice(&weights, n, &dev).unwrap();
-        let logp = candle_nn::ops::log_softmax(xv.as_tensor(), D::Minus1).unwrap();
-        let composed = (logp
-            .gather(&tg.unsqueeze(1).unwrap(), 1)
-            .unwrap()
-            .squeeze(1)
-            .unwrap()
-            .neg()
-            .unwrap()
-            * w)
-            .unwrap();
+        let composed = composed_weighted_nll(xv.as_tensor(), &targets, &weights).unwrap();
         assert!(
             max_diff(&fused, &composed) < 1e-5,
-            "{}",
+            "seed {seed}: {}",
             max_diff(&fused, &composed)
         );
         let gf = fused.sum_all().unwrap().backward().unwrap();
         let gc = composed.sum_all().unwrap().backward().unwrap();
         let (gf, gc) = (gf.get(&xv).unwrap(), gc.get(&xv).unwrap());
-        assert!(max_diff(gf, gc) < 1e-5, "{}", max_diff(gf, gc));
+        assert!(max_diff(gf, gc) < 1e-5, "seed {seed}: {}", max_diff(gf, gc));
     }
 
     #[test]
     fn other_dtypes_take_the_composed_operations_with_the_same_values() {
-        let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 2.0, (2, 6, 3), &dev).unwrap();
+        let x = normal((2, 6, 3), 2.0, 3);
         let a = causal_softmax(&x, 0.8).unwrap();
         let b = causal_softmax(&x.to_dtype(DType::F64).unwrap(), 0.8).unwrap();
         assert_eq!(b.dtype(), DType::F64);
         assert!(max_diff(&a, &b.to_dtype(DType::F32).unwrap()) < 1e-6);
-        let l = Tensor::randn(0f32, 2.0, (4, 5), &dev).unwrap();
+        let l = normal((4, 5), 2.0, 4);
         let (t, w) = ([0u32, 4, 2, 1], [1.0f32, 0.5, 0.0, 2.0]);
         let a = weighted_nll(&l, &t, &w).unwrap();
         let b = weighted_nll(&l.to_dtype(DType::F64).unwrap(), &t, &w).unwrap();
