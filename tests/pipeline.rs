@@ -16,11 +16,30 @@ use hvacrl_bench::process::alive;
 
 use crate::util::{stderr, unique, Background, Scratch};
 
-/// Small networks and an early start of learning: runs of a few thousand steps.
+/// Small networks and an early start of learning: runs of a few thousand steps, untaught
+/// (these tests are about the transport; the taught pipeline has `TAUGHT_CONFIG`).
 const CONFIG: &str = r#"
 [dqn]
 hidden = [32, 32]
 learning_starts = 100
+teacher = "none"
+[pipeline]
+envs_per_worker = 2
+stall_timeout_s = 60.0
+"#;
+
+/// `CONFIG`, taught (the default `mpc-forecast` with a short horizon, in the workers): it
+/// acts the episodes that start in the first two episodes' worth of transitions and labels
+/// every 4th state after them.
+const TAUGHT_CONFIG: &str = r#"
+[dqn]
+hidden = [32, 32]
+learning_starts = 100
+teacher_episodes = 2
+[mpc]
+horizon_steps = 6
+block_steps = 3
+sweeps = 1
 [pipeline]
 envs_per_worker = 2
 stall_timeout_s = 60.0
@@ -29,7 +48,7 @@ stall_timeout_s = 60.0
 /// The fault tests kill a process while the run is going: they need a run of several
 /// seconds. The paper's joint head (16,384 outputs) acts slowly enough; the default
 /// factored head finishes these runs in about a second (the learner-speed tests above use
-/// it).
+/// it). The joint head cannot be taught (the margin loss needs the factored head).
 /// (The caller adds `[pipeline] stall_timeout_s`.)
 pub(crate) const SLOW_CONFIG: &str = r#"
 [dqn]
@@ -37,6 +56,7 @@ hidden = [32, 32]
 learning_starts = 100
 head = "joint"
 decomposed = false
+teacher = "none"
 [pipeline]
 envs_per_worker = 2
 "#;
@@ -149,7 +169,7 @@ fn one_process_and_processes_learn_the_same_curve() {
     // A timeout would change a mask (the fallback), so no request may time out here.
     let cfg = s.write(
         "c.toml",
-        &format!("{CONFIG}lockstep = true\n[mask_service]\nrequest_timeout_ms = 60000\n"),
+        &format!("{TAUGHT_CONFIG}lockstep = true\n[mask_service]\nrequest_timeout_ms = 60000\n"),
     );
     let (a, b) = (unique("one"), unique("procs"));
     let run = |name: &str, mode: &str| {
@@ -168,9 +188,29 @@ fn one_process_and_processes_learn_the_same_curve() {
     for sum in [&sum_a, &sum_b] {
         assert_eq!(sum["workers"][0]["mask_fallbacks"], 0, "{sum}");
     }
-    // 2 environments × 360 steps: 6 recorded days.
-    assert_eq!(curve_a.as_array().map(Vec::len), Some(6), "{curve_a}");
+    // 2 environments × 360 steps: 6 recorded days, beside the held-out probe's points
+    // (every twentieth of the run).
+    let days = curve_a
+        .as_array()
+        .map(|c| c.iter().filter(|p| p["greedy_eval"] == false).count());
+    assert_eq!(days, Some(6), "{curve_a}");
+    let probes = curve_a
+        .as_array()
+        .map(|c| c.iter().filter(|p| p["greedy_eval"] == true).count())
+        .unwrap_or(0);
+    assert!(probes >= 19, "{curve_a}");
     assert_eq!(curve_a, curve_b, "the learning curves differ");
+    // Taught the same way in both. The teacher acts the episodes that start while the
+    // learner has taken fewer than its budget of 2 × 120 transitions: the first episode of
+    // each environment, and the second too (it starts in the batch that brings the count
+    // to 240, when the lock-stepped policy has taken 224); 2 × 2 × 120 steps acted. Then
+    // it labels every 4th state of the third (2 × 30).
+    for sum in [&sum_a, &sum_b] {
+        let l = &sum["learner"];
+        assert_eq!(l["labels"], 480 + 60, "{l}");
+        assert_eq!(l["bad_labels"], 0, "{l}");
+        assert_eq!(sum["workers"][0]["teacher"]["acted"], 480, "{sum}");
+    }
     assert_eq!(upd_a, upd_b);
     // The same updates on the same batches; faer's GEMM may order a sum differently with
     // the buffers' alignment, so the weights agree to rounding, not to the bit.

@@ -47,7 +47,8 @@ fn checkpoint_steps(dir: &Path) -> u64 {
 }
 
 /// Small networks, a two-thermostat tuned rule and a short MPC: a run of a few seconds.
-/// The teacher acts two episodes and labels every 40th step after them.
+/// The teacher acts two episodes' worth of transitions and labels every 40th step after
+/// them.
 const TINY: &str = "[dqn]\nhidden = [16, 16]\nlearning_starts = 120\ntrain_freq = 40\ngradient_steps = 4\nbuffer_size = 20000\nbatch_size = 16\nteacher_episodes = 2\nteacher_every = 40\n[tuned_rule]\nsetpoints_c = [24.0, 26.0]\ndead_bands_k = [1.0]\nlevel_steps_k = [1.0]\noff_when_empty = [true]\nseeds = 1\n";
 
 #[test]
@@ -129,11 +130,14 @@ fn one_process_a_second_run_is_refused_and_ctrl_c_checkpoints_for_resume() {
     assert!(check.is_clean(), "{check}");
     // The n-step windows' last transitions are flushed with the commit.
     assert!(check.kept >= at - 3 && check.kept <= at, "{check} at {at}");
-    // The teacher's decisions too: 240 acted, then one every 40th step.
-    let taught = |steps: u64| 240 + ((steps - 1) / 40 - 240 / 40 + 1);
+    // The teacher's decisions too, labelled in the worker: it acts the episodes that start
+    // inside its budget of two episodes' transitions (the worker's 4 environments start
+    // theirs together: 4 × 120 steps), then labels every 40th step (3 an episode).
+    let taught = |steps: u64| 480..=480 + 3 * steps.div_ceil(120) + 12;
     let demos = hvacrl_learner::replay::check(dir.join("demos.bin")).expect("demos verify");
     assert!(demos.is_clean(), "{demos}");
-    assert_eq!(demos.kept, taught(at), "{demos} at {at}");
+    assert!(taught(at).contains(&demos.kept), "{demos} at {at}");
+    let before = demos.kept;
 
     // --resume says where it starts and finishes the budget.
     let o = command(&s.0, &resume).output().expect("resume");
@@ -154,7 +158,10 @@ fn one_process_a_second_run_is_refused_and_ctrl_c_checkpoints_for_resume() {
     assert_eq!(checkpoint_steps(&dir), 20000);
     // The resumed run kept the decisions and added the rest.
     let demos = hvacrl_learner::replay::check(dir.join("demos.bin")).expect("demos verify");
-    assert_eq!(demos.kept, taught(20000), "{demos}");
+    assert!(
+        demos.kept > before && taught(20000).contains(&demos.kept),
+        "{demos}"
+    );
 }
 
 #[test]
@@ -321,7 +328,9 @@ fn a_one_minute_chaos_soak_survives_its_kills_and_leaves_nothing_behind() {
     let s = Scratch::new("runs-soak");
     s.write(
         "c.toml",
-        "[dqn]\nhidden = [32, 32]\nlearning_starts = 100\n[pipeline]\nstall_timeout_s = 60.0\n",
+        // Untaught: the soak is about kills and restarts, and a planner in each worker
+        // (milliseconds a decision) would leave a minute too few transitions to kill in.
+        "[dqn]\nhidden = [32, 32]\nlearning_starts = 100\nteacher = \"none\"\n[pipeline]\nstall_timeout_s = 60.0\n",
     );
     let o = command(
         &s.0,

@@ -4,8 +4,9 @@ use crate::util::{hvacrl, stderr, stdout, Scratch};
 
 /// A schedule small enough for a test: 16-16 hidden layers, updates every 40 steps.
 /// The tuned rule searches a grid of two thermostats on one start per day; the MPC plans
-/// 4 steps ahead in one sweep.
-const TINY: &str = "[dqn]\nhidden = [16, 16]\nlearning_starts = 120\ntrain_freq = 40\ngradient_steps = 4\nbuffer_size = 2000\nbatch_size = 16\n[tuned_rule]\nsetpoints_c = [24.0, 26.0]\ndead_bands_k = [1.0]\nlevel_steps_k = [1.0]\noff_when_empty = [true]\nseeds = 1\n[mpc]\nhorizon_steps = 4\nblock_steps = 2\nsweeps = 1\n";
+/// 4 steps ahead in one sweep; one environment per worker, so a day ends every 120
+/// transitions.
+const TINY: &str = "[dqn]\nhidden = [16, 16]\nlearning_starts = 120\ntrain_freq = 40\ngradient_steps = 4\nbuffer_size = 2000\nbatch_size = 16\n[tuned_rule]\nsetpoints_c = [24.0, 26.0]\ndead_bands_k = [1.0]\nlevel_steps_k = [1.0]\noff_when_empty = [true]\nseeds = 1\n[mpc]\nhorizon_steps = 4\nblock_steps = 2\nsweeps = 1\n[pipeline]\nenvs_per_worker = 1\n";
 
 /// `hvacrl replay check FILE --json`'s count of sound records (the check must pass).
 fn replay_kept(s: &Scratch, file: &str) -> u64 {
@@ -169,17 +170,16 @@ fn train_evaluates_reports_and_resumes() {
         .filter(|p| p["greedy_eval"] == false)
         .collect::<Vec<_>>();
     assert_eq!(days.len(), 4, "4 days of 120 steps");
-    // Each training day carries its difference to the tuned rule on the same start, and
-    // the periodic greedy evaluations are there too.
-    assert!(days.iter().all(|p| p["vs_reference"].is_f64()), "{curve}");
-    assert!(
-        curve
-            .as_array()
-            .expect("array")
-            .iter()
-            .any(|p| p["greedy_eval"] == true),
-        "{curve}"
-    );
+    // The periodic greedy evaluations on the held-out days are there too, each with its
+    // difference to the tuned rule on the same starts.
+    let probes = curve
+        .as_array()
+        .expect("array")
+        .iter()
+        .filter(|p| p["greedy_eval"] == true)
+        .collect::<Vec<_>>();
+    assert!(!probes.is_empty(), "{curve}");
+    assert!(probes.iter().all(|p| p["vs_reference"].is_f64()), "{curve}");
 
     // eval re-evaluates the checkpoints; report rebuilds from the saved results.
     let out = hvacrl(

@@ -58,6 +58,9 @@ pub fn end_to_end(
     // transitions the learner has taken when a worker acts, which differs by mode.
     run_cfg.dqn.exploration_fraction = 0.0;
     run_cfg.dqn.exploration_final_eps = 0.0;
+    // The transport and the workers' acting, untaught: the teacher's planning (3-4 ms a
+    // decision) would set the pace.
+    run_cfg.dqn.teacher = "none".into();
     let knn: Arc<dyn hvacrl_mask::source::MaskSource> =
         Arc::new(hvacrl_mask::factory::knn_source(cfg, &record)?);
     let masked = hvacrl_run::pipeline::Masks {
@@ -128,6 +131,7 @@ pub fn end_to_end(
                     resume: false,
                     obs: &hvacrl_run::observe::Silent,
                     tunnel: Default::default(),
+                    monitor: None,
                 };
                 let out = hvacrl_run::pipeline::run_job(&job);
                 let _ = std::fs::remove_file(&cfg_file);

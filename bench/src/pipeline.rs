@@ -300,6 +300,8 @@ impl bincode::Encode for Wire {
         t.done.encode(e)?;
         t.truncated.encode(e)?;
         t.horizon.encode(e)?;
+        t.label.encode(e)?;
+        t.labelled.encode(e)?;
         t.zone_rewards.encode(e)?;
         t.episode_id.encode(e)?;
         t.policy_version.encode(e)
@@ -322,6 +324,8 @@ impl<C> bincode::Decode<C> for Wire {
             done: bincode::Decode::decode(d)?,
             truncated: bincode::Decode::decode(d)?,
             horizon: bincode::Decode::decode(d)?,
+            label: bincode::Decode::decode(d)?,
+            labelled: bincode::Decode::decode(d)?,
             _pad: 0,
             zone_rewards: bincode::Decode::decode(d)?,
             _pad2: 0,

@@ -483,6 +483,9 @@ pub struct DqnConfig {
     pub teacher_weight: f64,
     /// Margin by which the teacher's action must beat every other action (scaled Q units).
     pub teacher_margin: f64,
+    /// Weight of the TD loss while taught: 1 = DQfD (demonstrations and RL), 0 = the
+    /// demonstrations only (behaviour cloning with the large-margin loss).
+    pub teacher_rl_weight: f64,
     /// Decisions kept (a ring; the oldest go first).
     pub teacher_buffer: u64,
 }

@@ -659,6 +659,7 @@ impl Config {
         }
         within("dqn.teacher_weight", d.teacher_weight, 0.0, 1e6)?;
         within("dqn.teacher_margin", d.teacher_margin, 0.0, 1e6)?;
+        within("dqn.teacher_rl_weight", d.teacher_rl_weight, 0.0, 1e6)?;
         int_within("dqn.teacher_buffer", d.teacher_buffer, 1, 100_000_000)?;
 
         let mp = &self.mpc;

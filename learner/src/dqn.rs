@@ -303,6 +303,9 @@ pub struct UpdateStats {
 pub struct Teaching {
     pub weight: f32,
     pub margin: f32,
+    /// Weight of the TD loss beside it (`[dqn] teacher_rl_weight`): 1 = DQfD, 0 = the
+    /// demonstrations only.
+    pub rl_weight: f32,
 }
 
 /// The learner's state: online and target networks, optimizer, buffers.
@@ -583,7 +586,7 @@ impl Dqn {
             let obs: Vec<&ObsWindow> = batch.iter().chain(demos).map(|t| &t.obs).collect();
             net.load(&mut self.ws_online, obs.into_iter());
         }
-        let b = batch.len() as f32;
+        let b = batch.len() as f32 / teaching.map_or(1.0, |t| t.rl_weight);
         let mut teacher_loss = 0f64;
         let (mut loss, mut mean_q) = (0f64, 0f64);
         let mut huber = |e: f32| {

@@ -18,6 +18,7 @@ pub mod replay;
 pub mod report;
 pub mod results;
 pub mod session;
+pub mod teacher;
 pub mod train;
 
 #[cfg(test)]

@@ -23,6 +23,12 @@ pub enum SchemaError {
     /// An unknown mask-status tag on the wire.
     #[error("unknown mask status tag {tag}: expected 0 (ok), 1 (fingerprint mismatch) or 2 (source failed)")]
     UnknownMaskStatus { tag: u8 },
+    /// A teacher's label outside the state's mask (the mask is authoritative).
+    #[error("teacher label {action} lies outside the state's mask {mask:#010x}: a teacher plans inside the learner's masks")]
+    LabelOutsideMask { action: u16, mask: u32 },
+    /// A 0/1 flag byte holding something else.
+    #[error("flag `{field}` = {value}: expected 0 or 1")]
+    BadFlag { field: &'static str, value: u8 },
     /// The peer was built with another wire schema.
     #[error("schema fingerprint mismatch: this process has {ours:#018x}, the peer sent {theirs:#018x}; rebuild both from the same hvacrl version")]
     FingerprintMismatch { ours: u64, theirs: u64 },

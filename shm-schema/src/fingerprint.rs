@@ -9,7 +9,8 @@ use crate::wire::{MaskRequest, MaskResponse, PolicyHeader, Transition, Transitio
 use crate::SchemaError;
 
 /// Bump on any change of meaning that the layout hash cannot see (units, orderings).
-pub const SCHEMA_VERSION: u32 = 1;
+/// 2: transitions carry a teacher's label (`Transition::label`, `labelled`).
+pub const SCHEMA_VERSION: u32 = 2;
 
 const fn fnv1a(mut hash: u64, bytes: &[u8]) -> u64 {
     let mut i = 0;
@@ -54,6 +55,8 @@ const fn compute() -> u64 {
     h = mix(h, offset_of!(Transition, done));
     h = mix(h, offset_of!(Transition, truncated));
     h = mix(h, offset_of!(Transition, horizon));
+    h = mix(h, offset_of!(Transition, label));
+    h = mix(h, offset_of!(Transition, labelled));
     h = mix(h, offset_of!(Transition, zone_rewards));
     h = mix(h, offset_of!(Transition, episode_id));
     h = mix(h, offset_of!(Transition, policy_version));

@@ -41,8 +41,15 @@ pub struct Transition {
     /// `r_0 + γ r_1 + … + γ^(h−1) r_(h−1)` and the target bootstraps from `next_obs` with
     /// `γ^h` (n-step returns, `[dqn] n_step`); 1 for a single step. 0 reads as 1.
     pub horizon: u32,
+    /// A teacher's joint action for `obs` (DAgger label, `[dqn] teacher`), 0..16384;
+    /// meaningful only when `labelled` is 1 (then it lies inside `mask`, or the learner
+    /// drops the transition).
+    pub label: u16,
+    /// 1 when `label` holds a teacher's decision for `obs`, 0 when the transition is
+    /// unlabelled.
+    pub labelled: u8,
     /// Explicit padding, always zero.
-    pub _pad: u32,
+    pub _pad: u8,
     /// The part of `reward` charged to each zone's FCU (its occupants' PPD share, its
     /// fan's and coil's energy), summed like `reward` over the horizon; `reward` minus
     /// their sum is shared. Used by decomposed targets (`[dqn] decomposed`).
@@ -70,6 +77,8 @@ impl Transition {
             done: 0,
             truncated: 0,
             horizon: 1,
+            label: 0,
+            labelled: 0,
             _pad: 0,
             zone_rewards: [0.0; N_ZONES],
             _pad2: 0,
@@ -91,6 +100,37 @@ impl Transition {
     /// The next state's mask, validated.
     pub fn next_state_mask(&self) -> Result<Mask, SchemaError> {
         Mask::new(self.next_mask)
+    }
+
+    /// The teacher's label: `None` when unlabelled, otherwise the label validated (a
+    /// joint action index in range, inside the state's mask).
+    pub fn teacher_label(&self) -> Option<Result<JointAction, SchemaError>> {
+        match self.labelled {
+            0 => None,
+            1 => Some((|| {
+                let a = JointAction::from_index(self.label as u32)?;
+                let mask = self.state_mask()?;
+                if mask.contains(a) {
+                    Ok(a)
+                } else {
+                    Err(SchemaError::LabelOutsideMask {
+                        action: a.index(),
+                        mask: mask.bits(),
+                    })
+                }
+            })()),
+            flag => Some(Err(SchemaError::BadFlag {
+                field: "labelled",
+                value: flag,
+            })),
+        }
+    }
+
+    /// `self` with the teacher's decision `a` as its label.
+    pub fn with_label(mut self, a: JointAction) -> Self {
+        self.label = a.index();
+        self.labelled = 1;
+        self
     }
 }
 
@@ -299,7 +339,7 @@ const _: () = {
     use core::mem::{align_of, size_of};
     assert!(
         size_of::<Transition>()
-            == 2 * OBS_DIM * 4 + 4 * 5 + 2 + 1 + 1 + 4 + 4 + 4 * N_ZONES + 4 + 8 + 8
+            == 2 * OBS_DIM * 4 + 4 * 5 + 2 + 1 + 1 + 4 + 2 + 1 + 1 + 4 * N_ZONES + 4 + 8 + 8
     );
     assert!(align_of::<Transition>() == 8);
     assert!(size_of::<MaskRequest>() == 8 + 8 + 4 * 4 + OBS_DIM * 4);
@@ -344,5 +384,24 @@ mod tests {
         t.next_mask = 0;
         assert!(t.next_state_mask().is_err());
         assert!(t.joint_action().is_ok());
+    }
+
+    #[test]
+    fn a_label_is_checked_against_its_range_and_the_mask() {
+        let mut t = Transition::zeroed();
+        assert!(t.teacher_label().is_none(), "unlabelled");
+        let a = JointAction::from_levels([1, 0, 2, 0, 0, 3, 0]).unwrap();
+        t = t.with_label(a);
+        assert_eq!(t.teacher_label().unwrap().unwrap(), a);
+        t.label = 20_000;
+        assert!(t.teacher_label().unwrap().is_err(), "out of range");
+        t = t.with_label(a);
+        t.mask = Mask::from_zone_sets([0b0001; N_ZONES]).unwrap().bits();
+        let err = t.teacher_label().unwrap().unwrap_err().to_string();
+        assert!(err.contains("outside"), "{err}");
+        t.mask = Mask::FULL.bits();
+        t.labelled = 7;
+        let err = t.teacher_label().unwrap().unwrap_err().to_string();
+        assert!(err.contains("labelled") && err.contains('7'), "{err}");
     }
 }

@@ -291,6 +291,7 @@ fn the_margin_loss_teaches_the_teachers_actions() {
     let teaching = Teaching {
         weight: 1.0,
         margin: 0.5,
+        rl_weight: 1.0,
     };
     let agree = |d: &mut Dqn| {
         demos
@@ -318,9 +319,29 @@ fn the_margin_loss_teaches_the_teachers_actions() {
     let zero = Teaching {
         weight: 0.0,
         margin: 0.5,
+        rl_weight: 1.0,
     };
     b.update_taught(&batch, &demos, Some(zero));
     assert_eq!(a.online, b.online);
+    // The demonstrations only (`teacher_rl_weight = 0`): the TD batch moves nothing, so
+    // two learners with different TD batches take the same step.
+    let only = Teaching {
+        rl_weight: 0.0,
+        ..teaching
+    };
+    let other: Vec<Transition> = batch
+        .iter()
+        .map(|t| Transition {
+            reward: t.reward + 5.0,
+            ..*t
+        })
+        .collect();
+    let mut c = dqn_with(43, Head::Factored, true);
+    let mut d = dqn_with(43, Head::Factored, true);
+    c.update_taught(&batch, &demos, Some(only));
+    d.update_taught(&other, &demos, Some(only));
+    assert_eq!(c.online, d.online);
+    assert!(c.online.mlp.layers[0].w.iter().all(|w| w.is_finite()));
 }
 
 #[test]

@@ -9,6 +9,7 @@
 //! learns, the queues fill and the workers wait ([`super::transport::Delivery::Full`]). Nothing is dropped: a batch
 //! missing from a worker's sequence, or one from another run, is counted and reported.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -21,10 +22,14 @@ use super::snapshot;
 use super::transport::{PolicyPublisher, TransitionReceiver};
 use super::PipeError;
 use crate::dqn::{epsilon, learning_rate_at, Dqn, Normalizer, QNetwork};
+use crate::error::LearnError;
 use crate::nstep::NStep;
+use crate::replay::ReplayFile;
 use crate::results::CurvePoint;
 pub use crate::session::LearnerProgress;
-use crate::session::{meta_of, new_or_resumed, open_replay, save, Resumed, TrainSpec};
+use crate::session::{
+    demos_path, meta_of, new_or_resumed, open_replay, open_ring, save, Resumed, TrainSpec,
+};
 
 /// While no batch arrives, the snapshot is published again this often.
 const IDLE_REPUBLISH: Duration = Duration::from_secs(1);
@@ -46,6 +51,16 @@ pub struct LearnerSpec {
     pub stall_timeout: Duration,
 }
 
+/// Scores the learner's policy while it trains: the curves' greedy-evaluation points
+/// (SB3's `EvalCallback`), e.g. [`crate::train::HeldoutProbe`] on the held-out days.
+pub trait PolicyProbe: Send {
+    /// Score after every this many transitions taken (0: never).
+    fn every(&self) -> u64;
+    /// The greedy policy's mean reward and its mean difference to a reference controller
+    /// on the same starts (`None` without a reference).
+    fn score(&mut self, net: &QNetwork) -> Result<(f64, Option<f64>), LearnError>;
+}
+
 /// The newest state seen from one worker (from its batch headers).
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct WorkerSeen {
@@ -58,6 +73,10 @@ pub struct WorkerSeen {
     pub mask_cache_hits: u64,
     pub mask_fallbacks: u64,
     pub policy_version: u64,
+    /// Transitions carrying a teacher's label that were kept, and those dropped because
+    /// the label was out of range or outside the state's mask.
+    pub labels: u64,
+    pub bad_labels: u64,
     /// Seconds since its last batch (a worker on another host that disappeared shows here).
     pub silent_s: f64,
     /// Next expected batch number of the current generation.
@@ -103,8 +122,49 @@ pub struct LearnerOutcome {
     pub progress: LearnerProgress,
 }
 
+/// The labelled transitions of `batch` whose label is bad, with the first one's reason.
+fn bad_labels(batch: &[Transition]) -> (usize, Option<String>) {
+    let mut first = None;
+    let n = batch
+        .iter()
+        .filter_map(|t| match t.teacher_label() {
+            Some(Err(e)) => {
+                first.get_or_insert_with(|| format!("env {} step {}: {e}", t.env_id, t.step));
+                Some(())
+            }
+            _ => None,
+        })
+        .count();
+    (n, first)
+}
+
+/// The teacher's decision carried by `t`, as a demonstration (its state, mask and the
+/// label as the action); `None` when `t` is unlabelled or its label is bad.
+fn demonstration(t: &Transition) -> Option<Transition> {
+    let a = t.teacher_label()?.ok()?;
+    Some(Transition {
+        obs: t.obs,
+        next_obs: t.obs,
+        mask: t.mask,
+        next_mask: t.mask,
+        env_id: t.env_id,
+        step: t.step,
+        action: a.index(),
+        horizon: 1,
+        episode_id: t.episode_id,
+        policy_version: t.policy_version,
+        ..Transition::zeroed()
+    })
+}
+
 /// Run the learner until `spec.train.total_timesteps` transitions are in the replay (or
 /// `stop`), then tell the workers the run is done.
+///
+/// With a teacher (`[dqn] teacher`), the transitions that carry its label also go, as
+/// demonstrations, to the run directory's `demos.bin`, and every update adds the
+/// large-margin loss on a batch of them. A label out of range or outside its state's mask
+/// drops the whole transition, counted per worker and named in the log.
+#[allow(clippy::too_many_arguments)]
 pub fn run_learner(
     cfg: &Config,
     norm: Normalizer,
@@ -112,12 +172,21 @@ pub fn run_learner(
     rx: &mut dyn TransitionReceiver,
     pol: &mut dyn PolicyPublisher,
     stop: &AtomicBool,
+    mut probe: Option<&mut dyn PolicyProbe>,
     progress: &mut dyn FnMut(&LearnerProgress),
 ) -> Result<LearnerOutcome, PipeError> {
     let d = &cfg.dqn;
     let ts = &spec.train;
+    crate::teacher::check_head(cfg)?;
     std::fs::create_dir_all(&ts.dir)
         .map_err(|e| PipeError::Invalid(format!("creating {}: {e}", ts.dir.display())))?;
+    let teaching = crate::teacher::teaching_of(cfg);
+    let mut demos: Option<ReplayFile> = match teaching {
+        Some(_) => Some(open_ring(ts, &demos_path(&ts.dir), d.teacher_buffer)?),
+        None => None,
+    };
+    let mut demo_batch: Vec<Transition> = Vec::with_capacity(d.batch_size as usize);
+    let mut demo_buf: Vec<Transition> = Vec::new();
     let Resumed {
         mut dqn,
         env_steps,
@@ -157,6 +226,11 @@ pub fn run_learner(
             .map_or(u64::MAX, |k| (k + 1) * ts.checkpoint_every)
     };
     let mut next_checkpoint = next_after(p.consumed);
+    let probe_every = probe.as_ref().map_or(0, |pr| pr.every());
+    let mut next_probe = p
+        .consumed
+        .checked_div(probe_every)
+        .map_or(u64::MAX, |k| (k + 1) * probe_every);
     while p.consumed < ts.total_timesteps {
         if stop.load(Ordering::Relaxed) {
             break;
@@ -198,6 +272,47 @@ pub fn run_learner(
             w.mask_cache_hits = h.mask_cache_hits;
             w.mask_fallbacks = h.mask_fallbacks;
             w.policy_version = h.policy_version;
+            // Labels are checked before anything is learned from the batch.
+            let batch: Cow<[Transition]> = match bad_labels(batch) {
+                (0, _) => Cow::Borrowed(batch),
+                (n, why) => {
+                    if w.bad_labels == 0 {
+                        tracing::warn!(
+                            "worker {}: dropped {n} transition(s) with a bad teacher label ({}); counted per worker",
+                            h.worker_id,
+                            why.unwrap_or_default()
+                        );
+                    }
+                    w.bad_labels += n as u64;
+                    p.bad_labels += n as u64;
+                    Cow::Owned(
+                        batch
+                            .iter()
+                            .filter(|t| !matches!(t.teacher_label(), Some(Err(_))))
+                            .copied()
+                            .collect(),
+                    )
+                }
+            };
+            // The run takes exactly its budget: what a batch holds beyond it is counted,
+            // not used.
+            let room = ts.total_timesteps.saturating_sub(p.consumed) as usize;
+            let batch: &[Transition] = if batch.len() > room {
+                p.unused_at_end += (batch.len() - room) as u64;
+                &batch[..room]
+            } else {
+                &batch
+            };
+            if let Some(dm) = demos.as_mut() {
+                demo_buf.clear();
+                demo_buf.extend(batch.iter().filter_map(demonstration));
+                w.labels += demo_buf.len() as u64;
+                p.labels += demo_buf.len() as u64;
+                if let Err(e) = dm.push_slice(&demo_buf) {
+                    failure = Some(e.into());
+                    return;
+                }
+            }
             let pushed = if nstep.n() == 1 {
                 replay.push_slice(batch)
             } else {
@@ -290,7 +405,13 @@ pub fn run_learner(
         );
         while dqn.updates < owed && !replay.is_empty() {
             replay.sample_uniform(&mut rng, d.batch_size as usize, &mut sample);
-            let u = dqn.update(&sample);
+            let u = match (demos.as_mut(), teaching) {
+                (Some(dm), Some(t)) if !dm.is_empty() => {
+                    dm.sample_uniform(&mut rng, d.batch_size as usize, &mut demo_batch);
+                    dqn.update_taught(&sample, &demo_batch, Some(t))
+                }
+                _ => dqn.update(&sample),
+            };
             p.loss = u.loss;
             p.mean_q = u.mean_q;
             if last_report.elapsed() > REPORT {
@@ -316,7 +437,26 @@ pub fn run_learner(
             0.0
         };
 
+        if let Some(pr) = probe.as_mut().filter(|_| p.consumed >= next_probe) {
+            next_probe = (p.consumed / probe_every + 1) * probe_every;
+            let t = Instant::now();
+            let (mean, vs) = pr.score(&dqn.policy())?;
+            curves.push(CurvePoint {
+                algo: ts.algo.clone(),
+                seed: ts.seed,
+                env_step: p.consumed,
+                episode_reward: mean,
+                fold: 0,
+                vs_reference: vs,
+                greedy_eval: true,
+            });
+            p.probe_s += t.elapsed().as_secs_f64();
+        }
+        p.demos = demos.as_ref().map_or(0, |dm| dm.len() as u64);
         if p.consumed >= next_checkpoint {
+            if let Some(dm) = &demos {
+                dm.flush()?;
+            }
             keep(&replay, &dqn, ts, p.consumed, &hidden, &curves)?;
             next_checkpoint = next_after(p.consumed);
         }
@@ -346,6 +486,17 @@ pub fn run_learner(
             break;
         }
         p.unused_at_end += n;
+    }
+    // The n-step windows still open end here, as at the end of an episode.
+    let mut pushed = Ok(());
+    nstep.flush_all(&mut |x| {
+        if pushed.is_ok() {
+            pushed = replay.push(&x);
+        }
+    });
+    pushed?;
+    if let Some(dm) = &demos {
+        dm.flush()?;
     }
     keep(&replay, &dqn, ts, p.consumed, &hidden, &curves)?;
     report(&mut p, &workers, started, progress);
@@ -414,6 +565,7 @@ mod tests {
     #[test]
     fn gaps_and_foreign_batches_are_counted_and_the_ratio_holds() {
         let mut cfg = Config::defaults();
+        cfg.dqn.teacher = "none".into();
         cfg.dqn.hidden = vec![8];
         cfg.dqn.learning_starts = 16;
         cfg.dqn.batch_size = 8;
@@ -451,6 +603,7 @@ mod tests {
             &mut rx,
             &mut cell,
             &stop,
+            None,
             &mut |_| {},
         )
         .unwrap();
@@ -464,6 +617,95 @@ mod tests {
         // Each batch taken ends an episode (its last step is truncated).
         assert_eq!(out.curves.len(), 3);
         assert!(dir.join("checkpoint.safetensors").exists());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Labelled transitions become demonstrations; a label out of range, outside its
+    /// state's mask or with a bad flag drops its transition, counted for its worker, and
+    /// never reaches the replay.
+    #[test]
+    fn bad_labels_are_counted_per_worker_and_never_learned_from() {
+        use hvacrl_schema::{JointAction, Mask, N_ZONES};
+        let mut cfg = Config::defaults();
+        cfg.dqn.hidden = vec![8];
+        cfg.dqn.learning_starts = 8;
+        cfg.dqn.batch_size = 8;
+        cfg.dqn.n_step = 1;
+        let dir =
+            std::env::temp_dir().join(format!("hvacrl-learner-labels-{}", std::process::id()));
+        let spec = LearnerSpec {
+            train: TrainSpec {
+                algo: "masked-dqn".into(),
+                seed: 0,
+                total_timesteps: 28,
+                dir: dir.clone(),
+                checkpoint_every: 0,
+                resume: false,
+                stop: None,
+                monitor: Default::default(),
+            },
+            run_tag: 7,
+            replay_ratio: 0.5,
+            snapshot_interval: Duration::from_millis(1),
+            lockstep: false,
+            stall_timeout: Duration::from_secs(10),
+        };
+        let (mut tx, mut rx) = transition_channel(8);
+        let good = JointAction::from_levels([0, 1, 0, 1, 0, 1, 0]).unwrap();
+        let narrow = Mask::from_zone_sets([0b0011; N_ZONES]).unwrap();
+        let mut batch = vec![Transition::zeroed(); 16];
+        for (i, t) in batch.iter_mut().enumerate() {
+            t.mask = narrow.bits();
+            t.step = i as u32;
+            if i % 2 == 0 {
+                *t = t.with_label(good);
+            }
+        }
+        // Worker 1: 16 transitions, 8 labelled, all good.
+        let mut h = header(7, 0, 16);
+        h.worker_id = 1;
+        tx.send(&h, &batch).unwrap();
+        // Worker 2: the same with three bad labels (out of range, outside the mask, a
+        // flag that is not 0/1).
+        batch[0].label = 20_000;
+        batch[2] = batch[2].with_label(JointAction::from_levels([3; N_ZONES]).unwrap());
+        batch[5].labelled = 9;
+        let mut h = header(7, 0, 16);
+        h.worker_id = 2;
+        tx.send(&h, &batch).unwrap();
+        let mut cell = PolicyCell::new();
+        let stop = AtomicBool::new(false);
+        let out = run_learner(
+            &cfg,
+            Normalizer::identity(),
+            &spec,
+            &mut rx,
+            &mut cell,
+            &stop,
+            None,
+            &mut |_| {},
+        )
+        .unwrap();
+        let p = &out.progress;
+        assert_eq!(p.bad_labels, 3);
+        assert_eq!(p.consumed, 16 + 12, "the three are dropped, not consumed");
+        assert_eq!(p.labels, 8 + 6);
+        assert_eq!(p.demos, 14);
+        let seen = |id: u32| {
+            p.workers
+                .iter()
+                .find(|w| w.worker_id == id)
+                .unwrap()
+                .clone()
+        };
+        assert_eq!((seen(1).labels, seen(1).bad_labels), (8, 0));
+        assert_eq!((seen(2).labels, seen(2).bad_labels), (6, 3));
+        assert!(p.updates > 0, "the learner kept training");
+        // Nothing with a bad label is in the replay.
+        let replay = crate::replay::check(dir.join("replay.bin")).unwrap();
+        assert_eq!(replay.kept, 28);
+        let demos = crate::replay::check(dir.join("demos.bin")).unwrap();
+        assert_eq!(demos.kept, 14);
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -22,6 +22,7 @@ use super::transport::{Delivery, PolicySubscriber, TransitionSender};
 use super::PipeError;
 use crate::dqn::{epsilon, Normalizer, QNetwork};
 use crate::nn::Workspace;
+use crate::teacher::{TeacherSpec, TeacherStats, WorkerTeacher};
 
 /// What one worker does.
 #[derive(Clone, Debug)]
@@ -89,6 +90,10 @@ pub struct WorkerReport {
     pub send_s: f64,
     pub wait_s: f64,
     pub snapshot_s: f64,
+    /// The teacher's decisions, the steps it acted and its planning time (`[dqn]
+    /// teacher`; zero when untaught).
+    #[serde(default)]
+    pub teacher: TeacherStats,
     /// Why it stopped.
     pub stopped_by: String,
 }
@@ -236,7 +241,7 @@ pub fn run_worker(
     let stream = (spec.worker_id as u64) << 32 | spec.generation as u64;
     let mut venv = VecEnv::new(
         cfg,
-        library,
+        library.clone(),
         spec.envs,
         Rng::derive(spec.seed, stream).next_u64(),
     )?;
@@ -244,6 +249,16 @@ pub fn run_worker(
     let mut obs: Vec<ObsWindow> = venv.reset_all()?;
     let mut episode: Vec<u64> = vec![(spec.generation as u64) << 32; spec.envs];
     let d = &cfg.dqn;
+    let mut teacher =
+        TeacherSpec::of(cfg, &library)?.map(|t| WorkerTeacher::new(cfg, &library, t, spec.envs));
+    // The planner's forecast errors of an episode: one seed per (run, env, episode).
+    let episode_seed = |i: usize, episode: u64| {
+        Rng::derive(
+            spec.seed ^ 0x7465_6163,
+            (spec.env_id(i) as u64) << 40 ^ episode,
+        )
+        .next_u64()
+    };
 
     // The first snapshot: the learner's initial (or resumed) network.
     let mut held = Held::new(&spec.hidden, spec.head);
@@ -267,6 +282,11 @@ pub fn run_worker(
     }
     r.snapshot_s += waiting.elapsed().as_secs_f64();
     let lock_base = held.consumed;
+    if let Some(t) = teacher.as_mut() {
+        for (i, &e) in episode.iter().enumerate() {
+            t.start_episode(i, episode_seed(i, e), held.consumed);
+        }
+    }
 
     let t = Instant::now();
     let first: Vec<Ask> = (0..spec.envs).map(|i| Ask::current(&venv, i)).collect();
@@ -342,6 +362,22 @@ pub fn run_worker(
         }
         let version = h.version.unwrap_or(0);
         r.act_s += t.elapsed().as_secs_f64();
+        // The teacher's decisions: it acts its own episodes and labels every k-th state of
+        // the learner's.
+        let mut labels: Vec<Option<JointAction>> = vec![None; spec.envs];
+        if let Some(tc) = teacher.as_mut() {
+            for (i, label) in labels.iter_mut().enumerate() {
+                let e = &venv.envs()[i];
+                if !tc.decides(i, e.step_index()) {
+                    continue;
+                }
+                let a = tc.decide(i, e, &obs[i], mask[i])?;
+                if tc.acts(i) {
+                    actions[i] = a;
+                }
+                *label = Some(a);
+            }
+        }
 
         let days: Vec<u32> = venv
             .envs()
@@ -376,7 +412,7 @@ pub fn run_worker(
 
         let mut reset_k = spec.envs;
         for (i, out) in outs.iter().enumerate() {
-            batch.push(Transition {
+            let tr = Transition {
                 obs: obs[i],
                 next_obs: out.obs,
                 reward: out.reward as f32,
@@ -388,14 +424,23 @@ pub fn run_worker(
                 done: (out.done && !out.truncated) as u8,
                 truncated: out.truncated as u8,
                 horizon: 1,
+                label: 0,
+                labelled: 0,
                 _pad: 0,
                 zone_rewards: out.zone_rewards.map(|r| r as f32),
                 _pad2: 0,
                 episode_id: episode[i],
                 policy_version: version,
+            };
+            batch.push(match labels[i] {
+                Some(a) => tr.with_label(a),
+                None => tr,
             });
             if out.done {
                 episode[i] += 1;
+                if let Some(tc) = teacher.as_mut() {
+                    tc.start_episode(i, episode_seed(i, episode[i]), held.consumed);
+                }
                 obs[i] = states[reset_k].obs;
                 mask[i] = got[reset_k];
                 reset_k += 1;
@@ -435,6 +480,9 @@ pub fn run_worker(
         r.mask_requests = s.requests.get();
         r.mask_cache_hits = s.cache_hits.get();
         r.mask_fallbacks = s.fallbacks();
+    }
+    if let Some(t) = &teacher {
+        r.teacher = t.stats;
     }
     r.total_s = started.elapsed().as_secs_f64();
     Ok(r)

@@ -1,5 +1,5 @@
-//! The run bookkeeping the learners share: the one-process DQN loop ([`crate::train`]),
-//! PPO / A2C ([`crate::pg`]) and the pipeline learner ([`crate::pipeline::learner`]).
+//! The run bookkeeping the learners share: PPO / A2C ([`crate::pg`]) and the pipeline
+//! learner of the DQN family ([`crate::pipeline::learner`]).
 //!
 //! - what a run is and where its files go: [`TrainSpec`] (with the DQN loop's
 //!   [`Monitor`]);
@@ -22,7 +22,7 @@ mod progress;
 mod resume;
 mod spec;
 
-pub(crate) use episode::{start_episode, start_episode_at};
+pub(crate) use episode::start_episode;
 pub(crate) use files::{
     check_checkpoint_fingerprint, mlp_checkpoint_bytes, prepare_run, write_curves,
 };

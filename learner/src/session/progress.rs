@@ -51,6 +51,12 @@ pub struct LearnerProgress {
     pub foreign_batches: u64,
     /// Transitions still queued when the run had all it needed (counted, not used).
     pub unused_at_end: u64,
+    /// Teacher's labels kept as demonstrations, and labelled transitions dropped because
+    /// the label was out of range or outside the state's mask (`[dqn] teacher`).
+    pub labels: u64,
+    pub bad_labels: u64,
+    /// Demonstrations held (`demos.bin`, at most `[dqn] teacher_buffer`).
+    pub demos: u64,
     /// Updates per transition taken since the start of learning.
     pub replay_ratio: f64,
     pub elapsed_s: f64,
@@ -59,6 +65,8 @@ pub struct LearnerProgress {
     pub replay_s: f64,
     pub snapshot_s: f64,
     pub idle_s: f64,
+    /// Seconds spent scoring the policy on the held-out days (the curves' greedy points).
+    pub probe_s: f64,
     pub workers: Vec<WorkerSeen>,
 }
 

@@ -34,10 +34,10 @@ impl TrainSpec {
     }
 }
 
-/// What the one-process DQN loop measures while it trains, for curves that show learning
-/// (SB3's `EvalCallback`): every training episode's reward relative to the reference
-/// controller on the same start, and a periodic greedy evaluation on the held-out days.
-/// (The measuring itself is the DQN loop's, in [`crate::train`].)
+/// What a DQN-family run measures while it trains, for curves that show learning (SB3's
+/// `EvalCallback`): a periodic greedy evaluation on the held-out days, also scored as the
+/// difference to the reference controller on the same starts (the pipeline learner's
+/// [`crate::train::HeldoutProbe`]).
 #[derive(Clone, Debug, Default)]
 pub struct Monitor {
     /// Evaluate the greedy policy every this many environment steps (0: never).

@@ -34,8 +34,7 @@ use hvacrl_learner::pg::{load_pg_policy, train_pg, PgParams, PgPolicy, PgPolicyN
 use hvacrl_learner::report::{write_report, ReportSummary};
 use hvacrl_learner::results::ReportInputs;
 use hvacrl_learner::train::{
-    checkpoint_path, demos_path, load_qnetwork, replay_path, train_dqn, Monitor, Progress,
-    TrainSpec,
+    checkpoint_path, demos_path, load_qnetwork, replay_path, Monitor, Progress, TrainSpec,
 };
 use hvacrl_mask::source::{FullSource, MaskSource};
 
@@ -411,13 +410,7 @@ pub fn train(ctx: &Context, a: &TrainPlan, obs: &dyn Observer) -> Result<Option<
 
 /// The report's notes on a run's setup: the task, the mask source and schedule, the DQN
 /// learners and their teacher.
-fn run_notes(
-    s: &Setup,
-    a: &TrainPlan,
-    seeds: &[u64],
-    steps: u64,
-    obs: &dyn Observer,
-) -> Vec<String> {
+fn run_notes(s: &Setup, a: &TrainPlan, seeds: &[u64], steps: u64) -> Vec<String> {
     let mut notes = Vec::new();
     let source_note = match s.mask_name.as_str() {
         "knn" => {
@@ -486,18 +479,9 @@ fn run_notes(
             "as recorded"
         }
     ));
-    if d.teacher != "none" && a.pipeline.wanted() {
-        let note = format!(
-            "DQN learners trained through the pipeline are not taught: [dqn] teacher = {:?} applies to the one-environment loop (the workers plan nothing)",
-            d.teacher
-        );
-        if !a.quiet {
-            obs.say(&format!("note: {note}"));
-        }
-        notes.push(note);
-    } else if d.teacher != "none" {
+    if d.teacher != "none" {
         notes.push(format!(
-            "DQN learners are taught by {} (inside each learner's masks) while training: it acts the first {} training episodes and labels every {}th state the learner visits; every update adds {} x the large-margin loss (margin {}) on {} of its decisions (DQfD); evaluation acts on the learner's observation alone",
+            "DQN learners are taught by {} (inside each learner's masks) while training, in the simulator workers: it acts the training episodes that start in the first {} episodes' worth of transitions and labels every {}th state the learner visits, the label travelling with the transition; every update adds {} x the large-margin loss (margin {}) on {} of its decisions (DQfD); evaluation acts on the learner's observation alone",
             d.teacher,
             d.teacher_episodes,
             d.teacher_every,
@@ -537,7 +521,7 @@ fn train_split(
         Preset::Paper => s.cfg.dqn.total_timesteps,
     });
     let mut inputs = ReportInputs {
-        notes: run_notes(s, a, seeds, steps, obs),
+        notes: run_notes(s, a, seeds, steps),
         ..ReportInputs::default()
     };
     let full = FullSource;
@@ -635,38 +619,27 @@ fn train_split(
                 }
                 .into()
             };
-            if a.pipeline.wanted() {
+            let Some(params) = algo.pg() else {
+                // The DQN family trains through the pipeline, one process or several.
                 bar.finish();
-                let (learned, curves) = train_in_pipeline(ctx, s, a, algo, seed, steps, &dir, obs)
-                    .with_context(what)?;
+                let (learned, curves) = train_in_pipeline(
+                    ctx,
+                    s,
+                    a,
+                    algo,
+                    seed,
+                    steps,
+                    &dir,
+                    Some(monitor.clone()),
+                    obs,
+                )
+                .with_context(what)?;
                 inputs.curves.extend(curves);
                 nets.push((algo, seed, learned));
                 continue;
-            }
-            let (learned, curves, env_steps, updates, t) = match algo.pg() {
-                None => {
-                    let out = train_dqn(
-                        &s.cfg,
-                        &s.library,
-                        source,
-                        s.norm.clone(),
-                        &spec,
-                        &mut on_progress,
-                    )
-                    .with_context(what)?;
-                    if out.interrupted {
-                        bar.finish();
-                        return Err(stopped(out.env_steps, Next::Resume));
-                    }
-                    (
-                        Learned::Q(Arc::new(out.net)),
-                        out.curves,
-                        out.env_steps,
-                        out.updates,
-                        out.timings,
-                    )
-                }
-                Some(params) => {
+            };
+            let (learned, curves, env_steps, updates, t) = {
+                {
                     let out = train_pg(
                         &s.cfg,
                         &s.library,
@@ -691,13 +664,8 @@ fn train_split(
                 }
             };
             bar.finish();
-            let teacher = if t.teacher_s > 0.0 {
-                format!(", teacher {:.0} s", t.teacher_s)
-            } else {
-                String::new()
-            };
             obs.say(&format!(
-                "{} seed {seed}: {env_steps} steps, {updates} updates in {:.0} s (updates {:.0} s, acting {:.0} s, masks {:.1} s, simulator {:.1} s{teacher}, monitor {:.0} s)",
+                "{} seed {seed}: {env_steps} steps, {updates} updates in {:.0} s (updates {:.0} s, acting {:.0} s, masks {:.1} s, simulator {:.1} s, monitor {:.0} s)",
                 algo.name(),
                 t.total_s,
                 t.update_s,

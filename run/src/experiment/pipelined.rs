@@ -26,6 +26,7 @@ pub(super) fn train_in_pipeline(
     seed: u64,
     steps: u64,
     dir: &Path,
+    monitor: Option<hvacrl_learner::train::Monitor>,
     obs: &dyn Observer,
 ) -> Result<(Learned, Vec<CurvePoint>)> {
     use crate::pipeline::{run_id, run_job, Job, Layout, Masks};
@@ -57,6 +58,7 @@ pub(super) fn train_in_pipeline(
         resume: a.resume,
         obs,
         tunnel: a.tunnel.spec(&s.cfg),
+        monitor,
     };
     let out = run_job(&job)?;
     let p = &out.progress;
@@ -85,6 +87,24 @@ pub(super) fn train_in_pipeline(
         p.snapshots_skipped,
         out.restarts
     ));
+    let (decisions, acted, plan_s) = out.workers.iter().fold((0, 0, 0.0), |acc, w| {
+        (
+            acc.0 + w.teacher.decisions,
+            acc.1 + w.teacher.acted,
+            acc.2 + w.teacher.plan_s,
+        )
+    });
+    if decisions > 0 || p.bad_labels > 0 {
+        obs.say(&format!(
+            "{} seed {seed}: teacher {:?}: {decisions} decisions ({acted} acted, the rest labels) in {plan_s:.1} s of the workers' time; {} labels kept, {} demonstrations held, {} labelled transitions dropped (bad label); held-out probe {:.1} s",
+            algo.name(),
+            s.cfg.dqn.teacher,
+            p.labels,
+            p.demos,
+            p.bad_labels,
+            p.probe_s
+        ));
+    }
     let summary = PipelineSummary {
         algo: algo.name(),
         layout: LayoutSummary {

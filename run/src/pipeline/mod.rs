@@ -189,6 +189,8 @@ pub struct Job<'a> {
     pub obs: &'a dyn Observer,
     /// Where the tunnel for remote workers meets them (`layout.remote > 0`).
     pub tunnel: hvacrl_tunnel::TunnelSpec,
+    /// Score the policy on the held-out days while it trains (`None`: never).
+    pub monitor: Option<hvacrl_learner::train::Monitor>,
 }
 
 /// What a pipeline run gives back.
@@ -336,6 +338,21 @@ pub(super) fn finished(
 }
 
 impl Job<'_> {
+    /// The learner's held-out probe ([`Job::monitor`]), on this process's days and masks.
+    fn probe(&self) -> Result<Option<hvacrl_learner::train::HeldoutProbe>> {
+        let Some(m) = self.monitor.clone().filter(|m| m.eval_every > 0) else {
+            return Ok(None);
+        };
+        let env = hvacrl_sim::env::Env::new(self.cfg, self.library.clone())?;
+        let source: Arc<dyn MaskSource> = match &self.masks {
+            Some(m) => m.source.clone(),
+            None => Arc::new(hvacrl_mask::source::FullSource),
+        };
+        Ok(Some(hvacrl_learner::train::HeldoutProbe::new(
+            m, env, source,
+        )))
+    }
+
     fn launch(&self) -> Launch<'_> {
         let cores = std::thread::available_parallelism()
             .map(|n| n.get())

@@ -30,6 +30,9 @@ struct ProgressLine<'a> {
     mask_fallbacks: u64,
     lost_batches: u64,
     foreign_batches: u64,
+    /// Teacher's labels kept and labelled transitions dropped for a bad label.
+    labels: u64,
+    bad_labels: u64,
     restarts: u32,
     /// The processes (name, pid): this one (`learner` or `process`), `mask`, `w0`…
     pids: &'a [(String, u32)],
@@ -135,16 +138,18 @@ impl Monitor {
         let cpu = self.cpu_percent(pids);
         let cpu_text: Vec<String> = cpu.iter().map(|(n, c)| format!("{n} {c:.0}%")).collect();
         self.bar.message(format!(
-            "{:.0} tr/s  {:.0} upd/s  day reward {:.0}  cache {:.0}%  fallbacks {}  cpu {}",
+            "{:.0} tr/s  {:.0} upd/s  day reward {:.0}  cache {:.0}%  fallbacks {}  labels {}  bad {}  cpu {}",
             self.rates.0,
             self.rates.1,
             p.last_episode_reward,
             100.0 * hit_rate,
             fb,
+            p.labels,
+            p.bad_labels,
             cpu_text.join(" ")
         ));
         self.bar.status(&format!(
-                "step {}/{}  {:.0} tr/s  {:.0} upd/s  updates {}  day reward {:.0}  cache {:.0}%  fallbacks {}  lost {}  cpu {}",
+                "step {}/{}  {:.0} tr/s  {:.0} upd/s  updates {}  day reward {:.0}  cache {:.0}%  fallbacks {}  lost {}  labels {}  bad labels {}  cpu {}",
                 p.consumed,
                 p.total,
                 self.rates.0,
@@ -154,6 +159,8 @@ impl Monitor {
                 100.0 * hit_rate,
                 fb,
                 p.lost_batches,
+                p.labels,
+                p.bad_labels,
                 cpu_text.join(" ")
             ));
         let line = ProgressLine {
@@ -172,6 +179,8 @@ impl Monitor {
             mask_fallbacks: fb,
             lost_batches: p.lost_batches,
             foreign_batches: p.foreign_batches,
+            labels: p.labels,
+            bad_labels: p.bad_labels,
             restarts,
             pids,
             cpu_percent: cpu,

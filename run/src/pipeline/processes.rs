@@ -67,6 +67,7 @@ pub(super) fn run_processes(
             }
             let mut pol = IpcPolicyPublisher::connect(&job.run_id, &lim)?;
             connected.store(true, Ordering::Release);
+            let mut probe = job.probe()?;
             let r = run_learner(
                 cfg,
                 job.norm.clone(),
@@ -74,6 +75,9 @@ pub(super) fn run_processes(
                 &mut rx,
                 &mut pol,
                 &stop,
+                probe
+                    .as_mut()
+                    .map(|p| p as &mut dyn hvacrl_learner::pipeline::learner::PolicyProbe),
                 &mut |p| {
                     if let Ok(mut g) = latest.lock() {
                         *g = Some(p.clone());

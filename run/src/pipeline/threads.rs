@@ -34,6 +34,7 @@ pub(super) fn run_threads(
     let mut cell = PolicyCell::new();
     let stop = AtomicBool::new(false);
     let worker_error: Mutex<Option<String>> = Mutex::new(None);
+    let mut probe = job.probe()?;
     let (learned, reports) = std::thread::scope(|scope| {
         let mut handles = Vec::new();
         for w in 0..l.workers {
@@ -74,6 +75,9 @@ pub(super) fn run_threads(
             &mut rx,
             &mut cell,
             &stop,
+            probe
+                .as_mut()
+                .map(|p| p as &mut dyn hvacrl_learner::pipeline::learner::PolicyProbe),
             &mut |p| monitor.show(p, &pids, 0),
         );
         stop.store(true, Ordering::Relaxed);

@@ -1,0 +1,282 @@
+//! The planner that teaches a learner (`[dqn] teacher`), as a worker-side component of
+//! the training pipeline.
+//!
+//! DQfD (Hester et al. 2018) with DAgger's labels (Ross et al. 2011): every simulator
+//! worker holds one planner per environment ([`WorkerTeacher`]). The planner *acts* the
+//! episodes that start while the learner has taken fewer than `teacher_episodes` episodes'
+//! worth of transitions, and afterwards *labels* every `teacher_every`-th state the learner
+//! visits. Its decision travels with the transition (`Transition::label`, flagged by
+//! `Transition::labelled`); the learner checks it ([`hvacrl_schema::Transition::teacher_label`]),
+//! keeps it in the run directory's `demos.bin` and adds the large-margin loss on a batch of
+//! the kept decisions to every update ([`crate::dqn::Dqn::update_taught`]). A masked
+//! learner's teacher plans inside its masks; plain DQN's masks are full.
+//!
+//! The planner runs only while training, on the training days; the evaluation acts on the
+//! learner's observation alone.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use hvacrl_config::Config;
+use hvacrl_schema::layout::ObsWindow;
+use hvacrl_schema::{JointAction, Mask};
+use hvacrl_sim::env::Env;
+use hvacrl_sim::episode::DayLibrary;
+use serde::{Deserialize, Serialize};
+
+use crate::agents::Controller;
+use crate::dqn::Teaching;
+use crate::error::LearnError;
+use crate::mpc::{Mpc, MpcSpec};
+
+/// Who teaches, and how much (from `[dqn] teacher*`).
+#[derive(Clone, Debug)]
+pub struct TeacherSpec {
+    /// The planner (it plans inside the learner's masks).
+    pub plan: MpcSpec,
+    /// Transitions (over all workers) whose episodes the teacher acts.
+    pub acting_steps: u64,
+    /// Label every this-many-th state of an episode the learner acts (0: never).
+    pub every: u32,
+}
+
+impl TeacherSpec {
+    /// The teacher of `cfg`, or `None` for `teacher = "none"`; its forecasts are fitted on
+    /// `library`'s training days. Refuses a teacher the configured head cannot learn from.
+    pub fn of(cfg: &Config, library: &DayLibrary) -> Result<Option<TeacherSpec>, LearnError> {
+        let d = &cfg.dqn;
+        if d.teacher == "none" {
+            return Ok(None);
+        }
+        check_head(cfg)?;
+        let mut plan = MpcSpec::named(&d.teacher, cfg, library)?;
+        plan.masked = true;
+        Ok(Some(TeacherSpec {
+            plan,
+            acting_steps: d.teacher_episodes as u64 * cfg.episodes.steps_per_episode() as u64,
+            every: d.teacher_every,
+        }))
+    }
+}
+
+/// The learner's side of teaching (`[dqn] teacher_weight`, `teacher_margin`), or `None`
+/// for no teacher.
+pub fn teaching_of(cfg: &Config) -> Option<Teaching> {
+    let d = &cfg.dqn;
+    (d.teacher != "none").then_some(Teaching {
+        weight: d.teacher_weight as f32,
+        margin: d.teacher_margin as f32,
+        rl_weight: d.teacher_rl_weight as f32,
+    })
+}
+
+/// Refuse a teacher the configured head cannot learn from (before a run writes).
+pub fn check_head(cfg: &Config) -> Result<(), LearnError> {
+    let d = &cfg.dqn;
+    if d.teacher != "none" && d.head != crate::qhead::Head::Factored {
+        return Err(LearnError::Invalid(format!(
+            "[dqn] teacher = {:?} teaches the factored head only (its margin loss takes the factored head's exact max over the mask); with head = {:?} set [dqn] teacher = \"none\"",
+            d.teacher,
+            d.head.name()
+        )));
+    }
+    Ok(())
+}
+
+/// What a worker's teacher did.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize)]
+pub struct TeacherStats {
+    /// Decisions taken (acted and labelled).
+    pub decisions: u64,
+    /// Steps the teacher acted.
+    pub acted: u64,
+    /// Seconds spent planning.
+    pub plan_s: f64,
+}
+
+/// One planner per environment of a worker.
+pub struct WorkerTeacher {
+    spec: TeacherSpec,
+    planners: Vec<Mpc>,
+    /// Whether the teacher acts environment `i`'s current episode.
+    acting: Vec<bool>,
+    pub stats: TeacherStats,
+}
+
+impl WorkerTeacher {
+    /// Planners for `envs` environments built from `cfg` and `library`.
+    pub fn new(
+        cfg: &Config,
+        library: &Arc<DayLibrary>,
+        spec: TeacherSpec,
+        envs: usize,
+    ) -> WorkerTeacher {
+        let planners = (0..envs)
+            .map(|_| Mpc::new(cfg, library, spec.plan.clone()))
+            .collect();
+        WorkerTeacher {
+            spec,
+            planners,
+            acting: vec![false; envs],
+            stats: TeacherStats::default(),
+        }
+    }
+
+    /// Environment `i` starts an episode (`seed` seeds its planner's forecasts) when the
+    /// learner has taken `consumed` transitions: the teacher acts it while that is below
+    /// its acting budget.
+    pub fn start_episode(&mut self, i: usize, seed: u64, consumed: u64) {
+        if let Some(p) = self.planners.get_mut(i) {
+            p.reset(seed);
+        }
+        if let Some(a) = self.acting.get_mut(i) {
+            *a = consumed < self.spec.acting_steps;
+        }
+    }
+
+    /// Whether the teacher acts environment `i`'s current episode.
+    pub fn acts(&self, i: usize) -> bool {
+        self.acting.get(i).copied().unwrap_or(false)
+    }
+
+    /// Whether the teacher decides at environment `i`'s step `step` (0-based in the
+    /// episode): every step of an episode it acts, every `every`-th otherwise.
+    pub fn decides(&self, i: usize, step: u32) -> bool {
+        self.acts(i) || (self.spec.every > 0 && step.is_multiple_of(self.spec.every))
+    }
+
+    /// The teacher's decision at `env`'s state inside `mask`.
+    pub fn decide(
+        &mut self,
+        i: usize,
+        env: &Env,
+        obs: &ObsWindow,
+        mask: Mask,
+    ) -> Result<JointAction, LearnError> {
+        let t = Instant::now();
+        let acts = self.acts(i);
+        let p = self.planners.get_mut(i).ok_or_else(|| {
+            LearnError::Invalid(format!("teacher: no planner for environment {i}"))
+        })?;
+        let a = p.act(env, obs, mask);
+        if let Some(e) = p.take_error() {
+            return Err(e);
+        }
+        self.stats.decisions += 1;
+        self.stats.acted += acts as u64;
+        self.stats.plan_s += t.elapsed().as_secs_f64();
+        Ok(a)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A teacher for the joint head is refused by name; no teacher is no teacher.
+    #[test]
+    fn a_teacher_for_the_joint_head_is_refused_by_name() {
+        let mut cfg = Config::defaults();
+        let library = crate::testing::embedded_library(&cfg);
+        cfg.dqn.head = hvacrl_config::QHead::Joint;
+        cfg.dqn.decomposed = false;
+        let err = TeacherSpec::of(&cfg, &library)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_else(|| panic!("a teacher for the joint head was accepted"));
+        assert!(
+            err.contains("teacher") && err.contains("joint") && err.contains("\"none\""),
+            "{err}"
+        );
+        cfg.dqn.teacher = "none".into();
+        assert!(check_head(&cfg).is_ok());
+        assert!(TeacherSpec::of(&cfg, &library).expect("none").is_none());
+        assert!(teaching_of(&cfg).is_none());
+    }
+
+    /// The teacher acts the episodes that start inside its budget and labels every
+    /// `every`-th state after them.
+    #[test]
+    fn the_teacher_acts_its_episodes_then_labels_every_kth_state() {
+        let cfg = Config::defaults();
+        let library = crate::testing::embedded_library(&cfg);
+        let spec = TeacherSpec::of(&cfg, &library)
+            .expect("teacher")
+            .expect("the default config is taught");
+        assert_eq!(cfg.episodes.steps_per_episode(), 120);
+        assert_eq!(spec.acting_steps, cfg.dqn.teacher_episodes as u64 * 120);
+        let every = spec.every;
+        let budget = spec.acting_steps;
+        let mut t = WorkerTeacher::new(&cfg, &library, spec, 2);
+        t.start_episode(0, 1, budget - 1);
+        t.start_episode(1, 2, budget);
+        assert!(t.acts(0) && !t.acts(1));
+        assert!((0..120).all(|s| t.decides(0, s)));
+        let labelled = (0..120).filter(|&s| t.decides(1, s)).count();
+        assert_eq!(labelled, 120usize.div_ceil(every as usize));
+    }
+
+    /// What the student acts on is what it could know at decision time: on a held-out
+    /// day, perturbing the day's true future (occupancy, weather, irradiance, supply water
+    /// after the decision's minute) leaves every decision up to that minute unchanged.
+    #[test]
+    fn the_students_decisions_do_not_see_the_days_future() {
+        use crate::agents::QPolicy;
+        use crate::dqn::{Normalizer, QNetwork};
+        use hvacrl_schema::Rng;
+        let cfg = Config::defaults();
+        let library = crate::testing::embedded_library(&cfg);
+        let day = library.heldout()[0];
+        let mut rng = Rng::seed_from_u64(5);
+        let net = QNetwork::new(
+            &[32, 32],
+            crate::qhead::Head::Factored,
+            Normalizer::identity(),
+            &mut rng,
+        );
+        let mut student = QPolicy::new("student", Arc::new(net), false);
+        // The student's decisions along the day, perturbed after step `cut`.
+        let mut decisions = |cut: Option<u32>| -> Vec<u16> {
+            let mut env = Env::new(&cfg, library.clone()).expect("env");
+            env.reset(day, 3).expect("reset");
+            student.reset(3);
+            if let Some(cut) = cut {
+                let mut snap = env.snapshot();
+                let mut d = (**snap.day().expect("a day")).clone();
+                let from = (cut as usize + 1) * env.control_step_min();
+                for m in from..d.minutes() {
+                    d.outdoor_c[m] += 6.0;
+                    d.supply_water_c[m] += 3.0;
+                    for z in 0..hvacrl_schema::N_ZONES {
+                        d.occupancy[m][z] = 4.0 - d.occupancy[m][z].min(4.0);
+                        d.wall_irradiance_w_m2[m][z] *= 2.0;
+                    }
+                }
+                snap.set_day(Arc::new(d)).expect("same minutes");
+                env.restore(&snap).expect("restore");
+            }
+            let mut out = Vec::new();
+            while env.step_index() < env.steps_per_episode() {
+                let obs = *env.obs();
+                let a = student.act(&env, &obs, Mask::FULL);
+                out.push(a.index());
+                env.step(a).expect("step");
+            }
+            out
+        };
+        let truth = decisions(None);
+        for cut in [10, 60, 100] {
+            let perturbed = decisions(Some(cut));
+            let k = cut as usize + 1;
+            assert_eq!(
+                truth[..k],
+                perturbed[..k],
+                "decisions up to step {cut} changed"
+            );
+            assert_ne!(
+                truth, perturbed,
+                "the perturbation must reach the later decisions"
+            );
+        }
+    }
+}
