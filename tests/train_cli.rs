@@ -85,6 +85,7 @@ fn train_evaluates_reports_and_resumes() {
         "t/report/training_curves.png",
         "t/report/pareto.png",
         "t/report/paired.csv",
+        "t/report/vs_teacher.csv",
         "t/report/q_calibration.csv",
     ] {
         assert!(s.path("runs").join(f).exists(), "{f} was not written");

@@ -23,6 +23,7 @@
 //! | `cold_start.csv` | **Cold start**: reward, PPD and energy of full-random and masked-random, with masked relative to full (%) |
 //! | `cache.csv` | **Cache efficiency** of the mask service (only when measured) |
 //! | `paired.csv` | **Learners and the MPC against the best baseline**: per learner and MPC controller, the mean paired difference of episode reward (and PPD, energy) to the non-learning controller with the best mean reward, over the (day, evaluation seed) starts both ran, with a Student-t 95 % interval |
+//! | `vs_teacher.csv` | **Learners and planners against the forecast planner, their teacher**: the same columns, against `mpc-forecast` (the default `[dqn] teacher`), each learner's episodes averaged over its training seeds at each (fold, day, evaluation seed) start first, so the interval is over starts |
 //! | `q_calibration.csv` | **Q calibration**: per value-based learner, mean \|Q(s₀, a₀) − G₀\| / \|G₀\| over its evaluated episodes (G₀ the discounted return with the DQN's γ) |
 //! | `auc.csv` | **Training-curve AUC**: per algorithm, the area under the mean learning curve divided by its span of environment steps (the mean episode reward over training), ± std over seeds |
 //! | `curve.csv` | every training episode's reward (and, where the tuned rule ran on the same start, the difference to it) and every periodic greedy evaluation on the held-out days |
@@ -85,6 +86,8 @@ pub struct ReportSummary {
     pub auc: Vec<AucRow>,
     /// Each learner against the best baseline, paired on the evaluation starts.
     pub paired: Vec<stats::PairedRow>,
+    /// Each learner and planner against the forecast planner (the default teacher).
+    pub vs_teacher: Vec<stats::PairedRow>,
     /// Q(s₀, a₀) against the discounted return, value-based learners.
     pub q_calibration: Vec<stats::QCalibrationRow>,
 }
@@ -134,6 +137,7 @@ pub fn write_report(inputs: &ReportInputs, out_dir: &Path) -> Result<ReportSumma
     csv("auc.csv", tables::auc_csv(&auc))?;
     csv("curve.csv", tables::curve_csv(&inputs.curves))?;
     csv("paired.csv", tables::paired_csv(&t.paired))?;
+    csv("vs_teacher.csv", tables::paired_csv(&t.vs_teacher))?;
     csv(
         "q_calibration.csv",
         tables::q_calibration_csv(&t.q_calibration),
@@ -177,6 +181,7 @@ pub fn write_report(inputs: &ReportInputs, out_dir: &Path) -> Result<ReportSumma
         cold_start: t.cold_start,
         auc,
         paired: t.paired,
+        vs_teacher: t.vs_teacher,
         q_calibration: t.q_calibration,
     })
 }
@@ -209,7 +214,7 @@ fn markdown(
          tenth of the median gap are left out and counted. The decision time is the mean \
          wall time per action on one evaluation thread.\n"
     );
-    let sections: [(&str, String, Option<&str>); 8] = [
+    let sections: [(&str, String, Option<&str>); 9] = [
         (
             "Overall performance",
             tables::overall_md(&t.overall),
@@ -217,8 +222,13 @@ fn markdown(
         ),
         (
             "Learners and the MPC against the best baseline (paired on the evaluation starts)",
-            tables::paired_md(&t.paired),
+            tables::paired_md(&t.paired, "best baseline"),
             Some("paired.csv"),
+        ),
+        (
+            "Learners and planners against the forecast planner, their teacher (paired on the starts, training seeds averaged per start)",
+            tables::paired_md(&t.vs_teacher, "against"),
+            Some("vs_teacher.csv"),
         ),
         (
             "Q calibration",

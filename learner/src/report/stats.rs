@@ -422,6 +422,70 @@ pub fn paired_vs_best_baseline(episodes: &[EvalEpisode], overall: &[OverallRow])
         .collect()
 }
 
+/// The controller the learners are held against in the teacher table: the forecast
+/// planner, the default teacher (`[dqn] teacher`), which plans from what a controller
+/// could know at decision time.
+pub const TEACHER_REFERENCE: &str = "mpc-forecast";
+
+/// For each learner and MPC controller other than `reference`, the difference to
+/// `reference` paired on the evaluation starts (fold, day, evaluation seed): a learner's
+/// episodes are first averaged over its training seeds at each start, so a pair is one
+/// start and the interval is over starts. Empty when `reference` was not evaluated.
+pub fn paired_vs(
+    episodes: &[EvalEpisode],
+    overall: &[OverallRow],
+    reference: &str,
+) -> Vec<PairedRow> {
+    type Start<'a> = (u32, &'a str, u64);
+    let base: BTreeMap<Start, &EvalEpisode> = episodes
+        .iter()
+        .filter(|e| e.algo == reference)
+        .map(|e| ((e.fold, e.day.as_str(), e.eval_seed), e))
+        .collect();
+    if base.is_empty() {
+        return Vec::new();
+    }
+    overall
+        .iter()
+        .filter(|r| r.algo != reference && !BASELINES.contains(&r.algo.as_str()))
+        .filter_map(|r| {
+            // (reward, PPD, energy) sums and counts per start over the training seeds.
+            let mut at: BTreeMap<Start, ([f64; 3], usize)> = BTreeMap::new();
+            for e in episodes.iter().filter(|e| e.algo == r.algo) {
+                let k = (e.fold, e.day.as_str(), e.eval_seed);
+                if base.contains_key(&k) {
+                    let v = at.entry(k).or_insert(([0.0; 3], 0));
+                    v.0[0] += e.reward;
+                    v.0[1] += e.mean_ppd;
+                    v.0[2] += e.energy_kwh;
+                    v.1 += 1;
+                }
+            }
+            let diffs: Vec<[f64; 3]> = at
+                .iter()
+                .map(|(k, (sum, n))| {
+                    let b = base[k];
+                    let m = |i: usize| sum[i] / *n as f64;
+                    [m(0) - b.reward, m(1) - b.mean_ppd, m(2) - b.energy_kwh]
+                })
+                .collect();
+            let d: Vec<f64> = diffs.iter().map(|x| x[0]).collect();
+            let ms = mean_std(&d)?;
+            let half = ms.ci95_half_width().unwrap_or(f64::NAN);
+            let n = diffs.len() as f64;
+            Some(PairedRow {
+                algo: r.algo.clone(),
+                baseline: reference.to_string(),
+                pairs: diffs.len(),
+                reward_diff: ms.mean,
+                reward_diff_ci95: [ms.mean - half, ms.mean + half],
+                ppd_diff: diffs.iter().map(|x| x[1]).sum::<f64>() / n,
+                energy_diff_kwh: diffs.iter().map(|x| x[2]).sum::<f64>() / n,
+            })
+        })
+        .collect()
+}
+
 /// How well a value-based learner's Q predicts its own return.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct QCalibrationRow {
@@ -932,6 +996,9 @@ pub struct Tables {
     pub greedy_evals: Vec<MeanCurve>,
     /// Each learner against the best baseline, paired on the starts.
     pub paired: Vec<PairedRow>,
+    /// Each learner and planner against the forecast planner ([`TEACHER_REFERENCE`]),
+    /// paired on the starts (training seeds averaged per start).
+    pub vs_teacher: Vec<PairedRow>,
     /// Q(s₀, a₀) against the discounted return.
     pub q_calibration: Vec<QCalibrationRow>,
 }
@@ -950,6 +1017,7 @@ impl Tables {
             relative: relative_curves(&inputs.curves),
             greedy_evals: greedy_eval_curves(&inputs.curves),
             paired: paired_vs_best_baseline(&inputs.episodes, &overall),
+            vs_teacher: paired_vs(&inputs.episodes, &overall, TEACHER_REFERENCE),
             q_calibration: q_calibration(&inputs.episodes),
             overall,
         }
@@ -1034,6 +1102,32 @@ mod tests {
         assert_eq!(q.len(), 1);
         assert_eq!(q[0].episodes, 4);
         assert!(close(q[0].mean_rel_error, 0.5));
+    }
+
+    /// Against the teacher, a learner's training seeds are averaged at each start first:
+    /// two seeds at +1 and +3 over the planner on a start are one pair of +2.
+    #[test]
+    fn learners_are_paired_with_the_teacher_per_start_over_their_seeds() {
+        let mut eps = Vec::new();
+        for (d, day) in ["2021-08-12", "2021-08-17"].iter().enumerate() {
+            for s in 0..2u64 {
+                let base = -100.0 * (d as f64 + 1.0) - 10.0 * s as f64;
+                eps.push(ep("tuned-rule", s, day, s, base - 50.0));
+                eps.push(ep(TEACHER_REFERENCE, s, day, s, base));
+                let k = (2 * d as u64 + s + 1) as f64;
+                eps.push(ep("dqn", 0, day, s, base + k - 1.0));
+                eps.push(ep("dqn", 1, day, s, base + k + 1.0));
+            }
+        }
+        let overall = overall_rows(&eps);
+        let p = paired_vs(&eps, &overall, TEACHER_REFERENCE);
+        assert_eq!(p.len(), 1, "{p:?}");
+        assert_eq!(p[0].baseline, TEACHER_REFERENCE);
+        assert_eq!(p[0].pairs, 4, "one pair per start, not per seed");
+        assert!(close(p[0].reward_diff, 2.5));
+        let half = 3.182 * (5.0f64 / 3.0).sqrt() / 2.0;
+        assert!(close(p[0].reward_diff_ci95[0], 2.5 - half));
+        assert!(paired_vs(&eps, &overall, "mpc-none").is_empty());
     }
 
     /// The normalised score on hand-made starts: per day (r − tuned) / (oracle − tuned),

@@ -499,8 +499,10 @@ pub fn curve_csv(points: &[CurvePoint]) -> String {
     c.into_string()
 }
 
-/// "Learners against the best baseline" as Markdown.
-pub fn paired_md(rows: &[PairedRow]) -> String {
+/// A paired table ("Learners against the best baseline", "… against the forecast
+/// planner") as Markdown; `against` heads the column of the controller each row is
+/// paired with.
+pub fn paired_md(rows: &[PairedRow], against: &str) -> String {
     if rows.is_empty() {
         return "Not measured (no learner, or no baseline evaluated on the same starts).\n"
             .to_string();
@@ -525,7 +527,7 @@ pub fn paired_md(rows: &[PairedRow]) -> String {
     md_table(
         &[
             "controller",
-            "best baseline",
+            against,
             "pairs",
             "reward difference",
             "95 % interval",

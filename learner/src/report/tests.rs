@@ -234,9 +234,9 @@ fn full_report_writes_tables_and_figures() {
     let dir = scratch("full");
     let summary = write_report(&inputs(&ALL), &dir).expect("report");
     assert!(summary.skipped.is_empty(), "{:?}", summary.skipped);
-    // 9 CSV tables (paired, Q calibration and the curve points included), 5 figures,
-    // report.md.
-    assert_eq!(summary.written.len(), 9 + 5 + 1);
+    // 10 CSV tables (paired, against the teacher, Q calibration and the curve points
+    // included), 5 figures, report.md.
+    assert_eq!(summary.written.len(), 10 + 5 + 1);
     let curve = csv_rows(&dir.join("curve.csv"));
     assert_eq!(
         curve.len(),
