@@ -563,12 +563,17 @@ impl MaskScope {
     }
 }
 
-/// The controller names `[mpc] controllers` takes.
-pub const MPC_CONTROLLERS: [&str; 4] = [
+/// The controller names `[mpc] controllers` takes. `mpc-forecast-observed` is the forecast
+/// planner without the building's hidden state: it plans from the observed air
+/// temperatures with each zone's mass taken at its air temperature (what a learner's
+/// observation shows), a diagnostic beside the others, which plan from the simulator's
+/// full state.
+pub const MPC_CONTROLLERS: [&str; 5] = [
     "mpc-oracle",
     "masked-mpc-oracle",
     "mpc-forecast",
     "masked-mpc-forecast",
+    "mpc-forecast-observed",
 ];
 
 /// How a forecasting MPC predicts occupancy over its horizon.

@@ -167,6 +167,9 @@ pub struct MpcSpec {
     /// Which steps of its plan a masked controller holds to the mask.
     pub mask_scope: MaskScope,
     pub knowledge: Knowledge,
+    /// Plans from the observed air temperatures with each zone's mass at its air
+    /// temperature instead of the simulator's full state (`-observed`).
+    pub observed: bool,
     pub settings: PlanSettings,
 }
 
@@ -177,6 +180,10 @@ impl MpcSpec {
         let (masked, base) = match name.strip_prefix("masked-") {
             Some(rest) => (true, rest),
             None => (false, name),
+        };
+        let (observed, base) = match base.strip_suffix("-observed") {
+            Some(rest) => (true, rest),
+            None => (false, base),
         };
         let knowledge = match base {
             "mpc-oracle" => Knowledge::Oracle,
@@ -193,6 +200,7 @@ impl MpcSpec {
             masked,
             mask_scope: cfg.mpc.mask_scope,
             knowledge,
+            observed,
             settings: PlanSettings::of(&cfg.mpc),
         })
     }
@@ -273,6 +281,13 @@ impl Mpc {
             }
         }
         let model = model_of(&mut self.model)?;
+        if self.spec.observed {
+            // What the observation shows: the air temperatures, the mass at them.
+            model.restore(&root)?;
+            let air = *model.building().temps();
+            model.building_mut().set_temps(air);
+            root = model.snapshot();
+        }
         let project = |t: usize, levels: Levels| -> Levels {
             std::array::from_fn(|z| nearest(&levels_at(t)[z], levels[z]))
         };
@@ -458,6 +473,52 @@ mod tests {
         assert_eq!(nearest(&[3], 0), 3);
         assert_eq!(nearest(&[0, 3], 1), 0);
         assert_eq!(nearest(&[], 2), 2);
+    }
+
+    /// `mpc-forecast-observed` is the forecast planner planning from the air temperatures
+    /// with the mass at them: at the start of a day (mass = air) it decides as
+    /// `mpc-forecast` does; later in the day the building's mass has drifted from its air
+    /// and the two plan from different states.
+    #[test]
+    fn the_observed_planner_differs_from_the_forecast_planner_only_in_its_state() {
+        let (cfg, lib) = setup();
+        let spec = MpcSpec::named("mpc-forecast-observed", &cfg, &lib).unwrap();
+        assert!(spec.observed && !spec.masked);
+        assert!(!MpcSpec::named("mpc-forecast", &cfg, &lib).unwrap().observed);
+        let mut observed = Mpc::new(&cfg, &lib, spec);
+        let mut full = Mpc::new(
+            &cfg,
+            &lib,
+            MpcSpec::named("mpc-forecast", &cfg, &lib).unwrap(),
+        );
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        let day = lib.heldout()[0];
+        env.reset(day, 1).unwrap();
+        observed.reset(1);
+        full.reset(1);
+        let obs = *env.obs();
+        assert_eq!(env.building().mass_temps(), env.building().temps());
+        assert_eq!(
+            observed.act(&env, &obs, Mask::FULL),
+            full.act(&env, &obs, Mask::FULL)
+        );
+        let mut drift = 0f64;
+        for _ in 0..60 {
+            env.step(JointAction::from_levels([2; N_ZONES]).unwrap())
+                .unwrap();
+            let b = env.building();
+            drift = b
+                .mass_temps()
+                .iter()
+                .zip(b.temps())
+                .map(|(m, a)| (m - a).abs())
+                .fold(0.0, f64::max);
+        }
+        assert!(
+            drift > 0.1,
+            "the mass follows its air with a lag ({drift} K)"
+        );
+        assert!(observed.take_error().is_none() && full.take_error().is_none());
     }
 
     /// The oracle's plan is what it predicts: its predicted reward of the first step is the

@@ -318,6 +318,11 @@ impl Env {
         &self.building
     }
 
+    /// The building, to change its state (a planner's model, a test).
+    pub fn building_mut(&mut self) -> &mut Building {
+        &mut self.building
+    }
+
     /// Current observation window.
     pub fn obs(&self) -> &ObsWindow {
         &self.obs

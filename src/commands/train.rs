@@ -198,6 +198,7 @@ fn print_table(inputs: &ReportInputs) {
         "tuned-rule",
         "mpc-forecast",
         "masked-mpc-forecast",
+        "mpc-forecast-observed",
         "mpc-oracle",
         "masked-mpc-oracle",
         "off",

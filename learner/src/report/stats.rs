@@ -15,7 +15,7 @@ use crate::results::{CurvePoint, EvalEpisode, ReportInputs, ShareStats};
 
 /// The producer's algorithm names, in the order the tables list them; other names follow
 /// in alphabetical order.
-pub const KNOWN_ALGOS: [&str; 18] = [
+pub const KNOWN_ALGOS: [&str; 19] = [
     "masked-dqn",
     "dqn",
     "ppo",
@@ -30,6 +30,7 @@ pub const KNOWN_ALGOS: [&str; 18] = [
     "tuned-rule",
     "mpc-forecast",
     "masked-mpc-forecast",
+    "mpc-forecast-observed",
     "mpc-oracle",
     "masked-mpc-oracle",
     "off",
@@ -47,7 +48,7 @@ pub const SCORE_CEILING: &str = "mpc-oracle";
 pub const MIN_SCORE_GAP_SHARE: f64 = 0.1;
 
 /// The model-predictive controllers: neither learners nor baselines, the ceiling.
-pub const MPC: [&str; 4] = hvacrl_config::MPC_CONTROLLERS;
+pub const MPC: [&str; 5] = hvacrl_config::MPC_CONTROLLERS;
 
 /// The controllers that do not learn: the bars a learner is measured against.
 pub const BASELINES: [&str; 8] = [
