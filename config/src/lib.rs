@@ -410,6 +410,10 @@ mod tests {
         );
         assert_eq!((c.dqn.reward_scale, c.dqn.lr_final_fraction), (1.0, 1.0));
         assert_eq!(c.dqn.teacher, "none");
+        assert!(
+            !c.dqn.state_estimate && !c.dqn.forecast,
+            "the paper's learner sees the 5-step window alone"
+        );
         let err = Config::from_toml_str("[dqn]\nhead = \"joint\"\ndecomposed = true\n")
             .unwrap_err()
             .to_string();

@@ -488,6 +488,13 @@ pub struct DqnConfig {
     pub teacher_rl_weight: f64,
     /// Decisions kept (a ring; the oldest go first).
     pub teacher_buffer: u64,
+    /// Whether the learners' networks read the observation's state estimate (the zones'
+    /// mass temperatures from the environment's observer, `layout::MASS_ESTIMATE`);
+    /// false zeroes it in the normaliser: the paper's 5-step window alone.
+    pub state_estimate: bool,
+    /// Whether the learners' networks read the observation's weather forecast
+    /// (`layout::FORECAST`); false zeroes it in the normaliser.
+    pub forecast: bool,
 }
 
 /// The planners `[dqn] teacher` names (besides `"none"`).

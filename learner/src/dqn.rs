@@ -1,7 +1,7 @@
 //! Masked DQN (the paper's Algorithm 1) and plain DQN, which is the same learner fed full
 //! masks, with the options of `[dqn]` that make it learn on this task.
 //!
-//! - Q-network: an MLP over the normalised 130-feature window to a [`Head`]: the 16,384
+//! - Q-network: an MLP over the normalised 137-feature window to a [`Head`]: the 16,384
 //!   joint actions (`head = "joint"`, the paper's) or one branch per FCU (`"factored"`,
 //!   see [`crate::qhead`]).
 //! - Action selection: ε-greedy; exploration draws uniformly from the allowed set and the
@@ -82,6 +82,20 @@ impl Normalizer {
                 })
                 .collect(),
         }
+    }
+
+    /// Zero the features of `range` for every network that reads through this normaliser
+    /// (mean 0, scale 0): a learner blind to them (`[dqn] state_estimate = false` blinds
+    /// `layout::MASS_ESTIMATE`).
+    pub fn blind(&mut self, range: std::ops::Range<usize>) {
+        self.mean[range.clone()].fill(0.0);
+        self.inv_std[range].fill(0.0);
+    }
+
+    /// Take `other`'s mean and scale for the features of `range`.
+    pub fn copy_from(&mut self, other: &Normalizer, range: std::ops::Range<usize>) {
+        self.mean[range.clone()].copy_from_slice(&other.mean[range.clone()]);
+        self.inv_std[range.clone()].copy_from_slice(&other.inv_std[range]);
     }
 
     /// Write the normalised window into `out` (length `OBS_DIM`). Non-finite features

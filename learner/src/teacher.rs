@@ -217,8 +217,9 @@ mod tests {
     }
 
     /// What the student acts on is what it could know at decision time: on a held-out
-    /// day, perturbing the day's true future (occupancy, weather, irradiance, supply water
-    /// after the decision's minute) leaves every decision up to that minute unchanged.
+    /// day, perturbing the day's true future beyond the forecast (occupancy, weather,
+    /// irradiance, supply water from the forecast's longest lead past the decision's
+    /// minute on) leaves every decision up to that minute unchanged.
     #[test]
     fn the_students_decisions_do_not_see_the_days_future() {
         use crate::agents::QPolicy;
@@ -243,7 +244,12 @@ mod tests {
             if let Some(cut) = cut {
                 let mut snap = env.snapshot();
                 let mut d = (**snap.day().expect("a day")).clone();
-                let from = (cut as usize + 1) * env.control_step_min();
+                let horizon = hvacrl_schema::layout::FORECAST_OUTDOOR_LEADS_MIN
+                    .into_iter()
+                    .chain(hvacrl_schema::layout::FORECAST_SUN_LEADS_MIN)
+                    .max()
+                    .unwrap_or(0) as usize;
+                let from = cut as usize * env.control_step_min() + horizon + 1;
                 for m in from..d.minutes() {
                     d.outdoor_c[m] += 6.0;
                     d.supply_water_c[m] += 3.0;

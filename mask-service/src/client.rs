@@ -336,6 +336,7 @@ impl MaskClient {
                 day_of_year: q.day_of_year,
                 minute_of_day: q.minute_of_day,
                 obs: *q.obs,
+                _pad: [0; hvacrl_schema::wire::MASK_REQUEST_PAD],
             };
             match self.transport.send(&req) {
                 Ok(Sent::Queued) => {

@@ -210,6 +210,7 @@ impl Dataset {
     /// The 5-step window ending at sample `i` (oldest first), repeating the day's first
     /// sample before 09:00 and skipping nothing: samples of one day are consecutive steps
     /// unless a step was dropped, in which case the window holds the nearest earlier ones.
+    /// The blocks after the steps (mass estimate, forecast) are NaN: the record has neither.
     pub fn window(&self, i: usize) -> ObsWindow {
         let mut w = [0f32; layout::OBS_DIM];
         let day = self.samples[i].record_day;
@@ -224,6 +225,9 @@ impl Dataset {
             let f = self.samples[j].step_features();
             w[k * STEP_DIM..(k + 1) * STEP_DIM].copy_from_slice(&f);
         }
+        // The record has neither a mass temperature nor a forecast: unknown (see
+        // `layout::BLOCKS`).
+        w[layout::STEPS_DIM..].fill(f32::NAN);
         w
     }
 

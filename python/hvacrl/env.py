@@ -47,7 +47,8 @@ class Office7Env(gymnasium.Env):
         data: a building record directory, as ``--data`` (default: the embedded record).
 
     Observations are the 5-step window (``OBS_DIM`` float32, oldest step first; see
-    ``hvacrl.STEP_FIELDS``); actions are seven fan levels (0 off .. 3 high), FCU_1 first.
+    ``hvacrl.STEP_FIELDS``) followed by the state observer's estimate of the zones' mass
+    temperatures (``hvacrl.WINDOW_BLOCKS``); actions are seven fan levels (0 off .. 3 high), FCU_1 first.
     ``info`` has per-zone ``ppd`` (%), ``abs_pmv``, ``zone_temp_c``, ``occupancy``,
     ``levels``; ``power_kw`` by component (``fans``, ``pump``, ``plant``, ``total``);
     ``ppd_mean``, ``pmv_abs_mean``, ``energy_kwh``, ``cooling_kw``, ``day`` and ``minute``.

@@ -12,7 +12,7 @@ mod world;
 
 use std::path::PathBuf;
 
-use hvacrl_schema::layout::{FIELDS, OBS_DIM, STEP_DIM, WINDOW};
+use hvacrl_schema::layout::{BLOCKS, FIELDS, OBS_DIM, STEP_DIM, WINDOW};
 use hvacrl_schema::{JointAction, N_ACTIONS, N_LEVELS, N_ZONES};
 use numpy::{PyArray1, PyArray2, PyArrayMethods};
 use pyo3::prelude::*;
@@ -115,10 +115,15 @@ fn _hvacrl(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("STEP_DIM", STEP_DIM)?;
     m.add("WINDOW", WINDOW)?;
     // (name, offset, length) of each named span of a step's features; the window holds
-    // WINDOW steps, oldest first.
+    // WINDOW steps, oldest first, then WINDOW_BLOCKS.
     let fields: Vec<(&str, usize, usize)> =
         FIELDS.iter().map(|f| (f.name, f.offset, f.len)).collect();
     m.add("STEP_FIELDS", fields)?;
+    // (name, offset, length) of each block after the WINDOW steps (offsets in the
+    // window): the state observer's estimates.
+    let blocks: Vec<(&str, usize, usize)> =
+        BLOCKS.iter().map(|b| (b.name, b.offset, b.len)).collect();
+    m.add("WINDOW_BLOCKS", blocks)?;
     let presets: Vec<&str> = hvacrl_config::TASK_PRESETS
         .iter()
         .map(|(n, _)| *n)

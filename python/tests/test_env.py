@@ -20,7 +20,9 @@ def test_version_and_schema_fingerprint_are_the_crates():
     version = re.search(r'\[workspace\.package\]\s*version = "([^"]+)"', cargo).group(1)
     assert hvacrl.__version__ == version
     assert isinstance(hvacrl.SCHEMA_FINGERPRINT, int) and hvacrl.SCHEMA_FINGERPRINT > 0
-    assert hvacrl.OBS_DIM == hvacrl.STEP_DIM * hvacrl.WINDOW
+    blocks = sum(n for _, _, n in hvacrl.WINDOW_BLOCKS)
+    assert hvacrl.OBS_DIM == hvacrl.STEP_DIM * hvacrl.WINDOW + blocks
+    assert [name for name, _, _ in hvacrl.WINDOW_BLOCKS] == ["mass_estimate", "forecast"]
     assert sum(n for _, _, n in hvacrl.STEP_FIELDS) == hvacrl.STEP_DIM
     assert "hvac" in hvacrl.TASK_PRESETS and "paper" in hvacrl.TASK_PRESETS
 

@@ -4,13 +4,17 @@
 
 use core::mem::{align_of, offset_of, size_of};
 
-use crate::layout::{FIELDS, STEP_DIM, WINDOW};
+use crate::layout::{
+    BLOCKS, FIELDS, FORECAST_OUTDOOR_LEADS_MIN, FORECAST_SUN_LEADS_MIN, OBS_DIM, STEP_DIM, WINDOW,
+};
 use crate::wire::{MaskRequest, MaskResponse, PolicyHeader, Transition, TransitionBatchHeader};
 use crate::SchemaError;
 
 /// Bump on any change of meaning that the layout hash cannot see (units, orderings).
 /// 2: transitions carry a teacher's label (`Transition::label`, `labelled`).
-pub const SCHEMA_VERSION: u32 = 2;
+/// 3: the window ends with the state observer's mass-temperature estimate and the weather
+/// forecast (`layout::MASS_ESTIMATE`, `layout::FORECAST`).
+pub const SCHEMA_VERSION: u32 = 3;
 
 const fn fnv1a(mut hash: u64, bytes: &[u8]) -> u64 {
     let mut i = 0;
@@ -38,6 +42,24 @@ const fn compute() -> u64 {
         h = fnv1a(h, FIELDS[i].name.as_bytes());
         h = mix(h, FIELDS[i].offset);
         h = mix(h, FIELDS[i].len);
+        i += 1;
+    }
+    let mut i = 0;
+    while i < BLOCKS.len() {
+        h = fnv1a(h, BLOCKS[i].name.as_bytes());
+        h = mix(h, BLOCKS[i].offset);
+        h = mix(h, BLOCKS[i].len);
+        i += 1;
+    }
+    h = mix(h, OBS_DIM);
+    let mut i = 0;
+    while i < FORECAST_OUTDOOR_LEADS_MIN.len() {
+        h = mix(h, FORECAST_OUTDOOR_LEADS_MIN[i] as usize);
+        i += 1;
+    }
+    let mut i = 0;
+    while i < FORECAST_SUN_LEADS_MIN.len() {
+        h = mix(h, FORECAST_SUN_LEADS_MIN[i] as usize);
         i += 1;
     }
     // Transition.

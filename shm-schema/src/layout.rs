@@ -5,7 +5,12 @@
 //! outdoor air temperature (°C, 1), the previous fan levels (0..3, 7), time of day
 //! (2: sine and cosine of the day fraction) and plant features (2: chilled-water supply
 //! temperature in °C, pump frequency in Hz). The window holds the last
-//! [`WINDOW`] steps, oldest first, so the newest step is the last block.
+//! [`WINDOW`] steps, oldest first, then two blocks that are not steps, so that a learner
+//! knows at decision time what a planner plans from: [`MASS_ESTIMATE`], the zones' mass
+//! temperatures as the environment's state observer estimates them from what it has
+//! measured so far (the air sensors, the irradiance, its own calibrated model), and
+//! [`FORECAST`], the weather ahead as the forecast planner is told it. Step `k`'s features
+//! are `k·STEP_DIM..(k+1)·STEP_DIM`; [`STEPS_DIM`] ends them.
 
 use crate::action::N_ZONES;
 
@@ -82,8 +87,59 @@ pub const STEP_DIM: usize = PLANT.offset + PLANT.len;
 /// Steps in an observation window (the paper's prompt carries the last 5 steps and the
 /// Q-network sees the same 5 stacked states).
 pub const WINDOW: usize = 5;
-/// Features in one observation window.
-pub const OBS_DIM: usize = STEP_DIM * WINDOW;
+/// Features of the window's steps (the window without its state estimate).
+pub const STEPS_DIM: usize = STEP_DIM * WINDOW;
+
+/// A named span of the window after its steps: a state estimate, not a measurement.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Block {
+    /// Name, used in the schema fingerprint.
+    pub name: &'static str,
+    /// First index within the window.
+    pub offset: usize,
+    /// Number of consecutive values.
+    pub len: usize,
+}
+
+impl Block {
+    /// The index range within the window.
+    pub const fn range(&self) -> std::ops::Range<usize> {
+        self.offset..self.offset + self.len
+    }
+}
+
+/// Zone mass-node temperatures, °C, zone 1 first, as the state observer estimates them at
+/// the newest step (`hvacrl_sim::MassObserver`). The record measures no mass temperature:
+/// windows built from it hold NaN here. No mask source reads it.
+pub const MASS_ESTIMATE: Block = Block {
+    name: "mass_estimate",
+    offset: STEPS_DIM,
+    len: N_ZONES,
+};
+
+/// Minutes ahead of the forecast's outdoor temperatures ([`FORECAST`]'s first values).
+pub const FORECAST_OUTDOOR_LEADS_MIN: [u32; 2] = [30, 60];
+/// Minutes ahead of the forecast's irradiance ([`FORECAST`]'s last values; 0 = measured
+/// now).
+pub const FORECAST_SUN_LEADS_MIN: [u32; 3] = [0, 30, 60];
+
+/// The weather ahead, as `mpc-forecast` is told it (the recorded future with its error
+/// model, `[mpc] outdoor_error_c` and `irradiance_error`, one draw per decision): the
+/// outdoor temperature (°C) at each of [`FORECAST_OUTDOOR_LEADS_MIN`], then the mean
+/// irradiance on the zones' walls (W/m²) at each of [`FORECAST_SUN_LEADS_MIN`]. Windows
+/// built from the record hold NaN here. No mask source reads it.
+pub const FORECAST: Block = Block {
+    name: "forecast",
+    offset: MASS_ESTIMATE.offset + MASS_ESTIMATE.len,
+    len: FORECAST_OUTDOOR_LEADS_MIN.len() + FORECAST_SUN_LEADS_MIN.len(),
+};
+
+/// Every block after the steps, in order.
+pub const BLOCKS: [Block; 2] = [MASS_ESTIMATE, FORECAST];
+
+/// Features in one observation window: the steps, then the state estimate and the
+/// forecast.
+pub const OBS_DIM: usize = FORECAST.offset + FORECAST.len;
 
 /// One step's features.
 pub type StepFeatures = [f32; STEP_DIM];
@@ -129,21 +185,40 @@ pub fn encode_step(v: &StepValues) -> StepFeatures {
 
 /// The newest step of a window.
 pub fn newest(obs: &ObsWindow) -> &[f32] {
-    &obs[(WINDOW - 1) * STEP_DIM..]
+    &obs[(WINDOW - 1) * STEP_DIM..STEPS_DIM]
 }
 
-/// Shift the window by one step and append `step` as the newest.
+/// Shift the window by one step and append `step` as the newest (the state estimate is
+/// left as it is: [`set_mass_estimate`] writes the newest one).
 pub fn push_step(obs: &mut ObsWindow, step: &StepFeatures) {
-    obs.copy_within(STEP_DIM.., 0);
-    obs[(WINDOW - 1) * STEP_DIM..].copy_from_slice(step);
+    obs.copy_within(STEP_DIM..STEPS_DIM, 0);
+    obs[(WINDOW - 1) * STEP_DIM..STEPS_DIM].copy_from_slice(step);
 }
 
-/// A window filled with `step` repeated (the state at the start of an episode).
+/// Write the zones' estimated mass temperatures, °C, into the window.
+pub fn set_mass_estimate(obs: &mut ObsWindow, mass_c: &[f32; N_ZONES]) {
+    obs[MASS_ESTIMATE.range()].copy_from_slice(mass_c);
+}
+
+/// Write the weather forecast into the window ([`FORECAST`]'s order).
+pub fn set_forecast(obs: &mut ObsWindow, forecast: &[f32; FORECAST.len]) {
+    obs[FORECAST.range()].copy_from_slice(forecast);
+}
+
+/// The zones' estimated mass temperatures of a window, °C.
+pub fn mass_estimate(obs: &ObsWindow) -> &[f32] {
+    &obs[MASS_ESTIMATE.range()]
+}
+
+/// A window filled with `step` repeated and each zone's mass at the step's air
+/// temperature (the state at the start of an episode); the forecast is zero until
+/// [`set_forecast`] writes one.
 pub fn window_of(step: &StepFeatures) -> ObsWindow {
     let mut obs = [0f32; OBS_DIM];
     for k in 0..WINDOW {
         obs[k * STEP_DIM..(k + 1) * STEP_DIM].copy_from_slice(step);
     }
+    obs[MASS_ESTIMATE.range()].copy_from_slice(&step[ZONE_TEMP.range()]);
     obs
 }
 
@@ -158,6 +233,15 @@ const _: () = {
     }
     assert!(expected == STEP_DIM);
     assert!(STEP_DIM == 26);
+    // The blocks follow the steps, in order, with no gaps, and end the window.
+    let mut expected = STEPS_DIM;
+    let mut i = 0;
+    while i < BLOCKS.len() {
+        assert!(BLOCKS[i].offset == expected);
+        expected += BLOCKS[i].len;
+        i += 1;
+    }
+    assert!(expected == OBS_DIM);
 };
 
 #[cfg(test)]
@@ -175,5 +259,12 @@ mod tests {
         assert_eq!(obs[ZONE_TEMP.range_in_window(0).start], 1.0);
         assert_eq!(obs[ZONE_TEMP.range_in_window(WINDOW - 1).start], 2.0);
         assert_eq!(newest(&obs)[ZONE_TEMP.offset], 2.0);
+        assert_eq!(newest(&obs).len(), STEP_DIM);
+        // The state estimate starts at the air temperatures and is not a step.
+        assert_eq!(mass_estimate(&obs)[0], 1.0);
+        set_mass_estimate(&mut obs, &[3.0; N_ZONES]);
+        push_step(&mut obs, &a);
+        assert_eq!(mass_estimate(&obs), &[3.0; N_ZONES]);
+        assert_eq!(newest(&obs)[ZONE_TEMP.offset], 1.0);
     }
 }

@@ -192,9 +192,14 @@ pub struct MaskRequest {
     pub day_of_year: u32,
     /// Simulated time: minute of the day (0..1440).
     pub minute_of_day: u32,
-    /// The last 5 steps, oldest first (the prompt's window).
+    /// The last 5 steps, oldest first (the prompt's window), and the state estimate.
     pub obs: ObsWindow,
+    /// Explicit padding to the 8-byte alignment (an odd `OBS_DIM`), always zero.
+    pub _pad: [u8; MASK_REQUEST_PAD],
 }
+
+/// Bytes that end a [`MaskRequest`] at its 8-byte alignment.
+pub const MASK_REQUEST_PAD: usize = (8 - (OBS_DIM * 4) % 8) % 8;
 
 /// The answer to a [`MaskRequest`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
@@ -342,7 +347,7 @@ const _: () = {
             == 2 * OBS_DIM * 4 + 4 * 5 + 2 + 1 + 1 + 4 + 2 + 1 + 1 + 4 * N_ZONES + 4 + 8 + 8
     );
     assert!(align_of::<Transition>() == 8);
-    assert!(size_of::<MaskRequest>() == 8 + 8 + 4 * 4 + OBS_DIM * 4);
+    assert!(size_of::<MaskRequest>() == 8 + 8 + 4 * 4 + OBS_DIM * 4 + MASK_REQUEST_PAD);
     assert!(align_of::<MaskRequest>() == 8);
     assert!(size_of::<MaskResponse>() == 40);
     assert!(size_of::<PolicyHeader>() == 64);

@@ -19,7 +19,7 @@ use serde::Serialize;
 use crate::building::{Building, BuildingState, SolvedStates, StepPower};
 use crate::comfort::ComfortModel;
 use crate::episode::{DayDrivers, DayLibrary};
-use crate::thermal::ZoneInputs;
+use crate::thermal::{MassObserver, ZoneInputs};
 use crate::{SimError, N_ZONES};
 
 /// What happened during one control step.
@@ -121,6 +121,7 @@ pub struct EnvSnapshot {
     day: Option<Arc<DayDrivers>>,
     step_index: u32,
     obs: ObsWindow,
+    observer: MassObserver,
     rng: Rng,
     episode_id: u64,
 }
@@ -212,10 +213,16 @@ pub struct Env {
     steps_per_episode: u32,
     initial_temp_noise_c: f64,
     mix_training_days: bool,
+    /// The forecast's errors at an hour's lead (`[mpc] outdoor_error_c`,
+    /// `irradiance_error`): the observation is told the weather as the forecast planner is.
+    outdoor_error_c: f64,
+    irradiance_error: f64,
     day: Option<Arc<DayDrivers>>,
     /// Control steps taken in the current episode.
     step_index: u32,
     obs: ObsWindow,
+    /// The mass temperatures as the observation's state estimate has them.
+    observer: MassObserver,
     rng: Rng,
     episode_id: u64,
 }
@@ -236,9 +243,12 @@ impl Env {
             steps_per_episode: cfg.episodes.steps_per_episode(),
             initial_temp_noise_c: cfg.episodes.initial_temp_noise_c,
             mix_training_days: cfg.episodes.mix_training_days,
+            outdoor_error_c: cfg.mpc.outdoor_error_c,
+            irradiance_error: cfg.mpc.irradiance_error,
             day: None,
             step_index: 0,
             obs: [0.0; layout::OBS_DIM],
+            observer: MassObserver::default(),
             rng: Rng::seed_from_u64(0),
             episode_id: 0,
         })
@@ -275,6 +285,7 @@ impl Env {
             day: self.day.clone(),
             step_index: self.step_index,
             obs: self.obs,
+            observer: self.observer,
             rng: self.rng.clone(),
             episode_id: self.episode_id,
         }
@@ -287,6 +298,7 @@ impl Env {
         out.day.clone_from(&self.day);
         out.step_index = self.step_index;
         out.obs = self.obs;
+        out.observer = self.observer;
         out.rng.clone_from(&self.rng);
         out.episode_id = self.episode_id;
     }
@@ -303,6 +315,7 @@ impl Env {
         self.day.clone_from(&snap.day);
         self.step_index = snap.step_index;
         self.obs = snap.obs;
+        self.observer = snap.observer;
         self.rng.clone_from(&snap.rng);
         self.episode_id = snap.episode_id;
         Ok(())
@@ -405,11 +418,18 @@ impl Env {
         }
         self.building.set_levels([0; N_ZONES])?;
         self.building.set_temps(temps);
+        self.observer = MassObserver::start(self.building.temps());
         self.day = Some(drivers);
         self.step_index = 0;
         self.episode_id += 1;
         let features = self.features(0);
         self.obs = layout::window_of(&features);
+        layout::set_mass_estimate(&mut self.obs, &self.observer.features());
+        let errors = (self.outdoor_error_c, self.irradiance_error);
+        if let Some(day) = self.day.as_deref() {
+            let forecast = Self::forecast(day, 0, errors, &mut self.rng);
+            layout::set_forecast(&mut self.obs, &forecast);
+        }
         Ok(self.obs)
     }
 
@@ -439,6 +459,38 @@ impl Env {
         })
     }
 
+    /// The weather forecast made at episode minute `m` (clamped to the day), in
+    /// [`layout::FORECAST`]'s order: the recorded outdoor temperature and wall irradiance
+    /// ahead with `mpc-forecast`'s error model — `σ_T·√(lead / 1 h)·z` on the temperature,
+    /// a factor `max(0, 1 + σ_I·√(lead / 1 h)·z')` on the irradiance, `z`, `z'` drawn
+    /// once per decision from the episode's stream — and the irradiance now as measured.
+    /// Leads past the day's end read its last minute.
+    fn forecast(
+        day: &DayDrivers,
+        m: usize,
+        (outdoor_error_c, irradiance_error): (f64, f64),
+        rng: &mut Rng,
+    ) -> [f32; layout::FORECAST.len] {
+        let last = day.minutes() - 1;
+        let (z_t, z_i) = (rng.normal(), rng.normal());
+        let spread = |lead: u32| (lead as f64 / 60.0).sqrt();
+        let sun = |minute: usize| {
+            let w = &day.wall_irradiance_w_m2[minute.min(last)];
+            w.iter().sum::<f64>() / N_ZONES as f64
+        };
+        let mut out = [0f32; layout::FORECAST.len];
+        let outdoor = layout::FORECAST_OUTDOOR_LEADS_MIN.iter().map(|&lead| {
+            day.outdoor_c[(m + lead as usize).min(last)] + outdoor_error_c * spread(lead) * z_t
+        });
+        let irradiance = layout::FORECAST_SUN_LEADS_MIN.iter().map(|&lead| {
+            sun(m + lead as usize) * (1.0 + irradiance_error * spread(lead) * z_i).max(0.0)
+        });
+        for (o, v) in out.iter_mut().zip(outdoor.chain(irradiance)) {
+            *o = v as f32;
+        }
+        out
+    }
+
     /// Apply `action` for one control step.
     pub fn step(&mut self, action: JointAction) -> Result<StepOut, SimError> {
         // Borrowed, not cloned: every environment on a day shares it, and a clone would
@@ -456,10 +508,16 @@ impl Env {
         let substeps = self.control_min / self.physics_min;
         for k in 0..substeps {
             let m = (m0 + k * self.physics_min).min(day.minutes() - 1);
-            let p = self.building.step(
-                &Self::zone_inputs(day, m),
-                day.supply_water_c[m],
-                day.scheduled(m),
+            let inputs = Self::zone_inputs(day, m);
+            let p = self
+                .building
+                .step(&inputs, day.supply_water_c[m], day.scheduled(m), dt);
+            // The air sensors' readings and the irradiance of this minute: all the
+            // observer reads of the building.
+            self.observer.update(
+                self.building.zone_params(),
+                self.building.temps(),
+                &inputs.wall_irradiance_w_m2,
                 dt,
             );
             acc.fan_w += p.fan_w;
@@ -514,6 +572,10 @@ impl Env {
         let done = self.step_index >= self.steps_per_episode;
         let features = self.features(m_end);
         layout::push_step(&mut self.obs, &features);
+        layout::set_mass_estimate(&mut self.obs, &self.observer.features());
+        let errors = (self.outdoor_error_c, self.irradiance_error);
+        let forecast = Self::forecast(day, m_end, errors, &mut self.rng);
+        layout::set_forecast(&mut self.obs, &forecast);
         Ok(StepOut {
             obs: self.obs,
             reward,
@@ -681,6 +743,81 @@ mod tests {
         assert_eq!(ra.len(), 120);
         let rc = run(&mut b, day, 8);
         assert_ne!(ra, rc, "another seed changes the initial-temperature noise");
+    }
+
+    /// The window's state estimate is the building's mass temperature (the observer reads
+    /// only the air sensors and the irradiance; here its model is the plant), starts at the
+    /// air temperatures and separates from them as the day goes on.
+    #[test]
+    fn the_window_carries_the_observers_mass_estimate() {
+        let mut cfg = Config::defaults();
+        cfg.episodes.initial_temp_noise_c = 0.3;
+        let lib = library(&cfg);
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        let obs = env.reset(lib.train()[2], 5).unwrap();
+        let air = &obs[layout::ZONE_TEMP.range_in_window(layout::WINDOW - 1)];
+        assert_eq!(layout::mass_estimate(&obs), air);
+        let mut rng = Rng::seed_from_u64(4);
+        let (mut worst, mut apart) = (0f64, 0f64);
+        for _ in 0..120 {
+            let out = env.step(Mask::FULL.sample(&mut rng)).unwrap();
+            let est = layout::mass_estimate(&out.obs);
+            let truth = env.building().mass_temps();
+            for z in 0..N_ZONES {
+                worst = worst.max((est[z] as f64 - truth[z]).abs());
+                apart = apart.max((truth[z] - out.info.zone_temps_c[z]).abs());
+            }
+        }
+        assert!(worst < 1e-4, "estimate off the simulated mass by {worst} K");
+        assert!(
+            apart > 0.3,
+            "mass and air must separate in a day (by {apart} K)"
+        );
+    }
+
+    /// The window's forecast is the recorded weather ahead: exact without forecast error,
+    /// the irradiance now exact with it, and the errors change from decision to decision.
+    #[test]
+    fn the_window_carries_the_weather_ahead() {
+        let mut cfg = Config::defaults();
+        let lib = library(&cfg);
+        let day = lib.train()[1];
+        let d = lib.day(day);
+        let sun = |m: usize| d.wall_irradiance_w_m2[m].iter().sum::<f64>() / N_ZONES as f64;
+        let block = layout::FORECAST.range();
+        let check = |env: &mut Env, exact: bool| {
+            let mut seen = Vec::new();
+            for k in 0..10usize {
+                let obs = *env.obs();
+                let f = &obs[block.clone()];
+                let m = k * env.control_step_min();
+                assert!(
+                    (f[2] as f64 - sun(m)).abs() < 1e-3,
+                    "irradiance now at step {k}"
+                );
+                if exact {
+                    assert!((f[0] as f64 - d.outdoor_c[m + 30]).abs() < 1e-4);
+                    assert!((f[1] as f64 - d.outdoor_c[m + 60]).abs() < 1e-4);
+                    assert!((f[4] as f64 - sun(m + 60)).abs() < 1e-3);
+                }
+                seen.push(f[1] as f64 - d.outdoor_c[m + 60]);
+                env.step(JointAction::OFF).unwrap();
+            }
+            seen
+        };
+        cfg.mpc.outdoor_error_c = 0.0;
+        cfg.mpc.irradiance_error = 0.0;
+        let mut exact = Env::new(&cfg, lib.clone()).unwrap();
+        exact.reset(day, 1).unwrap();
+        check(&mut exact, true);
+        let mut noisy = Env::new(&Config::defaults(), lib.clone()).unwrap();
+        noisy.reset(day, 1).unwrap();
+        let errors = check(&mut noisy, false);
+        assert!(errors.iter().any(|e| e.abs() > 0.05), "{errors:?}");
+        assert!(
+            errors.windows(2).any(|w| w[0] != w[1]),
+            "one draw per decision"
+        );
     }
 
     /// A restored env continues bit-identically: in itself after other steps, and in

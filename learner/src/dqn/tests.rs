@@ -423,3 +423,35 @@ fn normalizer_standardises() {
     n.apply(&bad, &mut out);
     assert_eq!(out[3], 0.0);
 }
+
+/// A blinded normaliser hides its features from the network: windows that differ only
+/// there read as one (`[dqn] state_estimate = false` and the mass estimate), and the
+/// other features are standardised as before.
+#[test]
+fn a_blinded_normalizer_hides_its_features() {
+    let mut rng = Rng::seed_from_u64(9);
+    let ws: Vec<ObsWindow> = (0..200)
+        .map(|_| std::array::from_fn(|k| k as f32 + rng.normal() as f32))
+        .collect();
+    let full = Normalizer::fit(&ws);
+    let mut blind = full.clone();
+    let block = hvacrl_schema::layout::MASS_ESTIMATE.range();
+    blind.blind(block.clone());
+    let mut other = ws[0];
+    for v in &mut other[block.clone()] {
+        *v += 5.0;
+    }
+    let (mut a, mut b, mut c) = ([0f32; OBS_DIM], [0f32; OBS_DIM], [0f32; OBS_DIM]);
+    blind.apply(&ws[0], &mut a);
+    blind.apply(&other, &mut b);
+    full.apply(&ws[0], &mut c);
+    assert_eq!(a, b);
+    assert!(a[block.clone()].iter().all(|&v| v == 0.0));
+    assert_eq!(a[..block.start], c[..block.start]);
+    let net = QNetwork::new(&[16], Head::Factored, blind, &mut rng);
+    let mut work = Workspace::default();
+    assert_eq!(
+        net.q_values(&ws[0], &mut work),
+        net.q_values(&other, &mut work)
+    );
+}

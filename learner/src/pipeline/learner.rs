@@ -562,20 +562,14 @@ mod tests {
         }
     }
 
-    #[test]
-    fn gaps_and_foreign_batches_are_counted_and_the_ratio_holds() {
-        let mut cfg = Config::defaults();
-        cfg.dqn.teacher = "none".into();
-        cfg.dqn.hidden = vec![8];
-        cfg.dqn.learning_starts = 16;
-        cfg.dqn.batch_size = 8;
-        let dir = std::env::temp_dir().join(format!("hvacrl-learner-test-{}", std::process::id()));
-        let spec = LearnerSpec {
+    /// A learner of `total` transitions in `dir`, run id tag 7, replay ratio 0.5.
+    fn spec(dir: &std::path::Path, total: u64) -> LearnerSpec {
+        LearnerSpec {
             train: TrainSpec {
                 algo: "masked-dqn".into(),
                 seed: 0,
-                total_timesteps: 48,
-                dir: dir.clone(),
+                total_timesteps: total,
+                dir: dir.to_path_buf(),
                 checkpoint_every: 0,
                 resume: false,
                 stop: None,
@@ -586,7 +580,35 @@ mod tests {
             snapshot_interval: Duration::from_millis(1),
             lockstep: false,
             stall_timeout: Duration::from_secs(10),
-        };
+        }
+    }
+
+    /// Run the learner on what `rx` holds.
+    fn learn(cfg: &Config, spec: &LearnerSpec, rx: &mut dyn TransitionReceiver) -> LearnerOutcome {
+        let mut cell = PolicyCell::new();
+        let stop = AtomicBool::new(false);
+        run_learner(
+            cfg,
+            Normalizer::identity(),
+            spec,
+            rx,
+            &mut cell,
+            &stop,
+            None,
+            &mut |_| {},
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn gaps_and_foreign_batches_are_counted_and_the_ratio_holds() {
+        let mut cfg = Config::defaults();
+        cfg.dqn.teacher = "none".into();
+        cfg.dqn.hidden = vec![8];
+        cfg.dqn.learning_starts = 16;
+        cfg.dqn.batch_size = 8;
+        let dir = std::env::temp_dir().join(format!("hvacrl-learner-test-{}", std::process::id()));
+        let spec = spec(&dir, 48);
         let (mut tx, mut rx) = transition_channel(8);
         let mut batch = vec![Transition::zeroed(); 16];
         batch[15].truncated = 1;
@@ -594,19 +616,7 @@ mod tests {
         for (tag, seq) in [(7, 0), (7, 1), (99, 2), (7, 3)] {
             tx.send(&header(tag, seq, 16), &batch).unwrap();
         }
-        let mut cell = PolicyCell::new();
-        let stop = AtomicBool::new(false);
-        let out = run_learner(
-            &cfg,
-            Normalizer::identity(),
-            &spec,
-            &mut rx,
-            &mut cell,
-            &stop,
-            None,
-            &mut |_| {},
-        )
-        .unwrap();
+        let out = learn(&cfg, &spec, &mut rx);
         let p = &out.progress;
         assert_eq!(p.consumed, 48);
         assert_eq!(p.lost_batches, 1);
@@ -633,23 +643,7 @@ mod tests {
         cfg.dqn.n_step = 1;
         let dir =
             std::env::temp_dir().join(format!("hvacrl-learner-labels-{}", std::process::id()));
-        let spec = LearnerSpec {
-            train: TrainSpec {
-                algo: "masked-dqn".into(),
-                seed: 0,
-                total_timesteps: 28,
-                dir: dir.clone(),
-                checkpoint_every: 0,
-                resume: false,
-                stop: None,
-                monitor: Default::default(),
-            },
-            run_tag: 7,
-            replay_ratio: 0.5,
-            snapshot_interval: Duration::from_millis(1),
-            lockstep: false,
-            stall_timeout: Duration::from_secs(10),
-        };
+        let spec = spec(&dir, 28);
         let (mut tx, mut rx) = transition_channel(8);
         let good = JointAction::from_levels([0, 1, 0, 1, 0, 1, 0]).unwrap();
         let narrow = Mask::from_zone_sets([0b0011; N_ZONES]).unwrap();
@@ -673,19 +667,7 @@ mod tests {
         let mut h = header(7, 0, 16);
         h.worker_id = 2;
         tx.send(&h, &batch).unwrap();
-        let mut cell = PolicyCell::new();
-        let stop = AtomicBool::new(false);
-        let out = run_learner(
-            &cfg,
-            Normalizer::identity(),
-            &spec,
-            &mut rx,
-            &mut cell,
-            &stop,
-            None,
-            &mut |_| {},
-        )
-        .unwrap();
+        let out = learn(&cfg, &spec, &mut rx);
         let p = &out.progress;
         assert_eq!(p.bad_labels, 3);
         assert_eq!(p.consumed, 16 + 12, "the three are dropped, not consumed");

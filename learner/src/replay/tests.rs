@@ -152,7 +152,7 @@ fn fnv_continues_the_schema_checksum() {
         fnv1a(fnv1a(FNV_OFFSET, b"hva"), b"crl"),
         checksum64(b"hvacrl")
     );
-    assert_eq!(layout::SLOT_BYTES, 1120);
+    assert_eq!(layout::SLOT_BYTES, 1216);
 }
 
 #[test]
@@ -357,7 +357,7 @@ fn other_schema_version_or_transition_size_is_refused() {
     );
 
     let mut h = original.clone();
-    h[12..16].copy_from_slice(&1128u32.to_le_bytes());
+    h[12..16].copy_from_slice(&1224u32.to_le_bytes());
     seal_static(&mut h);
     write_at(&p, 0, &h);
     let err = ReplayFile::open(&p).unwrap_err();
@@ -365,8 +365,8 @@ fn other_schema_version_or_transition_size_is_refused() {
         matches!(
             err,
             ReplayError::TransitionSizeMismatch {
-                ours: 1120,
-                theirs: 1128,
+                ours: 1216,
+                theirs: 1224,
                 ..
             }
         ),

@@ -13,6 +13,9 @@ use hvacrl_learner::dqn::Normalizer;
 use hvacrl_mask::llm::corpus::Task;
 use hvacrl_mask::llm::decode::LlmModel;
 use hvacrl_mask::source::MaskSource;
+use hvacrl_schema::layout::{self, ObsWindow};
+use hvacrl_schema::{Mask, Rng};
+use hvacrl_sim::env::Env;
 use hvacrl_sim::episode::DayLibrary;
 use hvacrl_sim::record::Record;
 
@@ -32,7 +35,7 @@ pub struct Setup {
     pub llm_direct: Arc<LlmModel>,
     pub norm: Normalizer,
     /// Windows of the record's held-out days (for the share statistics).
-    pub heldout_windows: Vec<hvacrl_schema::layout::ObsWindow>,
+    pub heldout_windows: Vec<ObsWindow>,
     /// The kNN source over the training days (the pipeline's `knn` fallback).
     pub knn: Arc<dyn MaskSource>,
 }
@@ -61,7 +64,7 @@ pub fn setup_with(cfg: Config, record: &Record) -> Result<Setup> {
     let (masks, mask_name, mask_cache) = (built.source, built.name, built.cache);
     let llm_direct = Arc::new(hvacrl_mask::factory::configured_llm(&cfg, Task::Direct)?);
     let windows: Vec<_> = (0..train.samples.len()).map(|i| train.window(i)).collect();
-    let norm = Normalizer::fit(&windows);
+    let norm = learner_normalizer(&cfg, &library, &windows)?;
     let heldout_windows = (0..test.samples.len()).map(|i| test.window(i)).collect();
     Ok(Setup {
         cfg,
@@ -74,6 +77,43 @@ pub fn setup_with(cfg: Config, record: &Record) -> Result<Setup> {
         heldout_windows,
         knn,
     })
+}
+
+/// The learners' normaliser: the step features' scale from the record's training states,
+/// the blocks' (the mass estimate and the forecast, which the record does not have) from
+/// the simulator's training days, one episode each under seeded random actions; a block
+/// the config turns off (`[dqn] state_estimate`, `forecast`) is blinded.
+pub fn learner_normalizer(
+    cfg: &Config,
+    library: &Arc<DayLibrary>,
+    record_windows: &[ObsWindow],
+) -> Result<Normalizer> {
+    let mut norm = Normalizer::fit(record_windows);
+    let mut env = Env::new(cfg, library.clone())?;
+    let mut rng = Rng::seed_from_u64(0x0B5E_7A7E);
+    let mut simulated = Vec::new();
+    for (i, &day) in library.train().iter().enumerate() {
+        let mut obs = env.reset(day, i as u64)?;
+        loop {
+            simulated.push(obs);
+            let out = env.step(Mask::FULL.sample(&mut rng))?;
+            if out.done {
+                break;
+            }
+            obs = out.obs;
+        }
+    }
+    let from_sim = Normalizer::fit(&simulated);
+    for block in layout::BLOCKS {
+        norm.copy_from(&from_sim, block.range());
+    }
+    if !cfg.dqn.state_estimate {
+        norm.blind(layout::MASS_ESTIMATE.range());
+    }
+    if !cfg.dqn.forecast {
+        norm.blind(layout::FORECAST.range());
+    }
+    Ok(norm)
 }
 
 /// A run's directory, `<output_dir>/<run>` (a plain name, refused otherwise).

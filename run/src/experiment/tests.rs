@@ -91,8 +91,15 @@ fn the_split_keeps_the_heldout_days_out_of_the_masks_and_the_normaliser() {
     let norm = Normalizer::fit(&windows);
     // (bit for bit: features missing from the record are NaN in both)
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    assert_eq!(bits(&s.norm.mean), bits(&norm.mean));
-    assert_eq!(bits(&s.norm.inv_std), bits(&norm.inv_std));
+    let steps = hvacrl_schema::layout::STEPS_DIM;
+    assert_eq!(bits(&s.norm.mean[..steps]), bits(&norm.mean[..steps]));
+    assert_eq!(bits(&s.norm.inv_std[..steps]), bits(&norm.inv_std[..steps]));
+    // The blocks the record lacks (NaN in its windows) take the simulator's scale.
+    assert!(norm.mean[steps..].iter().all(|v| v.is_nan()));
+    assert!(s.norm.mean[steps..].iter().all(|v| v.is_finite()));
+    assert!(s.norm.inv_std[steps..]
+        .iter()
+        .all(|&v| v.is_finite() && v > 0.0));
     assert_eq!(s.mask_name, "knn");
 }
 

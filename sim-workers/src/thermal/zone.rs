@@ -181,6 +181,26 @@ impl ZoneParams {
         ((r1 * a22 + h * r2) / det, (a11 * r2 + h * r1) / det)
     }
 
+    /// Zone `i`'s mass temperature after a step of `dt_s` from `m_old`, given the air
+    /// temperature `t_new` the step ended at and the wall irradiance during it: the mass
+    /// row of [`ZoneParams::step_zone`]'s implicit system, `−H T + (C_m/dt + H) M = C_m/dt
+    /// M₀ + s`, solved for `M`. It needs no other zone, coil or occupant: what a state
+    /// observer integrates from the measured air temperature.
+    #[inline]
+    pub fn mass_after(
+        &self,
+        i: usize,
+        m_old: f64,
+        t_new: f64,
+        wall_irradiance_w_m2: f64,
+        dt_s: f64,
+    ) -> f64 {
+        let s = self.beta[i] * self.solar_aperture_m2[i] * wall_irradiance_w_m2;
+        let h = self.mass_coupling_w_per_k[i];
+        let cm = self.mass_capacitance_j_per_k[i] / dt_s;
+        (cm * m_old + s + h * t_new) / (cm + h)
+    }
+
     /// Advance every zone by `dt_s` with the given coil conductances (a convenience over
     /// [`ZoneParams::step_zone`] for coils whose entering water is known up front).
     pub fn step(
