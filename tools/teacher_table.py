@@ -3,13 +3,18 @@
 
     tools/teacher_table.py [--runs-dir runs] LABEL=RUN[:ALGO] ...
     tools/teacher_table.py [--runs-dir runs] --pair RUN_A[:ALGO] RUN_B[:ALGO]
+    tools/teacher_table.py [--runs-dir runs] --per-fold RUN[:ALGO]
 
 For each LABEL=RUN it reads RUN's report (``runs/RUN/report/overall.csv``, ``paired.csv``
 and ``vs_teacher.csv``, written by ``hvacrl train`` or ``hvacrl report``) and prints one
 Markdown row for ALGO (default ``dqn``): mean PPD, energy, episode reward, normalised
 score with its interval, the paired difference to the best baseline and to the forecast
 planner, and the decision time; then the planners' rows of the first run. Every number is
-the report's own; nothing is computed here but the formatting.
+the report's own; nothing is computed here but the formatting, except for ``--pair`` and
+``--per-fold``, which read the run's episodes (``results/episodes.json``): the mean paired
+difference per start (training seeds averaged) with its Student-t interval, and per fold
+the learner against its teacher and the oracle, with the normalised score (0 = tuned rule,
+1 = mpc-oracle) of the fold's mean rewards.
 """
 
 import argparse
@@ -53,10 +58,34 @@ def pair(runs_dir, a, b):
     d = [ra[k] - rb[k] for k in ra if k in rb]
     if len(d) < 2:
         sys.exit(f"{a} and {b} share {len(d)} starts; at least 2 are needed")
+    m, h = interval(d)
+    print(f"{a} − {b}: {m:+.1f} [{m - h:+.1f}, {m + h:+.1f}] reward/day over {len(d)} starts")
+
+
+def interval(d):
     m = sum(d) / len(d)
     sd = math.sqrt(sum((x - m) ** 2 for x in d) / (len(d) - 1))
-    h = t975(len(d) - 1) * sd / math.sqrt(len(d))
-    print(f"{a} − {b}: {m:+.1f} [{m - h:+.1f}, {m + h:+.1f}] reward/day over {len(d)} starts")
+    return m, t975(len(d) - 1) * sd / math.sqrt(len(d))
+
+
+def per_fold(runs_dir, spec):
+    run, _, algo = spec.partition(":")
+    algo = algo or "dqn"
+    by = {name: per_start(runs_dir, f"{run}:{name}")
+          for name in (algo, "mpc-forecast", "mpc-oracle", "tuned-rule")}
+    folds = sorted({k[0] for k in by[algo]})
+    print(f"| fold | {algo} reward | mpc-forecast | mpc-oracle | tuned rule | {algo} score "
+          f"| mpc-forecast score | {algo} − mpc-forecast [95 %] |")
+    print("| --- " * 8 + "|")
+    for f in folds:
+        keys = [k for k in by[algo] if k[0] == f and all(k in v for v in by.values())]
+        mean = {n: sum(v[k] for k in keys) / len(keys) for n, v in by.items()}
+        span = mean["mpc-oracle"] - mean["tuned-rule"]
+        score = {n: (mean[n] - mean["tuned-rule"]) / span for n in (algo, "mpc-forecast")}
+        m, h = interval([by[algo][k] - by["mpc-forecast"][k] for k in keys])
+        print(f"| {f} | {mean[algo]:.1f} | {mean['mpc-forecast']:.1f} | {mean['mpc-oracle']:.1f} "
+              f"| {mean['tuned-rule']:.1f} | {score[algo]:.2f} | {score['mpc-forecast']:.2f} "
+              f"| {m:+.1f} [{m - h:+.1f}, {m + h:+.1f}] |")
 
 
 def rows(path):
@@ -81,13 +110,17 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs-dir", default="runs")
     ap.add_argument("--pair", nargs=2, metavar="RUN[:ALGO]")
+    ap.add_argument("--per-fold", metavar="RUN[:ALGO]")
     ap.add_argument("specs", nargs="*", metavar="LABEL=RUN[:ALGO]")
     a = ap.parse_args()
     if a.pair:
         pair(a.runs_dir, *a.pair)
         return
+    if a.per_fold:
+        per_fold(a.runs_dir, a.per_fold)
+        return
     if not a.specs:
-        ap.error("give LABEL=RUN[:ALGO] specs or --pair A B")
+        ap.error("give LABEL=RUN[:ALGO] specs, --pair A B or --per-fold RUN")
     head = ("| variant | run | mean PPD (%) | energy (kWh/day) | episode reward | score [95 %] "
             "| vs tuned rule | vs mpc-forecast | ms / decision |")
     print(head)

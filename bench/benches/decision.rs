@@ -1,5 +1,5 @@
 //! criterion: the learner's greedy decision, observation → joint action, for one state on
-//! one thread (the default network: 137 → 256 → 256 → the factored head's 30 outputs;
+//! one thread (the default network: 142 → 256 → 256 → the factored head's 30 outputs;
 //! the paper's joint head of 16,384 beside it), with full masks (DQN) and a narrow mask
 //! (masked DQN). The planner's decision (`benches/mpc.rs`) is the cost it replaces.
 

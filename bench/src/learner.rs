@@ -47,8 +47,8 @@ pub fn batch(rng: &mut Rng, n: usize, mask: Mask) -> Vec<Transition> {
         .collect()
 }
 
-/// A learner with the paper's network (137 → 256 → 256 → 16,384, `Head::Joint`) or the
-/// factored head (137 → 256 → 256 → 30).
+/// A learner with the paper's network (142 → 256 → 256 → 16,384, `Head::Joint`) or the
+/// factored head (142 → 256 → 256 → 30).
 pub fn learner(hidden: &[usize], head: Head) -> Dqn {
     let mut rng = Rng::seed_from_u64(1);
     Dqn::new(

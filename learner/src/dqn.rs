@@ -1,7 +1,7 @@
 //! Masked DQN (the paper's Algorithm 1) and plain DQN, which is the same learner fed full
 //! masks, with the options of `[dqn]` that make it learn on this task.
 //!
-//! - Q-network: an MLP over the normalised 137-feature window to a [`Head`]: the 16,384
+//! - Q-network: an MLP over the normalised 142-feature window to a [`Head`]: the 16,384
 //!   joint actions (`head = "joint"`, the paper's) or one branch per FCU (`"factored"`,
 //!   see [`crate::qhead`]).
 //! - Action selection: ε-greedy; exploration draws uniformly from the allowed set and the

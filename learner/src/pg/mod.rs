@@ -4,7 +4,7 @@
 //! # The policy
 //!
 //! A categorical distribution over the joint actions whose logits come from an [`Mlp`]
-//! (`137 → 64 → 64 → 16,384`), and a separate value [`Mlp`] (`137 → 64 → 64 → 1`): SB3's
+//! (`142 → 64 → 64 → 16,384`), and a separate value [`Mlp`] (`142 → 64 → 64 → 1`): SB3's
 //! `ActorCriticPolicy` default for discrete actions (separate `pi` and `vf` networks,
 //! `net_arch = [64, 64]` for both, no shared layers; SB3's flatten extractor has no
 //! parameters). Masking follows sb3-contrib's `MaskablePPO`: disallowed actions get
