@@ -192,7 +192,8 @@ pub struct MaskRequest {
     pub day_of_year: u32,
     /// Simulated time: minute of the day (0..1440).
     pub minute_of_day: u32,
-    /// The last 5 steps, oldest first (the prompt's window), and the state estimate.
+    /// The last 5 steps, oldest first (the prompt's window), then the blocks after them
+    /// (the mass estimate and the forecast; no mask source reads them).
     pub obs: ObsWindow,
     /// Explicit padding to the 8-byte alignment (an odd `OBS_DIM`), always zero.
     pub _pad: [u8; MASK_REQUEST_PAD],
