@@ -33,7 +33,7 @@ use hvacrl_config::{Config, MaskScope, MpcConfig, OccupancyForecast};
 use hvacrl_schema::layout::ObsWindow;
 use hvacrl_schema::{JointAction, Mask, Rng};
 use hvacrl_sim::env::{Env, EnvSnapshot};
-use hvacrl_sim::episode::{DayDrivers, DayLibrary};
+use hvacrl_sim::episode::{DayDrivers, DayLibrary, ForecastError};
 use hvacrl_sim::{SimError, N_ZONES};
 
 use crate::agents::Controller;
@@ -62,14 +62,15 @@ pub enum Knowledge {
 /// with `z`, `z'` standard normal, drawn once per decision and redrawn independently at
 /// the next: within one forecast the error is fully correlated over the horizon (the whole
 /// forecast is off by a level), its spread grows with the square root of the lead;
-/// σ_T = `[mpc] outdoor_error_c` and σ_I = `[mpc] irradiance_error`. The recorded plant schedule is a schedule, known ahead.
+/// σ_T = `[mpc] outdoor_error_c` and σ_I = `[mpc] irradiance_error` ([`ForecastError`], the
+/// model the observation's forecast is told the weather by too). The recorded plant
+/// schedule is a schedule, known ahead.
 #[derive(Clone, Debug)]
 pub struct Forecaster {
     occupancy: OccupancyForecast,
     /// The training days' mean occupancy per episode minute.
     profile: Arc<Vec<Levels64>>,
-    outdoor_error_c: f64,
-    irradiance_error: f64,
+    errors: ForecastError,
 }
 
 type Levels64 = [f64; N_ZONES];
@@ -102,8 +103,7 @@ impl Forecaster {
         Ok(Forecaster {
             occupancy: cfg.occupancy_forecast,
             profile: Arc::new(profile),
-            outdoor_error_c: cfg.outdoor_error_c,
-            irradiance_error: cfg.irradiance_error,
+            errors: ForecastError::of(cfg),
         })
     }
 
@@ -119,14 +119,14 @@ impl Forecaster {
         let occupancy_now = day.occupancy[m0];
         let supply_now = day.supply_water_c[m0];
         for m in (m0 + 1)..(m0 + lead + 1).min(n) {
-            let spread = ((m - m0) as f64 / 60.0).sqrt();
+            let lead = (m - m0) as f64;
             f.occupancy[m] = match self.occupancy {
                 OccupancyForecast::Persistence => occupancy_now,
                 OccupancyForecast::Profile => self.profile.get(m).copied().unwrap_or(occupancy_now),
             };
             f.supply_water_c[m] = supply_now;
-            f.outdoor_c[m] = day.outdoor_c[m] + self.outdoor_error_c * spread * z_t;
-            let gain = (1.0 + self.irradiance_error * spread * z_i).max(0.0);
+            f.outdoor_c[m] = self.errors.outdoor_c(day.outdoor_c[m], lead, z_t);
+            let gain = self.errors.irradiance_gain(lead, z_i);
             for w in &mut f.wall_irradiance_w_m2[m] {
                 *w *= gain;
             }

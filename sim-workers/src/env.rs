@@ -18,7 +18,7 @@ use serde::Serialize;
 
 use crate::building::{Building, BuildingState, SolvedStates, StepPower};
 use crate::comfort::ComfortModel;
-use crate::episode::{DayDrivers, DayLibrary};
+use crate::episode::{DayDrivers, DayLibrary, ForecastError};
 use crate::thermal::{MassObserver, ZoneInputs};
 use crate::{SimError, N_ZONES};
 
@@ -213,10 +213,9 @@ pub struct Env {
     steps_per_episode: u32,
     initial_temp_noise_c: f64,
     mix_training_days: bool,
-    /// The forecast's errors at an hour's lead (`[mpc] outdoor_error_c`,
-    /// `irradiance_error`): the observation is told the weather as the forecast planner is.
-    outdoor_error_c: f64,
-    irradiance_error: f64,
+    /// The forecast's error model: the observation is told the weather as the forecast
+    /// planner is.
+    forecast_error: ForecastError,
     day: Option<Arc<DayDrivers>>,
     /// Control steps taken in the current episode.
     step_index: u32,
@@ -243,8 +242,7 @@ impl Env {
             steps_per_episode: cfg.episodes.steps_per_episode(),
             initial_temp_noise_c: cfg.episodes.initial_temp_noise_c,
             mix_training_days: cfg.episodes.mix_training_days,
-            outdoor_error_c: cfg.mpc.outdoor_error_c,
-            irradiance_error: cfg.mpc.irradiance_error,
+            forecast_error: ForecastError::of(&cfg.mpc),
             day: None,
             step_index: 0,
             obs: [0.0; layout::OBS_DIM],
@@ -419,17 +417,14 @@ impl Env {
         self.building.set_levels([0; N_ZONES])?;
         self.building.set_temps(temps);
         self.observer = MassObserver::start(self.building.temps());
+        let forecast = Self::forecast(&drivers, 0, &self.forecast_error, &mut self.rng);
         self.day = Some(drivers);
         self.step_index = 0;
         self.episode_id += 1;
         let features = self.features(0);
         self.obs = layout::window_of(&features);
         layout::set_mass_estimate(&mut self.obs, &self.observer.features());
-        let errors = (self.outdoor_error_c, self.irradiance_error);
-        if let Some(day) = self.day.as_deref() {
-            let forecast = Self::forecast(day, 0, errors, &mut self.rng);
-            layout::set_forecast(&mut self.obs, &forecast);
-        }
+        layout::set_forecast(&mut self.obs, &forecast);
         Ok(self.obs)
     }
 
@@ -461,30 +456,32 @@ impl Env {
 
     /// The weather forecast made at episode minute `m` (clamped to the day), in
     /// [`layout::FORECAST`]'s order: the recorded outdoor temperature and wall irradiance
-    /// ahead with `mpc-forecast`'s error model — `σ_T·√(lead / 1 h)·z` on the temperature,
-    /// a factor `max(0, 1 + σ_I·√(lead / 1 h)·z')` on the irradiance, `z`, `z'` drawn
-    /// once per decision from the episode's stream — and the irradiance now as measured.
-    /// Leads past the day's end read its last minute.
+    /// ahead with `mpc-forecast`'s error model ([`ForecastError`], `z`, `z'` drawn once per
+    /// decision from the episode's stream), and the irradiance now as measured. Leads past
+    /// the day's end read its last minute.
     fn forecast(
         day: &DayDrivers,
         m: usize,
-        (outdoor_error_c, irradiance_error): (f64, f64),
+        errors: &ForecastError,
         rng: &mut Rng,
     ) -> [f32; layout::FORECAST.len] {
         let last = day.minutes() - 1;
         let (z_t, z_i) = (rng.normal(), rng.normal());
-        let spread = |lead: u32| (lead as f64 / 60.0).sqrt();
         let sun = |minute: usize| {
             let w = &day.wall_irradiance_w_m2[minute.min(last)];
             w.iter().sum::<f64>() / N_ZONES as f64
         };
         let mut out = [0f32; layout::FORECAST.len];
         let outdoor = layout::FORECAST_OUTDOOR_LEADS_MIN.iter().map(|&lead| {
-            day.outdoor_c[(m + lead as usize).min(last)] + outdoor_error_c * spread(lead) * z_t
+            errors.outdoor_c(
+                day.outdoor_c[(m + lead as usize).min(last)],
+                lead as f64,
+                z_t,
+            )
         });
-        let irradiance = layout::FORECAST_SUN_LEADS_MIN.iter().map(|&lead| {
-            sun(m + lead as usize) * (1.0 + irradiance_error * spread(lead) * z_i).max(0.0)
-        });
+        let irradiance = layout::FORECAST_SUN_LEADS_MIN
+            .iter()
+            .map(|&lead| sun(m + lead as usize) * errors.irradiance_gain(lead as f64, z_i));
         for (o, v) in out.iter_mut().zip(outdoor.chain(irradiance)) {
             *o = v as f32;
         }
@@ -573,8 +570,7 @@ impl Env {
         let features = self.features(m_end);
         layout::push_step(&mut self.obs, &features);
         layout::set_mass_estimate(&mut self.obs, &self.observer.features());
-        let errors = (self.outdoor_error_c, self.irradiance_error);
-        let forecast = Self::forecast(day, m_end, errors, &mut self.rng);
+        let forecast = Self::forecast(day, m_end, &self.forecast_error, &mut self.rng);
         layout::set_forecast(&mut self.obs, &forecast);
         Ok(StepOut {
             obs: self.obs,

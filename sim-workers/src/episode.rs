@@ -8,7 +8,7 @@
 
 use std::sync::Arc;
 
-use hvacrl_config::{Config, SupplyWaterSource};
+use hvacrl_config::{Config, MpcConfig, SupplyWaterSource};
 
 use crate::record::{Date, Record};
 use crate::thermal::Site;
@@ -43,6 +43,40 @@ fn initial_temps(record: &Record, day: usize, start: usize) -> [f64; N_ZONES] {
             .find_map(|m| record.room_air_temp_c(day, z, m))
             .unwrap_or(at_nine[z])
     })
+}
+
+/// The error model of a weather forecast made from the recorded day (`[mpc]
+/// outdoor_error_c`, `irradiance_error`): at a lead of `lead_min` minutes the outdoor
+/// temperature is off by `σ_T·√(lead / 1 h)·z` and the irradiance scaled by
+/// `max(0, 1 + σ_I·√(lead / 1 h)·z')`, with `z`, `z'` standard normal, drawn by the caller
+/// once per forecast. `mpc-forecast` plans with it and the observation's forecast block is
+/// told the weather by it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ForecastError {
+    /// σ_T, °C at an hour's lead.
+    pub outdoor_c: f64,
+    /// σ_I, relative, at an hour's lead.
+    pub irradiance: f64,
+}
+
+impl ForecastError {
+    /// The error model of `[mpc]`.
+    pub fn of(cfg: &MpcConfig) -> ForecastError {
+        ForecastError {
+            outdoor_c: cfg.outdoor_error_c,
+            irradiance: cfg.irradiance_error,
+        }
+    }
+
+    /// The forecast of a recorded outdoor temperature `lead_min` minutes ahead.
+    pub fn outdoor_c(&self, recorded_c: f64, lead_min: f64, z: f64) -> f64 {
+        recorded_c + self.outdoor_c * (lead_min / 60.0).sqrt() * z
+    }
+
+    /// The factor on the recorded irradiance `lead_min` minutes ahead.
+    pub fn irradiance_gain(&self, lead_min: f64, z: f64) -> f64 {
+        (1.0 + self.irradiance * (lead_min / 60.0).sqrt() * z).max(0.0)
+    }
 }
 
 /// One recorded day's drivers, minute by minute from the episode start.
