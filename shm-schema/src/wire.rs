@@ -29,7 +29,7 @@ pub struct Transition {
     pub next_mask: u32,
     /// Environment id, unique across workers of one run.
     pub env_id: u32,
-    /// Control-step index within the episode, 0..120.
+    /// Minute of the day at which the step ended, 0..1440.
     pub step: u32,
     /// Joint action index, 0..16384.
     pub action: u16,

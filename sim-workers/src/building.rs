@@ -357,6 +357,19 @@ impl Building {
         &self.plant
     }
 
+    /// The most the HVAC can draw at outdoor temperature `t_out_c`, kW, and the fans' part
+    /// of it: every fan at its top level, the pump running, the heat pump's compressor at
+    /// full duty (or its standby, if higher). A step's mean power never exceeds it.
+    pub fn rated_kw(&self, t_out_c: f64) -> (f64, f64) {
+        let top_w = (0..4).map(|l| self.fcu.fan_power_w(l)).fold(0.0, f64::max);
+        let fans_kw = N_ZONES as f64 * top_w / 1000.0;
+        let plant_kw = self
+            .plant
+            .compressor_kw(t_out_c)
+            .max(self.plant.config().standby_kw);
+        (fans_kw + self.pump_run_w / 1000.0 + plant_kw, fans_kw)
+    }
+
     /// The pipe network (its solve counter, last solution).
     pub fn network(&self) -> &PipeNetwork {
         &self.network

@@ -354,6 +354,21 @@ impl Env {
         self.episode_id
     }
 
+    /// The lowest reward one control step can give on this environment's days: every
+    /// occupant at 100 % PPD while the HVAC draws its most ([`Building::rated_kw`] at the
+    /// hottest recorded minute). Rewards lie in `[reward_floor(), 0]`; the learner refuses
+    /// a transition outside it.
+    pub fn reward_floor(&self) -> f64 {
+        let hottest = self
+            .library()
+            .days()
+            .iter()
+            .flat_map(|d| d.outdoor_c.iter().copied())
+            .fold(f64::NEG_INFINITY, f64::max);
+        let (hvac_kw, fans_kw) = self.building.rated_kw(hottest.max(32.0));
+        -(100.0 + self.lambda_p * self.energy.charged(hvac_kw, fans_kw))
+    }
+
     /// Control steps per episode.
     pub fn steps_per_episode(&self) -> u32 {
         self.steps_per_episode
@@ -900,6 +915,46 @@ mod tests {
                     "PPD is at least 5 % when occupied"
                 );
             }
+        }
+    }
+
+    /// Every step's reward and every zone's part lie in `[reward_floor, 0]`, at random
+    /// levels and with every fan at its top level on the hottest training day, for both
+    /// energy terms; the floor is not so loose that it checks nothing (within 20x of the
+    /// worst step seen).
+    #[test]
+    fn rewards_lie_between_the_floor_and_zero() {
+        for energy in [
+            hvacrl_config::EnergyTerm::Hvac,
+            hvacrl_config::EnergyTerm::Fans,
+        ] {
+            let mut cfg = Config::defaults();
+            cfg.reward.energy = energy;
+            let lib = library(&cfg);
+            let mut env = Env::new(&cfg, lib.clone()).unwrap();
+            let floor = env.reward_floor();
+            assert!(floor.is_finite() && floor < -100.0, "{floor}");
+            let mut worst = 0.0f64;
+            for &day in lib.train() {
+                let mut outs = run(&mut env, day, 3);
+                env.reset(day, 4).unwrap();
+                loop {
+                    let o = env.step(JointAction::ALL_HIGH).unwrap();
+                    let done = o.done;
+                    outs.push(o);
+                    if done {
+                        break;
+                    }
+                }
+                for o in outs {
+                    worst = worst.min(o.reward);
+                    assert!((floor..=0.0).contains(&o.reward), "{} vs {floor}", o.reward);
+                    for r in o.zone_rewards {
+                        assert!((floor..=0.0).contains(&r), "zone {r} vs {floor}");
+                    }
+                }
+            }
+            assert!(floor > 20.0 * worst, "floor {floor}, worst step {worst}");
         }
     }
 

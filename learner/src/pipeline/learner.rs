@@ -10,14 +10,15 @@
 //! missing from a worker's sequence, or one from another run, is counted and reported.
 
 use std::borrow::Cow;
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use hvacrl_config::Config;
-use hvacrl_schema::{schema_fingerprint, PolicyHeader, Transition, TransitionBatchHeader};
+use hvacrl_schema::{PolicyHeader, Transition, TransitionBatchHeader};
 use serde::Serialize;
 
+use super::check::{BatchRules, Defect, DefectKind, SeqState};
 use super::snapshot;
 use super::transport::{PolicyPublisher, TransitionReceiver};
 use super::PipeError;
@@ -41,7 +42,9 @@ const MAX_DRAIN: usize = 4096;
 #[derive(Clone, Debug)]
 pub struct LearnerSpec {
     pub train: TrainSpec,
-    pub run_tag: u64,
+    /// What every batch must be (the run's tag, its workers, the task's reward bounds);
+    /// a batch that is not is refused whole ([`super::check`]).
+    pub rules: BatchRules,
     /// Updates per transition.
     pub replay_ratio: f64,
     /// Snapshot at most this often (and after every batch in lock step).
@@ -77,11 +80,13 @@ pub struct WorkerSeen {
     /// the label was out of range or outside the state's mask.
     pub labels: u64,
     pub bad_labels: u64,
+    /// Batches refused whole ([`super::check`]: not finite, out of range, replayed, …).
+    pub bad_batches: u64,
     /// Seconds since its last batch (a worker on another host that disappeared shows here).
     pub silent_s: f64,
-    /// Next expected batch number of the current generation.
+    /// Generation and next expected batch number, once a batch of it was taken.
     #[serde(skip)]
-    next_seq: u64,
+    seq: Option<SeqState>,
     #[serde(skip)]
     last_batch: Option<Instant>,
 }
@@ -210,9 +215,12 @@ pub fn run_learner(
     let start_updates = dqn.updates;
     let start_consumed = env_steps;
     let mut buf = Vec::new();
-    publish(pol, &dqn, spec.run_tag, &mut p, 0, &mut buf)?;
+    publish(pol, &dqn, spec.rules.run_tag, &mut p, 0, &mut buf)?;
     let mut last_snapshot = Instant::now();
     let mut workers: HashMap<u32, WorkerSeen> = HashMap::new();
+    let rules = &spec.rules;
+    // (worker, kind) pairs already named in the log: the first of each is, not a flood.
+    let mut warned: HashSet<(u32, DefectKind)> = HashSet::new();
     // Running episode reward per environment: (episode id, sum).
     let mut episodes: HashMap<u32, (u64, f64)> = HashMap::new();
     let mut sample = Vec::with_capacity(d.batch_size as usize);
@@ -246,24 +254,31 @@ pub fn run_learner(
             if failure.is_some() {
                 return;
             }
-            if h.schema_fingerprint != schema_fingerprint() || h.run_tag != spec.run_tag {
-                p.foreign_batches += 1;
+            // Nothing of a batch is used before all of it was checked.
+            let checked = rules.check_header(h, batch.len()).and_then(|()| {
+                BatchRules::check_seq(h, workers.get(&h.worker_id).and_then(|w| w.seq))
+            });
+            if let Err(defect) = checked.and_then(|()| rules.check_transitions(batch)) {
+                refuse(&mut p, &mut workers, &mut warned, rules, h, defect);
                 return;
             }
             let w = workers.entry(h.worker_id).or_insert_with(|| WorkerSeen {
                 worker_id: h.worker_id,
-                generation: h.generation,
                 ..WorkerSeen::default()
             });
-            if h.generation != w.generation {
+            let next = match w.seq {
                 // A restarted worker numbers its batches from 0 again.
-                w.generation = h.generation;
-                w.next_seq = 0;
+                Some(at) if at.generation == h.generation => at.next,
+                _ => 0,
+            };
+            if h.seq > next {
+                p.lost_batches += h.seq - next;
             }
-            if h.seq > w.next_seq {
-                p.lost_batches += h.seq - w.next_seq;
-            }
-            w.next_seq = h.seq + 1;
+            w.generation = h.generation;
+            w.seq = Some(SeqState {
+                generation: h.generation,
+                next: h.seq + 1,
+            });
             w.last_batch = Some(Instant::now());
             w.env_steps = h.env_steps;
             w.batches += 1;
@@ -373,7 +388,7 @@ pub fn run_learner(
             // A worker across a tunnel that came after the last snapshot never gets it
             // (the history stays on this host): while nothing arrives, publish again.
             if last_snapshot.elapsed() >= IDLE_REPUBLISH {
-                publish(pol, &dqn, spec.run_tag, &mut p, 0, &mut buf)?;
+                publish(pol, &dqn, spec.rules.run_tag, &mut p, 0, &mut buf)?;
                 last_snapshot = Instant::now();
             }
             p.idle_s += idle.elapsed().as_secs_f64();
@@ -462,7 +477,7 @@ pub fn run_learner(
         }
         let finished = p.consumed >= ts.total_timesteps;
         if !finished && (spec.lockstep || last_snapshot.elapsed() >= spec.snapshot_interval) {
-            publish(pol, &dqn, spec.run_tag, &mut p, 0, &mut buf)?;
+            publish(pol, &dqn, spec.rules.run_tag, &mut p, 0, &mut buf)?;
             last_snapshot = Instant::now();
         }
         if last_report.elapsed() > REPORT || finished {
@@ -474,7 +489,7 @@ pub fn run_learner(
     publish(
         pol,
         &dqn,
-        spec.run_tag,
+        spec.rules.run_tag,
         &mut p,
         PolicyHeader::FLAG_DONE,
         &mut buf,
@@ -509,6 +524,44 @@ pub fn run_learner(
 
 /// Checkpoint: the replay's committed state, then the learner's (so a resumed run never
 /// holds a checkpoint newer than its replay).
+/// Count batch `h`, refused for `defect`, for its worker (when its index is one of the
+/// run's) and its kind, and name the first of each worker and kind in the log.
+fn refuse(
+    p: &mut LearnerProgress,
+    workers: &mut HashMap<u32, WorkerSeen>,
+    warned: &mut HashSet<(u32, DefectKind)>,
+    rules: &BatchRules,
+    h: &TransitionBatchHeader,
+    defect: Defect,
+) {
+    let kind = defect.kind();
+    p.bad_batches += 1;
+    *p.bad_batch_kinds.entry(kind).or_default() += 1;
+    if matches!(kind, DefectKind::Schema | DefectKind::Run) {
+        p.foreign_batches += 1;
+    }
+    let known = h.worker_id < rules.workers;
+    if known {
+        workers
+            .entry(h.worker_id)
+            .or_insert_with(|| WorkerSeen {
+                worker_id: h.worker_id,
+                ..WorkerSeen::default()
+            })
+            .bad_batches += 1;
+    }
+    let who = if known { h.worker_id } else { u32::MAX };
+    if warned.insert((who, kind)) {
+        tracing::warn!(
+            "refused a batch of {} transition(s) from worker {} (generation {}, batch {}): {defect}; refused batches are counted per worker and kind, never learned from",
+            h.count,
+            h.worker_id,
+            h.generation,
+            h.seq
+        );
+    }
+}
+
 fn keep(
     replay: &crate::replay::ReplayFile,
     dqn: &Dqn,
@@ -551,6 +604,7 @@ fn publish(
 mod tests {
     use super::*;
     use crate::pipeline::transport::{transition_channel, PolicyCell, TransitionSender};
+    use hvacrl_schema::schema_fingerprint;
 
     fn header(run_tag: u64, seq: u64, count: usize) -> TransitionBatchHeader {
         TransitionBatchHeader {
@@ -575,7 +629,13 @@ mod tests {
                 stop: None,
                 monitor: Default::default(),
             },
-            run_tag: 7,
+            rules: BatchRules {
+                fingerprint: schema_fingerprint(),
+                run_tag: 7,
+                workers: 4,
+                max_batch: 16,
+                reward_floor: -500.0,
+            },
             replay_ratio: 0.5,
             snapshot_interval: Duration::from_millis(1),
             lockstep: false,
@@ -688,6 +748,188 @@ mod tests {
         assert_eq!(replay.kept, 28);
         let demos = crate::replay::check(dir.join("demos.bin")).unwrap();
         assert_eq!(demos.kept, 14);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A fuzz of the learner's door: 12,000 batches forged (another schema or run, a
+    /// worker index past the run's, a count that is not the payload's, empty or oversized,
+    /// a batch number already taken, an older generation), filled with NaN or infinities,
+    /// or out of range (actions, masks, flags, steps, horizons, rewards), in random order
+    /// among good ones. None reaches the replay, each is counted under its kind, and the
+    /// learner trains on the good ones as if the others had not come.
+    #[test]
+    fn forged_truncated_and_out_of_range_batches_never_reach_the_replay() {
+        use hvacrl_schema::{JointAction, Mask, Rng, N_ZONES};
+        let mut cfg = Config::defaults();
+        cfg.dqn.teacher = "none".into();
+        cfg.dqn.hidden = vec![8];
+        cfg.dqn.learning_starts = 16;
+        cfg.dqn.batch_size = 8;
+        cfg.dqn.n_step = 1;
+        let dir = std::env::temp_dir().join(format!("hvacrl-learner-fuzz-{}", std::process::id()));
+        const FORGED: usize = 12_000;
+        const GOOD_EVERY: usize = 40;
+        let good_batches = FORGED / GOOD_EVERY + 1;
+        let spec = spec(&dir, (good_batches * 3) as u64);
+        let (mut tx, mut rx) = transition_channel(FORGED + good_batches + 1);
+        let mut rng = Rng::seed_from_u64(11);
+        let good = |seq: u64, n: usize| {
+            let mut h = header(7, seq, n);
+            h.worker_id = 1;
+            h.generation = 2;
+            let b: Vec<Transition> = (0..n)
+                .map(|i| {
+                    let mut t = Transition::zeroed();
+                    t.obs[0] = 1.0; // what a good transition carries
+                    t.reward = -30.0;
+                    t.step = 480 + i as u32;
+                    t
+                })
+                .collect();
+            (h, b)
+        };
+        let mut seq = 0u64;
+        let mut sent_good = 0usize;
+        let mut kinds = std::collections::BTreeMap::<DefectKind, u64>::new();
+        for i in 0..FORGED {
+            if i % GOOD_EVERY == 0 {
+                tx.send(&good(seq, 3).0, &good(seq, 3).1).unwrap();
+                seq += 1;
+                sent_good += 1;
+            }
+            let n = 1 + rng.below(3) as usize;
+            let (mut h, mut b) = good(seq, n);
+            for t in b.iter_mut() {
+                t.obs[0] = -1.0; // what a forged one carries, if it got through
+            }
+            let k = rng.below(b.len() as u64) as usize;
+            let at = rng.below(hvacrl_schema::layout::OBS_DIM as u64) as usize;
+            let bad = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY][rng.below(3) as usize];
+            let kind = match rng.below(22) {
+                0 => {
+                    h.schema_fingerprint ^= 1 << rng.below(64);
+                    DefectKind::Schema
+                }
+                1 => {
+                    h.run_tag = rng.next_u64() | 8;
+                    DefectKind::Run
+                }
+                2 => {
+                    h.worker_id = 4 + rng.below(1 << 20) as u32;
+                    DefectKind::Worker
+                }
+                3 => {
+                    // Truncated: the header promises more than the payload holds.
+                    h.count = n as u32 + 1 + rng.below(100) as u32;
+                    DefectKind::Count
+                }
+                4 => {
+                    b.clear();
+                    h.count = 0;
+                    DefectKind::Size
+                }
+                5 => {
+                    b = vec![b[0]; 17];
+                    h.count = 17;
+                    DefectKind::Size
+                }
+                6 => {
+                    h.seq = rng.below(seq);
+                    DefectKind::Sequence
+                }
+                7 => {
+                    h.generation = 1;
+                    DefectKind::Sequence
+                }
+                8 => {
+                    b[k].obs[at] = bad;
+                    DefectKind::NonFinite
+                }
+                9 => {
+                    b[k].next_obs[at] = bad;
+                    DefectKind::NonFinite
+                }
+                10 => {
+                    b[k].reward = bad;
+                    DefectKind::NonFinite
+                }
+                11 => {
+                    b[k].zone_rewards[rng.below(N_ZONES as u64) as usize] = bad;
+                    DefectKind::NonFinite
+                }
+                12 => {
+                    b[k].action = 16_384 + rng.below(49_152) as u16;
+                    DefectKind::Action
+                }
+                13 => {
+                    b[k].mask = Mask::singleton(JointAction::OFF).bits();
+                    b[k].action = 1 + rng.below(16_383) as u16;
+                    DefectKind::Action
+                }
+                14 => {
+                    b[k].mask = (rng.next_u64() as u32) | (1 << 28);
+                    DefectKind::Mask
+                }
+                15 => {
+                    b[k].next_mask &= !(0xF << (4 * rng.below(N_ZONES as u64)));
+                    DefectKind::Mask
+                }
+                16 => {
+                    b[k].reward = 1e-3 + rng.uniform() as f32 * 1e6;
+                    DefectKind::Reward
+                }
+                17 => {
+                    b[k].reward = -500.5 - rng.uniform() as f32 * 1e9;
+                    DefectKind::Reward
+                }
+                18 => {
+                    b[k].done = 2 + rng.below(254) as u8;
+                    DefectKind::Field
+                }
+                19 => {
+                    b[k].step = 1440 + rng.below(1 << 30) as u32;
+                    DefectKind::Field
+                }
+                20 => {
+                    b[k].horizon = 2 + rng.below(1000) as u32;
+                    DefectKind::Field
+                }
+                _ => {
+                    b[k]._pad2 = 1 + rng.below(1 << 31) as u32;
+                    DefectKind::Field
+                }
+            };
+            *kinds.entry(kind).or_default() += 1;
+            tx.send(&h, &b).unwrap();
+        }
+        tx.send(&good(seq, 3).0, &good(seq, 3).1).unwrap();
+        sent_good += 1;
+        assert_eq!(sent_good, good_batches);
+        let out = learn(&cfg, &spec, &mut rx);
+        let p = &out.progress;
+        assert_eq!(
+            p.bad_batches, FORGED as u64,
+            "every forged batch is counted"
+        );
+        assert_eq!(p.bad_batch_kinds, kinds, "each under its kind");
+        assert_eq!(p.consumed, 3 * good_batches as u64);
+        assert_eq!(
+            p.lost_batches, 0,
+            "refused batches do not read as lost ones"
+        );
+        assert!(p.updates > 0, "the learner kept training");
+        let w = p.workers.iter().find(|w| w.worker_id == 1).unwrap();
+        assert_eq!(w.batches, good_batches as u64);
+        assert!(w.bad_batches > 0);
+        let (replay, _) = crate::replay::ReplayFile::open(dir.join("replay.bin")).unwrap();
+        assert_eq!(replay.len(), 3 * good_batches);
+        for i in 0..replay.len() {
+            assert_eq!(
+                replay.get(i).obs[0],
+                1.0,
+                "slot {i} holds a forged transition"
+            );
+        }
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

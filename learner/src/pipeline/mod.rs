@@ -5,10 +5,12 @@
 //!   channels between threads);
 //! - [`ipc`]: the same traits over iceoryx2 shared memory, between processes;
 //! - [`snapshot`]: the Q-network as snapshot bytes;
-//! - [`worker`] and [`learner`]: the two loops, the same whatever the transport.
+//! - [`worker`] and [`learner`]: the two loops, the same whatever the transport;
+//! - [`check`]: what the learner checks in every batch before it learns from it.
 //!
 //! The processes and threads are started and supervised by `hvacrl train --workers N`.
 
+pub mod check;
 pub mod ipc;
 pub mod learner;
 pub mod snapshot;

@@ -47,8 +47,12 @@ pub struct LearnerProgress {
     pub snapshots_skipped: u64,
     /// Batches missing from a worker's sequence (never expected: the transport does not drop).
     pub lost_batches: u64,
-    /// Batches of another run or schema (never expected).
+    /// Batches of another run or schema (never expected); they are among `bad_batches`.
     pub foreign_batches: u64,
+    /// Batches refused whole before anything in them was used
+    /// ([`crate::pipeline::check`]), in all and by kind.
+    pub bad_batches: u64,
+    pub bad_batch_kinds: std::collections::BTreeMap<crate::pipeline::check::DefectKind, u64>,
     /// Transitions still queued when the run had all it needed (counted, not used).
     pub unused_at_end: u64,
     /// Teacher's labels kept as demonstrations, and labelled transitions dropped because

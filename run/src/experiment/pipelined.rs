@@ -70,7 +70,7 @@ pub(super) fn train_in_pipeline(
         )
     });
     obs.say(&format!(
-        "{} seed {seed}: {} transitions, {} updates (ratio {:.3}) in {:.1} s: {:.0} transitions/s, {:.0} updates/s; learner {:.1} s updating, {:.1} s idle; {} batches, {} lost, {} foreign; {} snapshots ({} skipped); {} restarts; masks: {req} requests, {hits} cache hits, {fb} fallbacks",
+        "{} seed {seed}: {} transitions, {} updates (ratio {:.3}) in {:.1} s: {:.0} transitions/s, {:.0} updates/s; learner {:.1} s updating, {:.1} s idle; {} batches, {} lost, {} refused ({} of another run or schema); {} snapshots ({} skipped); {} restarts; masks: {req} requests, {hits} cache hits, {fb} fallbacks",
         algo.name(),
         p.consumed,
         p.updates,
@@ -82,6 +82,7 @@ pub(super) fn train_in_pipeline(
         p.idle_s,
         p.batches,
         p.lost_batches,
+        p.bad_batches,
         p.foreign_batches,
         p.snapshots,
         p.snapshots_skipped,

@@ -32,6 +32,7 @@ use std::time::Duration;
 use anyhow::{bail, Context as _, Result};
 use hvacrl_config::{Config, PipelineMode};
 use hvacrl_learner::dqn::{Normalizer, QNetwork};
+use hvacrl_learner::pipeline::check::BatchRules;
 use hvacrl_learner::pipeline::ipc::IpcLimits;
 use hvacrl_learner::pipeline::{LearnerProgress, LearnerSpec, WorkerReport, WorkerSpec};
 use hvacrl_learner::results::CurvePoint;
@@ -251,6 +252,21 @@ pub(super) fn worker_spec(
     }
 }
 
+/// What the learner of `job` takes from its workers, local and remote: this build's
+/// schema, the run's tag, worker indices below the layout's, batches of at most the
+/// workers' size, rewards within the task's bounds on the job's days.
+fn batch_rules(cfg: &Config, job: &Job<'_>) -> Result<BatchRules> {
+    let env = hvacrl_sim::env::Env::new(cfg, job.library.clone())?;
+    Ok(BatchRules {
+        fingerprint: hvacrl_schema::schema_fingerprint(),
+        run_tag: hvacrl_schema::run_tag(&job.run_id),
+        workers: job.layout.workers + job.layout.remote,
+        max_batch: limits_for(cfg, &job.layout).max_batch,
+        // Rounded down, so that no reward the simulator gives falls below it as f32.
+        reward_floor: (env.reward_floor() as f32).next_down(),
+    })
+}
+
 /// Run one pipeline job to its end.
 pub fn run_job(job: &Job<'_>) -> Result<JobOutcome> {
     let cfg = job.cfg;
@@ -266,7 +282,7 @@ pub fn run_job(job: &Job<'_>) -> Result<JobOutcome> {
             stop: None,
             monitor: Default::default(),
         },
-        run_tag: hvacrl_schema::run_tag(&job.run_id),
+        rules: batch_rules(cfg, job)?,
         replay_ratio: cfg.pipeline.replay_ratio,
         snapshot_interval: Duration::from_millis(cfg.pipeline.snapshot_interval_ms),
         lockstep: cfg.pipeline.lockstep,

@@ -30,6 +30,10 @@ struct ProgressLine<'a> {
     mask_fallbacks: u64,
     lost_batches: u64,
     foreign_batches: u64,
+    /// Batches refused whole (`hvacrl_learner::pipeline::check`), in all and by kind.
+    bad_batches: u64,
+    bad_batch_kinds:
+        &'a std::collections::BTreeMap<hvacrl_learner::pipeline::check::DefectKind, u64>,
     /// Teacher's labels kept and labelled transitions dropped for a bad label.
     labels: u64,
     bad_labels: u64,
@@ -138,7 +142,7 @@ impl Monitor {
         let cpu = self.cpu_percent(pids);
         let cpu_text: Vec<String> = cpu.iter().map(|(n, c)| format!("{n} {c:.0}%")).collect();
         self.bar.message(format!(
-            "{:.0} tr/s  {:.0} upd/s  day reward {:.0}  cache {:.0}%  fallbacks {}  labels {}  bad {}  cpu {}",
+            "{:.0} tr/s  {:.0} upd/s  day reward {:.0}  cache {:.0}%  fallbacks {}  labels {}  bad {}  refused {}  cpu {}",
             self.rates.0,
             self.rates.1,
             p.last_episode_reward,
@@ -146,10 +150,11 @@ impl Monitor {
             fb,
             p.labels,
             p.bad_labels,
+            p.bad_batches,
             cpu_text.join(" ")
         ));
         self.bar.status(&format!(
-                "step {}/{}  {:.0} tr/s  {:.0} upd/s  updates {}  day reward {:.0}  cache {:.0}%  fallbacks {}  lost {}  labels {}  bad labels {}  cpu {}",
+                "step {}/{}  {:.0} tr/s  {:.0} upd/s  updates {}  day reward {:.0}  cache {:.0}%  fallbacks {}  lost {}  refused batches {}  labels {}  bad labels {}  cpu {}",
                 p.consumed,
                 p.total,
                 self.rates.0,
@@ -159,6 +164,7 @@ impl Monitor {
                 100.0 * hit_rate,
                 fb,
                 p.lost_batches,
+                p.bad_batches,
                 p.labels,
                 p.bad_labels,
                 cpu_text.join(" ")
@@ -179,6 +185,8 @@ impl Monitor {
             mask_fallbacks: fb,
             lost_batches: p.lost_batches,
             foreign_batches: p.foreign_batches,
+            bad_batches: p.bad_batches,
+            bad_batch_kinds: &p.bad_batch_kinds,
             labels: p.labels,
             bad_labels: p.bad_labels,
             restarts,
