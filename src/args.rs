@@ -76,17 +76,27 @@ impl LmArgs {
 /// Where a tunnel meets its peers (over `[tunnel]` of the config).
 #[derive(Args, Debug, Clone, Default)]
 pub struct TunnelFlags {
-    /// Zenoh endpoint to listen on for peers, e.g. tcp/0.0.0.0:7447 (HOST:PORT means TCP);
+    /// Zenoh endpoint to listen on for peers, e.g. 0.0.0.0:7447 (HOST:PORT means TLS with
+    /// --tls, TCP without);
     /// repeatable [default: `[tunnel] listen`].
     #[arg(long, value_name = "ADDR")]
     pub listen: Vec<String>,
-    /// Zenoh endpoint of a peer to connect to, e.g. tcp/10.0.0.1:7447; repeatable
+    /// Zenoh endpoint of a peer to connect to, e.g. 10.0.0.1:7447; repeatable
     /// [default: `[tunnel] connect`].
     #[arg(long, value_name = "ADDR")]
     pub connect: Vec<String>,
     /// A Zenoh configuration file (JSON5) to start from [default: `[tunnel] zenoh_config`].
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
+    /// This host's TLS directory from `hvacrl tunnel certs` (ca.pem, cert.pem, key.pem):
+    /// TLS with mutual authentication; HOST:PORT endpoints become tls/HOST:PORT
+    /// [default: `[tunnel] tls`].
+    #[arg(long, value_name = "DIR")]
+    pub tls: Option<PathBuf>,
+    /// Allow plaintext, unauthenticated endpoints off the loopback (warned about on every
+    /// start) [default: `[tunnel] insecure`].
+    #[arg(long)]
+    pub insecure: bool,
 }
 
 impl TunnelFlags {
@@ -96,6 +106,8 @@ impl TunnelFlags {
             listen: self.listen.clone(),
             connect: self.connect.clone(),
             zenoh_config: self.zenoh_config.clone(),
+            tls: self.tls.clone(),
+            insecure: self.insecure,
         }
     }
 

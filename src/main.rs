@@ -90,15 +90,33 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    hvacrl_run::supervise::prepare_process();
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_env("HVACRL_LOG")
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    // Processes that hold Zenoh connections: the tunnel, and the benchmark of it.
+    let networked = matches!(
+        cli.command,
+        Command::Tunnel(_) | Command::Bench(commands::bench::BenchCmd::Tunnel { .. })
+    );
+    hvacrl_run::supervise::prepare_process(networked);
+    {
+        use tracing_subscriber::prelude::*;
+        // Zenoh's TLS and QUIC links report a refused handshake as a warning with a hint
+        // about open files; the tunnel's refusal layer logs it as what it is, so it is not
+        // shown twice.
+        let filter =
+            tracing_subscriber::EnvFilter::try_from_env("HVACRL_LOG").unwrap_or_else(|_| {
+                tracing_subscriber::EnvFilter::new(
+                    "warn,zenoh_link_tls=error,zenoh_link_commons::quic=error",
+                )
+            });
+        tracing_subscriber::registry()
+            .with(
+                tracing_subscriber::fmt::layer()
+                    .with_writer(std::io::stderr)
+                    .with_filter(filter),
+            )
+            .with(hvacrl_tunnel::refusal_layer())
+            .init();
+    }
     let ctx = context::Context::new(cli.config, cli.data, cli.task_preset);
     let result = match cli.command {
         Command::Train(a) => commands::train::train(&ctx, a),

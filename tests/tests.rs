@@ -22,3 +22,5 @@ mod pipeline;
 mod runs;
 // Workers on another host: two network namespaces joined by the tunnel.
 mod tunnel;
+// Who may join a tunnel: TLS with mutual authentication, plaintext only on the loopback.
+mod tunnel_tls;

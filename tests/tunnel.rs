@@ -1,4 +1,5 @@
-//! Workers on another host through the tunnel (issue 9). Two test hosts on one machine: two
+//! Workers on another host through the tunnel (issue 9), over TLS with mutual
+//! authentication (issue 44). Two test hosts on one machine: two
 //! network namespaces joined by a veth pair, each with its own iceoryx2 domain (its own
 //! root directory and shared-memory names), so the two sides can only meet through the
 //! tunnel. Host A runs the learner and its mask service (`hvacrl train --workers 0
@@ -198,7 +199,26 @@ fn a_worker_on_another_host_trains_through_the_tunnel() {
     let run = unique("tun");
     // 3,000 steps: about 1,500 are left when the new remote worker takes over.
     let steps = "3000";
-    let listen = format!("tcp/{ADDR_A}:7447");
+    // TLS with mutual authentication, as a user sets it up: one command makes the run's
+    // files, each host names its own directory.
+    let certs = sa.0.join("certs");
+    let made = crate::util::hvacrl(
+        &sa.0,
+        &[
+            "tunnel",
+            "certs",
+            "--out",
+            certs.to_str().expect("utf-8"),
+            "--hosts",
+            &format!("{ADDR_A},{ADDR_B}"),
+        ],
+    );
+    assert!(made.status.success(), "{}", crate::util::stderr(&made));
+    let (tls_a, tls_b) = (
+        certs.join(ADDR_A).display().to_string(),
+        certs.join(ADDR_B).display().to_string(),
+    );
+    let listen = format!("{ADDR_A}:7447");
     let mut learner = start(
         &hosts.a,
         &dom_a,
@@ -208,7 +228,14 @@ fn a_worker_on_another_host_trains_through_the_tunnel() {
             &run,
             steps,
             "0",
-            &["--remote-workers", "1", "--listen", &listen],
+            &[
+                "--remote-workers",
+                "1",
+                "--listen",
+                &listen,
+                "--tls",
+                &tls_a,
+            ],
         ),
     );
     let workers_args = [
@@ -225,6 +252,8 @@ fn a_worker_on_another_host_trains_through_the_tunnel() {
         steps,
         "--connect",
         &listen,
+        "--tls",
+        &tls_b,
     ];
     let mut remote = start(&hosts.b, &dom_b, &sb.0, &workers_args);
     let dir_a = sa.0.join("runs").join(&run).join("masked-dqn-s0");
@@ -280,6 +309,7 @@ fn a_worker_on_another_host_trains_through_the_tunnel() {
     let l = &summary["learner"];
     assert!(l["consumed"].as_u64().unwrap_or(0) >= 3000, "{l}");
     assert_eq!(l["foreign_batches"], 0, "{l}");
+    assert_eq!(l["bad_batches"], 0, "{l}");
     let w0 = &l["workers"][0];
     assert_eq!(w0["worker_id"], 0, "{l}");
     assert!(w0["transitions"].as_u64().unwrap_or(0) > 0, "{l}");

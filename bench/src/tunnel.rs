@@ -54,8 +54,55 @@ fn free_port() -> Result<u16, String> {
         .map_err(|e| format!("no free loopback port: {e}"))
 }
 
+/// How the two tunnels of a benchmark meet, on the loopback.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Link {
+    /// Plaintext TCP.
+    Tcp,
+    /// QUIC (TLS 1.3 over UDP) with mutual authentication, what `--tls` uses: certificates
+    /// made for the run (`hvacrl_tunnel::make_certs`) as `hvacrl tunnel certs` makes them.
+    Quic,
+    /// Zenoh's TLS-over-TCP link, the same certificates.
+    TlsTcp,
+}
+
+impl Link {
+    fn protocol(self) -> &'static str {
+        match self {
+            Link::Tcp => "tcp",
+            Link::Quic => "quic",
+            Link::TlsTcp => "tls",
+        }
+    }
+
+    pub const ALL: [Link; 3] = [Link::Tcp, Link::Quic, Link::TlsTcp];
+}
+
+/// A run's TLS files for the two hosts of a benchmark (`127.0.0.1` listens, `localhost`
+/// connects), removed on drop.
+struct Certs {
+    root: std::path::PathBuf,
+}
+
+impl Certs {
+    fn new() -> Result<Certs, String> {
+        let root = std::env::temp_dir().join(unique("certs"));
+        hvacrl_tunnel::make_certs(&root, &["127.0.0.1".into(), "localhost".into()], 1)
+            .map_err(|e| e.to_string())?;
+        Ok(Certs { root })
+    }
+}
+
+impl Drop for Certs {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.root);
+    }
+}
+
 /// Two tunnels, in domains `a` (listening) and `b` (connecting), carrying the services
-/// `admit` accepts, until `stop`.
+/// `admit` accepts, until `stop`; over `link`.
+#[allow(clippy::too_many_arguments)]
 fn tunnels<'s>(
     scope: &'s std::thread::Scope<'s, '_>,
     a: &'s str,
@@ -64,14 +111,18 @@ fn tunnels<'s>(
     lim: &'s IpcLimits,
     admit: fn(&str, &str) -> bool,
     stop: &'s AtomicBool,
+    link: Link,
+    certs: Option<&Certs>,
 ) -> Result<(), String> {
     let port = free_port()?;
-    let addr = format!("tcp/127.0.0.1:{port}");
+    let addr = format!("{}/127.0.0.1:{port}", link.protocol());
+    let tls = |host: &str| certs.map(|c| c.root.join(host));
     for (domain, spec) in [
         (
             a,
             TunnelSpec {
                 listen: vec![addr.clone()],
+                tls: tls("127.0.0.1"),
                 ..TunnelSpec::default()
             },
         ),
@@ -79,6 +130,7 @@ fn tunnels<'s>(
             b,
             TunnelSpec {
                 connect: vec![addr.clone()],
+                tls: tls("localhost"),
                 ..TunnelSpec::default()
             },
         ),
@@ -89,9 +141,20 @@ fn tunnels<'s>(
                     .map_err(|e| e.to_string())
                     .and_then(|held| {
                         let n = node("tunnel", run, false).map_err(|e| e.to_string())?;
+                        let identity = hvacrl_tunnel::RunIdentity {
+                            run: run.to_string(),
+                            fingerprint: hvacrl_schema::schema_fingerprint(),
+                        };
                         let run = run.to_string();
-                        hvacrl_tunnel::run(n, &spec, move |s| admit(&run, s), stop, |_| {})
-                            .map_err(|e| e.to_string())?;
+                        hvacrl_tunnel::run(
+                            n,
+                            &spec,
+                            &identity,
+                            move |s| admit(&run, s),
+                            stop,
+                            |_| {},
+                        )
+                        .map_err(|e| e.to_string())?;
                         drop(held);
                         Ok(())
                     });
@@ -108,13 +171,19 @@ fn pipeline_services(run: &str, name: &str) -> bool {
     tunnelled_services(run).iter().any(|s| s == name)
 }
 
-/// Transitions/s from `publishers` workers on host B to the learner's receiver on A.
+/// Transitions/s from `publishers` workers on host B to the learner's receiver on A,
+/// over `link`.
 pub fn throughput(
     publishers: usize,
     batch: usize,
     window: u64,
     seconds: f64,
+    link: Link,
 ) -> Result<TransportPoint, String> {
+    let certs = match link {
+        Link::Quic | Link::TlsTcp => Some(Certs::new()?),
+        Link::Tcp => None,
+    };
     let (run, a, b) = (unique("tun"), unique("a"), unique("b"));
     let lim = IpcLimits {
         max_workers: publishers + 2,
@@ -130,7 +199,17 @@ pub fn throughput(
     })
     .map_err(|e| e.to_string())?;
     let out = std::thread::scope(|scope| -> Result<_, String> {
-        tunnels(scope, &a, &b, &run, &lim, pipeline_services, &stop)?;
+        tunnels(
+            scope,
+            &a,
+            &b,
+            &run,
+            &lim,
+            pipeline_services,
+            &stop,
+            link,
+            certs.as_ref(),
+        )?;
         for w in 0..publishers {
             let (s, run, b, lim) = (&s, &run, &b, &lim);
             scope.spawn(move || {
@@ -170,7 +249,7 @@ pub fn throughput(
     remove_domain(&a);
     remove_domain(&b);
     Ok(point(
-        &format!("tunnel (window {window})"),
+        &format!("tunnel {} (window {window})", link.protocol()),
         publishers,
         batch,
         &s,
@@ -232,7 +311,17 @@ pub fn round_trip(requests: usize, seconds: f64, tunnel: bool) -> Result<RoundTr
     let ready = AtomicBool::new(false);
     let mut times = std::thread::scope(|scope| -> Result<Vec<f64>, String> {
         if tunnel {
-            tunnels(scope, &a, &b, &run, &lim, ping_pong_services, &stop)?;
+            tunnels(
+                scope,
+                &a,
+                &b,
+                &run,
+                &lim,
+                ping_pong_services,
+                &stop,
+                Link::Tcp,
+                None,
+            )?;
         }
         // The echo on host A.
         let (run_e, a_e, stop_e) = (&run, &a, &stop);

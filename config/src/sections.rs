@@ -630,6 +630,10 @@ pub struct TunnelConfig {
     pub connect: Vec<String>,
     /// A Zenoh configuration file (JSON5) to start from; empty = none.
     pub zenoh_config: String,
+    /// This host's TLS directory (`hvacrl tunnel certs`); empty = none.
+    pub tls: String,
+    /// Allow plaintext endpoints off the loopback.
+    pub insecure: bool,
     /// Batches a remote worker keeps in flight beyond the learner's newest receipt.
     pub window_batches: u32,
 }

@@ -17,14 +17,24 @@ use crate::context::Context;
 use crate::pipeline::Layout;
 
 /// What every `hvacrl` process sets up before anything else: the default SIGPIPE (die
-/// quietly when stdout goes away, `hvacrl data report | head`, like other Unix tools) and
+/// quietly when stdout goes away, `hvacrl data report | head`, like other Unix tools),
+/// except in a process that holds network connections (`networked`: a tunnel), where a
+/// peer that closes its end while Zenoh writes to it (`writev`, which has no
+/// `MSG_NOSIGNAL`) would otherwise kill the process instead of failing that write; and
 /// glibc's allocator thresholds. Call it first thing in `main`, before any thread starts.
-pub fn prepare_process() {
+pub fn prepare_process(networked: bool) {
     #[cfg(unix)]
-    // SAFETY: restoring the default SIGPIPE disposition before any thread starts or any
-    // output is written; no Rust state depends on the handler.
+    // SAFETY: setting the SIGPIPE disposition before any thread starts or any output is
+    // written; no Rust state depends on the handler.
     unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        libc::signal(
+            libc::SIGPIPE,
+            if networked {
+                libc::SIG_IGN
+            } else {
+                libc::SIG_DFL
+            },
+        );
     }
     // Keep freed memory in the heap: candle allocates and frees tensors of several MB per
     // op, and glibc's default (mmap above 128 KiB, trim on free) turned every one into
@@ -270,6 +280,12 @@ pub fn tunnel_args(spec: &TunnelSpec) -> Vec<String> {
     }
     if let Some(f) = &spec.zenoh_config {
         v.extend(["--zenoh-config".to_string(), f.display().to_string()]);
+    }
+    if let Some(d) = &spec.tls {
+        v.extend(["--tls".to_string(), d.display().to_string()]);
+    }
+    if spec.insecure {
+        v.push("--insecure".to_string());
     }
     v
 }

@@ -72,8 +72,9 @@ pub enum BenchCmd {
     /// processes and in one process, with the transport's share of worker CPU.
     /// What the tunnel to other hosts adds over local shared memory: transitions/s from
     /// publishers in one iceoryx2 domain to the learner's receiver in another, through two
-    /// tunnels and Zenoh over loopback TCP, and mask-sized round trips through it and
-    /// within one domain.
+    /// tunnels and Zenoh over the loopback (plaintext TCP; QUIC, what --tls uses, and TLS
+    /// over TCP, both with mutual authentication), and mask-sized round trips through it
+    /// (TCP) and within one domain.
     Tunnel {
         /// Timed seconds per point.
         #[arg(long, default_value_t = 3.0)]
@@ -414,9 +415,11 @@ fn bench_tunnel(
     let queue = (cfg.pipeline.queue_batches as usize).max(4);
     let mut throughput = Vec::new();
     for &b in batches {
-        let local = bp::iceoryx2(1, b, queue, seconds).map_err(anyhow::Error::msg)?;
-        let tunnel = bt::throughput(1, b, window, seconds).map_err(anyhow::Error::msg)?;
-        for p in [&local, &tunnel] {
+        let mut points = vec![bp::iceoryx2(1, b, queue, seconds).map_err(anyhow::Error::msg)?];
+        for link in bt::Link::ALL {
+            points.push(bt::throughput(1, b, window, seconds, link).map_err(anyhow::Error::msg)?);
+        }
+        for p in &points {
             if !json {
                 eprintln!(
                     "{:>20}, batches of {:>3}: {:>10.0} transitions/s ({:>6.0} MB/s), publisher {:.3} µs/transition, subscriber {:.3} µs/transition, {} held back",
@@ -430,8 +433,7 @@ fn bench_tunnel(
                 );
             }
         }
-        throughput.push(local);
-        throughput.push(tunnel);
+        throughput.extend(points);
     }
     let mut rtt = Vec::new();
     for requests in [1usize, 8, 64] {

@@ -7,8 +7,15 @@
 //! host. iceoryx2 0.10's link carries publish/subscribe and event services only, not
 //! request/response: a remote host runs its own mask service.
 //!
-//! Zenoh is configured from the endpoints given (`listen`, `connect`), with multicast
-//! scouting off (peers are named, never searched for on the network) and blocking
+//! Who may join: with a host's TLS files ([`tls`], `--tls DIR`) Zenoh's TLS link runs with
+//! mutual authentication, so only peers holding a certificate of the run's CA connect;
+//! plaintext endpoints off the loopback are refused unless the caller says `insecure`
+//! ([`tls::check_endpoints`]). Peers of another run id or schema that did connect are
+//! named in the log and their services never bridged ([`refusals`]).
+//!
+//! Zenoh is configured from the endpoints given (`listen`, `connect`; nothing else is
+//! listened on, where Zenoh's default would open a TCP port on every interface), with
+//! multicast scouting off (peers are named, never searched for on the network) and blocking
 //! congestion control on the tunnel's channels, so a slow network holds the publishers
 //! back instead of dropping samples. A lost connection is re-established by Zenoh; the
 //! link's bridges stay open meanwhile, so neither side restarts.
@@ -22,6 +29,12 @@ use iceoryx2::service::service_name::ServiceName;
 use iceoryx2_integrations_zenoh_link_carrier::ZenohCarrier;
 use iceoryx2_link::Link;
 use iceoryx2_link_tunnel::Tunnel;
+
+pub mod refusals;
+pub mod tls;
+
+pub use refusals::{refusal_layer, refused_connections};
+pub use tls::{make_certs, TlsFiles};
 
 /// Why a tunnel could not start or stopped.
 #[derive(Debug, thiserror::Error)]
@@ -43,6 +56,11 @@ pub struct TunnelSpec {
     pub connect: Vec<String>,
     /// A Zenoh configuration file (JSON5) to start from; the endpoints above are added.
     pub zenoh_config: Option<PathBuf>,
+    /// This host's TLS directory (`hvacrl tunnel certs`: `ca.pem`, `cert.pem`, `key.pem`):
+    /// TLS with mutual authentication, `HOST:PORT` endpoints meaning `quic/HOST:PORT`.
+    pub tls: Option<PathBuf>,
+    /// Allow plaintext endpoints off the loopback (warned about on every start).
+    pub insecure: bool,
 }
 
 impl TunnelSpec {
@@ -52,27 +70,56 @@ impl TunnelSpec {
     }
 }
 
-/// A Zenoh endpoint from what a user typed: `tcp/HOST:PORT` as is, `HOST:PORT` as TCP.
-pub fn endpoint(text: &str) -> Result<String, TunnelError> {
+/// A Zenoh endpoint from what a user typed: `PROTO/HOST:PORT` as is; `HOST:PORT` as QUIC
+/// (TLS 1.3 over UDP, [`tls::SECURE_PROTOCOL`]) with TLS files (`tls`), as TCP without.
+pub fn endpoint(text: &str, tls: bool) -> Result<String, TunnelError> {
     let t = text.trim();
     let e = if t.contains('/') {
         t.to_string()
+    } else if tls {
+        format!("{}/{t}", tls::SECURE_PROTOCOL)
     } else {
         format!("tcp/{t}")
     };
     e.parse::<zenoh::config::EndPoint>().map_err(|err| {
         TunnelError::Config(format!(
-            "{text:?} is not a Zenoh endpoint ({err}); expected e.g. tcp/10.0.0.2:7447 or 10.0.0.2:7447"
+            "{text:?} is not a Zenoh endpoint ({err}); expected e.g. quic/10.0.0.2:7447 or 10.0.0.2:7447"
         ))
     })?;
     Ok(e)
 }
 
+/// Every endpoint string in a Zenoh setting's JSON (a list, or lists per mode).
+fn endpoints_in(json: &str) -> Vec<String> {
+    fn walk(v: &serde_json::Value, out: &mut Vec<String>) {
+        match v {
+            serde_json::Value::String(s) => out.push(s.clone()),
+            serde_json::Value::Array(a) => a.iter().for_each(|x| walk(x, out)),
+            serde_json::Value::Object(o) => o.values().for_each(|x| walk(x, out)),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    if let Ok(v) = serde_json::from_str::<serde_json::Value>(json) {
+        walk(&v, &mut out);
+    }
+    out
+}
+
+/// A tunnel's Zenoh configuration, checked.
+pub struct Plan {
+    pub zenoh: zenoh::Config,
+    /// Plaintext endpoints off the loopback that `insecure` let through.
+    pub exposed: Vec<String>,
+}
+
 /// Key expressions of the Zenoh carrier's sample channels.
 const CHANNELS: &str = "iox2/v1/channel/**";
 
-/// The Zenoh configuration of a tunnel.
-pub fn zenoh_config(spec: &TunnelSpec) -> Result<zenoh::Config, TunnelError> {
+/// The Zenoh configuration of a tunnel, refused when it would listen on or connect to a
+/// plaintext endpoint off the loopback without `insecure`, or name TLS files that are not
+/// there.
+pub fn plan(spec: &TunnelSpec) -> Result<Plan, TunnelError> {
     if spec.is_empty() {
         return Err(TunnelError::Config(
             "a tunnel needs --listen ADDR or --connect ADDR (or [tunnel] listen / connect, or a zenoh_config file)"
@@ -92,10 +139,11 @@ pub fn zenoh_config(spec: &TunnelSpec) -> Result<zenoh::Config, TunnelError> {
         c.insert_json5(key, &value)
             .map_err(|e| TunnelError::Config(format!("Zenoh setting {key} = {value}: {e}")))
     };
+    let tls = spec.tls.as_deref().map(TlsFiles::in_dir);
     let list = |v: &[String]| -> Result<String, TunnelError> {
         let quoted: Result<Vec<String>, TunnelError> = v
             .iter()
-            .map(|e| Ok(format!("{:?}", endpoint(e)?)))
+            .map(|e| Ok(format!("{:?}", endpoint(e, tls.is_some())?)))
             .collect();
         Ok(format!("[{}]", quoted?.join(",")))
     };
@@ -104,19 +152,55 @@ pub fn zenoh_config(spec: &TunnelSpec) -> Result<zenoh::Config, TunnelError> {
         // Peers are named, not searched for: nothing goes to the network's multicast group.
         set(&mut c, "scouting/multicast/enabled", "false".into())?;
     }
-    if !spec.listen.is_empty() {
+    // Only what was asked for is listened on: Zenoh's own default (a peer listens on
+    // tcp/[::]:0, every interface) would open a plaintext port even on a host that only
+    // connects.
+    if !spec.listen.is_empty() || spec.zenoh_config.is_none() {
         set(&mut c, "listen/endpoints", list(&spec.listen)?)?;
     }
     if !spec.connect.is_empty() {
         set(&mut c, "connect/endpoints", list(&spec.connect)?)?;
     }
+    if let Some(f) = &tls {
+        f.check()?;
+        let path = |p: &std::path::Path| format!("{:?}", p.display().to_string());
+        let link = "transport/link/tls";
+        set(&mut c, &format!("{link}/root_ca_certificate"), path(&f.ca))?;
+        for side in ["listen", "connect"] {
+            set(&mut c, &format!("{link}/{side}_certificate"), path(&f.cert))?;
+            set(&mut c, &format!("{link}/{side}_private_key"), path(&f.key))?;
+        }
+        // Both ends show a certificate of the run's CA, and the one connecting checks that
+        // the listener's names the host it meant to reach.
+        set(&mut c, &format!("{link}/enable_mtls"), "true".into())?;
+        set(
+            &mut c,
+            &format!("{link}/verify_name_on_connect"),
+            "true".into(),
+        )?;
+    }
+    let mut endpoints = Vec::new();
+    for key in ["listen/endpoints", "connect/endpoints"] {
+        if let Ok(j) = c.get_json(key) {
+            endpoints.extend(endpoints_in(&j));
+        }
+    }
+    let exposed = tls::check_endpoints(&endpoints, tls.as_ref(), spec.insecure)?;
     // A full network holds the sender back rather than dropping samples.
     set(
         &mut c,
         "qos/publication",
         format!(r#"[{{ key_exprs: ["{CHANNELS}"], config: {{ congestion_control: "block" }} }}]"#),
     )?;
-    Ok(c)
+    Ok(Plan { zenoh: c, exposed })
+}
+
+/// Who a tunnel is: the pipeline run it carries and the schema of its build. Peers that
+/// say otherwise are named in the log and their services never bridged.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunIdentity {
+    pub run: String,
+    pub fingerprint: u64,
 }
 
 /// What a running tunnel reports, about once a second.
@@ -132,6 +216,9 @@ pub struct TunnelStatus {
     pub propagation_errors: u64,
     /// Zenoh peers this tunnel is connected to now.
     pub peers: usize,
+    /// Connections TLS refused, and authenticated peers of another run or schema seen.
+    pub refused_connections: u64,
+    pub foreign_peers: u64,
 }
 
 /// Set (with `IOX2_LOG_LEVEL=Trace`) to log what every bridge moved in each round.
@@ -148,17 +235,41 @@ const MIN_NAP: Duration = Duration::from_micros(50);
 pub fn run(
     node: Node<ipc::Service>,
     spec: &TunnelSpec,
+    identity: &RunIdentity,
     admit: impl Fn(&str) -> bool + 'static,
     stop: &AtomicBool,
     mut status: impl FnMut(&TunnelStatus),
 ) -> Result<(), TunnelError> {
-    let zcfg = zenoh_config(spec)?;
-    let session = {
-        use zenoh::Wait;
-        zenoh::open(zcfg)
-            .wait()
-            .map_err(|e| TunnelError::Zenoh(format!("cannot open a session: {e}")))?
-    };
+    use zenoh::Wait;
+    let plan = plan(spec)?;
+    if !plan.exposed.is_empty() {
+        let w = tls::insecure_warning(&plan.exposed);
+        tracing::warn!("{w}");
+        eprintln!("{w}");
+    }
+    let session = zenoh::open(plan.zenoh)
+        .wait()
+        .map_err(|e| TunnelError::Zenoh(format!("cannot open a session: {e}")))?;
+    // Who this tunnel is, for its peers; and who they are.
+    let own = refusals::token_key(&identity.run, identity.fingerprint);
+    let _token = session
+        .liveliness()
+        .declare_token(own.as_str())
+        .wait()
+        .map_err(|e| TunnelError::Zenoh(format!("cannot declare the run's token {own}: {e}")))?;
+    let (seen_tx, seen_rx) = std::sync::mpsc::channel::<String>();
+    let _peers = session
+        .liveliness()
+        .declare_subscriber(format!("{}/**", refusals::TOKENS))
+        .history(true)
+        .callback(move |sample| {
+            if sample.kind() == zenoh::sample::SampleKind::Put {
+                let _ = seen_tx.send(sample.key_expr().as_str().to_string());
+            }
+        })
+        .wait()
+        .map_err(|e| TunnelError::Zenoh(format!("cannot watch the peers' tokens: {e}")))?;
+    let mut named = std::collections::HashSet::new();
     let carrier = ZenohCarrier::open(session.clone())
         .map_err(|e| TunnelError::Zenoh(format!("cannot start the carrier: {e}")))?;
     let config = node.config().clone();
@@ -188,12 +299,26 @@ pub fn run(
             s.propagation_errors += 1;
         }
         s.rounds += 1;
+        while let Ok(key) = seen_rx.try_recv() {
+            if key == own || !named.insert(key.clone()) {
+                continue;
+            }
+            s.foreign_peers += 1;
+            let who = match refusals::parse_token(&key) {
+                Some((run, fp)) => format!("run {run:?} (schema fingerprint {fp:#018x})"),
+                None => format!("an unreadable identity {key:?}"),
+            };
+            let m = format!(
+                "tunnel: refused a peer of {who}: this tunnel carries run {:?} (schema fingerprint {:#018x}); none of its services are bridged. Start both hosts with the same --run and the same hvacrl build",
+                identity.run, identity.fingerprint
+            );
+            tracing::warn!("{m}");
+            eprintln!("{m}");
+        }
         if last_status.elapsed() >= Duration::from_secs(1) {
             s.bridged = !link.bridges().empty();
-            s.peers = {
-                use zenoh::Wait;
-                session.info().peers_zid().wait().count()
-            };
+            s.peers = session.info().peers_zid().wait().count();
+            s.refused_connections = refused_connections();
             status(&s);
             last_status = Instant::now();
         }
@@ -214,17 +339,26 @@ mod tests {
 
     #[test]
     fn endpoints_take_tcp_by_default_and_bad_ones_are_named() {
-        assert_eq!(endpoint("10.0.0.2:7447").unwrap(), "tcp/10.0.0.2:7447");
-        assert_eq!(endpoint("udp/[::1]:7447").unwrap(), "udp/[::1]:7447");
-        let e = endpoint("nonsense/").unwrap_err().to_string();
+        assert_eq!(
+            endpoint("10.0.0.2:7447", false).unwrap(),
+            "tcp/10.0.0.2:7447"
+        );
+        assert_eq!(
+            endpoint("10.0.0.2:7447", true).unwrap(),
+            "quic/10.0.0.2:7447"
+        );
+        assert_eq!(
+            endpoint("tls/10.0.0.2:7447", true).unwrap(),
+            "tls/10.0.0.2:7447"
+        );
+        assert_eq!(endpoint("udp/[::1]:7447", true).unwrap(), "udp/[::1]:7447");
+        let e = endpoint("nonsense/", false).unwrap_err().to_string();
         assert!(e.contains("\"nonsense/\"") && e.contains("expected"), "{e}");
     }
 
     #[test]
     fn a_tunnel_without_endpoints_is_refused() {
-        let e = zenoh_config(&TunnelSpec::default())
-            .unwrap_err()
-            .to_string();
+        let e = plan(&TunnelSpec::default()).err().unwrap().to_string();
         assert!(e.contains("--listen") && e.contains("--connect"), "{e}");
     }
 
@@ -233,9 +367,9 @@ mod tests {
         let spec = TunnelSpec {
             listen: vec!["127.0.0.1:17447".into()],
             connect: vec!["tcp/127.0.0.1:17448".into()],
-            zenoh_config: None,
+            ..TunnelSpec::default()
         };
-        let c = zenoh_config(&spec).unwrap();
+        let c = plan(&spec).ok().unwrap().zenoh;
         let get = |k: &str| c.get_json(k).unwrap();
         assert_eq!(get("scouting/multicast/enabled"), "false");
         assert!(get("listen/endpoints").contains("tcp/127.0.0.1:17447"));
@@ -245,5 +379,54 @@ mod tests {
             "{}",
             get("qos/publication")
         );
+    }
+
+    /// A tunnel that only connects listens on nothing (Zenoh's default would listen on
+    /// tcp/[::]:0), and plaintext off the loopback is refused unless asked for.
+    #[test]
+    fn nothing_is_listened_on_unasked_and_plaintext_stays_on_the_loopback() {
+        let connect_only = TunnelSpec {
+            connect: vec!["127.0.0.1:17448".into()],
+            ..TunnelSpec::default()
+        };
+        let c = plan(&connect_only).ok().unwrap().zenoh;
+        assert_eq!(c.get_json("listen/endpoints").unwrap(), "[]");
+        let open = TunnelSpec {
+            listen: vec!["0.0.0.0:17447".into()],
+            ..TunnelSpec::default()
+        };
+        let e = plan(&open).err().unwrap().to_string();
+        assert!(
+            e.contains("tcp/0.0.0.0:17447") && e.contains("--insecure"),
+            "{e}"
+        );
+        let p = plan(&TunnelSpec {
+            insecure: true,
+            ..open
+        })
+        .ok()
+        .unwrap();
+        assert_eq!(p.exposed, vec!["tcp/0.0.0.0:17447".to_string()]);
+    }
+
+    /// With a host's TLS files, HOST:PORT means QUIC (TLS 1.3) with mutual authentication.
+    #[test]
+    fn tls_files_turn_on_mutual_authentication() {
+        let out = std::env::temp_dir().join(format!("hvacrl-tunnel-tls-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let dirs = make_certs(&out, &["10.0.0.1".into()], 1).unwrap();
+        let spec = TunnelSpec {
+            listen: vec!["0.0.0.0:17447".into()],
+            tls: Some(dirs[0].clone()),
+            ..TunnelSpec::default()
+        };
+        let p = plan(&spec).ok().unwrap();
+        assert!(p.exposed.is_empty());
+        let get = |k: &str| p.zenoh.get_json(k).unwrap();
+        assert!(get("listen/endpoints").contains("quic/0.0.0.0:17447"));
+        assert_eq!(get("transport/link/tls/enable_mtls"), "true");
+        assert!(get("transport/link/tls/root_ca_certificate").contains("ca.pem"));
+        assert!(get("transport/link/tls/connect_private_key").contains("key.pem"));
+        let _ = std::fs::remove_dir_all(&out);
     }
 }

@@ -181,6 +181,19 @@ impl Receipts {
                     let t = s.payload();
                     let i = 1 + 2 * worker as usize;
                     if t.first() == Some(&self.run_tag) && i + 1 < t.len() {
+                        if t[i] == REFUSED {
+                            return Err(PipeError::Invalid(format!(
+                                "the learner refuses worker {worker}'s batches: {}; every host of a run needs the same hvacrl build",
+                                if t[i + 1] == Refusal::Schema as u64 {
+                                    format!(
+                                        "this build's schema fingerprint {:#018x} is not the learner's",
+                                        hvacrl_schema::schema_fingerprint()
+                                    )
+                                } else {
+                                    format!("reason {}", t[i + 1])
+                                }
+                            )));
+                        }
                         let acked = Some((t[i], t[i + 1]));
                         if acked != self.acked {
                             self.acked = acked;
@@ -360,12 +373,30 @@ struct RemoteInbox {
     last_receipt: std::time::Instant,
 }
 
-/// Record batch `h` in the next receipt.
+/// A receipt's generation entry that says the learner refuses the worker's batches; the
+/// next entry says why ([`Refusal`]).
+const REFUSED: u64 = u64::MAX;
+
+/// Why a learner refuses a remote worker's batches, as its receipts say.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u64)]
+enum Refusal {
+    /// Its build's schema fingerprint is not the learner's.
+    Schema = 1,
+}
+
+/// Record batch `h` in the next receipt: where its worker stands, or that the learner
+/// refuses it (a build of another schema).
 fn note(table: &mut [u64], unacked: &mut bool, h: &TransitionBatchHeader) {
     let i = 1 + 2 * h.worker_id as usize;
     if h.run_tag == table[0] && i + 1 < table.len() {
-        table[i] = h.generation as u64;
-        table[i + 1] = h.seq + 1;
+        if h.schema_fingerprint != hvacrl_schema::schema_fingerprint() {
+            table[i] = REFUSED;
+            table[i + 1] = Refusal::Schema as u64;
+        } else {
+            table[i] = h.generation as u64;
+            table[i + 1] = h.seq + 1;
+        }
         *unacked = true;
     }
 }
@@ -761,5 +792,17 @@ mod tests {
         assert_eq!(tx.send(&restarted, &batch).unwrap(), Delivery::Delivered);
         restarted.seq = 3;
         assert_eq!(tx.send(&restarted, &batch).unwrap(), Delivery::Full);
+        // A batch of another build's schema: the learner refuses it, and its receipts say
+        // so, so the worker stops with the reason instead of waiting.
+        let mut foreign = header(&run, 1);
+        foreign.generation = 8;
+        foreign.schema_fingerprint ^= 1;
+        assert_eq!(tx.send(&foreign, &batch).unwrap(), Delivery::Delivered);
+        while rx.receive(&mut |_, _| {}).unwrap() {}
+        let e = tx.send(&header(&run, 2), &batch).unwrap_err().to_string();
+        assert!(
+            e.contains("refuses worker 1") && e.contains("schema fingerprint"),
+            "{e}"
+        );
     }
 }

@@ -337,6 +337,7 @@ pub struct Finished {
 pub fn train(ctx: &Context, a: &TrainPlan, obs: &dyn Observer) -> Result<Option<Finished>> {
     let started = Instant::now();
     let seeds = parse_seeds(&a.seeds)?;
+    check_tunnel(ctx, a, &seeds, obs)?;
     if a.folds > 1 {
         if a.pipeline.wanted() {
             bail!("--folds trains in the one-environment loop: the pipeline's worker processes read the configured split, not the fold's (drop --workers/--one-process/--processes)");
@@ -410,6 +411,32 @@ pub fn train(ctx: &Context, a: &TrainPlan, obs: &dyn Observer) -> Result<Option<
 
 /// The report's notes on a run's setup: the task, the mask source and schedule, the DQN
 /// learners and their teacher.
+/// Refuse a tunnel that would be wrong before anything is trained: one without remote
+/// workers, one for several algorithms or seeds, one that would listen on or connect to
+/// plaintext off the loopback without `--insecure` (which is warned about), one whose TLS
+/// files are not there.
+fn check_tunnel(ctx: &Context, a: &TrainPlan, seeds: &[u64], obs: &dyn Observer) -> Result<()> {
+    let t = &a.tunnel;
+    if a.pipeline.remote_workers.is_none() {
+        if !t.is_empty() {
+            bail!("--listen / --connect / --zenoh-config / --tls / --insecure set up a tunnel for --remote-workers K; without remote workers nothing would use it");
+        }
+        return Ok(());
+    }
+    if seeds.len() > 1 || a.algos.len() > 1 {
+        bail!(
+            "--remote-workers trains one algorithm and one seed per run (each needs its own tunnel and port); got algorithms {:?} and seeds {seeds:?}",
+            a.algos.iter().map(|al| al.name()).collect::<Vec<_>>()
+        );
+    }
+    let cfg = ctx.config()?;
+    let plan = hvacrl_tunnel::plan(&t.spec(&cfg))?;
+    if !plan.exposed.is_empty() {
+        obs.say(&hvacrl_tunnel::tls::insecure_warning(&plan.exposed));
+    }
+    Ok(())
+}
+
 fn run_notes(s: &Setup, a: &TrainPlan, seeds: &[u64], steps: u64) -> Vec<String> {
     let mut notes = Vec::new();
     let source_note = match s.mask_name.as_str() {
@@ -536,16 +563,6 @@ fn train_split(
         eval_seeds: 1,
         reference: Some(tuned.best().params),
     };
-    let t = &a.tunnel;
-    if a.pipeline.remote_workers.is_none() && !t.is_empty() {
-        bail!("--listen / --connect / --zenoh-config set up a tunnel for --remote-workers K; without remote workers nothing would use it");
-    }
-    if a.pipeline.remote_workers.is_some() && (seeds.len() > 1 || a.algos.len() > 1) {
-        bail!(
-            "--remote-workers trains one algorithm and one seed per run (each needs its own tunnel and port); got algorithms {:?} and seeds {seeds:?}",
-            a.algos.iter().map(|al| al.name()).collect::<Vec<_>>()
-        );
-    }
     for &algo in &a.algos {
         if a.pipeline.wanted() && seeds.len() > 1 && algo.pg().is_none() {
             // Seeds side by side, one `hvacrl train` child each.

@@ -83,12 +83,20 @@ pub struct TunnelRequest {
     pub connect: Vec<String>,
     /// A Zenoh configuration file (JSON5) to start from.
     pub zenoh_config: Option<PathBuf>,
+    /// This host's TLS directory (`hvacrl tunnel certs`).
+    pub tls: Option<PathBuf>,
+    /// Allow plaintext endpoints off the loopback.
+    pub insecure: bool,
 }
 
 impl TunnelRequest {
     /// Whether anything was asked for.
     pub fn is_empty(&self) -> bool {
-        self.listen.is_empty() && self.connect.is_empty() && self.zenoh_config.is_none()
+        self.listen.is_empty()
+            && self.connect.is_empty()
+            && self.zenoh_config.is_none()
+            && self.tls.is_none()
+            && !self.insecure
     }
 
     /// The request, or the config's `[tunnel]` where it does not say where to meet.
@@ -110,6 +118,11 @@ impl TunnelRequest {
                 .zenoh_config
                 .clone()
                 .or_else(|| (!t.zenoh_config.is_empty()).then(|| PathBuf::from(&t.zenoh_config))),
+            tls: self
+                .tls
+                .clone()
+                .or_else(|| (!t.tls.is_empty()).then(|| PathBuf::from(&t.tls))),
+            insecure: self.insecure || t.insecure,
         }
     }
 }

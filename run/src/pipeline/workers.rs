@@ -163,7 +163,10 @@ pub fn run_remote_workers(ctx: &Context, a: &RemoteWorkersSpec, obs: &dyn Observ
         );
     }
     let spec = a.tunnel.spec(&cfg);
-    hvacrl_tunnel::zenoh_config(&spec)?;
+    let plan = hvacrl_tunnel::plan(&spec)?;
+    if !plan.exposed.is_empty() {
+        obs.say(&hvacrl_tunnel::tls::insecure_warning(&plan.exposed));
+    }
     let count = a.count.unwrap_or(cfg.pipeline.workers);
     let run_id = run_id(&a.run, a.algo.name(), a.seed);
     let dir = crate::experiment::run_dir(&cfg, &a.run)?.join(format!(
