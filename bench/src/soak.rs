@@ -568,11 +568,20 @@ pub fn soak(ctx: &Context, a: &SoakSpec, obs: &dyn Observer) -> Result<Soaked> {
     summary.left_shm = shm;
     summary.left_iceoryx2 = iox;
     if !summary.left_shm.is_empty() || !summary.left_iceoryx2.is_empty() {
+        let named = |v: &[String]| {
+            let mut n: Vec<&str> = v.iter().take(8).map(String::as_str).collect();
+            if v.len() > 8 {
+                n.push("…");
+            }
+            n.join(", ")
+        };
         summary.failures.push(format!(
-            "left behind: {} file(s) in /dev/shm, {} in {}",
+            "left behind: {} file(s) in /dev/shm ({}), {} in {} ({})",
             summary.left_shm.len(),
+            named(&summary.left_shm),
             summary.left_iceoryx2.len(),
-            iox_root.display()
+            iox_root.display(),
+            named(&summary.left_iceoryx2)
         ));
     }
     hvacrl_ipc::remove_domain(&domain);
