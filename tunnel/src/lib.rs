@@ -243,9 +243,8 @@ pub fn run(
     use zenoh::Wait;
     let plan = plan(spec)?;
     if !plan.exposed.is_empty() {
-        let w = tls::insecure_warning(&plan.exposed);
-        tracing::warn!("{w}");
-        eprintln!("{w}");
+        // Printed whatever the log filter: it is said on every start.
+        eprintln!("{}", tls::insecure_warning(&plan.exposed));
     }
     let session = zenoh::open(plan.zenoh)
         .wait()
@@ -312,7 +311,6 @@ pub fn run(
                 "tunnel: refused a peer of {who}: this tunnel carries run {:?} (schema fingerprint {:#018x}); none of its services are bridged. Start both hosts with the same --run and the same hvacrl build",
                 identity.run, identity.fingerprint
             );
-            tracing::warn!("{m}");
             eprintln!("{m}");
         }
         if last_status.elapsed() >= Duration::from_secs(1) {
