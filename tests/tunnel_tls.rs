@@ -289,6 +289,14 @@ fn only_peers_with_a_certificate_of_the_runs_ca_join() {
         "the other-CA and certificate-less peers are named: {log}"
     );
     assert!(
+        log.contains("peer sent no certificates"),
+        "the certificate-less peer's reason: {log}"
+    );
+    assert!(
+        log.contains("invalid peer certificate"),
+        "the other CA's certificate's reason: {log}"
+    );
+    assert!(
         log.contains(&format!("refused a peer of run {other_run:?}")),
         "the peer of another run is named: {log}"
     );

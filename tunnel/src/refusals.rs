@@ -31,7 +31,12 @@ const ZENOH_ACCEPT_HINT: &str = " Hint: increase the system open file limit.";
 /// The reason of a refused connection, from a warning of Zenoh's TLS or QUIC link.
 fn refusal(message: &str) -> Option<&str> {
     let why = message.strip_suffix(ZENOH_ACCEPT_HINT)?;
-    Some(why.strip_suffix('.').unwrap_or(why))
+    let why = why.strip_suffix('.').unwrap_or(why);
+    // Zenoh's errors end with the source file and line they were made at; not the peer's.
+    Some(match why.rfind(" at /") {
+        Some(i) if why[i..].contains(".rs:") => &why[..i],
+        _ => why,
+    })
 }
 
 struct Message(String);
@@ -126,6 +131,10 @@ mod tests {
         assert_eq!(
             refusal("QUIC acceptor failed: ConnectionLost(x) Hint: increase the system open file limit."),
             Some("QUIC acceptor failed: ConnectionLost(x)")
+        );
+        assert_eq!(
+            refusal("QUIC acceptor failed: TransportError(Error { reason: \"peer sent no certificates\" }) at /root/.cargo/registry/src/x/zenoh-link-commons-1.10.2/src/quic/unicast.rs:686 Hint: increase the system open file limit."),
+            Some("QUIC acceptor failed: TransportError(Error { reason: \"peer sent no certificates\" })")
         );
         assert_eq!(refusal("Error getting client cert common name: x"), None);
     }
