@@ -76,7 +76,7 @@ impl LmArgs {
 /// Where a tunnel meets its peers (over `[tunnel]` of the config).
 #[derive(Args, Debug, Clone, Default)]
 pub struct TunnelFlags {
-    /// Zenoh endpoint to listen on for peers, e.g. 0.0.0.0:7447 (HOST:PORT means TLS with
+    /// Zenoh endpoint to listen on for peers, e.g. 0.0.0.0:7447 (HOST:PORT means QUIC with
     /// --tls, TCP without);
     /// repeatable [default: `[tunnel] listen`].
     #[arg(long, value_name = "ADDR")]
@@ -89,8 +89,8 @@ pub struct TunnelFlags {
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
     /// This host's TLS directory from `hvacrl tunnel certs` (ca.pem, cert.pem, key.pem):
-    /// TLS with mutual authentication; HOST:PORT endpoints become tls/HOST:PORT
-    /// [default: `[tunnel] tls`].
+    /// TLS 1.3 with mutual authentication; HOST:PORT endpoints become quic/HOST:PORT (name
+    /// tls/HOST:PORT for TLS over TCP) [default: `[tunnel] tls`].
     #[arg(long, value_name = "DIR")]
     pub tls: Option<PathBuf>,
     /// Allow plaintext, unauthenticated endpoints off the loopback (warned about on every

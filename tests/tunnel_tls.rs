@@ -35,11 +35,31 @@ fn limits() -> IpcLimits {
     )
 }
 
+/// A loopback port free for TCP and UDP (QUIC listens on UDP).
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free loopback port")
+    for _ in 0..100 {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map(|a| a.port())
+            .expect("a free loopback port");
+        if std::net::UdpSocket::bind(("127.0.0.1", port)).is_ok() {
+            return port;
+        }
+    }
+    panic!("no loopback port free for both TCP and UDP");
+}
+
+/// Wait until `b`'s log holds `what` (30 s at most).
+fn logged(b: &Background, what: &str) {
+    let t = Instant::now();
+    while !b.stderr().contains(what) {
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "no {what:?} within 30 s: {}",
+            b.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
 }
 
 /// `hvacrl tunnel --run RUN …` in domain `domain`.
@@ -206,6 +226,8 @@ fn only_peers_with_a_certificate_of_the_runs_ca_join() {
             ours.join("127.0.0.1").to_str().expect("utf-8"),
         ],
     );
+    // Its session is open (and listening) once it reports its peers.
+    logged(&a, "peer(s) connected");
     // Three hvacrl peers that must not join, each a host with its remote workers.
     let other_run = unique("tls-other");
     let plain = format!("tcp/{addr}");
@@ -264,7 +286,19 @@ fn only_peers_with_a_certificate_of_the_runs_ca_join() {
             use zenoh::Wait;
             zenoh::open(zc).wait().expect("a Zenoh session")
         };
-        let got = take(&mut rx, Duration::from_secs(6), |_| false);
+        // Until every refusal is in the log (Zenoh retries a failed connection after 1, 2,
+        // 4 s), then 2 s more: whatever they sent had time to arrive.
+        let t = Instant::now();
+        let mut got = Vec::new();
+        let named = |log: &str| {
+            log.contains("peer sent no certificates")
+                && log.contains("invalid peer certificate")
+                && log.contains("refused a peer of run")
+        };
+        while t.elapsed() < Duration::from_secs(40) && !named(&a.stderr()) {
+            got.extend(take(&mut rx, Duration::from_millis(200), |_| false));
+        }
+        got.extend(take(&mut rx, Duration::from_secs(2), |_| false));
         let stranger_peers = {
             use zenoh::Wait;
             stranger.info().peers_zid().wait().count()
@@ -314,6 +348,8 @@ fn only_peers_with_a_certificate_of_the_runs_ca_join() {
             ours.join("localhost").to_str().expect("utf-8"),
         ],
     );
+    // As a remote worker, which acts only once the learner's policy came through.
+    linked(&[&b]);
     let stop = AtomicBool::new(false);
     let got = std::thread::scope(|scope| {
         scope.spawn(|| publish(&dom_b, &run, 20, &stop));

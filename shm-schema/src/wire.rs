@@ -29,7 +29,7 @@ pub struct Transition {
     pub next_mask: u32,
     /// Environment id, unique across workers of one run.
     pub env_id: u32,
-    /// Minute of the day at which the step ended, 0..1440.
+    /// Minute of the day at which the step ended, 0..=1440 (1440: a day that ends at midnight).
     pub step: u32,
     /// Joint action index, 0..16384.
     pub action: u16,

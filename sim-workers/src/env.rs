@@ -355,18 +355,27 @@ impl Env {
     }
 
     /// The lowest reward one control step can give on this environment's days: every
-    /// occupant at 100 % PPD while the HVAC draws its most ([`Building::rated_kw`] at the
-    /// hottest recorded minute). Rewards lie in `[reward_floor(), 0]`; the learner refuses
-    /// a transition outside it.
+    /// occupant at 100 % PPD while the HVAC draws its most ([`Building::rated_kw`], linear
+    /// in the outdoor temperature, so at the hottest or the coldest recorded minute,
+    /// whichever draws more). Rewards lie in `[reward_floor(), 0]`; the learner refuses a
+    /// transition outside it.
     pub fn reward_floor(&self) -> f64 {
-        let hottest = self
+        let (coldest, hottest) = self
             .library()
             .days()
             .iter()
             .flat_map(|d| d.outdoor_c.iter().copied())
-            .fold(f64::NEG_INFINITY, f64::max);
-        let (hvac_kw, fans_kw) = self.building.rated_kw(hottest.max(32.0));
-        -(100.0 + self.lambda_p * self.energy.charged(hvac_kw, fans_kw))
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| {
+                (lo.min(t), hi.max(t))
+            });
+        [coldest, hottest]
+            .into_iter()
+            .filter(|t| t.is_finite())
+            .map(|t| {
+                let (hvac_kw, fans_kw) = self.building.rated_kw(t);
+                -(100.0 + self.lambda_p * self.energy.charged(hvac_kw, fans_kw))
+            })
+            .fold(-100.0, f64::min)
     }
 
     /// Control steps per episode.

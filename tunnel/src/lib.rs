@@ -90,7 +90,7 @@ pub fn endpoint(text: &str, tls: bool) -> Result<String, TunnelError> {
 }
 
 /// Every endpoint string in a Zenoh setting's JSON (a list, or lists per mode).
-fn endpoints_in(json: &str) -> Vec<String> {
+fn endpoints_in(key: &str, json: &str) -> Result<Vec<String>, TunnelError> {
     fn walk(v: &serde_json::Value, out: &mut Vec<String>) {
         match v {
             serde_json::Value::String(s) => out.push(s.clone()),
@@ -99,12 +99,25 @@ fn endpoints_in(json: &str) -> Vec<String> {
             _ => {}
         }
     }
+    let v = serde_json::from_str::<serde_json::Value>(json).map_err(|e| {
+        TunnelError::Config(format!(
+            "cannot read the Zenoh setting {key} ({e}) to check its endpoints: {json}"
+        ))
+    })?;
     let mut out = Vec::new();
-    if let Ok(v) = serde_json::from_str::<serde_json::Value>(json) {
-        walk(&v, &mut out);
-    }
-    out
+    walk(&v, &mut out);
+    Ok(out)
 }
+
+/// The TLS settings a Zenoh configuration file could give inline, replacing `--tls`'s
+/// files.
+const INLINE_TLS: [&str; 5] = [
+    "root_ca_certificate_base64",
+    "listen_private_key_base64",
+    "listen_certificate_base64",
+    "connect_private_key_base64",
+    "connect_certificate_base64",
+];
 
 /// A tunnel's Zenoh configuration, checked.
 pub struct Plan {
@@ -149,13 +162,20 @@ pub fn plan(spec: &TunnelSpec) -> Result<Plan, TunnelError> {
     };
     if spec.zenoh_config.is_none() {
         set(&mut c, "mode", "\"peer\"".into())?;
-        // Peers are named, not searched for: nothing goes to the network's multicast group.
+        // Peers are named, not searched for: nothing goes to the network's multicast group,
+        // and no peer connects to addresses another peer told it of (gossip), which no
+        // check here would have seen.
         set(&mut c, "scouting/multicast/enabled", "false".into())?;
+        set(&mut c, "scouting/gossip/enabled", "false".into())?;
     }
     // Only what was asked for is listened on: Zenoh's own default (a peer listens on
     // tcp/[::]:0, every interface) would open a plaintext port even on a host that only
-    // connects.
-    if !spec.listen.is_empty() || spec.zenoh_config.is_none() {
+    // connects. A file that leaves the setting at Zenoh's default gets the same.
+    let zenoh_default = zenoh::Config::default().get_json("listen/endpoints").ok();
+    if !spec.listen.is_empty()
+        || spec.zenoh_config.is_none()
+        || c.get_json("listen/endpoints").ok() == zenoh_default
+    {
         set(&mut c, "listen/endpoints", list(&spec.listen)?)?;
     }
     if !spec.connect.is_empty() {
@@ -181,11 +201,32 @@ pub fn plan(spec: &TunnelSpec) -> Result<Plan, TunnelError> {
     }
     let mut endpoints = Vec::new();
     for key in ["listen/endpoints", "connect/endpoints"] {
-        if let Ok(j) = c.get_json(key) {
-            endpoints.extend(endpoints_in(&j));
-        }
+        let j = c
+            .get_json(key)
+            .map_err(|e| TunnelError::Config(format!("Zenoh setting {key}: {e}")))?;
+        endpoints.extend(endpoints_in(key, &j)?);
     }
     let exposed = tls::check_endpoints(&endpoints, tls.as_ref(), spec.insecure)?;
+    if let Some(file) = &spec.zenoh_config {
+        let on = |key: &str| c.get_json(key).is_ok_and(|v| v.contains("true"));
+        if !spec.insecure && (on("scouting/multicast/enabled") || on("scouting/gossip/enabled")) {
+            return Err(TunnelError::Config(format!(
+                "{}: set scouting/multicast/enabled and scouting/gossip/enabled to false: a tunnel meets only the peers it names (or add --insecure)",
+                file.display()
+            )));
+        }
+        if tls.is_some() {
+            for k in INLINE_TLS {
+                let key = format!("transport/link/tls/{k}");
+                if c.get_json(&key).is_ok_and(|v| v != "null") {
+                    return Err(TunnelError::Config(format!(
+                        "{}: {key} would replace the files of --tls; remove it",
+                        file.display()
+                    )));
+                }
+            }
+        }
+    }
     // A full network holds the sender back rather than dropping samples.
     set(
         &mut c,
@@ -303,12 +344,22 @@ pub fn run(
                 continue;
             }
             s.foreign_peers += 1;
-            let who = match refusals::parse_token(&key) {
-                Some((run, fp)) => format!("run {run:?} (schema fingerprint {fp:#018x})"),
-                None => format!("an unreadable identity {key:?}"),
+            let (who, what) = match refusals::parse_token(&key) {
+                Some((run, fp)) if run == identity.run => (
+                    format!("run {run:?} (schema fingerprint {fp:#018x})"),
+                    "the learner refuses its batches (another build's schema)",
+                ),
+                Some((run, fp)) => (
+                    format!("run {run:?} (schema fingerprint {fp:#018x})"),
+                    "none of its services are bridged",
+                ),
+                None => (
+                    format!("an unreadable identity {key:?}"),
+                    "only this run's services are bridged",
+                ),
             };
             let m = format!(
-                "tunnel: refused a peer of {who}: this tunnel carries run {:?} (schema fingerprint {:#018x}); none of its services are bridged. Start both hosts with the same --run and the same hvacrl build",
+                "tunnel: refused a peer of {who}: this tunnel carries run {:?} (schema fingerprint {:#018x}); {what}. Start every host with the same --run and the same hvacrl build",
                 identity.run, identity.fingerprint
             );
             eprintln!("{m}");
@@ -370,6 +421,7 @@ mod tests {
         let c = plan(&spec).ok().unwrap().zenoh;
         let get = |k: &str| c.get_json(k).unwrap();
         assert_eq!(get("scouting/multicast/enabled"), "false");
+        assert_eq!(get("scouting/gossip/enabled"), "false");
         assert!(get("listen/endpoints").contains("tcp/127.0.0.1:17447"));
         assert!(get("connect/endpoints").contains("tcp/127.0.0.1:17448"));
         assert!(

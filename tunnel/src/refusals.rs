@@ -63,7 +63,7 @@ impl<S: tracing::Subscriber> Layer<S> for Refusals {
         if let Some(why) = refusal(&m.0) {
             let n = REFUSED.fetch_add(1, Ordering::Relaxed) + 1;
             eprintln!(
-                "tunnel: refused a connection ({why}): the peer did not present a certificate signed by this run's CA; nothing of it reaches this host's services ({n} refused so far)"
+                "tunnel: refused a connection: the TLS handshake failed ({why}); a peer joins only with a certificate of this run's CA, and nothing of a refused one reaches this host's services ({n} refused so far)"
             );
         }
     }

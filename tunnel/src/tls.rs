@@ -12,8 +12,9 @@
 //! - [`check_endpoints`]: a tunnel refuses to listen on or connect to a plaintext endpoint
 //!   (`tcp/`, `udp/`, `ws/`) whose address is not a loopback one unless told `--insecure`;
 //!   `quic/` and `tls/` endpoints need the files (with them, `HOST:PORT` means
-//!   [`SECURE_PROTOCOL`]); local sockets (`unixsock-stream/`, `vsock/`) stay on the
-//!   machine.
+//!   [`SECURE_PROTOCOL`]); unix sockets (`unixsock-stream/`) stay on the machine (vsock
+//!   crosses a VM's boundary: plaintext). Settings after `#` are refused on secure
+//!   endpoints (they could turn their TLS settings off, e.g. `#enable_mtls=false`).
 
 use std::net::IpAddr;
 use std::path::{Path, PathBuf};
@@ -124,7 +125,7 @@ fn is_loopback(host: &str) -> bool {
 pub enum Protection {
     /// TLS (`tls/`, `quic/`): needs the TLS files.
     Encrypted,
-    /// A socket that never leaves the machine (loopback TCP/UDP/WS, unix, vsock).
+    /// A socket that never leaves the machine (loopback TCP/UDP/WS, unix sockets).
     Local,
     /// Plaintext that the network can reach.
     Plaintext,
@@ -135,7 +136,7 @@ pub fn protection(endpoint: &str) -> Protection {
     let (proto, host) = protocol_and_host(endpoint);
     match proto {
         "tls" | "quic" | "quic_datagram" => Protection::Encrypted,
-        "unixsock-stream" | "unixpipe" | "vsock" => Protection::Local,
+        "unixsock-stream" | "unixpipe" => Protection::Local,
         _ if is_loopback(host) => Protection::Local,
         _ => Protection::Plaintext,
     }
@@ -151,6 +152,11 @@ pub fn check_endpoints(
 ) -> Result<Vec<String>, TunnelError> {
     let mut exposed = Vec::new();
     for e in endpoints {
+        if protection(e) == Protection::Encrypted && e.contains('#') {
+            return Err(TunnelError::Config(format!(
+                "{e}: settings after '#' on a secure endpoint could override its TLS settings (e.g. enable_mtls); remove them"
+            )));
+        }
         match protection(e) {
             Protection::Encrypted if tls.is_none() => {
                 return Err(TunnelError::Config(format!(
@@ -338,6 +344,16 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("--tls"), "{e}");
+        let files = TlsFiles::in_dir(Path::new("/nowhere"));
+        let e = check_endpoints(
+            &["quic/10.0.0.2:7447#enable_mtls=false".into()],
+            Some(&files),
+            false,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("after '#'"), "{e}");
+        assert_eq!(protection("vsock/2:7447"), Protection::Plaintext);
     }
 
     #[test]

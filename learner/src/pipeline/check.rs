@@ -5,10 +5,10 @@
 //! forges batches. [`BatchRules::check`] refuses a batch whose header or any transition is
 //! not what this run's workers write: the schema fingerprint and run tag, the worker index
 //! within the run's range, the header's count against the payload, the slice's size, the
-//! sequence numbers (a batch number already taken, or an older generation of the worker),
+//! sequence numbers (a batch number already taken within the worker's generation),
 //! every float finite, the joint action within 0..4^7 (every FCU's level in 0–3) and
 //! inside its state's mask, both masks valid (28 bits, every zone with a level), the 0/1
-//! flags and padding (the teacher's label and its flag excepted), the step's minute within the day, single-step horizons, and the
+//! flags and padding (the teacher's label and its flag excepted), the step's minute of the day (0..=1440), single-step horizons, and the
 //! reward and each zone's part within the task's bounds (`[reward_floor, 0]`, see
 //! `hvacrl_sim::Env::reward_floor`). A refused batch is dropped whole and counted per
 //! worker and per [`DefectKind`]; it is never learned from. Teacher labels are checked
@@ -18,7 +18,8 @@ use serde::Serialize;
 
 use hvacrl_schema::{JointAction, Mask, Transition, TransitionBatchHeader, N_ACTIONS};
 
-/// Minutes in a day: a transition's `step` is the minute of the day its step ended.
+/// Minutes in a day: a transition's `step` is the minute of the day its step ended (1440
+/// for the last step of a day that ends at midnight).
 const MINUTES_PER_DAY: u32 = 24 * 60;
 
 /// What a run's batches must be.
@@ -55,8 +56,6 @@ pub enum Defect {
         generation: u32,
         next: u64,
     },
-    #[error("generation {got} is older than the worker's current {current}")]
-    Stale { got: u32, current: u32 },
     #[error("transition {index}: {field} is not finite")]
     NonFinite { index: usize, field: &'static str },
     #[error("transition {index}: {field} {value} is out of range (expected 0..{N_ACTIONS}: every FCU's level 0-3)")]
@@ -119,7 +118,7 @@ impl Defect {
             Defect::Worker { .. } => DefectKind::Worker,
             Defect::Count { .. } => DefectKind::Count,
             Defect::Size { .. } => DefectKind::Size,
-            Defect::Replayed { .. } | Defect::Stale { .. } => DefectKind::Sequence,
+            Defect::Replayed { .. } => DefectKind::Sequence,
             Defect::NonFinite { .. } => DefectKind::NonFinite,
             Defect::Action { .. } | Defect::OutsideMask { .. } => DefectKind::Action,
             Defect::Mask { .. } => DefectKind::Mask,
@@ -181,14 +180,11 @@ impl BatchRules {
     }
 
     /// Check the batch number against where the worker stands (`None`: its first batch).
+    /// Another generation is a restart, whichever way it moved (a remote host's
+    /// generations come from its clock, which wraps and may step back): its numbers start
+    /// again. Within one generation, a number already taken is refused.
     pub fn check_seq(h: &TransitionBatchHeader, at: Option<SeqState>) -> Result<(), Defect> {
         let Some(at) = at else { return Ok(()) };
-        if h.generation < at.generation {
-            return Err(Defect::Stale {
-                got: h.generation,
-                current: at.generation,
-            });
-        }
         if h.generation == at.generation && h.seq < at.next {
             return Err(Defect::Replayed {
                 seq: h.seq,
@@ -282,8 +278,8 @@ impl BatchRules {
         field(
             "step",
             t.step as u64,
-            t.step < MINUTES_PER_DAY,
-            "a minute of the day, below 1440",
+            t.step <= MINUTES_PER_DAY,
+            "a minute of the day, 0..=1440",
         )?;
         Ok(())
     }
@@ -370,13 +366,11 @@ mod tests {
         );
         h.seq = 12; // a gap: lost batches, counted as such, not a defect
         BatchRules::check_seq(&h, at).unwrap();
+        // Another generation, older or newer, is a restart.
         h.generation = 1;
-        assert!(matches!(
-            BatchRules::check_seq(&h, at),
-            Err(Defect::Stale { .. })
-        ));
-        h.generation = 3;
         h.seq = 0;
+        BatchRules::check_seq(&h, at).unwrap();
+        h.generation = 3;
         BatchRules::check_seq(&h, at).unwrap();
 
         let body = |f: &dyn Fn(&mut Transition)| {
@@ -414,7 +408,7 @@ mod tests {
         assert!(matches!(e, Defect::OutsideMask { index: 1, .. }), "{e}");
         assert_eq!(body(&|t| t.done = 2).kind(), DefectKind::Field);
         assert_eq!(body(&|t| t.horizon = 4).kind(), DefectKind::Field);
-        let e = body(&|t| t.step = 1440);
-        assert!(e.to_string().contains("step = 1440"), "{e}");
+        let e = body(&|t| t.step = 1441);
+        assert!(e.to_string().contains("step = 1441"), "{e}");
     }
 }

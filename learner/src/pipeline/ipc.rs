@@ -166,6 +166,8 @@ struct Receipts {
     window: u64,
     /// When the receipt last moved (or a batch was let through without one).
     moved: std::time::Instant,
+    /// The generation of this worker the learner's newest refusal named.
+    refused: Option<u64>,
 }
 
 /// A closed window lets one batch through when no receipt moved for this long: batches
@@ -173,8 +175,9 @@ struct Receipts {
 const RECEIPT_PATIENCE: Duration = Duration::from_secs(1);
 
 impl Receipts {
-    /// Take the newest receipt.
-    fn refresh(&mut self, worker: u32) -> Result<(), PipeError> {
+    /// Take the newest receipt; an error when it says the learner refuses this worker's
+    /// generation.
+    fn refresh(&mut self, worker: u32, generation: u32) -> Result<(), PipeError> {
         loop {
             match self.subscriber.receive() {
                 Ok(Some(s)) => {
@@ -182,17 +185,8 @@ impl Receipts {
                     let i = 1 + 2 * worker as usize;
                     if t.first() == Some(&self.run_tag) && i + 1 < t.len() {
                         if t[i] == REFUSED {
-                            return Err(PipeError::Invalid(format!(
-                                "the learner refuses worker {worker}'s batches: {}; every host of a run needs the same hvacrl build",
-                                if t[i + 1] == Refusal::Schema as u64 {
-                                    format!(
-                                        "this build's schema fingerprint {:#018x} is not the learner's",
-                                        hvacrl_schema::schema_fingerprint()
-                                    )
-                                } else {
-                                    format!("reason {}", t[i + 1])
-                                }
-                            )));
+                            self.refused = Some(t[i + 1]);
+                            continue;
                         }
                         let acked = Some((t[i], t[i + 1]));
                         if acked != self.acked {
@@ -200,6 +194,12 @@ impl Receipts {
                             self.moved = std::time::Instant::now();
                         }
                     }
+                }
+                Ok(None) if self.refused == Some(generation as u64) => {
+                    return Err(PipeError::Invalid(format!(
+                        "the learner refuses worker {worker}'s batches: this build's schema fingerprint {:#018x} is not the learner's; every host of a run needs the same hvacrl build",
+                        hvacrl_schema::schema_fingerprint()
+                    )))
                 }
                 Ok(None) => return Ok(()),
                 Err(source) => {
@@ -288,6 +288,7 @@ impl IpcTransitionSender {
                     acked: None,
                     window,
                     moved: std::time::Instant::now(),
+                    refused: None,
                 })
             }
             None => None,
@@ -328,7 +329,7 @@ impl TransitionSender for IpcTransitionSender {
             )));
         }
         if let Some(r) = self.receipts.as_mut() {
-            r.refresh(header.worker_id)?;
+            r.refresh(header.worker_id, header.generation)?;
             if r.closed(header.generation, header.seq) {
                 return Ok(Delivery::Full);
             }
@@ -373,26 +374,19 @@ struct RemoteInbox {
     last_receipt: std::time::Instant,
 }
 
-/// A receipt's generation entry that says the learner refuses the worker's batches; the
-/// next entry says why ([`Refusal`]).
+/// A receipt's generation entry that says the learner refuses the worker's batches
+/// (they carry another build's schema); the next entry names the generation refused, so a
+/// batch forged with a worker's index but not its generation does not stop it.
 const REFUSED: u64 = u64::MAX;
 
-/// Why a learner refuses a remote worker's batches, as its receipts say.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[repr(u64)]
-enum Refusal {
-    /// Its build's schema fingerprint is not the learner's.
-    Schema = 1,
-}
-
 /// Record batch `h` in the next receipt: where its worker stands, or that the learner
-/// refuses it (a build of another schema).
+/// refuses its generation (a build of another schema).
 fn note(table: &mut [u64], unacked: &mut bool, h: &TransitionBatchHeader) {
     let i = 1 + 2 * h.worker_id as usize;
     if h.run_tag == table[0] && i + 1 < table.len() {
         if h.schema_fingerprint != hvacrl_schema::schema_fingerprint() {
             table[i] = REFUSED;
-            table[i + 1] = Refusal::Schema as u64;
+            table[i + 1] = h.generation as u64;
         } else {
             table[i] = h.generation as u64;
             table[i + 1] = h.seq + 1;
@@ -793,13 +787,18 @@ mod tests {
         restarted.seq = 3;
         assert_eq!(tx.send(&restarted, &batch).unwrap(), Delivery::Full);
         // A batch of another build's schema: the learner refuses it, and its receipts say
-        // so, so the worker stops with the reason instead of waiting.
+        // so, so the worker stops with the reason instead of waiting; a refusal of another
+        // generation (a batch forged with this worker's index) does not stop it.
         let mut foreign = header(&run, 1);
-        foreign.generation = 8;
+        foreign.generation = 9;
         foreign.schema_fingerprint ^= 1;
         assert_eq!(tx.send(&foreign, &batch).unwrap(), Delivery::Delivered);
         while rx.receive(&mut |_, _| {}).unwrap() {}
-        let e = tx.send(&header(&run, 2), &batch).unwrap_err().to_string();
+        tx.send(&restarted, &batch)
+            .expect("another generation's refusal does not stop this one");
+        let mut refused = header(&run, 2);
+        refused.generation = 9;
+        let e = tx.send(&refused, &batch).unwrap_err().to_string();
         assert!(
             e.contains("refuses worker 1") && e.contains("schema fingerprint"),
             "{e}"

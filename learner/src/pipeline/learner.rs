@@ -753,7 +753,7 @@ mod tests {
 
     /// A fuzz of the learner's door: 12,000 batches forged (another schema or run, a
     /// worker index past the run's, a count that is not the payload's, empty or oversized,
-    /// a batch number already taken, an older generation), filled with NaN or infinities,
+    /// a batch number already taken, header padding), filled with NaN or infinities,
     /// or out of range (actions, masks, flags, steps, horizons, rewards), in random order
     /// among good ones. None reaches the replay, each is counted under its kind, and the
     /// learner trains on the good ones as if the others had not come.
@@ -838,8 +838,8 @@ mod tests {
                     DefectKind::Sequence
                 }
                 7 => {
-                    h.generation = 1;
-                    DefectKind::Sequence
+                    h._pad = 1 + rng.below(1 << 31) as u32;
+                    DefectKind::Field
                 }
                 8 => {
                     b[k].obs[at] = bad;
@@ -887,7 +887,7 @@ mod tests {
                     DefectKind::Field
                 }
                 19 => {
-                    b[k].step = 1440 + rng.below(1 << 30) as u32;
+                    b[k].step = 1441 + rng.below(1 << 30) as u32;
                     DefectKind::Field
                 }
                 20 => {
