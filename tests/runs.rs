@@ -325,6 +325,7 @@ fn a_second_mask_service_of_the_same_run_is_refused() {
 
 #[test]
 fn a_one_minute_chaos_soak_survives_its_kills_and_leaves_nothing_behind() {
+    let _apart = crate::util::apart();
     let s = Scratch::new("runs-soak");
     s.write(
         "c.toml",

@@ -207,6 +207,7 @@ fn take(
 /// tunnel's log names the refusals; a peer with the run's certificate then delivers.
 #[test]
 fn only_peers_with_a_certificate_of_the_runs_ca_join() {
+    let _apart = crate::util::apart();
     let s = Scratch::new("tls-join");
     let run = unique("tls");
     let ours = certs(&s.0, "certs", "127.0.0.1,localhost");
@@ -376,6 +377,7 @@ fn only_peers_with_a_certificate_of_the_runs_ca_join() {
 /// transitions (0 lost).
 #[test]
 fn a_tls_link_delivers_what_a_plaintext_one_does() {
+    let _apart = crate::util::apart();
     let s = Scratch::new("tls-same");
     let ours = certs(&s.0, "certs", "127.0.0.1,localhost");
     const BATCHES: u64 = 40;
@@ -476,6 +478,7 @@ fn a_tls_link_delivers_what_a_plaintext_one_does() {
 /// and how to opt out; `--insecure` runs, warning on every start.
 #[test]
 fn plaintext_off_the_loopback_needs_insecure() {
+    let _apart = crate::util::apart();
     let s = Scratch::new("tls-refuse");
     let port = free_port();
     let open = format!("tcp/0.0.0.0:{port}");
