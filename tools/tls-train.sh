@@ -16,12 +16,16 @@ for mode in tcp tls; do
     LA="--listen tcp/127.0.0.1:$PORT"; LB="--connect tcp/127.0.0.1:$PORT"
   fi
   start=$(date +%s)
-  (cd $D/a && HVACRL_IPC_DOMAIN=tlsA-$mode RAYON_NUM_THREADS=1 $BIN --config $D/c.toml train --algos dqn --run r-$mode --steps $STEPS --workers 0 --remote-workers 2 $LA --no-eval --quiet > $D/train-$mode.out 2> $D/train-$mode.err) &
+  (cd $D/a && HVACRL_IPC_DOMAIN=tlsA-$mode-$$ RAYON_NUM_THREADS=1 $BIN --config $D/c.toml train --algos dqn --run r-$mode --steps $STEPS --workers 0 --remote-workers 2 $LA --no-eval --quiet > $D/train-$mode.out 2> $D/train-$mode.err) &
   T=$!
   sleep 2
-  (cd $D/b && HVACRL_IPC_DOMAIN=tlsB-$mode RAYON_NUM_THREADS=1 $BIN --config $D/c.toml workers --run r-$mode --algo dqn --first 0 --count 2 --steps $STEPS $LB > $D/workers-$mode.out 2> $D/workers-$mode.err)
+  (cd $D/b && HVACRL_IPC_DOMAIN=tlsB-$mode-$$ RAYON_NUM_THREADS=1 $BIN --config $D/c.toml workers --run r-$mode --algo dqn --first 0 --count 2 --steps $STEPS $LB > $D/workers-$mode.out 2> $D/workers-$mode.err)
   wait $T
   echo "$mode: train rc=$? $(( $(date +%s) - start )) s"
+  # The two domains were this script's own: what iceoryx2 keeps of them for their life.
+  for dom in tlsA-$mode-$$ tlsB-$mode-$$; do
+    rm -rf "/tmp/iceoryx2/domains/$dom"; rm -f /dev/shm/iox2_"$dom"_*
+  done
   python3 - "$D/a/runs/r-$mode/dqn-s0/pipeline.json" <<'PY'
 import json,sys
 d=json.load(open(sys.argv[1]))['learner']
