@@ -35,18 +35,9 @@ fn limits() -> IpcLimits {
     )
 }
 
-/// A loopback port free for TCP and UDP (QUIC listens on UDP).
+/// A loopback port free for TCP and UDP (the benchmark's, which meets the same way).
 fn free_port() -> u16 {
-    for _ in 0..100 {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .and_then(|l| l.local_addr())
-            .map(|a| a.port())
-            .expect("a free loopback port");
-        if std::net::UdpSocket::bind(("127.0.0.1", port)).is_ok() {
-            return port;
-        }
-    }
-    panic!("no loopback port free for both TCP and UDP");
+    hvacrl_bench::tunnel::free_port().expect("a free loopback port")
 }
 
 /// Wait until `b`'s log holds `what` (30 s at most).

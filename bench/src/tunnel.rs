@@ -47,11 +47,18 @@ pub struct RoundTrip {
 }
 
 /// A free TCP port on the loopback.
-fn free_port() -> Result<u16, String> {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .map_err(|e| format!("no free loopback port: {e}"))
+/// A loopback port free for both TCP and UDP (QUIC, what `--tls` uses, listens on UDP).
+pub fn free_port() -> Result<u16, String> {
+    for _ in 0..100 {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map(|a| a.port())
+            .map_err(|e| format!("no free loopback port: {e}"))?;
+        if std::net::UdpSocket::bind(("127.0.0.1", port)).is_ok() {
+            return Ok(port);
+        }
+    }
+    Err("no loopback port free for both TCP and UDP".into())
 }
 
 /// How the two tunnels of a benchmark meet, on the loopback.

@@ -643,6 +643,17 @@ mod tests {
         }
     }
 
+    /// An untaught learner small enough to train in a test: 8 hidden units, batches of 8,
+    /// learning after 16 transitions.
+    fn untaught_tiny() -> Config {
+        let mut cfg = Config::defaults();
+        cfg.dqn.teacher = "none".into();
+        cfg.dqn.hidden = vec![8];
+        cfg.dqn.learning_starts = 16;
+        cfg.dqn.batch_size = 8;
+        cfg
+    }
+
     /// Run the learner on what `rx` holds.
     fn learn(cfg: &Config, spec: &LearnerSpec, rx: &mut dyn TransitionReceiver) -> LearnerOutcome {
         let mut cell = PolicyCell::new();
@@ -662,11 +673,7 @@ mod tests {
 
     #[test]
     fn gaps_and_foreign_batches_are_counted_and_the_ratio_holds() {
-        let mut cfg = Config::defaults();
-        cfg.dqn.teacher = "none".into();
-        cfg.dqn.hidden = vec![8];
-        cfg.dqn.learning_starts = 16;
-        cfg.dqn.batch_size = 8;
+        let cfg = untaught_tiny();
         let dir = std::env::temp_dir().join(format!("hvacrl-learner-test-{}", std::process::id()));
         let spec = spec(&dir, 48);
         let (mut tx, mut rx) = transition_channel(8);
@@ -760,11 +767,7 @@ mod tests {
     #[test]
     fn forged_truncated_and_out_of_range_batches_never_reach_the_replay() {
         use hvacrl_schema::{JointAction, Mask, Rng, N_ZONES};
-        let mut cfg = Config::defaults();
-        cfg.dqn.teacher = "none".into();
-        cfg.dqn.hidden = vec![8];
-        cfg.dqn.learning_starts = 16;
-        cfg.dqn.batch_size = 8;
+        let mut cfg = untaught_tiny();
         cfg.dqn.n_step = 1;
         let dir = std::env::temp_dir().join(format!("hvacrl-learner-fuzz-{}", std::process::id()));
         const FORGED: usize = 12_000;
