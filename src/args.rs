@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use clap::{Args, ValueEnum};
 use hvacrl_config::{Config, PromptTemplateName};
-use hvacrl_mask::factory::ModelChoice;
-use hvacrl_run::pipeline::{LayoutRequest, TunnelRequest};
+use hvacrl_llm::factory::ModelChoice;
+use hvacrl_run::launch::{LayoutRequest, TunnelRequest};
 use hvacrl_tunnel::TunnelSpec;
 
 /// A prompt template on the command line.
@@ -49,7 +49,7 @@ pub struct LmArgs {
 }
 
 impl LmArgs {
-    /// The model these flags name, for [`hvacrl_mask::factory`].
+    /// The model these flags name, for [`hvacrl_llm::factory`].
     pub fn choice(&self) -> ModelChoice {
         ModelChoice {
             base: self.base.clone(),

@@ -1,9 +1,4 @@
-use crate::util::{hvacrl, stderr, stdout, Scratch};
-
-fn json(out: &std::process::Output) -> serde_json::Value {
-    assert!(out.status.success(), "{}", stderr(out));
-    serde_json::from_str(&stdout(out)).unwrap_or_else(|e| panic!("{e}: {}", stdout(out)))
-}
+use crate::util::{assert_fails_naming, hvacrl, json, json_file, words, Scratch};
 
 /// The embedded model answers every held-out state with a valid mask and a valid action.
 #[test]
@@ -34,24 +29,10 @@ fn llm_eval_of_the_embedded_model_gives_only_valid_outputs() {
 #[test]
 fn pretrain_then_finetune_then_eval_round_trip() {
     let s = Scratch::new("llm-train");
-    let out = hvacrl(
+    let v = json(&hvacrl(
         &s.0,
-        &[
-            "llm",
-            "pretrain",
-            "--out",
-            "base",
-            "--limit",
-            "32",
-            "--epochs",
-            "1",
-            "--sim-days",
-            "1",
-            "--quiet",
-            "--json",
-        ],
-    );
-    let v = json(&out);
+        &words("llm pretrain --out base --limit 32 --epochs 1 --sim-days 1 --quiet --json"),
+    ));
     assert_eq!(v["steps"], 2, "{v}");
     assert!(v["final_train_loss"].as_f64().unwrap().is_finite(), "{v}");
     for f in [
@@ -66,39 +47,26 @@ fn pretrain_then_finetune_then_eval_round_trip() {
     ] {
         assert!(s.path(&format!("base/{f}")).exists(), "{f}");
     }
-    let out = hvacrl(
+    let v = json(&hvacrl(
         &s.0,
-        &[
-            "llm", "finetune", "--base", "base", "--task", "mask", "--out", "lora", "--limit",
-            "16", "--epochs", "1", "--quiet", "--json",
-        ],
-    );
-    let v = json(&out);
+        &words(
+            "llm finetune --base base --task mask --out lora --limit 16 --epochs 1 --quiet --json",
+        ),
+    ));
     assert_eq!(v["steps"], 1, "{v}");
     assert!(v["trainable_parameters"].as_u64().unwrap() < v["parameters"].as_u64().unwrap());
-    let cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(s.path("lora/adapter_config.json")).unwrap())
-            .unwrap();
+    let cfg = json_file(&s.path("lora/adapter_config.json"));
     assert_eq!(cfg["peft_type"], "LORA");
     assert_eq!(cfg["r"], 8);
     assert!(s.path("lora/adapter_model.safetensors").exists());
     let v = json(&hvacrl(
         &s.0,
-        &[
-            "llm",
-            "eval",
-            "--base",
-            "base",
-            "--adapter",
-            "lora",
-            "--json",
-        ],
+        &words("llm eval --base base --adapter lora --json"),
     ));
     assert_eq!(v["valid_output_rate"], 1.0, "{v}");
     // a wrong directory is named
     let out = hvacrl(&s.0, &["llm", "eval", "--base", "nowhere"]);
-    assert!(!out.status.success());
-    assert!(stderr(&out).contains("nowhere"), "{}", stderr(&out));
+    assert_fails_naming(&out, &["nowhere"]);
 }
 
 /// `llm generate` for the record's state of 2021-08-07 at step 30.
@@ -146,50 +114,27 @@ fn llm_generate_shows_what_the_model_says_for_a_state() {
         &s.0,
         &["llm", "generate", "--day", "2021-09-01", "--step", "3"],
     );
-    assert!(!out.status.success());
-    assert!(
-        stderr(&out).contains("2021-09-01") && stderr(&out).contains("2021-08-07"),
-        "{}",
-        stderr(&out)
-    );
+    assert_fails_naming(&out, &["2021-09-01", "2021-08-07"]);
 }
 
 /// A real vocabulary from the command line, end to end: a base pretrained over a
 /// byte-level BPE tokenizer of Llama 3's shape (the 2,048-token fixture of
-/// `mask-service/tests/fixtures/bpe`) with the `paper` template, LoRA fine-tuned, evaluated,
+/// `llm/tests/fixtures/bpe`) with the `paper` template, LoRA fine-tuned, evaluated,
 /// inspected and served by `hvacrl mask-service`, each finding the tokenizer in the base
 /// directory; decoding the adapter with another template is refused by name.
 #[test]
 fn a_bpe_vocabulary_with_the_paper_template_trains_decodes_and_serves() {
     let s = Scratch::new("llm-bpe");
     let tok = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("mask-service/tests/fixtures/bpe/tokenizer.json");
+        .join("llm/tests/fixtures/bpe/tokenizer.json");
     let tok = tok.to_str().unwrap();
-    let v = json(&hvacrl(
-        &s.0,
-        &[
-            "llm",
-            "pretrain",
-            "--out",
-            "base",
-            "--tokenizer",
-            tok,
-            "--template",
-            "paper",
-            "--limit",
-            "8",
-            "--epochs",
-            "1",
-            "--sim-days",
-            "1",
-            "--quiet",
-            "--json",
-        ],
-    ));
+    let mut pretrain = words(
+        "llm pretrain --out base --template paper --limit 8 --epochs 1 --sim-days 1 --quiet --json",
+    );
+    pretrain.extend(["--tokenizer", tok]);
+    let v = json(&hvacrl(&s.0, &pretrain));
     assert_eq!(v["steps"], 1, "{v}");
-    let cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(s.path("base/config.json")).unwrap())
-            .unwrap();
+    let cfg = json_file(&s.path("base/config.json"));
     assert_eq!(cfg["vocab_size"], 2048, "{cfg}");
     assert_eq!(cfg["bos_token_id"], 0, "<|begin_of_text|>: {cfg}");
     assert!(
@@ -197,27 +142,10 @@ fn a_bpe_vocabulary_with_the_paper_template_trains_decodes_and_serves() {
     );
     let v = json(&hvacrl(
         &s.0,
-        &[
-            "llm",
-            "finetune",
-            "--base",
-            "base",
-            "--out",
-            "lora",
-            "--template",
-            "paper",
-            "--limit",
-            "8",
-            "--epochs",
-            "1",
-            "--quiet",
-            "--json",
-        ],
+        &words("llm finetune --base base --out lora --template paper --limit 8 --epochs 1 --quiet --json"),
     ));
     assert_eq!(v["steps"], 1, "{v}");
-    let format: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(s.path("lora/hvacrl_format.json")).unwrap())
-            .unwrap();
+    let format = json_file(&s.path("lora/hvacrl_format.json"));
     assert_eq!(format["template"], "paper", "{format}");
     let model = ["--base", "base", "--adapter", "lora", "--template", "paper"];
     let v = json(&hvacrl(
@@ -231,12 +159,7 @@ fn a_bpe_vocabulary_with_the_paper_template_trains_decodes_and_serves() {
         &s.0,
         &["llm", "eval", "--base", "base", "--adapter", "lora"],
     );
-    assert!(!out.status.success());
-    assert!(
-        stderr(&out).contains("template paper") && stderr(&out).contains("--template paper"),
-        "{}",
-        stderr(&out)
-    );
+    assert_fails_naming(&out, &["template paper", "--template paper"]);
     let state = [&GENERATE_AUG_07_STEP_30[..], &["--json"]].concat();
     let v = json(&hvacrl(&s.0, &[&state[..], &model[..]].concat()));
     // The same model named in the config serves every command without flags: the same
@@ -275,12 +198,7 @@ fn a_bpe_vocabulary_with_the_paper_template_trains_decodes_and_serves() {
             "base",
         ],
     );
-    assert!(!out.status.success());
-    assert!(
-        stderr(&out).contains("--base") && stderr(&out).contains("--source llm"),
-        "{}",
-        stderr(&out)
-    );
+    assert_fails_naming(&out, &["--base", "--source llm"]);
     // The mask service decodes with it too.
     s.write(
         "c.toml",
@@ -296,7 +214,6 @@ fn a_bpe_vocabulary_with_the_paper_template_trains_decodes_and_serves() {
         ],
     );
     drop(service);
-    assert!(out.status.success(), "{}", stderr(&out));
-    let rep: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
+    let rep = json(&out);
     assert_eq!(rep["sources"]["llm"], 8, "{rep}");
 }

@@ -385,6 +385,15 @@ fn clients_killed_mid_request_neither_block_nor_leak_the_service() {
     assert_eq!(rep["undeliverable"], 6, "{rep}");
 }
 
+/// The stderr of `hvacrl --config <config> mask-service` (a run of its own named after
+/// `run`) in `dir`, which must refuse to start.
+fn refused_at_start(dir: &Scratch, config: &str, run: &str) -> String {
+    let run = run_id(run);
+    let out = crate::util::hvacrl(&dir.0, &["--config", config, "mask-service", "--run", &run]);
+    assert!(!out.status.success(), "{config}: the service started");
+    crate::util::stderr(&out)
+}
+
 #[test]
 fn a_warmed_cache_file_is_loaded_at_start_and_answers_hits() {
     let dir = Scratch::new("mask-warm");
@@ -421,18 +430,7 @@ fn a_warmed_cache_file_is_loaded_at_start_and_answers_hits() {
         "other.toml",
         "[mask_service]\nsource = \"cache+llm\"\ncache_file = \"warm.bin\"\ncache_temp_step_c = 0.25\n",
     );
-    let out = crate::util::hvacrl(
-        &dir.0,
-        &[
-            "--config",
-            "other.toml",
-            "mask-service",
-            "--run",
-            &run_id("warm2"),
-        ],
-    );
-    assert!(!out.status.success());
-    let err = crate::util::stderr(&out);
+    let err = refused_at_start(&dir, "other.toml", "warm2");
     assert!(
         err.contains("temp 0.25") && err.contains("temp 0.5") && err.contains("warm-cache"),
         "{err}"
@@ -446,18 +444,7 @@ fn limits_the_machine_cannot_provide_are_refused_at_start_by_name() {
         "big.toml",
         "[mask_service]\nsource = \"full\"\nmax_clients = 65536\nmax_requests_per_client = 4096\n",
     );
-    let out = crate::util::hvacrl(
-        &dir.0,
-        &[
-            "--config",
-            "big.toml",
-            "mask-service",
-            "--run",
-            &run_id("big"),
-        ],
-    );
-    assert!(!out.status.success());
-    let err = crate::util::stderr(&out);
+    let err = refused_at_start(&dir, "big.toml", "big");
     assert!(
         err.contains("max_clients") && (err.contains("open files") || err.contains("/dev/shm")),
         "{err}"

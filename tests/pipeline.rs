@@ -6,15 +6,15 @@
 //! Every run has its own run name and scratch directory, so its own iceoryx2 services.
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-use hvacrl_learner::train::load_qnetwork;
+use hvacrl_learner::session::load_qnetwork;
 use serde_json::Value;
 
 use hvacrl_bench::process::alive;
 
-use crate::util::{stderr, unique, Background, Scratch};
+use crate::util::{assert_ok, json_file, unique, Background, Scratch};
 
 /// Small networks and an early start of learning: runs of a few thousand steps, untaught
 /// (these tests are about the transport; the taught pipeline has `TAUGHT_CONFIG`).
@@ -99,13 +99,9 @@ fn start(dir: &Path, args: &[&str]) -> Background {
     Background::start(command(dir, args), dir)
 }
 
-/// The newest line of a run's `progress.jsonl` that satisfies `ok`, waiting up to `timeout`.
-fn progress_until(
-    dir: &Path,
-    run: &Background,
-    ok: impl Fn(&Value) -> bool,
-    timeout: Duration,
-) -> Value {
+/// The newest line of a run's `progress.jsonl` that counts at least `transitions`, waiting
+/// up to `timeout`.
+fn progress_past(dir: &Path, run: &Background, transitions: u64, timeout: Duration) -> Value {
     let t = Instant::now();
     loop {
         let text = std::fs::read_to_string(dir.join("progress.jsonl")).unwrap_or_default();
@@ -113,7 +109,7 @@ fn progress_until(
             .lines()
             .rev()
             .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-            .find(|v| v.get("transitions").is_some() && ok(v))
+            .find(|v| v["transitions"].as_u64().is_some_and(|n| n >= transitions))
         {
             return v;
         }
@@ -141,15 +137,6 @@ fn kill9(pid: u32) {
     }
 }
 
-fn json(path: &Path) -> Value {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-}
-
-fn ok(o: &Output) {
-    assert!(o.status.success(), "{}", stderr(o));
-}
-
 /// The learner's figures a run must show whatever happened to it.
 fn assert_whole(summary: &Value, steps: u64) {
     let l = &summary["learner"];
@@ -175,11 +162,16 @@ fn one_process_and_processes_learn_the_same_curve() {
     let run = |name: &str, mode: &str| {
         let args = train_args(&cfg, name, "720", "1", &["--quiet", mode]);
         let o = command(&s.0, &args).output().expect("run");
-        ok(&o);
+        assert_ok(&o);
         let dir = s.path(&format!("runs/{name}/masked-dqn-s0"));
-        let curve = json(&dir.join("train_curve.json"));
+        let curve = json_file(&dir.join("train_curve.json"));
         let (net, meta) = load_qnetwork(&dir.join("checkpoint.safetensors")).expect("checkpoint");
-        (curve, net, meta.updates, json(&dir.join("pipeline.json")))
+        (
+            curve,
+            net,
+            meta.updates,
+            json_file(&dir.join("pipeline.json")),
+        )
     };
     let (curve_a, net_a, upd_a, sum_a) = run(&a, "--one-process");
     let (curve_b, net_b, upd_b, sum_b) = run(&b, "--processes");
@@ -239,12 +231,7 @@ fn a_killed_worker_is_restarted_and_the_learner_carries_on() {
     // transitions a second on 2 shared cores).
     let mut r = start(&s.0, &train_args(&cfg, &run, "2000", "2", &["--processes"]));
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
-    let line = progress_until(
-        &dir,
-        &r,
-        |v| v["transitions"].as_u64().unwrap_or(0) >= 400,
-        Duration::from_secs(120),
-    );
+    let line = progress_past(&dir, &r, 400, Duration::from_secs(120));
     let victim = pid_of(&line, "w0");
     kill9(victim);
     let (status, err) = r.wait(Duration::from_secs(300));
@@ -253,7 +240,7 @@ fn a_killed_worker_is_restarted_and_the_learner_carries_on() {
         err.contains(&format!("worker 0 (pid {victim}) exited")) && err.contains("restarting it"),
         "{err}"
     );
-    let summary = json(&dir.join("pipeline.json"));
+    let summary = json_file(&dir.join("pipeline.json"));
     assert!(summary["restarts"].as_u64().unwrap_or(0) >= 1, "{summary}");
     assert_whole(&summary, 2000);
     // The restarted worker (start 1) sent batches after its restart.
@@ -279,12 +266,7 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
     );
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
     let mut r = start(&s.0, &args);
-    let line = progress_until(
-        &dir,
-        &r,
-        |v| v["transitions"].as_u64().unwrap_or(0) >= 800,
-        Duration::from_secs(180),
-    );
+    let line = progress_past(&dir, &r, 800, Duration::from_secs(180));
     let children = [pid_of(&line, "w0"), pid_of(&line, "mask")];
     let learner = r.pid();
     r.kill9();
@@ -301,10 +283,10 @@ fn a_killed_learner_resumes_from_its_replay_and_checkpoint() {
     let mut args2 = args.clone();
     args2.push("--resume");
     let o = command(&s.0, &args2).output().expect("resume");
-    ok(&o);
-    let summary = json(&dir.join("pipeline.json"));
+    assert_ok(&o);
+    let summary = json_file(&dir.join("pipeline.json"));
     assert_whole(&summary, 2000);
-    let curve = json(&dir.join("train_curve.json"));
+    let curve = json_file(&dir.join("train_curve.json"));
     let steps: Vec<u64> = curve
         .as_array()
         .expect("curve")
@@ -384,19 +366,14 @@ fn workers_fall_back_while_the_mask_service_is_down_and_recover() {
         &train_args(&cfg, &run, "30000", "1", &["--processes"]),
     );
     let dir = s.path(&format!("runs/{run}/masked-dqn-s0"));
-    let line = progress_until(
-        &dir,
-        &r,
-        |v| v["transitions"].as_u64().unwrap_or(0) >= 400,
-        Duration::from_secs(120),
-    );
+    let line = progress_past(&dir, &r, 400, Duration::from_secs(120));
     let mask = pid_of(&line, "mask");
     let killed_at = std::time::SystemTime::now();
     kill9(mask);
     let (status, err) = r.wait(Duration::from_secs(300));
     assert!(status.success(), "{err}");
     assert!(err.contains("the mask service exited"), "{err}");
-    let summary = json(&dir.join("pipeline.json"));
+    let summary = json_file(&dir.join("pipeline.json"));
     assert_whole(&summary, 30000);
     let w = &summary["workers"][0];
     assert!(w["mask_fallbacks"].as_u64().unwrap_or(0) >= 1, "{w}");
@@ -407,7 +384,7 @@ fn workers_fall_back_while_the_mask_service_is_down_and_recover() {
         .and_then(|m| m.modified())
         .expect("stats time");
     assert!(modified > killed_at);
-    let answered = json(&stats)["answered"].as_u64().unwrap_or(0);
+    let answered = json_file(&stats)["answered"].as_u64().unwrap_or(0);
     assert!(answered > 0, "the restarted service answered nothing");
 }
 
@@ -422,7 +399,7 @@ fn seeds_side_by_side_never_see_each_others_data() {
     )
     .output()
     .expect("run");
-    ok(&o);
+    assert_ok(&o);
     let table = String::from_utf8_lossy(&o.stdout).into_owned();
     let logs = |seed: u32| {
         std::fs::read_to_string(s.path(&format!("runs/{run}/masked-dqn-s{seed}.log")))
@@ -434,7 +411,7 @@ fn seeds_side_by_side_never_see_each_others_data() {
     );
     for seed in 0..2 {
         let dir = s.path(&format!("runs/{run}/masked-dqn-s{seed}"));
-        let summary = json(&dir.join("pipeline.json"));
+        let summary = json_file(&dir.join("pipeline.json"));
         assert_whole(&summary, 1200);
         assert_eq!(summary["restarts"], 0, "{}", logs(seed));
         let l = &summary["learner"];
@@ -451,7 +428,7 @@ fn seeds_side_by_side_never_see_each_others_data() {
         assert_eq!(w["foreign_snapshots"], 0, "{w}");
         assert!(w["policy_updates"].as_u64().unwrap_or(0) >= 2, "{w}");
         // …and its own mask service answered exactly its requests.
-        let answered = json(&dir.join("mask-service.json"))["answered"]
+        let answered = json_file(&dir.join("mask-service.json"))["answered"]
             .as_u64()
             .unwrap_or(0);
         let requests = w["mask_requests"].as_u64().unwrap_or(0);

@@ -5,7 +5,7 @@
 use std::os::unix::fs::MetadataExt;
 use std::path::Path;
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde_json::Value;
 
@@ -27,15 +27,7 @@ fn signal(pid: u32, sig: libc::c_int) {
 
 /// Wait until `ok` holds, failing with `what` and the run's stderr after `timeout`.
 fn wait_for(run: &Background, what: &str, timeout: Duration, ok: impl Fn() -> bool) {
-    let t = Instant::now();
-    while !ok() {
-        assert!(
-            t.elapsed() < timeout,
-            "{what}: not within {timeout:?}; stderr: {}",
-            run.stderr()
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    run.wait_for(what, timeout, Duration::from_millis(50), ok);
 }
 
 fn checkpoint_steps(dir: &Path) -> u64 {

@@ -1,9 +1,4 @@
-use crate::util::{hvacrl, stderr, stdout, Scratch};
-
-fn json(out: &std::process::Output) -> serde_json::Value {
-    assert!(out.status.success(), "{}", stderr(out));
-    serde_json::from_str(&stdout(out)).unwrap_or_else(|e| panic!("not JSON ({e}): {}", stdout(out)))
-}
+use crate::util::{hvacrl, json, stderr, stdout, Scratch};
 
 #[test]
 fn comfort_json_matches_iso_7730() {

@@ -1,6 +1,10 @@
 //! `hvacrl train`, `eval`, `report` end to end on a tiny schedule and network.
 
-use crate::util::{hvacrl, stderr, stdout, Scratch};
+use std::process::Output;
+
+use crate::util::{
+    assert_fails_naming, assert_ok, hvacrl, json, json_file, stdout, words, Scratch,
+};
 
 /// A schedule small enough for a test: 16-16 hidden layers, updates every 40 steps.
 /// The tuned rule searches a grid of two thermostats on one start per day; the MPC plans
@@ -8,36 +12,36 @@ use crate::util::{hvacrl, stderr, stdout, Scratch};
 /// transitions.
 const TINY: &str = "[dqn]\nhidden = [16, 16]\nlearning_starts = 120\ntrain_freq = 40\ngradient_steps = 4\nbuffer_size = 2000\nbatch_size = 16\n[tuned_rule]\nsetpoints_c = [24.0, 26.0]\ndead_bands_k = [1.0]\nlevel_steps_k = [1.0]\noff_when_empty = [true]\nseeds = 1\n[mpc]\nhorizon_steps = 4\nblock_steps = 2\nsweeps = 1\n[pipeline]\nenvs_per_worker = 1\n";
 
+/// A scratch directory with [`TINY`] in `tiny.toml`.
+fn tiny_scratch(name: &str) -> Scratch {
+    let s = Scratch::new(name);
+    s.write("tiny.toml", TINY);
+    s
+}
+
+/// `hvacrl --config tiny.toml <line>` in `s` (a [`tiny_scratch`]), which must succeed.
+fn tiny(s: &Scratch, line: &str) -> Output {
+    let out = hvacrl(
+        &s.0,
+        &[&["--config", "tiny.toml"][..], &words(line)].concat(),
+    );
+    assert_ok(&out);
+    out
+}
+
 /// `hvacrl replay check FILE --json`'s count of sound records (the check must pass).
 fn replay_kept(s: &Scratch, file: &str) -> u64 {
-    let out = hvacrl(&s.0, &["replay", "check", file, "--json"]);
-    assert!(out.status.success(), "{file}: {}", stderr(&out));
-    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
-    v["kept"].as_u64().expect("kept")
+    let v = json(&hvacrl(&s.0, &["replay", "check", file, "--json"]));
+    v["kept"].as_u64().unwrap_or_else(|| panic!("{file}: {v}"))
 }
 
 #[test]
 fn train_evaluates_reports_and_resumes() {
-    let s = Scratch::new("train");
-    s.write("tiny.toml", TINY);
-    let out = hvacrl(
-        &s.0,
-        &[
-            "--config",
-            "tiny.toml",
-            "train",
-            "--steps",
-            "360",
-            "--algos",
-            "masked-dqn,dqn,masked-a2c",
-            "--eval-seeds",
-            "1",
-            "--run",
-            "t",
-            "--quiet",
-        ],
+    let s = tiny_scratch("train");
+    let out = tiny(
+        &s,
+        "train --steps 360 --algos masked-dqn,dqn,masked-a2c --eval-seeds 1 --run t --quiet",
     );
-    assert!(out.status.success(), "{}", stderr(&out));
     let text = stdout(&out);
     for algo in [
         "masked-dqn",
@@ -91,10 +95,7 @@ fn train_evaluates_reports_and_resumes() {
         assert!(s.path("runs").join(f).exists(), "{f} was not written");
     }
     // Each evaluated algorithm has 3 held-out days × 1 seed.
-    let eps: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(s.path("runs/t/results/episodes.json")).expect("episodes"),
-    )
-    .expect("json");
+    let eps = json_file(&s.path("runs/t/results/episodes.json"));
     let n_masked = eps
         .as_array()
         .expect("array")
@@ -136,69 +137,33 @@ fn train_evaluates_reports_and_resumes() {
     assert!(report.contains("taught by mpc-forecast"), "{report}");
 
     // Resume to 480 steps: the checkpoint continues from 360.
-    let out = hvacrl(
-        &s.0,
-        &[
-            "--config",
-            "tiny.toml",
-            "train",
-            "--steps",
-            "480",
-            "--algos",
-            "dqn",
-            "--resume",
-            "--eval-seeds",
-            "1",
-            "--run",
-            "t",
-            "--quiet",
-        ],
+    tiny(
+        &s,
+        "train --steps 480 --algos dqn --resume --eval-seeds 1 --run t --quiet",
     );
-    assert!(out.status.success(), "{}", stderr(&out));
     assert_eq!(
         replay_kept(&s, "runs/t/dqn-s0/replay.bin"),
         480,
         "resume appends to the replay"
     );
-    let curve: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(s.path("runs/t/dqn-s0/train_curve.json")).expect("curve"),
-    )
-    .expect("json");
-    let days = curve
-        .as_array()
-        .expect("array")
-        .iter()
-        .filter(|p| p["greedy_eval"] == false)
-        .collect::<Vec<_>>();
+    let curve = json_file(&s.path("runs/t/dqn-s0/train_curve.json"));
+    let points = |greedy: bool| {
+        let all = curve.as_array().expect("array").iter();
+        all.filter(|p| p["greedy_eval"] == greedy)
+            .collect::<Vec<_>>()
+    };
+    let days = points(false);
     assert_eq!(days.len(), 4, "4 days of 120 steps");
     // The periodic greedy evaluations on the held-out days are there too, each with its
     // difference to the tuned rule on the same starts.
-    let probes = curve
-        .as_array()
-        .expect("array")
-        .iter()
-        .filter(|p| p["greedy_eval"] == true)
-        .collect::<Vec<_>>();
+    let probes = points(true);
     assert!(!probes.is_empty(), "{curve}");
     assert!(probes.iter().all(|p| p["vs_reference"].is_f64()), "{curve}");
 
     // eval re-evaluates the checkpoints; report rebuilds from the saved results.
-    let out = hvacrl(
-        &s.0,
-        &[
-            "--config",
-            "tiny.toml",
-            "eval",
-            "--run",
-            "t",
-            "--seeds",
-            "1",
-        ],
-    );
-    assert!(out.status.success(), "{}", stderr(&out));
+    tiny(&s, "eval --run t --seeds 1");
     let out = hvacrl(&s.0, &["report", "--run", "t", "--json"]);
-    assert!(out.status.success(), "{}", stderr(&out));
-    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
+    let v = json(&out);
     assert!(v["claims"].as_array().is_some_and(|c| !c.is_empty()));
     let algos: Vec<&str> = v["overall"]
         .as_array()
@@ -230,72 +195,36 @@ fn train_evaluates_reports_and_resumes() {
 
     // Runs combine into one report.
     let out = hvacrl(&s.0, &["report", "--run", "both", "--from", "t", "--json"]);
-    assert!(out.status.success(), "{}", stderr(&out));
+    assert_ok(&out);
     assert!(s.path("runs/both/report/report.md").exists());
     let out = hvacrl(
         &s.0,
         &["report", "--run", "both", "--from", "t,missing-run"],
     );
-    assert!(!out.status.success());
-    assert!(stderr(&out).contains("missing-run"), "{}", stderr(&out));
+    assert_fails_naming(&out, &["missing-run"]);
 
     // Errors name what was wrong.
     let out = hvacrl(&s.0, &["report", "--run", "nothing-here"]);
-    assert!(!out.status.success());
-    assert!(stderr(&out).contains("nothing-here"), "{}", stderr(&out));
+    assert_fails_naming(&out, &["nothing-here"]);
     let out = hvacrl(&s.0, &["train", "--seeds", "5..2", "--run", "x"]);
-    assert!(!out.status.success());
-    assert!(stderr(&out).contains("5..2"), "{}", stderr(&out));
+    assert_fails_naming(&out, &["5..2"]);
     // A resume with a different network is refused.
     s.write("wide.toml", "[dqn]\nhidden = [32]\nlearning_starts = 120\n");
     let out = hvacrl(
         &s.0,
-        &[
-            "--config",
-            "wide.toml",
-            "train",
-            "--steps",
-            "500",
-            "--algos",
-            "dqn",
-            "--resume",
-            "--run",
-            "t",
-            "--quiet",
-        ],
+        &words("--config wide.toml train --steps 500 --algos dqn --resume --run t --quiet"),
     );
-    assert!(!out.status.success());
-    assert!(stderr(&out).contains("cannot resume"), "{}", stderr(&out));
+    assert_fails_naming(&out, &["cannot resume"]);
 }
 
 #[test]
 fn folds_hold_out_every_day_once() {
-    let s = Scratch::new("folds");
-    s.write("tiny.toml", TINY);
-    let out = hvacrl(
-        &s.0,
-        &[
-            "--config",
-            "tiny.toml",
-            "train",
-            "--folds",
-            "3",
-            "--steps",
-            "240",
-            "--algos",
-            "dqn",
-            "--eval-seeds",
-            "1",
-            "--run",
-            "f",
-            "--quiet",
-        ],
+    let s = tiny_scratch("folds");
+    tiny(
+        &s,
+        "train --folds 3 --steps 240 --algos dqn --eval-seeds 1 --run f --quiet",
     );
-    assert!(out.status.success(), "{}", stderr(&out));
-    let eps: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(s.path("runs/f/results/episodes.json")).expect("episodes"),
-    )
-    .expect("json");
+    let eps = json_file(&s.path("runs/f/results/episodes.json"));
     let dqn: Vec<&serde_json::Value> = eps
         .as_array()
         .expect("array")
@@ -317,10 +246,7 @@ fn folds_hold_out_every_day_once() {
             .exists());
     }
     // Each fold's training curve stays its own (one curve per fold and seed).
-    let curves: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(s.path("runs/f/results/curves.json")).expect("curves"),
-    )
-    .expect("json");
+    let curves = json_file(&s.path("runs/f/results/curves.json"));
     let mut curve_folds: Vec<u64> = curves
         .as_array()
         .expect("array")
@@ -333,29 +259,14 @@ fn folds_hold_out_every_day_once() {
         &s.0,
         &["train", "--folds", "3", "--workers", "2", "--run", "x"],
     );
-    assert!(!out.status.success());
-    assert!(stderr(&out).contains("--folds"), "{}", stderr(&out));
+    assert_fails_naming(&out, &["--folds"]);
 }
 
 #[test]
 fn tune_rule_searches_the_grid_and_sweeps_lambda() {
-    let s = Scratch::new("tune");
-    s.write("tiny.toml", TINY);
-    let out = hvacrl(
-        &s.0,
-        &[
-            "--config",
-            "tiny.toml",
-            "tune-rule",
-            "--lambdas",
-            "0,4,1000",
-            "--plot",
-            "sweep.png",
-            "--json",
-        ],
-    );
-    assert!(out.status.success(), "{}", stderr(&out));
-    let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("json");
+    let s = tiny_scratch("tune");
+    let out = tiny(&s, "tune-rule --lambdas 0,4,1000 --plot sweep.png --json");
+    let v = json(&out);
     assert_eq!(v["candidates"], 2);
     assert_eq!(v["preset"], "hvac");
     let sweep = v["sweep"].as_array().expect("sweep");
@@ -365,6 +276,5 @@ fn tune_rule_searches_the_grid_and_sweeps_lambda() {
     assert!(sweep[2]["off"].as_f64() > sweep[2]["high"].as_f64());
     assert!(s.path("sweep.png").exists());
     let out = hvacrl(&s.0, &["tune-rule", "--lambdas", "-1"]);
-    assert!(!out.status.success());
-    assert!(stderr(&out).contains("-1"), "{}", stderr(&out));
+    assert_fails_naming(&out, &["-1"]);
 }

@@ -9,7 +9,7 @@
 
 use std::path::Path;
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde_json::Value;
 
@@ -168,17 +168,9 @@ fn events(dir: &Path) -> Vec<String> {
         .collect()
 }
 
-fn until(what: &str, timeout: Duration, learner: &Background, mut ok: impl FnMut() -> bool) {
-    let t = Instant::now();
-    while !ok() {
-        assert!(
-            t.elapsed() < timeout,
-            "{what}: not within {timeout:?}; learner: {}",
-            learner.stderr()
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    }
-    eprintln!("{what}: after {:.1?}", t.elapsed());
+fn until(what: &str, timeout: Duration, learner: &Background, ok: impl FnMut() -> bool) {
+    let took = learner.wait_for(what, timeout, Duration::from_millis(200), ok);
+    eprintln!("{what}: after {took:.1?}");
 }
 
 #[test]

@@ -12,12 +12,12 @@ use std::time::{Duration, Instant};
 
 use hvacrl_config::Config;
 use hvacrl_ipc::{in_domain, remove_domain};
-use hvacrl_learner::pipeline::ipc::{IpcLimits, IpcTransitionReceiver, IpcTransitionSender};
-use hvacrl_learner::pipeline::transport::{Delivery, TransitionReceiver, TransitionSender};
-use hvacrl_run::pipeline::{limits_for, Layout};
+use hvacrl_pipeline::ipc::{IpcLimits, IpcTransitionReceiver, IpcTransitionSender};
+use hvacrl_pipeline::transport::{Delivery, TransitionReceiver, TransitionSender};
+use hvacrl_run::launch::{limits_for, Layout};
 use hvacrl_schema::{Transition, TransitionBatchHeader};
 
-use crate::util::{hvacrl, stderr, unique, Background, Scratch};
+use crate::util::{assert_fails_naming, hvacrl, stderr, unique, Background, Scratch};
 
 /// Workers and environments the tunnels and this test size the services for.
 const WORKERS: u32 = 2;
@@ -503,14 +503,12 @@ fn plaintext_off_the_loopback_needs_insecure() {
     ] {
         let t = Instant::now();
         let o = hvacrl(&s.0, &args);
-        let e = stderr(&o);
-        assert!(!o.status.success(), "{args:?} ran: {e}");
-        assert!(
-            e.contains("refusing plaintext endpoint")
-                && e.contains("hvacrl tunnel certs")
-                && e.contains("--insecure"),
-            "{args:?}: {e}"
-        );
+        let plaintext = [
+            "refusing plaintext endpoint",
+            "hvacrl tunnel certs",
+            "--insecure",
+        ];
+        assert_fails_naming(&o, &plaintext);
         assert!(
             t.elapsed() < Duration::from_secs(30),
             "{args:?} refused only after {:?}",

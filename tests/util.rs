@@ -69,12 +69,41 @@ pub fn hvacrl(dir: &Path, args: &[&str]) -> Output {
         .expect("run hvacrl")
 }
 
+/// `line` split at white space: a command line as a test writes it (no quoting).
+pub fn words(line: &str) -> Vec<&str> {
+    line.split_whitespace().collect()
+}
+
 pub fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Asserts that `o` succeeded (its stderr shows where not).
+pub fn assert_ok(o: &Output) {
+    assert!(o.status.success(), "{}", stderr(o));
+}
+
+/// Asserts that `o` failed, naming each of `what` on its stderr.
+pub fn assert_fails_naming(o: &Output, what: &[&str]) {
+    assert!(!o.status.success(), "succeeded: {}", stdout(o));
+    let err = stderr(o);
+    assert!(what.iter().all(|w| err.contains(w)), "{err}");
+}
+
+/// The stdout of `o` as JSON, asserting that `o` succeeded.
+pub fn json(o: &Output) -> serde_json::Value {
+    assert_ok(o);
+    serde_json::from_str(&stdout(o)).unwrap_or_else(|e| panic!("not JSON ({e}): {}", stdout(o)))
+}
+
+/// The JSON file at `path`.
+pub fn json_file(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }
 
 /// A process started in the background, its stderr in a file of `dir`; killed on drop.
@@ -121,6 +150,27 @@ impl Background {
             }
             std::thread::sleep(std::time::Duration::from_millis(50));
         }
+    }
+
+    /// Wait until `ok` holds, trying every `poll`; the test fails, naming `what` and this
+    /// process's stderr, after `timeout`. How long it took.
+    pub fn wait_for(
+        &self,
+        what: &str,
+        timeout: std::time::Duration,
+        poll: std::time::Duration,
+        mut ok: impl FnMut() -> bool,
+    ) -> std::time::Duration {
+        let t = std::time::Instant::now();
+        while !ok() {
+            assert!(
+                t.elapsed() < timeout,
+                "{what}: not within {timeout:?}; stderr: {}",
+                self.stderr()
+            );
+            std::thread::sleep(poll);
+        }
+        t.elapsed()
     }
 
     pub fn kill9(&mut self) {

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
-"""Regenerate the Hugging Face interop fixtures under mask-service/tests/fixtures/hf/.
+"""Regenerate the Hugging Face interop fixtures under llm/tests/fixtures/hf/.
 
 Each fixture is a tiny random Llama (or a PEFT adapter on it) saved by transformers / peft
 themselves, with the logits transformers computes for a few prompts. hvacrl's test
-`mask-service/tests/hf_fixtures.rs` loads the same files and must reproduce the logits to
+`llm/tests/hf_fixtures.rs` loads the same files and must reproduce the logits to
 1e-4, without torch.
 
     python3 -m venv /tmp/hfenv && /tmp/hfenv/bin/pip install torch transformers peft
@@ -32,7 +32,7 @@ from transformers import LlamaConfig, LlamaForCausalLM
 from peft import LoraConfig, get_peft_model, PeftModel
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-OUT = os.path.join(HERE, "..", "mask-service", "tests", "fixtures", "hf")
+OUT = os.path.join(HERE, "..", "llm", "tests", "fixtures", "hf")
 
 torch.manual_seed(20261218)
 VOCAB = 64

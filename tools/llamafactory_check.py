@@ -2,7 +2,7 @@
 """Check hvacrl's `paper` template against LLaMA-Factory's own code (not a copy of it).
 
     pip install llamafactory==0.9.5        # brings torch and transformers
-    python tools/llamafactory_check.py mask-service/tests/fixtures/bpe
+    python tools/llamafactory_check.py llm/tests/fixtures/bpe
     # and, for states hvacrl prompted itself (`hvacrl llm generate … --template paper --json`):
     python tools/llamafactory_check.py BASE_DIR --export runs/labels-paper --generated 'gen-*.json'
 

@@ -9,10 +9,10 @@
 #   --workspace` with and without proc-macro and build edges); they generate the same code
 #   at any opt-level, and at 3 they were the largest part of a clean test build's first
 #   minutes (syn, bindgen, serde_derive, darling, thiserror-impl, zerocopy-derive, ...);
-# - the tunnel's Zenoh stack: `cargo tree -p hvacrl-tunnel` less `cargo tree -p
-#   hvacrl-learner`; tests move little data through it;
+# - the tunnel's Zenoh stack: `cargo tree -p hvacrl-tunnel` less the numeric crates'
+#   (`cargo tree -p hvacrl-learner -p hvacrl-llm`); tests move little data through it;
 # - the Python package's own stack (pyo3, numpy, ndarray): `cargo tree -p hvacrl-python`
-#   less `cargo tree -p hvacrl-learner`; its tests step a few days through it.
+#   less the numeric crates'; its tests step a few days through it.
 #
 #   tools/profile-list.sh           print the list as Cargo.toml holds it
 #   tools/profile-list.sh --check   fail, with the difference, if Cargo.toml's list is not
@@ -26,12 +26,17 @@ names() {
     cargo tree --locked "$@" --prefix none --format '{p}' | awk '{print $1}' | sort -u
 }
 
+# The crates the numeric code links (the learner's, and the language model's candle).
+numeric() {
+    names -p hvacrl-learner -p hvacrl-llm -e normal,build
+}
+
 wanted() {
     {
         comm -23 <(names --workspace -e normal,build,dev) \
             <(names --workspace -e normal,dev,no-proc-macro)
-        comm -23 <(names -p hvacrl-tunnel -e normal,build) <(names -p hvacrl-learner -e normal,build)
-        comm -23 <(names -p hvacrl-python -e normal,build) <(names -p hvacrl-learner -e normal,build)
+        comm -23 <(names -p hvacrl-tunnel -e normal,build) <(numeric)
+        comm -23 <(names -p hvacrl-python -e normal,build) <(numeric)
     } | grep -v '^hvacrl-' | sort -u | sed 's/$/ = { opt-level = 0 }/'
 }
 

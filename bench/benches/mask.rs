@@ -3,10 +3,10 @@
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use hvacrl_config::Config;
+use hvacrl_llm::corpus::Task;
+use hvacrl_llm::decode::DecodeOptions;
+use hvacrl_llm::embedded;
 use hvacrl_mask::dataset::Dataset;
-use hvacrl_mask::llm::corpus::Task;
-use hvacrl_mask::llm::decode::DecodeOptions;
-use hvacrl_mask::llm::embedded;
 use hvacrl_sim::record::{DataSource, Record};
 
 fn bench(c: &mut Criterion) {

@@ -6,10 +6,10 @@
 use std::sync::Arc;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use hvacrl_config::Config;
-use hvacrl_learner::agents::Controller;
-use hvacrl_learner::mpc::{Mpc, MpcSpec};
+use hvacrl_config::{Config, MpcController};
+use hvacrl_planner::{Mpc, MpcSpec};
 use hvacrl_schema::Mask;
+use hvacrl_sim::control::Controller;
 use hvacrl_sim::env::Env;
 use hvacrl_sim::episode::DayLibrary;
 use hvacrl_sim::record::{DataSource, Record};
@@ -25,12 +25,13 @@ fn decisions(c: &mut Criterion) {
     // first four, medium or high for the rest), about the kNN masks' width.
     let narrow = Mask::from_zone_sets([0b0011, 0b0011, 0b0011, 0b0011, 0b1100, 0b1100, 0b1100])
         .expect("mask");
-    for (name, mask) in [
-        ("mpc-oracle", Mask::FULL),
-        ("masked-mpc-oracle", narrow),
-        ("mpc-forecast", Mask::FULL),
+    for (controller, mask) in [
+        (MpcController::MpcOracle, Mask::FULL),
+        (MpcController::MaskedMpcOracle, narrow),
+        (MpcController::MpcForecast, Mask::FULL),
     ] {
-        let spec = MpcSpec::named(name, &cfg, &lib).expect("spec");
+        let name = controller.name();
+        let spec = MpcSpec::of(controller, &cfg, &lib).expect("spec");
         let mut mpc = Mpc::new(&cfg, &lib, spec);
         let mut env = Env::new(&cfg, lib.clone()).expect("env");
         let mut seed = 0;

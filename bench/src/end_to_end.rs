@@ -1,5 +1,5 @@
 //! `hvacrl bench pipeline`'s end-to-end rows: the whole training pipeline
-//! ([`hvacrl_run::pipeline`]) with real simulator workers, in one process and as processes,
+//! ([`hvacrl_run::launch`]) with real simulator workers, in one process and as processes,
 //! for 1..N workers, plain and masked DQN, both Q-heads; the learner only takes transitions
 //! into the replay (its updates would set the pace).
 
@@ -60,12 +60,12 @@ pub fn end_to_end(
     run_cfg.dqn.exploration_final_eps = 0.0;
     // The transport and the workers' acting, untaught: the teacher's planning (3-4 ms a
     // decision) would set the pace.
-    run_cfg.dqn.teacher = "none".into();
+    run_cfg.dqn.teacher = hvacrl_config::Teacher::None;
     let knn: Arc<dyn hvacrl_mask::source::MaskSource> =
         Arc::new(hvacrl_mask::factory::knn_source(cfg, &record)?);
-    let masked = hvacrl_run::pipeline::Masks {
+    let masked = hvacrl_run::launch::Masks {
         source: knn.clone(),
-        name: "knn".into(),
+        name: hvacrl_config::MaskSourceName::Knn,
         cache: None,
         knn,
     };
@@ -110,7 +110,7 @@ pub fn end_to_end(
                     ctx.data_dir().map(|p| p.to_path_buf()),
                     ctx.task().map(str::to_string),
                 );
-                let job = hvacrl_run::pipeline::Job {
+                let job = hvacrl_run::launch::Job {
                     ctx: &child_ctx,
                     cfg: &run_cfg,
                     library: &library,
@@ -121,7 +121,7 @@ pub fn end_to_end(
                     steps,
                     dir: dir.clone(),
                     run_id: run.clone(),
-                    layout: hvacrl_run::pipeline::Layout {
+                    layout: hvacrl_run::launch::Layout {
                         workers: n as u32,
                         remote: 0,
                         envs,
@@ -133,12 +133,12 @@ pub fn end_to_end(
                     tunnel: Default::default(),
                     monitor: None,
                 };
-                let out = hvacrl_run::pipeline::run_job(&job);
+                let out = hvacrl_run::launch::run_job(&job);
                 let _ = std::fs::remove_file(&cfg_file);
                 let out = out?;
                 let _ = std::fs::remove_dir_all(&dir);
                 let w = &out.workers;
-                let sum = |f: &dyn Fn(&hvacrl_learner::pipeline::WorkerReport) -> f64| {
+                let sum = |f: &dyn Fn(&hvacrl_pipeline::WorkerReport) -> f64| {
                     w.iter().map(f).sum::<f64>()
                 };
                 let busy = sum(&|r| r.total_s - r.wait_s - r.snapshot_s);

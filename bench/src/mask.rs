@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use hvacrl_mask::llm::decode::LlmModel;
+use hvacrl_llm::decode::LlmModel;
 use hvacrl_mask::source::MaskSource;
 use hvacrl_schema::layout::ObsWindow;
 use serde::Serialize;

@@ -15,8 +15,8 @@ use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use hvacrl_learner::pipeline::ipc::{IpcLimits, IpcTransitionReceiver, IpcTransitionSender};
-use hvacrl_learner::pipeline::transport::{
+use hvacrl_pipeline::ipc::{IpcLimits, IpcTransitionReceiver, IpcTransitionSender};
+use hvacrl_pipeline::transport::{
     transition_channel, Delivery, TransitionReceiver, TransitionSender,
 };
 use hvacrl_schema::layout::OBS_DIM;
@@ -283,57 +283,38 @@ pub fn crossbeam(publishers: usize, batch: usize, queue: usize, seconds: f64) ->
 /// A transition as bincode sees it (field by field, little-endian, fixed-width integers).
 struct Wire(Transition);
 
-impl bincode::Encode for Wire {
-    fn encode<E: bincode::enc::Encoder>(
-        &self,
-        e: &mut E,
-    ) -> Result<(), bincode::error::EncodeError> {
-        let t = &self.0;
-        t.obs.encode(e)?;
-        t.next_obs.encode(e)?;
-        t.reward.encode(e)?;
-        t.mask.encode(e)?;
-        t.next_mask.encode(e)?;
-        t.env_id.encode(e)?;
-        t.step.encode(e)?;
-        t.action.encode(e)?;
-        t.done.encode(e)?;
-        t.truncated.encode(e)?;
-        t.horizon.encode(e)?;
-        t.label.encode(e)?;
-        t.labelled.encode(e)?;
-        t.zone_rewards.encode(e)?;
-        t.episode_id.encode(e)?;
-        t.policy_version.encode(e)
-    }
+/// `Wire`'s bincode encoding and decoding: the fields of `Transition` in this order, then
+/// its padding (not on the wire, zero).
+macro_rules! wire_fields {
+    ($($field:ident),+; padding $($pad:ident),+) => {
+        impl bincode::Encode for Wire {
+            fn encode<E: bincode::enc::Encoder>(
+                &self,
+                e: &mut E,
+            ) -> Result<(), bincode::error::EncodeError> {
+                $(self.0.$field.encode(e)?;)+
+                Ok(())
+            }
+        }
+
+        impl<C> bincode::Decode<C> for Wire {
+            fn decode<D: bincode::de::Decoder<Context = C>>(
+                d: &mut D,
+            ) -> Result<Self, bincode::error::DecodeError> {
+                Ok(Wire(Transition {
+                    $($field: bincode::Decode::decode(d)?,)+
+                    $($pad: 0,)+
+                }))
+            }
+        }
+    };
 }
 
-impl<C> bincode::Decode<C> for Wire {
-    fn decode<D: bincode::de::Decoder<Context = C>>(
-        d: &mut D,
-    ) -> Result<Self, bincode::error::DecodeError> {
-        Ok(Wire(Transition {
-            obs: bincode::Decode::decode(d)?,
-            next_obs: bincode::Decode::decode(d)?,
-            reward: bincode::Decode::decode(d)?,
-            mask: bincode::Decode::decode(d)?,
-            next_mask: bincode::Decode::decode(d)?,
-            env_id: bincode::Decode::decode(d)?,
-            step: bincode::Decode::decode(d)?,
-            action: bincode::Decode::decode(d)?,
-            done: bincode::Decode::decode(d)?,
-            truncated: bincode::Decode::decode(d)?,
-            horizon: bincode::Decode::decode(d)?,
-            label: bincode::Decode::decode(d)?,
-            labelled: bincode::Decode::decode(d)?,
-            _pad: 0,
-            zone_rewards: bincode::Decode::decode(d)?,
-            _pad2: 0,
-            episode_id: bincode::Decode::decode(d)?,
-            policy_version: bincode::Decode::decode(d)?,
-        }))
-    }
-}
+wire_fields!(
+    obs, next_obs, reward, mask, next_mask, env_id, step, action, done, truncated, horizon,
+    label, labelled, zone_rewards, episode_id, policy_version;
+    padding _pad, _pad2
+);
 
 fn wire_config() -> impl bincode::config::Config {
     bincode::config::standard()
@@ -352,7 +333,7 @@ impl TransitionSender for UdsSender {
         &mut self,
         _h: &TransitionBatchHeader,
         batch: &[Transition],
-    ) -> Result<Delivery, hvacrl_learner::pipeline::PipeError> {
+    ) -> Result<Delivery, hvacrl_pipeline::PipeError> {
         self.scratch.clear();
         self.scratch.extend(batch.iter().map(|t| Wire(*t)));
         bincode::encode_into_std_write(&self.scratch, &mut self.out, wire_config())
@@ -361,7 +342,7 @@ impl TransitionSender for UdsSender {
                     .flush()
                     .map_err(|e| bincode::error::EncodeError::Io { inner: e, index: 0 })
             })
-            .map_err(|e| hvacrl_learner::pipeline::PipeError::Closed(format!("socket: {e}")))?;
+            .map_err(|e| hvacrl_pipeline::PipeError::Closed(format!("socket: {e}")))?;
         Ok(Delivery::Delivered)
     }
 }
@@ -458,4 +439,27 @@ pub fn publisher_counts() -> Vec<usize> {
         v.push(n);
     }
     v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_wire_encoding_round_trips_a_transition_field_by_field() {
+        let mut t = Transition::zeroed();
+        t.obs[0] = 1.5;
+        t.next_obs[OBS_DIM - 1] = -2.0;
+        (t.reward, t.mask, t.next_mask, t.env_id, t.step) = (0.25, 7, 9, 3, 11);
+        (t.action, t.done, t.truncated, t.horizon) = (1234, 1, 0, 6);
+        (t.label, t.labelled, t.zone_rewards[6]) = (77, 1, 0.5);
+        (t.episode_id, t.policy_version) = (u64::MAX, 5);
+        let bytes = bincode::encode_to_vec(Wire(t), wire_config()).unwrap();
+        // Fixed-width fields, no padding.
+        let padding = 1 + 4;
+        assert_eq!(bytes.len(), size_of::<Transition>() - padding);
+        let (Wire(back), read): (Wire, usize) =
+            bincode::decode_from_slice(&bytes, wire_config()).unwrap();
+        assert_eq!((back, read), (t, bytes.len()));
+    }
 }

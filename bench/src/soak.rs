@@ -440,7 +440,7 @@ pub fn soak(ctx: &Context, a: &SoakSpec, obs: &dyn Observer) -> Result<Soaked> {
     }
     // The children are gone with their learner; give them a moment to exit.
     std::thread::sleep(Duration::from_secs(2));
-    let check = hvacrl_learner::replay::check(hvacrl_learner::train::replay_path(&algo_dir));
+    let check = hvacrl_learner::replay::check(hvacrl_learner::session::replay_path(&algo_dir));
     match &check {
         Ok(r) => {
             summary.replay_kept = r.kept;
@@ -588,7 +588,7 @@ pub fn soak(ctx: &Context, a: &SoakSpec, obs: &dyn Observer) -> Result<Soaked> {
     let png = dir.join("soak.png");
     let line = |f: fn(&Sample) -> f64| samples.iter().map(|s| (s.t_s / 60.0, f(s))).collect();
     let kill_at = learner_kill_minute.map(|m| vec![(m, "learner killed, resumed")]);
-    hvacrl_learner::report::figures::time_series(
+    hvacrl_report::figures::time_series(
         &png,
         &format!(
             "soak: {} kills of workers, {} of the mask service, {} of the learner",

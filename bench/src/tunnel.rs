@@ -20,12 +20,14 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use hvacrl_ipc::{in_domain, names, node, remove_domain};
-use hvacrl_learner::pipeline::ipc::{
+use hvacrl_pipeline::ipc::{
     tunnelled_services, IpcLimits, IpcTransitionReceiver, IpcTransitionSender, TunnelledServices,
 };
-use hvacrl_learner::pipeline::transport::TransitionReceiver;
+use hvacrl_pipeline::transport::TransitionReceiver;
 use hvacrl_schema::MaskRequest;
 use hvacrl_tunnel::TunnelSpec;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use serde::Serialize;
 
@@ -287,6 +289,38 @@ fn open(n: &Node<ipc::Service>, name: &str) -> Result<Bytes, String> {
         .map_err(|e| format!("{name}: {e:?}"))
 }
 
+/// A subscriber and a publisher on the ping-pong services.
+type PingPongPorts = (
+    Subscriber<ipc::Service, [u8], ()>,
+    Publisher<ipc::Service, [u8], ()>,
+);
+
+/// On `n`, a subscriber and a publisher (of messages up to `bytes` long) on the ping-pong
+/// services: the echo (`echo` true) listens on ping and answers on pong, the requester
+/// the other way round.
+fn ping_pong_ports(
+    n: &Node<ipc::Service>,
+    run: &str,
+    echo: bool,
+    bytes: usize,
+) -> Result<PingPongPorts, String> {
+    let (ping, pong) = (
+        open(n, &names::bench_ping(run))?,
+        open(n, &names::bench_pong(run))?,
+    );
+    let (listen, answer) = if echo { (ping, pong) } else { (pong, ping) };
+    let sub = listen
+        .subscriber_builder()
+        .create()
+        .map_err(|e| format!("{e:?}"))?;
+    let publ = answer
+        .publisher_builder()
+        .initial_max_slice_len(bytes)
+        .create()
+        .map_err(|e| format!("{e:?}"))?;
+    Ok((sub, publ))
+}
+
 /// Round trips of `requests` mask requests per message, for about `seconds`; through the
 /// tunnel, or (`tunnel` false) within one domain.
 pub fn round_trip(requests: usize, seconds: f64, tunnel: bool) -> Result<RoundTrip, String> {
@@ -336,19 +370,7 @@ pub fn round_trip(requests: usize, seconds: f64, tunnel: bool) -> Result<RoundTr
         scope.spawn(move || {
             let r = in_domain(a_e, || -> Result<(), String> {
                 let n = node("echo", run_e, false).map_err(|e| e.to_string())?;
-                let (ping, pong) = (
-                    open(&n, &names::bench_ping(run_e))?,
-                    open(&n, &names::bench_pong(run_e))?,
-                );
-                let sub = ping
-                    .subscriber_builder()
-                    .create()
-                    .map_err(|e| format!("{e:?}"))?;
-                let publ = pong
-                    .publisher_builder()
-                    .initial_max_slice_len(bytes)
-                    .create()
-                    .map_err(|e| format!("{e:?}"))?;
+                let (sub, publ) = ping_pong_ports(&n, run_e, true, bytes)?;
                 ready_e.store(true, Ordering::Release);
                 while !stop_e.load(Ordering::Relaxed) {
                     match sub.receive() {
@@ -376,19 +398,7 @@ pub fn round_trip(requests: usize, seconds: f64, tunnel: bool) -> Result<RoundTr
         // The requester on host B (or A).
         let r = in_domain(&far, || -> Result<Vec<f64>, String> {
             let n = node("ask", &run, false).map_err(|e| e.to_string())?;
-            let (ping, pong) = (
-                open(&n, &names::bench_ping(&run))?,
-                open(&n, &names::bench_pong(&run))?,
-            );
-            let sub = pong
-                .subscriber_builder()
-                .create()
-                .map_err(|e| format!("{e:?}"))?;
-            let publ = ping
-                .publisher_builder()
-                .initial_max_slice_len(bytes)
-                .create()
-                .map_err(|e| format!("{e:?}"))?;
+            let (sub, publ) = ping_pong_ports(&n, &run, false, bytes)?;
             let mut msg = vec![0u8; bytes];
             let mut times = Vec::new();
             let started = Instant::now();

@@ -409,7 +409,7 @@ mod tests {
             (1, 0.99, 2.3e-3)
         );
         assert_eq!((c.dqn.reward_scale, c.dqn.lr_final_fraction), (1.0, 1.0));
-        assert_eq!(c.dqn.teacher, "none");
+        assert_eq!(c.dqn.teacher, Teacher::None);
         assert!(
             !c.dqn.state_estimate && !c.dqn.forecast,
             "the paper's learner sees the 5-step window alone"
@@ -447,7 +447,7 @@ mod tests {
     /// one-process DQN loop: pipeline runs of the joint head do not use it.)
     #[test]
     fn the_teacher_is_checked_by_key() {
-        assert_eq!(Config::defaults().dqn.teacher, "mpc-forecast");
+        assert_eq!(Config::defaults().dqn.teacher, Teacher::MpcForecast);
         for (text, key, expect) in [
             ("teacher = \"mpc\"", "dqn.teacher", "mpc-oracle"),
             ("teacher_buffer = 0", "dqn.teacher_buffer", ""),
@@ -469,7 +469,11 @@ mod tests {
         let d = Config::defaults();
         assert_eq!(
             d.mpc.controllers,
-            ["mpc-oracle", "masked-mpc-oracle", "mpc-forecast"]
+            [
+                MpcController::MpcOracle,
+                MpcController::MaskedMpcOracle,
+                MpcController::MpcForecast
+            ]
         );
         assert_eq!((d.mpc.horizon_steps, d.mpc.block_steps), (12, 4));
         assert_eq!(d.mpc.occupancy_forecast, OccupancyForecast::Persistence);

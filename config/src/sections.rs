@@ -417,6 +417,25 @@ pub enum MaskSourceName {
     Fixed,
 }
 
+impl MaskSourceName {
+    /// The config spelling (`[mask_service] source`).
+    pub fn name(self) -> &'static str {
+        match self {
+            MaskSourceName::Llm => "llm",
+            MaskSourceName::Knn => "knn",
+            MaskSourceName::CacheLlm => "cache+llm",
+            MaskSourceName::Full => "full",
+            MaskSourceName::Fixed => "fixed",
+        }
+    }
+}
+
+impl std::fmt::Display for MaskSourceName {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// What a client does when the mask service does not answer in time.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -472,9 +491,9 @@ pub struct DqnConfig {
     pub decomposed: bool,
     pub lr_final_fraction: f64,
     pub policy_average: f64,
-    /// A planner whose decisions the learner is taught from (DQfD): `"none"` or one of
-    /// [`TEACHERS`]. A masked learner's teacher plans inside its masks.
-    pub teacher: String,
+    /// A planner whose decisions the learner is taught from (DQfD), or none. A masked
+    /// learner's teacher plans inside its masks.
+    pub teacher: Teacher,
     /// Training episodes acted by the teacher at the start of the run (demonstrations).
     pub teacher_episodes: u32,
     /// After those, the teacher labels every this many states the learner visits (0: none).
@@ -497,8 +516,44 @@ pub struct DqnConfig {
     pub forecast: bool,
 }
 
-/// The planners `[dqn] teacher` names (besides `"none"`).
-pub const TEACHERS: [&str; 2] = ["mpc-oracle", "mpc-forecast"];
+/// The planner `[dqn] teacher` names: the learner is taught from its decisions (DQfD).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Teacher {
+    /// No teacher: the learner learns from its own experience only.
+    None,
+    /// The planner with the day's recorded inputs.
+    MpcOracle,
+    /// The planner with forecasts.
+    MpcForecast,
+}
+
+impl Teacher {
+    /// The config spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Teacher::None => "none",
+            Teacher::MpcOracle => "mpc-oracle",
+            Teacher::MpcForecast => "mpc-forecast",
+        }
+    }
+
+    /// The planner that teaches (unmasked: a masked learner's teacher is held to its
+    /// masks by the learner's side), `None` for no teacher.
+    pub fn planner(self) -> Option<MpcController> {
+        match self {
+            Teacher::None => None,
+            Teacher::MpcOracle => Some(MpcController::MpcOracle),
+            Teacher::MpcForecast => Some(MpcController::MpcForecast),
+        }
+    }
+}
+
+impl std::fmt::Display for Teacher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 /// The Q-network's output head (`[dqn] head`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -527,7 +582,7 @@ impl QHead {
 #[serde(deny_unknown_fields)]
 pub struct MpcConfig {
     /// The controllers every evaluation runs beside the baselines (empty: none).
-    pub controllers: Vec<String>,
+    pub controllers: Vec<MpcController>,
     /// Planning horizon, control steps.
     pub horizon_steps: u32,
     /// Steps per move block: the plan changes a fan level for a whole block at a time.
@@ -570,18 +625,88 @@ impl MaskScope {
     }
 }
 
-/// The controller names `[mpc] controllers` takes. `mpc-forecast-observed` is the forecast
-/// planner without the building's hidden state: it plans from the observed air
-/// temperatures with each zone's mass taken at its air temperature (what a learner's
-/// observation shows), a diagnostic beside the others, which plan from the simulator's
-/// full state.
-pub const MPC_CONTROLLERS: [&str; 5] = [
-    "mpc-oracle",
-    "masked-mpc-oracle",
-    "mpc-forecast",
-    "masked-mpc-forecast",
-    "mpc-forecast-observed",
-];
+/// The model-predictive controllers `[mpc] controllers` names: what each knows of the day
+/// ahead, whether it keeps to the masks, and what state it plans from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MpcController {
+    /// Plans with the day's recorded inputs: the ceiling (normalised score 1).
+    MpcOracle,
+    /// The oracle inside each state's masks.
+    MaskedMpcOracle,
+    /// Plans with forecasts: what a controller could know at decision time.
+    MpcForecast,
+    /// The forecast planner inside each state's masks.
+    MaskedMpcForecast,
+    /// The forecast planner without the building's hidden state: it plans from the
+    /// observed air temperatures with each zone's mass taken at its air temperature (what
+    /// a learner's observation shows), a diagnostic beside the others, which plan from the
+    /// simulator's full state.
+    MpcForecastObserved,
+}
+
+/// What a planner knows of the day ahead.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PlannerKnowledge {
+    /// The day's recorded inputs.
+    Oracle,
+    /// Forecasts of them.
+    Forecast,
+}
+
+impl MpcController {
+    /// Every controller, in the order the tables list them.
+    pub const ALL: [MpcController; 5] = [
+        MpcController::MpcOracle,
+        MpcController::MaskedMpcOracle,
+        MpcController::MpcForecast,
+        MpcController::MaskedMpcForecast,
+        MpcController::MpcForecastObserved,
+    ];
+
+    /// The config and table spelling.
+    pub const fn name(self) -> &'static str {
+        match self {
+            MpcController::MpcOracle => "mpc-oracle",
+            MpcController::MaskedMpcOracle => "masked-mpc-oracle",
+            MpcController::MpcForecast => "mpc-forecast",
+            MpcController::MaskedMpcForecast => "masked-mpc-forecast",
+            MpcController::MpcForecastObserved => "mpc-forecast-observed",
+        }
+    }
+
+    /// The controller a table or results file calls `name`.
+    pub fn from_name(name: &str) -> Option<MpcController> {
+        MpcController::ALL.into_iter().find(|c| c.name() == name)
+    }
+
+    /// What it knows of the day ahead.
+    pub fn knowledge(self) -> PlannerKnowledge {
+        match self {
+            MpcController::MpcOracle | MpcController::MaskedMpcOracle => PlannerKnowledge::Oracle,
+            _ => PlannerKnowledge::Forecast,
+        }
+    }
+
+    /// Does it keep to each state's masks?
+    pub fn masked(self) -> bool {
+        matches!(
+            self,
+            MpcController::MaskedMpcOracle | MpcController::MaskedMpcForecast
+        )
+    }
+
+    /// Does it plan from the observed air temperatures (not the simulator's full state)?
+    pub fn observed(self) -> bool {
+        self == MpcController::MpcForecastObserved
+    }
+}
+
+impl std::fmt::Display for MpcController {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 /// How a forecasting MPC predicts occupancy over its horizon.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]

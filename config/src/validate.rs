@@ -650,13 +650,6 @@ impl Config {
                 "false unless dqn.head = \"factored\" (the zones' parts need a branch each)",
             );
         }
-        if d.teacher != "none" && !crate::TEACHERS.contains(&d.teacher.as_str()) {
-            return fail(
-                "dqn.teacher",
-                &d.teacher,
-                format!("\"none\" or one of {:?}", crate::TEACHERS),
-            );
-        }
         within("dqn.teacher_weight", d.teacher_weight, 0.0, 1e6)?;
         within("dqn.teacher_margin", d.teacher_margin, 0.0, 1e6)?;
         within("dqn.teacher_rl_weight", d.teacher_rl_weight, 0.0, 1e6)?;
@@ -665,9 +658,6 @@ impl Config {
         let mp = &self.mpc;
         for (i, name) in mp.controllers.iter().enumerate() {
             let key = format!("mpc.controllers[{i}]");
-            if !crate::MPC_CONTROLLERS.contains(&name.as_str()) {
-                return fail(key, name, format!("one of {:?}", crate::MPC_CONTROLLERS));
-            }
             if mp.controllers[..i].contains(name) {
                 return fail(key, name, "each controller once");
             }

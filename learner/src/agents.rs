@@ -1,46 +1,18 @@
 //! Controllers that act in an [`Env`]: the learned policies (greedy, for evaluation) and
-//! the paper's non-learning baselines, behind one trait so evaluation treats them alike.
+//! the paper's non-learning baselines, behind [`Controller`] so evaluation treats them
+//! alike.
 
 use std::sync::Arc;
 
-use hvacrl_mask::llm::decode::LlmModel;
 use hvacrl_schema::layout::ObsWindow;
 use hvacrl_schema::{JointAction, Mask, Rng};
+use hvacrl_sim::control::Controller;
 use hvacrl_sim::env::Env;
 use hvacrl_sim::policy::record_action;
 use hvacrl_sim::N_ZONES;
 
 use crate::dqn::QNetwork;
 use crate::nn::Workspace;
-
-/// Something that chooses joint actions.
-pub trait Controller: Send {
-    /// Name in tables ("masked-dqn", "full-random", …).
-    fn name(&self) -> &str;
-
-    /// Does it act inside the mask source's masks (so its mask share is reported)?
-    fn masked(&self) -> bool;
-
-    /// Start of an episode.
-    fn reset(&mut self, seed: u64);
-
-    /// The action for the env's current step; `mask` is the state's mask (full for
-    /// unmasked controllers).
-    fn act(&mut self, env: &Env, obs: &ObsWindow, mask: Mask) -> JointAction;
-
-    /// The controller's own estimate of the return of `action` in `obs`, in reward units
-    /// (value-based learners; `None` for the rest).
-    fn q_value(&mut self, _obs: &ObsWindow, _action: JointAction) -> Option<f64> {
-        None
-    }
-
-    /// Why the last [`Controller::act`] could not choose as designed (a planner whose
-    /// model failed), taken once; the evaluation stops with it instead of scoring the
-    /// fallback action.
-    fn take_error(&mut self) -> Option<crate::error::LearnError> {
-        None
-    }
-}
 
 /// Uniform over all 16,384 actions (the paper's Full-Random cold start).
 pub struct FullRandom {
@@ -84,9 +56,6 @@ impl Controller for FullRandom {
     fn name(&self) -> &str {
         "full-random"
     }
-    fn masked(&self) -> bool {
-        false
-    }
     fn reset(&mut self, seed: u64) {
         self.rng = Rng::derive(seed, 0x6675_6c6c);
     }
@@ -120,9 +89,6 @@ impl Controller for RecordPolicy {
     fn name(&self) -> &str {
         "record"
     }
-    fn masked(&self) -> bool {
-        false
-    }
     fn reset(&mut self, _: u64) {
         self.last = [0; N_ZONES];
     }
@@ -154,10 +120,6 @@ impl Controller for RuleController {
     fn name(&self) -> &str {
         "rule"
     }
-    fn masked(&self) -> bool {
-        false
-    }
-    fn reset(&mut self, _: u64) {}
     fn act(&mut self, _: &Env, obs: &ObsWindow, _: Mask) -> JointAction {
         let newest = hvacrl_schema::layout::newest(obs);
         let temps = &newest[hvacrl_schema::layout::ZONE_TEMP.range()];
@@ -209,7 +171,6 @@ impl Controller for QPolicy {
     fn masked(&self) -> bool {
         self.masked
     }
-    fn reset(&mut self, _: u64) {}
     fn act(&mut self, _: &Env, obs: &ObsWindow, mask: Mask) -> JointAction {
         let m = if self.masked { mask } else { Mask::FULL };
         self.net
@@ -219,51 +180,6 @@ impl Controller for QPolicy {
         let q = self.net.q_values(obs, &mut self.ws);
         q.get(action.index() as usize)
             .map(|&v| v as f64 / self.reward_scale)
-    }
-}
-
-/// The paper's direct-LLM control baseline: the language model answers one level per FCU
-/// (the action schema, constrained decoding) and that is the action. A decoding failure
-/// (never expected: the grammar makes every output valid) keeps the previous levels and
-/// is counted.
-pub struct LlmDirect {
-    model: Arc<LlmModel>,
-    last: JointAction,
-    failures: u64,
-}
-
-impl LlmDirect {
-    /// A controller over a direct-task model.
-    pub fn new(model: Arc<LlmModel>) -> LlmDirect {
-        LlmDirect {
-            model,
-            last: JointAction::default(),
-            failures: 0,
-        }
-    }
-
-    /// Steps whose decoding failed.
-    pub fn failures(&self) -> u64 {
-        self.failures
-    }
-}
-
-impl Controller for LlmDirect {
-    fn name(&self) -> &str {
-        "llm"
-    }
-    fn masked(&self) -> bool {
-        false
-    }
-    fn reset(&mut self, _seed: u64) {
-        self.last = JointAction::default();
-    }
-    fn act(&mut self, _: &Env, obs: &ObsWindow, _: Mask) -> JointAction {
-        match self.model.actions(std::slice::from_ref(obs)) {
-            Ok(v) if !v.is_empty() => self.last = v[0],
-            _ => self.failures += 1,
-        }
-        self.last
     }
 }
 

@@ -19,9 +19,10 @@ use hvacrl_sim::N_ZONES;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::agents::{Controller, RecordPolicy, RuleController};
+use crate::agents::{RecordPolicy, RuleController};
 use crate::error::LearnError;
 use crate::eval::run_episode;
+use hvacrl_sim::control::Controller;
 
 /// The thermostat family's parameters (shared by the seven zones).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -100,9 +101,6 @@ impl Controller for Thermostat {
     fn name(&self) -> &str {
         &self.name
     }
-    fn masked(&self) -> bool {
-        false
-    }
     fn reset(&mut self, _: u64) {
         self.on = [false; N_ZONES];
     }
@@ -144,10 +142,6 @@ impl Controller for FixedAction {
     fn name(&self) -> &str {
         self.name
     }
-    fn masked(&self) -> bool {
-        false
-    }
-    fn reset(&mut self, _: u64) {}
     fn act(&mut self, _: &Env, _: &ObsWindow, _: Mask) -> JointAction {
         self.action
     }
@@ -456,5 +450,68 @@ mod tests {
                 t.reward
             );
         }
+    }
+
+    /// A whole held-out day: the oracle beats a reasonable thermostat and all off, the
+    /// masked oracle stays inside its (off-or-low) mask and still beats all off, and the
+    /// decision time is recorded.
+    #[test]
+    fn the_oracle_beats_a_thermostat_and_keeps_inside_its_mask() {
+        let mut cfg = Config::defaults();
+        cfg.mpc.horizon_steps = 6;
+        cfg.mpc.block_steps = 3;
+        cfg.mpc.sweeps = 1;
+        let lib = crate::testing::embedded_library(&cfg);
+        let day = lib.heldout()[0];
+        let full = FullSource;
+        let mut env = Env::new(&cfg, lib.clone()).unwrap();
+        let run = |env: &mut Env,
+                   ctl: &mut dyn Controller,
+                   source: &dyn hvacrl_mask::source::MaskSource| {
+            run_episode(env, source, ctl, day, 1, 0.95, true).unwrap()
+        };
+        let planner = |which| {
+            let spec = hvacrl_planner::MpcSpec::of(which, &cfg, &lib).unwrap();
+            hvacrl_planner::Mpc::new(&cfg, &lib, spec)
+        };
+        let mut oracle = planner(hvacrl_config::MpcController::MpcOracle);
+        let (o, _) = run(&mut env, &mut oracle, &full);
+        let mut rule = Thermostat::new(
+            "thermostat",
+            ThermostatParams {
+                setpoint_c: 25.0,
+                dead_band_k: 1.0,
+                level_step_k: 1.0,
+                off_when_empty: true,
+            },
+        );
+        let (t, _) = run(&mut env, &mut rule, &full);
+        let mut off = FixedAction::off();
+        let (z, _) = run(&mut env, &mut off, &full);
+        assert!(
+            o.reward > t.reward,
+            "oracle {} vs thermostat {}",
+            o.reward,
+            t.reward
+        );
+        assert!(
+            o.reward > z.reward,
+            "oracle {} vs off {}",
+            o.reward,
+            z.reward
+        );
+        // A mask allowing off or low only: the masked oracle's levels stay in it.
+        let low =
+            hvacrl_mask::source::FixedSource(Mask::from_zone_sets([0b0011; N_ZONES]).unwrap());
+        let mut masked = planner(hvacrl_config::MpcController::MaskedMpcOracle);
+        let (m, traces) = run(&mut env, &mut masked, &low);
+        assert!(traces.iter().all(|t| t.levels.iter().all(|&l| l <= 1)));
+        assert!(
+            m.reward > z.reward,
+            "masked oracle {} vs off {}",
+            m.reward,
+            z.reward
+        );
+        assert!(o.decision_ms.is_some_and(|ms| ms > 0.0));
     }
 }

@@ -22,12 +22,12 @@ pub enum LearnError {
     Invalid(String),
 }
 
-/// Why report inputs could not be read or a report could not be written.
+/// Why a results file could not be read or written (the files `hvacrl_report` reads).
 ///
 /// Every variant names the file or directory concerned. Missing inputs are not errors:
 /// they give "not measured" rows and skipped figures.
 #[derive(Debug, thiserror::Error)]
-pub enum ReportError {
+pub enum ResultsError {
     /// An input file exists but could not be read.
     #[error("cannot read {}: {source}", path.display())]
     Read {
@@ -70,15 +70,6 @@ pub enum ReportError {
         /// The file being written.
         path: PathBuf,
         /// serde_json's message.
-        message: String,
-    },
-
-    /// A figure could not be drawn or encoded.
-    #[error("cannot draw figure {}: {message}", path.display())]
-    Plot {
-        /// The PNG file.
-        path: PathBuf,
-        /// The plotting backend's message.
         message: String,
     },
 }

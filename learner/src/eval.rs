@@ -10,9 +10,9 @@ use rayon::prelude::*;
 
 use hvacrl_schema::Mask;
 
-use crate::agents::Controller;
 use crate::error::LearnError;
 use crate::results::{EvalEpisode, StepTrace};
+use hvacrl_sim::control::Controller;
 
 /// Makes a fresh controller for each evaluated episode (controllers are stateful).
 pub type ControllerFactory<'a> = dyn Fn() -> Box<dyn Controller> + Sync + 'a;
@@ -68,7 +68,7 @@ pub fn run_episode_on(
         let action = ctl.act(env, &obs, mask);
         decision_s += started.elapsed().as_secs_f64();
         if let Some(e) = ctl.take_error() {
-            return Err(e);
+            return Err(e.into());
         }
         if k == 0 {
             q0 = ctl.q_value(&obs, action);

@@ -1,6 +1,9 @@
-//! Learning and evaluation (DESIGN.md, `learner/`): the masked DQN and the paper's
-//! baselines, the memory-mapped replay buffer, checkpoints, evaluation and the paper's
-//! tables and figures, and the training pipeline's workers, learner and transports.
+//! Learning (docs/ARCHITECTURE.md, `learner/`): the networks, the masked DQN (factored and
+//! joint heads) and the policy-gradient baselines, the memory-mapped replay buffer, n-step
+//! returns, checkpoints and run sessions, the teacher's labels, the controllers evaluation
+//! runs and the results files. The training pipeline that feeds it is `hvacrl_pipeline`'s,
+//! the report on its results `hvacrl_report`'s; it links neither candle nor the language
+//! model.
 
 pub mod agents;
 pub mod baselines;
@@ -8,18 +11,14 @@ pub mod checkpoint;
 pub mod dqn;
 pub mod error;
 pub mod eval;
-pub mod mpc;
 pub mod nn;
 pub mod nstep;
 pub mod pg;
-pub mod pipeline;
 pub mod qhead;
 pub mod replay;
-pub mod report;
 pub mod results;
 pub mod session;
 pub mod teacher;
-pub mod train;
 
 #[cfg(test)]
 pub(crate) mod testing {

@@ -627,6 +627,18 @@ pub fn clip_scale(g: &Grads, max_norm: f64) -> f32 {
 }
 
 #[cfg(test)]
+impl Mlp {
+    /// Weight `k` (or bias `k`) of layer `l`, for the finite-difference tests.
+    pub(crate) fn param_mut(&mut self, l: usize, k: usize, bias: bool) -> &mut f32 {
+        if bias {
+            &mut self.layers[l].b[k]
+        } else {
+            &mut self.layers[l].w[k]
+        }
+    }
+}
+
+#[cfg(test)]
 mod tests {
     use super::*;
 
@@ -732,31 +744,23 @@ mod tests {
             };
             let h = 2e-3f32;
             for l in 0..mlp.layers.len() {
-                for k in (0..mlp.layers[l].w.len()).step_by(5) {
-                    let mut p = mlp.clone();
-                    p.layers[l].w[k] += h;
-                    let up = loss(&p);
-                    p.layers[l].w[k] -= 2.0 * h;
-                    let down = loss(&p);
-                    let fd = (up - down) / (2.0 * h as f64);
-                    let an = g.w[l][k] as f64;
-                    assert!(
-                        (fd - an).abs() < 5e-3 * (1.0 + fd.abs()),
-                        "mode {mode} layer {l} w[{k}]: fd {fd} analytic {an}"
-                    );
-                }
-                for k in 0..mlp.layers[l].b.len() {
-                    let mut p = mlp.clone();
-                    p.layers[l].b[k] += h;
-                    let up = loss(&p);
-                    p.layers[l].b[k] -= 2.0 * h;
-                    let down = loss(&p);
-                    let fd = (up - down) / (2.0 * h as f64);
-                    let an = g.b[l][k] as f64;
-                    assert!(
-                        (fd - an).abs() < 5e-3 * (1.0 + fd.abs()),
-                        "mode {mode} layer {l} b[{k}]: fd {fd} analytic {an}"
-                    );
+                let (nw, nb) = (mlp.layers[l].w.len(), mlp.layers[l].b.len());
+                // Every 5th weight, every bias.
+                for (bias, ks) in [(false, (0..nw).step_by(5)), (true, (0..nb).step_by(1))] {
+                    for k in ks {
+                        let mut p = mlp.clone();
+                        *p.param_mut(l, k, bias) += h;
+                        let up = loss(&p);
+                        *p.param_mut(l, k, bias) -= 2.0 * h;
+                        let down = loss(&p);
+                        let fd = (up - down) / (2.0 * h as f64);
+                        let an = if bias { g.b[l][k] } else { g.w[l][k] } as f64;
+                        let what = if bias { "b" } else { "w" };
+                        assert!(
+                            (fd - an).abs() < 5e-3 * (1.0 + fd.abs()),
+                            "mode {mode} layer {l} {what}[{k}]: fd {fd} analytic {an}"
+                        );
+                    }
                 }
             }
         }

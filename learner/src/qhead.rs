@@ -214,6 +214,14 @@ mod tests {
         o
     }
 
+    /// Outputs with a normal shared term, and a uniform joint action.
+    fn random_outputs_and_action(rng: &mut Rng) -> (Vec<f32>, JointAction) {
+        let shared = rng.normal() as f32;
+        let out = outputs(rng, shared);
+        let a = JointAction::from_index(rng.below(N_ACTIONS as u64) as u32).expect("valid");
+        (out, a)
+    }
+
     fn random_mask(rng: &mut Rng) -> Mask {
         let sets: [u8; N_ZONES] = std::array::from_fn(|_| loop {
             let s = (rng.below(16)) as u8;
@@ -287,9 +295,7 @@ mod tests {
     fn factored_gradient_matches_finite_differences() {
         let mut rng = Rng::seed_from_u64(2);
         for _ in 0..20 {
-            let shared = rng.normal() as f32;
-            let out = outputs(&mut rng, shared);
-            let a = JointAction::from_index(rng.below(N_ACTIONS as u64) as u32).expect("valid");
+            let (out, a) = random_outputs_and_action(&mut rng);
             let mut d = vec![0f32; FACTORED_OUT];
             factored_grad(a, 1.0, &mut d);
             assert_gradient(|o| factored_q(o, a), &out, &d);
@@ -304,9 +310,7 @@ mod tests {
     fn parts_sum_to_q_and_their_gradients_match_finite_differences() {
         let mut rng = Rng::seed_from_u64(3);
         for _ in 0..20 {
-            let shared = rng.normal() as f32;
-            let out = outputs(&mut rng, shared);
-            let a = JointAction::from_index(rng.below(N_ACTIONS as u64) as u32).expect("valid");
+            let (out, a) = random_outputs_and_action(&mut rng);
             let parts = factored_parts(&out, a);
             assert!((parts.iter().sum::<f32>() - factored_q(&out, a)).abs() < 1e-5);
             let scales: [f32; N_PARTS] = std::array::from_fn(|_| rng.normal() as f32);

@@ -18,7 +18,7 @@
 //!
 //! ```no_run
 //! use hvacrl_learner::results::ReportInputs;
-//! # fn main() -> Result<(), hvacrl_learner::report::ReportError> {
+//! # fn main() -> Result<(), hvacrl_learner::error::ResultsError> {
 //! let mut all = ReportInputs::load("runs/seed-1".as_ref())?;
 //! all.merge(ReportInputs::load("runs/seed-2".as_ref())?);
 //! all.save("runs/merged".as_ref())?;
@@ -32,7 +32,7 @@ use std::path::Path;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use crate::error::ReportError;
+use crate::error::ResultsError;
 
 /// One evaluated episode (one algorithm, one seed, one held-out day).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -240,7 +240,7 @@ impl ReportInputs {
     ///
     /// A missing file (or a missing directory) gives an empty vector; a file that cannot
     /// be read or does not parse is an error naming the file and serde's message.
-    pub fn load(dir: &Path) -> Result<ReportInputs, ReportError> {
+    pub fn load(dir: &Path) -> Result<ReportInputs, ResultsError> {
         Ok(ReportInputs {
             episodes: read_vec(&dir.join(files::EPISODES))?,
             curves: read_vec(&dir.join(files::CURVES))?,
@@ -256,8 +256,8 @@ impl ReportInputs {
     /// so that a later [`load`](Self::load) gives back exactly these inputs.
     ///
     /// The large files (curves, traces) are compact; the others are pretty-printed.
-    pub fn save(&self, dir: &Path) -> Result<(), ReportError> {
-        fs::create_dir_all(dir).map_err(|source| ReportError::CreateDir {
+    pub fn save(&self, dir: &Path) -> Result<(), ResultsError> {
+        fs::create_dir_all(dir).map_err(|source| ResultsError::CreateDir {
             path: dir.to_path_buf(),
             source,
         })?;
@@ -301,26 +301,26 @@ impl ReportInputs {
 }
 
 /// A JSON array file as a vector; a missing file is an empty vector.
-fn read_vec<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, ReportError> {
+fn read_vec<T: DeserializeOwned>(path: &Path) -> Result<Vec<T>, ResultsError> {
     let bytes = match fs::read(path) {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
         Err(source) => {
-            return Err(ReportError::Read {
+            return Err(ResultsError::Read {
                 path: path.to_path_buf(),
                 source,
             })
         }
     };
-    serde_json::from_slice(&bytes).map_err(|e| ReportError::Parse {
+    serde_json::from_slice(&bytes).map_err(|e| ResultsError::Parse {
         path: path.to_path_buf(),
         message: e.to_string(),
     })
 }
 
 /// Writes `value` as JSON to `path`.
-fn write_json<T: Serialize>(path: &Path, value: &T, pretty: bool) -> Result<(), ReportError> {
-    let write_err = |source| ReportError::Write {
+fn write_json<T: Serialize>(path: &Path, value: &T, pretty: bool) -> Result<(), ResultsError> {
+    let write_err = |source| ResultsError::Write {
         path: path.to_path_buf(),
         source,
     };
@@ -331,7 +331,7 @@ fn write_json<T: Serialize>(path: &Path, value: &T, pretty: bool) -> Result<(), 
     } else {
         serde_json::to_writer(&mut w, value)
     };
-    encoded.map_err(|e| ReportError::Encode {
+    encoded.map_err(|e| ResultsError::Encode {
         path: path.to_path_buf(),
         message: e.to_string(),
     })?;
@@ -449,7 +449,7 @@ mod tests {
         .expect("write");
         let err = ReportInputs::load(&dir).expect_err("a malformed file is an error");
         let msg = err.to_string();
-        assert!(matches!(err, ReportError::Parse { .. }), "{msg}");
+        assert!(matches!(err, ResultsError::Parse { .. }), "{msg}");
         assert!(msg.contains("shares.json"), "{msg}");
         assert!(msg.contains("line 1"), "serde's message is kept: {msg}");
         let _ = fs::remove_dir_all(&dir);

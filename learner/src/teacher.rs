@@ -17,17 +17,17 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use hvacrl_config::Config;
+use hvacrl_config::{Config, DqnConfig, Teacher};
 use hvacrl_schema::layout::ObsWindow;
 use hvacrl_schema::{JointAction, Mask};
 use hvacrl_sim::env::Env;
 use hvacrl_sim::episode::DayLibrary;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::Controller;
 use crate::dqn::Teaching;
 use crate::error::LearnError;
-use crate::mpc::{Mpc, MpcSpec};
+use hvacrl_planner::{Mpc, MpcSpec};
+use hvacrl_sim::control::Controller;
 
 /// Who teaches, and how much (from `[dqn] teacher*`).
 #[derive(Clone, Debug)]
@@ -45,11 +45,11 @@ impl TeacherSpec {
     /// `library`'s training days. Refuses a teacher the configured head cannot learn from.
     pub fn of(cfg: &Config, library: &DayLibrary) -> Result<Option<TeacherSpec>, LearnError> {
         let d = &cfg.dqn;
-        if d.teacher == "none" {
+        let Some(planner) = d.teacher.planner() else {
             return Ok(None);
-        }
-        check_head(cfg)?;
-        let mut plan = MpcSpec::named(&d.teacher, cfg, library)?;
+        };
+        check_head(d)?;
+        let mut plan = MpcSpec::of(planner, cfg, library)?;
         plan.masked = true;
         Ok(Some(TeacherSpec {
             plan,
@@ -61,9 +61,8 @@ impl TeacherSpec {
 
 /// The learner's side of teaching (`[dqn] teacher_weight`, `teacher_margin`), or `None`
 /// for no teacher.
-pub fn teaching_of(cfg: &Config) -> Option<Teaching> {
-    let d = &cfg.dqn;
-    (d.teacher != "none").then_some(Teaching {
+pub fn teaching_of(d: &DqnConfig) -> Option<Teaching> {
+    (d.teacher != Teacher::None).then_some(Teaching {
         weight: d.teacher_weight as f32,
         margin: d.teacher_margin as f32,
         rl_weight: d.teacher_rl_weight as f32,
@@ -71,11 +70,10 @@ pub fn teaching_of(cfg: &Config) -> Option<Teaching> {
 }
 
 /// Refuse a teacher the configured head cannot learn from (before a run writes).
-pub fn check_head(cfg: &Config) -> Result<(), LearnError> {
-    let d = &cfg.dqn;
-    if d.teacher != "none" && d.head != crate::qhead::Head::Factored {
+pub fn check_head(d: &DqnConfig) -> Result<(), LearnError> {
+    if d.teacher != Teacher::None && d.head != crate::qhead::Head::Factored {
         return Err(LearnError::Invalid(format!(
-            "[dqn] teacher = {:?} teaches the factored head only (its margin loss takes the factored head's exact max over the mask); with head = {:?} set [dqn] teacher = \"none\"",
+            "[dqn] teacher = \"{}\" teaches the factored head only (its margin loss takes the factored head's exact max over the mask); with head = {:?} set [dqn] teacher = \"none\"",
             d.teacher,
             d.head.name()
         )));
@@ -160,7 +158,7 @@ impl WorkerTeacher {
         })?;
         let a = p.act(env, obs, mask);
         if let Some(e) = p.take_error() {
-            return Err(e);
+            return Err(e.into());
         }
         self.stats.decisions += 1;
         self.stats.acted += acts as u64;
@@ -188,10 +186,10 @@ mod tests {
             err.contains("teacher") && err.contains("joint") && err.contains("\"none\""),
             "{err}"
         );
-        cfg.dqn.teacher = "none".into();
-        assert!(check_head(&cfg).is_ok());
+        cfg.dqn.teacher = Teacher::None;
+        assert!(check_head(&cfg.dqn).is_ok());
         assert!(TeacherSpec::of(&cfg, &library).expect("none").is_none());
-        assert!(teaching_of(&cfg).is_none());
+        assert!(teaching_of(&cfg.dqn).is_none());
     }
 
     /// The teacher acts the episodes that start inside its budget and labels every

@@ -1,4 +1,4 @@
-//! Feasible-action masks for the hierarchical controller (DESIGN.md, `mask-service/`).
+//! Feasible-action masks for the hierarchical controller (docs/ARCHITECTURE.md, `mask-service/`).
 //!
 //! - [`dataset`]: the record's 5-minute state–action dataset, with a rule per column for
 //!   missing values;
@@ -6,9 +6,10 @@
 //! - [`prompt`]: the prompt (instruction, domain knowledge, the 5-step window, the schema)
 //!   and the rule-based analysis of the targets;
 //! - [`parse`]: the strict parser of model output, shared by everything that reads it;
-//! - [`export`]: the fine-tuning dataset (Alpaca JSONL for LLaMA-Factory, and binary);
-//! - [`source`]: the [`source::MaskSource`] trait and the kNN, full and fixed sources;
-//! - [`llm`]: the mask language model (candle), LoRA fine-tuning, constrained decoding;
+//! - [`export`]: the record's train/held-out split, its kNN labels and the labels file;
+//! - [`factory`]: the sources that need no language model, built from the configuration;
+//! - [`source`]: the [`source::MaskSource`] trait and the kNN, full and fixed sources (the
+//!   language model, `hvacrl_llm`, is one more implementation of it);
 //! - [`cache`]: the discretised-state mask cache and [`cache::CachedSource`];
 //! - [`service`]: the batched mask service over iceoryx2 or a thread, and [`client`], its
 //!   client with timeout and fallback;
@@ -23,7 +24,6 @@ pub mod dataset;
 pub mod export;
 pub mod factory;
 pub mod knn;
-pub mod llm;
 pub mod parse;
 pub mod prompt;
 pub mod service;

@@ -19,6 +19,11 @@ def _check_seed(seed) -> None:
         raise ValueError(f"seed = {seed} is out of range: expected 0..2**64")
 
 
+def _from_core(name: str, doc: str) -> property:
+    """A read-only property that reads the Rust core's ``name``."""
+    return property(lambda self: getattr(self._core, name), doc=doc)
+
+
 def _day_option(options: Optional[dict]) -> Optional[str]:
     """The day of ``reset(options=...)``; any other option is refused by name."""
     if not options:
@@ -99,34 +104,10 @@ class Office7Env(gymnasium.Env):
         call it every step, as it carries the last logged level of a silent zone)."""
         return self._core.record_action()
 
-    @property
-    def day(self) -> str:
-        return self._core.day
-
-    @property
-    def minute(self) -> int:
-        return self._core.minute
-
-    @property
-    def steps_per_episode(self) -> int:
-        return self._core.steps_per_episode
-
-    @property
-    def pool(self) -> list:
-        """The days an episode without an explicit day is drawn from."""
-        return self._core.pool
-
-    @property
-    def dates(self) -> list:
-        """Every day of the record."""
-        return self._core.dates
-
-    @property
-    def split(self):
-        """``(training days, held-out days)`` of the configuration."""
-        return self._core.split
-
-    @property
-    def task(self):
-        """``(preset, lambda_P, energy term)`` of the effective configuration."""
-        return self._core.task
+    day = _from_core("day", "The current episode's day, ``YYYY-MM-DD``.")
+    minute = _from_core("minute", "The current minute of the day.")
+    steps_per_episode = _from_core("steps_per_episode", "Control steps in an episode.")
+    pool = _from_core("pool", "The days an episode without an explicit day is drawn from.")
+    dates = _from_core("dates", "Every day of the record.")
+    split = _from_core("split", "``(training days, held-out days)`` of the configuration.")
+    task = _from_core("task", "``(preset, lambda_P, energy term)`` of the effective configuration.")

@@ -6,7 +6,8 @@ use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
 use hvacrl_config::{Config, Layer, MaskSourceName};
-use hvacrl_mask::factory::{build_source, knn_source, ModelChoice};
+use hvacrl_llm::factory::{build_source, FactoryError, ModelChoice};
+use hvacrl_mask::factory::knn_source;
 use hvacrl_mask::source::MaskSource;
 use hvacrl_schema::layout::ObsWindow;
 use hvacrl_schema::Mask;
@@ -114,9 +115,9 @@ impl World {
         if let Some(s) = self.masks.get() {
             return Ok(s);
         }
-        let built = build_source(
+        let built = build_source::<FactoryError>(
             &self.cfg,
-            || knn_source(&self.cfg, &self.record),
+            || Ok(knn_source(&self.cfg, &self.record)?),
             None,
             &ModelChoice::default(),
         )

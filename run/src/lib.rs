@@ -4,8 +4,8 @@
 //!   into training and held-out days that keeps the held-out days' operator actions out of
 //!   the masks ([`experiment::setup_with`]), training every algorithm and seed, evaluating
 //!   every controller on the held-out days, run directories, seeds side by side.
-//! - [`pipeline`]: the training pipeline's layouts (one process, processes, remote workers)
-//!   and jobs.
+//! - [`launch`]: starting the training pipeline (`hvacrl_pipeline`, the data plane) in its
+//!   layouts (one process, processes, remote workers) and jobs.
 //! - [`supervise`]: child processes, their parent-death signal, restarts, stopping and CPU
 //!   accounting; with [`interrupt`] (SIGINT / SIGTERM) the one home of process-control
 //!   `unsafe`.
@@ -15,15 +15,15 @@
 //! - [`observe`]: how a run reports progress ([`observe::Observer`]); the terminal display is
 //!   the binary's.
 //!
-//! Mask sources built from the configuration live in [`hvacrl_mask::factory`]; the learners
-//! in [`hvacrl_learner`].
+//! Mask sources built from the configuration live in `hvacrl_llm::factory`; the learners in
+//! `hvacrl_learner`, the report in `hvacrl_report`.
 
 pub mod context;
 pub mod disk;
 pub mod experiment;
 pub mod interrupt;
+pub mod launch;
 pub mod observe;
-pub mod pipeline;
 pub mod runlock;
 pub mod supervise;
 

@@ -14,7 +14,7 @@ use anyhow::{bail, Context as _, Result};
 use hvacrl_tunnel::TunnelSpec;
 
 use crate::context::Context;
-use crate::pipeline::Layout;
+use crate::launch::layout::Layout;
 
 /// What every `hvacrl` process sets up before anything else: the default SIGPIPE (die
 /// quietly when stdout goes away, `hvacrl data report | head`, like other Unix tools),

@@ -30,6 +30,32 @@ const fn mix(hash: u64, v: usize) -> u64 {
     fnv1a(hash, &(v as u64).to_le_bytes())
 }
 
+/// `hash` with a named span of the layout (a field or a block) mixed in.
+const fn mix_span(hash: u64, name: &str, offset: usize, len: usize) -> u64 {
+    mix(mix(fnv1a(hash, name.as_bytes()), offset), len)
+}
+
+/// `hash` with each of `values` mixed in, in order.
+const fn mix_all(mut hash: u64, values: &[u32]) -> u64 {
+    let mut i = 0;
+    while i < values.len() {
+        hash = mix(hash, values[i] as usize);
+        i += 1;
+    }
+    hash
+}
+
+/// `hash` with a wire struct mixed in: its name, its size, its alignment where `align_of`
+/// asks for it, then the byte offset of each named field, in order.
+macro_rules! mix_struct {
+    ($hash:expr, $t:ident $(, $align_of:ident)?; $($field:ident),+ $(,)?) => {{
+        let mut h = mix(fnv1a($hash, stringify!($t).as_bytes()), size_of::<$t>());
+        $(h = mix(h, $align_of::<$t>());)?
+        $(h = mix(h, offset_of!($t, $field));)+
+        h
+    }};
+}
+
 const fn compute() -> u64 {
     let mut h = 0xCBF2_9CE4_8422_2325u64;
     h = fnv1a(h, b"hvacrl-schema");
@@ -39,92 +65,31 @@ const fn compute() -> u64 {
     h = mix(h, WINDOW);
     let mut i = 0;
     while i < FIELDS.len() {
-        h = fnv1a(h, FIELDS[i].name.as_bytes());
-        h = mix(h, FIELDS[i].offset);
-        h = mix(h, FIELDS[i].len);
+        h = mix_span(h, FIELDS[i].name, FIELDS[i].offset, FIELDS[i].len);
         i += 1;
     }
     let mut i = 0;
     while i < BLOCKS.len() {
-        h = fnv1a(h, BLOCKS[i].name.as_bytes());
-        h = mix(h, BLOCKS[i].offset);
-        h = mix(h, BLOCKS[i].len);
+        h = mix_span(h, BLOCKS[i].name, BLOCKS[i].offset, BLOCKS[i].len);
         i += 1;
     }
     h = mix(h, OBS_DIM);
-    let mut i = 0;
-    while i < FORECAST_OUTDOOR_LEADS_MIN.len() {
-        h = mix(h, FORECAST_OUTDOOR_LEADS_MIN[i] as usize);
-        i += 1;
-    }
-    let mut i = 0;
-    while i < FORECAST_SUN_LEADS_MIN.len() {
-        h = mix(h, FORECAST_SUN_LEADS_MIN[i] as usize);
-        i += 1;
-    }
-    // Transition.
-    h = fnv1a(h, b"Transition");
-    h = mix(h, size_of::<Transition>());
-    h = mix(h, align_of::<Transition>());
-    h = mix(h, offset_of!(Transition, obs));
-    h = mix(h, offset_of!(Transition, next_obs));
-    h = mix(h, offset_of!(Transition, reward));
-    h = mix(h, offset_of!(Transition, mask));
-    h = mix(h, offset_of!(Transition, next_mask));
-    h = mix(h, offset_of!(Transition, env_id));
-    h = mix(h, offset_of!(Transition, step));
-    h = mix(h, offset_of!(Transition, action));
-    h = mix(h, offset_of!(Transition, done));
-    h = mix(h, offset_of!(Transition, truncated));
-    h = mix(h, offset_of!(Transition, horizon));
-    h = mix(h, offset_of!(Transition, label));
-    h = mix(h, offset_of!(Transition, labelled));
-    h = mix(h, offset_of!(Transition, zone_rewards));
-    h = mix(h, offset_of!(Transition, episode_id));
-    h = mix(h, offset_of!(Transition, policy_version));
-    // MaskRequest.
-    h = fnv1a(h, b"MaskRequest");
-    h = mix(h, size_of::<MaskRequest>());
-    h = mix(h, offset_of!(MaskRequest, schema_fingerprint));
-    h = mix(h, offset_of!(MaskRequest, request_id));
-    h = mix(h, offset_of!(MaskRequest, client_id));
-    h = mix(h, offset_of!(MaskRequest, env_id));
-    h = mix(h, offset_of!(MaskRequest, day_of_year));
-    h = mix(h, offset_of!(MaskRequest, minute_of_day));
-    h = mix(h, offset_of!(MaskRequest, obs));
-    // MaskResponse.
-    h = fnv1a(h, b"MaskResponse");
-    h = mix(h, size_of::<MaskResponse>());
-    h = mix(h, offset_of!(MaskResponse, request_id));
-    h = mix(h, offset_of!(MaskResponse, model_version));
-    h = mix(h, offset_of!(MaskResponse, mask));
-    h = mix(h, offset_of!(MaskResponse, service_latency_us));
-    h = mix(h, offset_of!(MaskResponse, source));
-    h = mix(h, offset_of!(MaskResponse, status));
-    h = mix(h, offset_of!(MaskResponse, service_fingerprint));
-    // PolicyHeader.
-    h = fnv1a(h, b"PolicyHeader");
-    h = mix(h, size_of::<PolicyHeader>());
-    h = mix(h, offset_of!(PolicyHeader, schema_fingerprint));
-    h = mix(h, offset_of!(PolicyHeader, version));
-    h = mix(h, offset_of!(PolicyHeader, byte_len));
-    h = mix(h, offset_of!(PolicyHeader, checksum));
-    h = mix(h, offset_of!(PolicyHeader, transitions_consumed));
-    h = mix(h, offset_of!(PolicyHeader, updates));
-    h = mix(h, offset_of!(PolicyHeader, run_tag));
-    h = mix(h, offset_of!(PolicyHeader, tensor_count));
-    h = mix(h, offset_of!(PolicyHeader, flags));
-    // TransitionBatchHeader.
-    h = fnv1a(h, b"TransitionBatchHeader");
-    h = mix(h, size_of::<TransitionBatchHeader>());
-    h = mix(h, offset_of!(TransitionBatchHeader, seq));
-    h = mix(h, offset_of!(TransitionBatchHeader, env_steps));
-    h = mix(h, offset_of!(TransitionBatchHeader, mask_requests));
-    h = mix(h, offset_of!(TransitionBatchHeader, policy_version));
-    h = mix(h, offset_of!(TransitionBatchHeader, worker_id));
-    h = mix(h, offset_of!(TransitionBatchHeader, generation));
-    h = mix(h, offset_of!(TransitionBatchHeader, count));
-    h
+    h = mix_all(h, &FORECAST_OUTDOOR_LEADS_MIN);
+    h = mix_all(h, &FORECAST_SUN_LEADS_MIN);
+    // The wire structs.
+    h = mix_struct!(h, Transition, align_of;
+        obs, next_obs, reward, mask, next_mask, env_id, step, action, done, truncated,
+        horizon, label, labelled, zone_rewards, episode_id, policy_version);
+    h = mix_struct!(h, MaskRequest;
+        schema_fingerprint, request_id, client_id, env_id, day_of_year, minute_of_day, obs);
+    h = mix_struct!(h, MaskResponse;
+        request_id, model_version, mask, service_latency_us, source, status,
+        service_fingerprint);
+    h = mix_struct!(h, PolicyHeader;
+        schema_fingerprint, version, byte_len, checksum, transitions_consumed, updates,
+        run_tag, tensor_count, flags);
+    mix_struct!(h, TransitionBatchHeader;
+        seq, env_steps, mask_requests, policy_version, worker_id, generation, count)
 }
 
 const FINGERPRINT: u64 = compute();

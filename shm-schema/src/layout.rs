@@ -35,6 +35,15 @@ impl Field {
     pub const fn range_in_window(&self, k: usize) -> std::ops::Range<usize> {
         k * STEP_DIM + self.offset..k * STEP_DIM + self.offset + self.len
     }
+
+    /// The field of `len` values named `name` that starts where this one ends.
+    const fn then(&self, name: &'static str, len: usize) -> Field {
+        Field {
+            name,
+            offset: self.offset + self.len,
+            len,
+        }
+    }
 }
 
 /// Zone air temperatures, °C, zone 1 first.
@@ -44,35 +53,15 @@ pub const ZONE_TEMP: Field = Field {
     len: N_ZONES,
 };
 /// Occupant counts, people, zone 1 first.
-pub const OCCUPANCY: Field = Field {
-    name: "occupancy",
-    offset: ZONE_TEMP.offset + ZONE_TEMP.len,
-    len: N_ZONES,
-};
+pub const OCCUPANCY: Field = ZONE_TEMP.then("occupancy", N_ZONES);
 /// Outdoor dry-bulb temperature, °C.
-pub const OUTDOOR_TEMP: Field = Field {
-    name: "outdoor_temp_c",
-    offset: OCCUPANCY.offset + OCCUPANCY.len,
-    len: 1,
-};
+pub const OUTDOOR_TEMP: Field = OCCUPANCY.then("outdoor_temp_c", 1);
 /// Fan levels applied during the previous control step, 0..3, zone 1 first.
-pub const PREV_LEVELS: Field = Field {
-    name: "prev_levels",
-    offset: OUTDOOR_TEMP.offset + OUTDOOR_TEMP.len,
-    len: N_ZONES,
-};
+pub const PREV_LEVELS: Field = OUTDOOR_TEMP.then("prev_levels", N_ZONES);
 /// Time of day: `sin(2π·t/24h)`, `cos(2π·t/24h)`.
-pub const TIME: Field = Field {
-    name: "time_sin_cos",
-    offset: PREV_LEVELS.offset + PREV_LEVELS.len,
-    len: 2,
-};
+pub const TIME: Field = PREV_LEVELS.then("time_sin_cos", 2);
 /// Plant features: chilled-water supply temperature (°C), pump frequency (Hz).
-pub const PLANT: Field = Field {
-    name: "plant_supply_c_pump_hz",
-    offset: TIME.offset + TIME.len,
-    len: 2,
-};
+pub const PLANT: Field = TIME.then("plant_supply_c_pump_hz", 2);
 
 /// Index of the supply-water temperature inside [`PLANT`].
 pub const PLANT_SUPPLY_TEMP: usize = PLANT.offset;

@@ -725,12 +725,10 @@ pub fn draw_training_day(env: &Env, rng: &mut Rng) -> (usize, usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::record::{DataSource, Record};
     use hvacrl_schema::Mask;
 
     fn library(cfg: &Config) -> Arc<DayLibrary> {
-        let record = Record::load(&DataSource::Embedded).unwrap();
-        Arc::new(DayLibrary::build(&record, cfg).unwrap())
+        Arc::new(DayLibrary::embedded(cfg))
     }
 
     fn run(env: &mut Env, day: usize, seed: u64) -> Vec<StepOut> {

@@ -279,9 +279,40 @@ impl DayLibrary {
             })
     }
 
+    /// The day `date` names (a command line's `flag`, for the messages), else the first
+    /// held-out day.
+    pub fn named_or_first_heldout(
+        &self,
+        flag: &str,
+        date: Option<&str>,
+    ) -> Result<usize, SimError> {
+        match date {
+            Some(d) => {
+                let date: Date = d
+                    .parse()
+                    .map_err(|e| SimError::InvalidInput(format!("{flag} {d:?}: {e}")))?;
+                self.by_date(date)
+            }
+            None => self.heldout.first().copied().ok_or_else(|| {
+                SimError::InvalidInput(format!(
+                    "no held-out day in [episodes] heldout_days; name one with {flag}"
+                ))
+            }),
+        }
+    }
+
     /// Day `i`.
     pub fn day(&self, i: usize) -> &Arc<DayDrivers> {
         &self.days[i]
+    }
+}
+
+#[cfg(test)]
+impl DayLibrary {
+    /// The embedded record's library under `cfg` (tests).
+    pub(crate) fn embedded(cfg: &Config) -> DayLibrary {
+        let record = Record::load(&crate::record::DataSource::Embedded).unwrap();
+        DayLibrary::build(&record, cfg).unwrap()
     }
 }
 

@@ -22,6 +22,10 @@ pub enum SimError {
     /// A caller passed a value outside what is allowed; the message names it.
     #[error("{0}")]
     InvalidInput(String),
+    /// A controller could not choose as designed (a planner whose model failed); the
+    /// message names the controller.
+    #[error("{0}")]
+    Controller(String),
     /// `step` was called before `reset`, or after the episode ended.
     #[error("the environment has no running episode: call reset first")]
     NotReset,

@@ -28,6 +28,7 @@
 pub mod building;
 pub mod calibration;
 pub mod comfort;
+pub mod control;
 pub mod env;
 pub mod episode;
 pub mod error;

@@ -1,7 +1,7 @@
 //! The chilled-water plant: the electrical power of the air-source heat pump (in cooling
 //! mode) that delivers the cooling the loop draws.
 //!
-//! What the building's meter shows (`pump_1` `Active_power`, README "Energy") and this
+//! What the building's meter shows (`pump_1` `Active_power`, docs/SIMULATOR.md "Energy") and this
 //! model follows, averaged over a physics step:
 //!
 //! * **The load**: `(1 + latent_load_factor) · Q_coils + base_load + UA_dist · (T_out − T_supply)`,

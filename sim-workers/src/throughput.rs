@@ -195,13 +195,11 @@ pub fn round_robin(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::record::{DataSource, Record};
 
     #[test]
     fn round_robin_steps_every_environment_and_refuses_none() {
         let cfg = Config::defaults();
-        let record = Record::load(&DataSource::Embedded).unwrap();
-        let library = Arc::new(DayLibrary::build(&record, &cfg).unwrap());
+        let library = Arc::new(DayLibrary::embedded(&cfg));
         let rate = round_robin(&cfg, library.clone(), 2, 3, 7).unwrap();
         assert!(rate.is_finite() && rate > 0.0, "{rate}");
         for (episodes, envs) in [(0, 3), (2, 0)] {

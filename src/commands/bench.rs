@@ -139,10 +139,10 @@ pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
             json,
         } => bench_mask_service(ctx, seconds, &clients, &batches, json)?,
         BenchCmd::Mask { scale, lm, json } => {
-            use hvacrl_mask::llm::corpus::Task;
+            use hvacrl_llm::corpus::Task;
             let cfg = ctx.config()?;
             let record = ctx.record(&cfg)?;
-            let data = hvacrl_mask::factory::LlmData::new(cfg, &record)?;
+            let data = hvacrl_llm::factory::LlmData::new(cfg, &record)?;
             let built = lm.choice().build(&data.cfg, Task::Mask)?;
             let lm = built.lm;
             let knn = hvacrl_mask::source::KnnSource::new(data.index.clone());
@@ -259,8 +259,8 @@ fn bench_mask_service(
     json: bool,
 ) -> Result<()> {
     use hvacrl_bench::mask_service::{in_process, measure, Plan, ServicePoint};
+    use hvacrl_llm::corpus::Task;
     use hvacrl_mask::cache::CachedSource;
-    use hvacrl_mask::llm::corpus::Task;
     use hvacrl_mask::service::ServiceSettings;
     use hvacrl_mask::source::MaskSource;
 
@@ -299,7 +299,7 @@ fn bench_mask_service(
 
     // In-process references, and a cache holding every state asked about.
     let llm: std::sync::Arc<dyn MaskSource> =
-        std::sync::Arc::new(hvacrl_mask::factory::configured_llm(&cfg, Task::Mask)?);
+        std::sync::Arc::new(hvacrl_llm::factory::configured_llm(&cfg, Task::Mask)?);
     let cache = hvacrl_mask::factory::open_cache(&cfg, None, llm.model_version())?;
     let cached = CachedSource::new(llm.clone(), cache.clone());
     hvacrl_mask::factory::fill_distinct(&cached, &windows, 32, &mut |_, _| {});

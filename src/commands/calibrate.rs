@@ -11,7 +11,6 @@ use hvacrl_sim::calibration::{
 use hvacrl_sim::episode::DayLibrary;
 use hvacrl_sim::plant::Plant;
 use hvacrl_sim::plot::plot_power;
-use hvacrl_sim::record::Date;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::context::Context;
@@ -82,32 +81,21 @@ fn print_evidence(ev: &MeterEvidence) {
         opt(ev.pump_dp_kpa_zero_while_on),
         ev.zero_while_pump_on_by_running_fcus
     );
-    let aux: Vec<String> = ev
-        .auxiliary_kw_by_pump_hz
-        .iter()
-        .map(|(hz, kw, n, law)| format!("{hz:.0} Hz {kw:.1} kW (n {n}, affinity law {law:.2})"))
-        .collect();
-    println!(
-        "    readings in (0, 3) kW by pump frequency: {}",
-        aux.join(", ")
-    );
-    let comp: Vec<String> = ev
-        .compressor_kw_by_outdoor_c
-        .iter()
-        .map(|(a, b, kw, n)| format!("{a:.0}-{b:.0} °C {kw:.2} (n {n})"))
-        .collect();
+    let aux = listed(&ev.auxiliary_kw_by_pump_hz, |(hz, kw, n, law)| {
+        format!("{hz:.0} Hz {kw:.1} kW (n {n}, affinity law {law:.2})")
+    });
+    println!("    readings in (0, 3) kW by pump frequency: {aux}");
+    let comp = listed(&ev.compressor_kw_by_outdoor_c, |(a, b, kw, n)| {
+        format!("{a:.0}-{b:.0} °C {kw:.2} (n {n})")
+    });
     println!(
         "    compressor running (> 3 kW) {} min, mean {:.2} kW; by outdoor temperature: {}",
-        ev.compressor_minutes,
-        ev.compressor_mean_kw,
-        comp.join(", ")
+        ev.compressor_minutes, ev.compressor_mean_kw, comp
     );
-    let fcus: Vec<String> = ev
-        .mean_kw_by_running_fcus
-        .iter()
-        .map(|(k, kw, duty, n)| format!("{k}: {kw:.2} kW ({:.0} % running, n {n})", duty * 100.0))
-        .collect();
-    println!("    mean meter by logged FCUs running: {}", fcus.join(", "));
+    let fcus = listed(&ev.mean_kw_by_running_fcus, |(k, kw, duty, n)| {
+        format!("{k}: {kw:.2} kW ({:.0} % running, n {n})", duty * 100.0)
+    });
+    println!("    mean meter by logged FCUs running: {fcus}");
 }
 
 fn print_energy(report: &CalibrationReport) {
@@ -150,18 +138,7 @@ fn write_energy_plot(
     if let Some(e) = &report.energy {
         e.fitted.apply(&mut fitted);
     }
-    let idx = match day {
-        Some(d) => {
-            let date: Date = d
-                .parse()
-                .map_err(|e| anyhow::anyhow!("--plot-day {d:?}: {e}"))?;
-            library.by_date(date)?
-        }
-        None => *library
-            .heldout()
-            .first()
-            .ok_or_else(|| anyhow::anyhow!("no held-out day to plot; name one with --plot-day"))?,
-    };
+    let idx = library.named_or_first_heldout("--plot-day", day)?;
     let drivers = library.day(idx);
     let trace = ReplayTrace::build(&fitted, drivers)?;
     let zones = hvacrl_sim::thermal::ZoneParams::new(&fitted);
@@ -275,4 +252,9 @@ pub fn run(ctx: &Context, a: CalibrateArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// `items` written by `f`, joined with ", ".
+fn listed<T>(items: &[T], f: impl FnMut(&T) -> String) -> String {
+    items.iter().map(f).collect::<Vec<_>>().join(", ")
 }

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Subcommand;
-use hvacrl_mask::export::write_dataset;
+use hvacrl_llm::export::write_dataset;
 use hvacrl_mask::knn::{label_stats, KnnIndex, LabelStats};
 
 use crate::context::Context;

@@ -8,15 +8,16 @@ use std::time::Instant;
 use anyhow::{bail, Context as _, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use hvacrl_config::Config;
-use hvacrl_learner::report::figures::loss_curves;
-use hvacrl_mask::factory::{resolve_tokenizer, write_adapter_format, BuiltLm, LlmData};
-use hvacrl_mask::llm::corpus::{examples, simulated_states, with_logged, Example, Task};
-use hvacrl_mask::llm::eval::{direct_quality, mask_quality};
-use hvacrl_mask::llm::lora::{self, LoraConfig};
-use hvacrl_mask::llm::model::{Llama, LlamaConfig};
-use hvacrl_mask::llm::template::{PromptFormat, Template};
-use hvacrl_mask::llm::tokenizer::{ByteTokenizer, HfTokenizer, Tokenizer};
-use hvacrl_mask::llm::train::{train, CurvePoint, LossOn, TrainOptions};
+use hvacrl_llm::corpus::{simulated_states, with_logged, Example, Task};
+use hvacrl_llm::eval::{direct_quality, mask_quality};
+use hvacrl_llm::factory::{resolve_tokenizer, write_adapter_format, BuiltLm, LlmData};
+use hvacrl_llm::lora::{self, LoraConfig};
+use hvacrl_llm::model::{Llama, LlamaConfig};
+use hvacrl_llm::template::examples;
+use hvacrl_llm::template::{PromptFormat, Template};
+use hvacrl_llm::tokenizer::{ByteTokenizer, HfTokenizer, Tokenizer};
+use hvacrl_llm::train::{train, CurvePoint, LossOn, TrainOptions};
+use hvacrl_report::figures::loss_curves;
 use hvacrl_schema::Rng;
 use serde::Serialize;
 
@@ -387,13 +388,13 @@ fn copy_tokenizer_files(src: &Path, out: &Path) -> Result<()> {
 #[allow(clippy::too_many_arguments)]
 fn run_training(
     model: &Llama,
-    vars: &hvacrl_mask::llm::model::NamedVars,
+    vars: &hvacrl_llm::model::NamedVars,
     train_ex: &[Example],
     val_ex: &[Example],
     opts: &TrainOptions,
     quiet: bool,
     label: &str,
-    save: &mut dyn FnMut() -> hvacrl_mask::llm::model::Result<()>,
+    save: &mut dyn FnMut() -> hvacrl_llm::model::Result<()>,
 ) -> Result<Vec<CurvePoint>> {
     let steps = train_ex.len().div_ceil(opts.batch) * opts.epochs;
     let pb = bar(quiet, steps as u64, label);

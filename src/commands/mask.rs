@@ -10,9 +10,9 @@ use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
 use clap::Subcommand;
+use hvacrl_llm::corpus::{simulated_states, Task};
 use hvacrl_mask::cache::CachedSource;
 use hvacrl_mask::client::{Fallback, MaskClient, MaskQuery};
-use hvacrl_mask::llm::corpus::{simulated_states, Task};
 use hvacrl_mask::parse::parse_mask_output_with;
 use hvacrl_mask::service::ipc::IpcClient;
 use hvacrl_mask::service::ServiceSettings;
@@ -21,7 +21,8 @@ use hvacrl_schema::layout::ObsWindow;
 use hvacrl_sim::episode::DayLibrary;
 
 use crate::context::Context;
-use hvacrl_mask::factory::{configured_llm, knn_over, open_cache, split_dataset};
+use hvacrl_llm::factory::configured_llm;
+use hvacrl_mask::factory::{knn_over, open_cache, split_dataset};
 
 #[derive(Subcommand, Debug)]
 pub enum MaskCmd {
@@ -324,26 +325,16 @@ fn cache_table(
     sim_days: usize,
     json: bool,
 ) -> Result<()> {
-    use hvacrl_learner::agents::{Controller, MaskedRandom, QPolicy};
+    use hvacrl_learner::agents::{MaskedRandom, QPolicy};
     use hvacrl_learner::results::{CacheRow, ReportInputs};
-    use hvacrl_learner::train::{checkpoint_path, load_qnetwork};
+    use hvacrl_learner::session::{checkpoint_path, load_qnetwork};
+    use hvacrl_sim::control::Controller;
     use hvacrl_sim::env::Env;
 
     let cfg = ctx.config()?;
     let record = ctx.record(&cfg)?;
     let library = Arc::new(DayLibrary::build(&record, &cfg)?);
-    let day_index = match day {
-        Some(d) => {
-            let date = d
-                .parse()
-                .map_err(|_| anyhow::anyhow!("--day {d:?}: expected YYYY-MM-DD"))?;
-            library.by_date(date)?
-        }
-        None => *library
-            .heldout()
-            .first()
-            .ok_or_else(|| anyhow::anyhow!("no held-out days in [episodes] heldout_days"))?,
-    };
+    let day_index = library.named_or_first_heldout("--day", day)?;
     let dir = hvacrl_run::experiment::run_dir(&cfg, run)?;
     let ckpt = checkpoint_path(&dir.join(format!("{algo}-s0")));
     let (controller_name, net) = if ckpt.exists() {
@@ -436,7 +427,7 @@ fn cache_table(
             warm_entries,
             warm_s
         );
-        print!("{}", hvacrl_learner::report::tables::cache_md(&rows));
+        print!("{}", hvacrl_report::tables::cache_md(&rows));
         println!(
             "cache during the episode: {hits} hits, {misses} misses ({:.1} % hits); written to {}",
             100.0 * hits as f64 / (hits + misses).max(1) as f64,

@@ -1,5 +1,5 @@
 //! `hvacrl mask-service`: the batched mask service of a run (its source built by
-//! [`hvacrl_mask::factory`]).
+//! [`hvacrl_llm::factory`]).
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -9,7 +9,8 @@ use anyhow::{bail, Context as _, Result};
 use clap::Args;
 use hvacrl_config::{Config, MaskSourceName};
 use hvacrl_ipc::cleanup_dead_nodes;
-use hvacrl_mask::factory::{build_source, knn_source};
+use hvacrl_llm::factory::build_source;
+use hvacrl_mask::factory::knn_source;
 use hvacrl_mask::service::ipc::IpcServer;
 use hvacrl_mask::service::{Service, ServiceSettings};
 
@@ -101,7 +102,7 @@ pub fn run(ctx: &Context, a: MaskServiceArgs) -> Result<()> {
         .with_context(|| format!("starting the mask service of run {:?}", a.run))?;
     let service = Service::new(
         built.source.clone(),
-        built.name,
+        built.name.name(),
         built.cache.clone(),
         settings.clone(),
     );

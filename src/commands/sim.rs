@@ -46,7 +46,7 @@ struct SimJson<'a> {
     mean_abs_pmv: f64,
     energy_kwh: Energy,
     /// The record's heat-pump meter over the same minutes (compare with `energy_kwh.plant`:
-    /// the meter covers the heat pump only, README "Energy").
+    /// the meter covers the heat pump only, docs/SIMULATOR.md "Energy").
     metered_heat_pump_kwh: f64,
     total_reward: f64,
     lambda_p: f64,

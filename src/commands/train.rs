@@ -8,8 +8,8 @@
 
 use anyhow::Result;
 use clap::Args;
-use hvacrl_learner::report::ReportSummary;
 use hvacrl_learner::results::{EvalEpisode, ReportInputs};
+use hvacrl_report::ReportSummary;
 use hvacrl_run::experiment::{self, Algo, Finished, Preset, TrainPlan};
 
 use crate::args::PipelineArgs;
@@ -169,7 +169,7 @@ fn print_table(inputs: &ReportInputs) {
             .or_default()
             .push(e);
     }
-    let scores = hvacrl_learner::report::stats::normalised_scores(&inputs.episodes);
+    let scores = hvacrl_report::stats::normalised_scores(&inputs.episodes);
     println!(
         "{:<19} {:>5} {:>7} {:>6} {:>10} {:>9} {:>7} {:>9} {:>7} {:>8}",
         "algorithm",
@@ -183,30 +183,8 @@ fn print_table(inputs: &ReportInputs) {
         "score",
         "ms/dec"
     );
-    let order = [
-        "masked-dqn",
-        "dqn",
-        "masked-ppo",
-        "ppo",
-        "masked-a2c",
-        "a2c",
-        "llm",
-        "masked-random",
-        "full-random",
-        "record",
-        "rule",
-        "tuned-rule",
-        "mpc-forecast",
-        "masked-mpc-forecast",
-        "mpc-forecast-observed",
-        "mpc-oracle",
-        "masked-mpc-oracle",
-        "off",
-        "high",
-    ];
-    let mut names: Vec<&String> = by.keys().collect();
-    names.sort_by_key(|n| order.iter().position(|o| o == n).unwrap_or(order.len()));
-    for name in names {
+    for name in hvacrl_report::stats::algo_order(by.keys().map(String::as_str)) {
+        let name = &name;
         let seeds = &by[name];
         let m = |f: &dyn Fn(&EvalEpisode) -> f64| {
             let per: Vec<f64> = seeds

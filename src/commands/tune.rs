@@ -12,7 +12,7 @@ use anyhow::{bail, Result};
 use clap::Args;
 use hvacrl_config::EnergyTerm;
 use hvacrl_learner::baselines::{search, sweep, SweepRow};
-use hvacrl_learner::report::figures::{rule_sweep, Drawn};
+use hvacrl_report::figures::{rule_sweep, Drawn};
 use hvacrl_sim::episode::DayLibrary;
 use serde::Serialize;
 

@@ -7,8 +7,8 @@ use anyhow::Result;
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
-use hvacrl_learner::pipeline::ipc::{tunnelled_services, TunnelledServices};
-use hvacrl_run::pipeline::{limits_for, Layout};
+use hvacrl_pipeline::ipc::{tunnelled_services, TunnelledServices};
+use hvacrl_run::launch::{limits_for, Layout};
 
 use crate::args::TunnelFlags;
 use crate::context::Context;

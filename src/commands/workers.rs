@@ -1,13 +1,13 @@
 //! `hvacrl sim-worker`, the worker process of a pipeline run, and `hvacrl workers`,
 //! simulator workers on this host for a learner on another. The pipeline itself is
-//! [`hvacrl_run::pipeline`].
+//! [`hvacrl_run::launch`].
 
 use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Args;
 use hvacrl_run::experiment::Algo;
-use hvacrl_run::pipeline::{run_remote_workers, run_sim_worker, RemoteWorkersSpec, SimWorkerSpec};
+use hvacrl_run::launch::{run_remote_workers, run_sim_worker, RemoteWorkersSpec, SimWorkerSpec};
 
 use crate::args::TunnelFlags;
 use crate::context::Context;

@@ -37,6 +37,33 @@ fn dqn(seed: u64) -> Dqn {
     )
 }
 
+/// Value iteration through the target network: a self-loop with reward −1 and
+/// γ = 0.8 converges to Q = −1 / (1 − γ) = −5.
+#[test]
+fn bootstrapping_reaches_the_fixed_point() {
+    let mut d = dqn(11);
+    d.params.gamma = 0.8;
+    let mut t = Transition::zeroed();
+    for (k, v) in t.obs.iter_mut().enumerate() {
+        *v = (k as f32 * 0.37).sin();
+    }
+    t.next_obs = t.obs;
+    t.reward = -1.0;
+    let m = Mask::singleton(JointAction::from_index(5).expect("valid"));
+    t.action = 5;
+    t.mask = m.bits();
+    t.next_mask = m.bits();
+    let batch = vec![t; 8];
+    for _ in 0..60 {
+        d.sync_target();
+        for _ in 0..30 {
+            d.update(&batch);
+        }
+    }
+    let q = d.update(&batch).mean_q;
+    assert!((q + 5.0).abs() < 0.3, "Q = {q}, expected -5");
+}
+
 /// The sparse (dot-product) and dense (GEMM) target maxima agree with a brute-force
 /// max over the full Q-vector with −C on disallowed actions.
 #[test]

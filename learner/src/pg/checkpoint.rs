@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::agent::PgAgent;
 use super::params::PgParams;
-use super::policy::PgPolicyNet;
+use super::policy::{PgPolicy, PgPolicyNet};
 use crate::checkpoint::{Loaded, TensorSet};
 use crate::dqn::Normalizer;
 use crate::error::LearnError;
@@ -72,4 +72,12 @@ pub fn load_pg_policy(path: &Path) -> Result<(PgPolicyNet, PgCheckpointMeta), Le
 /// Load the value network of a [`train_pg`](super::train_pg) checkpoint.
 pub fn load_pg_value(path: &Path) -> Result<Mlp, LearnError> {
     Ok(Loaded::open(path)?.mlp("value")?)
+}
+
+impl PgPolicy {
+    /// The policy of a checkpoint written by [`train_pg`](super::train_pg), named by its `algo`.
+    pub fn from_checkpoint(path: &Path) -> Result<PgPolicy, LearnError> {
+        let (net, meta) = load_pg_policy(path)?;
+        Ok(PgPolicy::new(meta.algo, std::sync::Arc::new(net)))
+    }
 }

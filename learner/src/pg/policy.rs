@@ -1,6 +1,5 @@
 //! The trained policy, for evaluation.
 
-use std::path::Path;
 use std::sync::Arc;
 
 use hvacrl_schema::layout::ObsWindow;
@@ -8,11 +7,9 @@ use hvacrl_schema::{JointAction, Mask};
 use hvacrl_sim::env::Env;
 
 use super::categorical::{argmax, masked_softmax, Support};
-use super::checkpoint::load_pg_policy;
-use crate::agents::Controller;
 use crate::dqn::Normalizer;
-use crate::error::LearnError;
 use crate::nn::{Mlp, Workspace};
+use hvacrl_sim::control::Controller;
 
 /// A trained policy network with its normaliser: what acts, and what a checkpoint holds.
 #[derive(Clone, Debug, PartialEq)]
@@ -66,12 +63,6 @@ impl PgPolicy {
             ws: Workspace::default(),
         }
     }
-
-    /// The policy of a checkpoint written by [`train_pg`](super::train_pg), named by its `algo`.
-    pub fn from_checkpoint(path: &Path) -> Result<PgPolicy, LearnError> {
-        let (net, meta) = load_pg_policy(path)?;
-        Ok(PgPolicy::new(meta.algo, Arc::new(net)))
-    }
 }
 
 impl Controller for PgPolicy {
@@ -81,7 +72,6 @@ impl Controller for PgPolicy {
     fn masked(&self) -> bool {
         self.net.masked
     }
-    fn reset(&mut self, _: u64) {}
     fn act(&mut self, _: &Env, obs: &ObsWindow, mask: Mask) -> JointAction {
         let m = if self.net.masked { mask } else { Mask::FULL };
         self.net.greedy(obs, m, &mut self.ws)

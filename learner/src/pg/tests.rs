@@ -8,10 +8,10 @@ use hvacrl_schema::{JointAction, Mask, Rng, N_ACTIONS};
 use hvacrl_sim::env::Env;
 
 use super::*;
-use crate::agents::Controller;
 use crate::dqn::Normalizer;
 use crate::nn::Mlp;
 use crate::session::{checkpoint_path, TrainSpec};
+use hvacrl_sim::control::Controller;
 
 const LOGITS: [f32; 6] = [1.0, 2.0, 0.5, -1.0, 3.0, 0.0];
 
@@ -243,6 +243,16 @@ fn tiny_agent(params: PgParams, n_in: usize, n_actions: usize, seed: u64) -> PgA
 /// (b, assembled) The minibatch loss's gradient w.r.t. both networks' parameters
 /// (advantage normalisation, mixed clip regions, entropy and value terms) against
 /// central differences of the same loss.
+/// Weight `k` (or bias `k`) of layer `l` of the policy (`which` 0) or the value network.
+fn param_mut(agent: &mut PgAgent, which: usize, l: usize, k: usize, bias: bool) -> &mut f32 {
+    let net = if which == 0 {
+        &mut agent.policy
+    } else {
+        &mut agent.value
+    };
+    net.param_mut(l, k, bias)
+}
+
 #[test]
 fn minibatch_gradients_match_finite_differences() {
     let mut params = PgParams::ppo();
@@ -284,29 +294,9 @@ fn minibatch_gradients_match_finite_differences() {
             }
         } as f64;
         let mut eval = |delta: f32| {
-            let net = if which == 0 {
-                &mut agent.policy
-            } else {
-                &mut agent.value
-            };
-            let p = if bias {
-                &mut net.layers[l].b[k]
-            } else {
-                &mut net.layers[l].w[k]
-            };
-            *p += delta;
+            *param_mut(&mut agent, which, l, k, bias) += delta;
             let loss = agent.minibatch(&rollout, &idx, &adv, &ret).loss;
-            let net = if which == 0 {
-                &mut agent.policy
-            } else {
-                &mut agent.value
-            };
-            let p = if bias {
-                &mut net.layers[l].b[k]
-            } else {
-                &mut net.layers[l].w[k]
-            };
-            *p -= delta;
+            *param_mut(&mut agent, which, l, k, bias) -= delta;
             loss
         };
         let fd = (eval(h) - eval(-h)) / (2.0 * h as f64);
@@ -473,6 +463,20 @@ fn params_defaults_and_names() {
     assert!(bad.validate().is_err());
 }
 
+/// A plain run: no name given, no checkpoints before the end, no resume, no monitor.
+fn plain_spec(seed: u64, total_timesteps: u64, dir: &std::path::Path) -> TrainSpec {
+    TrainSpec {
+        algo: String::new(),
+        seed,
+        total_timesteps,
+        dir: dir.to_path_buf(),
+        checkpoint_every: 0,
+        resume: false,
+        stop: None,
+        monitor: Default::default(),
+    }
+}
+
 /// A short run on the real env (one episode, two rollouts): curves, checkpoint,
 /// greedy evaluation inside the mask, and the refusals.
 #[test]
@@ -487,16 +491,7 @@ fn train_pg_smoke() {
     params.hidden = vec![8];
     params.n_steps = 64;
     params.n_epochs = 2;
-    let mut spec = TrainSpec {
-        algo: String::new(),
-        seed: 3,
-        total_timesteps: 121,
-        dir: dir.clone(),
-        checkpoint_every: 0,
-        resume: false,
-        stop: None,
-        monitor: Default::default(),
-    };
+    let mut spec = plain_spec(3, 121, &dir);
     let mut calls = 0;
     let out = train_pg(
         &cfg,
@@ -531,30 +526,24 @@ fn train_pg_smoke() {
     let obs = env.reset(lib.train()[0], 1).expect("reset");
     assert!(m.contains(ctl.act(&env, &obs, m)));
 
+    let refusal = |spec: &TrainSpec| {
+        train_pg(
+            &cfg,
+            &lib,
+            &source,
+            Normalizer::identity(),
+            &params,
+            spec,
+            &mut |_| {},
+        )
+        .expect_err("refused")
+    };
     spec.algo = "ppo".into();
-    let e = train_pg(
-        &cfg,
-        &lib,
-        &source,
-        Normalizer::identity(),
-        &params,
-        &spec,
-        &mut |_| {},
-    )
-    .expect_err("name mismatch");
+    let e = refusal(&spec);
     assert!(e.to_string().contains("masked-ppo"), "{e}");
     spec.algo = String::new();
     spec.resume = true;
-    let e = train_pg(
-        &cfg,
-        &lib,
-        &source,
-        Normalizer::identity(),
-        &params,
-        &spec,
-        &mut |_| {},
-    )
-    .expect_err("resume");
+    let e = refusal(&spec);
     assert!(e.to_string().contains("only supported for DQN"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -576,16 +565,7 @@ fn rollouts_over_several_environments() {
     params.n_envs = 3;
     params.n_steps = 40;
     params.batch_size = 120;
-    let spec = TrainSpec {
-        algo: String::new(),
-        seed: 5,
-        total_timesteps: 360,
-        dir: dir.clone(),
-        checkpoint_every: 0,
-        resume: false,
-        stop: None,
-        monitor: Default::default(),
-    };
+    let spec = plain_spec(5, 360, &dir);
     let out = train_pg(
         &cfg,
         &lib,

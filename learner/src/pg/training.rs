@@ -87,21 +87,30 @@ pub fn train_pg(
     let started = Instant::now();
     let mut curves = Vec::new();
     let mut env_steps = 0u64;
-    // Episodes finished, and the number of the next episode to start (its start seed).
-    let mut episode = 0u64;
+    // What `progress` is shown besides the steps and updates: episodes finished, the last
+    // one's reward, the last update's loss.
+    let mut shown = Progress {
+        total,
+        last_episode_reward: f64::NAN,
+        loss: f64::NAN,
+        mean_q: f64::NAN,
+        ..Progress::default()
+    };
+    // The number of the next episode to start (its start seed).
     let mut next_episode = 0u64;
-    let mut last_ep_reward = f64::NAN;
-    let mut last_loss = f64::NAN;
     let mut next_checkpoint = spec.checkpoint_every;
-    let meta_of = |agent: &PgAgent, env_steps: u64| PgCheckpointMeta {
-        algo: algo.clone(),
-        seed: spec.seed,
-        env_steps,
-        updates: agent.updates,
-        total_timesteps: total,
-        masked,
-        params: params.clone(),
-        schema_fingerprint: hvacrl_schema::schema_fingerprint(),
+    let checkpoint = |agent: &PgAgent, curves: &[CurvePoint], env_steps| {
+        let meta = PgCheckpointMeta {
+            algo: algo.clone(),
+            seed: spec.seed,
+            env_steps,
+            updates: agent.updates,
+            total_timesteps: total,
+            masked,
+            params: params.clone(),
+            schema_fingerprint: hvacrl_schema::schema_fingerprint(),
+        };
+        save_pg(agent, &norm, &meta, curves, &spec.dir)
     };
     let new_episode = |env: &mut Env, rng: &mut Rng, episode: u64| {
         crate::session::start_episode(env, rng, spec.seed, episode)
@@ -190,9 +199,9 @@ pub fn train_pg(
                     vs_reference: None,
                     greedy_eval: false,
                 });
-                last_ep_reward = slot.ep_reward;
+                shown.last_episode_reward = slot.ep_reward;
                 slot.ep_reward = 0.0;
-                episode += 1;
+                shown.episodes += 1;
                 next_episode += 1;
                 new_episode(&mut slot.env, &mut rng, next_episode - 1)?
             } else {
@@ -204,13 +213,8 @@ pub fn train_pg(
             if env_steps.is_multiple_of(every) {
                 progress(&Progress {
                     env_steps,
-                    total,
                     updates: agent.updates,
-                    episodes: episode,
-                    last_episode_reward: last_ep_reward,
-                    epsilon: 0.0,
-                    loss: last_loss,
-                    mean_q: f64::NAN,
+                    ..shown
                 });
             }
         }
@@ -223,37 +227,20 @@ pub fn train_pg(
             rollout.last_value = agent.value_of(&x);
         }
         let stats = agent.update(&rollout, &mut rng);
-        last_loss = stats.loss;
+        shown.loss = stats.mean.loss;
         t.update_s += timer.elapsed().as_secs_f64();
         if spec.checkpoint_every > 0 && env_steps >= next_checkpoint && env_steps < total {
-            save_pg(
-                &agent,
-                &norm,
-                &meta_of(&agent, env_steps),
-                &curves,
-                &spec.dir,
-            )?;
+            checkpoint(&agent, &curves, env_steps)?;
             while next_checkpoint <= env_steps {
                 next_checkpoint += spec.checkpoint_every;
             }
         }
     }
-    save_pg(
-        &agent,
-        &norm,
-        &meta_of(&agent, env_steps),
-        &curves,
-        &spec.dir,
-    )?;
+    checkpoint(&agent, &curves, env_steps)?;
     progress(&Progress {
         env_steps,
-        total,
         updates: agent.updates,
-        episodes: episode,
-        last_episode_reward: last_ep_reward,
-        epsilon: 0.0,
-        loss: last_loss,
-        mean_q: f64::NAN,
+        ..shown
     });
     t.total_s = started.elapsed().as_secs_f64();
     Ok(PgOutcome {

@@ -7,6 +7,7 @@ use rayon::prelude::*;
 use super::agent::PgAgent;
 use super::categorical::{policy_loss_grad, PolicyCoefs, PolicySample, Support};
 use super::rollout::{gae, Rollout};
+use crate::nn::{Mlp, Workspace};
 
 /// Loss terms of one minibatch (means over its samples).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -21,15 +22,33 @@ pub struct MinibatchStats {
     pub loss: f64,
 }
 
+impl MinibatchStats {
+    /// Add `o`'s terms to these.
+    fn accumulate(&mut self, o: &MinibatchStats) {
+        self.policy_loss += o.policy_loss;
+        self.value_loss += o.value_loss;
+        self.entropy += o.entropy;
+        self.approx_kl += o.approx_kl;
+        self.clip_fraction += o.clip_fraction;
+        self.loss += o.loss;
+    }
+
+    /// Divide every term by `k`.
+    fn divide(&mut self, k: f64) {
+        self.policy_loss /= k;
+        self.value_loss /= k;
+        self.entropy /= k;
+        self.approx_kl /= k;
+        self.clip_fraction /= k;
+        self.loss /= k;
+    }
+}
+
 /// Statistics of one rollout's update (means over its minibatches).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct UpdateStats {
-    pub policy_loss: f64,
-    pub value_loss: f64,
-    pub entropy: f64,
-    pub approx_kl: f64,
-    pub clip_fraction: f64,
-    pub loss: f64,
+    /// The minibatches' loss terms, averaged.
+    pub mean: MinibatchStats,
     /// Global gradient norm before clipping.
     pub grad_norm: f64,
     /// Gradient steps taken.
@@ -47,25 +66,10 @@ impl PgAgent {
         ret: &[f32],
     ) -> MinibatchStats {
         let b = idx.len();
-        let n_in = rollout.n_in();
         let n_act = self.policy.n_out();
         let p = &self.params;
-        for (col, &i) in self
-            .ws_pi
-            .input_mut(&self.policy, b)
-            .chunks_exact_mut(n_in)
-            .zip(idx)
-        {
-            col.copy_from_slice(rollout.input(i));
-        }
-        for (col, &i) in self
-            .ws_vf
-            .input_mut(&self.value, b)
-            .chunks_exact_mut(n_in)
-            .zip(idx)
-        {
-            col.copy_from_slice(rollout.input(i));
-        }
+        fill_inputs(&mut self.ws_pi, &self.policy, rollout, idx);
+        fill_inputs(&mut self.ws_vf, &self.value, rollout, idx);
         self.policy.forward(&mut self.ws_pi);
         self.value.forward(&mut self.ws_vf);
 
@@ -136,12 +140,8 @@ impl PgAgent {
         self.value
             .backward_dense(&mut self.ws_vf, &self.d_value, &mut self.g_vf);
 
-        let bf = b as f64;
-        st.policy_loss /= bf;
-        st.value_loss /= bf;
-        st.entropy /= bf;
-        st.approx_kl /= bf;
-        st.clip_fraction /= bf;
+        // (`loss` is still 0 here: it is made of the means.)
+        st.divide(b as f64);
         st.loss = st.policy_loss - p.ent_coef * st.entropy + p.vf_coef * st.value_loss;
         st
     }
@@ -185,27 +185,25 @@ impl PgAgent {
             for idx in perm.chunks(bs) {
                 let st = self.minibatch(rollout, idx, &adv, &ret);
                 out.grad_norm += self.apply_grads();
-                out.policy_loss += st.policy_loss;
-                out.value_loss += st.value_loss;
-                out.entropy += st.entropy;
-                out.approx_kl += st.approx_kl;
-                out.clip_fraction += st.clip_fraction;
-                out.loss += st.loss;
+                out.mean.accumulate(&st);
                 out.gradient_steps += 1;
             }
         }
         self.perm = perm;
         let k = out.gradient_steps.max(1) as f64;
-        out.policy_loss /= k;
-        out.value_loss /= k;
-        out.entropy /= k;
-        out.approx_kl /= k;
-        out.clip_fraction /= k;
-        out.loss /= k;
+        out.mean.divide(k);
         out.grad_norm /= k;
         out
     }
 }
+/// The inputs of rollout steps `idx`, as `net`'s batch in `ws`.
+fn fill_inputs(ws: &mut Workspace, net: &Mlp, rollout: &Rollout, idx: &[usize]) {
+    let n_in = rollout.n_in();
+    for (col, &i) in ws.input_mut(net, idx.len()).chunks_exact_mut(n_in).zip(idx) {
+        col.copy_from_slice(rollout.input(i));
+    }
+}
+
 /// One sample of a minibatch: (d_logits, logits) and (rollout index, advantage).
 type SampleItem<'a> = ((&'a mut [f32], &'a [f32]), (&'a usize, &'a f64));
 

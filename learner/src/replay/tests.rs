@@ -100,6 +100,40 @@ fn assert_all_match(r: &ReplayFile) {
     }
 }
 
+/// Reopen `p`: a clean report, `held` held, every transition its pattern.
+fn reopen_clean(p: &Path, held: std::ops::Range<u64>) -> ReplayFile {
+    let (r, report) = ReplayFile::open(p).unwrap();
+    assert!(report.is_clean(), "{report:?}");
+    assert_eq!(r.seq_range(), held);
+    assert_all_match(&r);
+    r
+}
+
+/// Open `p` after damage: the report's (blocks repaired, kept, discarded) are `repair`,
+/// `held` is held, every transition its pattern.
+fn open_repaired(p: &Path, repair: (u64, u64, u64), held: std::ops::Range<u64>) -> ReplayFile {
+    let (r, report) = ReplayFile::open(p).unwrap();
+    assert_eq!(
+        (report.blocks_repaired, report.kept, report.discarded),
+        repair
+    );
+    assert_eq!(r.seq_range(), held);
+    assert_all_match(&r);
+    r
+}
+
+/// Open `p` with the header `original` but for `bytes` at `at` (its checksum recomputed
+/// where `seal`): the refusal.
+fn refused_with(p: &Path, original: &[u8], at: usize, bytes: &[u8], seal: bool) -> ReplayError {
+    let mut h = original.to_vec();
+    h[at..at + bytes.len()].copy_from_slice(bytes);
+    if seal {
+        seal_static(&mut h);
+    }
+    write_at(p, 0, &h);
+    ReplayFile::open(p).unwrap_err()
+}
+
 fn read_at(path: &Path, off: u64, len: usize) -> Vec<u8> {
     let f = std::fs::File::open(path).unwrap();
     let mut b = vec![0u8; len];
@@ -250,10 +284,7 @@ fn ring_wrap_around_keeps_the_newest_capacity() {
     assert_eq!(r.seq_range(), 1250..1350);
     assert_all_match(&r);
     drop(r);
-    let (r, report) = ReplayFile::open(&p).unwrap();
-    assert!(report.is_clean(), "{report:?}");
-    assert_eq!(r.seq_range(), 1250..1350);
-    assert_all_match(&r);
+    reopen_clean(&p, 1250..1350);
 }
 
 #[test]
@@ -334,11 +365,7 @@ fn other_schema_version_or_transition_size_is_refused() {
     let original = read_at(&p, 0, 64);
 
     // Another fingerprint, header checksum recomputed: a file from another build.
-    let mut h = original.clone();
-    h[16..24].copy_from_slice(&0xDEAD_BEEFu64.to_le_bytes());
-    seal_static(&mut h);
-    write_at(&p, 0, &h);
-    let err = ReplayFile::open(&p).unwrap_err();
+    let err = refused_with(&p, &original, 16, &0xDEAD_BEEFu64.to_le_bytes(), true);
     assert!(
         matches!(
             err,
@@ -356,11 +383,7 @@ fn other_schema_version_or_transition_size_is_refused() {
         "{text}"
     );
 
-    let mut h = original.clone();
-    h[12..16].copy_from_slice(&1224u32.to_le_bytes());
-    seal_static(&mut h);
-    write_at(&p, 0, &h);
-    let err = ReplayFile::open(&p).unwrap_err();
+    let err = refused_with(&p, &original, 12, &1224u32.to_le_bytes(), true);
     assert!(
         matches!(
             err,
@@ -373,10 +396,7 @@ fn other_schema_version_or_transition_size_is_refused() {
         "{err}"
     );
 
-    let mut h = original.clone();
-    h[8..12].copy_from_slice(&2u32.to_le_bytes());
-    write_at(&p, 0, &h);
-    let err = ReplayFile::open(&p).unwrap_err();
+    let err = refused_with(&p, &original, 8, &2u32.to_le_bytes(), false);
     assert!(
         matches!(
             err,
@@ -463,19 +483,10 @@ fn flipped_byte_in_a_committed_block_rolls_that_block_and_older_ones_back() {
         assert_eq!((c.blocks_failed, c.kept, c.discarded), (1, 42, 48), "{c}");
         assert!(c.to_string().contains("DAMAGED"), "{c}");
     }
-    let (mut r, report) = ReplayFile::open(&p).unwrap();
-    assert_eq!(
-        (report.blocks_repaired, report.kept, report.discarded),
-        (1, 42, 48)
-    );
-    assert_eq!(r.seq_range(), 48..90);
-    assert_all_match(&r);
+    let mut r = open_repaired(&p, (1, 42, 48), 48..90);
     push_mixed(&mut r, 90..120);
     drop(r);
-    let (r, report) = ReplayFile::open(&p).unwrap();
-    assert!(report.is_clean(), "{report:?}");
-    assert_eq!(r.seq_range(), 48..120);
-    assert_all_match(&r);
+    reopen_clean(&p, 48..120);
 }
 
 #[test]
@@ -489,20 +500,11 @@ fn flipped_byte_at_the_newest_end_rolls_the_write_count_back() {
         push_mixed(&mut r, 0..pushed);
         drop(r);
         flip(&p, geo.slot_offset(bad_seq) as u64 + 7);
-        let (mut r, report) = ReplayFile::open(&p).unwrap();
-        assert_eq!(
-            (report.blocks_repaired, report.kept, report.discarded),
-            (1, 80, pushed - 80)
-        );
-        assert_eq!(r.seq_range(), 0..80);
-        assert_all_match(&r);
+        let mut r = open_repaired(&p, (1, 80, pushed - 80), 0..80);
         // The dropped numbers are written again.
         push_mixed(&mut r, 80..110);
         drop(r);
-        let (r, report) = ReplayFile::open(&p).unwrap();
-        assert!(report.is_clean(), "{report:?}");
-        assert_eq!(r.seq_range(), 10..110);
-        assert_all_match(&r);
+        reopen_clean(&p, 10..110);
     }
 }
 
@@ -514,9 +516,7 @@ fn damage_outside_the_committed_blocks_is_harmless() {
     drop(r);
     let geo = Geometry::new(100, 16).unwrap();
     flip(&p, geo.slot_offset(880 % geo.slots) as u64);
-    let (r, report) = ReplayFile::open(&p).unwrap();
-    assert!(report.is_clean(), "{report:?}");
-    assert_eq!(r.seq_range(), 900..1000);
+    reopen_clean(&p, 900..1000);
 }
 
 #[test]
@@ -603,10 +603,7 @@ fn sync_every_commit_writes_the_same_file() {
     push_mixed(&mut r, 0..50);
     r.flush().unwrap();
     drop(r);
-    let (r, report) = ReplayFile::open(&p).unwrap();
-    assert!(report.is_clean());
-    assert_eq!(r.seq_range(), 10..50);
-    assert_all_match(&r);
+    reopen_clean(&p, 10..50);
 }
 
 // ---- SIGKILL ------------------------------------------------------------------------

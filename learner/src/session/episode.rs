@@ -6,7 +6,7 @@ use hvacrl_sim::env::Env;
 /// Reset `env` to a training day drawn uniformly by `rng`
 /// ([`hvacrl_sim::env::draw_training_day`]), with a start-temperature seed fixed by the
 /// run's seed and the episode number.
-pub(crate) fn start_episode(
+pub fn start_episode(
     env: &mut Env,
     rng: &mut Rng,
     seed: u64,

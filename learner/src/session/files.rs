@@ -53,7 +53,7 @@ impl DiskNeeds {
             replay: crate::replay::file_bytes(d.buffer_size)?,
             // Online, target, averaged policy, Adam's m and v.
             checkpoint: mlp_checkpoint_bytes(&widths, 5),
-            demos: if d.teacher == "none" {
+            demos: if d.teacher == hvacrl_config::Teacher::None {
                 0
             } else {
                 crate::replay::file_bytes(d.teacher_buffer)?
@@ -64,13 +64,13 @@ impl DiskNeeds {
 
 /// A checkpoint of `copies` f32 tensor sets of an MLP with layer widths `widths` (input
 /// first), with room for the metadata.
-pub(crate) fn mlp_checkpoint_bytes(widths: &[usize], copies: u64) -> u64 {
+pub fn mlp_checkpoint_bytes(widths: &[usize], copies: u64) -> u64 {
     let params: u64 = widths.windows(2).map(|w| (w[0] * w[1] + w[1]) as u64).sum();
     copies * params * 4 + 64 * 1024
 }
 
 /// Check that the run has training days and create its directory.
-pub(crate) fn prepare_run(library: &DayLibrary, spec: &TrainSpec) -> Result<(), LearnError> {
+pub fn prepare_run(library: &DayLibrary, spec: &TrainSpec) -> Result<(), LearnError> {
     if library.train().is_empty() {
         return Err(LearnError::Invalid(
             "no training days: every day is held out or excluded ([episodes] heldout_days / excluded_days)".into(),
@@ -82,7 +82,7 @@ pub(crate) fn prepare_run(library: &DayLibrary, spec: &TrainSpec) -> Result<(), 
 }
 
 /// Write a run's training curve (`train_curve.json`) atomically.
-pub(crate) fn write_curves(dir: &Path, curves: &[CurvePoint]) -> Result<(), LearnError> {
+pub fn write_curves(dir: &Path, curves: &[CurvePoint]) -> Result<(), LearnError> {
     let json = serde_json::to_vec(curves).map_err(|e| LearnError::Invalid(e.to_string()))?;
     let cp = curves_path(dir);
     let tmp = cp.with_extension("json.tmp");
@@ -92,7 +92,7 @@ pub(crate) fn write_curves(dir: &Path, curves: &[CurvePoint]) -> Result<(), Lear
 }
 
 /// Refuse a checkpoint written with another wire schema.
-pub(crate) fn check_checkpoint_fingerprint(path: &Path, theirs: u64) -> Result<(), LearnError> {
+pub fn check_checkpoint_fingerprint(path: &Path, theirs: u64) -> Result<(), LearnError> {
     hvacrl_schema::check_fingerprint(theirs)
         .map_err(|e| LearnError::Invalid(format!("checkpoint {}: {e}", path.display())))
 }

@@ -39,7 +39,7 @@ pub struct CheckpointMeta {
 }
 
 /// Write the learner's state.
-pub(crate) fn save(
+pub fn save(
     dqn: &Dqn,
     meta: &CheckpointMeta,
     curves: &[CurvePoint],
@@ -78,7 +78,7 @@ pub fn load_qnetwork(path: &Path) -> Result<(QNetwork, CheckpointMeta), LearnErr
 }
 
 /// A learner's starting state: fresh, or resumed from the run directory's checkpoint.
-pub(crate) struct Resumed {
+pub struct Resumed {
     pub dqn: Dqn,
     pub env_steps: u64,
     pub curves: Vec<CurvePoint>,
@@ -88,7 +88,7 @@ pub(crate) struct Resumed {
 
 /// A fresh DQN learner for `spec`, or (with `spec.resume` and a checkpoint in its
 /// directory) the one the checkpoint holds.
-pub(crate) fn new_or_resumed(
+pub fn new_or_resumed(
     cfg: &Config,
     norm: Normalizer,
     spec: &TrainSpec,
@@ -169,13 +169,13 @@ pub(crate) fn new_or_resumed(
 }
 
 /// The run directory's replay file: kept with `spec.resume`, replaced otherwise.
-pub(crate) fn open_replay(cfg: &Config, spec: &TrainSpec) -> Result<ReplayFile, LearnError> {
+pub fn open_replay(cfg: &Config, spec: &TrainSpec) -> Result<ReplayFile, LearnError> {
     open_ring(spec, &replay_path(&spec.dir), cfg.dqn.buffer_size)
 }
 
 /// A replay-format file of the run directory with `capacity` records: kept with
 /// `spec.resume`, replaced otherwise.
-pub(crate) fn open_ring(
+pub fn open_ring(
     spec: &TrainSpec,
     replay_path: &Path,
     capacity: u64,
@@ -197,12 +197,7 @@ pub(crate) fn open_ring(
     Ok(replay)
 }
 
-pub(crate) fn meta_of(
-    spec: &TrainSpec,
-    dqn: &Dqn,
-    env_steps: u64,
-    hidden: &[usize],
-) -> CheckpointMeta {
+pub fn meta_of(spec: &TrainSpec, dqn: &Dqn, env_steps: u64, hidden: &[usize]) -> CheckpointMeta {
     CheckpointMeta {
         algo: spec.algo.clone(),
         seed: spec.seed,

@@ -720,6 +720,32 @@ fn parse_rejects_every_strict_prefix_as_truncated() {
 }
 
 /// Does `v` satisfy the schema (as serde_json sees it; duplicate keys are invisible)?
+/// A rejected input `m`: the error points inside it, and whatever serde_json (`judge`,
+/// where it can judge) finds schema-valid for `section` we accept, except for what
+/// serde_json cannot see (duplicate keys) or does not reject (-0).
+fn check_rejection(
+    e: &ParseError,
+    m: &[u8],
+    judge: Option<&Value>,
+    section: &str,
+    limits: &ParseLimits,
+) {
+    assert!(e.offset() <= m.len(), "{e:?}");
+    assert!(!e.to_string().is_empty());
+    if let Some(v) = judge {
+        if schema_sets(v, section, limits.max_analysis_bytes).is_some() {
+            assert!(
+                matches!(
+                    e,
+                    ParseError::DuplicateKey { .. } | ParseError::LevelNotInteger { .. }
+                ),
+                "rejected schema-valid {:?}: {e}",
+                String::from_utf8_lossy(m)
+            );
+        }
+    }
+}
+
 fn schema_sets(v: &Value, section: &str, cap: usize) -> Option<([u8; N_ZONES], Option<String>)> {
     let top = v.as_object()?;
     if top.keys().any(|k| k != "analysis" && k != section) {
@@ -828,23 +854,7 @@ fn parse_survives_100k_random_mutations_and_agrees_with_serde_json() {
             }
             Err(e) => {
                 rejected += 1;
-                assert!(e.offset() <= m.len(), "{e:?}");
-                assert!(!e.to_string().is_empty());
-                // Whatever serde_json finds schema-valid, we accept, except for what
-                // serde_json cannot see (duplicate keys) or does not reject (-0).
-                if let Some(v) = judge {
-                    if schema_sets(v, "recommendations", limits.max_analysis_bytes).is_some() {
-                        assert!(
-                            matches!(
-                                e,
-                                ParseError::DuplicateKey { .. }
-                                    | ParseError::LevelNotInteger { .. }
-                            ),
-                            "rejected schema-valid {:?}: {e}",
-                            String::from_utf8_lossy(&m)
-                        );
-                    }
-                }
+                check_rejection(&e, &m, judge, "recommendations", &limits);
             }
         }
         // Action schema.
@@ -862,20 +872,7 @@ fn parse_survives_100k_random_mutations_and_agrees_with_serde_json() {
             }
             Err(e) => {
                 rejected += 1;
-                assert!(e.offset() <= m.len(), "{e:?}");
-                if let Some(v) = judge {
-                    if schema_sets(v, "actions", limits.max_analysis_bytes).is_some() {
-                        assert!(
-                            matches!(
-                                e,
-                                ParseError::DuplicateKey { .. }
-                                    | ParseError::LevelNotInteger { .. }
-                            ),
-                            "rejected schema-valid {:?}: {e}",
-                            String::from_utf8_lossy(&m)
-                        );
-                    }
-                }
+                check_rejection(&e, &m, judge, "actions", &limits);
             }
         }
     }

@@ -1,4 +1,4 @@
-//! The batched mask service (DESIGN.md, `<run>/mask`).
+//! The batched mask service (docs/ARCHITECTURE.md).
 //!
 //! One [`Service`] drains every pending [`MaskRequest`], refuses requests from another
 //! schema, answers cache hits at once, forms batches of the rest (at most

@@ -3,12 +3,12 @@
 //! random baselines, the recorded operators, the direct-LLM controller and the rule.
 
 use anyhow::{bail, Result};
-use hvacrl_learner::agents::{
-    Controller, FullRandom, LlmDirect, MaskedRandom, RecordPolicy, RuleController,
-};
+use hvacrl_learner::agents::{FullRandom, MaskedRandom, RecordPolicy, RuleController};
 use hvacrl_learner::baselines::{FixedAction, Thermostat};
 use hvacrl_learner::eval::evaluate;
 use hvacrl_learner::results::{ReportInputs, ShareStats};
+use hvacrl_llm::direct::LlmDirect;
+use hvacrl_sim::control::Controller;
 
 use crate::observe::Observer;
 
@@ -96,54 +96,32 @@ pub(super) fn evaluate_all(
         None,
     ));
     // The ceiling: model-predictive control on the simulator ([mpc] controllers).
-    for name in &s.cfg.mpc.controllers {
-        let spec = hvacrl_learner::mpc::MpcSpec::named(name, &s.cfg, &s.library)?;
+    for &controller in &s.cfg.mpc.controllers {
+        let spec = hvacrl_planner::MpcSpec::of(controller, &s.cfg, &s.library)?;
         let (cfg, library) = (s.cfg.clone(), s.library.clone());
         jobs.push((
-            name.clone(),
+            controller.name().to_string(),
             Box::new(move || {
-                Box::new(hvacrl_learner::mpc::Mpc::new(&cfg, &library, spec.clone()))
+                Box::new(hvacrl_planner::Mpc::new(&cfg, &library, spec.clone()))
                     as Box<dyn Controller>
             }),
             None,
         ));
     }
-    jobs.push((
-        "off".into(),
-        Box::new(|| Box::new(FixedAction::off()) as Box<dyn Controller>),
-        None,
-    ));
-    jobs.push((
-        "high".into(),
-        Box::new(|| Box::new(FixedAction::high()) as Box<dyn Controller>),
-        None,
-    ));
-    jobs.push((
-        "full-random".into(),
-        Box::new(|| Box::new(FullRandom::new()) as Box<dyn Controller>),
-        None,
-    ));
-    jobs.push((
-        "masked-random".into(),
-        Box::new(|| Box::new(MaskedRandom::new()) as Box<dyn Controller>),
-        None,
-    ));
-    jobs.push((
-        "record".into(),
-        Box::new(|| Box::<RecordPolicy>::default() as Box<dyn Controller>),
-        None,
-    ));
+    // The baselines that need nothing fitted, each under its own name.
     let direct = s.llm_direct.clone();
-    jobs.push((
-        "llm".into(),
-        Box::new(move || Box::new(LlmDirect::new(direct.clone())) as Box<dyn Controller>),
-        None,
-    ));
-    jobs.push((
-        "rule".into(),
-        Box::new(|| Box::new(RuleController::default()) as Box<dyn Controller>),
-        None,
-    ));
+    let baselines: [Make; 7] = [
+        Box::new(|| Box::new(FixedAction::off())),
+        Box::new(|| Box::new(FixedAction::high())),
+        Box::new(|| Box::new(FullRandom::new())),
+        Box::new(|| Box::new(MaskedRandom::new())),
+        Box::new(|| Box::<RecordPolicy>::default()),
+        Box::new(move || Box::new(LlmDirect::new(direct.clone()))),
+        Box::new(|| Box::new(RuleController::default())),
+    ];
+    for make in baselines {
+        jobs.push((make().name().to_string(), make, None));
+    }
     let bar = obs.progress("evaluating", jobs.len() as u64);
     for (name, make, train_seed) in &jobs {
         bar.message(name.clone());

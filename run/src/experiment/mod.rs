@@ -27,21 +27,22 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context as _, Result};
-use hvacrl_config::Config;
-use hvacrl_learner::agents::{Controller, QPolicy};
+use hvacrl_config::{Config, MaskSourceName};
+use hvacrl_learner::agents::QPolicy;
 use hvacrl_learner::dqn::QNetwork;
 use hvacrl_learner::pg::{load_pg_policy, train_pg, PgParams, PgPolicy, PgPolicyNet};
-use hvacrl_learner::report::{write_report, ReportSummary};
 use hvacrl_learner::results::ReportInputs;
-use hvacrl_learner::train::{
+use hvacrl_learner::session::{
     checkpoint_path, demos_path, load_qnetwork, replay_path, Monitor, Progress, TrainSpec,
 };
 use hvacrl_mask::source::{FullSource, MaskSource};
+use hvacrl_report::{write_report, ReportSummary};
+use hvacrl_sim::control::Controller;
 
 use crate::context::Context;
 use crate::interrupt::{Interrupted, Next};
+use crate::launch::{LayoutRequest, TunnelRequest};
 use crate::observe::Observer;
-use crate::pipeline::{LayoutRequest, TunnelRequest};
 use crate::runlock::{self, RunLock};
 
 /// Training schedules.
@@ -196,7 +197,7 @@ fn lock_training(a: &TrainPlan, seeds: &[u64], dirs: &[PathBuf]) -> Result<Vec<R
     if a.pipeline.wanted() {
         for algo in &a.algos {
             for &seed in seeds {
-                let id = crate::pipeline::run_id(&a.run, algo.name(), seed);
+                let id = crate::launch::run_id(&a.run, algo.name(), seed);
                 locks.push(runlock::named("pipeline", &id)?);
             }
         }
@@ -249,7 +250,7 @@ fn check_disk(
     dirs: &[PathBuf],
     top: &Path,
 ) -> Result<()> {
-    let needs = hvacrl_learner::train::DiskNeeds::of(cfg)?;
+    let needs = hvacrl_learner::session::DiskNeeds::of(cfg)?;
     let mut plan = crate::disk::Plan::default();
     for d in dirs {
         for algo in &a.algos {
@@ -439,8 +440,8 @@ fn check_tunnel(ctx: &Context, a: &TrainPlan, seeds: &[u64], obs: &dyn Observer)
 
 fn run_notes(s: &Setup, a: &TrainPlan, seeds: &[u64], steps: u64) -> Vec<String> {
     let mut notes = Vec::new();
-    let source_note = match s.mask_name.as_str() {
-        "knn" => {
+    let source_note = match s.mask_name {
+        MaskSourceName::Knn => {
             let l = &s.cfg.labels;
             format!(
                 "kNN over the record's training days (k = {}, {}, distance weights zone temperatures {} / occupancy {} / outdoor {} / previous levels {} / time {}{}{})",
@@ -462,11 +463,11 @@ fn run_notes(s: &Setup, a: &TrainPlan, seeds: &[u64], steps: u64) -> Vec<String>
                 }
             )
         }
-        "llm" => "the embedded language model (LoRA mask adapter, kNN-labelled training days)"
+        MaskSourceName::Llm => "the embedded language model (LoRA mask adapter, kNN-labelled training days)"
             .to_string(),
-        "cache+llm" => "the embedded language model behind the mask cache (LoRA mask adapter, kNN-labelled training days)"
+        MaskSourceName::CacheLlm => "the embedded language model behind the mask cache (LoRA mask adapter, kNN-labelled training days)"
             .to_string(),
-        other => other.to_string(),
+        other => other.name().to_string(),
     };
     let c = &s.cfg;
     notes.push(format!(
@@ -506,7 +507,7 @@ fn run_notes(s: &Setup, a: &TrainPlan, seeds: &[u64], steps: u64) -> Vec<String>
             "as recorded"
         }
     ));
-    if d.teacher != "none" {
+    if d.teacher != hvacrl_config::Teacher::None {
         notes.push(format!(
             "DQN learners are taught by {} (inside each learner's masks) while training, in the simulator workers: it acts the training episodes that start in the first {} episodes' worth of transitions and labels every {}th state the learner visits, the label travelling with the transition; every update adds {} x the large-margin loss (margin {}) on {} of its decisions (DQfD); evaluation acts on the learner's observation alone",
             d.teacher,

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use anyhow::{bail, Context as _, Result};
 use hvacrl_learner::results::CurvePoint;
-use hvacrl_learner::train::{checkpoint_path, load_qnetwork};
+use hvacrl_learner::session::{checkpoint_path, load_qnetwork};
 use serde::{Deserialize, Serialize};
 
 use crate::context::Context;
@@ -26,10 +26,10 @@ pub(super) fn train_in_pipeline(
     seed: u64,
     steps: u64,
     dir: &Path,
-    monitor: Option<hvacrl_learner::train::Monitor>,
+    monitor: Option<hvacrl_learner::session::Monitor>,
     obs: &dyn Observer,
 ) -> Result<(Learned, Vec<CurvePoint>)> {
-    use crate::pipeline::{run_id, run_job, Job, Layout, Masks};
+    use crate::launch::{run_id, run_job, Job, Layout, Masks};
     if algo.pg().is_some() {
         bail!(
             "--workers/--one-process/--processes: the pipeline trains masked-dqn and dqn; {} trains in the one-environment loop (drop the pipeline flags for it)",
@@ -38,7 +38,7 @@ pub(super) fn train_in_pipeline(
     }
     let masks = algo.masked().then(|| Masks {
         source: s.masks.clone(),
-        name: s.mask_name.clone(),
+        name: s.mask_name,
         cache: s.mask_cache.clone(),
         knn: s.knn.clone(),
     });
@@ -184,7 +184,7 @@ pub(super) fn seeds_side_by_side(
             "{} seed {seed}: pid {}, run id {:?}, log {}",
             algo.name(),
             child.id(),
-            crate::pipeline::run_id(&a.run, algo.name(), seed),
+            crate::launch::run_id(&a.run, algo.name(), seed),
             log_path.display()
         ));
         children.push((seed, child, log_path));
@@ -277,10 +277,10 @@ const PIPELINE_SUMMARY: &str = "pipeline.json";
 struct PipelineSummary<'a> {
     algo: &'a str,
     layout: LayoutSummary,
-    learner: &'a hvacrl_learner::pipeline::LearnerProgress,
+    learner: &'a hvacrl_pipeline::LearnerProgress,
     restarts: u32,
     seed: u64,
-    workers: &'a [hvacrl_learner::pipeline::WorkerReport],
+    workers: &'a [hvacrl_pipeline::WorkerReport],
 }
 
 #[derive(Serialize)]

@@ -8,10 +8,10 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{bail, Result};
-use hvacrl_config::Config;
+use hvacrl_config::{Config, MaskSourceName};
 use hvacrl_learner::dqn::Normalizer;
-use hvacrl_mask::llm::corpus::Task;
-use hvacrl_mask::llm::decode::LlmModel;
+use hvacrl_llm::corpus::Task;
+use hvacrl_llm::decode::LlmModel;
 use hvacrl_mask::source::MaskSource;
 use hvacrl_schema::layout::{self, ObsWindow};
 use hvacrl_schema::{Mask, Rng};
@@ -28,7 +28,7 @@ pub struct Setup {
     /// The masks the masked learners train and act with (`[mask_service] source`).
     pub masks: Arc<dyn MaskSource>,
     /// Its name in tables.
-    pub mask_name: String,
+    pub mask_name: MaskSourceName,
     /// The in-process mask cache (`cache+llm`).
     pub mask_cache: Option<Arc<hvacrl_mask::cache::MaskCache>>,
     /// The direct-LLM baseline (the embedded direct-control model).
@@ -54,15 +54,15 @@ pub fn setup_with(cfg: Config, record: &Record) -> Result<Setup> {
     let (train, test) = hvacrl_mask::factory::split_dataset(&cfg, record)?;
     let knn = hvacrl_mask::factory::knn_over(&cfg, &train);
     // `cache+llm` runs the cache in this process, in front of the configured model.
-    let built = hvacrl_mask::factory::build_source::<hvacrl_mask::factory::FactoryError>(
+    let built = hvacrl_llm::factory::build_source::<hvacrl_llm::factory::FactoryError>(
         &cfg,
         || Ok(knn.clone()),
         None,
-        &hvacrl_mask::factory::ModelChoice::default(),
+        &hvacrl_llm::factory::ModelChoice::default(),
     )?;
     let knn: Arc<dyn MaskSource> = Arc::new(knn);
     let (masks, mask_name, mask_cache) = (built.source, built.name, built.cache);
-    let llm_direct = Arc::new(hvacrl_mask::factory::configured_llm(&cfg, Task::Direct)?);
+    let llm_direct = Arc::new(hvacrl_llm::factory::configured_llm(&cfg, Task::Direct)?);
     let windows: Vec<_> = (0..train.samples.len()).map(|i| train.window(i)).collect();
     let norm = learner_normalizer(&cfg, &library, &windows)?;
     let heldout_windows = (0..test.samples.len()).map(|i| test.window(i)).collect();
@@ -70,7 +70,7 @@ pub fn setup_with(cfg: Config, record: &Record) -> Result<Setup> {
         cfg,
         library,
         masks,
-        mask_name: mask_name.to_string(),
+        mask_name,
         mask_cache,
         llm_direct,
         norm,

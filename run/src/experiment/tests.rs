@@ -100,7 +100,7 @@ fn the_split_keeps_the_heldout_days_out_of_the_masks_and_the_normaliser() {
     assert!(s.norm.inv_std[steps..]
         .iter()
         .all(|&v| v.is_finite() && v > 0.0));
-    assert_eq!(s.mask_name, "knn");
+    assert_eq!(s.mask_name, hvacrl_config::MaskSourceName::Knn);
 }
 
 #[test]

@@ -2,7 +2,7 @@
 //! meter.
 //!
 //! The meter is `pump_1`'s `Active_power` (kW). Despite its name it reads the heat pump,
-//! not the circulating pump, and not the fans (README "Energy" gives the evidence): 0.0 kW
+//! not the circulating pump, and not the fans (docs/RESULTS.md "Energy against the meter" gives the evidence): 0.0 kW
 //! whenever the plant is off (nights, the plant-off Sundays); while the plant runs, 0.0 or
 //! 0.8 kW between compressor runs — also with the pump running at 30–40 Hz and 140 kPa
 //! across it, where the pump's affinity law says 0.6–1.5 kW — and 7–10 kW while the
@@ -259,47 +259,20 @@ pub fn fit_compressor(traces: &[EnergyTrace]) -> Option<CompressorFit> {
     })
 }
 
-/// The fitted plant parameters, as they go into `[plant]`.
-#[derive(Clone, Debug, Serialize, PartialEq)]
-pub struct FittedPlant {
-    pub carnot_efficiency: f64,
-    pub latent_load_factor: f64,
-    pub base_load_kw: f64,
-    pub distribution_ua_kw_per_k: f64,
-    pub standby_kw: f64,
-    pub compressor_kw_at_32c: f64,
-    pub compressor_kw_per_k: f64,
+fitted_section! {
+    /// The fitted plant parameters, as they go into `[plant]`.
+    pub struct FittedPlant from plant: PlantConfig {
+        carnot_efficiency: f64,
+        latent_load_factor: f64,
+        base_load_kw: f64,
+        distribution_ua_kw_per_k: f64,
+        standby_kw: f64,
+        compressor_kw_at_32c: f64,
+        compressor_kw_per_k: f64,
+    }
 }
 
 impl FittedPlant {
-    fn from_config(cfg: &Config) -> FittedPlant {
-        let p = &cfg.plant;
-        FittedPlant {
-            carnot_efficiency: p.carnot_efficiency,
-            latent_load_factor: p.latent_load_factor,
-            base_load_kw: p.base_load_kw,
-            distribution_ua_kw_per_k: p.distribution_ua_kw_per_k,
-            standby_kw: p.standby_kw,
-            compressor_kw_at_32c: p.compressor_kw_at_32c,
-            compressor_kw_per_k: p.compressor_kw_per_k,
-        }
-    }
-
-    /// Write into a config.
-    pub fn apply(&self, cfg: &mut Config) {
-        self.apply_to(&mut cfg.plant);
-    }
-
-    fn apply_to(&self, p: &mut PlantConfig) {
-        p.carnot_efficiency = self.carnot_efficiency;
-        p.latent_load_factor = self.latent_load_factor;
-        p.base_load_kw = self.base_load_kw;
-        p.distribution_ua_kw_per_k = self.distribution_ua_kw_per_k;
-        p.standby_kw = self.standby_kw;
-        p.compressor_kw_at_32c = self.compressor_kw_at_32c;
-        p.compressor_kw_per_k = self.compressor_kw_per_k;
-    }
-
     fn to_vec(&self) -> Vec<f64> {
         vec![
             self.carnot_efficiency,
@@ -333,7 +306,7 @@ impl FittedPlant {
 /// The outcome of [`calibrate_energy`].
 #[derive(Clone, Debug, Serialize)]
 pub struct EnergyCalibration {
-    /// What the meter covers (README "Energy").
+    /// What the meter covers (docs/SIMULATOR.md "Energy").
     pub meter: String,
     /// The running compressor's input, measured (None: too few compressor-on minutes; the
     /// config's values are kept).
@@ -350,14 +323,14 @@ pub struct EnergyCalibration {
     pub fitted: FittedPlant,
 }
 
-/// What the meter covers, as established from the record (README "Energy").
+/// What the meter covers, as established from the record (docs/SIMULATOR.md "Energy").
 pub const METER_COVERS: &str = "pump_1 Active_power meters the heat pump (compressor and its \
     auxiliaries) only: 0.0 kW whenever the plant is off; 0.0 or 0.8 kW between compressor runs \
     also while the circulating pump runs at 30-40 Hz (affinity law: 0.6-1.5 kW) and with up \
     to six FCU fans on; 7-10 kW while the compressor runs";
 
 /// What the record says about what its meter covers: the figures behind [`METER_COVERS`],
-/// over 09:00–19:00 of every recorded day (README "Energy").
+/// over 09:00–19:00 of every recorded day (docs/SIMULATOR.md "Energy").
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct MeterEvidence {
     /// Working minutes with a meter reading and a known pump state.
@@ -588,7 +561,7 @@ pub fn calibrate_energy(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::episode::DayLibrary;
+    use crate::calibration::tests::library_without;
     use crate::record::{DataSource, Record};
 
     fn synthetic(meter: Vec<Option<f64>>, outdoor: Vec<f64>) -> EnergyTrace {
@@ -699,22 +672,20 @@ mod tests {
         // spread so that every stretch carries the model's duty): the fit from the
         // nameplate plant must find the compressor's line exactly and the loads closely.
         let mut cfg = Config::defaults();
-        cfg.episodes.excluded_days = [
-            "2021-08-07",
-            "2021-08-13",
-            "2021-08-14",
-            "2021-08-15",
-            "2021-08-16",
-            "2021-08-18",
-            "2021-08-19",
-            "2021-08-21",
-            "2021-08-22",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-        let record = Record::load(&DataSource::Embedded).unwrap();
-        let lib = DayLibrary::build(&record, &cfg).unwrap();
+        let lib = library_without(
+            &mut cfg,
+            &[
+                "2021-08-07",
+                "2021-08-13",
+                "2021-08-14",
+                "2021-08-15",
+                "2021-08-16",
+                "2021-08-18",
+                "2021-08-19",
+                "2021-08-21",
+                "2021-08-22",
+            ],
+        );
         let zones = ZoneParams::new(&cfg);
         let truth = FittedPlant {
             carnot_efficiency: Config::nameplate().plant.carnot_efficiency,

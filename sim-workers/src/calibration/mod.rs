@@ -24,6 +24,42 @@
 //! physics there, and are reported separately. Their replay error stays large because
 //! their fans are replayed as off.
 
+/// The fitted parameters of one config section: a struct of the named fields of
+/// `Config::$section` (of type `$Section`), with `from_config` to read them and `apply` to
+/// write them back.
+macro_rules! fitted_section {
+    (
+        $(#[$meta:meta])*
+        pub struct $name:ident from $section:ident: $Section:ty {
+            $($field:ident: $ty:ty),+ $(,)?
+        }
+    ) => {
+        $(#[$meta])*
+        #[derive(Clone, Debug, Serialize, PartialEq)]
+        pub struct $name {
+            $(pub $field: $ty,)+
+        }
+
+        impl $name {
+            fn from_config(cfg: &Config) -> $name {
+                let s = &cfg.$section;
+                $name {
+                    $($field: s.$field,)+
+                }
+            }
+
+            /// Write into a config.
+            pub fn apply(&self, cfg: &mut Config) {
+                self.apply_to(&mut cfg.$section);
+            }
+
+            fn apply_to(&self, s: &mut $Section) {
+                $(s.$field = self.$field;)+
+            }
+        }
+    };
+}
+
 mod energy;
 
 pub use energy::{
@@ -34,7 +70,7 @@ pub use energy::{
 
 use faer::linalg::solvers::SolveLstsq;
 use faer::Mat;
-use hvacrl_config::Config;
+use hvacrl_config::{Config, ZonesConfig};
 use serde::Serialize;
 
 use crate::building::Building;
@@ -197,56 +233,24 @@ pub struct RmseReport {
     pub mean_rmse_all_zones_c: f64,
 }
 
-/// The fitted parameters, as they go into `[zones]`.
-#[derive(Clone, Debug, Serialize, PartialEq)]
-pub struct FittedZones {
-    pub thermal_mass_factor: [f64; N_ZONES],
-    pub mass_factor: [f64; N_ZONES],
-    pub mass_coupling_w_per_k: [f64; N_ZONES],
-    pub beta: [f64; N_ZONES],
-    pub coil_factor: [f64; N_ZONES],
-    pub envelope_factor: [f64; N_ZONES],
-    pub surroundings_ua_w_per_k: [f64; N_ZONES],
-    pub surroundings_temp_c: f64,
-    pub eta_56_w_per_k: f64,
-    pub eta_67_w_per_k: f64,
-    pub eta_57_w_per_k: f64,
+fitted_section! {
+    /// The fitted parameters, as they go into `[zones]`.
+    pub struct FittedZones from zones: ZonesConfig {
+        thermal_mass_factor: [f64; N_ZONES],
+        mass_factor: [f64; N_ZONES],
+        mass_coupling_w_per_k: [f64; N_ZONES],
+        beta: [f64; N_ZONES],
+        coil_factor: [f64; N_ZONES],
+        envelope_factor: [f64; N_ZONES],
+        surroundings_ua_w_per_k: [f64; N_ZONES],
+        surroundings_temp_c: f64,
+        eta_56_w_per_k: f64,
+        eta_67_w_per_k: f64,
+        eta_57_w_per_k: f64,
+    }
 }
 
 impl FittedZones {
-    fn from_config(cfg: &Config) -> FittedZones {
-        let z = &cfg.zones;
-        FittedZones {
-            thermal_mass_factor: z.thermal_mass_factor,
-            mass_factor: z.mass_factor,
-            mass_coupling_w_per_k: z.mass_coupling_w_per_k,
-            beta: z.beta,
-            coil_factor: z.coil_factor,
-            envelope_factor: z.envelope_factor,
-            surroundings_ua_w_per_k: z.surroundings_ua_w_per_k,
-            surroundings_temp_c: z.surroundings_temp_c,
-            eta_56_w_per_k: z.eta_56_w_per_k,
-            eta_67_w_per_k: z.eta_67_w_per_k,
-            eta_57_w_per_k: z.eta_57_w_per_k,
-        }
-    }
-
-    /// Write into a config.
-    pub fn apply(&self, cfg: &mut Config) {
-        let z = &mut cfg.zones;
-        z.thermal_mass_factor = self.thermal_mass_factor;
-        z.mass_factor = self.mass_factor;
-        z.mass_coupling_w_per_k = self.mass_coupling_w_per_k;
-        z.beta = self.beta;
-        z.coil_factor = self.coil_factor;
-        z.envelope_factor = self.envelope_factor;
-        z.surroundings_ua_w_per_k = self.surroundings_ua_w_per_k;
-        z.surroundings_temp_c = self.surroundings_temp_c;
-        z.eta_56_w_per_k = self.eta_56_w_per_k;
-        z.eta_67_w_per_k = self.eta_67_w_per_k;
-        z.eta_57_w_per_k = self.eta_57_w_per_k;
-    }
-
     /// As a `[zones]` TOML overlay for `hvacrl.toml`.
     pub fn to_toml(&self) -> String {
         #[derive(Serialize)]
@@ -357,32 +361,20 @@ fn from_vec(v: &[f64]) -> FittedZones {
 /// Box bounds per parameter.
 fn bounds(cfg: &Config) -> Vec<(f64, f64)> {
     let c = &cfg.calibration;
-    let mut b = Vec::with_capacity(N_PARAMS);
-    b.extend(std::iter::repeat_n(
+    // The per-zone parameters, in `to_vec`'s order.
+    let per_zone = [
         (c.thermal_mass_factor_min, c.thermal_mass_factor_max),
-        N_ZONES,
-    ));
-    b.extend(std::iter::repeat_n(
         (c.mass_factor_min, c.mass_factor_max),
-        N_ZONES,
-    ));
-    b.extend(std::iter::repeat_n(
         (c.mass_coupling_min_w_per_k, c.mass_coupling_max_w_per_k),
-        N_ZONES,
-    ));
-    b.extend(std::iter::repeat_n((c.beta_min, c.beta_max), N_ZONES));
-    b.extend(std::iter::repeat_n(
+        (c.beta_min, c.beta_max),
         (c.coil_factor_min, c.coil_factor_max),
-        N_ZONES,
-    ));
-    b.extend(std::iter::repeat_n(
         (c.envelope_factor_min, c.envelope_factor_max),
-        N_ZONES,
-    ));
-    b.extend(std::iter::repeat_n(
         (0.0, c.surroundings_ua_max_w_per_k),
-        N_ZONES,
-    ));
+    ];
+    let mut b = Vec::with_capacity(N_PARAMS);
+    for bound in per_zone {
+        b.extend(std::iter::repeat_n(bound, N_ZONES));
+    }
     b.push((15.0, 40.0));
     b.extend(std::iter::repeat_n((0.0, c.eta_max_w_per_k), 3));
     b
@@ -713,29 +705,33 @@ pub fn calibrate(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::record::{DataSource, Record};
+
+    /// [`DayLibrary::embedded`] with `excluded` days (`YYYY-MM-DD`) left out of `cfg`'s
+    /// episodes.
+    pub(super) fn library_without(cfg: &mut Config, excluded: &[&str]) -> DayLibrary {
+        cfg.episodes.excluded_days = excluded.iter().map(|s| s.to_string()).collect();
+        DayLibrary::embedded(cfg)
+    }
 
     #[test]
     fn a_few_iterations_lower_the_training_error() {
         let mut cfg = Config::nameplate();
         cfg.calibration.max_iterations = 3;
         // Three training days keep the test quick.
-        cfg.episodes.excluded_days = [
-            "2021-08-07",
-            "2021-08-09",
-            "2021-08-10",
-            "2021-08-11",
-            "2021-08-13",
-            "2021-08-14",
-            "2021-08-15",
-            "2021-08-16",
-            "2021-08-22",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-        let record = Record::load(&DataSource::Embedded).unwrap();
-        let lib = DayLibrary::build(&record, &cfg).unwrap();
+        let lib = library_without(
+            &mut cfg,
+            &[
+                "2021-08-07",
+                "2021-08-09",
+                "2021-08-10",
+                "2021-08-11",
+                "2021-08-13",
+                "2021-08-14",
+                "2021-08-15",
+                "2021-08-16",
+                "2021-08-22",
+            ],
+        );
         assert_eq!(lib.train().len(), 3);
         let mut costs = Vec::new();
         let r = calibrate(&cfg, &lib, |phase, _, c| {
@@ -781,11 +777,10 @@ mod tests {
 
     #[test]
     fn the_shipped_plant_follows_the_meter_far_better_than_the_nameplate() {
-        // Re-measure the shipped energy fit (README "Energy"); a regression guard, not the
+        // Re-measure the shipped energy fit (docs/SIMULATOR.md "Energy"); a regression guard, not the
         // issue's target (which the held-out 2021-08-20 misses, see the README).
         let cfg = Config::defaults();
-        let record = Record::load(&DataSource::Embedded).unwrap();
-        let lib = DayLibrary::build(&record, &cfg).unwrap();
+        let lib = DayLibrary::embedded(&cfg);
         let zones = ZoneParams::new(&cfg);
         let traces = |idx: &[usize]| -> Vec<EnergyTrace> {
             idx.iter()
@@ -813,8 +808,7 @@ mod tests {
     fn shipped_calibration_meets_the_heldout_target() {
         // The default config carries the shipped fit; re-measure its held-out error.
         let cfg = Config::defaults();
-        let record = Record::load(&DataSource::Embedded).unwrap();
-        let lib = DayLibrary::build(&record, &cfg).unwrap();
+        let lib = DayLibrary::embedded(&cfg);
         let traces: Vec<_> = lib
             .heldout()
             .iter()

@@ -294,6 +294,18 @@ fn opt(v: f32) -> Option<f64> {
     (!v.is_nan()).then_some(f64::from(v))
 }
 
+/// [`Record`] accessors `name(day, zone, minute) -> Option<f64>` of per-zone minute
+/// columns (NaN = missing), one per `name: column;`.
+macro_rules! zone_columns {
+    ($($(#[$doc:meta])* $name:ident: $column:ident;)+) => {$(
+        $(#[$doc])*
+        #[inline]
+        pub fn $name(&self, day: usize, zone: usize, minute: usize) -> Option<f64> {
+            opt(self.$column[self.zi(day, zone, minute)])
+        }
+    )+};
+}
+
 /// Maps a table's column onto the record's days (NaN for days the table lacks).
 fn on_record_days(table: &MinuteTable, column: &str, days: &[Date]) -> Vec<f32> {
     let col = table
@@ -1141,25 +1153,15 @@ impl Record {
     pub fn supply_water_temp_c(&self, day: usize, minute: usize) -> Option<f64> {
         opt(self.supply_water[self.pi(day, minute)])
     }
-    /// `waterflow` of the zone's FCU coil, as recorded (unit undocumented, see module docs).
-    #[inline]
-    pub fn room_water_flow(&self, day: usize, zone: usize, minute: usize) -> Option<f64> {
-        opt(self.water_flow[self.zi(day, zone, minute)])
-    }
-    /// Relative humidity (%): mean of `room_RH1`/`room_RH2`, or the one present.
-    #[inline]
-    pub fn room_rh_pct(&self, day: usize, zone: usize, minute: usize) -> Option<f64> {
-        opt(self.rh[self.zi(day, zone, minute)])
-    }
-    /// The zone's FCU `supply_temp` (°C, 3..40 accepted; rooms 1, 7 look swapped).
-    #[inline]
-    pub fn room_supply_water_temp_c(&self, day: usize, zone: usize, minute: usize) -> Option<f64> {
-        opt(self.supply_t[self.zi(day, zone, minute)])
-    }
-    /// The zone's FCU `return_temp` (°C, 3..40 accepted; room 6's is all missing).
-    #[inline]
-    pub fn room_return_water_temp_c(&self, day: usize, zone: usize, minute: usize) -> Option<f64> {
-        opt(self.return_t[self.zi(day, zone, minute)])
+    zone_columns! {
+        /// `waterflow` of the zone's FCU coil, as recorded (unit undocumented, see module docs).
+        room_water_flow: water_flow;
+        /// Relative humidity (%): mean of `room_RH1`/`room_RH2`, or the one present.
+        room_rh_pct: rh;
+        /// The zone's FCU `supply_temp` (°C, 3..40 accepted; rooms 1, 7 look swapped).
+        room_supply_water_temp_c: supply_t;
+        /// The zone's FCU `return_temp` (°C, 3..40 accepted; room 6's is all missing).
+        room_return_water_temp_c: return_t;
     }
     /// Initial zone temperatures (°C) at 09:00 of `day`, always defined (module docs).
     pub fn initial_zone_temps_c(&self, day: usize) -> [f64; ZONES] {

@@ -3,6 +3,15 @@ use std::sync::OnceLock;
 
 use super::*;
 
+/// The error of `result`, asserted to match `pattern` (its message shows where not).
+macro_rules! err_matching {
+    ($result:expr, $pattern:pat) => {{
+        let err = $result.unwrap_err();
+        assert!(matches!(err, $pattern), "{err}");
+        err
+    }};
+}
+
 /// The embedded record, loaded once for all tests.
 fn rec() -> &'static Record {
     static R: OnceLock<Record> = OnceLock::new();
@@ -11,6 +20,15 @@ fn rec() -> &'static Record {
 
 fn data_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../data/building-2021-08")
+}
+
+/// `got` within `tol` of the README's `readme`, or both absent.
+fn assert_as_readme(what: &str, got: Option<f64>, readme: Option<f64>, tol: f64) {
+    match (readme, got) {
+        (Some(want), Some(got)) => assert!((got - want).abs() <= tol, "{what} {got} vs {want}"),
+        (None, None) => {}
+        (w, g) => panic!("{what} {g:?} vs README {w:?}"),
+    }
 }
 
 fn d(s: &str) -> Date {
@@ -195,28 +213,9 @@ fn readme_facts_remeasured_over_working_hours() {
         }
         let mean = (n > 0).then(|| sum / n as f64);
         let share = (known > 0).then(|| off as f64 / known as f64);
-        match (occ_readme[z], mean) {
-            (Some(want), Some(got)) => {
-                assert!(
-                    (got - want).abs() <= 0.02,
-                    "zone {}: occupancy {got} vs {want}",
-                    z + 1
-                )
-            }
-            (None, None) => {}
-            (w, g) => panic!("zone {}: occupancy {g:?} vs README {w:?}", z + 1),
-        }
-        match (off_readme[z], share) {
-            (Some(want), Some(got)) => {
-                assert!(
-                    (got - want).abs() <= 0.01,
-                    "zone {}: off share {got} vs {want}",
-                    z + 1
-                )
-            }
-            (None, None) => {}
-            (w, g) => panic!("zone {}: off share {g:?} vs README {w:?}", z + 1),
-        }
+        let what = |name: &str| format!("zone {}: {name}", z + 1);
+        assert_as_readme(&what("occupancy"), mean, occ_readme[z], 0.02);
+        assert_as_readme(&what("off share"), share, off_readme[z], 0.01);
         // The report states the same figures.
         let zq = &r.quality().zones[z];
         assert_eq!(zq.occupancy_mean_measured, mean);
@@ -568,17 +567,13 @@ fn bad_dates_times_duplicates_and_order() {
         room_row("2021/8/7", "25:00", "1", "26"),   // line 7: bad time
     ];
     let csv = format!("{ROOM_HEADER}\n{}\n", rows.join("\n"));
-    let err = load_room_csv("x.csv", csv.as_bytes(), BadRowPolicy::Error).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            RecordError::BadDate {
-                line: 6,
-                column: 1,
-                ..
-            }
-        ),
-        "{err}"
+    let err = err_matching!(
+        load_room_csv("x.csv", csv.as_bytes(), BadRowPolicy::Error),
+        RecordError::BadDate {
+            line: 6,
+            column: 1,
+            ..
+        }
     );
     assert!(
         err.to_string()
@@ -613,36 +608,27 @@ fn bad_dates_times_duplicates_and_order() {
 
     // Strict: the duplicate and the out-of-order row are errors naming both lines.
     let csv2 = format!("{ROOM_HEADER}\n{}\n{}\n", rows[0], rows[0]);
-    let err = load_room_csv("y.csv", csv2.as_bytes(), BadRowPolicy::Error).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            RecordError::DuplicateMinute {
-                line: 3,
-                first_line: 2,
-                ..
-            }
-        ),
-        "{err}"
+    err_matching!(
+        load_room_csv("y.csv", csv2.as_bytes(), BadRowPolicy::Error),
+        RecordError::DuplicateMinute {
+            line: 3,
+            first_line: 2,
+            ..
+        }
     );
     let csv3 = format!("{ROOM_HEADER}\n{}\n{}\n", rows[1], rows[2]);
-    let err = load_room_csv("z.csv", csv3.as_bytes(), BadRowPolicy::Error).unwrap_err();
-    assert!(
-        matches!(err, RecordError::OutOfOrder { line: 3, .. }),
-        "{err}"
+    err_matching!(
+        load_room_csv("z.csv", csv3.as_bytes(), BadRowPolicy::Error),
+        RecordError::OutOfOrder { line: 3, .. }
     );
     let csv4 = format!("{ROOM_HEADER}\n{}\n", rows[5]);
-    let err = load_room_csv("w.csv", csv4.as_bytes(), BadRowPolicy::Error).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            RecordError::BadTime {
-                line: 2,
-                column: 2,
-                ..
-            }
-        ),
-        "{err}"
+    err_matching!(
+        load_room_csv("w.csv", csv4.as_bytes(), BadRowPolicy::Error),
+        RecordError::BadTime {
+            line: 2,
+            column: 2,
+            ..
+        }
     );
 }
 
@@ -818,11 +804,9 @@ fn a_users_directory_loads_like_the_embedded_copy() {
         "{:?}",
         q2.examples
     );
-    let err =
-        Record::load_with_policy(&DataSource::Dir(dir.clone()), BadRowPolicy::Error).unwrap_err();
-    assert!(
-        matches!(err, RecordError::FieldCount { line: 21_602, .. }),
-        "{err}"
+    err_matching!(
+        Record::load_with_policy(&DataSource::Dir(dir.clone()), BadRowPolicy::Error),
+        RecordError::FieldCount { line: 21_602, .. }
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -840,22 +824,17 @@ fn profiles_fill_their_missing_minutes() {
     let prof = rec().occupancy_profile(0);
     assert_eq!(prof[802], prof[801]);
     // Strict: a bad row in a profile is an error with its line.
-    let err = parse_profile(
-        "p.csv",
-        b"time,occupant_num\n0:00,1\n0:01,x\n",
-        BadRowPolicy::Error,
-    )
-    .unwrap_err();
-    assert!(
-        matches!(
-            err,
-            RecordError::BadNumber {
-                line: 3,
-                column: 2,
-                ..
-            }
+    err_matching!(
+        parse_profile(
+            "p.csv",
+            b"time,occupant_num\n0:00,1\n0:01,x\n",
+            BadRowPolicy::Error
         ),
-        "{err}"
+        RecordError::BadNumber {
+            line: 3,
+            column: 2,
+            ..
+        }
     );
 }
 
@@ -865,43 +844,32 @@ fn weather_file_is_strict() {
     let text = String::from_utf8(good).unwrap();
     let mut lines: Vec<&str> = text.lines().collect();
     lines.truncate(100);
-    let err = Weather::parse("w.csv", lines.join("\n").as_bytes()).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            RecordError::RowCount {
-                expected: 8760,
-                found: 99,
-                ..
-            }
-        ),
-        "{err}"
+    let parse = |lines: &[&str]| Weather::parse("w.csv", lines.join("\n").as_bytes());
+    err_matching!(
+        parse(&lines),
+        RecordError::RowCount {
+            expected: 8760,
+            found: 99,
+            ..
+        }
     );
     lines[5] = "1,7,x,1,1,1,1,1,1,1,1";
-    let err = Weather::parse("w.csv", lines.join("\n").as_bytes()).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            RecordError::WeatherHour {
-                line: 6,
-                expected: 4,
-                ..
-            }
-        ),
-        "{err}"
+    err_matching!(
+        parse(&lines),
+        RecordError::WeatherHour {
+            line: 6,
+            expected: 4,
+            ..
+        }
     );
     lines[5] = "1,4,x,1,1,1,1,1,1,1,1";
-    let err = Weather::parse("w.csv", lines.join("\n").as_bytes()).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            RecordError::BadNumber {
-                line: 6,
-                column: 3,
-                ..
-            }
-        ),
-        "{err}"
+    let err = err_matching!(
+        parse(&lines),
+        RecordError::BadNumber {
+            line: 6,
+            column: 3,
+            ..
+        }
     );
     assert!(err.to_string().contains("`DRY_BULB_T`"), "{err}");
 }

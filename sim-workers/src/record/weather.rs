@@ -234,17 +234,18 @@ pub fn parse_profile(
             continue;
         };
         let m = usize::from(m);
+        let bad_number = |column_name: &str| RecordError::BadNumber {
+            file: file.to_string(),
+            line,
+            column: 2,
+            column_name: column_name.to_string(),
+            value: c.to_string(),
+        };
         let val = match c.trim().parse::<f32>() {
             Ok(x) if x.is_finite() => x,
             _ => {
                 if strict {
-                    return Err(RecordError::BadNumber {
-                        file: file.to_string(),
-                        line,
-                        column: 2,
-                        column_name: "occupant_num".to_string(),
-                        value: c.to_string(),
-                    });
+                    return Err(bad_number("occupant_num"));
                 }
                 q.dropped_non_numeric += 1;
                 continue;
@@ -252,13 +253,7 @@ pub fn parse_profile(
         };
         if !(0.0..=50.0).contains(&val) {
             if strict {
-                return Err(RecordError::BadNumber {
-                    file: file.to_string(),
-                    line,
-                    column: 2,
-                    column_name: "occupant_num (0..50)".to_string(),
-                    value: c.to_string(),
-                });
+                return Err(bad_number("occupant_num (0..50)"));
             }
             q.dropped_implausible += 1;
             continue;

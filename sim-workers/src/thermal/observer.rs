@@ -12,7 +12,7 @@
 //!
 //! In the simulator the model is the plant, so the estimate is the simulated mass
 //! temperature up to rounding; on a real building it carries the model's error (the
-//! calibration's held-out air-temperature error is in the README), and a correction gain
+//! calibration's held-out air-temperature error is in docs/RESULTS.md, "Zone temperatures"), and a correction gain
 //! on the air-temperature residual (a Luenberger or Kalman observer) would be the next
 //! step.
 
