@@ -323,6 +323,11 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 mod tests {
     use super::*;
 
+    /// The error text for a configuration that must be refused.
+    fn refused(text: &str) -> String {
+        Config::from_toml_str(text).unwrap_err().to_string()
+    }
+
     #[test]
     fn defaults_parse_and_validate() {
         let cfg = Config::defaults();
@@ -414,9 +419,7 @@ mod tests {
             !c.dqn.state_estimate && !c.dqn.forecast,
             "the paper's learner sees the 5-step window alone"
         );
-        let err = Config::from_toml_str("[dqn]\nhead = \"joint\"\ndecomposed = true\n")
-            .unwrap_err()
-            .to_string();
+        let err = refused("[dqn]\nhead = \"joint\"\ndecomposed = true\n");
         assert!(err.contains("dqn.decomposed"), "{err}");
     }
 
@@ -432,13 +435,9 @@ mod tests {
         let mut back = c.clone();
         back.labels.dilate_up = 0;
         assert_eq!(back, d, "the file changes nothing else");
-        let err = Config::from_toml_str("[labels]\ndilate_down = 4\n")
-            .unwrap_err()
-            .to_string();
+        let err = refused("[labels]\ndilate_down = 4\n");
         assert!(err.contains("labels.dilate_down"), "{err}");
-        let err = Config::from_toml_str("[mpc]\nmask_scope = \"tomorrow\"\n")
-            .unwrap_err()
-            .to_string();
+        let err = refused("[mpc]\nmask_scope = \"tomorrow\"\n");
         assert!(err.contains("mask_scope"), "{err}");
     }
 
@@ -453,9 +452,7 @@ mod tests {
             ("teacher_buffer = 0", "dqn.teacher_buffer", ""),
             ("teacher_weight = -1.0", "dqn.teacher_weight", ""),
         ] {
-            let err = Config::from_toml_str(&format!("[dqn]\n{text}\n"))
-                .unwrap_err()
-                .to_string();
+            let err = refused(&format!("[dqn]\n{text}\n"));
             assert!(err.contains(key) && err.contains(expect), "{text}: {err}");
         }
         let joint = Config::from_toml_str("[dqn]\nhead = \"joint\"\ndecomposed = false\n");
@@ -487,9 +484,7 @@ mod tests {
             ("horizon_steps = 0", "mpc.horizon_steps"),
             ("outdoor_error_c = -1.0", "mpc.outdoor_error_c"),
         ] {
-            let err = Config::from_toml_str(&format!("[mpc]\n{text}\n"))
-                .unwrap_err()
-                .to_string();
+            let err = refused(&format!("[mpc]\n{text}\n"));
             assert!(err.contains(key), "{text}: {err}");
         }
         let c =
@@ -523,9 +518,7 @@ mod tests {
         // defaults.toml says what the default preset sets: the two agree.
         assert_eq!(none.reward, d.reward);
         assert_eq!(none.episodes, d.episodes);
-        let err = Config::from_toml_str("[task]\npreset = \"fans\"\n")
-            .unwrap_err()
-            .to_string();
+        let err = refused("[task]\npreset = \"fans\"\n");
         assert!(
             err.contains("task.preset") && err.contains("fans") && err.contains("paper"),
             "{err}"

@@ -3,6 +3,54 @@
 
 use serde::{Deserialize, Serialize};
 
+/// A config enum whose variants are spelled as strings in files, on the command line and
+/// in tables: each `Variant = "spelling"` is written once and gives the serde name, the
+/// `const fn name`, `ALL` (in declaration order), `from_name` and `Display`.
+macro_rules! named_enum {
+    (
+        $(#[$attr:meta])*
+        $vis:vis enum $name:ident {
+            $(
+                $(#[$vattr:meta])*
+                $variant:ident = $spelling:literal,
+            )+
+        }
+    ) => {
+        $(#[$attr])*
+        #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+        $vis enum $name {
+            $(
+                $(#[$vattr])*
+                #[serde(rename = $spelling)]
+                $variant,
+            )+
+        }
+
+        impl $name {
+            /// Every variant, in declaration order.
+            pub const ALL: [$name; [$($spelling),+].len()] = [$($name::$variant),+];
+
+            /// The config spelling.
+            pub const fn name(self) -> &'static str {
+                match self {
+                    $($name::$variant => $spelling,)+
+                }
+            }
+
+            /// The variant spelled `name` in files and tables.
+            pub fn from_name(name: &str) -> Option<$name> {
+                $name::ALL.into_iter().find(|v| v.name() == name)
+            }
+        }
+
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+    };
+}
+
 /// Zones in the building (fixed by the paper's control problem).
 pub const N_ZONES: usize = 7;
 
@@ -379,60 +427,29 @@ pub struct LlmConfig {
     pub seed: u64,
 }
 
-/// A prompt template ([`LlmConfig::template`]).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum PromptTemplateName {
-    /// The embedded model's: BOS, a one-line task header, `prompt_steps` steps of the
-    /// window, `=>`, the answer, EOS.
-    Compact,
-    /// The paper's: its instruction, domain knowledge and output schema, the 5-step
-    /// window and the answer with its analysis, in Llama 3's chat format as LLaMA-Factory's
-    /// `llama3` template applies it to the Alpaca rows `labels build` writes.
-    Paper,
-}
-
-impl PromptTemplateName {
-    /// The name in files and on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            PromptTemplateName::Compact => "compact",
-            PromptTemplateName::Paper => "paper",
-        }
+named_enum! {
+    /// A prompt template ([`LlmConfig::template`]).
+    #[derive(Hash)]
+    pub enum PromptTemplateName {
+        /// The embedded model's: BOS, a one-line task header, `prompt_steps` steps of the
+        /// window, `=>`, the answer, EOS.
+        Compact = "compact",
+        /// The paper's: its instruction, domain knowledge and output schema, the 5-step
+        /// window and the answer with its analysis, in Llama 3's chat format as
+        /// LLaMA-Factory's `llama3` template applies it to the Alpaca rows `labels build`
+        /// writes.
+        Paper = "paper",
     }
 }
 
-/// Which mask source serves requests.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum MaskSourceName {
-    #[serde(rename = "llm")]
-    Llm,
-    #[serde(rename = "knn")]
-    Knn,
-    #[serde(rename = "cache+llm")]
-    CacheLlm,
-    #[serde(rename = "full")]
-    Full,
-    #[serde(rename = "fixed")]
-    Fixed,
-}
-
-impl MaskSourceName {
-    /// The config spelling (`[mask_service] source`).
-    pub fn name(self) -> &'static str {
-        match self {
-            MaskSourceName::Llm => "llm",
-            MaskSourceName::Knn => "knn",
-            MaskSourceName::CacheLlm => "cache+llm",
-            MaskSourceName::Full => "full",
-            MaskSourceName::Fixed => "fixed",
-        }
-    }
-}
-
-impl std::fmt::Display for MaskSourceName {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
+named_enum! {
+    /// Which mask source serves requests (`[mask_service] source`).
+    pub enum MaskSourceName {
+        Llm = "llm",
+        Knn = "knn",
+        CacheLlm = "cache+llm",
+        Full = "full",
+        Fixed = "fixed",
     }
 }
 
@@ -516,28 +533,19 @@ pub struct DqnConfig {
     pub forecast: bool,
 }
 
-/// The planner `[dqn] teacher` names: the learner is taught from its decisions (DQfD).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Teacher {
-    /// No teacher: the learner learns from its own experience only.
-    None,
-    /// The planner with the day's recorded inputs.
-    MpcOracle,
-    /// The planner with forecasts.
-    MpcForecast,
+named_enum! {
+    /// The planner `[dqn] teacher` names: the learner is taught from its decisions (DQfD).
+    pub enum Teacher {
+        /// No teacher: the learner learns from its own experience only.
+        None = "none",
+        /// The planner with the day's recorded inputs.
+        MpcOracle = "mpc-oracle",
+        /// The planner with forecasts.
+        MpcForecast = "mpc-forecast",
+    }
 }
 
 impl Teacher {
-    /// The config spelling.
-    pub fn name(self) -> &'static str {
-        match self {
-            Teacher::None => "none",
-            Teacher::MpcOracle => "mpc-oracle",
-            Teacher::MpcForecast => "mpc-forecast",
-        }
-    }
-
     /// The planner that teaches (unmasked: a masked learner's teacher is held to its
     /// masks by the learner's side), `None` for no teacher.
     pub fn planner(self) -> Option<MpcController> {
@@ -549,30 +557,15 @@ impl Teacher {
     }
 }
 
-impl std::fmt::Display for Teacher {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-/// The Q-network's output head (`[dqn] head`).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum QHead {
-    /// One output per joint action, 16,384 (the paper's network).
-    #[default]
-    Joint,
-    /// A state value, one advantage branch per FCU and a shared "any fan on" term.
-    Factored,
-}
-
-impl QHead {
-    /// The config spelling.
-    pub fn name(self) -> &'static str {
-        match self {
-            QHead::Joint => "joint",
-            QHead::Factored => "factored",
-        }
+named_enum! {
+    /// The Q-network's output head (`[dqn] head`).
+    #[derive(Default)]
+    pub enum QHead {
+        /// One output per joint action, 16,384 (the paper's network).
+        #[default]
+        Joint = "joint",
+        /// A state value, one advantage branch per FCU and a shared "any fan on" term.
+        Factored = "factored",
     }
 }
 
@@ -600,49 +593,42 @@ pub struct MpcConfig {
     pub mask_scope: MaskScope,
 }
 
-/// Which steps of a masked MPC's plan are kept inside the mask of the state it plans
-/// from. Only the plan's first action is executed, so both keep every executed action
-/// inside its state's mask; they differ in what the planner assumes about later masks.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum MaskScope {
-    /// Every step of the horizon (later states' masks are taken to be today's): a plan
-    /// cannot count on switching a fan on later that the current mask forbids.
-    #[default]
-    Horizon,
-    /// The first block only (the steps the next decisions will be taken from); later
-    /// blocks may use any level, as the masks of the states they reach are not known.
-    FirstBlock,
-}
-
-impl MaskScope {
-    /// The config spelling.
-    pub fn name(self) -> &'static str {
-        match self {
-            MaskScope::Horizon => "horizon",
-            MaskScope::FirstBlock => "first-block",
-        }
+named_enum! {
+    /// Which steps of a masked MPC's plan are kept inside the mask of the state it plans
+    /// from. Only the plan's first action is executed, so both keep every executed action
+    /// inside its state's mask; they differ in what the planner assumes about later masks.
+    #[derive(Default)]
+    pub enum MaskScope {
+        /// Every step of the horizon (later states' masks are taken to be today's): a plan
+        /// cannot count on switching a fan on later that the current mask forbids.
+        #[default]
+        Horizon = "horizon",
+        /// The first block only (the steps the next decisions will be taken from); later
+        /// blocks may use any level, as the masks of the states they reach are not known.
+        FirstBlock = "first-block",
     }
 }
 
-/// The model-predictive controllers `[mpc] controllers` names: what each knows of the day
-/// ahead, whether it keeps to the masks, and what state it plans from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum MpcController {
-    /// Plans with the day's recorded inputs: the ceiling (normalised score 1).
-    MpcOracle,
-    /// The oracle inside each state's masks.
-    MaskedMpcOracle,
-    /// Plans with forecasts: what a controller could know at decision time.
-    MpcForecast,
-    /// The forecast planner inside each state's masks.
-    MaskedMpcForecast,
-    /// The forecast planner without the building's hidden state: it plans from the
-    /// observed air temperatures with each zone's mass taken at its air temperature (what
-    /// a learner's observation shows), a diagnostic beside the others, which plan from the
-    /// simulator's full state.
-    MpcForecastObserved,
+named_enum! {
+    /// The model-predictive controllers `[mpc] controllers` names: what each knows of the
+    /// day ahead, whether it keeps to the masks, and what state it plans from. `ALL` lists
+    /// them in the order the tables do.
+    #[derive(Hash)]
+    pub enum MpcController {
+        /// Plans with the day's recorded inputs: the ceiling (normalised score 1).
+        MpcOracle = "mpc-oracle",
+        /// The oracle inside each state's masks.
+        MaskedMpcOracle = "masked-mpc-oracle",
+        /// Plans with forecasts: what a controller could know at decision time.
+        MpcForecast = "mpc-forecast",
+        /// The forecast planner inside each state's masks.
+        MaskedMpcForecast = "masked-mpc-forecast",
+        /// The forecast planner without the building's hidden state: it plans from the
+        /// observed air temperatures with each zone's mass taken at its air temperature
+        /// (what a learner's observation shows), a diagnostic beside the others, which plan
+        /// from the simulator's full state.
+        MpcForecastObserved = "mpc-forecast-observed",
+    }
 }
 
 /// What a planner knows of the day ahead.
@@ -655,31 +641,6 @@ pub enum PlannerKnowledge {
 }
 
 impl MpcController {
-    /// Every controller, in the order the tables list them.
-    pub const ALL: [MpcController; 5] = [
-        MpcController::MpcOracle,
-        MpcController::MaskedMpcOracle,
-        MpcController::MpcForecast,
-        MpcController::MaskedMpcForecast,
-        MpcController::MpcForecastObserved,
-    ];
-
-    /// The config and table spelling.
-    pub const fn name(self) -> &'static str {
-        match self {
-            MpcController::MpcOracle => "mpc-oracle",
-            MpcController::MaskedMpcOracle => "masked-mpc-oracle",
-            MpcController::MpcForecast => "mpc-forecast",
-            MpcController::MaskedMpcForecast => "masked-mpc-forecast",
-            MpcController::MpcForecastObserved => "mpc-forecast-observed",
-        }
-    }
-
-    /// The controller a table or results file calls `name`.
-    pub fn from_name(name: &str) -> Option<MpcController> {
-        MpcController::ALL.into_iter().find(|c| c.name() == name)
-    }
-
     /// What it knows of the day ahead.
     pub fn knowledge(self) -> PlannerKnowledge {
         match self {
@@ -702,30 +663,15 @@ impl MpcController {
     }
 }
 
-impl std::fmt::Display for MpcController {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-/// How a forecasting MPC predicts occupancy over its horizon.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum OccupancyForecast {
-    /// The occupancy now, held over the horizon.
-    #[default]
-    Persistence,
-    /// The training days' mean occupancy at each minute.
-    Profile,
-}
-
-impl OccupancyForecast {
-    /// The config spelling.
-    pub fn name(self) -> &'static str {
-        match self {
-            OccupancyForecast::Persistence => "persistence",
-            OccupancyForecast::Profile => "profile",
-        }
+named_enum! {
+    /// How a forecasting MPC predicts occupancy over its horizon.
+    #[derive(Default)]
+    pub enum OccupancyForecast {
+        /// The occupancy now, held over the horizon.
+        #[default]
+        Persistence = "persistence",
+        /// The training days' mean occupancy at each minute.
+        Profile = "profile",
     }
 }
 

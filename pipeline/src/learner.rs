@@ -29,7 +29,7 @@ use hvacrl_learner::nstep::NStep;
 use hvacrl_learner::replay::ReplayFile;
 use hvacrl_learner::results::CurvePoint;
 use hvacrl_learner::session::{
-    demos_path, meta_of, new_or_resumed, open_replay, open_ring, save, Resumed, TrainSpec,
+    demos_path, meta_of, new_or_resumed, open_replay, open_ring, save, Counters, Resumed, TrainSpec,
 };
 
 /// While no batch arrives, the snapshot is published again this often.
@@ -205,11 +205,7 @@ pub fn run_learner(
     let started = Instant::now();
     let mut p = LearnerProgress {
         consumed: env_steps,
-        total: ts.total_timesteps,
-        updates: dqn.updates,
-        last_episode_reward: f64::NAN,
-        loss: f64::NAN,
-        mean_q: f64::NAN,
+        counters: Counters::start(ts.total_timesteps, dqn.updates),
         ..LearnerProgress::default()
     };
     let start_updates = dqn.updates;
@@ -359,8 +355,8 @@ pub fn run_learner(
                         vs_reference: None,
                         greedy_eval: false,
                     });
-                    p.last_episode_reward = e.1;
-                    p.episodes += 1;
+                    p.counters.last_episode_reward = e.1;
+                    p.counters.episodes += 1;
                     episodes.remove(&tr.env_id);
                 }
             }
@@ -427,17 +423,17 @@ pub fn run_learner(
                 }
                 _ => dqn.update(&sample),
             };
-            p.loss = u.loss;
-            p.mean_q = u.mean_q;
+            p.counters.loss = u.loss;
+            p.counters.mean_q = u.mean_q;
             if last_report.elapsed() > REPORT {
-                p.updates = dqn.updates;
+                p.counters.updates = dqn.updates;
                 report(&mut p, &workers, started, progress);
                 last_report = Instant::now();
             }
         }
-        p.updates = dqn.updates;
+        p.counters.updates = dqn.updates;
         p.update_s += t.elapsed().as_secs_f64();
-        p.epsilon = epsilon(
+        p.counters.epsilon = epsilon(
             p.consumed,
             ts.total_timesteps,
             d.exploration_fraction,
@@ -689,7 +685,7 @@ mod tests {
         assert_eq!(p.lost_batches, 1);
         assert_eq!(p.foreign_batches, 1);
         // 0.5 updates per transition after the first 16.
-        assert_eq!(p.updates, 16);
+        assert_eq!(p.counters.updates, 16);
         assert!((p.replay_ratio - 0.5).abs() < 1e-9, "{}", p.replay_ratio);
         // Each batch taken ends an episode (its last step is truncated).
         assert_eq!(out.curves.len(), 3);
@@ -749,7 +745,7 @@ mod tests {
         };
         assert_eq!((seen(1).labels, seen(1).bad_labels), (8, 0));
         assert_eq!((seen(2).labels, seen(2).bad_labels), (6, 3));
-        assert!(p.updates > 0, "the learner kept training");
+        assert!(p.counters.updates > 0, "the learner kept training");
         // Nothing with a bad label is in the replay.
         let replay = hvacrl_learner::replay::check(dir.join("replay.bin")).unwrap();
         assert_eq!(replay.kept, 28);
@@ -920,7 +916,7 @@ mod tests {
             p.lost_batches, 0,
             "refused batches do not read as lost ones"
         );
-        assert!(p.updates > 0, "the learner kept training");
+        assert!(p.counters.updates > 0, "the learner kept training");
         let w = p.workers.iter().find(|w| w.worker_id == 1).unwrap();
         assert_eq!(w.batches, good_batches as u64);
         assert!(w.bad_batches > 0);

@@ -1,23 +1,21 @@
 //! The pipeline learner's live counters.
 
+use hvacrl_learner::session::Counters;
 use serde::Serialize;
 
 use crate::WorkerSeen;
 
 /// The pipeline learner's live counters ([`crate::run_learner`] reports them).
 ///
-/// Beside the one-process loops' `hvacrl_learner::session::Progress` (see there how the two differ): `consumed`
-/// counts transitions taken from the workers, not environment steps of this process.
+/// The [`Counters`] of the one-process loops' `hvacrl_learner::session::Progress` (see there
+/// how the two differ), beside `consumed`: transitions taken from the workers, not
+/// environment steps of this process.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct LearnerProgress {
     pub consumed: u64,
-    pub total: u64,
-    pub updates: u64,
-    pub episodes: u64,
-    pub last_episode_reward: f64,
-    pub epsilon: f64,
-    pub loss: f64,
-    pub mean_q: f64,
+    /// `total`, `updates`, … at the top level of the JSON, as they always were.
+    #[serde(flatten)]
+    pub counters: Counters,
     pub batches: u64,
     pub snapshots: u64,
     /// Snapshots the transport could not place (all its buffers in use).

@@ -22,6 +22,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import hvacrl
+from _episode import episode
 
 
 def make(days, mask, seed):
@@ -34,21 +35,12 @@ def make(days, mask, seed):
 
 
 def evaluate(policy, env: hvacrl.Office7Env, seeds=(0, 1, 2)) -> dict:
-    totals, ppd, kwh = [], [], []
-    for day in env.split[1]:
-        for seed in seeds:
-            obs, _ = env.reset(seed=seed, options={"day": day})
-            total, p, e = 0.0, [], 0.0
-            while True:
-                obs, r, term, trunc, info = env.step(policy(obs, env))
-                total += r
-                p.append(info["ppd_mean"])
-                e += info["energy_kwh"]
-                if term or trunc:
-                    break
-            totals.append(total)
-            ppd.append(np.mean(p))
-            kwh.append(e)
+    runs = [
+        episode(env, day, seed, lambda obs: policy(obs, env))
+        for day in env.split[1]
+        for seed in seeds
+    ]
+    totals, ppd, kwh = zip(*runs)
     return {
         "reward_per_day": float(np.mean(totals)),
         "reward_sd": float(np.std(totals, ddof=1)),

@@ -12,18 +12,7 @@ import gymnasium as gym
 import numpy as np
 
 import hvacrl  # noqa: F401  (registers hvacrl/Office7-v0)
-
-
-def episode(env, day, seed, policy):
-    obs, info = env.reset(seed=seed, options={"day": day})
-    total, ppd, kwh = 0.0, [], 0.0
-    while True:
-        obs, r, term, trunc, info = env.step(policy())
-        total += r
-        ppd.append(info["ppd_mean"])
-        kwh += info["energy_kwh"]
-        if term or trunc:
-            return total, float(np.mean(ppd)), kwh
+from _episode import episode
 
 
 def main() -> None:
@@ -34,8 +23,8 @@ def main() -> None:
     env = gym.make("hvacrl/Office7-v0", days="heldout")
     env.action_space.seed(args.seed)
     for name, policy in (
-        ("random", env.action_space.sample),
-        ("all off", lambda: np.zeros(7, dtype=np.int64)),
+        ("random", lambda o: env.action_space.sample()),
+        ("all off", lambda o: np.zeros(7, dtype=np.int64)),
     ):
         total, ppd, kwh = episode(env, args.day, args.seed, policy)
         print(f"{name:>8}: reward {total:9.1f}  mean PPD {ppd:5.1f} %  HVAC energy {kwh:6.2f} kWh")

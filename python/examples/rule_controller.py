@@ -15,6 +15,7 @@ import argparse
 import numpy as np
 
 import hvacrl
+from _episode import episode
 
 FIELDS = {name: (offset, length) for name, offset, length in hvacrl.STEP_FIELDS}
 
@@ -33,20 +34,8 @@ def rule(obs: np.ndarray, setpoint: float) -> np.ndarray:
 
 
 def score(env, policy) -> tuple:
-    totals, ppd, kwh = [], [], []
-    for day in env.split[1]:
-        obs, _ = env.reset(seed=0, options={"day": day})
-        total, p, e = 0.0, [], 0.0
-        while True:
-            obs, r, term, trunc, info = env.step(policy(obs))
-            total += r
-            p.append(info["ppd_mean"])
-            e += info["energy_kwh"]
-            if term or trunc:
-                break
-        totals.append(total)
-        ppd.append(np.mean(p))
-        kwh.append(e)
+    runs = [episode(env, day, 0, policy) for day in env.split[1]]
+    totals, ppd, kwh = zip(*runs)
     return float(np.mean(totals)), float(np.mean(ppd)), float(np.mean(kwh))
 
 

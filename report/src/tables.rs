@@ -79,46 +79,63 @@ fn md_table(header: &[&str], rows: &[Vec<String>]) -> String {
     s
 }
 
+/// One column of a table: its header and how a row fills its cell.
+type Column<'h, R> = (&'h str, fn(&R) -> String);
+
+/// The headers of `cols`.
+fn headers<'h, R>(cols: &[Column<'h, R>]) -> Vec<&'h str> {
+    cols.iter().map(|(h, _)| *h).collect()
+}
+
+/// Markdown table of `rows`, one column per entry of `cols`.
+fn md_columns<R>(rows: &[R], cols: &[Column<R>]) -> String {
+    let body: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| cols.iter().map(|(_, f)| f(r)).collect())
+        .collect();
+    md_table(&headers(cols), &body)
+}
+
+/// CSV document of `rows`, one column per entry of `cols`.
+fn csv_columns<R>(rows: &[R], cols: &[Column<R>]) -> String {
+    let mut c = Csv::new(&headers(cols));
+    for r in rows {
+        c.row(cols.iter().map(|(_, f)| f(r)));
+    }
+    c.into_string()
+}
+
 /// "Overall performance" as Markdown.
 pub fn overall_md(rows: &[OverallRow]) -> String {
     if rows.is_empty() {
         return "Not measured (no evaluated episodes).\n".to_string();
     }
-    let body: Vec<Vec<String>> = rows
-        .iter()
-        .map(|r| {
-            vec![
-                r.algo.clone(),
-                pm(&r.mean_ppd, 2),
-                pm(&r.mean_abs_pmv, 3),
-                pm(&r.energy_kwh, 2),
-                pm(&r.reward, 2),
-                format!("{:.2}", r.reward.std / (r.reward.n as f64).sqrt()),
-                format!("{:.2}", r.mask_share.mean * 100.0),
-                format!("{:.2}", r.source_mask_share.mean * 100.0),
-                score_cell(r.score.as_ref()),
-                r.decision_ms.map_or("–".into(), |ms| format!("{ms:.3}")),
-                r.seeds.to_string(),
-                r.days.to_string(),
-            ]
-        })
-        .collect();
-    md_table(
+    md_columns(
+        rows,
         &[
-            "algorithm",
-            "mean PPD (%)",
-            "mean \\|PMV\\|",
-            "energy (kWh/day)",
-            "episode reward",
-            "reward s.e.",
-            "action share (%)",
-            "mask share along its days (%)",
-            "score (0 tuned rule, 1 oracle) [95 % CI]",
-            "ms / decision",
-            "seeds",
-            "days",
+            ("algorithm", |r| r.algo.clone()),
+            ("mean PPD (%)", |r| pm(&r.mean_ppd, 2)),
+            ("mean \\|PMV\\|", |r| pm(&r.mean_abs_pmv, 3)),
+            ("energy (kWh/day)", |r| pm(&r.energy_kwh, 2)),
+            ("episode reward", |r| pm(&r.reward, 2)),
+            ("reward s.e.", |r| {
+                format!("{:.2}", r.reward.std / (r.reward.n as f64).sqrt())
+            }),
+            ("action share (%)", |r| {
+                format!("{:.2}", r.mask_share.mean * 100.0)
+            }),
+            ("mask share along its days (%)", |r| {
+                format!("{:.2}", r.source_mask_share.mean * 100.0)
+            }),
+            ("score (0 tuned rule, 1 oracle) [95 % CI]", |r| {
+                score_cell(r.score.as_ref())
+            }),
+            ("ms / decision", |r| {
+                r.decision_ms.map_or("–".into(), |ms| format!("{ms:.3}"))
+            }),
+            ("seeds", |r| r.seeds.to_string()),
+            ("days", |r| r.days.to_string()),
         ],
-        &body,
     )
 }
 
@@ -201,40 +218,41 @@ pub fn overall_csv(rows: &[OverallRow]) -> String {
 
 /// "Paper claims re-measured" as Markdown.
 pub fn claims_md(rows: &[ClaimRow]) -> String {
-    let body: Vec<Vec<String>> = rows
-        .iter()
-        .map(|r| {
-            let measured = match r.measured {
+    md_columns(
+        rows,
+        &[
+            ("claim", |r| r.claim.clone()),
+            ("paper", |r| r.paper.clone()),
+            ("measured", |r| match r.measured {
                 Some(v) if r.unit == "%" && r.id.starts_with('d') => format!("{v:.2} %"),
                 Some(v) if r.unit == "%" => format!("{v:+.1} %"),
                 Some(v) => format!("{v:.4} {}", r.unit),
                 None => r.detail.clone(),
-            };
-            let detail = if r.measured.is_some() {
-                r.detail.clone()
-            } else {
-                String::new()
-            };
-            vec![r.claim.clone(), r.paper.clone(), measured, detail]
-        })
-        .collect();
-    md_table(&["claim", "paper", "measured", "from"], &body)
+            }),
+            ("from", |r| {
+                if r.measured.is_some() {
+                    r.detail.clone()
+                } else {
+                    String::new()
+                }
+            }),
+        ],
+    )
 }
 
 /// "Paper claims re-measured" as CSV.
 pub fn claims_csv(rows: &[ClaimRow]) -> String {
-    let mut c = Csv::new(&["id", "claim", "paper", "measured", "unit", "detail"]);
-    for r in rows {
-        c.row([
-            r.id.clone(),
-            r.claim.clone(),
-            r.paper.clone(),
-            num(r.measured),
-            r.unit.clone(),
-            r.detail.clone(),
-        ]);
-    }
-    c.into_string()
+    csv_columns(
+        rows,
+        &[
+            ("id", |r| r.id.clone()),
+            ("claim", |r| r.claim.clone()),
+            ("paper", |r| r.paper.clone()),
+            ("measured", |r| num(r.measured)),
+            ("unit", |r| r.unit.clone()),
+            ("detail", |r| r.detail.clone()),
+        ],
+    )
 }
 
 /// "Action-space reduction" as Markdown.
@@ -242,53 +260,36 @@ pub fn shares_md(rows: &[ShareStats]) -> String {
     if rows.is_empty() {
         return "Not measured (no action-share statistics).\n".to_string();
     }
-    let body: Vec<Vec<String>> = rows
-        .iter()
-        .map(|s| {
-            vec![
-                s.source.clone(),
-                s.states.to_string(),
-                format!("{:.2}", s.max * 100.0),
-                format!("{:.2}", s.min * 100.0),
-                format!("{:.2}", s.mean * 100.0),
-                format!("{:.0}", s.mean * JOINT_ACTIONS),
-            ]
-        })
-        .collect();
-    md_table(
+    md_columns(
+        rows,
         &[
-            "mask source",
-            "states",
-            "max share (%)",
-            "min share (%)",
-            "mean share (%)",
-            "mean allowed actions (of 16,384)",
+            ("mask source", |s| s.source.clone()),
+            ("states", |s| s.states.to_string()),
+            ("max share (%)", |s| format!("{:.2}", s.max * 100.0)),
+            ("min share (%)", |s| format!("{:.2}", s.min * 100.0)),
+            ("mean share (%)", |s| format!("{:.2}", s.mean * 100.0)),
+            ("mean allowed actions (of 16,384)", |s| {
+                format!("{:.0}", s.mean * JOINT_ACTIONS)
+            }),
         ],
-        &body,
     )
 }
 
 /// "Action-space reduction" as CSV (shares in %).
 pub fn shares_csv(rows: &[ShareStats]) -> String {
-    let mut c = Csv::new(&[
-        "source",
-        "states",
-        "max_share_pct",
-        "min_share_pct",
-        "mean_share_pct",
-        "mean_allowed_actions",
-    ]);
-    for s in rows {
-        c.row([
-            s.source.clone(),
-            s.states.to_string(),
-            (s.max * 100.0).to_string(),
-            (s.min * 100.0).to_string(),
-            (s.mean * 100.0).to_string(),
-            (s.mean * JOINT_ACTIONS).to_string(),
-        ]);
-    }
-    c.into_string()
+    csv_columns(
+        rows,
+        &[
+            ("source", |s| s.source.clone()),
+            ("states", |s| s.states.to_string()),
+            ("max_share_pct", |s| (s.max * 100.0).to_string()),
+            ("min_share_pct", |s| (s.min * 100.0).to_string()),
+            ("mean_share_pct", |s| (s.mean * 100.0).to_string()),
+            ("mean_allowed_actions", |s| {
+                (s.mean * JOINT_ACTIONS).to_string()
+            }),
+        ],
+    )
 }
 
 /// "Cold start" as Markdown.
@@ -311,48 +312,38 @@ pub fn cold_start_md(rows: &[ColdStartRow]) -> String {
             return s;
         }
     }
-    let show = |v: &Option<MeanStd>| v.as_ref().map(|m| pm(m, 2)).unwrap_or("—".into());
-    let body: Vec<Vec<String>> = rows
-        .iter()
-        .map(|r| {
-            vec![
-                r.metric.clone(),
-                show(&r.full_random),
-                show(&r.masked_random),
+    fn show(v: &Option<MeanStd>) -> String {
+        v.as_ref().map(|m| pm(m, 2)).unwrap_or("—".into())
+    }
+    s.push_str(&md_columns(
+        rows,
+        &[
+            ("metric", |r| r.metric.clone()),
+            ("full-random", |r| show(&r.full_random)),
+            ("masked-random", |r| show(&r.masked_random)),
+            ("masked vs full", |r| {
                 r.relative_diff_pct
                     .map(|p| format!("{p:+.1} %"))
-                    .unwrap_or("not measured".into()),
-            ]
-        })
-        .collect();
-    s.push_str(&md_table(
-        &["metric", "full-random", "masked-random", "masked vs full"],
-        &body,
+                    .unwrap_or("not measured".into())
+            }),
+        ],
     ));
     s
 }
 
 /// "Cold start" as CSV; empty cells where an algorithm is missing.
 pub fn cold_start_csv(rows: &[ColdStartRow]) -> String {
-    let mut c = Csv::new(&[
-        "metric",
-        "full_random",
-        "full_random_std",
-        "masked_random",
-        "masked_random_std",
-        "relative_diff_pct",
-    ]);
-    for r in rows {
-        c.row([
-            r.metric.clone(),
-            num(r.full_random.map(|m| m.mean)),
-            num(r.full_random.map(|m| m.std)),
-            num(r.masked_random.map(|m| m.mean)),
-            num(r.masked_random.map(|m| m.std)),
-            num(r.relative_diff_pct),
-        ]);
-    }
-    c.into_string()
+    csv_columns(
+        rows,
+        &[
+            ("metric", |r| r.metric.clone()),
+            ("full_random", |r| num(r.full_random.map(|m| m.mean))),
+            ("full_random_std", |r| num(r.full_random.map(|m| m.std))),
+            ("masked_random", |r| num(r.masked_random.map(|m| m.mean))),
+            ("masked_random_std", |r| num(r.masked_random.map(|m| m.std))),
+            ("relative_diff_pct", |r| num(r.relative_diff_pct)),
+        ],
+    )
 }
 
 /// "Cache efficiency" as Markdown, with the speed-up when both modes are present.
@@ -360,31 +351,17 @@ pub fn cache_md(rows: &[CacheRow]) -> String {
     if rows.is_empty() {
         return "Not measured (no cache-efficiency rows).\n".to_string();
     }
-    let body: Vec<Vec<String>> = rows
-        .iter()
-        .map(|r| {
-            vec![
-                r.mode.clone(),
-                r.steps.to_string(),
-                format!("{:.3}", r.total_s),
-                format!("{:.4}", r.mean_step_s),
-                format!("{:.4}", r.max_step_s),
-                format!("{:.4}", r.min_step_s),
-                format!("{:.2}", r.episode_reward),
-            ]
-        })
-        .collect();
-    let mut s = md_table(
+    let mut s = md_columns(
+        rows,
         &[
-            "mode",
-            "steps",
-            "total (s)",
-            "mean step (s)",
-            "max step (s)",
-            "min step (s)",
-            "episode reward",
+            ("mode", |r| r.mode.clone()),
+            ("steps", |r| r.steps.to_string()),
+            ("total (s)", |r| format!("{:.3}", r.total_s)),
+            ("mean step (s)", |r| format!("{:.4}", r.mean_step_s)),
+            ("max step (s)", |r| format!("{:.4}", r.max_step_s)),
+            ("min step (s)", |r| format!("{:.4}", r.min_step_s)),
+            ("episode reward", |r| format!("{:.2}", r.episode_reward)),
         ],
-        &body,
     );
     let find = |m: &str| rows.iter().find(|r| r.mode == m);
     if let (Some(off), Some(on)) = (find("no cache"), find("cache")) {
@@ -401,27 +378,18 @@ pub fn cache_md(rows: &[CacheRow]) -> String {
 
 /// "Cache efficiency" as CSV.
 pub fn cache_csv(rows: &[CacheRow]) -> String {
-    let mut c = Csv::new(&[
-        "mode",
-        "steps",
-        "total_s",
-        "mean_step_s",
-        "max_step_s",
-        "min_step_s",
-        "episode_reward",
-    ]);
-    for r in rows {
-        c.row([
-            r.mode.clone(),
-            r.steps.to_string(),
-            r.total_s.to_string(),
-            r.mean_step_s.to_string(),
-            r.max_step_s.to_string(),
-            r.min_step_s.to_string(),
-            r.episode_reward.to_string(),
-        ]);
-    }
-    c.into_string()
+    csv_columns(
+        rows,
+        &[
+            ("mode", |r| r.mode.clone()),
+            ("steps", |r| r.steps.to_string()),
+            ("total_s", |r| r.total_s.to_string()),
+            ("mean_step_s", |r| r.mean_step_s.to_string()),
+            ("max_step_s", |r| r.max_step_s.to_string()),
+            ("min_step_s", |r| r.min_step_s.to_string()),
+            ("episode_reward", |r| r.episode_reward.to_string()),
+        ],
+    )
 }
 
 /// Training-curve AUC as Markdown.
@@ -429,74 +397,61 @@ pub fn auc_md(rows: &[AucRow]) -> String {
     if rows.is_empty() {
         return "Not measured (no training curves).\n".to_string();
     }
-    let body: Vec<Vec<String>> = rows
-        .iter()
-        .map(|r| {
-            vec![
-                r.algo.clone(),
-                format!("{:.2} ± {:.2}", r.auc, r.std),
-                r.seeds.to_string(),
-                format!("{:.0}–{:.0}", r.first_step, r.last_step),
-            ]
-        })
-        .collect();
-    md_table(
+    md_columns(
+        rows,
         &[
-            "algorithm",
-            "AUC (mean episode reward over training)",
-            "seeds",
-            "env steps",
+            ("algorithm", |r| r.algo.clone()),
+            ("AUC (mean episode reward over training)", |r| {
+                format!("{:.2} ± {:.2}", r.auc, r.std)
+            }),
+            ("seeds", |r| r.seeds.to_string()),
+            ("env steps", |r| {
+                format!("{:.0}–{:.0}", r.first_step, r.last_step)
+            }),
         ],
-        &body,
     )
 }
 
 /// Training-curve AUC as CSV.
 pub fn auc_csv(rows: &[AucRow]) -> String {
-    let mut c = Csv::new(&["algo", "seeds", "first_step", "last_step", "auc", "auc_std"]);
-    for r in rows {
-        c.row([
-            r.algo.clone(),
-            r.seeds.to_string(),
-            r.first_step.to_string(),
-            r.last_step.to_string(),
-            r.auc.to_string(),
-            r.std.to_string(),
-        ]);
-    }
-    c.into_string()
+    csv_columns(
+        rows,
+        &[
+            ("algo", |r| r.algo.clone()),
+            ("seeds", |r| r.seeds.to_string()),
+            ("first_step", |r| r.first_step.to_string()),
+            ("last_step", |r| r.last_step.to_string()),
+            ("auc", |r| r.auc.to_string()),
+            ("auc_std", |r| r.std.to_string()),
+        ],
+    )
 }
 
 /// Every curve point as CSV: training episodes (`kind` "train") and periodic greedy
 /// evaluations on the held-out days ("greedy-eval"), with the reward relative to the
 /// reference (the tuned rule on the same starts) where it ran.
 pub fn curve_csv(points: &[CurvePoint]) -> String {
-    let mut c = Csv::new(&[
-        "algo",
-        "fold",
-        "seed",
-        "env_step",
-        "kind",
-        "episode_reward",
-        "vs_tuned_rule",
-    ]);
-    for p in points {
-        c.row([
-            p.algo.clone(),
-            p.fold.to_string(),
-            p.seed.to_string(),
-            p.env_step.to_string(),
-            if p.greedy_eval {
-                "greedy-eval"
-            } else {
-                "train"
-            }
-            .to_string(),
-            p.episode_reward.to_string(),
-            p.vs_reference.map_or(String::new(), |v| v.to_string()),
-        ]);
-    }
-    c.into_string()
+    csv_columns(
+        points,
+        &[
+            ("algo", |p| p.algo.clone()),
+            ("fold", |p| p.fold.to_string()),
+            ("seed", |p| p.seed.to_string()),
+            ("env_step", |p| p.env_step.to_string()),
+            ("kind", |p| {
+                if p.greedy_eval {
+                    "greedy-eval"
+                } else {
+                    "train"
+                }
+                .to_string()
+            }),
+            ("episode_reward", |p| p.episode_reward.to_string()),
+            ("vs_tuned_rule", |p| {
+                p.vs_reference.map_or(String::new(), |v| v.to_string())
+            }),
+        ],
+    )
 }
 
 /// A paired table ("Learners against the best baseline", "… against the forecast
@@ -507,62 +462,40 @@ pub fn paired_md(rows: &[PairedRow], against: &str) -> String {
         return "Not measured (no learner, or no baseline evaluated on the same starts).\n"
             .to_string();
     }
-    let body: Vec<Vec<String>> = rows
-        .iter()
-        .map(|r| {
-            vec![
-                r.algo.clone(),
-                r.baseline.clone(),
-                r.pairs.to_string(),
-                format!("{:+.1}", r.reward_diff),
-                format!(
-                    "[{:+.1}, {:+.1}]",
-                    r.reward_diff_ci95[0], r.reward_diff_ci95[1]
-                ),
-                format!("{:+.2}", r.ppd_diff),
-                format!("{:+.2}", r.energy_diff_kwh),
-            ]
-        })
-        .collect();
-    md_table(
+    md_columns(
+        rows,
         &[
-            "controller",
-            against,
-            "pairs",
-            "reward difference",
-            "95 % interval",
-            "PPD difference (points)",
-            "energy difference (kWh/day)",
+            ("controller", |r| r.algo.clone()),
+            (against, |r| r.baseline.clone()),
+            ("pairs", |r| r.pairs.to_string()),
+            ("reward difference", |r| format!("{:+.1}", r.reward_diff)),
+            ("95 % interval", |r| {
+                let [lo, hi] = r.reward_diff_ci95;
+                format!("[{lo:+.1}, {hi:+.1}]")
+            }),
+            ("PPD difference (points)", |r| format!("{:+.2}", r.ppd_diff)),
+            ("energy difference (kWh/day)", |r| {
+                format!("{:+.2}", r.energy_diff_kwh)
+            }),
         ],
-        &body,
     )
 }
 
 /// "Learners against the best baseline" as CSV.
 pub fn paired_csv(rows: &[PairedRow]) -> String {
-    let mut c = Csv::new(&[
-        "algo",
-        "baseline",
-        "pairs",
-        "reward_diff",
-        "reward_diff_ci95_lo",
-        "reward_diff_ci95_hi",
-        "ppd_diff",
-        "energy_diff_kwh",
-    ]);
-    for r in rows {
-        c.row([
-            r.algo.clone(),
-            r.baseline.clone(),
-            r.pairs.to_string(),
-            r.reward_diff.to_string(),
-            r.reward_diff_ci95[0].to_string(),
-            r.reward_diff_ci95[1].to_string(),
-            r.ppd_diff.to_string(),
-            r.energy_diff_kwh.to_string(),
-        ]);
-    }
-    c.into_string()
+    csv_columns(
+        rows,
+        &[
+            ("algo", |r| r.algo.clone()),
+            ("baseline", |r| r.baseline.clone()),
+            ("pairs", |r| r.pairs.to_string()),
+            ("reward_diff", |r| r.reward_diff.to_string()),
+            ("reward_diff_ci95_lo", |r| r.reward_diff_ci95[0].to_string()),
+            ("reward_diff_ci95_hi", |r| r.reward_diff_ci95[1].to_string()),
+            ("ppd_diff", |r| r.ppd_diff.to_string()),
+            ("energy_diff_kwh", |r| r.energy_diff_kwh.to_string()),
+        ],
+    )
 }
 
 /// "Q calibration" as Markdown.
@@ -570,49 +503,34 @@ pub fn q_calibration_md(rows: &[QCalibrationRow]) -> String {
     if rows.is_empty() {
         return "Not measured (no value-based learner evaluated).\n".to_string();
     }
-    let body: Vec<Vec<String>> = rows
-        .iter()
-        .map(|r| {
-            vec![
-                r.algo.clone(),
-                r.episodes.to_string(),
-                format!("{:.3}", r.mean_rel_error),
-                format!("{:.1}", r.mean_q0),
-                format!("{:.1}", r.mean_return),
-            ]
-        })
-        .collect();
-    md_table(
+    md_columns(
+        rows,
         &[
-            "algorithm",
-            "episodes",
-            "mean \\|Q(s0, a0) − G0\\| / \\|G0\\|",
-            "mean Q(s0, a0)",
-            "mean G0 (discounted return)",
+            ("algorithm", |r| r.algo.clone()),
+            ("episodes", |r| r.episodes.to_string()),
+            ("mean \\|Q(s0, a0) − G0\\| / \\|G0\\|", |r| {
+                format!("{:.3}", r.mean_rel_error)
+            }),
+            ("mean Q(s0, a0)", |r| format!("{:.1}", r.mean_q0)),
+            ("mean G0 (discounted return)", |r| {
+                format!("{:.1}", r.mean_return)
+            }),
         ],
-        &body,
     )
 }
 
 /// "Q calibration" as CSV.
 pub fn q_calibration_csv(rows: &[QCalibrationRow]) -> String {
-    let mut c = Csv::new(&[
-        "algo",
-        "episodes",
-        "mean_rel_error",
-        "mean_q0",
-        "mean_return",
-    ]);
-    for r in rows {
-        c.row([
-            r.algo.clone(),
-            r.episodes.to_string(),
-            r.mean_rel_error.to_string(),
-            r.mean_q0.to_string(),
-            r.mean_return.to_string(),
-        ]);
-    }
-    c.into_string()
+    csv_columns(
+        rows,
+        &[
+            ("algo", |r| r.algo.clone()),
+            ("episodes", |r| r.episodes.to_string()),
+            ("mean_rel_error", |r| r.mean_rel_error.to_string()),
+            ("mean_q0", |r| r.mean_q0.to_string()),
+            ("mean_return", |r| r.mean_return.to_string()),
+        ],
+    )
 }
 
 #[cfg(test)]
@@ -627,6 +545,67 @@ mod tests {
         assert_eq!(
             c.into_string(),
             "a,b\n\"x,y\",\"say \"\"hi\"\"\"\nplain,1.5\n"
+        );
+    }
+
+    #[test]
+    fn columns_render_markdown_and_csv_bytes() {
+        let shares = [ShareStats {
+            source: "knn".into(),
+            states: 2000,
+            max: 0.4219,
+            min: 0.0527,
+            mean: 0.1844,
+        }];
+        assert_eq!(
+            shares_md(&shares),
+            "| mask source | states | max share (%) | min share (%) | mean share (%) | mean allowed actions (of 16,384) |\n\
+             | --- | --- | --- | --- | --- | --- |\n\
+             | knn | 2000 | 42.19 | 5.27 | 18.44 | 3021 |\n"
+        );
+        assert_eq!(
+            shares_csv(&shares),
+            "source,states,max_share_pct,min_share_pct,mean_share_pct,mean_allowed_actions\n\
+             knn,2000,42.19,5.27,18.44,3021.2096\n"
+        );
+        let paired = [PairedRow {
+            algo: "dqn".into(),
+            baseline: "rule".into(),
+            pairs: 12,
+            reward_diff: 3.456,
+            reward_diff_ci95: [1.0, 5.9],
+            ppd_diff: -0.123,
+            energy_diff_kwh: 2.5,
+        }];
+        assert_eq!(
+            paired_md(&paired, "best baseline"),
+            "| controller | best baseline | pairs | reward difference | 95 % interval | PPD difference (points) | energy difference (kWh/day) |\n\
+             | --- | --- | --- | --- | --- | --- | --- |\n\
+             | dqn | rule | 12 | +3.5 | [+1.0, +5.9] | -0.12 | +2.50 |\n"
+        );
+        assert_eq!(
+            paired_csv(&paired),
+            "algo,baseline,pairs,reward_diff,reward_diff_ci95_lo,reward_diff_ci95_hi,ppd_diff,energy_diff_kwh\n\
+             dqn,rule,12,3.456,1,5.9,-0.123,2.5\n"
+        );
+        let point = |fold, env_step, vs_reference, greedy_eval| CurvePoint {
+            algo: "dqn".into(),
+            seed: 1,
+            env_step,
+            episode_reward: -50.5,
+            fold,
+            vs_reference,
+            greedy_eval,
+        };
+        assert_eq!(
+            curve_csv(&[point(0, 120, Some(0.25), true), point(1, 240, None, false)]),
+            "algo,fold,seed,env_step,kind,episode_reward,vs_tuned_rule\n\
+             dqn,0,1,120,greedy-eval,-50.5,0.25\n\
+             dqn,1,1,240,train,-50.5,\n"
+        );
+        assert_eq!(
+            q_calibration_csv(&[]),
+            "algo,episodes,mean_rel_error,mean_q0,mean_return\n"
         );
     }
 

@@ -211,14 +211,31 @@ fn state_key(s: &NetworkState) -> StateKey {
 /// ([`Building::restore_state`]).
 #[derive(Clone, Debug, Default)]
 pub struct BuildingState {
+    /// Zone air temperatures, °C.
     temps: [f64; N_ZONES],
+    /// Zone mass-node temperatures, °C.
     mass: [f64; N_ZONES],
     levels: [u8; N_ZONES],
     coils: [CoilConductance; N_ZONES],
+    /// Water flow through each zone's coil, m³/s.
     fcu_flow: [f64; N_ZONES],
     water: WaterLoop,
     fan_w: f64,
     pump_on: bool,
+}
+
+impl BuildingState {
+    /// Take `other`'s values, reusing this state's buffers.
+    fn copy_from(&mut self, other: &BuildingState) {
+        self.temps = other.temps;
+        self.mass = other.mass;
+        self.levels = other.levels;
+        self.coils = other.coils;
+        self.fcu_flow = other.fcu_flow;
+        self.water.copy_from(&other.water);
+        self.fan_w = other.fan_w;
+        self.pump_on = other.pump_on;
+    }
 }
 
 /// The building's physical state and models.
@@ -230,17 +247,10 @@ pub struct Building {
     network: PipeNetwork,
     hydraulics: HydraulicParams,
     pump_freq_hz: f64,
-    /// Zone air temperatures, °C.
-    temps: [f64; N_ZONES],
-    /// Zone mass-node temperatures, °C.
-    mass: [f64; N_ZONES],
-    levels: [u8; N_ZONES],
-    coils: [CoilConductance; N_ZONES],
-    /// Water flow through each zone's coil, m³/s.
-    fcu_flow: [f64; N_ZONES],
+    /// What evolves while it runs.
+    state: BuildingState,
     /// Zone of each branch that is a zone coil.
     branch_zone: Vec<Option<usize>>,
-    water: WaterLoop,
     /// Solved hydraulic states: FCU flows and the water loop's flow order.
     solved: StateMap,
     /// The states shared with other buildings of the configuration, looked up (and filled)
@@ -248,8 +258,6 @@ pub struct Building {
     shared: Option<SolvedStates>,
     /// Pump power while it runs at its configured frequency, W.
     pump_run_w: f64,
-    fan_w: f64,
-    pump_on: bool,
     schedule: PlantSchedule,
 }
 
@@ -274,18 +282,20 @@ impl Building {
             network,
             hydraulics,
             pump_freq_hz: cfg.pump.freq_hz,
-            temps: [cfg.zones.surroundings_temp_c; N_ZONES],
-            mass: [cfg.zones.surroundings_temp_c; N_ZONES],
-            levels: [u8::MAX; N_ZONES],
-            coils: [CoilConductance::default(); N_ZONES],
-            fcu_flow: [0.0; N_ZONES],
+            state: BuildingState {
+                temps: [cfg.zones.surroundings_temp_c; N_ZONES],
+                mass: [cfg.zones.surroundings_temp_c; N_ZONES],
+                levels: [u8::MAX; N_ZONES],
+                coils: [CoilConductance::default(); N_ZONES],
+                fcu_flow: [0.0; N_ZONES],
+                water: WaterLoop::default(),
+                fan_w: 0.0,
+                pump_on: false,
+            },
             branch_zone,
-            water: WaterLoop::default(),
             solved: StateMap::default(),
             shared: None,
             pump_run_w: 0.0,
-            fan_w: 0.0,
-            pump_on: false,
             schedule: cfg.plant.schedule,
         };
         b.pump_run_w = b.network.pump().power_kw(b.pump_freq_hz) * 1000.0;
@@ -302,14 +312,7 @@ impl Building {
 
     /// Write the evolving state into `out`, reusing its buffers.
     pub fn save_state(&self, out: &mut BuildingState) {
-        out.temps = self.temps;
-        out.mass = self.mass;
-        out.levels = self.levels;
-        out.coils = self.coils;
-        out.fcu_flow = self.fcu_flow;
-        out.water.copy_from(&self.water);
-        out.fan_w = self.fan_w;
-        out.pump_on = self.pump_on;
+        out.copy_from(&self.state);
     }
 
     /// Continue from `state`, taken from a building of the same configuration: the next
@@ -317,14 +320,7 @@ impl Building {
     /// cache only decides whether a valve state is solved or looked up, and a solve is
     /// cold, so it does not depend on history).
     pub fn restore_state(&mut self, state: &BuildingState) {
-        self.temps = state.temps;
-        self.mass = state.mass;
-        self.levels = state.levels;
-        self.coils = state.coils;
-        self.fcu_flow = state.fcu_flow;
-        self.water.copy_from(&state.water);
-        self.fan_w = state.fan_w;
-        self.pump_on = state.pump_on;
+        self.state.copy_from(state);
     }
 
     /// Zone parameters in use.
@@ -341,15 +337,20 @@ impl Building {
     /// Coil laws from the current levels, flows and the zones' coil factors.
     fn update_coils(&mut self) {
         for z in 0..N_ZONES {
-            self.coils[z] =
-                self.fcu
-                    .coil(self.levels[z], self.fcu_flow[z], self.zones.coil_factor[z]);
+            self.state.coils[z] = self.fcu.coil(
+                self.state.levels[z],
+                self.state.fcu_flow[z],
+                self.zones.coil_factor[z],
+            );
         }
     }
 
     /// The coil law's ingredients at the current levels (for calibration traces).
     pub fn coil_inputs(&self) -> [crate::fcu::CoilInputs; N_ZONES] {
-        std::array::from_fn(|z| self.fcu.coil_inputs(self.levels[z], self.fcu_flow[z]))
+        std::array::from_fn(|z| {
+            self.fcu
+                .coil_inputs(self.state.levels[z], self.state.fcu_flow[z])
+        })
     }
 
     /// The plant model.
@@ -377,29 +378,29 @@ impl Building {
 
     /// Zone air temperatures, °C.
     pub fn temps(&self) -> &[f64; N_ZONES] {
-        &self.temps
+        &self.state.temps
     }
 
     /// Set zone air temperatures, °C, with each zone's mass at its air temperature (the
     /// record has no mass temperature; at the start of a day both are taken equal).
     pub fn set_temps(&mut self, temps: [f64; N_ZONES]) {
-        self.temps = temps;
-        self.mass = temps;
+        self.state.temps = temps;
+        self.state.mass = temps;
     }
 
     /// Zone mass-node temperatures, °C.
     pub fn mass_temps(&self) -> &[f64; N_ZONES] {
-        &self.mass
+        &self.state.mass
     }
 
     /// Current fan levels.
     pub fn levels(&self) -> [u8; N_ZONES] {
-        self.levels
+        self.state.levels
     }
 
     /// Current pump frequency, Hz (0 when stopped).
     pub fn pump_freq_hz(&self) -> f64 {
-        if self.pump_on {
+        if self.state.pump_on {
             self.pump_freq_hz
         } else {
             0.0
@@ -423,7 +424,7 @@ impl Building {
 
     /// Apply fan levels; re-solves the network only when they change.
     pub fn set_levels(&mut self, levels: [u8; N_ZONES]) -> Result<(), SimError> {
-        if levels == self.levels {
+        if levels == self.state.levels {
             return Ok(());
         }
         if let Some(z) = levels.iter().position(|&l| l > 3) {
@@ -440,10 +441,10 @@ impl Building {
         // The plan is copied out of the cache (`set_plan`), not cloned as an `Arc` at every
         // switch: the count, shared with buildings on other cores, would be written each time.
         let fcu_flow = if let Some((flow, plan)) = self.solved.get(&key) {
-            self.water.set_plan(plan);
+            self.state.water.set_plan(plan);
             *flow
         } else if let Some(hit) = self.shared.as_ref().and_then(|s| s.get(&key)) {
-            self.water.set_plan(&hit.1);
+            self.state.water.set_plan(&hit.1);
             let flow = hit.0;
             self.remember(key, hit);
             flow
@@ -458,21 +459,21 @@ impl Building {
             if let Some(shared) = &self.shared {
                 shared.insert(key, (flow, plan.clone()));
             }
-            self.water.set_plan(&plan);
+            self.state.water.set_plan(&plan);
             self.remember(key, (flow, plan));
             flow
         };
-        self.fcu_flow = fcu_flow;
-        self.levels = levels;
+        self.state.fcu_flow = fcu_flow;
+        self.state.levels = levels;
         self.update_coils();
-        self.fan_w = levels.iter().map(|&l| self.fcu.fan_power_w(l)).sum();
-        self.pump_on = pump_on;
+        self.state.fan_w = levels.iter().map(|&l| self.fcu.fan_power_w(l)).sum();
+        self.state.pump_on = pump_on;
         Ok(())
     }
 
     /// Coil heat-transfer laws at the current levels.
     pub fn coils(&self) -> &[CoilConductance; N_ZONES] {
-        &self.coils
+        &self.state.coils
     }
 
     /// Whether the pump and the heat pump run this step: under `plant.schedule = "record"`
@@ -480,7 +481,7 @@ impl Building {
     pub fn plant_on(&self, scheduled: Scheduled) -> (bool, bool) {
         let rule = |s: Option<bool>| match (self.schedule, s) {
             (PlantSchedule::Record, Some(on)) => on,
-            _ => self.pump_on,
+            _ => self.state.pump_on,
         };
         let pump = rule(scheduled.pump);
         (pump, pump && rule(scheduled.heat_pump))
@@ -496,38 +497,41 @@ impl Building {
         scheduled: Scheduled,
         dt_s: f64,
     ) -> StepPower {
-        let old = self.temps;
-        let old_mass = self.mass;
+        let old = self.state.temps;
+        let old_mass = self.state.mass;
         let (flow_in, conductance) = self.zones.couplings_at(&old);
         let mut coil_heat = [0.0; N_ZONES];
         let mut updated = [false; N_ZONES];
         let zones = &self.zones;
-        let coils = &self.coils;
+        let coils = &self.state.coils;
         let branch_zone = &self.branch_zone;
-        let temps = &mut self.temps;
-        let mass = &mut self.mass;
-        let return_c = self.water.propagate(supply_water_c, |branch, t_in, _flow| {
-            let Some(z) = branch_zone[branch] else {
-                return 0.0;
-            };
-            let k = coils[z].k_w_per_k;
-            let (t_new, m_new) = zones.step_zone(
-                z,
-                old[z],
-                old_mass[z],
-                inputs,
-                (flow_in[z], conductance[z]),
-                k,
-                t_in,
-                dt_s,
-            );
-            temps[z] = t_new;
-            mass[z] = m_new;
-            updated[z] = true;
-            let q = k * (t_new - t_in);
-            coil_heat[z] = q;
-            q
-        });
+        let temps = &mut self.state.temps;
+        let mass = &mut self.state.mass;
+        let return_c = self
+            .state
+            .water
+            .propagate(supply_water_c, |branch, t_in, _flow| {
+                let Some(z) = branch_zone[branch] else {
+                    return 0.0;
+                };
+                let k = coils[z].k_w_per_k;
+                let (t_new, m_new) = zones.step_zone(
+                    z,
+                    old[z],
+                    old_mass[z],
+                    inputs,
+                    (flow_in[z], conductance[z]),
+                    k,
+                    t_in,
+                    dt_s,
+                );
+                temps[z] = t_new;
+                mass[z] = m_new;
+                updated[z] = true;
+                let q = k * (t_new - t_in);
+                coil_heat[z] = q;
+                q
+            });
         for z in 0..N_ZONES {
             if !updated[z] {
                 (temps[z], mass[z]) = zones.step_zone(
@@ -542,8 +546,9 @@ impl Building {
                 );
             }
         }
-        let water_heat_w =
-            WATER_RHO_CP_J_PER_M3K * self.water.pump_flow_m3_per_s() * (return_c - supply_water_c);
+        let water_heat_w = WATER_RHO_CP_J_PER_M3K
+            * self.state.water.pump_flow_m3_per_s()
+            * (return_c - supply_water_c);
         let (pump_on, plant_on) = self.plant_on(scheduled);
         let draw = self
             .plant
@@ -566,8 +571,8 @@ impl Building {
             }
         }
         StepPower {
-            fan_w: self.fan_w,
-            zone_fan_w: std::array::from_fn(|z| self.fcu.fan_power_w(self.levels[z])),
+            fan_w: self.state.fan_w,
+            zone_fan_w: std::array::from_fn(|z| self.fcu.fan_power_w(self.state.levels[z])),
             zone_plant_w,
             pump_w,
             plant_w: draw.kw * 1000.0,

@@ -118,23 +118,33 @@ impl EpisodeSummary {
 pub struct EnvSnapshot {
     model: u64,
     building: BuildingState,
+    episode: EpisodeState,
+}
+
+/// The part of an [`Env`]'s state besides the building that a snapshot saves: the episode
+/// under way.
+#[derive(Clone, Debug)]
+struct EpisodeState {
     day: Option<Arc<DayDrivers>>,
+    /// Control steps taken in the current episode.
     step_index: u32,
     obs: ObsWindow,
+    /// The mass temperatures as the observation's state estimate has them.
     observer: MassObserver,
     rng: Rng,
-    episode_id: u64,
+    /// Episodes started so far.
+    id: u64,
 }
 
 impl EnvSnapshot {
     /// The day the snapshot's episode runs on.
     pub fn day(&self) -> Option<&Arc<DayDrivers>> {
-        self.day.as_ref()
+        self.episode.day.as_ref()
     }
 
     /// Control steps taken in the snapshot's episode.
     pub fn step_index(&self) -> u32 {
-        self.step_index
+        self.episode.step_index
     }
 
     /// Replace the exogenous inputs the episode continues with (a forecast of the rest of
@@ -153,7 +163,7 @@ impl EnvSnapshot {
                 "the replacement day's inputs cover different numbers of minutes: outdoor {n}, irradiance, occupancy, supply water and plant schedule {lengths:?}"
             )));
         }
-        if let Some(old) = &self.day {
+        if let Some(old) = &self.episode.day {
             if old.start_minute != day.start_minute || old.minutes() != day.minutes() {
                 return Err(SimError::InvalidInput(format!(
                     "the replacement day covers minutes {}..{} but the episode runs on {}..{}",
@@ -164,7 +174,7 @@ impl EnvSnapshot {
                 )));
             }
         }
-        self.day = Some(day);
+        self.episode.day = Some(day);
         Ok(())
     }
 }
@@ -216,14 +226,7 @@ pub struct Env {
     /// The forecast's error model: the observation is told the weather as the forecast
     /// planner is.
     forecast_error: ForecastError,
-    day: Option<Arc<DayDrivers>>,
-    /// Control steps taken in the current episode.
-    step_index: u32,
-    obs: ObsWindow,
-    /// The mass temperatures as the observation's state estimate has them.
-    observer: MassObserver,
-    rng: Rng,
-    episode_id: u64,
+    episode: EpisodeState,
 }
 
 impl Env {
@@ -243,12 +246,14 @@ impl Env {
             initial_temp_noise_c: cfg.episodes.initial_temp_noise_c,
             mix_training_days: cfg.episodes.mix_training_days,
             forecast_error: ForecastError::of(&cfg.mpc),
-            day: None,
-            step_index: 0,
-            obs: [0.0; layout::OBS_DIM],
-            observer: MassObserver::default(),
-            rng: Rng::seed_from_u64(0),
-            episode_id: 0,
+            episode: EpisodeState {
+                day: None,
+                step_index: 0,
+                obs: [0.0; layout::OBS_DIM],
+                observer: MassObserver::default(),
+                rng: Rng::seed_from_u64(0),
+                id: 0,
+            },
         })
     }
 
@@ -280,12 +285,7 @@ impl Env {
         EnvSnapshot {
             model: self.model,
             building: self.building.state(),
-            day: self.day.clone(),
-            step_index: self.step_index,
-            obs: self.obs,
-            observer: self.observer,
-            rng: self.rng.clone(),
-            episode_id: self.episode_id,
+            episode: self.episode.clone(),
         }
     }
 
@@ -293,12 +293,7 @@ impl Env {
     pub fn save(&self, out: &mut EnvSnapshot) {
         out.model = self.model;
         self.building.save_state(&mut out.building);
-        out.day.clone_from(&self.day);
-        out.step_index = self.step_index;
-        out.obs = self.obs;
-        out.observer = self.observer;
-        out.rng.clone_from(&self.rng);
-        out.episode_id = self.episode_id;
+        out.episode.clone_from(&self.episode);
     }
 
     /// Continue from `snap`; refused when it was taken from an env of another
@@ -310,12 +305,7 @@ impl Env {
             ));
         }
         self.building.restore_state(&snap.building);
-        self.day.clone_from(&snap.day);
-        self.step_index = snap.step_index;
-        self.obs = snap.obs;
-        self.observer = snap.observer;
-        self.rng.clone_from(&snap.rng);
-        self.episode_id = snap.episode_id;
+        self.episode.clone_from(&snap.episode);
         Ok(())
     }
 
@@ -336,22 +326,22 @@ impl Env {
 
     /// Current observation window.
     pub fn obs(&self) -> &ObsWindow {
-        &self.obs
+        &self.episode.obs
     }
 
     /// The running episode's day.
     pub fn day(&self) -> Option<&Arc<DayDrivers>> {
-        self.day.as_ref()
+        self.episode.day.as_ref()
     }
 
     /// Control steps taken in this episode.
     pub fn step_index(&self) -> u32 {
-        self.step_index
+        self.episode.step_index
     }
 
     /// Episodes started so far.
     pub fn episode_id(&self) -> u64 {
-        self.episode_id
+        self.episode.id
     }
 
     /// The lowest reward one control step can give on this environment's days: every
@@ -385,7 +375,8 @@ impl Env {
 
     /// Minute of the day now.
     pub fn minute_of_day(&self) -> u32 {
-        self.day.as_ref().map_or(0, |d| d.start_minute) + self.step_index * self.control_min as u32
+        self.episode.day.as_ref().map_or(0, |d| d.start_minute)
+            + self.episode.step_index * self.control_min as u32
     }
 
     /// Whether training episodes mix days (`[episodes] mix_training_days`).
@@ -431,25 +422,25 @@ impl Env {
             d.occupancy = occ.occupancy.clone();
             Arc::new(d)
         };
-        self.rng = Rng::seed_from_u64(seed);
+        self.episode.rng = Rng::seed_from_u64(seed);
         let mut temps = drivers.initial_temps_c;
         if self.initial_temp_noise_c > 0.0 {
             for t in &mut temps {
-                *t += self.initial_temp_noise_c * self.rng.normal();
+                *t += self.initial_temp_noise_c * self.episode.rng.normal();
             }
         }
         self.building.set_levels([0; N_ZONES])?;
         self.building.set_temps(temps);
-        self.observer = MassObserver::start(self.building.temps());
-        let forecast = Self::forecast(&drivers, 0, &self.forecast_error, &mut self.rng);
-        self.day = Some(drivers);
-        self.step_index = 0;
-        self.episode_id += 1;
+        self.episode.observer = MassObserver::start(self.building.temps());
+        let forecast = Self::forecast(&drivers, 0, &self.forecast_error, &mut self.episode.rng);
+        self.episode.day = Some(drivers);
+        self.episode.step_index = 0;
+        self.episode.id += 1;
         let features = self.features(0);
-        self.obs = layout::window_of(&features);
-        layout::set_mass_estimate(&mut self.obs, &self.observer.features());
-        layout::set_forecast(&mut self.obs, &forecast);
-        Ok(self.obs)
+        self.episode.obs = layout::window_of(&features);
+        layout::set_mass_estimate(&mut self.episode.obs, &self.episode.observer.features());
+        layout::set_forecast(&mut self.episode.obs, &forecast);
+        Ok(self.episode.obs)
     }
 
     fn zone_inputs(day: &DayDrivers, m: usize) -> ZoneInputs {
@@ -462,7 +453,7 @@ impl Env {
 
     /// The step features at episode minute `m` (clamped to the day).
     fn features(&self, m: usize) -> StepFeatures {
-        let Some(day) = &self.day else {
+        let Some(day) = &self.episode.day else {
             return [0f32; layout::STEP_DIM];
         };
         let m = m.min(day.minutes() - 1);
@@ -516,14 +507,14 @@ impl Env {
     pub fn step(&mut self, action: JointAction) -> Result<StepOut, SimError> {
         // Borrowed, not cloned: every environment on a day shares it, and a clone would
         // write its count twice a step from every thread stepping one.
-        let Some(day) = self.day.as_deref() else {
+        let Some(day) = self.episode.day.as_deref() else {
             return Err(SimError::NotReset);
         };
-        if self.step_index >= self.steps_per_episode {
+        if self.episode.step_index >= self.steps_per_episode {
             return Err(SimError::NotReset);
         }
         self.building.set_levels(action.levels())?;
-        let m0 = self.step_index as usize * self.control_min;
+        let m0 = self.episode.step_index as usize * self.control_min;
         let dt = self.physics_min as f64 * 60.0;
         let mut acc = StepPower::default();
         let substeps = self.control_min / self.physics_min;
@@ -535,7 +526,7 @@ impl Env {
                 .step(&inputs, day.supply_water_c[m], day.scheduled(m), dt);
             // The air sensors' readings and the irradiance of this minute: all the
             // observer reads of the building.
-            self.observer.update(
+            self.episode.observer.update(
                 self.building.zone_params(),
                 self.building.temps(),
                 &inputs.wall_irradiance_w_m2,
@@ -551,7 +542,7 @@ impl Env {
             }
         }
         let inv = 1.0 / substeps as f64;
-        self.step_index += 1;
+        self.episode.step_index += 1;
         let m_end = (m0 + self.control_min).min(day.minutes() - 1);
         let occupancy = day.occupancy[m_end];
         let temps = *self.building.temps();
@@ -590,14 +581,14 @@ impl Env {
             let plant = acc.zone_plant_w[z] * inv / 1000.0;
             -ppd - self.lambda_p * self.energy.charged(fan + plant, fan)
         });
-        let done = self.step_index >= self.steps_per_episode;
+        let done = self.episode.step_index >= self.steps_per_episode;
         let features = self.features(m_end);
-        layout::push_step(&mut self.obs, &features);
-        layout::set_mass_estimate(&mut self.obs, &self.observer.features());
-        let forecast = Self::forecast(day, m_end, &self.forecast_error, &mut self.rng);
-        layout::set_forecast(&mut self.obs, &forecast);
+        layout::push_step(&mut self.episode.obs, &features);
+        layout::set_mass_estimate(&mut self.episode.obs, &self.episode.observer.features());
+        let forecast = Self::forecast(day, m_end, &self.forecast_error, &mut self.episode.rng);
+        layout::set_forecast(&mut self.episode.obs, &forecast);
         Ok(StepOut {
-            obs: self.obs,
+            obs: self.episode.obs,
             reward,
             zone_rewards,
             done,
@@ -731,6 +722,14 @@ mod tests {
         Arc::new(DayLibrary::embedded(cfg))
     }
 
+    /// The defaults with noise on the initial temperatures, and their library.
+    fn noisy_defaults() -> (Config, Arc<DayLibrary>) {
+        let mut cfg = Config::defaults();
+        cfg.episodes.initial_temp_noise_c = 0.3;
+        let lib = library(&cfg);
+        (cfg, lib)
+    }
+
     fn run(env: &mut Env, day: usize, seed: u64) -> Vec<StepOut> {
         env.reset(day, seed).unwrap();
         let mut rng = Rng::seed_from_u64(seed);
@@ -747,9 +746,7 @@ mod tests {
 
     #[test]
     fn episodes_are_deterministic_for_a_seed() {
-        let mut cfg = Config::defaults();
-        cfg.episodes.initial_temp_noise_c = 0.3;
-        let lib = library(&cfg);
+        let (cfg, lib) = noisy_defaults();
         let mut a = Env::new(&cfg, lib.clone()).unwrap();
         let mut b = Env::new(&cfg, lib.clone()).unwrap();
         let day = lib.train()[1];
@@ -768,9 +765,7 @@ mod tests {
     /// air temperatures and separates from them as the day goes on.
     #[test]
     fn the_window_carries_the_observers_mass_estimate() {
-        let mut cfg = Config::defaults();
-        cfg.episodes.initial_temp_noise_c = 0.3;
-        let lib = library(&cfg);
+        let (cfg, lib) = noisy_defaults();
         let mut env = Env::new(&cfg, lib.clone()).unwrap();
         let obs = env.reset(lib.train()[2], 5).unwrap();
         let air = &obs[layout::ZONE_TEMP.range_in_window(layout::WINDOW - 1)];
@@ -863,7 +858,7 @@ mod tests {
             env.step(JointAction::ALL_HIGH).unwrap();
         }
         env.restore(&snap).unwrap();
-        assert_eq!(env.obs(), &snap.obs);
+        assert_eq!(env.obs(), &snap.episode.obs);
         let again: Vec<StepOut> = actions.iter().map(|&a| env.step(a).unwrap()).collect();
         assert_eq!(again, reference);
         // Another env of the same configuration, with another history and a saved copy

@@ -4,6 +4,7 @@
 use std::path::Path;
 use std::sync::Once;
 
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 use plotters::style::{register_font, FontStyle};
 
@@ -25,6 +26,45 @@ fn out_err(path: &Path, e: impl std::fmt::Display) -> SimError {
         path: path.display().to_string(),
         message: e.to_string(),
     }
+}
+
+/// A chart of the figures here: minutes of the day against a value.
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
+
+/// Draw `points` as a line `width` pixels wide in `color`, listed in the legend as `label`.
+fn labelled_line(
+    chart: &mut Chart<'_, '_>,
+    path: &Path,
+    points: Vec<(f64, f64)>,
+    color: RGBColor,
+    width: u32,
+    label: impl Into<String>,
+) -> Result<(), SimError> {
+    chart
+        .draw_series(LineSeries::new(points, color.stroke_width(width)))
+        .map_err(|e| out_err(path, e))?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+    Ok(())
+}
+
+/// Draw the legend of the labelled lines at `position`, on white of `opacity`.
+fn legend<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    path: &Path,
+    position: SeriesLabelPosition,
+    opacity: f64,
+    font_size: u32,
+) -> Result<(), SimError> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(opacity))
+        .border_style(BLACK)
+        .label_font(("sans-serif", font_size))
+        .draw()
+        .map_err(|e| out_err(path, e))
 }
 
 /// One zone's series for [`plot_zone_temperatures`].
@@ -52,18 +92,11 @@ pub fn plot_zone_temperatures(
         .titled(title, ("sans-serif", 26))
         .map_err(|e| out_err(path, e))?;
     let panels = root.split_evenly((2, 4));
-    let x0 = s
-        .sim_minutes
-        .first()
-        .copied()
-        .unwrap_or(540.0)
-        .min(s.rec_minutes.first().copied().unwrap_or(540.0));
-    let x1 = s
-        .sim_minutes
-        .last()
-        .copied()
-        .unwrap_or(1140.0)
-        .max(s.rec_minutes.last().copied().unwrap_or(1140.0));
+    // The minutes both series span, an empty one counting as 09:00-19:00.
+    let first = |m: &[f64]| m.first().copied().unwrap_or(540.0);
+    let last = |m: &[f64]| m.last().copied().unwrap_or(1140.0);
+    let x0 = first(s.sim_minutes).min(first(s.rec_minutes));
+    let x1 = last(s.sim_minutes).max(last(s.rec_minutes));
     for z in 0..N_ZONES {
         let mut lo = f64::INFINITY;
         let mut hi = f64::NEG_INFINITY;
@@ -100,33 +133,23 @@ pub fn plot_zone_temperatures(
             .zip(s.rec_c)
             .filter_map(|(&m, r)| r[z].map(|t| (m, t)))
             .collect();
-        chart
-            .draw_series(LineSeries::new(
-                rec,
-                RGBColor(120, 120, 120).stroke_width(2),
-            ))
-            .map_err(|e| out_err(path, e))?
-            .label("recorded")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RGBColor(120, 120, 120)));
+        labelled_line(
+            &mut chart,
+            path,
+            rec,
+            RGBColor(120, 120, 120),
+            2,
+            "recorded",
+        )?;
         let sim: Vec<(f64, f64)> = s
             .sim_minutes
             .iter()
             .zip(s.sim_c)
             .map(|(&m, r)| (m, r[z]))
             .collect();
-        chart
-            .draw_series(LineSeries::new(sim, BLUE.stroke_width(2)))
-            .map_err(|e| out_err(path, e))?
-            .label("simulated")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+        labelled_line(&mut chart, path, sim, BLUE, 2, "simulated")?;
         if z == 0 {
-            chart
-                .configure_series_labels()
-                .background_style(WHITE.mix(0.8))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 14))
-                .draw()
-                .map_err(|e| out_err(path, e))?;
+            legend(&mut chart, path, SeriesLabelPosition::MiddleRight, 0.8, 14)?;
         }
     }
     root.present().map_err(|e| out_err(path, e))?;
@@ -175,11 +198,7 @@ pub fn plot_power(
         .zip(meter_kw)
         .filter_map(|(&m, r)| r.map(|r| (m, r)))
         .collect();
-    chart
-        .draw_series(LineSeries::new(raw, light.stroke_width(1)))
-        .map_err(|e| out_err(path, e))?
-        .label("metered, each minute")
-        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], light));
+    labelled_line(&mut chart, path, raw, light, 1, "metered, each minute")?;
     let block = block.max(1);
     let mean = |vals: &mut dyn Iterator<Item = Option<f64>>| {
         let (s, n) = vals.fold((0.0, 0usize), |(s, n), v| match v {
@@ -201,24 +220,10 @@ pub fn plot_power(
         }
     }
     let dark = RGBColor(70, 70, 70);
-    chart
-        .draw_series(LineSeries::new(rec_mean, dark.stroke_width(2)))
-        .map_err(|e| out_err(path, e))?
-        .label(format!("metered, {block}-minute mean"))
-        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], dark));
-    chart
-        .draw_series(LineSeries::new(sim_mean, BLUE.stroke_width(2)))
-        .map_err(|e| out_err(path, e))?
-        .label(format!("simulated, {block}-minute mean"))
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 15))
-        .draw()
-        .map_err(|e| out_err(path, e))?;
+    let label = |what: &str| format!("{what}, {block}-minute mean");
+    labelled_line(&mut chart, path, rec_mean, dark, 2, label("metered"))?;
+    labelled_line(&mut chart, path, sim_mean, BLUE, 2, label("simulated"))?;
+    legend(&mut chart, path, SeriesLabelPosition::UpperRight, 0.85, 15)?;
     root.present().map_err(|e| out_err(path, e))?;
     Ok(())
 }

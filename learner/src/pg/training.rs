@@ -20,7 +20,7 @@ use crate::dqn::Normalizer;
 use crate::error::LearnError;
 use crate::nn::Mlp;
 use crate::results::CurvePoint;
-use crate::session::{Progress, Timings, TrainSpec};
+use crate::session::{Counters, Progress, Timings, TrainSpec};
 
 /// One environment of a rollout and its running episode.
 struct Slot {
@@ -89,13 +89,7 @@ pub fn train_pg(
     let mut env_steps = 0u64;
     // What `progress` is shown besides the steps and updates: episodes finished, the last
     // one's reward, the last update's loss.
-    let mut shown = Progress {
-        total,
-        last_episode_reward: f64::NAN,
-        loss: f64::NAN,
-        mean_q: f64::NAN,
-        ..Progress::default()
-    };
+    let mut shown = Counters::start(total, 0);
     // The number of the next episode to start (its start seed).
     let mut next_episode = 0u64;
     let mut next_checkpoint = spec.checkpoint_every;
@@ -211,10 +205,10 @@ pub fn train_pg(
             slot.mask = source.mask(&slot.obs)?;
             t.mask_s += timer.elapsed().as_secs_f64();
             if env_steps.is_multiple_of(every) {
+                shown.updates = agent.updates;
                 progress(&Progress {
                     env_steps,
-                    updates: agent.updates,
-                    ..shown
+                    counters: shown,
                 });
             }
         }
@@ -237,10 +231,10 @@ pub fn train_pg(
         }
     }
     checkpoint(&agent, &curves, env_steps)?;
+    shown.updates = agent.updates;
     progress(&Progress {
         env_steps,
-        updates: agent.updates,
-        ..shown
+        counters: shown,
     });
     t.total_s = started.elapsed().as_secs_f64();
     Ok(PgOutcome {

@@ -17,6 +17,13 @@ use super::layout::{
 };
 use super::*;
 
+/// `assert!(matches!(…))` that shows `{value}` when it fails.
+macro_rules! assert_matches {
+    ($value:ident, $pattern:pat $(if $guard:expr)?) => {
+        assert!(matches!($value, $pattern $(if $guard)?), "{}", $value)
+    };
+}
+
 static COUNTER: AtomicU64 = AtomicU64::new(0);
 
 /// A unique temporary file name, removed on drop.
@@ -226,23 +233,20 @@ fn create_refuses_an_existing_file_and_create_or_open_resumes_it() {
     r.push_slice(&patterns(0..5)).unwrap();
     drop(r);
     let err = ReplayFile::create(&p, 50).unwrap_err();
-    assert!(matches!(err, ReplayError::Exists { .. }), "{err}");
+    assert_matches!(err, ReplayError::Exists { .. });
     assert!(err.to_string().contains(&p.display().to_string()), "{err}");
 
     let (r, report) = ReplayFile::create_or_open(&p, 50).unwrap();
     assert_eq!(report.map(|r| r.kept), Some(5));
     drop(r);
     let err = ReplayFile::create_or_open(&p, 60).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            ReplayError::CapacityMismatch {
-                requested: 60,
-                found: 50,
-                ..
-            }
-        ),
-        "{err}"
+    assert_matches!(
+        err,
+        ReplayError::CapacityMismatch {
+            requested: 60,
+            found: 50,
+            ..
+        }
     );
 
     let q = TempPath::new("fresh");
@@ -255,16 +259,13 @@ fn create_refuses_an_existing_file_and_create_or_open_resumes_it() {
 fn invalid_capacity_or_block_length_is_refused_before_touching_the_disk() {
     let p = TempPath::new("invalid");
     let err = ReplayFile::create(&p, 0).unwrap_err();
-    assert!(
-        matches!(err, ReplayError::InvalidCapacity { capacity: 0, .. }),
-        "{err}"
-    );
+    assert_matches!(err, ReplayError::InvalidCapacity { capacity: 0, .. });
     for bad in [0, 11] {
         let err = ReplayFile::create_with_block_len(&p, 10, bad).unwrap_err();
-        assert!(matches!(err, ReplayError::InvalidBlockLen { .. }), "{err}");
+        assert_matches!(err, ReplayError::InvalidBlockLen { .. });
     }
     let err = ReplayFile::create(&p, u64::MAX).unwrap_err();
-    assert!(matches!(err, ReplayError::InvalidCapacity { .. }), "{err}");
+    assert_matches!(err, ReplayError::InvalidCapacity { .. });
     assert!(!p.exists());
 }
 
@@ -315,21 +316,18 @@ fn truncated_or_oversized_file_is_refused() {
 
     file.set_len(100).unwrap();
     let err = ReplayFile::open(&p).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            ReplayError::Truncated {
-                expected_bytes: 4096,
-                found_bytes: 100,
-                ..
-            }
-        ),
-        "{err}"
+    assert_matches!(
+        err,
+        ReplayError::Truncated {
+            expected_bytes: 4096,
+            found_bytes: 100,
+            ..
+        }
     );
 
     file.set_len(full + 8).unwrap();
     let err = ReplayFile::open(&p).unwrap_err();
-    assert!(matches!(err, ReplayError::Oversized { .. }), "{err}");
+    assert_matches!(err, ReplayError::Oversized { .. });
 }
 
 #[test]
@@ -366,15 +364,12 @@ fn other_schema_version_or_transition_size_is_refused() {
 
     // Another fingerprint, header checksum recomputed: a file from another build.
     let err = refused_with(&p, &original, 16, &0xDEAD_BEEFu64.to_le_bytes(), true);
-    assert!(
-        matches!(
-            err,
-            ReplayError::ForeignSchema {
-                theirs: 0xDEAD_BEEF,
-                ..
-            }
-        ),
-        "{err}"
+    assert_matches!(
+        err,
+        ReplayError::ForeignSchema {
+            theirs: 0xDEAD_BEEF,
+            ..
+        }
     );
     let text = err.to_string();
     assert!(text.contains("0x00000000deadbeef"), "{text}");
@@ -384,29 +379,23 @@ fn other_schema_version_or_transition_size_is_refused() {
     );
 
     let err = refused_with(&p, &original, 12, &1224u32.to_le_bytes(), true);
-    assert!(
-        matches!(
-            err,
-            ReplayError::TransitionSizeMismatch {
-                ours: 1216,
-                theirs: 1224,
-                ..
-            }
-        ),
-        "{err}"
+    assert_matches!(
+        err,
+        ReplayError::TransitionSizeMismatch {
+            ours: 1216,
+            theirs: 1224,
+            ..
+        }
     );
 
     let err = refused_with(&p, &original, 8, &2u32.to_le_bytes(), false);
-    assert!(
-        matches!(
-            err,
-            ReplayError::UnsupportedVersion {
-                found: 2,
-                supported: 1,
-                ..
-            }
-        ),
-        "{err}"
+    assert_matches!(
+        err,
+        ReplayError::UnsupportedVersion {
+            found: 2,
+            supported: 1,
+            ..
+        }
     );
 
     write_at(&p, 0, &original);
@@ -419,7 +408,7 @@ fn flipped_byte_in_the_fixed_header_is_refused() {
     drop(ReplayFile::create_with_block_len(&p, 20, 5).unwrap());
     flip(&p, 26); // inside the capacity field
     let err = ReplayFile::open(&p).unwrap_err();
-    assert!(matches!(err, ReplayError::CorruptHeader { .. }), "{err}");
+    assert_matches!(err, ReplayError::CorruptHeader { .. });
     assert!(err.to_string().contains("checksum"), "{err}");
 }
 
@@ -528,7 +517,7 @@ fn a_second_writer_or_a_check_is_locked_out() {
         Err(ReplayError::Locked { .. })
     ));
     let err = check(&p).unwrap_err();
-    assert!(matches!(err, ReplayError::Locked { .. }), "{err}");
+    assert_matches!(err, ReplayError::Locked { .. });
     drop(r);
     assert!(check(&p).unwrap().is_clean());
 }

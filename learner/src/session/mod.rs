@@ -3,7 +3,7 @@
 //!
 //! - what a run is and where its files go: [`TrainSpec`] (with the DQN loop's
 //!   [`Monitor`]);
-//! - progress and time: [`Progress`] (the one-process loops; how it differs from the
+//! - progress and time: [`Counters`], [`Progress`] (the one-process loops; how it differs from the
 //!   pipeline learner's `LearnerProgress` is said there) and [`Timings`];
 //! - the run directory: its files ([`checkpoint_path`], [`replay_path`], [`demos_path`],
 //!   the training curve), the disk a run needs ([`DiskNeeds`]), the checkpoints' schema
@@ -22,7 +22,7 @@ mod spec;
 pub use episode::start_episode;
 pub use files::{check_checkpoint_fingerprint, mlp_checkpoint_bytes, prepare_run, write_curves};
 pub use files::{checkpoint_path, demos_path, replay_path, DiskNeeds};
-pub use progress::{Progress, Timings};
+pub use progress::{Counters, Progress, Timings};
 pub use resume::{load_qnetwork, CheckpointMeta};
 pub use resume::{meta_of, new_or_resumed, open_replay, open_ring, save, Resumed};
 pub use spec::{Monitor, TrainSpec};

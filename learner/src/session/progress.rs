@@ -2,18 +2,11 @@
 
 use serde::{Deserialize, Serialize};
 
-/// Progress of a one-process run, for bars and logs: PPO / A2C ([`crate::pg`]) report it to their callback.
-///
-/// Not merged with the pipeline learner's `hvacrl_pipeline::LearnerProgress`: this one
-/// counts the environment steps the loop itself took (`env_steps`) and is a small `Copy`
-/// value that is not serialised; `LearnerProgress` counts the transitions the learner consumed from its
-/// workers (`consumed`), adds the transport's, snapshots', timing and per-worker counters,
-/// and derives `Serialize` (and, holding the workers, is not `Copy`). `total`, `updates`,
-/// `episodes`, `last_episode_reward`, `epsilon`, `loss` and `mean_q` carry the same
-/// quantities in both (PPO / A2C report ε = 0 and a NaN mean Q).
-#[derive(Clone, Copy, Debug, Default)]
-pub struct Progress {
-    pub env_steps: u64,
+/// The training counters a one-process run ([`Progress`]) and the pipeline learner
+/// (`hvacrl_pipeline::LearnerProgress`, which flattens them into its JSON) both report.
+/// PPO / A2C report ε = 0 and a NaN mean Q.
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct Counters {
     pub total: u64,
     pub updates: u64,
     pub episodes: u64,
@@ -22,6 +15,34 @@ pub struct Progress {
     pub loss: f64,
     /// Mean Q(s, a) of the last update's batch (scaled units).
     pub mean_q: f64,
+}
+
+impl Counters {
+    /// A run of `total` steps with `updates` already done: no episode finished and no
+    /// loss or mean Q yet (NaN).
+    pub fn start(total: u64, updates: u64) -> Counters {
+        Counters {
+            total,
+            updates,
+            last_episode_reward: f64::NAN,
+            loss: f64::NAN,
+            mean_q: f64::NAN,
+            ..Counters::default()
+        }
+    }
+}
+
+/// Progress of a one-process run, for bars and logs: PPO / A2C ([`crate::pg`]) report it to their callback.
+///
+/// Beside the [`Counters`] it counts the environment steps the loop itself took
+/// (`env_steps`) and is a small `Copy` value that is not serialised; the pipeline
+/// learner's `hvacrl_pipeline::LearnerProgress` counts instead the transitions it consumed
+/// from its workers (`consumed`), adds the transport's, snapshots', timing and per-worker
+/// counters, and derives `Serialize`.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Progress {
+    pub env_steps: u64,
+    pub counters: Counters,
 }
 
 /// Where the time went, seconds.

@@ -7,6 +7,13 @@ use hvacrl_schema::Rng;
 use serde_json::Value;
 use std::time::{Duration, Instant};
 
+/// `assert!(matches!(…))` that shows `{value:?}` when it fails.
+macro_rules! assert_matches {
+    ($value:ident, $pattern:pat $(if $guard:expr)?) => {
+        assert!(matches!($value, $pattern $(if $guard)?), "{:?}", $value)
+    };
+}
+
 const EXAMPLE: &str = r#"{"analysis": "Zones 2 and 6 are occupied and warm.", "recommendations": {"FCU_1": [0], "FCU_2": [2, 3], "FCU_3": [0, 1], "FCU_4": [1, 2, 3], "FCU_5": [0], "FCU_6": [3], "FCU_7": [0, 1]}}"#;
 
 /// `{"recommendations": {"FCU_1": v1, ..., "FCU_7": v7}}`
@@ -369,10 +376,7 @@ fn parse_errors_are_typed_and_say_where() {
     // Truncated
     let src = r#"{"recommendations": {"FCU_1": [0"#;
     let e = err(src);
-    assert!(
-        matches!(e, Truncated { offset, .. } if offset == src.len()),
-        "{e:?}"
-    );
+    assert_matches!(e, Truncated { offset, .. } if offset == src.len());
     assert!(
         e.to_string().contains(&format!("byte {}", src.len())),
         "{e}"
@@ -411,7 +415,7 @@ fn parse_errors_are_typed_and_say_where() {
     );
     // Non-ASCII is named as the character.
     let e = err(&doc_one(1, "[é]"));
-    assert!(matches!(e, UnexpectedChar { found: 'é', .. }), "{e:?}");
+    assert_matches!(e, UnexpectedChar { found: 'é', .. });
 
     // InvalidUtf8
     let mut src = doc_one(1, "[0]")
@@ -572,31 +576,25 @@ fn parse_errors_are_typed_and_say_where() {
         }
     ));
     let e = err(&doc_one(1, "[99999999999999999999999]"));
-    assert!(
-        matches!(
-            e,
-            LevelOutOfRange {
-                level: i64::MAX,
-                ..
-            }
-        ),
-        "{e:?}"
+    assert_matches!(
+        e,
+        LevelOutOfRange {
+            level: i64::MAX,
+            ..
+        }
     );
     assert!(e.to_string().contains("or more"), "{e}");
     let e = parse_action_output(
         r#"{"actions": {"FCU_1": 0, "FCU_2": 0, "FCU_3": 0, "FCU_4": 0, "FCU_5": 7, "FCU_6": 0, "FCU_7": 0}}"#,
     )
     .unwrap_err();
-    assert!(
-        matches!(
-            e,
-            LevelOutOfRange {
-                fcu: 5,
-                level: 7,
-                ..
-            }
-        ),
-        "{e:?}"
+    assert_matches!(
+        e,
+        LevelOutOfRange {
+            fcu: 5,
+            level: 7,
+            ..
+        }
     );
 
     // LevelNotInteger
@@ -907,63 +905,51 @@ fn parse_fails_fast_on_hostile_input() {
         TooLong { part: "input", .. }
     ));
     let e = fast("[ big", &|| err_bytes(opens.as_bytes(), &big));
-    assert!(
-        matches!(
-            e,
-            UnexpectedChar {
-                offset: 0,
-                found: '[',
-                ..
-            }
-        ),
-        "{e:?}"
+    assert_matches!(
+        e,
+        UnexpectedChar {
+            offset: 0,
+            found: '[',
+            ..
+        }
     );
     let src = format!("{{\"recommendations\": {{\"FCU_1\": {opens}");
     let e = fast("nested lists", &|| err_bytes(src.as_bytes(), &big));
-    assert!(
-        matches!(
-            e,
-            UnexpectedChar {
-                offset: 31,
-                found: '[',
-                ..
-            }
-        ),
-        "{e:?}"
+    assert_matches!(
+        e,
+        UnexpectedChar {
+            offset: 31,
+            found: '[',
+            ..
+        }
     );
     // Deeply nested objects, as a key's value, as the analysis, as the whole document.
     let src = "{\"a\": ".repeat(MB / 6);
     let e = fast("nested objects", &|| err_bytes(src.as_bytes(), &big));
-    assert!(matches!(e, UnknownKey { offset: 1, .. }), "{e:?}");
+    assert_matches!(e, UnknownKey { offset: 1, .. });
     let src = "{\"analysis\": ".repeat(MB / 13);
     let e = fast("nested analysis", &|| err_bytes(src.as_bytes(), &big));
-    assert!(
-        matches!(
-            e,
-            UnexpectedChar {
-                offset: 13,
-                found: '{',
-                ..
-            }
-        ),
-        "{e:?}"
+    assert_matches!(
+        e,
+        UnexpectedChar {
+            offset: 13,
+            found: '{',
+            ..
+        }
     );
     let src = "{".repeat(MB);
     let e = fast("braces", &|| err_bytes(src.as_bytes(), &big));
-    assert!(matches!(e, UnexpectedChar { offset: 1, .. }), "{e:?}");
+    assert_matches!(e, UnexpectedChar { offset: 1, .. });
     // A 1 MB string: stops at the analysis cap; accepted when the cap allows it.
     let text = "x".repeat(MB);
     let src = render_mask_output(Mask::FULL, Some(&text));
     let e = fast("1 MB string", &|| err_bytes(src.as_bytes(), &big));
-    assert!(
-        matches!(
-            e,
-            TooLong {
-                part: "analysis",
-                ..
-            }
-        ),
-        "{e:?}"
+    assert_matches!(
+        e,
+        TooLong {
+            part: "analysis",
+            ..
+        }
     );
     let huge = ParseLimits {
         max_input_bytes: 4 * MB,
@@ -976,60 +962,45 @@ fn parse_fails_fast_on_hostile_input() {
     // An unterminated 1 MB string of escapes.
     let src = format!("{{\"analysis\": \"{}", "\\n".repeat(MB / 2));
     let e = fast("escapes", &|| err_bytes(src.as_bytes(), &big));
-    assert!(
-        matches!(
-            e,
-            TooLong {
-                part: "analysis",
-                ..
-            }
-        ),
-        "{e:?}"
+    assert_matches!(
+        e,
+        TooLong {
+            part: "analysis",
+            ..
+        }
     );
     let e = fast("escapes uncapped", &|| err_bytes(src.as_bytes(), &huge));
-    assert!(matches!(e, Truncated { .. }), "{e:?}");
+    assert_matches!(e, Truncated { .. });
     // 1 MB of whitespace.
     let src = " ".repeat(MB);
     let e = fast("whitespace", &|| err_bytes(src.as_bytes(), &big));
-    assert!(
-        matches!(e, Truncated { offset, .. } if offset == MB),
-        "{e:?}"
-    );
+    assert_matches!(e, Truncated { offset, .. } if offset == MB);
     // Numbers with 10,000 digits: no overflow, one pass.
     let digits = "7".repeat(10_000);
     let e = fast("digits", &|| err(&doc_one(1, &format!("[{digits}]"))));
-    assert!(
-        matches!(
-            e,
-            LevelOutOfRange {
-                level: i64::MAX,
-                fcu: 1,
-                ..
-            }
-        ),
-        "{e:?}"
+    assert_matches!(
+        e,
+        LevelOutOfRange {
+            level: i64::MAX,
+            fcu: 1,
+            ..
+        }
     );
     let e = fast("neg digits", &|| err(&doc_one(1, &format!("[-{digits}]"))));
-    assert!(
-        matches!(e, LevelOutOfRange { level, .. } if level == -i64::MAX),
-        "{e:?}"
-    );
+    assert_matches!(e, LevelOutOfRange { level, .. } if level == -i64::MAX);
     let zeros = "0".repeat(10_000);
     let e = fast("zeros", &|| err(&doc_one(1, &format!("[{zeros}]"))));
-    assert!(matches!(e, LevelNotInteger { .. }), "{e:?}");
+    assert_matches!(e, LevelNotInteger { .. });
     let e = fast("fraction", &|| err(&doc_one(1, &format!("[1.{digits}]"))));
-    assert!(matches!(e, LevelNotInteger { .. }), "{e:?}");
+    assert_matches!(e, LevelNotInteger { .. });
     let src = r#"{"actions": {"FCU_1": "#.to_owned() + &digits;
     let e = parse_action_output(&src).unwrap_err();
-    assert!(
-        matches!(
-            e,
-            LevelOutOfRange {
-                level: i64::MAX,
-                ..
-            }
-        ),
-        "{e:?}"
+    assert_matches!(
+        e,
+        LevelOutOfRange {
+            level: i64::MAX,
+            ..
+        }
     );
     // A lone surrogate.
     let e = err(r#"{"analysis": "\uD800"}"#);

@@ -603,28 +603,31 @@ fn train_split(
                         "{} seed {seed}: step {}/{}  updates {}  last day reward {:.0}",
                         algo.name(),
                         p.env_steps,
-                        p.total,
-                        p.updates,
-                        p.last_episode_reward
+                        p.counters.total,
+                        p.counters.updates,
+                        p.counters.last_episode_reward
                     ));
-                    next_line = p.env_steps + (p.total / 10).max(1);
+                    next_line = p.env_steps + (p.counters.total / 10).max(1);
                 } else if p.env_steps >= next_line {
                     bar.status(&format!(
                         "{} seed {seed}: step {}/{}  eps {:.2}  updates {}  last day reward {:.0}  mean Q {:.1}",
                         algo.name(),
                         p.env_steps,
-                        p.total,
-                        p.epsilon,
-                        p.updates,
-                        p.last_episode_reward,
-                        p.mean_q
+                        p.counters.total,
+                        p.counters.epsilon,
+                        p.counters.updates,
+                        p.counters.last_episode_reward,
+                        p.counters.mean_q
                     ));
-                    next_line = p.env_steps + (p.total / 10).max(1);
+                    next_line = p.env_steps + (p.counters.total / 10).max(1);
                 }
                 bar.set(p.env_steps);
                 bar.message(format!(
                     "eps {:.2}  updates {}  last day reward {:.0}  loss {:.3}",
-                    p.epsilon, p.updates, p.last_episode_reward, p.loss
+                    p.counters.epsilon,
+                    p.counters.updates,
+                    p.counters.last_episode_reward,
+                    p.counters.loss
                 ));
             };
             let what = || format!("training {} (seed {seed})", algo.name());

@@ -338,6 +338,19 @@ mod tests {
     use super::*;
 
     #[test]
+    fn learner_progress_json_keeps_its_flat_keys() {
+        let json = serde_json::to_string(&LearnerProgress::default()).expect("serialises");
+        assert!(
+            json.starts_with(
+                "{\"consumed\":0,\"total\":0,\"updates\":0,\"episodes\":0,\
+                 \"last_episode_reward\":0.0,\"epsilon\":0.0,\"loss\":0.0,\"mean_q\":0.0,\
+                 \"batches\":0,"
+            ),
+            "{json}"
+        );
+    }
+
+    #[test]
     fn flags_replace_the_config_endpoints() {
         let mut cfg = Config::defaults();
         cfg.tunnel.connect = vec!["tcp/10.0.0.1:7447".into()];

@@ -104,7 +104,7 @@ impl Monitor {
         // Rates over the last ~5 s: the learner takes transitions in rounds (all that is
         // queued, then the updates they owe), so a shorter window would flicker to 0.
         let now = Instant::now();
-        self.window.push_back((now, p.consumed, p.updates));
+        self.window.push_back((now, p.consumed, p.counters.updates));
         while self
             .window
             .front()
@@ -117,7 +117,7 @@ impl Monitor {
             if dt > 0.2 {
                 self.rates = (
                     p.consumed.saturating_sub(c0) as f64 / dt,
-                    p.updates.saturating_sub(u0) as f64 / dt,
+                    p.counters.updates.saturating_sub(u0) as f64 / dt,
                 );
             }
         }
@@ -133,8 +133,8 @@ impl Monitor {
         } else {
             0.0
         };
-        self.bar.set(p.consumed.min(p.total));
-        if self.last_line.elapsed() < Duration::from_secs(1) && p.consumed < p.total {
+        self.bar.set(p.consumed.min(p.counters.total));
+        if self.last_line.elapsed() < Duration::from_secs(1) && p.consumed < p.counters.total {
             return;
         }
         self.last_line = now;
@@ -144,7 +144,7 @@ impl Monitor {
             "{:.0} tr/s  {:.0} upd/s  day reward {:.0}  cache {:.0}%  fallbacks {}  labels {}  bad {}  refused {}  cpu {}",
             self.rates.0,
             self.rates.1,
-            p.last_episode_reward,
+            p.counters.last_episode_reward,
             100.0 * hit_rate,
             fb,
             p.labels,
@@ -155,11 +155,11 @@ impl Monitor {
         self.bar.status(&format!(
                 "step {}/{}  {:.0} tr/s  {:.0} upd/s  updates {}  day reward {:.0}  cache {:.0}%  fallbacks {}  lost {}  refused batches {}  labels {}  bad labels {}  cpu {}",
                 p.consumed,
-                p.total,
+                p.counters.total,
                 self.rates.0,
                 self.rates.1,
-                p.updates,
-                p.last_episode_reward,
+                p.counters.updates,
+                p.counters.last_episode_reward,
                 100.0 * hit_rate,
                 fb,
                 p.lost_batches,
@@ -171,15 +171,15 @@ impl Monitor {
         let line = ProgressLine {
             elapsed_s: p.elapsed_s,
             transitions: p.consumed,
-            total: p.total,
+            total: p.counters.total,
             transitions_per_s: self.rates.0,
-            updates: p.updates,
+            updates: p.counters.updates,
             updates_per_s: self.rates.1,
             replay_ratio: p.replay_ratio,
-            episodes: p.episodes,
-            last_episode_reward: p.last_episode_reward,
-            epsilon: p.epsilon,
-            loss: p.loss,
+            episodes: p.counters.episodes,
+            last_episode_reward: p.counters.last_episode_reward,
+            epsilon: p.counters.epsilon,
+            loss: p.counters.loss,
             mask_cache_hit_rate: hit_rate,
             mask_fallbacks: fb,
             lost_batches: p.lost_batches,
