@@ -267,7 +267,7 @@ impl MaskResponse {
 }
 
 /// Header of a policy (Q-network weights) snapshot; the weights follow as a byte payload
-/// (see `hvacrl_learner::pipeline::snapshot` for their layout).
+/// (see `hvacrl_pipeline::snapshot` for their layout).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, ZeroCopySend)]
 #[type_name("hvacrl::PolicyHeader")]
 #[repr(C)]

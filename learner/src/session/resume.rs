@@ -17,8 +17,8 @@ use crate::error::LearnError;
 use crate::replay::ReplayFile;
 use crate::results::CurvePoint;
 
-/// The log target of this module's lines: the module they were written in before the run
-/// bookkeeping moved out of [`crate::train`], so log output and `RUST_LOG` filters are
+/// The log target of this module's lines: the module they were first written in
+/// (`hvacrl_learner::train`, since gone), so log output and `HVACRL_LOG` filters are
 /// unchanged.
 const LOG_TARGET: &str = "hvacrl_learner::train";
 
