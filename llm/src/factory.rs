@@ -154,37 +154,28 @@ where
     E: From<FactoryError>,
 {
     let ms = &cfg.mask_service;
-    Ok(match ms.source {
-        MaskSourceName::Knn => BuiltSource {
-            source: Arc::new(knn()?),
-            name: MaskSourceName::Knn,
-            cache: None,
-        },
-        MaskSourceName::Llm => BuiltSource {
-            source: Arc::new(lm.build(cfg, Task::Mask)?.lm),
-            name: MaskSourceName::Llm,
-            cache: None,
-        },
+    let (source, cache): (Arc<dyn MaskSource>, _) = match ms.source {
+        MaskSourceName::Knn => (Arc::new(knn()?), None),
+        MaskSourceName::Llm => (Arc::new(lm.build(cfg, Task::Mask)?.lm), None),
         MaskSourceName::CacheLlm => {
             let model: Arc<dyn MaskSource> = Arc::new(lm.build(cfg, Task::Mask)?.lm);
             let cache =
                 open_cache(cfg, cache_file, model.model_version()).map_err(FactoryError::from)?;
-            BuiltSource {
-                source: Arc::new(CachedSource::new(model, cache.clone())),
-                name: MaskSourceName::CacheLlm,
-                cache: Some(cache),
-            }
+            (
+                Arc::new(CachedSource::new(model, cache.clone())),
+                Some(cache),
+            )
         }
-        MaskSourceName::Full => BuiltSource {
-            source: Arc::new(FullSource),
-            name: MaskSourceName::Full,
-            cache: None,
-        },
-        MaskSourceName::Fixed => BuiltSource {
-            source: Arc::new(fixed_source(cfg).map_err(FactoryError::from)?),
-            name: MaskSourceName::Fixed,
-            cache: None,
-        },
+        MaskSourceName::Full => (Arc::new(FullSource), None),
+        MaskSourceName::Fixed => (
+            Arc::new(fixed_source(cfg).map_err(FactoryError::from)?),
+            None,
+        ),
+    };
+    Ok(BuiltSource {
+        source,
+        name: ms.source,
+        cache,
     })
 }
 

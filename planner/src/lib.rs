@@ -163,7 +163,7 @@ impl PlanSettings {
 #[derive(Clone, Debug)]
 pub struct MpcSpec {
     /// Its name in tables ("mpc-oracle", "masked-mpc-forecast", ...).
-    pub name: String,
+    pub name: &'static str,
     /// Plans inside the mask.
     pub masked: bool,
     /// Which steps of its plan a masked controller holds to the mask.
@@ -189,7 +189,7 @@ impl MpcSpec {
         };
         let observed = controller.observed();
         Ok(MpcSpec {
-            name: controller.name().to_string(),
+            name: controller.name(),
             masked: controller.masked(),
             mask_scope: cfg.mpc.mask_scope,
             knowledge,
@@ -416,7 +416,7 @@ fn nearest(allowed: &[u8], level: u8) -> u8 {
 
 impl Controller for Mpc {
     fn name(&self) -> &str {
-        &self.spec.name
+        self.spec.name
     }
 
     fn masked(&self) -> bool {

@@ -48,15 +48,6 @@ pub const SCORE_CEILING: &str = "mpc-oracle";
 /// counted.
 pub const MIN_SCORE_GAP_SHARE: f64 = 0.1;
 
-/// The model-predictive controllers: neither learners nor baselines, the ceiling.
-pub const MPC: [&str; 5] = [
-    MpcController::MpcOracle.name(),
-    MpcController::MaskedMpcOracle.name(),
-    MpcController::MpcForecast.name(),
-    MpcController::MaskedMpcForecast.name(),
-    MpcController::MpcForecastObserved.name(),
-];
-
 /// The controllers that do not learn: the bars a learner is measured against.
 pub const BASELINES: [&str; 8] = [
     "tuned-rule",
@@ -259,7 +250,9 @@ pub fn normalised_scores(episodes: &[EvalEpisode]) -> BTreeMap<String, Score> {
     gaps.sort_by(f64::total_cmp);
     let min_gap = (MIN_SCORE_GAP_SHARE * gaps[gaps.len() / 2]).max(1.0);
     for algo in algo_order(episodes.iter().map(|e| e.algo.as_str())) {
-        let learned = !BASELINES.contains(&algo.as_str()) && !MPC.contains(&algo.as_str());
+        // The model-predictive controllers are neither learners nor baselines: the ceiling.
+        let learned =
+            !BASELINES.contains(&algo.as_str()) && MpcController::from_name(&algo).is_none();
         let mut scored: Vec<((u32, u64), f64)> = Vec::new();
         let mut skipped: BTreeSet<Start<'_>> = BTreeSet::new();
         let mut unpaired = 0;
