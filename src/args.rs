@@ -3,10 +3,28 @@
 use std::path::PathBuf;
 
 use clap::{Args, ValueEnum};
-use hvacrl_config::{Config, PromptTemplateName};
+use hvacrl_config::{Config, MaskSourceName, PromptTemplateName};
 use hvacrl_llm::factory::ModelChoice;
 use hvacrl_run::launch::{LayoutRequest, TunnelRequest};
 use hvacrl_tunnel::TunnelSpec;
+
+/// A mask source's name on the command line (`--mask-source`, `mask-service --source`).
+pub fn mask_source(s: &str) -> Result<MaskSourceName, String> {
+    MaskSourceName::from_name(s).ok_or_else(|| {
+        let names: Vec<&str> = MaskSourceName::ALL.iter().map(|n| n.name()).collect();
+        format!("{s:?} is no mask source: expected one of {}", names.join(", "))
+    })
+}
+
+/// What labels the states with their feasible sets (`labels build --from`,
+/// `llm finetune --labels`).
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum LabelFrom {
+    /// The levels the operators applied in the k nearest recorded states.
+    Knn,
+    /// The levels within `[planner_labels] margin` of the planner's plan.
+    Planner,
+}
 
 /// A prompt template on the command line.
 #[derive(Clone, Copy, Debug, ValueEnum)]

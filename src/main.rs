@@ -33,6 +33,10 @@ struct Cli {
     /// fan-power reward) or "none"; overrides `[task] preset` of the config file.
     #[arg(long, global = true, value_name = "NAME")]
     task_preset: Option<String>,
+    /// Mask source of every command (`knn`, `planner`, `llm`, `cache+llm`, `full`,
+    /// `fixed`); overrides `[mask_service] source`.
+    #[arg(long, global = true, value_name = "NAME", value_parser = args::mask_source)]
+    mask_source: Option<hvacrl_config::MaskSourceName>,
     #[command(subcommand)]
     command: Command,
 }
@@ -117,7 +121,8 @@ fn main() -> ExitCode {
             .with(hvacrl_tunnel::refusal_layer())
             .init();
     }
-    let ctx = context::Context::new(cli.config, cli.data, cli.task_preset);
+    let ctx = context::Context::new(cli.config, cli.data, cli.task_preset)
+        .with_mask_source(cli.mask_source);
     let result = match cli.command {
         Command::Train(a) => commands::train::train(&ctx, a),
         Command::Eval(a) => commands::train::eval(&ctx, a),

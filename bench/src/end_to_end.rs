@@ -109,7 +109,8 @@ pub fn end_to_end(
                     Some(cfg_file.clone()),
                     ctx.data_dir().map(|p| p.to_path_buf()),
                     ctx.task().map(str::to_string),
-                );
+                )
+                .with_mask_source(ctx.mask_source());
                 let job = hvacrl_run::launch::Job {
                     ctx: &child_ctx,
                     cfg: &run_cfg,

@@ -73,6 +73,7 @@ pub struct Config {
     pub episodes: EpisodesConfig,
     pub calibration: CalibrationConfig,
     pub labels: LabelsConfig,
+    pub planner_labels: PlannerLabelsConfig,
     pub tuned_rule: TunedRuleConfig,
     pub llm: LlmConfig,
     pub mask_service: MaskServiceConfig,
@@ -374,6 +375,55 @@ pub struct LabelsConfig {
     pub dilate_down: u32,
 }
 
+/// Feasible sets from the planner (`hvacrl labels build --from planner`, mask source
+/// `planner`): the planner acts on the training days, and at each state a level of an FCU
+/// is feasible when setting that FCU to it for the plan's first block costs at most
+/// `margin` of the plan's reward over the horizon; a new state's set for an FCU is taken
+/// from the `k` labelled states nearest in that FCU's zone.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlannerLabelsConfig {
+    /// The planner whose choices label the states (an unmasked one).
+    pub planner: MpcController,
+    /// Reward over the horizon a level may cost against the planner's plan and stay in.
+    pub margin: f64,
+    /// Episodes per training day, each from its own start temperatures.
+    pub starts: u32,
+    /// Share of steps on which the labelling episodes take a uniformly random action
+    /// instead of the planner's (the states a learner visits off the planner's path).
+    pub explore: f64,
+    /// Nearest labelled states a new state's set is drawn from.
+    pub k: u32,
+    /// A level is kept when it is feasible in at least this share of the neighbours
+    /// (0: in at least one).
+    pub tau: f64,
+    /// Which states are near: in the whole state, or in each FCU's own zone.
+    pub search: PlannerSearch,
+    /// Distance weights of the neighbour search (standardised features: the zones'
+    /// temperatures, occupancies and previous levels, the outdoor temperature, the time
+    /// of day).
+    pub weight_zone_temp: f64,
+    pub weight_occupancy: f64,
+    pub weight_outdoor_temp: f64,
+    pub weight_prev_level: f64,
+    pub weight_time: f64,
+    /// A planner label file (`planner-labels.jsonl` of `labels build --from planner`) the
+    /// `planner` source reads; empty: label the training days at start.
+    pub file: String,
+}
+
+named_enum! {
+    /// How the `planner` source finds a new state's labelled neighbours
+    /// (`[planner_labels] search`).
+    pub enum PlannerSearch {
+        /// The k states nearest over every zone's features: one search, every FCU's set
+        /// from the same neighbours.
+        State = "state",
+        /// Per FCU, the k states nearest over its own zone's features.
+        Zone = "zone",
+    }
+}
+
 /// The tuned rule baseline: a thermostat family searched on the training days.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -450,6 +500,8 @@ named_enum! {
         CacheLlm = "cache+llm",
         Full = "full",
         Fixed = "fixed",
+        /// kNN over the planner's feasible sets on the training days (`[planner_labels]`).
+        Planner = "planner",
     }
 }
 

@@ -456,6 +456,36 @@ impl Config {
             return fail("calibration.fitted_file", "\"\"", "a file name");
         }
 
+        let p = &self.planner_labels;
+        if p.planner.masked() {
+            return fail(
+                "planner_labels.planner",
+                p.planner.name(),
+                "an unmasked planner (mpc-oracle, mpc-forecast, ...): its labels make the masks",
+            );
+        }
+        non_negative("planner_labels.margin", p.margin)?;
+        int_within("planner_labels.starts", p.starts as u64, 1, 1000)?;
+        within("planner_labels.explore", p.explore, 0.0, 1.0)?;
+        int_within("planner_labels.k", p.k as u64, 1, 100_000)?;
+        within("planner_labels.tau", p.tau, 0.0, 1.0)?;
+        for (k, v) in [
+            ("planner_labels.weight_zone_temp", p.weight_zone_temp),
+            ("planner_labels.weight_occupancy", p.weight_occupancy),
+            ("planner_labels.weight_outdoor_temp", p.weight_outdoor_temp),
+            ("planner_labels.weight_prev_level", p.weight_prev_level),
+            ("planner_labels.weight_time", p.weight_time),
+        ] {
+            non_negative(k, v)?;
+        }
+        if p.weight_zone_temp + p.weight_occupancy + p.weight_outdoor_temp + p.weight_prev_level + p.weight_time == 0.0 {
+            return fail(
+                "planner_labels.weight_zone_temp",
+                0.0,
+                "at least one planner_labels.weight_* above 0 (the distance needs a feature)",
+            );
+        }
+
         let l = &self.labels;
         int_within("labels.k", l.k as u64, 1, 100_000)?;
         int_within("labels.dilate_up", l.dilate_up as u64, 0, 3)?;

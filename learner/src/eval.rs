@@ -61,6 +61,7 @@ pub fn run_episode_on(
     let masked = ctl.masked();
     let (mut source_share_sum, mut q0, mut discounted, mut discount) = (0.0, None, 0.0, 1.0);
     let mut decision_s = 0.0;
+    let mut inside = 0usize;
     for k in 0..env.steps_per_episode() {
         let source_mask = source.mask(&obs)?;
         let mask = if masked { source_mask } else { Mask::FULL };
@@ -73,6 +74,7 @@ pub fn run_episode_on(
         if k == 0 {
             q0 = ctl.q_value(&obs, action);
         }
+        inside += usize::from(source_mask.contains(action));
         let out = env.step(action)?;
         summary.add(&out, hours);
         discounted += discount * out.reward;
@@ -119,6 +121,7 @@ pub fn run_episode_on(
         q0,
         discounted_return: discounted,
         decision_ms: Some(1000.0 * decision_s / summary.steps.max(1) as f64),
+        in_source_mask: Some(inside as f64 / summary.steps.max(1) as f64),
     };
     Ok((ep, traces))
 }

@@ -81,6 +81,11 @@ pub struct EvalEpisode {
     /// per core; `None` in results written before it was measured).
     #[serde(default)]
     pub decision_ms: Option<f64>,
+    /// Share of the steps whose action lies inside the mask source's mask of the state
+    /// (for `mpc-oracle`: the source's coverage of the ceiling's actions; `None` in
+    /// results written before it was measured).
+    #[serde(default)]
+    pub in_source_mask: Option<f64>,
 }
 
 fn one() -> f64 {
@@ -370,6 +375,7 @@ mod tests {
                 q0: Some(-40.5),
                 discounted_return: -39.0,
                 decision_ms: Some(0.25),
+                in_source_mask: None,
             }],
             curves: vec![CurvePoint {
                 algo: "dqn".into(),

@@ -11,8 +11,11 @@ use std::path::Path;
 use hvacrl_config::Config;
 use hvacrl_mask::dataset::DatasetReport;
 use hvacrl_mask::export::{
-    build_labels, io, split_days, DaySplit, ExportError, LabelFile, LabelledSample, Split,
+    build_labels, io, split_days, validation_days, DaySplit, ExportError, LabelFile,
+    LabelledSample, Split,
 };
+use hvacrl_mask::planner_labels::{PlannerLabels, PlannerSource};
+use hvacrl_schema::Mask;
 use hvacrl_mask::knn::{label_stats, LabelStats};
 use hvacrl_schema::layout::OBS_DIM;
 use hvacrl_schema::schema_fingerprint;
@@ -97,38 +100,8 @@ pub fn write_dataset(
     for (p, w) in &mut files {
         w.flush().map_err(io(p))?;
     }
-    let info = serde_json::json!({
-        "hvacrl_train": {"file_name": "train.jsonl", "columns": {"prompt": "instruction", "query": "input", "response": "output"}},
-        "hvacrl_val": {"file_name": "val.jsonl", "columns": {"prompt": "instruction", "query": "input", "response": "output"}},
-        "hvacrl_test": {"file_name": "test.jsonl", "columns": {"prompt": "instruction", "query": "input", "response": "output"}},
-    });
-    let p = out.join("dataset_info.json");
-    std::fs::write(&p, serde_json::to_string_pretty(&info).unwrap_or_default()).map_err(io(&p))?;
-    // Which template the rows follow, and the LLaMA-Factory template that rebuilds its
-    // prompts from them, so a model fine-tuned on them is prompted alike at run time.
-    let meta = serde_json::json!({
-        "template": template.name.name(),
-        "window_steps": template.steps,
-        "llamafactory_template": template.llamafactory_template(),
-        "note": match template.llamafactory_template() {
-            Some(t) => format!("fine-tune with LLaMA-Factory's `template: {t}`; decode with `--template {}`", template.name.name()),
-            None => "the compact template is the embedded model's (BOS, header, window, `=>`, answer, EOS); no LLaMA-Factory template reproduces it: export with `--template paper` for LLaMA-Factory".to_string(),
-        },
-    });
-    let p = out.join("template.json");
-    std::fs::write(&p, serde_json::to_string_pretty(&meta).unwrap_or_default()).map_err(io(&p))?;
-    let p = out.join("labels.bin");
-    let file = LabelFile {
-        schema_fingerprint: schema_fingerprint(),
-        samples,
-    };
-    let bytes = bincode::serde::encode_to_vec(&file, bincode::config::standard()).map_err(|e| {
-        ExportError::Encode {
-            path: p.display().to_string(),
-            message: e.to_string(),
-        }
-    })?;
-    std::fs::write(&p, bytes).map_err(io(&p))?;
+    write_meta(out, &template)?;
+    write_label_file(out, samples)?;
     let names = |v: &[Date]| v.iter().map(|d| d.to_string()).collect::<Vec<_>>();
     Ok(LabelsReport {
         train_samples: counts[0],
@@ -142,6 +115,159 @@ pub fn write_dataset(
         template: template.name.name().to_string(),
         stats: label_stats(&data, &labels),
         dataset: data.report,
+    })
+}
+
+/// `dataset_info.json` (LLaMA-Factory's) and `template.json`: which template the rows
+/// follow, and the LLaMA-Factory template that rebuilds its prompts from them, so a model
+/// fine-tuned on them is prompted alike at run time.
+fn write_meta(out: &Path, template: &Template) -> Result<(), ExportError> {
+    let info = serde_json::json!({
+        "hvacrl_train": {"file_name": "train.jsonl", "columns": {"prompt": "instruction", "query": "input", "response": "output"}},
+        "hvacrl_val": {"file_name": "val.jsonl", "columns": {"prompt": "instruction", "query": "input", "response": "output"}},
+        "hvacrl_test": {"file_name": "test.jsonl", "columns": {"prompt": "instruction", "query": "input", "response": "output"}},
+    });
+    let p = out.join("dataset_info.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&info).unwrap_or_default()).map_err(io(&p))?;
+    let meta = serde_json::json!({
+        "template": template.name.name(),
+        "window_steps": template.steps,
+        "llamafactory_template": template.llamafactory_template(),
+        "note": match template.llamafactory_template() {
+            Some(t) => format!("fine-tune with LLaMA-Factory's `template: {t}`; decode with `--template {}`", template.name.name()),
+            None => "the compact template is the embedded model's (BOS, header, window, `=>`, answer, EOS); no LLaMA-Factory template reproduces it: export with `--template paper` for LLaMA-Factory".to_string(),
+        },
+    });
+    let p = out.join("template.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&meta).unwrap_or_default()).map_err(io(&p))
+}
+
+/// `labels.bin`: the samples with the schema fingerprint.
+fn write_label_file(out: &Path, samples: Vec<LabelledSample>) -> Result<(), ExportError> {
+    let p = out.join("labels.bin");
+    let file = LabelFile {
+        schema_fingerprint: schema_fingerprint(),
+        samples,
+    };
+    let bytes = bincode::serde::encode_to_vec(&file, bincode::config::standard()).map_err(|e| {
+        ExportError::Encode {
+            path: p.display().to_string(),
+            message: e.to_string(),
+        }
+    })?;
+    std::fs::write(&p, bytes).map_err(io(&p))
+}
+
+/// The planner source's leave-one-out masks of `labels`' states (the fine-tuning targets).
+pub fn planner_targets(labels: &PlannerLabels, cfg: &Config) -> Vec<Mask> {
+    PlannerSource::new(labels, cfg).leave_one_out(labels)
+}
+
+/// What `labels build --from planner` reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct PlannerLabelsReport {
+    pub train_samples: usize,
+    pub val_samples: usize,
+    pub train_days: Vec<String>,
+    pub val_days: Vec<String>,
+    pub margin: f64,
+    pub planner: String,
+    pub template: String,
+    /// Mean allowed levels per FCU of the targets.
+    pub mean_set_size: [f64; 7],
+    /// The targets' joint share: mean, max, min.
+    pub mean_remaining_share: f64,
+    pub max_remaining_share: f64,
+    pub min_remaining_share: f64,
+}
+
+/// The fine-tuning dataset of planner labels, in the layout of [`write_dataset`]
+/// (`train.jsonl`, `val.jsonl` and an empty `test.jsonl`: the labels hold training days
+/// only; `dataset_info.json`, `template.json`, `labels.bin`), the validation days by the
+/// rule every command shares. Each state's target is what the `planner` source answers
+/// it from its nearest other states ([`PlannerSource::leave_one_out`], at
+/// `[planner_labels] margin`, `k`, `tau`), as the kNN dataset's targets are. The label
+/// file itself is written beside them by the caller.
+pub fn write_planner_dataset(
+    labels: &PlannerLabels,
+    cfg: &Config,
+    out: &Path,
+) -> Result<PlannerLabelsReport, ExportError> {
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let margin = cfg.planner_labels.margin;
+    let masks = planner_targets(labels, cfg);
+    let val_days = validation_days(labels.header.days.clone(), cfg.llm.validation_share);
+    let template = Template::new(cfg.llm.template, Task::Mask, cfg.llm.prompt_steps as usize);
+    let instr = template.instruction();
+    let mut files = Vec::new();
+    for name in ["train.jsonl", "val.jsonl", "test.jsonl"] {
+        let p = out.join(name);
+        let f = std::fs::File::create(&p).map_err(io(&p))?;
+        files.push((p, std::io::BufWriter::new(f)));
+    }
+    let mut counts = [0usize; 2];
+    let mut samples = Vec::with_capacity(labels.states.len());
+    let mut sizes = [0f64; 7];
+    let (mut sum, mut max, mut min) = (0f64, 0f64, 1f64);
+    for (s, &mask) in labels.states.iter().zip(&masks) {
+        let window = s.obs();
+        let split = if val_days.contains(&s.date) {
+            Split::Val
+        } else {
+            Split::Train
+        };
+        let idx = split as usize;
+        let action = hvacrl_schema::JointAction::from_levels(s.action)
+            .map_err(|e| ExportError::Invalid(format!("{} step {}: {e}", s.date, s.step)))?;
+        let row = serde_json::json!({
+            "instruction": instr,
+            "input": template.input(&window),
+            "output": template.answer(&window, mask, action, true),
+        });
+        let (p, w) = &mut files[idx];
+        writeln!(w, "{row}").map_err(io(p))?;
+        counts[idx] += 1;
+        for (z, size) in sizes.iter_mut().enumerate() {
+            *size += mask.zone_set(z).count_ones() as f64;
+        }
+        let share = mask.remaining_share();
+        sum += share;
+        max = max.max(share);
+        min = min.min(share);
+        samples.push(LabelledSample {
+            date: s.date.clone(),
+            step: s.step,
+            split,
+            window: window.to_vec(),
+            mask: mask.bits(),
+            action: s.action.map(Some),
+        });
+    }
+    for (p, w) in &mut files {
+        w.flush().map_err(io(p))?;
+    }
+    write_meta(out, &template)?;
+    write_label_file(out, samples)?;
+    let n = labels.states.len().max(1) as f64;
+    let train_days = labels
+        .header
+        .days
+        .iter()
+        .filter(|d| !val_days.contains(d))
+        .cloned()
+        .collect();
+    Ok(PlannerLabelsReport {
+        train_samples: counts[0],
+        val_samples: counts[1],
+        train_days,
+        val_days,
+        margin,
+        planner: labels.header.planner.name().to_string(),
+        template: template.name.name().to_string(),
+        mean_set_size: sizes.map(|x| x / n),
+        mean_remaining_share: sum / n,
+        max_remaining_share: max,
+        min_remaining_share: if labels.states.is_empty() { 0.0 } else { min },
     })
 }
 

@@ -17,6 +17,7 @@ use hvacrl_mask::dataset::Dataset;
 use hvacrl_mask::export::ExportError;
 use hvacrl_mask::factory::{fixed_source, open_cache, split_dataset};
 use hvacrl_mask::knn::KnnIndex;
+use hvacrl_mask::planner_labels::PlannerSource;
 use hvacrl_mask::source::{FullSource, KnnSource, MaskSource};
 use hvacrl_schema::SchemaError;
 use hvacrl_sim::episode::DayLibrary;
@@ -119,6 +120,9 @@ pub enum FactoryError {
     /// `[mask_service] fixed_zone_sets` is not a valid mask.
     #[error(transparent)]
     Mask(#[from] SchemaError),
+    /// The planner's labels could not be made or read.
+    #[error(transparent)]
+    PlannerLabels(#[from] hvacrl_mask::planner_labels::PlannerLabelError),
 }
 
 /// Result of the factory's functions.
@@ -142,11 +146,13 @@ pub struct BuiltSource {
     pub cache: Option<Arc<MaskCache>>,
 }
 
-/// The source `[mask_service] source` names (`knn` is built over the training days by
-/// `knn`); the language model is the one `lm` and `[llm]` name.
+/// The source `[mask_service] source` names (`knn` and `planner` are built over the
+/// training days by `knn` and `planner`); the language model is the one `lm` and `[llm]`
+/// name.
 pub fn build_source<E>(
     cfg: &Config,
     knn: impl FnOnce() -> std::result::Result<KnnSource, E>,
+    planner: impl FnOnce() -> std::result::Result<PlannerSource, E>,
     cache_file: Option<&Path>,
     lm: &ModelChoice,
 ) -> std::result::Result<BuiltSource, E>
@@ -166,6 +172,7 @@ where
                 Some(cache),
             )
         }
+        MaskSourceName::Planner => (Arc::new(planner()?), None),
         MaskSourceName::Full => (Arc::new(FullSource), None),
         MaskSourceName::Fixed => (
             Arc::new(fixed_source(cfg).map_err(FactoryError::from)?),
@@ -524,6 +531,41 @@ impl LlmData {
         })
     }
 
+    /// The training and validation states replaced by the planner's labelled states of
+    /// the training days (`[planner_labels]`: its file, else labelled now), each with the
+    /// mask the `planner` source answers it from its nearest other states and the
+    /// planner's action; validation by day under the same rule. The held-out states stay.
+    pub fn with_planner_labels(mut self) -> Result<LlmData> {
+        let labels = hvacrl_mask::factory::planner_labels(&self.cfg, &self.library)?;
+        let masks = crate::export::planner_targets(&labels, &self.cfg);
+        let val_days = hvacrl_mask::export::validation_days(
+            labels.header.days.clone(),
+            self.cfg.llm.validation_share,
+        );
+        let (mut train, mut val) = (Vec::new(), Vec::new());
+        let (mut train_logged, mut val_logged) = (Vec::new(), Vec::new());
+        for (s, mask) in labels.states.iter().zip(masks) {
+            let l = Labelled {
+                obs: s.obs(),
+                mask,
+                action: hvacrl_schema::JointAction::from_levels(s.action)?,
+            };
+            if val_days.contains(&s.date) {
+                val.push(l);
+                val_logged.push(s.action.map(Some));
+            } else {
+                train.push(l);
+                train_logged.push(s.action.map(Some));
+            }
+        }
+        self.train = train;
+        self.val = val;
+        self.train_logged = train_logged;
+        self.val_logged = val_logged;
+        self.val_days = val_days;
+        Ok(self)
+    }
+
     /// The held-out states for `llm eval`.
     pub fn eval_states(&self) -> Vec<EvalState> {
         self.test
@@ -585,6 +627,7 @@ mod tests {
         let r = build_source::<FactoryError>(
             &c,
             || unreachable!("kNN is not asked for"),
+            || unreachable!("the planner is not asked for"),
             None,
             &ModelChoice::default(),
         );

@@ -14,12 +14,14 @@ use std::sync::Arc;
 use hvacrl_config::Config;
 use hvacrl_schema::layout::ObsWindow;
 use hvacrl_schema::{Mask, SchemaError};
+use hvacrl_sim::episode::DayLibrary;
 use hvacrl_sim::record::Record;
 
 use crate::cache::{CacheError, CachedSource, MaskCache, Quantisation};
 use crate::dataset::Dataset;
 use crate::export::ExportError;
 use crate::knn::KnnIndex;
+use crate::planner_labels::{self, PlannerLabelError, PlannerLabels, PlannerSource};
 use crate::source::{FixedSource, KnnSource};
 
 /// The record's states outside the held-out days, and the held-out ones (the split
@@ -37,6 +39,49 @@ pub fn knn_source(cfg: &Config, record: &Record) -> Result<KnnSource, ExportErro
 /// The kNN source over an already split-off training set (see [`split_dataset`]).
 pub fn knn_over(cfg: &Config, train: &Dataset) -> KnnSource {
     KnnSource::new(KnnIndex::build(train, &cfg.labels))
+}
+
+/// The planner's labels of `library`'s training days: read from `[planner_labels] file`
+/// when one is named (checked against this split and task), else made now.
+pub fn planner_labels(
+    cfg: &Config,
+    library: &Arc<DayLibrary>,
+) -> Result<PlannerLabels, PlannerLabelError> {
+    let names = |days: &[usize]| -> Vec<String> {
+        days.iter()
+            .map(|&d| library.day(d).date.to_string())
+            .collect()
+    };
+    let file = &cfg.planner_labels.file;
+    if !file.is_empty() {
+        return PlannerLabels::read(
+            Path::new(file),
+            cfg,
+            &names(library.train()),
+            &names(library.heldout()),
+        );
+    }
+    tracing::info!(
+        "labelling the {} training days with {} ({} starts a day)",
+        library.train().len(),
+        cfg.planner_labels.planner,
+        cfg.planner_labels.starts
+    );
+    planner_labels::label_days(cfg, library, library.train(), &|| {})
+}
+
+/// The `planner` source over the training days of `record` (see [`planner_labels`]).
+pub fn planner_source(cfg: &Config, record: &Record) -> Result<PlannerSource, PlannerLabelError> {
+    let library = Arc::new(DayLibrary::build(record, cfg)?);
+    planner_over(cfg, &library)
+}
+
+/// The `planner` source over `library`'s training days.
+pub fn planner_over(
+    cfg: &Config,
+    library: &Arc<DayLibrary>,
+) -> Result<PlannerSource, PlannerLabelError> {
+    Ok(PlannerSource::new(&planner_labels(cfg, library)?, cfg))
 }
 
 /// The fixed source of `[mask_service] fixed_zone_sets` (a zone with no level is refused).

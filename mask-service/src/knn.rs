@@ -70,8 +70,9 @@ pub struct KnnIndex {
     /// Per feature and sample: the feature's weight where present, 0 where missing.
     col_weights: Vec<f32>,
     n: usize,
-    /// Actions per sample.
-    actions: Vec<[Option<u8>; N_ZONES]>,
+    /// Per sample and FCU, the levels it labels (bit l = level l): the operators' one
+    /// logged level, or a planner's feasible set; 0 where unknown.
+    sets: Vec<[u8; N_ZONES]>,
     mean: [f32; N_FEATURES],
     inv_std: [f32; N_FEATURES],
     weight: [f32; N_FEATURES],
@@ -93,13 +94,36 @@ pub struct KnnLabel {
 }
 
 impl KnnIndex {
-    /// Index every sample of `data`.
+    /// Index every sample of `data`, each labelling its logged levels.
     pub fn build(data: &Dataset, cfg: &LabelsConfig) -> KnnIndex {
-        let raw: Vec<[f32; N_FEATURES]> = data
+        let steps: Vec<StepFeatures> = data.samples.iter().map(|s| s.step_features()).collect();
+        let sets = data
             .samples
             .iter()
-            .map(|s| raw_features(&s.features))
+            .map(|s| s.action.map(|a| a.map_or(0, |l| 1 << l.min(3))))
             .collect();
+        KnnIndex::over_sets(&steps, sets, cfg)
+    }
+
+    /// Index states (one step each, wire layout) that label level sets: per FCU, bit l
+    /// of `sets[i][z]` says state i allows level l (0: unknown). The neighbours' shares
+    /// are then shares of the neighbours whose set holds the level.
+    pub fn over_sets(steps: &[StepFeatures], sets: Vec<[u8; N_ZONES]>, cfg: &LabelsConfig) -> KnnIndex {
+        KnnIndex::over_sets_weighted(steps, sets, feature_weights(cfg), cfg)
+    }
+
+    /// [`KnnIndex::over_sets`] with a weight per distance feature (in the order of
+    /// [`N_FEATURES`]: the 7 zone temperatures, the 7 occupancies, the outdoor
+    /// temperature, the 7 previous levels, the time's sine and cosine) instead of
+    /// `cfg`'s group weights; k, tau, stay-put and the widening are `cfg`'s.
+    pub fn over_sets_weighted(
+        steps: &[StepFeatures],
+        sets: Vec<[u8; N_ZONES]>,
+        weight: [f32; N_FEATURES],
+        cfg: &LabelsConfig,
+    ) -> KnnIndex {
+        debug_assert_eq!(steps.len(), sets.len());
+        let raw: Vec<[f32; N_FEATURES]> = steps.iter().map(|s| raw_features(s)).collect();
         let mut mean = [0f32; N_FEATURES];
         let mut inv_std = [1f32; N_FEATURES];
         for j in 0..N_FEATURES {
@@ -121,7 +145,6 @@ impl KnnIndex {
                 1.0
             };
         }
-        let weight = feature_weights(cfg);
         let n = raw.len();
         let mut cols = vec![0f32; N_FEATURES * n];
         let mut col_weights = vec![0f32; N_FEATURES * n];
@@ -138,7 +161,7 @@ impl KnnIndex {
             cols,
             col_weights,
             n,
-            actions: data.samples.iter().map(|s| s.action).collect(),
+            sets,
             mean,
             inv_std,
             weight,
@@ -158,12 +181,12 @@ impl KnnIndex {
 
     /// Samples in the index.
     pub fn len(&self) -> usize {
-        self.actions.len()
+        self.sets.len()
     }
 
     /// True when the index holds no sample.
     pub fn is_empty(&self) -> bool {
-        self.actions.is_empty()
+        self.sets.is_empty()
     }
 
     /// The query's standardised features (missing as 0) and presence (1 or 0).
@@ -192,7 +215,8 @@ impl KnnIndex {
         wp.clear();
         wp.resize(n, 0.0);
         for j in 0..N_FEATURES {
-            if q_present[j] == 0.0 {
+            // A feature of weight 0 adds 0 to both sums.
+            if q_present[j] == 0.0 || self.weight[j] == 0.0 {
                 continue;
             }
             let qj = q[j];
@@ -244,18 +268,24 @@ impl KnnIndex {
             }
         }
         let mut counts = [[0u32; N_LEVELS]; N_ZONES];
+        // Per FCU, the neighbours whose set for it is known.
+        let mut known = [0u32; N_ZONES];
         for key in heap {
             let i = (key & 0xFFFF_FFFF) as usize;
             for z in 0..N_ZONES {
-                if let Some(l) = self.actions[i][z] {
-                    counts[z][l as usize] += 1;
+                let set = self.sets[i][z];
+                if set != 0 {
+                    known[z] += 1;
+                    for (l, c) in counts[z].iter_mut().enumerate() {
+                        *c += u32::from(set >> l & 1);
+                    }
                 }
             }
         }
         let mut sets = [0u8; N_ZONES];
         let mut shares = [[0f32; N_LEVELS]; N_ZONES];
         for z in 0..N_ZONES {
-            let n: u32 = counts[z].iter().sum();
+            let n = known[z];
             if n == 0 {
                 sets[z] = 0xF;
                 continue;
@@ -420,7 +450,7 @@ mod tests {
         let mut counts = [[0u32; N_LEVELS]; N_ZONES];
         for &(_, i) in &all[..index.k] {
             for z in 0..N_ZONES {
-                if let Some(l) = index.actions[i][z] {
+                if let Some(l) = data.samples[i].action[z] {
                     counts[z][l as usize] += 1;
                 }
             }

@@ -7,6 +7,8 @@
 //!   and the rule-based analysis of the targets;
 //! - [`parse`]: the strict parser of model output, shared by everything that reads it;
 //! - [`export`]: the record's train/held-out split, its kNN labels and the labels file;
+//! - [`planner_labels`]: feasible sets from the planner's regrets on the training days,
+//!   their file and the `planner` source;
 //! - [`factory`]: the sources that need no language model, built from the configuration;
 //! - [`source`]: the [`source::MaskSource`] trait and the kNN, full and fixed sources (the
 //!   language model, `hvacrl_llm`, is one more implementation of it);
@@ -25,6 +27,7 @@ pub mod export;
 pub mod factory;
 pub mod knn;
 pub mod parse;
+pub mod planner_labels;
 pub mod prompt;
 pub mod service;
 pub mod source;

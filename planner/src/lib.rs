@@ -245,6 +245,38 @@ impl Mpc {
         &self.plan
     }
 
+    /// What each level of each FCU costs against the last decision's plan: entry
+    /// `[z][l]` is the plan's reward over the horizon minus the reward of the same plan
+    /// with FCU `z` at level `l` for the first block, from the state that decision planned
+    /// from (0 for the plan's own level; never below 0: a level better than the plan
+    /// costs nothing). An error before any decision.
+    pub fn first_block_regrets(&mut self) -> Result<[[f64; 4]; N_ZONES], SimError> {
+        let (Some(root), false) = (self.starts.first().cloned(), self.plan.is_empty()) else {
+            return Err(SimError::NotReset);
+        };
+        let block = self.spec.settings.block.min(self.plan.len());
+        let mut regrets = [[0.0; 4]; N_ZONES];
+        for (z, row) in regrets.iter_mut().enumerate() {
+            for (l, r) in row.iter_mut().enumerate() {
+                if self.plan[..block].iter().all(|s| s[z] as usize == l) {
+                    continue;
+                }
+                self.trial.clone_from(&self.plan);
+                for s in &mut self.trial[..block] {
+                    s[z] = l as u8;
+                }
+                let v = simulate(
+                    model_of(&mut self.model)?,
+                    &root,
+                    &self.trial,
+                    &mut self.rollout_steps,
+                )?;
+                *r = (self.total - v).max(0.0);
+            }
+        }
+        Ok(regrets)
+    }
+
     /// Plan from the env's current state inside `mask`; the first action of the plan.
     fn decide(&mut self, env: &Env, mask: Mask) -> Result<JointAction, SimError> {
         let steps_left = env.steps_per_episode().saturating_sub(env.step_index()) as usize;

@@ -278,6 +278,6 @@ impl Core {
     /// The mask source's config name (`[mask_service] source`).
     #[getter]
     fn mask_source(&self) -> String {
-        crate::world::source_name(self.world.cfg.mask_service.source).to_string()
+        self.world.cfg.mask_service.source.name().to_string()
     }
 }

@@ -118,6 +118,7 @@ impl World {
         let built = build_source::<FactoryError>(
             &self.cfg,
             || Ok(knn_source(&self.cfg, &self.record)?),
+            || Ok(hvacrl_mask::factory::planner_over(&self.cfg, &self.library)?),
             None,
             &ModelChoice::default(),
         )
@@ -135,23 +136,12 @@ impl World {
                 r.map_err(|e| {
                     errors::value(format!(
                         "mask source {:?} failed on state {i}: {}",
-                        source_name(self.cfg.mask_service.source),
+                        self.cfg.mask_service.source.name(),
                         errors::chain(&e)
                     ))
                 })
             })
             .collect()
-    }
-}
-
-/// The config name of a mask source.
-pub fn source_name(s: MaskSourceName) -> &'static str {
-    match s {
-        MaskSourceName::Llm => "llm",
-        MaskSourceName::Knn => "knn",
-        MaskSourceName::CacheLlm => "cache+llm",
-        MaskSourceName::Full => "full",
-        MaskSourceName::Fixed => "fixed",
     }
 }
 

@@ -196,6 +196,10 @@ pub struct OverallRow {
     /// Mean time to choose an action, ms (`None` for results written before it was
     /// measured).
     pub decision_ms: Option<f64>,
+    /// Share of its steps whose action lies inside the mask source's mask (for
+    /// `mpc-oracle`, the source's coverage of the ceiling); `None` for results written
+    /// before it was measured.
+    pub in_source_mask: Option<f64>,
     /// The normalised score ([`normalised_scores`]); `None` without the tuned rule's and
     /// the oracle's episodes on the same starts.
     pub score: Option<Score>,
@@ -320,6 +324,9 @@ pub fn overall_rows(episodes: &[EvalEpisode]) -> Vec<OverallRow> {
             let timed: Vec<f64> = own.iter().filter_map(|e| e.decision_ms).collect();
             let decision_ms =
                 (!timed.is_empty()).then(|| timed.iter().sum::<f64>() / timed.len() as f64);
+            let inside: Vec<f64> = own.iter().filter_map(|e| e.in_source_mask).collect();
+            let in_source_mask =
+                (!inside.is_empty()).then(|| inside.iter().sum::<f64>() / inside.len() as f64);
             Some(OverallRow {
                 seeds: seeds.len(),
                 days: days.len(),
@@ -331,6 +338,7 @@ pub fn overall_rows(episodes: &[EvalEpisode]) -> Vec<OverallRow> {
                 mask_share: col(|s| s.mask_share)?,
                 source_mask_share: col(|s| s.source_mask_share)?,
                 decision_ms,
+                in_source_mask,
                 score: scores.remove(&algo),
                 algo,
             })
@@ -1068,6 +1076,7 @@ mod tests {
             q0: (algo == "dqn").then_some(reward * 0.5),
             discounted_return: reward,
             decision_ms: None,
+            in_source_mask: None,
         }
     }
 

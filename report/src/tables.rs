@@ -127,6 +127,9 @@ pub fn overall_md(rows: &[OverallRow]) -> String {
             ("mask share along its days (%)", |r| {
                 format!("{:.2}", r.source_mask_share.mean * 100.0)
             }),
+            ("its actions inside the mask (%)", |r| {
+                r.in_source_mask.map_or("–".into(), |x| format!("{:.1}", 100.0 * x))
+            }),
             ("score (0 tuned rule, 1 oracle) [95 % CI]", |r| {
                 score_cell(r.score.as_ref())
             }),
@@ -179,6 +182,7 @@ pub fn overall_csv(rows: &[OverallRow]) -> String {
         "score_skipped_starts",
         "score_unpaired",
         "decision_ms",
+        "in_source_mask",
     ]);
     for r in rows {
         let mut f = vec![
@@ -211,6 +215,7 @@ pub fn overall_csv(rows: &[OverallRow]) -> String {
             None => f.extend(std::iter::repeat_n(String::new(), 7)),
         }
         f.push(num(r.decision_ms));
+        f.push(num(r.in_source_mask));
         c.row(f);
     }
     c.into_string()

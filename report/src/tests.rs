@@ -44,6 +44,7 @@ fn episode(algo: &str, seed: u64, d: usize) -> EvalEpisode {
         q0: None,
         discounted_return: r,
         decision_ms: None,
+        in_source_mask: None,
     }
 }
 

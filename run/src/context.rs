@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, Result};
-use hvacrl_config::{Config, Layer};
+use hvacrl_config::{Config, Layer, MaskSourceName};
 use hvacrl_sim::record::{BadRowPolicy, DataSource, Record};
 
 /// Command-line context.
@@ -11,6 +11,7 @@ pub struct Context {
     config_file: Option<PathBuf>,
     data_dir: Option<PathBuf>,
     task: Option<String>,
+    mask_source: Option<MaskSourceName>,
 }
 
 impl Context {
@@ -23,7 +24,20 @@ impl Context {
             config_file,
             data_dir,
             task,
+            mask_source: None,
         }
+    }
+
+    /// With `--mask-source`: `[mask_service] source` for every command of this process
+    /// and the processes it starts.
+    pub fn with_mask_source(mut self, source: Option<MaskSourceName>) -> Context {
+        self.mask_source = source;
+        self
+    }
+
+    /// The `--mask-source`, if one was given.
+    pub fn mask_source(&self) -> Option<MaskSourceName> {
+        self.mask_source
     }
 
     /// The `--task-preset`, if one was given.
@@ -41,12 +55,17 @@ impl Context {
         self.data_dir.as_deref()
     }
 
-    /// The user's layers: the config file, then `--task-preset` (the command line wins).
+    /// The user's layers: the config file, then `--task-preset` and `--mask-source` (the
+    /// command line wins).
     fn user_layers(&self) -> Result<Vec<Layer>> {
-        Ok(Config::user_layers(
-            self.config_file.as_deref(),
-            self.task.as_deref(),
-        )?)
+        let mut layers = Config::user_layers(self.config_file.as_deref(), self.task.as_deref())?;
+        if let Some(s) = self.mask_source {
+            layers.push(Layer::new(
+                "--mask-source",
+                format!("[mask_service]\nsource = \"{}\"\n", s.name()),
+            ));
+        }
+        Ok(layers)
     }
 
     /// The effective configuration: defaults, the shipped calibration, a fit saved by

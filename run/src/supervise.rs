@@ -52,8 +52,8 @@ fn exe() -> Result<PathBuf> {
     std::env::current_exe().context("locating the hvacrl executable")
 }
 
-/// A child `hvacrl` command with this process's `--config`, `--data` and `--task-preset`,
-/// which dies with this process.
+/// A child `hvacrl` command with this process's `--config`, `--data`, `--task-preset` and
+/// `--mask-source`, which dies with this process.
 pub fn child_command(ctx: &Context) -> Result<Command> {
     let mut c = Command::new(exe()?);
     if let Some(f) = ctx.config_file() {
@@ -64,6 +64,9 @@ pub fn child_command(ctx: &Context) -> Result<Command> {
     }
     if let Some(t) = ctx.task() {
         c.arg("--task-preset").arg(t);
+    }
+    if let Some(s) = ctx.mask_source() {
+        c.arg("--mask-source").arg(s.name());
     }
     // SAFETY: prctl only sets this child's parent-death signal; it allocates nothing and
     // is async-signal-safe, as pre_exec requires.

@@ -148,6 +148,8 @@ pub enum MaskSourceKind {
     Full = 3,
     /// The client's configured fallback after a timeout or error.
     Fallback = 4,
+    /// Nearest-neighbour sets of the planner's labels.
+    Planner = 5,
 }
 
 impl MaskSourceKind {
@@ -159,6 +161,7 @@ impl MaskSourceKind {
             2 => MaskSourceKind::Knn,
             3 => MaskSourceKind::Full,
             4 => MaskSourceKind::Fallback,
+            5 => MaskSourceKind::Planner,
             _ => return Err(SchemaError::UnknownMaskSource { tag }),
         })
     }
@@ -171,6 +174,7 @@ impl MaskSourceKind {
             MaskSourceKind::Knn => "knn",
             MaskSourceKind::Full => "full",
             MaskSourceKind::Fallback => "fallback",
+            MaskSourceKind::Planner => "planner",
         }
     }
 }

@@ -1,23 +1,32 @@
-//! `hvacrl labels build`: kNN feasible-action labels and the fine-tuning dataset.
+//! `hvacrl labels build`: feasible-action labels (the record's kNN sets, or the
+//! planner's) and the fine-tuning dataset.
 
 use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::Subcommand;
-use hvacrl_llm::export::write_dataset;
+use hvacrl_llm::export::{write_dataset, write_planner_dataset};
+use hvacrl_mask::planner_labels::{self, PlannerLabels};
 use hvacrl_mask::knn::{label_stats, KnnIndex, LabelStats};
 
+use crate::args::LabelFrom;
 use crate::context::Context;
 
 #[derive(Subcommand, Debug)]
 pub enum LabelsCmd {
-    /// Mine the record's 5-minute state–action dataset, label every state with its kNN
-    /// feasible sets, and write the fine-tuning dataset (Alpaca JSONL for LLaMA-Factory,
-    /// with dataset_info.json, and labels.bin for hvacrl's own training).
+    /// Label states with their feasible sets and write the fine-tuning dataset (Alpaca
+    /// JSONL for LLaMA-Factory, with dataset_info.json, and labels.bin for hvacrl's own
+    /// training). `--from knn`: the record's 5-minute states, each with its kNN sets.
+    /// `--from planner`: the planner's episodes on the training days (`[planner_labels]`),
+    /// each state with the levels within the margin of the plan, and planner-labels.jsonl
+    /// (the regrets, read by the `planner` source through `[planner_labels] file`).
     Build {
         /// Output directory.
         #[arg(long, default_value = "runs/labels")]
         out: PathBuf,
+        /// Where the sets come from.
+        #[arg(long, value_enum, default_value_t = LabelFrom::Knn)]
+        from: LabelFrom,
         /// Prompt template of the rows (default: `[llm] template`): `paper` for
         /// LLaMA-Factory (its `llama3` template), `compact` for the embedded model's prompt.
         #[arg(long, value_enum)]
@@ -52,6 +61,7 @@ pub fn run(ctx: &Context, cmd: LabelsCmd) -> Result<()> {
         LabelsCmd::Grid { json } => grid(ctx, json)?,
         LabelsCmd::Build {
             out,
+            from,
             template,
             json,
         } => {
@@ -60,6 +70,9 @@ pub fn run(ctx: &Context, cmd: LabelsCmd) -> Result<()> {
                 cfg.llm.template = t.into();
             }
             let record = ctx.record(&cfg)?;
+            if let LabelFrom::Planner = from {
+                return build_planner(&cfg, &record, &out, json);
+            }
             let r = write_dataset(&record, &cfg, &out)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
@@ -106,6 +119,72 @@ pub fn run(ctx: &Context, cmd: LabelsCmd) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `labels build --from planner`.
+fn build_planner(
+    cfg: &hvacrl_config::Config,
+    record: &hvacrl_sim::record::Record,
+    out: &std::path::Path,
+    json: bool,
+) -> Result<()> {
+    let library = std::sync::Arc::new(hvacrl_sim::episode::DayLibrary::build(record, cfg)?);
+    let days = library.train();
+    let p = &cfg.planner_labels;
+    let started = std::time::Instant::now();
+    let labels = if p.file.is_empty() {
+        let bar = crate::display::bar(
+            json,
+            days.len() as u64 * u64::from(p.starts),
+            "labelling episodes",
+        );
+        let labels = planner_labels::label_days(cfg, &library, days, &|| bar.inc(1))?;
+        bar.finish_and_clear();
+        labels
+    } else {
+        // Re-export a label file (another margin, template) without planning again.
+        hvacrl_mask::factory::planner_labels(cfg, &library)?
+    };
+    std::fs::create_dir_all(out)?;
+    let file = out.join(planner_labels::FILE_NAME);
+    labels.write(&file)?;
+    let r = write_planner_dataset(&labels, cfg, out)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    print_planner_report(&labels, &r, started.elapsed().as_secs_f64());
+    println!("written to {} and {}", file.display(), out.display());
+    Ok(())
+}
+
+fn print_planner_report(
+    labels: &PlannerLabels,
+    r: &hvacrl_llm::export::PlannerLabelsReport,
+    seconds: f64,
+) {
+    let explored = labels.states.iter().filter(|s| s.explored).count();
+    println!(
+        "{} states labelled by {} in {seconds:.0} s ({} days x {} starts, {} random steps): train {} ({} days), val {} ({})",
+        labels.states.len(),
+        r.planner,
+        labels.header.days.len(),
+        labels.header.starts,
+        explored,
+        r.train_samples,
+        r.train_days.len(),
+        r.val_samples,
+        r.val_days.join(", ")
+    );
+    let sizes: Vec<String> = r.mean_set_size.iter().map(|s| format!("{s:.2}")).collect();
+    println!(
+        "at margin {}: mean set size per FCU {}; their own joint share mean {:.2} %, max {:.2} %, min {:.2} %",
+        r.margin,
+        sizes.join(" "),
+        100.0 * r.mean_remaining_share,
+        100.0 * r.max_remaining_share,
+        100.0 * r.min_remaining_share
+    );
 }
 
 fn grid(ctx: &Context, json: bool) -> Result<()> {

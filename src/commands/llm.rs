@@ -21,7 +21,7 @@ use hvacrl_report::figures::loss_curves;
 use hvacrl_schema::Rng;
 use serde::Serialize;
 
-use crate::args::{LmArgs, TemplateArg};
+use crate::args::{LabelFrom, LmArgs, TemplateArg};
 use crate::context::Context;
 use crate::display::bar;
 
@@ -109,6 +109,10 @@ pub enum LlmCmd {
         /// decoding it with another is refused.
         #[arg(long, value_enum)]
         template: Option<TemplateArg>,
+        /// The mask task's targets: the record's states with their kNN sets, or the
+        /// planner's labelled states with the `planner` source's sets (`[planner_labels]`).
+        #[arg(long, value_enum, default_value_t = LabelFrom::Knn)]
+        labels: LabelFrom,
         /// Print the summary as JSON.
         #[arg(long)]
         json: bool,
@@ -521,6 +525,7 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             limit,
             tokenizer,
             template,
+            labels,
             json,
             quiet,
         } => {
@@ -528,7 +533,13 @@ pub fn run(ctx: &Context, cmd: LlmCmd) -> Result<()> {
             let task: Task = task.into();
             let out =
                 out.unwrap_or_else(|| PathBuf::from(format!("runs/llm/{}-lora", task.name())));
-            let data = llm_data(ctx)?;
+            let data = match labels {
+                LabelFrom::Knn => llm_data(ctx)?,
+                LabelFrom::Planner if task == Task::Mask => llm_data(ctx)?.with_planner_labels()?,
+                LabelFrom::Planner => {
+                    bail!("--labels planner: the planner labels feasible sets, the mask task's targets; the direct task learns the operators' levels (drop --labels or pass --task mask)")
+                }
+            };
             let m = &data.cfg.llm;
             let steps = m.prompt_steps as usize;
             let mut model = Llama::load_dir(&base)

@@ -67,6 +67,23 @@ pub enum MaskCmd {
         #[arg(long)]
         json: bool,
     },
+    /// The mask sources side by side on the held-out days: coverage of `mpc-oracle`'s
+    /// actions, the mask's share, Masked-Random's lift over Full-Random, what the mask
+    /// costs the planner, masks/s. Writes `<output_dir>/<run>/mask-sources.{json,md}`.
+    Compare {
+        /// Sources, comma-separated.
+        #[arg(long, value_delimiter = ',', value_parser = crate::args::mask_source, default_value = "knn,planner")]
+        sources: Vec<hvacrl_config::MaskSourceName>,
+        /// Evaluation starts per held-out day.
+        #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
+        eval_seeds: u32,
+        /// Run name (where the table is written).
+        #[arg(long, default_value = "mask-sources")]
+        run: String,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Ask a running mask service (`hvacrl mask-service --run RUN`) for the masks of the
     /// record's states and print what came back (answers, fallbacks, round trips).
     Request {
@@ -86,6 +103,37 @@ pub enum MaskCmd {
         #[arg(long)]
         json: bool,
     },
+}
+
+fn compare(
+    ctx: &Context,
+    sources: &[hvacrl_config::MaskSourceName],
+    eval_seeds: u32,
+    run: &str,
+    json: bool,
+) -> Result<()> {
+    use hvacrl_run::experiment::sources;
+    let cfg = ctx.config()?;
+    let record = ctx.record(&cfg)?;
+    let dir = hvacrl_run::experiment::run_dir(&cfg, run)?;
+    let rows = sources::compare(
+        &cfg,
+        &record,
+        sources,
+        eval_seeds,
+        &crate::display::Terminal { quiet: json },
+    )?;
+    std::fs::create_dir_all(&dir)?;
+    std::fs::write(dir.join("mask-sources.json"), serde_json::to_string_pretty(&rows)?)?;
+    let md = sources::markdown(&rows);
+    std::fs::write(dir.join("mask-sources.md"), &md)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        print!("{md}");
+        println!("written to {}", dir.join("mask-sources.md").display());
+    }
+    Ok(())
 }
 
 fn warm_cache(
@@ -235,6 +283,12 @@ pub fn run(ctx: &Context, cmd: MaskCmd) -> Result<()> {
             timeout_ms,
             json,
         } => request(ctx, &run, count, batch, timeout_ms, json)?,
+        MaskCmd::Compare {
+            sources,
+            eval_seeds,
+            run,
+            json,
+        } => compare(ctx, &sources, eval_seeds, &run, json)?,
         MaskCmd::Parse { json } => {
             let mut input = Vec::new();
             std::io::stdin()

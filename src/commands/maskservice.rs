@@ -23,9 +23,9 @@ pub struct MaskServiceArgs {
     /// Run id: the service is `<run>/mask`.
     #[arg(long)]
     pub run: String,
-    /// Override `[mask_service] source` (llm, knn, cache+llm, full, fixed).
-    #[arg(long)]
-    pub source: Option<String>,
+    /// Override `[mask_service] source` (llm, knn, planner, cache+llm, full, fixed).
+    #[arg(long, value_parser = crate::args::mask_source)]
+    pub source: Option<MaskSourceName>,
     /// Override `[mask_service] max_batch`.
     #[arg(long)]
     pub max_batch: Option<u32>,
@@ -49,11 +49,8 @@ pub struct MaskServiceArgs {
 
 /// Apply `--source`, `--max-batch` and `--max-wait-us`.
 pub fn apply_overrides(cfg: &mut Config, a: &MaskServiceArgs) -> Result<()> {
-    if let Some(s) = &a.source {
-        cfg.mask_service.source = serde_json::from_value(serde_json::Value::String(s.clone()))
-            .map_err(|_| {
-                anyhow::anyhow!("--source {s:?}: expected one of llm, knn, cache+llm, full, fixed")
-            })?;
+    if let Some(s) = a.source {
+        cfg.mask_service.source = s;
     }
     if let Some(b) = a.max_batch {
         if b == 0 {
@@ -94,6 +91,10 @@ pub fn run(ctx: &Context, a: MaskServiceArgs) -> Result<()> {
         || {
             let record = ctx.record(&cfg)?;
             Ok(knn_source(&cfg, &record)?)
+        },
+        || {
+            let record = ctx.record(&cfg)?;
+            Ok(hvacrl_mask::factory::planner_source(&cfg, &record)?)
         },
         a.cache.as_deref(),
         &a.lm.choice(),

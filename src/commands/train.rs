@@ -171,7 +171,7 @@ fn print_table(inputs: &ReportInputs) {
     }
     let scores = hvacrl_report::stats::normalised_scores(&inputs.episodes);
     println!(
-        "{:<19} {:>5} {:>7} {:>6} {:>10} {:>9} {:>7} {:>9} {:>7} {:>8}",
+        "{:<19} {:>5} {:>7} {:>6} {:>10} {:>9} {:>7} {:>9} {:>9} {:>7} {:>8}",
         "algorithm",
         "seeds",
         "PPD %",
@@ -180,6 +180,7 @@ fn print_table(inputs: &ReportInputs) {
         "reward",
         "share %",
         "mask % on",
+        "in mask %",
         "score",
         "ms/dec"
     );
@@ -197,7 +198,7 @@ fn print_table(inputs: &ReportInputs) {
             .get(name.as_str())
             .map_or("–".to_string(), |s| format!("{:.2}", s.mean));
         println!(
-            "{:<19} {:>5} {:>7.2} {:>6.3} {:>10.2} {:>9.1} {:>7.2} {:>9.2} {:>7} {:>8.3}",
+            "{:<19} {:>5} {:>7.2} {:>6.3} {:>10.2} {:>9.1} {:>7.2} {:>9.2} {:>9.1} {:>7} {:>8.3}",
             name,
             seeds.len(),
             m(&|e| e.mean_ppd),
@@ -206,6 +207,7 @@ fn print_table(inputs: &ReportInputs) {
             m(&|e| e.reward),
             100.0 * m(&|e| e.mean_mask_share),
             100.0 * m(&|e| e.source_mask_share),
+            100.0 * m(&|e| e.in_source_mask.unwrap_or(f64::NAN)),
             score,
             m(&|e| e.decision_ms.unwrap_or(f64::NAN))
         );

@@ -13,6 +13,7 @@
 
 mod evaluate;
 mod pipelined;
+pub mod sources;
 mod split;
 
 pub use pipelined::{LearnerTotals, SeedRow, SeedsSideBySide};

@@ -57,6 +57,7 @@ pub fn setup_with(cfg: Config, record: &Record) -> Result<Setup> {
     let built = hvacrl_llm::factory::build_source::<hvacrl_llm::factory::FactoryError>(
         &cfg,
         || Ok(knn.clone()),
+        || Ok(hvacrl_mask::factory::planner_over(&cfg, &library)?),
         None,
         &hvacrl_llm::factory::ModelChoice::default(),
     )?;
