@@ -12,7 +12,10 @@ use hvacrl_tunnel::TunnelSpec;
 pub fn mask_source(s: &str) -> Result<MaskSourceName, String> {
     MaskSourceName::from_name(s).ok_or_else(|| {
         let names: Vec<&str> = MaskSourceName::ALL.iter().map(|n| n.name()).collect();
-        format!("{s:?} is no mask source: expected one of {}", names.join(", "))
+        format!(
+            "{s:?} is no mask source: expected one of {}",
+            names.join(", ")
+        )
     })
 }
 

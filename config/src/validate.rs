@@ -478,7 +478,13 @@ impl Config {
         ] {
             non_negative(k, v)?;
         }
-        if p.weight_zone_temp + p.weight_occupancy + p.weight_outdoor_temp + p.weight_prev_level + p.weight_time == 0.0 {
+        if p.weight_zone_temp
+            + p.weight_occupancy
+            + p.weight_outdoor_temp
+            + p.weight_prev_level
+            + p.weight_time
+            == 0.0
+        {
             return fail(
                 "planner_labels.weight_zone_temp",
                 0.0,

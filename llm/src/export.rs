@@ -14,11 +14,11 @@ use hvacrl_mask::export::{
     build_labels, io, split_days, validation_days, DaySplit, ExportError, LabelFile,
     LabelledSample, Split,
 };
-use hvacrl_mask::planner_labels::{PlannerLabels, PlannerSource};
-use hvacrl_schema::Mask;
 use hvacrl_mask::knn::{label_stats, LabelStats};
+use hvacrl_mask::planner_labels::{PlannerLabels, PlannerSource};
 use hvacrl_schema::layout::OBS_DIM;
 use hvacrl_schema::schema_fingerprint;
+use hvacrl_schema::Mask;
 use hvacrl_sim::record::{Date, Record};
 use serde::Serialize;
 

@@ -108,7 +108,11 @@ impl KnnIndex {
     /// Index states (one step each, wire layout) that label level sets: per FCU, bit l
     /// of `sets[i][z]` says state i allows level l (0: unknown). The neighbours' shares
     /// are then shares of the neighbours whose set holds the level.
-    pub fn over_sets(steps: &[StepFeatures], sets: Vec<[u8; N_ZONES]>, cfg: &LabelsConfig) -> KnnIndex {
+    pub fn over_sets(
+        steps: &[StepFeatures],
+        sets: Vec<[u8; N_ZONES]>,
+        cfg: &LabelsConfig,
+    ) -> KnnIndex {
         KnnIndex::over_sets_weighted(steps, sets, feature_weights(cfg), cfg)
     }
 

@@ -264,9 +264,15 @@ impl PlannerLabels {
         let tmp = path.with_extension("jsonl.tmp");
         let f = std::fs::File::create(&tmp).map_err(io_error(&tmp))?;
         let mut w = std::io::BufWriter::new(f);
-        let encode = |e: serde_json::Error| PlannerLabelError::Invalid(format!("encoding {}: {e}", path.display()));
-        writeln!(w, "{}", serde_json::to_string(&self.header).map_err(encode)?)
-            .map_err(io_error(&tmp))?;
+        let encode = |e: serde_json::Error| {
+            PlannerLabelError::Invalid(format!("encoding {}: {e}", path.display()))
+        };
+        writeln!(
+            w,
+            "{}",
+            serde_json::to_string(&self.header).map_err(encode)?
+        )
+        .map_err(io_error(&tmp))?;
         for s in &self.states {
             writeln!(w, "{}", serde_json::to_string(s).map_err(encode)?).map_err(io_error(&tmp))?;
         }
@@ -293,7 +299,12 @@ impl PlannerLabels {
         let mut lines = std::io::BufReader::new(f).lines();
         let first = match lines.next() {
             Some(l) => l.map_err(io_error(path))?,
-            None => return Err(bad(1, "the file is empty: a header line was expected".into())),
+            None => {
+                return Err(bad(
+                    1,
+                    "the file is empty: a header line was expected".into(),
+                ))
+            }
         };
         let header = read_header(&first).map_err(|m| bad(1, m))?;
         let want = header_for(cfg, header.days.clone());
@@ -379,10 +390,7 @@ fn check_state(s: &PlannerState, h: &Header, steps: u32) -> Result<(), String> {
         ));
     }
     if s.step >= steps {
-        return Err(format!(
-            "step {} outside the episode's 0..{steps}",
-            s.step
-        ));
+        return Err(format!("step {} outside the episode's 0..{steps}", s.step));
     }
     if s.window.len() != OBS_DIM {
         return Err(format!(
@@ -453,7 +461,8 @@ impl PlannerSource {
             .collect();
         let sets: Vec<[u8; N_ZONES]> = labels.states.iter().map(|s| s.sets(p.margin)).collect();
         let search = index_config(cfg);
-        let build = |zone| KnnIndex::over_sets_weighted(&steps, sets.clone(), weights(p, zone), &search);
+        let build =
+            |zone| KnnIndex::over_sets_weighted(&steps, sets.clone(), weights(p, zone), &search);
         let indexes = match p.search {
             PlannerSearch::State => vec![build(None)],
             PlannerSearch::Zone => (0..N_ZONES).map(|z| build(Some(z))).collect(),
@@ -538,14 +547,24 @@ mod tests {
             let (tight, loose) = (s.sets(0.5), s.sets(5.0));
             for z in 0..N_ZONES {
                 assert_ne!(tight[z] & (1 << s.action[z]), 0);
-                assert_eq!(tight[z] & !loose[z], 0, "a larger margin keeps at least as much");
+                assert_eq!(
+                    tight[z] & !loose[z],
+                    0,
+                    "a larger margin keeps at least as much"
+                );
                 for l in 0..N_LEVELS {
                     let kept = tight[z] >> l & 1 == 1;
-                    assert_eq!(kept, l == s.action[z] as usize || f64::from(s.regret[z][l]) <= 0.5);
+                    assert_eq!(
+                        kept,
+                        l == s.action[z] as usize || f64::from(s.regret[z][l]) <= 0.5
+                    );
                 }
             }
         }
-        assert!(priced > steps, "the levels are priced, not all free: {priced}");
+        assert!(
+            priced > steps,
+            "the levels are priced, not all free: {priced}"
+        );
         let explored = labels.states.iter().filter(|s| s.explored).count() as f64 / steps as f64;
         assert!((0.08..0.35).contains(&explored), "explored {explored}");
     }
@@ -564,7 +583,8 @@ mod tests {
     fn label_files_round_trip_and_bad_lines_are_refused_by_line() {
         let (cfg, lib) = setup();
         let labels = one_day(&cfg, &lib);
-        let dir = std::env::temp_dir().join(format!("hvacrl-planner-labels-{}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("hvacrl-planner-labels-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join(FILE_NAME);
         labels.write(&path).unwrap();
@@ -588,7 +608,10 @@ mod tests {
             l[2] = v.to_string();
         });
         let e = refusal(&bad, &cfg, &train, &heldout);
-        assert!(e.contains("line 3") && e.contains("FCU 4 has level 5, outside 0–3"), "{e}");
+        assert!(
+            e.contains("line 3") && e.contains("FCU 4 has level 5, outside 0–3"),
+            "{e}"
+        );
         // A negative regret on line 10.
         write(&|l| {
             let mut v = state(&l[9]);
@@ -600,7 +623,10 @@ mod tests {
         // A training day without a state.
         let more = names(&lib, &lib.train()[..2]);
         let e = refusal(&path, &cfg, &more, &heldout);
-        assert!(e.contains("line 1") && e.contains(&format!("training day {}", more[1])), "{e}");
+        assert!(
+            e.contains("line 1") && e.contains(&format!("training day {}", more[1])),
+            "{e}"
+        );
         // A state of a day the header does not list, on line 2.
         write(&|l| {
             let mut v = state(&l[1]);
@@ -614,8 +640,16 @@ mod tests {
         assert!(e.contains("line 1") && e.contains("held-out day"), "{e}");
         // Another version; another format; a schema from another build.
         for (key, value, says) in [
-            ("version", serde_json::json!(2), "version 2; this build reads version 1"),
-            ("format", serde_json::json!("hvacrl-labels"), "expected \"hvacrl-planner-labels\""),
+            (
+                "version",
+                serde_json::json!(2),
+                "version 2; this build reads version 1",
+            ),
+            (
+                "format",
+                serde_json::json!("hvacrl-labels"),
+                "expected \"hvacrl-planner-labels\"",
+            ),
             ("schema_fingerprint", serde_json::json!(7), "fingerprint"),
         ] {
             write(&|l| {
@@ -624,7 +658,10 @@ mod tests {
                 l[0] = v.to_string();
             });
             let e = refusal(&bad, &cfg, &train, &heldout);
-            assert!(e.contains("line 1") && e.to_lowercase().contains(&says.to_lowercase()), "{key}: {e}");
+            assert!(
+                e.contains("line 1") && e.to_lowercase().contains(&says.to_lowercase()),
+                "{key}: {e}"
+            );
         }
         // Labelled under another reward.
         let mut other = cfg.clone();
@@ -634,7 +671,10 @@ mod tests {
         // A line that is not a state.
         write(&|l| l[4] = "{\"date\": 3}".into());
         let e = refusal(&bad, &cfg, &train, &heldout);
-        assert!(e.contains("line 5") && e.contains("not a planner-labelled state"), "{e}");
+        assert!(
+            e.contains("line 5") && e.contains("not a planner-labelled state"),
+            "{e}"
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -118,7 +118,12 @@ impl World {
         let built = build_source::<FactoryError>(
             &self.cfg,
             || Ok(knn_source(&self.cfg, &self.record)?),
-            || Ok(hvacrl_mask::factory::planner_over(&self.cfg, &self.library)?),
+            || {
+                Ok(hvacrl_mask::factory::planner_over(
+                    &self.cfg,
+                    &self.library,
+                )?)
+            },
             None,
             &ModelChoice::default(),
         )

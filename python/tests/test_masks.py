@@ -87,3 +87,55 @@ def test_the_joint_discrete_wrapper_steps_and_masks_the_16384_way_form():
     assert m.shape == (16384,) and m.sum() == np.prod(plain.action_masks().reshape(7, 4).sum(1))
     with pytest.raises(ValueError, match="joint index"):
         env.step(16384)
+
+
+# A short planner so that labelling the training days takes seconds in a test build.
+_QUICK_PLANNER = {"mpc": {"horizon_steps": 6, "block_steps": 3, "sweeps": 1}}
+
+
+def test_planner_masks_keep_the_planners_own_actions(cli, tmp_path):
+    """`mask="planner"` serves the planner source over the file `labels build --from
+    planner` wrote: each labelled state is among its own nearest neighbours, so the
+    planner's action there lies inside the mask the environment serves for it."""
+    import json
+
+    cfg = tmp_path / "quick.toml"
+    cfg.write_text(
+        "[mpc]\nhorizon_steps = 6\nblock_steps = 3\nsweeps = 1\n[planner_labels]\nstarts = 1\n"
+    )
+    out = tmp_path / "planner"
+    cli.run("--config", str(cfg), "labels", "build", "--from", "planner", "--out", str(out))
+    lines = (out / "planner-labels.jsonl").read_text().splitlines()
+    header = json.loads(lines[0])
+    assert header["format"] == "hvacrl-planner-labels" and header["version"] == 1
+    states = [json.loads(l) for l in lines[1:]]
+    assert {s["date"] for s in states} == set(header["days"])
+    config = {
+        **_QUICK_PLANNER,
+        "planner_labels": {"starts": 1, "file": str(out / "planner-labels.jsonl")},
+    }
+    env = hvacrl.Office7Env(mask="planner", config=config)
+    picks = states[::37]
+    masks = env.masks_for(np.array([s["window"] for s in picks], dtype=np.float32))
+    for s, m in zip(picks, masks):
+        sets = m.reshape(7, 4)
+        assert all(sets[z, s["action"][z]] for z in range(7)), (s["date"], s["step"])
+    # The masks restrict: on average well under every action.
+    assert masks.mean() < 0.9
+
+
+def test_a_planner_file_for_another_reward_is_refused(cli, tmp_path):
+    cfg = tmp_path / "quick.toml"
+    cfg.write_text(
+        "[mpc]\nhorizon_steps = 6\nblock_steps = 3\nsweeps = 1\n[planner_labels]\nstarts = 1\n"
+    )
+    out = tmp_path / "planner"
+    cli.run("--config", str(cfg), "labels", "build", "--from", "planner", "--out", str(out))
+    env = hvacrl.Office7Env(
+        mask="planner",
+        task="paper",
+        config={"planner_labels": {"file": str(out / "planner-labels.jsonl")}},
+    )
+    with pytest.raises(Exception, match=r"line 1.*\[reward\]"):
+        env.reset(seed=0)
+        env.action_masks()

@@ -93,6 +93,8 @@ pub struct ReportSummary {
     pub vs_teacher: Vec<stats::PairedRow>,
     /// Q(s₀, a₀) against the discounted return, value-based learners.
     pub q_calibration: Vec<stats::QCalibrationRow>,
+    /// Each masked learner against its unmasked form, over (fold, seed) units.
+    pub masked_vs_unmasked: Vec<stats::MaskedVsUnmasked>,
 }
 
 /// The figures, in the order the report shows them: file name, caption.
@@ -186,6 +188,7 @@ pub fn write_report(inputs: &ReportInputs, out_dir: &Path) -> Result<ReportSumma
         paired: t.paired,
         vs_teacher: t.vs_teacher,
         q_calibration: t.q_calibration,
+        masked_vs_unmasked: t.masked_vs_unmasked,
     })
 }
 
@@ -217,7 +220,7 @@ fn markdown(
          tenth of the median gap are left out and counted. The decision time is the mean \
          wall time per action on one evaluation thread.\n"
     );
-    let sections: [(&str, String, Option<&str>); 9] = [
+    let sections: [(&str, String, Option<&str>); 10] = [
         (
             "Overall performance",
             tables::overall_md(&t.overall),
@@ -232,6 +235,11 @@ fn markdown(
             "Learners and planners against the forecast planner, their teacher (paired on the starts, training seeds averaged per start)",
             tables::paired_md(&t.vs_teacher, "against"),
             Some("vs_teacher.csv"),
+        ),
+        (
+            "Masked against unmasked (the paper's claim; interval over (fold, seed) units)",
+            tables::masked_vs_unmasked_md(&t.masked_vs_unmasked),
+            None,
         ),
         (
             "Q calibration",

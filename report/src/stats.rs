@@ -495,6 +495,102 @@ pub fn paired_vs(
         .collect()
 }
 
+/// A masked learner against its unmasked form (`masked-dqn` against `dqn`, …): the
+/// paper's central claim, with the interval over the independent units.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MaskedVsUnmasked {
+    pub masked: String,
+    pub unmasked: String,
+    /// (fold, training seed) units both ran.
+    pub units: usize,
+    /// Mean over the units of (masked − unmasked) held-out episode reward, each unit's
+    /// difference paired on its starts (day, evaluation seed).
+    pub heldout_diff: f64,
+    /// Its 95 % interval (Student t over the units; NaN with one unit).
+    pub heldout_ci95: [f64; 2],
+    /// Mean over the units of (masked − unmasked) training-curve AUC (the mean training
+    /// episode reward, greedy evaluations left out).
+    pub auc_diff: f64,
+    pub auc_ci95: [f64; 2],
+    /// The per-unit differences, (fold, seed, held-out, AUC).
+    pub per_unit: Vec<(u32, u64, f64, f64)>,
+}
+
+/// Every `masked-X` with an `X` in `episodes`: [`MaskedVsUnmasked`].
+pub fn masked_vs_unmasked(
+    episodes: &[EvalEpisode],
+    curves: &[CurvePoint],
+) -> Vec<MaskedVsUnmasked> {
+    let algos = algo_order(episodes.iter().map(|e| e.algo.as_str()));
+    let mut rows = Vec::new();
+    for masked in &algos {
+        let Some(unmasked) = masked.strip_prefix("masked-") else {
+            continue;
+        };
+        if !algos.iter().any(|a| a == unmasked) {
+            continue;
+        }
+        type Start<'a> = (&'a str, u64);
+        let mut units: BTreeMap<(u32, u64), [BTreeMap<Start, f64>; 2]> = BTreeMap::new();
+        for e in episodes {
+            let side = if &e.algo == masked {
+                0
+            } else if e.algo == unmasked {
+                1
+            } else {
+                continue;
+            };
+            units.entry((e.fold, e.seed)).or_default()[side]
+                .insert((e.day.as_str(), e.eval_seed), e.reward);
+        }
+        let auc = |algo: &str, fold: u32, seed: u64| -> Option<f64> {
+            let xs: Vec<f64> = curves
+                .iter()
+                .filter(|c| c.algo == algo && c.fold == fold && c.seed == seed && !c.greedy_eval)
+                .map(|c| c.episode_reward)
+                .collect();
+            (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64)
+        };
+        let mut per_unit = Vec::new();
+        for (&(fold, seed), [m, u]) in &units {
+            let d: Vec<f64> = m
+                .iter()
+                .filter_map(|(k, r)| u.get(k).map(|b| r - b))
+                .collect();
+            let (Some(held), Some(am), Some(au)) = (
+                mean_std(&d).map(|x| x.mean),
+                auc(masked, fold, seed),
+                auc(unmasked, fold, seed),
+            ) else {
+                continue;
+            };
+            per_unit.push((fold, seed, held, am - au));
+        }
+        let interval = |xs: Vec<f64>| -> Option<(f64, [f64; 2])> {
+            let ms = mean_std(&xs)?;
+            let half = ms.ci95_half_width().unwrap_or(f64::NAN);
+            Some((ms.mean, [ms.mean - half, ms.mean + half]))
+        };
+        let (Some((heldout_diff, heldout_ci95)), Some((auc_diff, auc_ci95))) = (
+            interval(per_unit.iter().map(|u| u.2).collect()),
+            interval(per_unit.iter().map(|u| u.3).collect()),
+        ) else {
+            continue;
+        };
+        rows.push(MaskedVsUnmasked {
+            masked: masked.clone(),
+            unmasked: unmasked.to_string(),
+            units: per_unit.len(),
+            heldout_diff,
+            heldout_ci95,
+            auc_diff,
+            auc_ci95,
+            per_unit,
+        });
+    }
+    rows
+}
+
 /// How well a value-based learner's Q predicts its own return.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct QCalibrationRow {
@@ -1010,6 +1106,8 @@ pub struct Tables {
     pub vs_teacher: Vec<PairedRow>,
     /// Q(s₀, a₀) against the discounted return.
     pub q_calibration: Vec<QCalibrationRow>,
+    /// Each masked learner against its unmasked form, over (fold, seed) units.
+    pub masked_vs_unmasked: Vec<MaskedVsUnmasked>,
 }
 
 impl Tables {
@@ -1028,6 +1126,7 @@ impl Tables {
             paired: paired_vs_best_baseline(&inputs.episodes, &overall),
             vs_teacher: paired_vs(&inputs.episodes, &overall, TEACHER_REFERENCE),
             q_calibration: q_calibration(&inputs.episodes),
+            masked_vs_unmasked: masked_vs_unmasked(&inputs.episodes, &inputs.curves),
             overall,
         }
     }

@@ -105,6 +105,40 @@ fn csv_columns<R>(rows: &[R], cols: &[Column<R>]) -> String {
     c.into_string()
 }
 
+/// "Masked against unmasked" as Markdown.
+pub fn masked_vs_unmasked_md(rows: &[crate::stats::MaskedVsUnmasked]) -> String {
+    if rows.is_empty() {
+        return "Not measured (no masked learner beside its unmasked form).\n".to_string();
+    }
+    md_columns(
+        rows,
+        &[
+            ("masked", |r| r.masked.clone()),
+            ("unmasked", |r| r.unmasked.clone()),
+            ("units", |r| r.units.to_string()),
+            ("held-out reward/day, masked − unmasked [95 %]", |r| {
+                format!(
+                    "{:+.1} [{:+.1}, {:+.1}]",
+                    r.heldout_diff, r.heldout_ci95[0], r.heldout_ci95[1]
+                )
+            }),
+            ("training AUC, masked − unmasked [95 %]", |r| {
+                format!(
+                    "{:+.1} [{:+.1}, {:+.1}]",
+                    r.auc_diff, r.auc_ci95[0], r.auc_ci95[1]
+                )
+            }),
+            ("per (fold, seed): held-out / AUC", |r| {
+                r.per_unit
+                    .iter()
+                    .map(|(f, s, h, a)| format!("{f}/{s}: {h:+.1} / {a:+.1}"))
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            }),
+        ],
+    )
+}
+
 /// "Overall performance" as Markdown.
 pub fn overall_md(rows: &[OverallRow]) -> String {
     if rows.is_empty() {
@@ -128,7 +162,8 @@ pub fn overall_md(rows: &[OverallRow]) -> String {
                 format!("{:.2}", r.source_mask_share.mean * 100.0)
             }),
             ("its actions inside the mask (%)", |r| {
-                r.in_source_mask.map_or("–".into(), |x| format!("{:.1}", 100.0 * x))
+                r.in_source_mask
+                    .map_or("–".into(), |x| format!("{:.1}", 100.0 * x))
             }),
             ("score (0 tuned rule, 1 oracle) [95 % CI]", |r| {
                 score_cell(r.score.as_ref())

@@ -361,3 +361,34 @@ fn unwritable_output_names_the_path() {
     assert!(err.to_string().contains("not-a-dir"), "{err}");
     let _ = fs::remove_dir_all(&dir);
 }
+
+/// Masked DQN's base reward is 10 above DQN's on every start and every curve point: the
+/// masked-vs-unmasked row says +10 in both, over the 2 (fold, seed) units, and only
+/// learners whose unmasked form ran get a row (masked-random has no "random").
+#[test]
+fn masked_against_unmasked_pairs_each_unit() {
+    let inp = inputs(&["masked-dqn", "dqn", "masked-random"]);
+    let t = stats::Tables::compute(&inp);
+    assert_eq!(t.masked_vs_unmasked.len(), 1);
+    let r = &t.masked_vs_unmasked[0];
+    assert_eq!(
+        (r.masked.as_str(), r.unmasked.as_str(), r.units),
+        ("masked-dqn", "dqn", 2)
+    );
+    assert!(
+        close(r.heldout_diff, 10.0) && close(r.auc_diff, 10.0),
+        "{r:?}"
+    );
+    assert!(close(r.heldout_ci95[0], 10.0) && close(r.heldout_ci95[1], 10.0));
+    assert_eq!(
+        r.per_unit.iter().map(|u| (u.0, u.1)).collect::<Vec<_>>(),
+        [(0, 1), (0, 2)]
+    );
+    let md = tables::masked_vs_unmasked_md(&t.masked_vs_unmasked);
+    assert!(
+        md.contains("| masked-dqn | dqn | 2 | +10.0 [+10.0, +10.0] | +10.0 [+10.0, +10.0] |"),
+        "{md}"
+    );
+    let none = stats::Tables::compute(&inputs(&["dqn"]));
+    assert!(none.masked_vs_unmasked.is_empty());
+}

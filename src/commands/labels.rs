@@ -6,8 +6,8 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Subcommand;
 use hvacrl_llm::export::{write_dataset, write_planner_dataset};
-use hvacrl_mask::planner_labels::{self, PlannerLabels};
 use hvacrl_mask::knn::{label_stats, KnnIndex, LabelStats};
+use hvacrl_mask::planner_labels::{self, PlannerLabels};
 
 use crate::args::LabelFrom;
 use crate::context::Context;

@@ -80,6 +80,10 @@ pub enum MaskCmd {
         /// Run name (where the table is written).
         #[arg(long, default_value = "mask-sources")]
         run: String,
+        /// Training runs whose masked learner's score fills the table's learner column,
+        /// as SOURCE=RUN, comma-separated (e.g. `planner=f41`).
+        #[arg(long, value_delimiter = ',')]
+        learner_runs: Vec<String>,
         /// Print JSON.
         #[arg(long)]
         json: bool,
@@ -110,21 +114,36 @@ fn compare(
     sources: &[hvacrl_config::MaskSourceName],
     eval_seeds: u32,
     run: &str,
+    learner_runs: &[String],
     json: bool,
 ) -> Result<()> {
     use hvacrl_run::experiment::sources;
     let cfg = ctx.config()?;
     let record = ctx.record(&cfg)?;
     let dir = hvacrl_run::experiment::run_dir(&cfg, run)?;
+    let mut learners = Vec::new();
+    for spec in learner_runs {
+        let Some((source, learner_run)) = spec.split_once('=') else {
+            anyhow::bail!("--learner-runs {spec:?}: expected SOURCE=RUN, e.g. planner=f41");
+        };
+        let source = crate::args::mask_source(source)
+            .map_err(|e| anyhow::anyhow!("--learner-runs {spec:?}: {e}"))?;
+        let learner_dir = hvacrl_run::experiment::run_dir(&cfg, learner_run)?;
+        learners.push((source, sources::learner_score(learner_run, &learner_dir)?));
+    }
     let rows = sources::compare(
         &cfg,
         &record,
         sources,
         eval_seeds,
+        &learners,
         &crate::display::Terminal { quiet: json },
     )?;
     std::fs::create_dir_all(&dir)?;
-    std::fs::write(dir.join("mask-sources.json"), serde_json::to_string_pretty(&rows)?)?;
+    std::fs::write(
+        dir.join("mask-sources.json"),
+        serde_json::to_string_pretty(&rows)?,
+    )?;
     let md = sources::markdown(&rows);
     std::fs::write(dir.join("mask-sources.md"), &md)?;
     if json {
@@ -287,8 +306,9 @@ pub fn run(ctx: &Context, cmd: MaskCmd) -> Result<()> {
             sources,
             eval_seeds,
             run,
+            learner_runs,
             json,
-        } => compare(ctx, &sources, eval_seeds, &run, json)?,
+        } => compare(ctx, &sources, eval_seeds, &run, &learner_runs, json)?,
         MaskCmd::Parse { json } => {
             let mut input = Vec::new();
             std::io::stdin()

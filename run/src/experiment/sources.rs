@@ -52,6 +52,47 @@ pub struct SourceRow {
     pub masks_per_s: f64,
     /// Episodes per controller (days × starts).
     pub episodes: usize,
+    /// The masked learner's normalised score inside this source, from a training run
+    /// (`--learner-runs`), with the run's name; `None` when no run was named.
+    pub masked_learner: Option<LearnerScore>,
+}
+
+/// A masked learner's score read from a run's results.
+#[derive(Clone, Debug, Serialize)]
+pub struct LearnerScore {
+    pub run: String,
+    pub algo: String,
+    pub score: f64,
+    pub ci95: Option<[f64; 2]>,
+    pub reward: f64,
+}
+
+/// The normalised score of the first masked learner (`masked-*`) in the results of
+/// `run` (`<dir>/results`).
+pub fn learner_score(run: &str, dir: &std::path::Path) -> Result<LearnerScore> {
+    let inputs = hvacrl_learner::results::ReportInputs::load(&dir.join("results"))?;
+    let scores = hvacrl_report::stats::normalised_scores(&inputs.episodes);
+    let Some((algo, s)) = scores.iter().find(|(a, _)| {
+        a.starts_with("masked-") && *a != "masked-random" && !a.starts_with("masked-mpc")
+    }) else {
+        bail!(
+            "run {run:?} has no scored masked learner in {}",
+            dir.join("results").display()
+        );
+    };
+    let own: Vec<f64> = inputs
+        .episodes
+        .iter()
+        .filter(|e| &e.algo == algo)
+        .map(|e| e.reward)
+        .collect();
+    Ok(LearnerScore {
+        run: run.to_string(),
+        algo: algo.clone(),
+        score: s.mean,
+        ci95: s.ci95,
+        reward: mean(own.into_iter()),
+    })
 }
 
 fn mean(xs: impl Iterator<Item = f64>) -> f64 {
@@ -60,12 +101,13 @@ fn mean(xs: impl Iterator<Item = f64>) -> f64 {
 }
 
 /// Each source of `sources` measured on the held-out days of `cfg`'s split, `eval_seeds`
-/// starts a day.
+/// starts a day; `learners` gives, per source, a masked learner's score from its run.
 pub fn compare(
     cfg: &Config,
     record: &Record,
     sources: &[MaskSourceName],
     eval_seeds: u32,
+    learners: &[(MaskSourceName, LearnerScore)],
     obs: &dyn Observer,
 ) -> Result<Vec<SourceRow>> {
     let library = Arc::new(DayLibrary::build(record, cfg)?);
@@ -116,6 +158,10 @@ pub fn compare(
             masked_oracle_gap: reward(&masked_oracle) - reward(&oracle),
             masks_per_s: masks_per_s(source, &windows, c.mask_service.max_batch as usize)?,
             episodes: oracle.len(),
+            masked_learner: learners
+                .iter()
+                .find(|(s, _)| *s == name)
+                .map(|(_, l)| l.clone()),
         });
     }
     bar.finish();
@@ -143,11 +189,21 @@ fn masks_per_s(source: &dyn MaskSource, windows: &[ObsWindow], batch: usize) -> 
 /// The rows as a Markdown table.
 pub fn markdown(rows: &[SourceRow]) -> String {
     let mut s = String::from(
-        "| source | oracle coverage (%) | mask share (%) | masked-random lift (%) | masked-random / full-random reward | masked planner − planner (reward/day) | masks/s |\n| --- | --- | --- | --- | --- | --- | --- |\n",
+        "| source | oracle coverage (%) | mask share (%) | masked-random lift (%) | masked-random / full-random reward | masked planner − planner (reward/day) | masked learner's score | masks/s |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
     for r in rows {
+        let learner = r
+            .masked_learner
+            .as_ref()
+            .map_or("–".to_string(), |l| match l.ci95 {
+                Some([lo, hi]) => format!(
+                    "{:.2} [{lo:.2}, {hi:.2}] ({}, run {})",
+                    l.score, l.algo, l.run
+                ),
+                None => format!("{:.2} ({}, run {})", l.score, l.algo, l.run),
+            });
         s.push_str(&format!(
-            "| {} | {:.1} | {:.2} | {:+.2} | {:.1} / {:.1} | {:+.1} ({:.1} vs {:.1}) | {:.0} |\n",
+            "| {} | {:.1} | {:.2} | {:+.2} | {:.1} / {:.1} | {:+.1} ({:.1} vs {:.1}) | {learner} | {:.0} |\n",
             r.source,
             100.0 * r.oracle_coverage,
             100.0 * r.mask_share,
