@@ -571,8 +571,7 @@ mod tests {
 
     fn refusal(path: &Path, cfg: &Config, train: &[String], heldout: &[String]) -> String {
         PlannerLabels::read(path, cfg, train, heldout)
-            .err()
-            .expect("refused")
+            .expect_err("refused")
             .to_string()
     }
 

@@ -248,8 +248,8 @@ impl Mpc {
     /// What each level of each FCU costs against the last decision's plan: entry
     /// `[z][l]` is the plan's reward over the horizon minus the reward of the same plan
     /// with FCU `z` at level `l` for the first block, from the state that decision planned
-    /// from (0 for the plan's own level; never below 0: a level better than the plan
-    /// costs nothing). An error before any decision.
+    /// from (0 for the level the plan executes; never below 0: a level better than the
+    /// plan costs nothing). An error before any decision.
     pub fn first_block_regrets(&mut self) -> Result<[[f64; 4]; N_ZONES], SimError> {
         let (Some(root), false) = (self.starts.first().cloned(), self.plan.is_empty()) else {
             return Err(SimError::NotReset);
@@ -258,7 +258,9 @@ impl Mpc {
         let mut regrets = [[0.0; 4]; N_ZONES];
         for (z, row) in regrets.iter_mut().enumerate() {
             for (l, r) in row.iter_mut().enumerate() {
-                if self.plan[..block].iter().all(|s| s[z] as usize == l) {
+                // The level the plan executes costs nothing (its block may hold other
+                // levels after the first step, from the warm start).
+                if self.plan[0][z] as usize == l {
                     continue;
                 }
                 self.trial.clone_from(&self.plan);

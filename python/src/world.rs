@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
-use hvacrl_config::{Config, Layer, MaskSourceName};
+use hvacrl_config::{Config, Layer};
 use hvacrl_llm::factory::{build_source, FactoryError, ModelChoice};
 use hvacrl_mask::factory::knn_source;
 use hvacrl_mask::source::MaskSource;

@@ -136,6 +136,7 @@ def test_a_planner_file_for_another_reward_is_refused(cli, tmp_path):
         task="paper",
         config={"planner_labels": {"file": str(out / "planner-labels.jsonl")}},
     )
-    with pytest.raises(Exception, match=r"line 1.*\[reward\]"):
+    # The task preset differs first (and with it the reward): refused by the header line.
+    with pytest.raises(Exception, match=r"line 1: labelled under another \[task\]"):
         env.reset(seed=0)
         env.action_masks()

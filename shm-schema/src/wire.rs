@@ -376,10 +376,10 @@ mod tests {
 
     #[test]
     fn source_tags_round_trip() {
-        for tag in 0..5u8 {
+        for tag in 0..6u8 {
             assert_eq!(MaskSourceKind::from_tag(tag).unwrap() as u8, tag);
         }
-        assert!(MaskSourceKind::from_tag(5).is_err());
+        assert!(MaskSourceKind::from_tag(6).is_err());
         for tag in 0..3u8 {
             assert_eq!(MaskStatus::from_tag(tag).unwrap() as u8, tag);
         }

@@ -75,7 +75,9 @@ pub struct ReportArgs {
     #[arg(long, default_value = "main")]
     run: String,
     /// Combine the results of these runs (comma-separated) into `--run`'s results first;
-    /// an algorithm present in several runs is taken from the first run that has it.
+    /// an algorithm present in several runs is taken from the first run that has it. The
+    /// combination replaces `--run`'s results: name `--run` among them to keep its own (a
+    /// run with results that `--from` does not name is refused).
     #[arg(long, value_delimiter = ',')]
     from: Vec<String>,
     /// Print the summary as JSON.

@@ -819,6 +819,19 @@ pub fn report(
     let dir = run_dir(&cfg, run)?;
     let results = dir.join("results");
     if !from.is_empty() {
+        // The combination replaces --run's results: a run with results of its own that
+        // --from does not name would lose them.
+        if results
+            .join(hvacrl_learner::results::files::EPISODES)
+            .exists()
+            && !from.iter().any(|f| f == run)
+        {
+            bail!(
+                "--run {run} has results of its own ({}) and --from does not name it: they would be replaced by the combination. Name it first to keep them (--from {run},{}) or write the combination to a new run name",
+                results.display(),
+                from.join(",")
+            );
+        }
         let combined = combine_runs(&cfg, from)?;
         combined.save(&results)?;
     }

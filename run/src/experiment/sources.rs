@@ -30,6 +30,7 @@ use hvacrl_sim::episode::DayLibrary;
 use hvacrl_sim::record::Record;
 use serde::Serialize;
 
+use super::Algo;
 use crate::observe::Observer;
 
 /// One source's row.
@@ -67,14 +68,13 @@ pub struct LearnerScore {
     pub reward: f64,
 }
 
-/// The normalised score of the first masked learner (`masked-*`) in the results of
+/// The normalised score of the first masked learner ([`Algo::masked`]) in the results of
 /// `run` (`<dir>/results`).
 pub fn learner_score(run: &str, dir: &std::path::Path) -> Result<LearnerScore> {
     let inputs = hvacrl_learner::results::ReportInputs::load(&dir.join("results"))?;
     let scores = hvacrl_report::stats::normalised_scores(&inputs.episodes);
-    let Some((algo, s)) = scores.iter().find(|(a, _)| {
-        a.starts_with("masked-") && *a != "masked-random" && !a.starts_with("masked-mpc")
-    }) else {
+    let masked_learner = |name: &str| Algo::from_name(name).is_some_and(Algo::masked);
+    let Some((algo, s)) = scores.iter().find(|(a, _)| masked_learner(a)) else {
         bail!(
             "run {run:?} has no scored masked learner in {}",
             dir.join("results").display()
