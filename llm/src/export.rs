@@ -64,44 +64,14 @@ pub fn write_dataset(
         }
     };
     let template = Template::new(cfg.llm.template, Task::Mask, cfg.llm.prompt_steps as usize);
-    let instr = template.instruction();
-    let mut files = Vec::new();
-    for name in ["train.jsonl", "val.jsonl", "test.jsonl"] {
-        let p = out.join(name);
-        let f = std::fs::File::create(&p).map_err(io(&p))?;
-        files.push((p, std::io::BufWriter::new(f)));
-    }
-    let mut counts = [0usize; 3];
-    let mut samples = Vec::with_capacity(data.samples.len());
+    let mut rows = RowWriter::create(out, &template, data.samples.len())?;
     for (i, (s, label)) in data.samples.iter().zip(&labels).enumerate() {
         let window = data.window(i);
-        let split = split_of(&s.date);
-        let idx = split as usize;
         let action = crate::corpus::logged_or_rule(&window, &s.action);
-        let target = template.answer(&window, label.mask, action, true);
-        let row = serde_json::json!({
-            "instruction": instr,
-            "input": template.input(&window),
-            "output": target,
-        });
-        let (p, w) = &mut files[idx];
-        writeln!(w, "{row}").map_err(io(p))?;
-        counts[idx] += 1;
-        debug_assert_eq!(window.len(), OBS_DIM);
-        samples.push(LabelledSample {
-            date: s.date.clone(),
-            step: s.step,
-            split,
-            window: window.to_vec(),
-            mask: label.mask.bits(),
-            action: s.action,
-        });
+        let at = (s.date.as_str(), s.step, split_of(&s.date));
+        rows.push(at, &window, label.mask, action, s.action)?;
     }
-    for (p, w) in &mut files {
-        w.flush().map_err(io(p))?;
-    }
-    write_meta(out, &template)?;
-    write_label_file(out, samples)?;
+    let counts = rows.finish(out)?;
     let names = |v: &[Date]| v.iter().map(|d| d.to_string()).collect::<Vec<_>>();
     Ok(LabelsReport {
         train_samples: counts[0],
@@ -116,6 +86,78 @@ pub fn write_dataset(
         stats: label_stats(&data, &labels),
         dataset: data.report,
     })
+}
+
+/// The rows of a fine-tuning dataset as they are written: one Alpaca row per state into
+/// `train.jsonl`, `val.jsonl` or `test.jsonl` by its split, and the same state kept for
+/// `labels.bin`; [`RowWriter::finish`] flushes them and writes the metadata and the
+/// binary file beside them.
+struct RowWriter<'t> {
+    template: &'t Template,
+    instruction: String,
+    files: Vec<(std::path::PathBuf, std::io::BufWriter<std::fs::File>)>,
+    counts: [usize; 3],
+    samples: Vec<LabelledSample>,
+}
+
+impl<'t> RowWriter<'t> {
+    fn create(out: &Path, template: &'t Template, capacity: usize) -> Result<Self, ExportError> {
+        let mut files = Vec::new();
+        for name in ["train.jsonl", "val.jsonl", "test.jsonl"] {
+            let p = out.join(name);
+            let f = std::fs::File::create(&p).map_err(io(&p))?;
+            files.push((p, std::io::BufWriter::new(f)));
+        }
+        Ok(RowWriter {
+            template,
+            instruction: template.instruction(),
+            files,
+            counts: [0; 3],
+            samples: Vec::with_capacity(capacity),
+        })
+    }
+
+    /// One state at (date, step, split): its window, its target mask, the action the
+    /// answer's analysis names, and the action stored in `labels.bin`.
+    fn push(
+        &mut self,
+        (date, step, split): (&str, u32, Split),
+        window: &hvacrl_schema::layout::ObsWindow,
+        mask: Mask,
+        action: hvacrl_schema::JointAction,
+        stored_action: [Option<u8>; 7],
+    ) -> Result<(), ExportError> {
+        let idx = split as usize;
+        let row = serde_json::json!({
+            "instruction": self.instruction,
+            "input": self.template.input(window),
+            "output": self.template.answer(window, mask, action, true),
+        });
+        let (p, w) = &mut self.files[idx];
+        writeln!(w, "{row}").map_err(io(p))?;
+        self.counts[idx] += 1;
+        debug_assert_eq!(window.len(), OBS_DIM);
+        self.samples.push(LabelledSample {
+            date: date.to_string(),
+            step,
+            split,
+            window: window.to_vec(),
+            mask: mask.bits(),
+            action: stored_action,
+        });
+        Ok(())
+    }
+
+    /// Flush the rows, write `dataset_info.json`, `template.json` and `labels.bin`; the
+    /// rows per split (train, val, test).
+    fn finish(mut self, out: &Path) -> Result<[usize; 3], ExportError> {
+        for (p, w) in &mut self.files {
+            w.flush().map_err(io(p))?;
+        }
+        write_meta(out, self.template)?;
+        write_label_file(out, self.samples)?;
+        Ok(self.counts)
+    }
 }
 
 /// `dataset_info.json` (LLaMA-Factory's) and `template.json`: which template the rows
@@ -198,35 +240,24 @@ pub fn write_planner_dataset(
     let masks = planner_targets(labels, cfg);
     let val_days = validation_days(labels.header.days.clone(), cfg.llm.validation_share);
     let template = Template::new(cfg.llm.template, Task::Mask, cfg.llm.prompt_steps as usize);
-    let instr = template.instruction();
-    let mut files = Vec::new();
-    for name in ["train.jsonl", "val.jsonl", "test.jsonl"] {
-        let p = out.join(name);
-        let f = std::fs::File::create(&p).map_err(io(&p))?;
-        files.push((p, std::io::BufWriter::new(f)));
-    }
-    let mut counts = [0usize; 2];
-    let mut samples = Vec::with_capacity(labels.states.len());
+    let mut rows = RowWriter::create(out, &template, labels.states.len())?;
     let mut sizes = [0f64; 7];
     let (mut sum, mut max, mut min) = (0f64, 0f64, 1f64);
     for (s, &mask) in labels.states.iter().zip(&masks) {
-        let window = s.obs();
         let split = if val_days.contains(&s.date) {
             Split::Val
         } else {
             Split::Train
         };
-        let idx = split as usize;
         let action = hvacrl_schema::JointAction::from_levels(s.action)
             .map_err(|e| ExportError::Invalid(format!("{} step {}: {e}", s.date, s.step)))?;
-        let row = serde_json::json!({
-            "instruction": instr,
-            "input": template.input(&window),
-            "output": template.answer(&window, mask, action, true),
-        });
-        let (p, w) = &mut files[idx];
-        writeln!(w, "{row}").map_err(io(p))?;
-        counts[idx] += 1;
+        rows.push(
+            (s.date.as_str(), s.step, split),
+            &s.obs(),
+            mask,
+            action,
+            s.action.map(Some),
+        )?;
         for (z, size) in sizes.iter_mut().enumerate() {
             *size += mask.zone_set(z).count_ones() as f64;
         }
@@ -234,20 +265,8 @@ pub fn write_planner_dataset(
         sum += share;
         max = max.max(share);
         min = min.min(share);
-        samples.push(LabelledSample {
-            date: s.date.clone(),
-            step: s.step,
-            split,
-            window: window.to_vec(),
-            mask: mask.bits(),
-            action: s.action.map(Some),
-        });
     }
-    for (p, w) in &mut files {
-        w.flush().map_err(io(p))?;
-    }
-    write_meta(out, &template)?;
-    write_label_file(out, samples)?;
+    let counts = rows.finish(out)?;
     let n = labels.states.len().max(1) as f64;
     let train_days = labels
         .header

@@ -536,7 +536,7 @@ impl LlmData {
     /// mask the `planner` source answers it from its nearest other states and the
     /// planner's action; validation by day under the same rule. The held-out states stay.
     pub fn with_planner_labels(mut self) -> Result<LlmData> {
-        let labels = hvacrl_mask::factory::planner_labels(&self.cfg, &self.library)?;
+        let labels = hvacrl_mask::factory::planner_labels(&self.cfg, &self.library, &|| {})?;
         let masks = crate::export::planner_targets(&labels, &self.cfg);
         let val_days = hvacrl_mask::export::validation_days(
             labels.header.days.clone(),

@@ -42,10 +42,12 @@ pub fn knn_over(cfg: &Config, train: &Dataset) -> KnnSource {
 }
 
 /// The planner's labels of `library`'s training days: read from `[planner_labels] file`
-/// when one is named (checked against this split and task), else made now.
+/// when one is named (checked against this split and task), else made now, `done` called
+/// after each labelling episode.
 pub fn planner_labels(
     cfg: &Config,
     library: &Arc<DayLibrary>,
+    done: &(dyn Fn() + Sync),
 ) -> Result<PlannerLabels, PlannerLabelError> {
     let names = |days: &[usize]| -> Vec<String> {
         days.iter()
@@ -67,7 +69,7 @@ pub fn planner_labels(
         cfg.planner_labels.planner,
         cfg.planner_labels.starts
     );
-    planner_labels::label_days(cfg, library, library.train(), &|| {})
+    planner_labels::label_days(cfg, library, library.train(), done)
 }
 
 /// The `planner` source over the training days of `record` (see [`planner_labels`]).
@@ -81,7 +83,10 @@ pub fn planner_over(
     cfg: &Config,
     library: &Arc<DayLibrary>,
 ) -> Result<PlannerSource, PlannerLabelError> {
-    Ok(PlannerSource::new(&planner_labels(cfg, library)?, cfg))
+    Ok(PlannerSource::new(
+        &planner_labels(cfg, library, &|| {})?,
+        cfg,
+    ))
 }
 
 /// The fixed source of `[mask_service] fixed_zone_sets` (a zone with no level is refused).

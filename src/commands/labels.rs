@@ -129,22 +129,18 @@ fn build_planner(
     json: bool,
 ) -> Result<()> {
     let library = std::sync::Arc::new(hvacrl_sim::episode::DayLibrary::build(record, cfg)?);
-    let days = library.train();
     let p = &cfg.planner_labels;
     let started = std::time::Instant::now();
-    let labels = if p.file.is_empty() {
-        let bar = crate::display::bar(
-            json,
-            days.len() as u64 * u64::from(p.starts),
-            "labelling episodes",
-        );
-        let labels = planner_labels::label_days(cfg, &library, days, &|| bar.inc(1))?;
-        bar.finish_and_clear();
-        labels
+    // Labelled now, or a label file re-exported (another margin, template) without
+    // planning again: the bar counts the labelling episodes, if any.
+    let episodes = if p.file.is_empty() {
+        library.train().len() as u64 * u64::from(p.starts)
     } else {
-        // Re-export a label file (another margin, template) without planning again.
-        hvacrl_mask::factory::planner_labels(cfg, &library)?
+        0
     };
+    let bar = crate::display::bar(json || episodes == 0, episodes, "labelling episodes");
+    let labels = hvacrl_mask::factory::planner_labels(cfg, &library, &|| bar.inc(1))?;
+    bar.finish_and_clear();
     std::fs::create_dir_all(out)?;
     let file = out.join(planner_labels::FILE_NAME);
     labels.write(&file)?;
