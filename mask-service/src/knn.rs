@@ -70,6 +70,14 @@ pub struct KnnIndex {
     /// Per feature and sample: the feature's weight where present, 0 where missing.
     col_weights: Vec<f32>,
     n: usize,
+    /// The samples again, grouped by which weighted features they have, in blocks for
+    /// the search ([`KnnIndex::label`]).
+    groups: Vec<Group>,
+    /// Every group's lanes' samples, in order ([`PAD`] for padding).
+    lanes: Vec<u32>,
+    /// The padding lanes, and each sample's lane.
+    pad_lanes: Vec<u32>,
+    lane_of: Vec<u32>,
     /// Per sample and FCU, the levels it labels (bit l = level l): the operators' one
     /// logged level, or a planner's feasible set; 0 where unknown.
     sets: Vec<[u8; N_ZONES]>,
@@ -161,10 +169,24 @@ impl KnnIndex {
                 }
             }
         }
+        let groups = Group::all(&cols, &col_weights, n);
+        let lanes: Vec<u32> = groups.iter().flat_map(|g| g.ids.iter().copied()).collect();
+        let mut lane_of = vec![0u32; n];
+        let mut pad_lanes = Vec::new();
+        for (lane, &id) in lanes.iter().enumerate() {
+            match lane_of.get_mut(id as usize) {
+                Some(l) => *l = lane as u32,
+                None => pad_lanes.push(lane as u32),
+            }
+        }
         KnnIndex {
+            lanes,
+            pad_lanes,
+            lane_of,
             cols,
             col_weights,
             n,
+            groups,
             sets,
             mean,
             inv_std,
@@ -242,39 +264,132 @@ impl KnnIndex {
         }
     }
 
-    /// Label the state `features` (one step, wire layout), leaving out sample `exclude`.
-    pub fn label(&self, features: &StepFeatures, exclude: Option<usize>) -> KnnLabel {
+    /// The k nearest samples' keys, `(distance bits << 32) | sample`, by exhaustive scan:
+    /// every sample's distance over the contiguous columns, then the k smallest keys
+    /// (distances are non-negative, so their IEEE bits order like the values; ties go to the
+    /// lower index). The reference [`KnnIndex::nearest`] must equal.
+    fn nearest_exhaustive(&self, features: &StepFeatures, exclude: Option<usize>) -> Vec<u64> {
         let (q, q_present) = self.standardise(features);
-        // The k nearest by a bounded max-heap of (distance, index) keys: distances are
-        // non-negative, so their IEEE bits order like the values; ties go to the lower
-        // index. Most candidates cost one comparison with the current k-th distance.
-        let k = self
-            .k
-            .min(self.len() - usize::from(exclude.is_some_and(|e| e < self.len())));
-        let mut heap: std::collections::BinaryHeap<u64> =
-            std::collections::BinaryHeap::with_capacity(k + 1);
+        let k = self.k_for(exclude);
         let (mut dist, mut wp) = (Vec::new(), Vec::new());
         self.distances(&q, &q_present, &mut dist, &mut wp);
-        if k > 0 {
-            for (i, &d) in dist.iter().enumerate() {
-                if Some(i) == exclude {
-                    continue;
-                }
-                let d = d.max(0.0);
-                let key = (u64::from(d.to_bits()) << 32) | i as u64;
-                if heap.len() < k {
-                    heap.push(key);
-                } else if let Some(mut top) = heap.peek_mut() {
-                    if key < *top {
-                        *top = key;
-                    }
+        let mut keys: Vec<u64> = dist
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| Some(i) != exclude)
+            .map(|(i, &d)| (u64::from(d.max(0.0).to_bits()) << 32) | i as u64)
+            .collect();
+        if k == 0 {
+            return Vec::new();
+        }
+        if keys.len() > k {
+            keys.select_nth_unstable(k - 1);
+            keys.truncate(k);
+        }
+        keys
+    }
+
+    /// Neighbours to find: k, or every other sample when there are fewer.
+    fn k_for(&self, exclude: Option<usize>) -> usize {
+        self.k
+            .min(self.len() - usize::from(exclude.is_some_and(|e| e < self.len())))
+    }
+
+    /// The k nearest samples' keys, the same as [`KnnIndex::nearest_exhaustive`]'s bit for
+    /// bit (each distance is summed in the same order), in two passes. First every
+    /// distance, per group of samples with the same features and [`LANES`] samples at a
+    /// time with their sums side by side and no presence weights to add (a group's are the
+    /// same for all its samples). Then a threshold that at least k distances do not exceed:
+    /// a low order statistic of every 8th distance, checked by counting (infinite in the
+    /// rare case it fails); only the samples within it are ranked.
+    fn nearest(&self, features: &StepFeatures, exclude: Option<usize>) -> Vec<u64> {
+        let (q, q_present) = self.standardise(features);
+        let k = self.k_for(exclude);
+        if k == 0 {
+            return Vec::new();
+        }
+        // Per lane of every group's blocks, in order: the distance, NaN where no sample
+        // is (padding, the excluded one), which no threshold admits.
+        let mut dist = vec![0f32; self.lanes.len()];
+        let mut active: Vec<(usize, f32, f32)> = Vec::with_capacity(N_FEATURES);
+        let mut at = 0;
+        for g in &self.groups {
+            // The features of this group the query has, in the exhaustive scan's order,
+            // with their place in the group's blocks; their weights summed as it sums them.
+            active.clear();
+            let mut wp = 0f32;
+            for (pos, &j) in g.features.iter().enumerate() {
+                if q_present[j] != 0.0 {
+                    active.push((pos, self.weight[j], q[j]));
+                    wp += self.weight[j];
                 }
             }
+            let out = &mut dist[at..at + g.ids.len()];
+            at += g.ids.len();
+            if wp <= 0.0 {
+                // Nothing in common: infinitely far, as the exhaustive scan has it.
+                out.fill(f32::INFINITY);
+                continue;
+            }
+            let scale = self.weight_total / wp;
+            let m = g.features.len().max(1);
+            block_distances(&g.blocks, m, &active, scale, out);
         }
+        for &lane in &self.pad_lanes {
+            dist[lane as usize] = f32::NAN;
+        }
+        if let Some(e) = exclude.and_then(|e| self.lane_of.get(e)) {
+            dist[*e as usize] = f32::NAN;
+        }
+        // A threshold at least k distances are within: the (2k/8)-th smallest of every
+        // 8th distance is expected to admit about 2k (kept in a small sorted array: a
+        // distance that is not among the smallest so far costs one comparison).
+        let r = 2 * k / 8;
+        let mut smallest: Vec<f32> = Vec::with_capacity(r + 2);
+        for &d in dist.iter().step_by(8) {
+            if d.is_nan() || (smallest.len() > r && d >= smallest[r]) {
+                continue;
+            }
+            let at = smallest.partition_point(|&x| x <= d);
+            smallest.insert(at, d);
+            smallest.truncate(r + 1);
+        }
+        let mut threshold = f32::INFINITY;
+        if let Some(&t) = smallest.get(r) {
+            if dist.iter().filter(|&&d| d <= t).count() >= k {
+                threshold = t;
+            }
+        }
+        let mut keys: Vec<u64> = Vec::with_capacity(4 * k);
+        for (&d, &id) in dist.iter().zip(&self.lanes) {
+            if d <= threshold {
+                keys.push((u64::from(d.to_bits()) << 32) | u64::from(id));
+            }
+        }
+        if keys.len() > k {
+            keys.select_nth_unstable(k - 1);
+            keys.truncate(k);
+        }
+        keys
+    }
+
+    /// Label the state `features` (one step, wire layout), leaving out sample `exclude`.
+    pub fn label(&self, features: &StepFeatures, exclude: Option<usize>) -> KnnLabel {
+        self.label_of(features, &self.nearest(features, exclude))
+    }
+
+    /// [`KnnIndex::label`] by the exhaustive scan (the reference the search is tested
+    /// and benchmarked against).
+    pub fn label_exhaustive(&self, features: &StepFeatures, exclude: Option<usize>) -> KnnLabel {
+        self.label_of(features, &self.nearest_exhaustive(features, exclude))
+    }
+
+    /// The label of `features` from its neighbours' keys.
+    fn label_of(&self, features: &StepFeatures, keys: &[u64]) -> KnnLabel {
         let mut counts = [[0u32; N_LEVELS]; N_ZONES];
         // Per FCU, the neighbours whose set for it is known.
         let mut known = [0u32; N_ZONES];
-        for key in heap {
+        for &key in keys {
             let i = (key & 0xFFFF_FFFF) as usize;
             for z in 0..N_ZONES {
                 let set = self.sets[i][z];
@@ -328,6 +443,121 @@ impl KnnIndex {
             .into_par_iter()
             .map(|i| self.label(&data.samples[i].step_features(), Some(i)))
             .collect()
+    }
+}
+
+/// The scaled distances of a group's blocks (`m` features each) to the query's `active`
+/// features `(place in the block, weight, value)`, into `out`, one per lane. With AVX where
+/// the CPU has it (8 lanes per instruction instead of 4; the same operations in the same
+/// order, so the same bits: no fused multiply-add).
+fn block_distances(
+    blocks: &[f32],
+    m: usize,
+    active: &[(usize, f32, f32)],
+    scale: f32,
+    out: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX (checked just above).
+        unsafe { block_distances_avx(blocks, m, active, scale, out) };
+        return;
+    }
+    block_distances_portable(blocks, m, active, scale, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn block_distances_avx(
+    blocks: &[f32],
+    m: usize,
+    active: &[(usize, f32, f32)],
+    scale: f32,
+    out: &mut [f32],
+) {
+    block_distances_portable(blocks, m, active, scale, out);
+}
+
+#[inline(always)]
+fn block_distances_portable(
+    blocks: &[f32],
+    m: usize,
+    active: &[(usize, f32, f32)],
+    scale: f32,
+    out: &mut [f32],
+) {
+    for (block, out) in blocks
+        .chunks_exact(m * LANES)
+        .zip(out.chunks_exact_mut(LANES))
+    {
+        let mut d = [0f32; LANES];
+        for &(pos, w, qj) in active {
+            let x = &block[pos * LANES..(pos + 1) * LANES];
+            for (dl, &xl) in d.iter_mut().zip(x) {
+                let diff = qj - xl;
+                *dl += w * diff * diff;
+            }
+        }
+        for (o, &dl) in out.iter_mut().zip(&d) {
+            *o = (dl * scale).max(0.0);
+        }
+    }
+}
+
+/// Samples a search block holds: their distances are summed side by side.
+const LANES: usize = 16;
+
+/// The id of a block's unused lanes.
+const PAD: u32 = u32::MAX;
+
+/// The samples that have the same weighted features (most have all; a sensor gap leaves
+/// some out), in blocks of [`LANES`] samples: per block, each feature's values of its
+/// samples side by side.
+#[derive(Clone, Debug)]
+struct Group {
+    /// The features (ascending) the group's samples have, each of non-zero weight.
+    features: Vec<usize>,
+    /// Standardised values: block, then feature, then lane.
+    blocks: Vec<f32>,
+    /// Each lane's sample ([`PAD`] past the last).
+    ids: Vec<u32>,
+}
+
+impl Group {
+    /// Group the index's samples, the largest group first.
+    fn all(cols: &[f32], col_weights: &[f32], n: usize) -> Vec<Group> {
+        let mut by_pattern: std::collections::BTreeMap<u32, Vec<u32>> = Default::default();
+        for i in 0..n {
+            let pattern = (0..N_FEATURES)
+                .filter(|&j| col_weights[j * n + i] != 0.0)
+                .fold(0u32, |bits, j| bits | 1 << j);
+            by_pattern.entry(pattern).or_default().push(i as u32);
+        }
+        let mut groups: Vec<Group> = by_pattern
+            .into_iter()
+            .map(|(pattern, ids)| {
+                let features: Vec<usize> =
+                    (0..N_FEATURES).filter(|&j| pattern >> j & 1 == 1).collect();
+                let m = features.len().max(1);
+                let n_blocks = ids.len().div_ceil(LANES);
+                let mut blocks = vec![0f32; n_blocks * m * LANES];
+                let mut lanes = vec![PAD; n_blocks * LANES];
+                for (k, &i) in ids.iter().enumerate() {
+                    let (b, l) = (k / LANES, k % LANES);
+                    lanes[k] = i;
+                    for (p, &j) in features.iter().enumerate() {
+                        blocks[(b * m + p) * LANES + l] = cols[j * n + i as usize];
+                    }
+                }
+                Group {
+                    features,
+                    blocks,
+                    ids: lanes,
+                }
+            })
+            .collect();
+        groups.sort_by_key(|g| std::cmp::Reverse(g.ids.len()));
+        groups
     }
 }
 
@@ -494,6 +724,62 @@ mod tests {
     }
 
     #[test]
+    fn the_search_finds_the_exhaustive_scans_neighbours_bit_for_bit() {
+        let (cfg, data, index) = setup();
+        let mut wide = cfg.labels.clone();
+        // Every feature group weighted, k past the default: other groups and bounds.
+        wide.weight_prev_levels = 0.5;
+        wide.weight_time = 2.0;
+        wide.k = 120;
+        let indexes = [index, KnnIndex::build(&data, &wide)];
+        assert!(
+            indexes[0].groups.len() > 1,
+            "the record has sensor gaps: several groups"
+        );
+        let mut rng = hvacrl_schema::Rng::seed_from_u64(7);
+        let mut checked = 0;
+        for index in &indexes {
+            for (q, s) in data.samples.iter().enumerate() {
+                let f = s.step_features();
+                let sorted = |mut v: Vec<u64>| {
+                    v.sort_unstable();
+                    v
+                };
+                // Record states (leaving themselves out), then the same state moved off
+                // the record, and with a feature missing.
+                assert_eq!(
+                    sorted(index.nearest(&f, Some(q))),
+                    sorted(index.nearest_exhaustive(&f, Some(q))),
+                    "sample {q}"
+                );
+                let mut moved = f;
+                for v in moved.iter_mut() {
+                    *v += 0.3 * rng.normal() as f32;
+                }
+                assert_eq!(
+                    sorted(index.nearest(&moved, None)),
+                    sorted(index.nearest_exhaustive(&moved, None)),
+                    "sample {q} moved"
+                );
+                if q % 5 == 0 {
+                    moved[layout::ZONE_TEMP.offset + q % N_ZONES] = f32::NAN;
+                    assert_eq!(
+                        sorted(index.nearest(&moved, None)),
+                        sorted(index.nearest_exhaustive(&moved, None)),
+                        "sample {q} moved, a zone temperature missing"
+                    );
+                    assert_eq!(
+                        index.label(&moved, None),
+                        index.label_exhaustive(&moved, None)
+                    );
+                }
+                checked += 1;
+            }
+        }
+        assert!(checked > 1000, "{checked} states");
+    }
+
+    #[test]
     fn a_zone_without_any_record_keeps_every_level() {
         let (_, data, index) = setup();
         let labels = index.label_all(&data);
@@ -636,10 +922,35 @@ mod timing {
             std::hint::black_box(&d);
         }
         eprintln!("distances: {:.1} µs/query", t.elapsed().as_secs_f64() * 1e3);
-        let t = std::time::Instant::now();
-        for _ in 0..1000 {
-            std::hint::black_box(index.label(&f, None));
-        }
-        eprintln!("label: {:.1} µs/query", t.elapsed().as_secs_f64() * 1e3);
+        // The best of 20 passes over every 7th record state (the first warms the caches).
+        let states: Vec<StepFeatures> = data
+            .samples
+            .iter()
+            .step_by(7)
+            .map(|s| s.step_features())
+            .collect();
+        let time = |f: &dyn Fn(&StepFeatures)| {
+            (0..std::env::var("KNN_PASSES")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(20))
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    states.iter().for_each(f);
+                    t.elapsed().as_secs_f64() * 1e6 / states.len() as f64
+                })
+                .fold(f64::INFINITY, f64::min)
+        };
+        let search = time(&|f| {
+            std::hint::black_box(index.label(f, None));
+        });
+        let exhaustive = time(&|f| {
+            std::hint::black_box(index.label_exhaustive(f, None));
+        });
+        eprintln!(
+            "label: search {search:.2} µs, exhaustive {exhaustive:.2} µs per query ({} states, {} samples)",
+            states.len(),
+            index.len()
+        );
     }
 }
