@@ -195,6 +195,8 @@ pub fn soak(ctx: &Context, a: &SoakSpec, obs: &dyn Observer) -> Result<Soaked> {
     let mut cfg = ctx.config()?;
     // Every kill is a restart: the soak must not run out of them.
     cfg.pipeline.max_restarts = 1_000_000;
+    // The soak kills the mask service too: masks come from it, not from the workers.
+    cfg.mask_service.placement = hvacrl_config::MaskPlacement::Service;
     let dir = hvacrl_run::experiment::run_dir(&cfg, &a.run)?;
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let cfg_path = dir.join("soak.toml");

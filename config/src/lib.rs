@@ -338,6 +338,30 @@ mod tests {
     }
 
     #[test]
+    fn a_taught_batch_shares_its_rows_and_placement_follows_the_source() {
+        let mut d = Config::defaults().dqn;
+        assert_eq!((d.batch_size, d.teacher_share), (64, 0.25));
+        assert_eq!(d.taught_rows(), (48, 16));
+        d.batch_size = 16;
+        assert_eq!(d.taught_rows(), (12, 4));
+        d.batch_size = 2;
+        d.teacher_share = 0.01;
+        assert_eq!(d.taught_rows(), (1, 1), "at least one of each");
+        d.teacher_share = 0.0;
+        assert_eq!(d.taught_rows(), (2, 2), "0: a whole batch of each");
+        assert!(refused("[dqn]\nteacher_share = 1.0\n").contains("dqn.teacher_share"));
+        let mut ms = Config::defaults().mask_service;
+        assert_eq!(ms.placement, MaskPlacement::Auto);
+        assert!(ms.in_worker(), "kNN masks: in the workers by default");
+        assert!(!ms.in_worker_for(MaskSourceName::Llm));
+        assert!(!ms.in_worker_for(MaskSourceName::Planner));
+        ms.placement = MaskPlacement::Service;
+        assert!(!ms.in_worker());
+        let e = refused("[mask_service]\nplacement = \"worker\"\nsource = \"llm\"\n");
+        assert!(e.contains("mask_service.placement"), "{e}");
+    }
+
+    #[test]
     fn rendered_config_reparses_to_the_same_values() {
         let cfg = Config::defaults();
         let again = Config::from_toml_str(&cfg.to_toml_string()).unwrap();

@@ -505,6 +505,48 @@ named_enum! {
     }
 }
 
+named_enum! {
+    /// Where a pipeline run's masks are computed (`[mask_service] placement`).
+    #[derive(Default)]
+    pub enum MaskPlacement {
+        /// In the workers for the sources that need no model and nothing a worker does
+        /// not have (`knn`, `full`, `fixed`), by the mask service for the others.
+        #[default]
+        Auto = "auto",
+        /// Always by the mask service (a thread or an `hvacrl mask-service` process).
+        Service = "service",
+        /// In each worker, beside its environments (`knn`, `full`, `fixed`).
+        Worker = "worker",
+    }
+}
+
+impl MaskSourceName {
+    /// Whether a worker can compute this source's masks itself: no model to serve and
+    /// nothing to build that the worker does not already have (the record).
+    pub const fn computable_in_worker(self) -> bool {
+        matches!(
+            self,
+            MaskSourceName::Knn | MaskSourceName::Full | MaskSourceName::Fixed
+        )
+    }
+}
+
+impl MaskServiceConfig {
+    /// Whether a pipeline run's workers compute `source`'s masks themselves (no mask
+    /// service).
+    pub const fn in_worker_for(&self, source: MaskSourceName) -> bool {
+        match self.placement {
+            MaskPlacement::Service => false,
+            MaskPlacement::Auto | MaskPlacement::Worker => source.computable_in_worker(),
+        }
+    }
+
+    /// [`MaskServiceConfig::in_worker_for`] the configured source.
+    pub const fn in_worker(&self) -> bool {
+        self.in_worker_for(self.source)
+    }
+}
+
 /// What a client does when the mask service does not answer in time.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -519,6 +561,9 @@ pub enum FallbackPolicy {
 #[serde(deny_unknown_fields)]
 pub struct MaskServiceConfig {
     pub source: MaskSourceName,
+    /// Where a pipeline run computes its masks.
+    #[serde(default)]
+    pub placement: MaskPlacement,
     pub max_batch: u32,
     pub max_wait_us: u64,
     pub max_clients: u32,
@@ -576,6 +621,10 @@ pub struct DqnConfig {
     pub teacher_rl_weight: f64,
     /// Decisions kept (a ring; the oldest go first).
     pub teacher_buffer: u64,
+    /// Share of each update's batch that is demonstrations (the rest from the replay); 0: a
+    /// separate batch of `batch_size` demonstrations beside a whole replay batch.
+    #[serde(default = "default_teacher_share")]
+    pub teacher_share: f64,
     /// Whether the learners' networks read the observation's state estimate (the zones'
     /// mass temperatures from the environment's observer, `layout::MASS_ESTIMATE`);
     /// false zeroes it in the normaliser: the paper's 5-step window alone.
@@ -606,6 +655,24 @@ impl Teacher {
             Teacher::MpcOracle => Some(MpcController::MpcOracle),
             Teacher::MpcForecast => Some(MpcController::MpcForecast),
         }
+    }
+}
+
+fn default_teacher_share() -> f64 {
+    0.25
+}
+
+impl DqnConfig {
+    /// Rows of a taught update: (from the replay, demonstrations). `teacher_share` of the
+    /// batch are demonstrations, at least one and at most all but one; with a share of 0
+    /// (or a batch of one) a whole batch of each.
+    pub fn taught_rows(&self) -> (usize, usize) {
+        let b = self.batch_size as usize;
+        if self.teacher_share <= 0.0 || b < 2 {
+            return (b, b);
+        }
+        let demos = ((self.teacher_share * b as f64).round() as usize).clamp(1, b - 1);
+        (b - demos, demos)
     }
 }
 

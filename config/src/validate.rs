@@ -602,6 +602,16 @@ impl Config {
         within("llm.sim_explore", m.sim_explore, 0.0, 1.0)?;
 
         let ms = &self.mask_service;
+        if ms.placement == crate::MaskPlacement::Worker && !ms.source.computable_in_worker() {
+            return fail(
+                "mask_service.placement",
+                "\"worker\"",
+                format!(
+                    "\"auto\" or \"service\" with source = \"{}\": workers compute only the knn, full and fixed masks themselves",
+                    ms.source
+                ),
+            );
+        }
         int_within("mask_service.max_batch", ms.max_batch as u64, 1, 4096)?;
         int_within("mask_service.max_clients", ms.max_clients as u64, 1, 65_536)?;
         int_within(
@@ -690,6 +700,13 @@ impl Config {
         within("dqn.teacher_margin", d.teacher_margin, 0.0, 1e6)?;
         within("dqn.teacher_rl_weight", d.teacher_rl_weight, 0.0, 1e6)?;
         int_within("dqn.teacher_buffer", d.teacher_buffer, 1, 100_000_000)?;
+        if !(0.0..1.0).contains(&d.teacher_share) {
+            return fail(
+                "dqn.teacher_share",
+                d.teacher_share,
+                "a share in [0, 1): the demonstrations' part of each batch, the rest from the replay (0: a separate batch of them)",
+            );
+        }
 
         let mp = &self.mpc;
         for (i, name) in mp.controllers.iter().enumerate() {

@@ -22,11 +22,18 @@ use faer::{Accum, MatMut, MatRef, Par};
 use hvacrl_schema::Rng;
 use rayon::prelude::*;
 
-/// Parallelism for the GEMMs: the global rayon pool when it has more than one thread.
-fn par() -> Par {
-    let n = rayon::current_num_threads();
-    if n > 1 {
-        Par::rayon(n)
+/// Multiply-adds below which a GEMM runs on the calling thread: waking the pool costs more
+/// than it saves (a worker's greedy step over its 4 environments is ~0.15 M per layer; it
+/// took three times as long in threads as on one thread, where the pool's other thread is
+/// another worker's).
+const PAR_MIN_MACS: usize = 1 << 20;
+
+/// Parallelism for a GEMM of `m × k` by `k × n`: the global rayon pool when it has more
+/// than one thread and the product is large enough to share.
+fn par(m: usize, k: usize, n: usize) -> Par {
+    let threads = rayon::current_num_threads();
+    if threads > 1 && m.saturating_mul(k).saturating_mul(n) >= PAR_MIN_MACS {
+        Par::rayon(threads)
     } else {
         Par::Seq
     }
@@ -72,7 +79,14 @@ impl Linear {
         }
         let xm = MatRef::from_column_major_slice(x, self.n_in, batch);
         let om = MatMut::from_column_major_slice_mut(out, self.n_out, batch);
-        matmul(om, Accum::Add, self.wt().transpose(), xm, 1.0, par());
+        matmul(
+            om,
+            Accum::Add,
+            self.wt().transpose(),
+            xm,
+            1.0,
+            par(self.n_out, self.n_in, batch),
+        );
     }
 }
 
@@ -390,7 +404,8 @@ fn linear_backward(
     let xm = MatRef::from_column_major_slice(x, layer.n_in, batch);
     let dm = MatRef::from_column_major_slice(d, layer.n_out, batch);
     let gm = MatMut::from_column_major_slice_mut(gw, layer.n_in, layer.n_out);
-    matmul(gm, Accum::Add, xm, dm.transpose(), 1.0, par());
+    let par = par(layer.n_in, batch, layer.n_out);
+    matmul(gm, Accum::Add, xm, dm.transpose(), 1.0, par);
     for col in d.chunks_exact(layer.n_out) {
         for (g, &v) in gb.iter_mut().zip(col) {
             *g += v;
@@ -402,7 +417,8 @@ fn linear_backward(
 fn input_grad(layer: &Linear, d: &[f32], batch: usize, dx: &mut [f32]) {
     let dm = MatRef::from_column_major_slice(d, layer.n_out, batch);
     let xm = MatMut::from_column_major_slice_mut(dx, layer.n_in, batch);
-    matmul(xm, Accum::Replace, layer.wt(), dm, 1.0, par());
+    let par = par(layer.n_in, layer.n_out, batch);
+    matmul(xm, Accum::Replace, layer.wt(), dm, 1.0, par);
 }
 
 /// `out (n_out × batch) = W x + b` for a row-major `W` (`n_out × n_in`) given as slices.
@@ -422,7 +438,14 @@ pub fn affine(
     let wt = MatRef::from_column_major_slice(w, n_in, n_out);
     let xm = MatRef::from_column_major_slice(x, n_in, batch);
     let om = MatMut::from_column_major_slice_mut(out, n_out, batch);
-    matmul(om, Accum::Add, wt.transpose(), xm, 1.0, par());
+    matmul(
+        om,
+        Accum::Add,
+        wt.transpose(),
+        xm,
+        1.0,
+        par(n_out, n_in, batch),
+    );
 }
 
 /// Dot product with four accumulators (vectorises).

@@ -89,6 +89,37 @@ pub fn planner_over(
     ))
 }
 
+/// Why a worker could not build the source it computes its masks from.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerSourceError {
+    #[error(transparent)]
+    Knn(#[from] ExportError),
+    #[error(transparent)]
+    Fixed(#[from] SchemaError),
+}
+
+/// The source a pipeline worker computes its own masks from, when `[mask_service]`
+/// places them there ([`hvacrl_config::MaskServiceConfig::in_worker`]); `None` when the
+/// mask service computes them. Built from the record as the service builds it, so both
+/// answer the same.
+pub fn worker_source(
+    cfg: &Config,
+    record: &Record,
+) -> Result<Option<Arc<dyn crate::source::MaskSource>>, WorkerSourceError> {
+    use hvacrl_config::MaskSourceName as N;
+    let ms = &cfg.mask_service;
+    if !ms.in_worker() {
+        return Ok(None);
+    }
+    Ok(Some(match ms.source {
+        N::Knn => Arc::new(knn_source(cfg, record)?),
+        N::Fixed => Arc::new(fixed_source(cfg)?),
+        N::Full => Arc::new(crate::source::FullSource),
+        // `in_worker` is false for every other source.
+        N::Llm | N::CacheLlm | N::Planner => return Ok(None),
+    }))
+}
+
 /// The fixed source of `[mask_service] fixed_zone_sets` (a zone with no level is refused).
 pub fn fixed_source(cfg: &Config) -> Result<FixedSource, SchemaError> {
     let mut sets = [0u8; 7];

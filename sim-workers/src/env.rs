@@ -679,17 +679,29 @@ impl VecEnv {
                 self.envs.len()
             )));
         }
+        let step = |((env, rng), &a): ((&mut Env, &mut Rng), &JointAction)| {
+            let out = env.step(a)?;
+            if out.done {
+                reset_random(env, rng)?;
+            }
+            Ok(out)
+        };
+        // One thread: step in the caller's thread (handing the steps to a pool of one
+        // thread and waiting costs a context switch per step, about as long as a step).
+        if rayon::current_num_threads() <= 1 {
+            return self
+                .envs
+                .iter_mut()
+                .zip(self.rngs.iter_mut())
+                .zip(actions)
+                .map(step)
+                .collect();
+        }
         self.envs
             .par_iter_mut()
             .zip(self.rngs.par_iter_mut())
             .zip(actions.par_iter())
-            .map(|((env, rng), &a)| {
-                let out = env.step(a)?;
-                if out.done {
-                    reset_random(env, rng)?;
-                }
-                Ok(out)
-            })
+            .map(step)
             .collect()
     }
 }

@@ -8,8 +8,12 @@
 //! The same loop serves two transports behind one client API ([`crate::client`]):
 //! - [`ipc`]: iceoryx2 request/response between processes (`hvacrl mask-service`);
 //! - [`thread`]: crossbeam channels to a thread of this process (one-process mode).
+//!
+//! [`local`] is the client API without a service: the source answers in the asking thread
+//! (`[mask_service] placement = "worker"`).
 
 pub mod ipc;
+pub mod local;
 pub mod thread;
 
 use std::sync::atomic::{AtomicBool, Ordering};

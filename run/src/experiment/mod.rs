@@ -51,10 +51,11 @@ use crate::runlock::{self, RunLock};
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Preset {
     /// 100,000 control steps per algorithm (≈ 830 simulated days, 50,000 updates): the
-    /// whole job takes about eight minutes on 2 cores with the factored head and the
-    /// teacher (about four untaught; the paper's joint head about 13 minutes).
+    /// whole job takes about three minutes on 2 cores with the factored head and the
+    /// teacher (the paper's joint head about 13 minutes).
     Quick,
-    /// The paper code's schedule: `[dqn] total_timesteps` (5e5 steps, ≈ 250,000 updates).
+    /// The paper code's schedule: `[dqn] total_timesteps` (5e5 steps, ≈ 250,000 updates;
+    /// about seven minutes a learner on 2 cores, taught, with the factored head).
     Paper,
 }
 

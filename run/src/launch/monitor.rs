@@ -6,7 +6,7 @@ use std::io::Write as _;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, Result};
-use hvacrl_pipeline::LearnerProgress;
+use hvacrl_pipeline::{LearnerProgress, StageClock, StageShares};
 use serde::Serialize;
 
 use super::Job;
@@ -41,6 +41,8 @@ struct ProgressLine<'a> {
     pids: &'a [(String, u32)],
     /// CPU per process, % of one core.
     cpu_percent: Vec<(String, f64)>,
+    /// Where the workers' and the learner's time went over the last ~5 s, by stage.
+    stages: StageShares,
     workers: &'a [hvacrl_pipeline::WorkerSeen],
 }
 
@@ -49,8 +51,8 @@ pub(super) struct Monitor {
     bar: Box<dyn Progress>,
     log: std::fs::File,
     last_line: Instant,
-    /// Recent (time, transitions, updates) samples.
-    window: std::collections::VecDeque<(Instant, u64, u64)>,
+    /// Recent (time, transitions, updates, stage clocks) samples.
+    window: std::collections::VecDeque<(Instant, u64, u64, StageClock)>,
     cpu: Vec<(u32, f64, Instant)>,
     rates: (f64, f64),
 }
@@ -104,15 +106,21 @@ impl Monitor {
         // Rates over the last ~5 s: the learner takes transitions in rounds (all that is
         // queued, then the updates they owe), so a shorter window would flicker to 0.
         let now = Instant::now();
-        self.window.push_back((now, p.consumed, p.counters.updates));
+        let clock = StageClock::of(p);
+        self.window
+            .push_back((now, p.consumed, p.counters.updates, clock));
         while self
             .window
             .front()
-            .is_some_and(|(t, _, _)| now.duration_since(*t) > Duration::from_secs(5))
+            .is_some_and(|(t, _, _, _)| now.duration_since(*t) > Duration::from_secs(5))
         {
             self.window.pop_front();
         }
-        if let Some(&(t0, c0, u0)) = self.window.front() {
+        let stages = match self.window.front() {
+            Some((_, _, _, c0)) if *c0 != clock => StageShares::between(c0, &clock),
+            _ => StageShares::between(&StageClock::default(), &clock),
+        };
+        if let Some(&(t0, c0, u0, _)) = self.window.front() {
             let dt = now.duration_since(t0).as_secs_f64();
             if dt > 0.2 {
                 self.rates = (
@@ -141,7 +149,7 @@ impl Monitor {
         let cpu = self.cpu_percent(pids);
         let cpu_text: Vec<String> = cpu.iter().map(|(n, c)| format!("{n} {c:.0}%")).collect();
         self.bar.message(format!(
-            "{:.0} tr/s  {:.0} upd/s  day reward {:.0}  cache {:.0}%  fallbacks {}  labels {}  bad {}  refused {}  cpu {}",
+            "{:.0} tr/s  {:.0} upd/s  day reward {:.0}  cache {:.0}%  fallbacks {}  labels {}  bad {}  refused {}  cpu {}  |  {}",
             self.rates.0,
             self.rates.1,
             p.counters.last_episode_reward,
@@ -150,10 +158,11 @@ impl Monitor {
             p.labels,
             p.bad_labels,
             p.bad_batches,
-            cpu_text.join(" ")
+            cpu_text.join(" "),
+            stages.line()
         ));
         self.bar.status(&format!(
-                "step {}/{}  {:.0} tr/s  {:.0} upd/s  updates {}  day reward {:.0}  cache {:.0}%  fallbacks {}  lost {}  refused batches {}  labels {}  bad labels {}  cpu {}",
+                "step {}/{}  {:.0} tr/s  {:.0} upd/s  updates {}  day reward {:.0}  cache {:.0}%  fallbacks {}  lost {}  refused batches {}  labels {}  bad labels {}  cpu {}  |  {}",
                 p.consumed,
                 p.counters.total,
                 self.rates.0,
@@ -166,7 +175,8 @@ impl Monitor {
                 p.bad_batches,
                 p.labels,
                 p.bad_labels,
-                cpu_text.join(" ")
+                cpu_text.join(" "),
+                stages.line()
             ));
         let line = ProgressLine {
             elapsed_s: p.elapsed_s,
@@ -191,6 +201,7 @@ impl Monitor {
             restarts,
             pids,
             cpu_percent: cpu,
+            stages,
             workers: &p.workers,
         };
         if let Ok(j) = serde_json::to_string(&line) {

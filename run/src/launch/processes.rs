@@ -38,8 +38,9 @@ pub(super) fn run_processes(
         );
     }
     let max_restarts = cfg.pipeline.max_restarts;
+    // Masks the workers compute themselves need no mask service.
     let mut service = match job.masks {
-        Some(_) => Some(Tended {
+        Some(_) if !cfg.mask_service.in_worker() => Some(Tended {
             child: spawn_mask_service(job.ctx, &job.run_id, &job.dir)?,
             restarts: 0,
             what: "the mask service",
@@ -49,7 +50,7 @@ pub(super) fn run_processes(
             ),
             log_file: job.dir.join("mask-service.log"),
         }),
-        None => None,
+        _ => None,
     };
     let launch = job.launch();
     let stop = AtomicBool::new(false);

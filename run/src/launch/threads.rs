@@ -6,6 +6,8 @@ use std::sync::Mutex;
 use std::time::Duration;
 
 use anyhow::{bail, Result};
+use hvacrl_mask::client::MaskClient;
+use hvacrl_mask::service::local::LocalTransport;
 use hvacrl_mask::service::thread::ThreadService;
 use hvacrl_mask::service::{Service, ServiceSettings};
 use hvacrl_pipeline::transport::{transition_channel, PolicyCell};
@@ -21,7 +23,13 @@ pub(super) fn run_threads(
     let cfg = job.cfg;
     let l = &job.layout;
     let settings = ServiceSettings::from_config(&cfg.mask_service);
-    let service = job.masks.as_ref().map(|m| {
+    // Masks the workers compute themselves need no service thread.
+    let local = job
+        .masks
+        .as_ref()
+        .filter(|m| cfg.mask_service.in_worker_for(m.name))
+        .map(|m| m.source.clone());
+    let service = job.masks.as_ref().filter(|_| local.is_none()).map(|m| {
         ThreadService::spawn(Service::new(
             m.source.clone(),
             m.name.name(),
@@ -35,6 +43,7 @@ pub(super) fn run_threads(
     let stop = AtomicBool::new(false);
     let worker_error: Mutex<Option<String>> = Mutex::new(None);
     let mut probe = job.probe()?;
+    let threads = job.launch().threads;
     let (learned, reports) = std::thread::scope(|scope| {
         let mut handles = Vec::new();
         for w in 0..l.workers {
@@ -42,12 +51,32 @@ pub(super) fn run_threads(
             let mut sub = cell.clone();
             let connector = service.as_ref().map(|s| s.connector());
             let fb = fb.clone();
+            let local = local.clone();
+            let settings = &settings;
             let spec = worker_spec(cfg, &job.run_id, job.seed, job.steps, l, w, 0);
             let (stop, worker_error) = (&stop, &worker_error);
             let library = job.library.clone();
             handles.push(scope.spawn(move || {
-                let client = connector.zip(fb).map(|(c, fb)| c.client(fb));
-                let r = run_worker(cfg, library, &spec, client, &mut tx, &mut sub, stop);
+                // Each worker steps its environments and acts on a pool of its own, of the
+                // threads a worker process gets (the cores over the workers and the
+                // learner): worker threads sharing the global pool took turns on it.
+                let work = || {
+                    let client = match local {
+                        Some(src) => fb.map(|fb| {
+                            MaskClient::new(Box::new(LocalTransport::new(src)), settings, fb)
+                        }),
+                        None => connector.zip(fb).map(|(c, fb)| c.client(fb)),
+                    };
+                    run_worker(cfg, library, &spec, client, &mut tx, &mut sub, stop)
+                };
+                let r = match rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(move |i| format!("hvacrl-worker-{w}-{i}"))
+                    .build()
+                {
+                    Ok(pool) => pool.install(work),
+                    Err(_) => work(),
+                };
                 if let Err(e) = &r {
                     if let Ok(mut g) = worker_error.lock() {
                         g.get_or_insert_with(|| format!("worker {w}: {e}"));

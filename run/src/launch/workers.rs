@@ -8,8 +8,9 @@ use std::time::Duration;
 
 use anyhow::{bail, Context as _, Result};
 use hvacrl_ipc::cleanup_dead_nodes;
-use hvacrl_mask::client::{Fallback, MaskClient};
+use hvacrl_mask::client::{ClientTransport, Fallback, MaskClient};
 use hvacrl_mask::service::ipc::IpcClient;
+use hvacrl_mask::service::local::LocalTransport;
 use hvacrl_mask::service::ServiceSettings;
 use hvacrl_mask::source::MaskSource;
 use hvacrl_pipeline::ipc::{IpcPolicySubscriber, IpcTransitionSender};
@@ -85,8 +86,12 @@ pub fn run_sim_worker(ctx: &Context, a: &SimWorkerSpec, obs: &dyn Observer) -> R
             _ => None,
         };
         let fb = Fallback::from_policy(cfg.mask_service.fallback, knn)?;
-        let t = IpcClient::connect(&a.run, &settings)?;
-        Some(MaskClient::new(Box::new(t), &settings, fb))
+        let t: Box<dyn ClientTransport> = match hvacrl_mask::factory::worker_source(&cfg, &record)?
+        {
+            Some(src) => Box::new(LocalTransport::new(src)),
+            None => Box::new(IpcClient::connect(&a.run, &settings)?),
+        };
+        Some(MaskClient::new(t, &settings, fb))
     };
     let r = run_worker(&cfg, library, &spec, masks, &mut tx, &mut sub, stop);
     let report = match r {
@@ -220,7 +225,8 @@ pub fn run_remote_workers(ctx: &Context, a: &RemoteWorkersSpec, obs: &dyn Observ
         meanwhile: "the workers wait until it is back".into(),
         log_file: tunnel_log.clone(),
     };
-    let mut service = match a.algo.masked() {
+    // Masks the workers compute themselves need no mask service.
+    let mut service = match a.algo.masked() && !cfg.mask_service.in_worker() {
         true => Some(Tended {
             child: spawn_mask_service(ctx, &run_id, &dir)?,
             restarts: 0,
