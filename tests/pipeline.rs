@@ -17,12 +17,16 @@ use hvacrl_bench::process::alive;
 use crate::util::{assert_ok, json_file, unique, Background, Scratch};
 
 /// Small networks and an early start of learning: runs of a few thousand steps, untaught
-/// (these tests are about the transport; the taught pipeline has `TAUGHT_CONFIG`).
+/// (these tests are about the transport; the taught pipeline has `TAUGHT_CONFIG`). The
+/// masks come from the mask service (a process with `--processes`), whose faults they test;
+/// `TAUGHT_CONFIG` leaves them to the workers (the default for kNN masks).
 const CONFIG: &str = r#"
 [dqn]
 hidden = [32, 32]
 learning_starts = 100
 teacher = "none"
+[mask_service]
+placement = "service"
 [pipeline]
 envs_per_worker = 2
 stall_timeout_s = 60.0
@@ -57,6 +61,8 @@ learning_starts = 100
 head = "joint"
 decomposed = false
 teacher = "none"
+[mask_service]
+placement = "service"
 [pipeline]
 envs_per_worker = 2
 "#;
@@ -179,6 +185,49 @@ fn one_process_and_processes_learn_the_same_curve() {
     assert_eq!(sum_b["layout"]["processes"], true);
     for sum in [&sum_a, &sum_b] {
         assert_eq!(sum["workers"][0]["mask_fallbacks"], 0, "{sum}");
+    }
+    // Every progress line says where the time went, and the last one adds up: the worker
+    // simulated, acted, planned (the teacher) and computed masks; the learner learned.
+    for name in [&a, &b] {
+        let log =
+            std::fs::read_to_string(s.path(&format!("runs/{name}/masked-dqn-s0/progress.jsonl")))
+                .expect("progress.jsonl");
+        let lines: Vec<Value> = log
+            .lines()
+            .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+            .filter(|v| v.get("transitions").is_some())
+            .collect();
+        let last = lines.last().expect("a progress line");
+        assert!(
+            lines.iter().all(|l| l["stages"]["workers"].is_object()),
+            "{log}"
+        );
+        let w = &last["stages"]["workers"];
+        let share = |k: &str| w[k].as_f64().unwrap_or(-1.0);
+        for k in ["simulate", "act", "teach", "mask"] {
+            assert!(share(k) > 0.0, "{k}: {w}");
+        }
+        let sum: f64 = [
+            "simulate", "act", "teach", "mask", "publish", "wait", "other",
+        ]
+        .iter()
+        .map(|k| share(k))
+        .sum();
+        assert!((sum - 1.0).abs() < 0.02, "the shares add up to {sum}: {w}");
+        assert!(
+            last["stages"]["learner"]["learn"].as_f64().unwrap_or(0.0) > 0.0,
+            "{last}"
+        );
+        let clocks = &last["workers"][0]["stages"];
+        assert!(clocks["total_s"].as_f64().unwrap_or(0.0) > 0.0, "{clocks}");
+    }
+    // The kNN masks came from the workers themselves (the default placement): no mask
+    // service ran, and every state's mask was asked for and answered.
+    for (name, sum) in [(&a, &sum_a), (&b, &sum_b)] {
+        let asked = sum["workers"][0]["mask_requests"].as_u64().unwrap_or(0);
+        assert!(asked >= 720, "{asked} mask requests for 720 steps: {sum}");
+        let stats = s.path(&format!("runs/{name}/masked-dqn-s0/mask-service.json"));
+        assert!(!stats.exists(), "a mask service ran: {}", stats.display());
     }
     // 2 environments × 360 steps: 6 recorded days, beside the held-out probe's points
     // (every twentieth of the run).

@@ -24,7 +24,23 @@ pub struct EndToEnd {
     pub workers: u32,
     pub envs_per_worker: u32,
     pub transitions: u64,
+    /// Transitions over the whole run, from the learner's start (the workers' start-up
+    /// included).
     pub transitions_per_s: f64,
+    /// Transitions after the first batch over the time after it: the steady rate, without
+    /// the start-up (processes load the record and build their environments first).
+    pub steady_transitions_per_s: f64,
+    /// Seconds from the learner's start to its first batch.
+    pub startup_s: f64,
+    /// The learner's run, and its time taking batches into the replay (checks, copies).
+    pub elapsed_s: f64,
+    pub learner_take_s: f64,
+    /// The learner's time publishing snapshots, and the workers' taking them (decoding,
+    /// and the wait for the first): a cost per second of the run, not per transition.
+    pub learner_snapshot_s: f64,
+    pub worker_snapshot_s: f64,
+    /// Where the workers' and the learner's time went, by stage, over the whole run.
+    pub stages: hvacrl_pipeline::StageShares,
     /// Σ worker time in the transport's send / Σ worker busy time (not waiting).
     pub transport_share_of_worker_cpu: f64,
     /// Worker time shares: simulator, masks, acting, sending, waiting on a full queue.
@@ -37,14 +53,34 @@ pub struct EndToEnd {
     pub lost_batches: u64,
 }
 
-/// Run every end-to-end point of `steps` transitions with `envs` environments per worker;
-/// `on_point` sees each as it is measured. The runs' files go under `[data] output_dir`
-/// and are removed.
+/// Which end-to-end points to measure (every one by default).
+#[derive(Clone, Debug, Default)]
+pub struct Points {
+    /// `dqn`, `masked-dqn` (empty: both).
+    pub algos: Vec<String>,
+    /// `joint`, `factored` (empty: both).
+    pub heads: Vec<hvacrl_config::QHead>,
+    /// Processes (`true`) and one process (`false`) (empty: both).
+    pub processes: Vec<bool>,
+    /// Worker counts (empty: 1, 2, 4, … up to the cores).
+    pub workers: Vec<usize>,
+}
+
+impl Points {
+    fn wants<T: PartialEq>(list: &[T], x: &T) -> bool {
+        list.is_empty() || list.contains(x)
+    }
+}
+
+/// Run the end-to-end points `points` selects, `steps` transitions each (a tenth of that
+/// with the joint head) with `envs` environments per worker; `on_point` sees each as it is measured. The runs' files go
+/// under `[data] output_dir` and are removed.
 pub fn end_to_end(
     ctx: &Context,
     cfg: &Config,
     steps: u64,
     envs: u32,
+    points: &Points,
     on_point: &mut dyn FnMut(&EndToEnd),
 ) -> Result<Vec<EndToEnd>> {
     let mut e2e = Vec::new();
@@ -79,14 +115,32 @@ pub fn end_to_end(
         ("dqn", hvacrl_config::QHead::Factored, None),
         ("masked-dqn", hvacrl_config::QHead::Factored, Some(masked)),
     ];
+    let workers = if points.workers.is_empty() {
+        bp::publisher_counts()
+    } else {
+        points.workers.clone()
+    };
     for (algo, head, masks) in variants {
+        if !Points::wants(&points.algos, &algo.to_string()) || !Points::wants(&points.heads, &head)
+        {
+            continue;
+        }
         let mut run_cfg = run_cfg.clone();
         run_cfg.dqn.head = head;
+        // The joint head acts 25 times slower: a tenth of the steps measures it as well.
+        let steps = match head {
+            hvacrl_config::QHead::Joint => (steps / 10).max(1),
+            hvacrl_config::QHead::Factored => steps,
+        };
+        run_cfg.dqn.learning_starts = steps + 1;
         // Decomposed targets need the factored head (the config refuses them with the
         // joint one, in the workers too).
         run_cfg.dqn.decomposed &= head == hvacrl_config::QHead::Factored;
         for processes in [true, false] {
-            for n in bp::publisher_counts() {
+            if !Points::wants(&points.processes, &processes) {
+                continue;
+            }
+            for &n in &workers {
                 let mode = if processes {
                     "processes"
                 } else {
@@ -143,6 +197,12 @@ pub fn end_to_end(
                     w.iter().map(f).sum::<f64>()
                 };
                 let busy = sum(&|r| r.total_s - r.wait_s - r.snapshot_s);
+                let pr = &out.progress;
+                let startup = pr.first_batch_s.unwrap_or(0.0);
+                // The first batch's transitions arrived at `startup`: the steady rate counts
+                // the rest over the rest of the run.
+                let first = (envs as u64 * run_cfg.pipeline.batch_steps as u64).min(pr.consumed);
+                let steady = (pr.consumed - first) as f64 / (pr.elapsed_s - startup).max(1e-9);
                 let p = EndToEnd {
                     algo,
                     head: head.name(),
@@ -151,6 +211,16 @@ pub fn end_to_end(
                     envs_per_worker: envs,
                     transitions: out.progress.consumed,
                     transitions_per_s: out.progress.consumed as f64 / out.progress.elapsed_s,
+                    steady_transitions_per_s: steady,
+                    startup_s: startup,
+                    elapsed_s: pr.elapsed_s,
+                    learner_take_s: pr.replay_s,
+                    learner_snapshot_s: pr.snapshot_s,
+                    worker_snapshot_s: sum(&|r| r.snapshot_s),
+                    stages: hvacrl_pipeline::StageShares::between(
+                        &Default::default(),
+                        &hvacrl_pipeline::StageClock::of(pr),
+                    ),
                     transport_share_of_worker_cpu: sum(&|r| r.send_s) / busy.max(1e-9),
                     worker_sim_s: sum(&|r| r.sim_s),
                     worker_act_s: sum(&|r| r.act_s),

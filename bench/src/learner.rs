@@ -4,7 +4,7 @@
 
 use std::time::Instant;
 
-use hvacrl_learner::dqn::{Dqn, DqnParams, Normalizer, QNetwork};
+use hvacrl_learner::dqn::{Dqn, DqnParams, Normalizer, QNetwork, Teaching};
 pub use hvacrl_learner::qhead::Head;
 use hvacrl_schema::{Mask, Rng, Transition};
 use serde::Serialize;
@@ -17,6 +17,9 @@ pub struct LearnerBench {
     pub masks: String,
     /// "joint" or "factored".
     pub head: String,
+    /// Demonstrations per update (0: untaught), and transitions from the replay.
+    pub demos: usize,
+    pub replay_rows: usize,
     pub updates: u32,
     pub updates_per_s: f64,
     pub ms_per_update: f64,
@@ -67,28 +70,43 @@ pub fn learner(hidden: &[usize], head: Head) -> Dqn {
 
 /// Time `updates` updates at `batch_size` after `warmup` untimed ones (a long warm-up
 /// reaches the steady state of a training run, where most head rows' Adam moments have
-/// decayed for hundreds of steps).
+/// decayed for hundreds of steps). `taught`: with the teacher's large-margin loss, on
+/// batches of (replay rows, demonstrations) as the pipeline's learner takes them
+/// (`DqnConfig::taught_rows`; the factored head).
 pub fn learner_updates(
     batch_size: usize,
     mask: Mask,
     head: Head,
     updates: u32,
     warmup: u32,
+    taught: Option<(Teaching, (usize, usize))>,
 ) -> LearnerBench {
     let mut dqn = learner(&[256, 256], head);
     let mut rng = Rng::seed_from_u64(2);
-    let batches: Vec<Vec<Transition>> = (0..8).map(|_| batch(&mut rng, batch_size, mask)).collect();
+    let (replay_rows, demos) = taught.map_or((batch_size, 0), |(_, rows)| rows);
+    let batches: Vec<Vec<Transition>> =
+        (0..8).map(|_| batch(&mut rng, replay_rows, mask)).collect();
+    let demo_batches: Vec<Vec<Transition>> = (0..8).map(|_| batch(&mut rng, demos, mask)).collect();
+    let step = |dqn: &mut Dqn, k: u32| {
+        let k = k as usize % batches.len();
+        match taught {
+            Some((t, _)) => dqn.update_taught(&batches[k], &demo_batches[k], Some(t)),
+            None => dqn.update(&batches[k]),
+        }
+    };
     for k in 0..warmup.max(1) {
-        dqn.update(&batches[k as usize % batches.len()]);
+        step(&mut dqn, k);
     }
     let t0 = Instant::now();
     for k in 0..updates {
-        dqn.update(&batches[k as usize % batches.len()]);
+        step(&mut dqn, k);
     }
     let s = t0.elapsed().as_secs_f64();
     LearnerBench {
         batch: batch_size,
         masks: if mask == Mask::FULL { "full" } else { "narrow" }.to_string(),
+        demos,
+        replay_rows,
         head: head.name().to_string(),
         updates,
         updates_per_s: updates as f64 / s,

@@ -84,6 +84,8 @@ pub struct WorkerSeen {
     pub bad_batches: u64,
     /// Seconds since its last batch (a worker on another host that disappeared shows here).
     pub silent_s: f64,
+    /// Its time by stage, as its newest batch says (since its last start).
+    pub stages: crate::stages::WorkerStages,
     /// Generation and next expected batch number, once a batch of it was taken.
     #[serde(skip)]
     seq: Option<SeqState>,
@@ -283,6 +285,10 @@ pub fn run_learner(
             w.mask_cache_hits = h.mask_cache_hits;
             w.mask_fallbacks = h.mask_fallbacks;
             w.policy_version = h.policy_version;
+            w.stages = crate::stages::WorkerStages::of_header(h);
+            if p.first_batch_s.is_none() {
+                p.first_batch_s = Some(started.elapsed().as_secs_f64());
+            }
             // Labels are checked before anything is learned from the batch.
             let batch: Cow<[Transition]> = match bad_labels(batch) {
                 (0, _) => Cow::Borrowed(batch),
@@ -415,13 +421,19 @@ pub fn run_learner(
             d.lr_final_fraction,
         );
         while dqn.updates < owed && !replay.is_empty() {
-            replay.sample_uniform(&mut rng, d.batch_size as usize, &mut sample);
             let u = match (demos.as_mut(), teaching) {
                 (Some(dm), Some(t)) if !dm.is_empty() => {
-                    dm.sample_uniform(&mut rng, d.batch_size as usize, &mut demo_batch);
+                    // `teacher_share` of the batch's rows are demonstrations (0: a whole
+                    // batch of them beside a whole replay batch).
+                    let (from_replay, from_demos) = d.taught_rows();
+                    replay.sample_uniform(&mut rng, from_replay, &mut sample);
+                    dm.sample_uniform(&mut rng, from_demos, &mut demo_batch);
                     dqn.update_taught(&sample, &demo_batch, Some(t))
                 }
-                _ => dqn.update(&sample),
+                _ => {
+                    replay.sample_uniform(&mut rng, d.batch_size as usize, &mut sample);
+                    dqn.update(&sample)
+                }
             };
             p.counters.loss = u.loss;
             p.counters.mean_q = u.mean_q;

@@ -9,8 +9,9 @@
 //! - [`snapshot`]: the Q-network as snapshot bytes;
 //! - [`worker`] and [`learner`]: the two loops, the same whatever the transport;
 //! - [`check`]: what the learner checks in every batch before it learns from it;
-//! - [`progress`]: the learner's live counters; [`probe`]: the held-out probe that scores
-//!   the policy while it trains.
+//! - [`progress`]: the learner's live counters; [`stages`]: where the workers' and the
+//!   learner's time goes, stage by stage; [`probe`]: the held-out probe that scores the
+//!   policy while it trains.
 //!
 //! The processes and threads are started and supervised by `hvacrl train --workers N`.
 
@@ -20,11 +21,13 @@ pub mod learner;
 pub mod probe;
 pub mod progress;
 pub mod snapshot;
+pub mod stages;
 pub mod transport;
 pub mod worker;
 
 pub use learner::{run_learner, LearnerOutcome, LearnerSpec, WorkerSeen};
 pub use progress::LearnerProgress;
+pub use stages::{StageClock, StageShares, WorkerStages};
 pub use worker::{run_worker, WorkerReport, WorkerSpec};
 
 use hvacrl_learner::error::LearnError;

@@ -39,6 +39,9 @@ pub struct LearnerProgress {
     /// Updates per transition taken since the start of learning.
     pub replay_ratio: f64,
     pub elapsed_s: f64,
+    /// Seconds from the learner's start to the first batch it took (the workers'
+    /// start-up: loading the record, building their environments and masks).
+    pub first_batch_s: Option<f64>,
     /// Seconds spent in updates, in taking batches into the replay, in snapshots, idle.
     pub update_s: f64,
     pub replay_s: f64,

@@ -18,6 +18,7 @@ use hvacrl_sim::episode::DayLibrary;
 use serde::{Deserialize, Serialize};
 
 use super::snapshot;
+use super::stages::WorkerStages;
 use super::transport::{Delivery, PolicySubscriber, TransitionSender};
 use super::PipeError;
 use hvacrl_learner::dqn::{epsilon, Normalizer, QNetwork};
@@ -96,6 +97,22 @@ pub struct WorkerReport {
     pub teacher: TeacherStats,
     /// Why it stopped.
     pub stopped_by: String,
+}
+
+impl WorkerReport {
+    /// Its time so far by stage (`teach_s`: the teacher's planning, which the loop's own
+    /// clocks do not separate from acting's bookkeeping; `started`: the loop's start).
+    fn stages(&self, teach_s: f64, started: Instant) -> WorkerStages {
+        WorkerStages {
+            simulate_s: self.sim_s,
+            act_s: self.act_s,
+            teach_s,
+            mask_s: self.mask_s,
+            publish_s: self.send_s,
+            wait_s: self.wait_s + self.snapshot_s,
+            total_s: started.elapsed().as_secs_f64(),
+        }
+    }
 }
 
 /// Masks of a batch of states.
@@ -465,7 +482,11 @@ pub fn run_worker(
                 generation: spec.generation,
                 count: batch.len() as u32,
                 _pad: 0,
+                ..TransitionBatchHeader::default()
             };
+            let mut header = header;
+            r.stages(teacher.as_ref().map_or(0.0, |t| t.stats.plan_s), started)
+                .stamp(&mut header);
             if !deliver(tx, &header, &batch, spec, stop, &mut r)? {
                 break;
             }

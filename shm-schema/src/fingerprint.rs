@@ -89,7 +89,8 @@ const fn compute() -> u64 {
         schema_fingerprint, version, byte_len, checksum, transitions_consumed, updates,
         run_tag, tensor_count, flags);
     mix_struct!(h, TransitionBatchHeader;
-        seq, env_steps, mask_requests, policy_version, worker_id, generation, count)
+        seq, env_steps, mask_requests, policy_version, worker_id, generation, count,
+        simulate_us, act_us, teach_us, mask_us, publish_us, wait_us, total_us)
 }
 
 const FINGERPRINT: u64 = compute();

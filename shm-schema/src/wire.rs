@@ -336,6 +336,16 @@ pub struct TransitionBatchHeader {
     pub count: u32,
     /// Explicit padding, always zero.
     pub _pad: u32,
+    /// Microseconds this worker process has spent, since it started: stepping its
+    /// simulators, choosing actions, in its teacher's planner, getting masks, publishing,
+    /// waiting (for a full queue to drain, a snapshot or the lock step), and in all.
+    pub simulate_us: u64,
+    pub act_us: u64,
+    pub teach_us: u64,
+    pub mask_us: u64,
+    pub publish_us: u64,
+    pub wait_us: u64,
+    pub total_us: u64,
 }
 
 /// A run's 64-bit tag (FNV-1a of its id): stamped on transitions and policies so a
@@ -356,7 +366,7 @@ const _: () = {
     assert!(align_of::<MaskRequest>() == 8);
     assert!(size_of::<MaskResponse>() == 40);
     assert!(size_of::<PolicyHeader>() == 64);
-    assert!(size_of::<TransitionBatchHeader>() == 80);
+    assert!(size_of::<TransitionBatchHeader>() == 136);
 };
 
 #[cfg(test)]

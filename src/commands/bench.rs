@@ -91,18 +91,32 @@ pub enum BenchCmd {
         json: bool,
     },
     Pipeline {
-        /// Timed seconds per transport point.
+        /// Timed seconds per transport point (0: skip the transport part).
         #[arg(long, default_value_t = 2.0)]
         seconds: f64,
         /// Transitions per published batch.
         #[arg(long, default_value_t = 64)]
         batch: usize,
-        /// Environment steps per end-to-end point (0: skip the end-to-end part).
-        #[arg(long, default_value_t = 40_000)]
+        /// Environment steps per end-to-end point with the factored head, a tenth of them
+        /// with the joint head (0: skip the end-to-end part). The steady rate counts from
+        /// the learner's first batch; the rate over the run includes the workers' start-up.
+        #[arg(long, default_value_t = 200_000)]
         steps: u64,
         /// Environments per worker in the end-to-end part.
         #[arg(long, default_value_t = 4)]
         envs: u32,
+        /// End-to-end algorithms to measure (`dqn`, `masked-dqn`) [default: both].
+        #[arg(long, value_delimiter = ',', value_parser = ["dqn", "masked-dqn"])]
+        algos: Vec<String>,
+        /// End-to-end Q-heads to measure [default: both].
+        #[arg(long, value_delimiter = ',', value_parser = ["joint", "factored"])]
+        heads: Vec<String>,
+        /// End-to-end layouts to measure (`processes`, `one-process`) [default: both].
+        #[arg(long, value_delimiter = ',', value_parser = ["processes", "one-process"])]
+        modes: Vec<String>,
+        /// End-to-end worker counts [default: 1, 2, 4, … up to the cores].
+        #[arg(long, value_delimiter = ',', value_parser = clap::value_parser!(u32).range(1..=1024))]
+        workers: Vec<u32>,
         /// Print JSON (`transport[]` with `transport`, `publishers`, `transitions_per_s`;
         /// `ratio[]` iceoryx2 / uds; `end_to_end[]`).
         #[arg(long)]
@@ -130,8 +144,23 @@ pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
             batch,
             steps,
             envs,
+            algos,
+            heads,
+            modes,
+            workers,
             json,
-        } => bench_pipeline(ctx, seconds, batch, steps, envs, json)?,
+        } => {
+            let points = hvacrl_bench::end_to_end::Points {
+                algos,
+                heads: heads
+                    .iter()
+                    .filter_map(|h| hvacrl_config::QHead::from_name(h))
+                    .collect(),
+                processes: modes.iter().map(|m| m == "processes").collect(),
+                workers: workers.iter().map(|&n| n as usize).collect(),
+            };
+            bench_pipeline(ctx, seconds, batch, steps, envs, &points, json)?
+        }
         BenchCmd::MaskService {
             seconds,
             clients,
@@ -213,10 +242,31 @@ pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
             use hvacrl_schema::Mask;
             let mut out = serde_json::Map::new();
             let mut rows = Vec::new();
+            let dqn_cfg = ctx.config()?.dqn;
+            let teaching = hvacrl_learner::teacher::teaching_of(&dqn_cfg);
             for head in [Head::Joint, Head::Factored] {
                 for b in [64usize, 256] {
-                    let full = learner_updates(b, Mask::FULL, head, updates, warmup);
-                    let narrow = learner_updates(b, narrow_mask(), head, updates, warmup);
+                    let full = learner_updates(b, Mask::FULL, head, updates, warmup, None);
+                    let narrow = learner_updates(b, narrow_mask(), head, updates, warmup, None);
+                    // Taught (the factored head only): demonstrations in the batch as
+                    // configured, and the separate whole batch of them (`teacher_share = 0`).
+                    let taught: Vec<_> = match (head, teaching) {
+                        (Head::Factored, Some(t)) => [dqn_cfg.teacher_share, 0.0]
+                            .into_iter()
+                            .map(|share| {
+                                hvacrl_config::DqnConfig {
+                                    batch_size: b as u32,
+                                    teacher_share: share,
+                                    ..dqn_cfg.clone()
+                                }
+                                .taught_rows()
+                            })
+                            .map(|n| {
+                                learner_updates(b, Mask::FULL, head, updates, warmup, Some((t, n)))
+                            })
+                            .collect(),
+                        _ => Vec::new(),
+                    };
                     let key = match head {
                         Head::Joint => format!("batch_{b}"),
                         Head::Factored => format!("factored_batch_{b}"),
@@ -228,21 +278,34 @@ pub fn run(ctx: &Context, cmd: BenchCmd) -> Result<()> {
                             "ms_per_update": full.ms_per_update,
                             "masked_updates_per_s": narrow.updates_per_s,
                             "masked_ms_per_update": narrow.ms_per_update,
+                            "taught": taught.iter().map(|t| serde_json::json!({
+                                "demos": t.demos,
+                                "replay_rows": t.replay_rows,
+                                "updates_per_s": t.updates_per_s,
+                                "below_untaught": 1.0 - t.updates_per_s / full.updates_per_s,
+                            })).collect::<Vec<_>>(),
                             "threads": full.threads,
                         }),
                     );
                     rows.push(full);
                     rows.push(narrow);
+                    rows.extend(taught);
                 }
             }
             if json {
                 println!("{}", serde_json::to_string_pretty(&out)?);
             } else {
-                println!("head      batch  masks   updates/s  ms/update  threads");
+                println!("head      batch  masks   demos  updates/s  ms/update  threads");
                 for r in &rows {
                     println!(
-                        "{:8}  {:5}  {:6}  {:9.1}  {:9.2}  {}",
-                        r.head, r.batch, r.masks, r.updates_per_s, r.ms_per_update, r.threads
+                        "{:8}  {:5}  {:6}  {:5}  {:9.1}  {:9.2}  {}",
+                        r.head,
+                        r.batch,
+                        r.masks,
+                        r.demos,
+                        r.updates_per_s,
+                        r.ms_per_update,
+                        r.threads
                     );
                 }
             }
@@ -466,6 +529,7 @@ fn bench_pipeline(
     batch: usize,
     steps: u64,
     envs: u32,
+    selected: &hvacrl_bench::end_to_end::Points,
     json: bool,
 ) -> Result<()> {
     use hvacrl_bench::pipeline as bp;
@@ -473,7 +537,7 @@ fn bench_pipeline(
     let queue = (cfg.pipeline.queue_batches as usize).max(4);
     let scratch = std::env::temp_dir();
     let mut points = Vec::new();
-    for n in bp::publisher_counts() {
+    for n in bp::publisher_counts().into_iter().filter(|_| seconds > 0.0) {
         points.push(bp::iceoryx2(n, batch, queue, seconds).map_err(anyhow::Error::msg)?);
         points.push(bp::crossbeam(n, batch, queue, seconds));
         points.push(bp::uds(n, batch, seconds, &scratch).map_err(anyhow::Error::msg)?);
@@ -510,16 +574,20 @@ fn bench_pipeline(
         })
         .collect();
     let e2e = if steps > 0 {
-        hvacrl_bench::end_to_end::end_to_end(ctx, &cfg, steps, envs, &mut |p| {
+        hvacrl_bench::end_to_end::end_to_end(ctx, &cfg, steps, envs, selected, &mut |p| {
             if !json {
                 eprintln!(
-                    "end to end, {}, {} head, {}, {} worker(s) × {}: {:.0} transitions/s; transport {:.2} % of worker CPU (send {:.3} s of {:.2} s busy; simulator {:.2} s, masks {:.2} s, acting {:.2} s, waiting {:.2} s)",
+                    "end to end, {}, {} head, {}, {} worker(s) × {}: {:.0} transitions/s steady ({:.0} over the run, {:.2} s start-up, {} lost); {}; transport {:.2} % of worker CPU (send {:.3} s of {:.2} s busy; simulator {:.2} s, masks {:.2} s, acting {:.2} s, waiting {:.2} s)",
                     p.algo,
                     p.head,
                     p.mode,
                     p.workers,
                     p.envs_per_worker,
+                    p.steady_transitions_per_s,
                     p.transitions_per_s,
+                    p.startup_s,
+                    p.lost_batches,
+                    p.stages.line(),
                     100.0 * p.transport_share_of_worker_cpu,
                     p.worker_send_s,
                     p.worker_busy_s,
@@ -568,13 +636,15 @@ fn bench_pipeline(
         }
         for p in &e2e {
             println!(
-                "end to end {:<10} {:<8} {:<12} {} worker(s) × {}: {:>8.0} transitions/s, transport {:.2} % of worker CPU",
+                "end to end {:<10} {:<8} {:<12} {} worker(s) × {}: {:>8.0} transitions/s steady, {:>8.0} over the run, {} lost, transport {:.2} % of worker CPU",
                 p.algo,
                 p.head,
                 p.mode,
                 p.workers,
                 p.envs_per_worker,
+                p.steady_transitions_per_s,
                 p.transitions_per_s,
+                p.lost_batches,
                 100.0 * p.transport_share_of_worker_cpu
             );
         }
