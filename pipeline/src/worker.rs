@@ -100,8 +100,8 @@ pub struct WorkerReport {
 }
 
 impl WorkerReport {
-    /// Its time so far by stage (`teach_s`: the teacher's planning, which the loop's own
-    /// clocks do not separate from acting's bookkeeping; `started`: the loop's start).
+    /// Its time so far by stage (`teach_s`: the teacher's planning, by the teacher's own
+    /// clock; `started`: when the loop started).
     fn stages(&self, teach_s: f64, started: Instant) -> WorkerStages {
         WorkerStages {
             simulate_s: self.sim_s,
@@ -469,7 +469,7 @@ pub fn run_worker(
 
         if batch.len() >= cap {
             let stats = masks.as_ref().map(|c| c.stats());
-            let header = TransitionBatchHeader {
+            let mut header = TransitionBatchHeader {
                 schema_fingerprint: schema_fingerprint(),
                 run_tag: spec.run_tag,
                 seq,
@@ -484,7 +484,6 @@ pub fn run_worker(
                 _pad: 0,
                 ..TransitionBatchHeader::default()
             };
-            let mut header = header;
             r.stages(teacher.as_ref().map_or(0.0, |t| t.stats.plan_s), started)
                 .stamp(&mut header);
             if !deliver(tx, &header, &batch, spec, stop, &mut r)? {

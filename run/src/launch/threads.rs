@@ -75,7 +75,12 @@ pub(super) fn run_threads(
                     .build()
                 {
                     Ok(pool) => pool.install(work),
-                    Err(_) => work(),
+                    Err(e) => {
+                        tracing::warn!(
+                            "worker {w}: no thread pool of its own ({e}); using the process's"
+                        );
+                        work()
+                    }
                 };
                 if let Err(e) = &r {
                     if let Ok(mut g) = worker_error.lock() {
