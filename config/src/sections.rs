@@ -621,6 +621,9 @@ pub struct DqnConfig {
     pub teacher_rl_weight: f64,
     /// Decisions kept (a ring; the oldest go first).
     pub teacher_buffer: u64,
+    /// Threads a worker's teacher plans its environments' decisions on at once.
+    #[serde(default = "default_teacher_threads")]
+    pub teacher_threads: u32,
     /// Share of each update's batch that is demonstrations (the rest from the replay); 0: a
     /// separate batch of `batch_size` demonstrations beside a whole replay batch.
     #[serde(default = "default_teacher_share")]
@@ -656,6 +659,10 @@ impl Teacher {
             Teacher::MpcForecast => Some(MpcController::MpcForecast),
         }
     }
+}
+
+fn default_teacher_threads() -> u32 {
+    1
 }
 
 fn default_teacher_share() -> f64 {

@@ -700,6 +700,7 @@ impl Config {
         within("dqn.teacher_margin", d.teacher_margin, 0.0, 1e6)?;
         within("dqn.teacher_rl_weight", d.teacher_rl_weight, 0.0, 1e6)?;
         int_within("dqn.teacher_buffer", d.teacher_buffer, 1, 100_000_000)?;
+        int_within("dqn.teacher_threads", d.teacher_threads as u64, 1, 1024)?;
         if !(0.0..1.0).contains(&d.teacher_share) {
             return fail(
                 "dqn.teacher_share",

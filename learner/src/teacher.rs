@@ -38,6 +38,8 @@ pub struct TeacherSpec {
     pub acting_steps: u64,
     /// Label every this-many-th state of an episode the learner acts (0: never).
     pub every: u32,
+    /// Threads a worker's teacher plans its environments' decisions on at once.
+    pub threads: usize,
 }
 
 impl TeacherSpec {
@@ -55,6 +57,7 @@ impl TeacherSpec {
             plan,
             acting_steps: d.teacher_episodes as u64 * cfg.episodes.steps_per_episode() as u64,
             every: d.teacher_every,
+            threads: d.teacher_threads.max(1) as usize,
         }))
     }
 }
@@ -96,6 +99,8 @@ pub struct TeacherStats {
 pub struct WorkerTeacher {
     spec: TeacherSpec,
     planners: Vec<Mpc>,
+    /// The pool the decisions of one step are planned on together (`spec.threads` > 1).
+    pool: Option<rayon::ThreadPool>,
     /// Whether the teacher acts environment `i`'s current episode.
     acting: Vec<bool>,
     pub stats: TeacherStats,
@@ -112,9 +117,25 @@ impl WorkerTeacher {
         let planners = (0..envs)
             .map(|_| Mpc::new(cfg, library, spec.plan.clone()))
             .collect();
+        let pool = (spec.threads > 1)
+            .then(|| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(spec.threads)
+                    .thread_name(|i| format!("hvacrl-teacher-{i}"))
+                    .build()
+                    .map_err(|e| {
+                        tracing::warn!(
+                            "teacher: no pool of {} threads ({e}); planning on one",
+                            spec.threads
+                        )
+                    })
+                    .ok()
+            })
+            .flatten();
         WorkerTeacher {
             spec,
             planners,
+            pool,
             acting: vec![false; envs],
             stats: TeacherStats::default(),
         }
@@ -141,6 +162,60 @@ impl WorkerTeacher {
     /// episode): every step of an episode it acts, every `every`-th otherwise.
     pub fn decides(&self, i: usize, step: u32) -> bool {
         self.acts(i) || (self.spec.every > 0 && step.is_multiple_of(self.spec.every))
+    }
+
+    /// The teacher's decisions for the environments `wanted` marks (`envs`, `obs` and
+    /// `masks` index alike): on `[dqn] teacher_threads` threads at once, each environment
+    /// by its own planner (the same decisions as one after the other). `plan_s` counts the
+    /// time the worker waited for them.
+    pub fn decide_all(
+        &mut self,
+        wanted: &[bool],
+        envs: &[Env],
+        obs: &[ObsWindow],
+        masks: &[Mask],
+    ) -> Result<Vec<Option<JointAction>>, LearnError> {
+        let Some(pool) = self
+            .pool
+            .as_ref()
+            .filter(|_| wanted.iter().filter(|&&w| w).count() > 1)
+        else {
+            return (0..wanted.len())
+                .map(|i| {
+                    wanted[i]
+                        .then(|| self.decide(i, &envs[i], &obs[i], masks[i]))
+                        .transpose()
+                })
+                .collect();
+        };
+        use rayon::prelude::*;
+        let t = Instant::now();
+        let acting = &self.acting;
+        let out: Vec<Result<Option<JointAction>, LearnError>> = pool.install(|| {
+            self.planners
+                .par_iter_mut()
+                .enumerate()
+                .map(|(i, p)| {
+                    if !wanted.get(i).copied().unwrap_or(false) {
+                        return Ok(None);
+                    }
+                    let a = p.act(&envs[i], &obs[i], masks[i]);
+                    match p.take_error() {
+                        Some(e) => Err(e.into()),
+                        None => Ok(Some(a)),
+                    }
+                })
+                .collect()
+        });
+        let out: Vec<Option<JointAction>> = out.into_iter().collect::<Result<_, _>>()?;
+        for (i, a) in out.iter().enumerate() {
+            if a.is_some() {
+                self.stats.decisions += 1;
+                self.stats.acted += acting.get(i).copied().unwrap_or(false) as u64;
+            }
+        }
+        self.stats.plan_s += t.elapsed().as_secs_f64();
+        Ok(out)
     }
 
     /// The teacher's decision at `env`'s state inside `mask`.
@@ -212,6 +287,48 @@ mod tests {
         assert!((0..120).all(|s| t.decides(0, s)));
         let labelled = (0..120).filter(|&s| t.decides(1, s)).count();
         assert_eq!(labelled, 120usize.div_ceil(every as usize));
+    }
+
+    /// Planning a step's decisions on several threads decides what one thread does.
+    #[test]
+    fn planner_threads_decide_what_one_thread_decides() {
+        let mut cfg = Config::defaults();
+        // A short horizon keeps the test quick; the decisions are the point.
+        cfg.mpc.horizon_steps = 6;
+        cfg.mpc.block_steps = 3;
+        cfg.mpc.sweeps = 1;
+        let library = crate::testing::embedded_library(&cfg);
+        let envs: Vec<Env> = (0..3)
+            .map(|i| {
+                let mut e = Env::new(&cfg, library.clone()).expect("env");
+                e.reset(library.train()[i], 7 + i as u64).expect("reset");
+                e
+            })
+            .collect();
+        let obs: Vec<ObsWindow> = envs.iter().map(|e| *e.obs()).collect();
+        let masks = vec![Mask::FULL; 3];
+        let wanted = [true, false, true];
+        let decide = |threads: usize| {
+            let mut spec = TeacherSpec::of(&cfg, &library)
+                .expect("teacher")
+                .expect("taught");
+            spec.threads = threads;
+            let mut t = WorkerTeacher::new(&cfg, &library, spec, 3);
+            for i in 0..3 {
+                t.start_episode(i, 11 + i as u64, 0);
+            }
+            let d = t
+                .decide_all(&wanted, &envs, &obs, &masks)
+                .expect("decisions");
+            (d, t.stats.decisions, t.stats.acted)
+        };
+        let (one, n1, a1) = decide(1);
+        let (two, n2, a2) = decide(2);
+        assert_eq!(one, two);
+        assert_eq!(one[1], None);
+        assert!(one[0].is_some() && one[2].is_some());
+        assert_eq!((n1, a1), (2, 2));
+        assert_eq!((n2, a2), (2, 2));
     }
 
     /// What the student acts on is what it could know at decision time: on a held-out

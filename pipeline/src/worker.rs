@@ -383,16 +383,19 @@ pub fn run_worker(
         // the learner's.
         let mut labels: Vec<Option<JointAction>> = vec![None; spec.envs];
         if let Some(tc) = teacher.as_mut() {
-            for (i, label) in labels.iter_mut().enumerate() {
-                let e = &venv.envs()[i];
-                if !tc.decides(i, e.step_index()) {
-                    continue;
+            let wanted: Vec<bool> = venv
+                .envs()
+                .iter()
+                .enumerate()
+                .map(|(i, e)| tc.decides(i, e.step_index()))
+                .collect();
+            if wanted.iter().any(|&w| w) {
+                labels = tc.decide_all(&wanted, venv.envs(), &obs, &mask)?;
+                for (i, a) in labels.iter().enumerate() {
+                    if let Some(a) = a.filter(|_| tc.acts(i)) {
+                        actions[i] = a;
+                    }
                 }
-                let a = tc.decide(i, e, &obs[i], mask[i])?;
-                if tc.acts(i) {
-                    actions[i] = a;
-                }
-                *label = Some(a);
             }
         }
 
