@@ -175,6 +175,16 @@ impl WorkerTeacher {
         obs: &[ObsWindow],
         masks: &[Mask],
     ) -> Result<Vec<Option<JointAction>>, LearnError> {
+        let n = self.planners.len();
+        if [wanted.len(), envs.len(), obs.len(), masks.len()] != [n; 4] {
+            return Err(LearnError::Invalid(format!(
+                "teacher: {n} planners, asked with {} flags, {} environments, {} observations and {} masks",
+                wanted.len(),
+                envs.len(),
+                obs.len(),
+                masks.len()
+            )));
+        }
         let Some(pool) = self
             .pool
             .as_ref()
