@@ -87,8 +87,6 @@ pub fn end_to_end(
     let record = ctx.record(cfg)?;
     let library = Arc::new(DayLibrary::build(&record, cfg)?);
     let mut run_cfg = cfg.clone();
-    // Take into the replay only: the learner's updates would set the pace.
-    run_cfg.dqn.learning_starts = steps + 1;
     // Every mode and head acts greedily on every step after the first (ε = 0), so the
     // rows compare the same work: with the default schedule ε depends on the
     // transitions the learner has taken when a worker acts, which differs by mode.
@@ -132,6 +130,7 @@ pub fn end_to_end(
             hvacrl_config::QHead::Joint => (steps / 10).max(1),
             hvacrl_config::QHead::Factored => steps,
         };
+        // Take into the replay only: the learner's updates would set the pace.
         run_cfg.dqn.learning_starts = steps + 1;
         // Decomposed targets need the factored head (the config refuses them with the
         // joint one, in the workers too).

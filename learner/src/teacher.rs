@@ -209,11 +209,7 @@ impl WorkerTeacher {
                     if !wanted.get(i).copied().unwrap_or(false) {
                         return Ok(None);
                     }
-                    let a = p.act(&envs[i], &obs[i], masks[i]);
-                    match p.take_error() {
-                        Some(e) => Err(e.into()),
-                        None => Ok(Some(a)),
-                    }
+                    plan(p, &envs[i], &obs[i], masks[i]).map(Some)
                 })
                 .collect()
         });
@@ -241,14 +237,20 @@ impl WorkerTeacher {
         let p = self.planners.get_mut(i).ok_or_else(|| {
             LearnError::Invalid(format!("teacher: no planner for environment {i}"))
         })?;
-        let a = p.act(env, obs, mask);
-        if let Some(e) = p.take_error() {
-            return Err(e.into());
-        }
+        let a = plan(p, env, obs, mask)?;
         self.stats.decisions += 1;
         self.stats.acted += acts as u64;
         self.stats.plan_s += t.elapsed().as_secs_f64();
         Ok(a)
+    }
+}
+
+/// One planner's decision at `env`'s state inside `mask`, or the error it met.
+fn plan(p: &mut Mpc, env: &Env, obs: &ObsWindow, mask: Mask) -> Result<JointAction, LearnError> {
+    let a = p.act(env, obs, mask);
+    match p.take_error() {
+        Some(e) => Err(e.into()),
+        None => Ok(a),
     }
 }
 

@@ -282,10 +282,7 @@ impl KnnIndex {
         if k == 0 {
             return Vec::new();
         }
-        if keys.len() > k {
-            keys.select_nth_unstable(k - 1);
-            keys.truncate(k);
-        }
+        keep_smallest(&mut keys, k);
         keys
     }
 
@@ -366,10 +363,7 @@ impl KnnIndex {
                 keys.push((u64::from(d.to_bits()) << 32) | u64::from(id));
             }
         }
-        if keys.len() > k {
-            keys.select_nth_unstable(k - 1);
-            keys.truncate(k);
-        }
+        keep_smallest(&mut keys, k);
         keys
     }
 
@@ -443,6 +437,14 @@ impl KnnIndex {
             .into_par_iter()
             .map(|i| self.label(&data.samples[i].step_features(), Some(i)))
             .collect()
+    }
+}
+
+/// Keep the `k` smallest of `keys` (k ≥ 1), in no order.
+fn keep_smallest(keys: &mut Vec<u64>, k: usize) {
+    if keys.len() > k {
+        keys.select_nth_unstable(k - 1);
+        keys.truncate(k);
     }
 }
 

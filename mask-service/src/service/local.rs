@@ -44,16 +44,9 @@ impl ClientTransport for LocalTransport {
                 }
             }
         };
-        self.ready.push(MaskResponse {
-            request_id: req.request_id,
-            model_version: self.source.model_version(),
-            mask: mask.bits(),
-            service_latency_us: 0,
-            source: self.source.kind() as u8,
-            status: status as u8,
-            _pad: [0; 6],
-            service_fingerprint: self.fingerprint,
-        });
+        let mut resp = super::response_to(req, status, &*self.source, self.fingerprint);
+        resp.mask = mask.bits();
+        self.ready.push(resp);
         Ok(Sent::Queued)
     }
 

@@ -214,16 +214,7 @@ impl Service {
     }
 
     fn response(&self, req: &MaskRequest, status: MaskStatus) -> MaskResponse {
-        MaskResponse {
-            request_id: req.request_id,
-            model_version: self.source.model_version(),
-            mask: hvacrl_schema::Mask::FULL.bits(),
-            service_latency_us: 0,
-            source: self.source.kind() as u8,
-            status: status as u8,
-            _pad: [0; 6],
-            service_fingerprint: self.fingerprint,
-        }
+        response_to(req, status, &*self.source, self.fingerprint)
     }
 
     fn send<P: ServerPort>(&self, port: &mut P, q: Queued<P::Reply>, mut resp: MaskResponse) {
@@ -327,6 +318,27 @@ impl Service {
             self.run_batch(port, &mut queue);
         }
         Ok(())
+    }
+}
+
+/// The answer to `req` from `source` under schema `fingerprint`, with `status`: the full
+/// mask (the caller puts the answer's mask in), the source's tag and model version. The
+/// service and the in-worker transport ([`local`]) both answer with it.
+pub fn response_to(
+    req: &MaskRequest,
+    status: MaskStatus,
+    source: &dyn MaskSource,
+    fingerprint: u64,
+) -> MaskResponse {
+    MaskResponse {
+        request_id: req.request_id,
+        model_version: source.model_version(),
+        mask: hvacrl_schema::Mask::FULL.bits(),
+        service_latency_us: 0,
+        source: source.kind() as u8,
+        status: status as u8,
+        _pad: [0; 6],
+        service_fingerprint: fingerprint,
     }
 }
 
